@@ -1,0 +1,134 @@
+"""Orbax checkpoints of the whole training carry, for exact resume.
+
+A checkpoint holds everything the next chunk reads: every seed's learner state, env state, replay
+buffer and PRNG key, the shared step counter, and a JSON record of the run config. Restoring it and
+running the remaining chunks is the same computation as never having stopped, so on the CPU a
+resumed run ends bitwise equal to an uninterrupted one.
+
+Orbax writes each step to a temporary directory and renames it into place when complete, so a run
+killed mid-save leaves either the previous checkpoint or the new one, never half of one; leftover
+temporary directories are removed when the manager opens. Saves are synchronous: the trainer donates
+the carry to the next chunk, so the arrays must be on disk before that chunk starts.
+"""
+from __future__ import annotations
+
+import os
+from typing import Any, Mapping
+
+import jax
+import orbax.checkpoint as ocp
+
+FORMAT_VERSION = 1
+CHECKPOINT_DIR = "checkpoints"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, incomplete, or was written by a different config."""
+
+
+def config_mismatches(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
+    """`field: saved -> current` for every field that differs (fields only one side has count)."""
+    lines = []
+    for name in sorted(set(saved) | set(current)):
+        old, new = saved.get(name, "<absent>"), current.get(name, "<absent>")
+        if old != new:
+            lines.append(f"{name}: {old!r} (checkpoint) vs {new!r} (now)")
+    return lines
+
+
+class Checkpointer:
+    """Saves and restores the training carry under `run_dir/checkpoints/<step>/`.
+
+    `identity` is the JSON-able record of everything that defines the computation (the config
+    minus output paths); restore refuses a checkpoint whose identity differs.
+    """
+
+    def __init__(self, run_dir: str, identity: Mapping[str, Any], keep: int = 3, create: bool = True):
+        self.directory = os.path.abspath(os.path.join(run_dir, CHECKPOINT_DIR))
+        self.identity = dict(identity)
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=keep,
+            create=create,
+            enable_async_checkpointing=False,
+            cleanup_tmp_directories=True,
+        )
+        self._manager = ocp.CheckpointManager(self.directory, options=options)
+
+    # -- queries ---------------------------------------------------------------------------
+    def steps(self) -> list[int]:
+        """Completed checkpoints, oldest first (temporary, unfinished ones are never listed)."""
+        return sorted(self._manager.all_steps(read=True))
+
+    def latest_step(self) -> int | None:
+        steps = self.steps()
+        return steps[-1] if steps else None
+
+    # -- save / restore --------------------------------------------------------------------
+    def save(self, step: int, state: Any, extra: Mapping[str, Any] | None = None) -> None:
+        """Writes `state` (a pytree of arrays) at `step`, atomically; prunes to the last `keep`."""
+        meta = {"format_version": FORMAT_VERSION, "step": int(step), "identity": self.identity}
+        meta["extra"] = dict(extra or {})
+        self._manager.save(
+            int(step),
+            args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+            force=True,
+        )
+        self._manager.wait_until_finished()
+
+    def read_meta(self, step: int) -> dict:
+        try:
+            restored = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+        except Exception as error:  # orbax raises several types for missing/corrupt files
+            raise CheckpointError(
+                f"checkpoint {self.directory}/{step} is incomplete or unreadable "
+                f"({type(error).__name__}: {error}). Delete that directory to resume from an "
+                f"earlier one ({self.steps()[:-1] or 'none'})."
+            ) from error
+        return dict(restored["meta"])
+
+    def restore(self, abstract_state: Any, step: int | None = None) -> tuple[Any, int, dict]:
+        """The state at `step` (default: the latest), shaped like `abstract_state` (a pytree of
+        `jax.ShapeDtypeStruct`s, e.g. from `jax.eval_shape`; their shardings place the arrays).
+
+        Returns (state, step, extra). Raises CheckpointError with a specific message when there is
+        no checkpoint, when it is incomplete, or when it was written by a different config."""
+        steps = self.steps()
+        if not steps:
+            raise CheckpointError(f"no completed checkpoint in {self.directory}: nothing to resume")
+        step = steps[-1] if step is None else int(step)
+        if step not in steps:
+            raise CheckpointError(f"no checkpoint for step {step} in {self.directory}; there are {steps}")
+        meta = self.read_meta(step)
+        if meta.get("format_version") != FORMAT_VERSION:
+            raise CheckpointError(
+                f"checkpoint {self.directory}/{step} has format {meta.get('format_version')}, "
+                f"this code reads format {FORMAT_VERSION}"
+            )
+        mismatches = config_mismatches(meta.get("identity", {}), self.identity)
+        if mismatches:
+            raise CheckpointError(
+                f"checkpoint {self.directory}/{step} was written by a different config:\n  "
+                + "\n  ".join(mismatches)
+            )
+        try:
+            restored = self._manager.restore(
+                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state))
+            )
+        except Exception as error:
+            raise CheckpointError(
+                f"checkpoint {self.directory}/{step} is incomplete or does not match the training "
+                f"state ({type(error).__name__}: {error})"
+            ) from error
+        state = restored["state"]
+        _check_shapes(state, abstract_state, f"{self.directory}/{step}")
+        return state, step, dict(meta.get("extra", {}))
+
+    def close(self) -> None:
+        self._manager.close()
+
+
+def _check_shapes(state: Any, abstract_state: Any, where: str) -> None:
+    got = jax.tree_util.tree_map(lambda x: (tuple(x.shape), str(x.dtype)), state)
+    want = jax.tree_util.tree_map(lambda x: (tuple(x.shape), str(x.dtype)), abstract_state)
+    if got != want:
+        raise CheckpointError(f"checkpoint {where} holds arrays of other shapes than this run's state")

@@ -1,0 +1,343 @@
+"""The typed training config behind `train.py`, and its validation.
+
+`TrainConfig` is a plain dataclass: each field's docstring is its `--help` line (tyro renders it), and
+its defaults are the paper's protocol (SPEC §2) except `steps`, which defaults to a budget that
+finishes in minutes on one GPU. `validate(config)` checks every value before anything is built or
+compiled and raises `ConfigError` naming the field, the value and what would be valid.
+
+This module imports neither tyro nor the envs/learners at import time, so the library works without
+the CLI; the task and algorithm lists are read from `envs.ALL_TASKS` and
+`boxd_mjx.learners.LEARNERS` when validating.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+from typing import Any, Optional
+
+MATMUL_PRECISIONS = ("default", "high", "highest")
+NONFINITE_POLICIES = ("freeze", "stop")
+
+# Fields that only say where outputs go or how the run is driven: they may differ on resume.
+# Everything else defines the computation, and a checkpoint written under other values is refused.
+NON_IDENTITY_FIELDS = ("out", "name", "resume", "devices", "progress")
+
+
+class ConfigError(ValueError):
+    """A config value is invalid. The message names the field, the value and the valid choices."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Train one algorithm on one task for many seeds at once, in one compiled program."""
+
+    # --- what to run --------------------------------------------------------------------------
+    task: str = "cheetah-run"
+    """DeepMind Control task, e.g. cheetah-run (the list is printed above)."""
+    algo: str = "boxd-td3"
+    """Algorithm: a base learner or its BOXD version (the list is printed above)."""
+    seeds: str = "0-9"
+    """Seeds to train together: a range '0-9', a list '0,3,7', or both '0-4,8'."""
+    steps: int = 100_000
+    """Environment steps per seed (the paper: 3,000,000; the default finishes in minutes on a GPU)."""
+
+    # --- shared hyperparameters (SPEC §2) -----------------------------------------------------
+    warmup: int = 10_000
+    """Initial steps with uniform-random actions; learner updates start after them."""
+    buffer_size: int = 1_000_000
+    """Replay buffer capacity per seed (transitions)."""
+    batch_size: int = 256
+    """Minibatch size of each update."""
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    """Hidden layer widths of every actor and critic."""
+    lr: float = 3e-4
+    """Adam learning rate of actors, critics (and SAC's temperature)."""
+    gamma: float = 0.99
+    """Discount factor."""
+    tau: float = 0.005
+    """Polyak rate of the target networks."""
+
+    # --- base-algorithm details (the jaxrl defaults the paper inherits) -----------------------
+    exploration_noise: float = 0.1
+    """TD3: std of the Gaussian noise added to acting actions."""
+    target_noise: float = 0.2
+    """TD3: std of the target-policy smoothing noise."""
+    target_noise_clip: float = 0.5
+    """TD3: clip of the target-policy smoothing noise."""
+    policy_delay: int = 2
+    """TD3: actor and target updates every this many critic updates."""
+    init_temperature: float = 1.0
+    """SAC/REDQ: initial entropy temperature alpha."""
+    redq_critics: int = 10
+    """REDQ: ensemble size N."""
+    redq_subset: int = 2
+    """REDQ: critics M drawn for the target minimum."""
+
+    # --- BOXD ---------------------------------------------------------------------------------
+    boxd_n: int = 2
+    """BOXD: critics n of the explore learner."""
+    boxd_k: int = 2
+    """BOXD: dropout samples k per critic in the explore target."""
+    dropout: float = 0.001
+    """BOXD: DroQ dropout rate p of the critics."""
+    schedule: str = "step"
+    """BOXD: annealing of the acting policy: step (Eq. 9), linear, or fixed:<s> (fixed:0 = always explore)."""
+    explore_actor_reduction: str = "base"
+    """BOXD: how the explore actor reduces its n critics: base (TD3 first, SAC min, REDQ mean), mean or max."""
+
+    # --- evaluation ---------------------------------------------------------------------------
+    eval_every: int = 10_000
+    """Evaluate (and log) every this many steps; also the length of one compiled chunk."""
+    eval_episodes: int = 20
+    """Evaluation episodes per seed, deterministic task policy."""
+    episode_length: int = 1000
+    """Control steps per episode (time limit; DMC uses 1000). Shorter only for tests."""
+    eval_horizon: Optional[int] = None
+    """Steps per evaluation episode (default: episode_length)."""
+
+    # --- outputs and resume -------------------------------------------------------------------
+    out: str = "runs"
+    """Directory under which the run directory is created."""
+    name: Optional[str] = None
+    """Run directory name under --out (default: <task>_<algo>_<date>-<time>)."""
+    resume: Optional[str] = None
+    """Continue the run in this directory from its latest checkpoint (its config.json is the config)."""
+    checkpoint_every: int = 50_000
+    """Checkpoint at the first evaluation at or after every multiple of this many steps, and at the end."""
+    keep_checkpoints: int = 3
+    """Checkpoints kept; older ones are deleted."""
+
+    # --- numerics and hardware ----------------------------------------------------------------
+    matmul_precision: str = "highest"
+    """Matmul precision of every learner and env computation: default, high or highest (TF32 destabilises RL)."""
+    nonfinite: str = "freeze"
+    """On a non-finite loss or parameter in a seed: freeze (keep that seed's last finite learner and go on) or stop (end the run, keep the last good checkpoint)."""
+    solver: str = "fast"
+    """Physics solver: fast (4 solver / 8 line-search iterations) or faithful (dm_control's own, Newton 100/50)."""
+    backend: str = "mjx"
+    """Physics backend: mjx (JAX on the device)."""
+    devices: Optional[int] = None
+    """Devices to spread seeds over (default: all local devices; only 1 is supported so far)."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    # --- derived ------------------------------------------------------------------------------
+    @property
+    def seed_list(self) -> list[int]:
+        return parse_seeds(self.seeds)
+
+    @property
+    def horizon(self) -> int:
+        return self.episode_length if self.eval_horizon is None else self.eval_horizon
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def identity(self) -> dict[str, Any]:
+        """The fields that define the computation, JSON-normalised (tuples as lists)."""
+        data = json.loads(json.dumps(self.to_dict()))
+        return {k: v for k, v in data.items() if k not in NON_IDENTITY_FIELDS}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ConfigError(f"config has unknown fields {unknown}; known: {sorted(names)}")
+        values = dict(data)
+        if "hidden_sizes" in values:
+            values["hidden_sizes"] = tuple(values["hidden_sizes"])
+        return cls(**values)
+
+    def replace(self, **changes: Any) -> "TrainConfig":
+        return dataclasses.replace(self, **changes)
+
+
+# ---------------------------------------------------------------------------------------------
+# Parsing and validation
+# ---------------------------------------------------------------------------------------------
+
+_SEED_PART = re.compile(r"^\s*(\d+)\s*(?:-\s*(\d+)\s*)?$")
+MAX_SEED = 2**31 - 1
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'0-9' -> [0..9]; '0,3,7' -> [0, 3, 7]; '0-2,5' -> [0, 1, 2, 5]. Raises ConfigError."""
+    if not isinstance(text, str) or not text.strip():
+        raise ConfigError(f"--seeds {text!r}: empty; give a range like '0-9' or a list like '0,3,7'")
+    seeds: list[int] = []
+    for part in text.split(","):
+        match = _SEED_PART.match(part)
+        if not match:
+            raise ConfigError(
+                f"--seeds {text!r}: cannot read {part!r}; use non-negative integers as '0-9', '0,3,7' or '0-4,8'"
+            )
+        first = int(match.group(1))
+        last = int(match.group(2)) if match.group(2) is not None else first
+        if last < first:
+            raise ConfigError(f"--seeds {text!r}: range {part.strip()!r} runs backwards; write {last}-{first}")
+        seeds.extend(range(first, last + 1))
+    duplicates = sorted({s for s in seeds if seeds.count(s) > 1})
+    if duplicates:
+        raise ConfigError(f"--seeds {text!r}: seeds {duplicates} appear more than once")
+    if max(seeds) > MAX_SEED:
+        raise ConfigError(f"--seeds {text!r}: seeds must be at most {MAX_SEED}")
+    return seeds
+
+
+class Registries:
+    """The valid names the config is checked against, read from envs and boxd_mjx (or given)."""
+
+    def __init__(self, tasks=None, ported_tasks=None, algos=None, solvers=None, backends=None,
+                 schedules=None, explore_reductions=None):
+        self._given = dict(tasks=tasks, ported_tasks=ported_tasks, algos=algos, solvers=solvers,
+                           backends=backends, schedules=schedules, explore_reductions=explore_reductions)
+
+    def get(self, name: str) -> tuple[str, ...]:
+        given = self._given[name]
+        if given is not None:
+            return tuple(given)
+        if name in ("tasks", "ported_tasks", "solvers", "backends"):
+            import envs
+
+            return tuple({
+                "tasks": lambda: envs.ALL_TASKS,
+                "ported_tasks": envs.available_tasks,
+                "solvers": lambda: envs.SOLVER_SETTINGS,
+                "backends": lambda: envs.base.BACKENDS,
+            }[name]())
+        if name == "algos":
+            from boxd_mjx import learners
+
+            return tuple(learners.LEARNERS)
+        if name == "explore_reductions":
+            from boxd_mjx import boxd
+
+            return tuple(boxd.EXPLORE_ACTOR_REDUCTIONS)
+        if name == "schedules":
+            from boxd_mjx import schedule
+
+            return tuple(schedule.SCHEDULES)
+        raise KeyError(name)
+
+
+def validate(config: TrainConfig, registries: Registries | None = None, check_learner: bool = True) -> TrainConfig:
+    """Checks every field; returns the config unchanged or raises ConfigError.
+
+    Pure Python, nothing is traced or compiled. The names are checked against `registries`
+    (default: the envs and learner registries). With `check_learner`, the learner registry also
+    checks its settings (`boxd_mjx.learners.make_learner`)."""
+    registries = registries or Registries()
+
+    def fail(field: str, problem: str) -> None:
+        value = getattr(config, field)
+        raise ConfigError(f"--{field.replace('_', '-')} {value!r}: {problem}")
+
+    def choice(field: str, valid) -> None:
+        if getattr(config, field) not in valid:
+            fail(field, "not one of: " + ", ".join(valid))
+
+    def integer(field: str, minimum: int, allow_none: bool = False) -> None:
+        value = getattr(config, field)
+        if value is None and allow_none:
+            return
+        if isinstance(value, bool) or not isinstance(value, int):
+            fail(field, "must be an integer")
+        if value < minimum:
+            fail(field, f"must be at least {minimum}")
+
+    def real(field: str, low: float, high: float, low_open=False, high_open=False) -> None:
+        value = getattr(config, field)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            fail(field, "must be a finite number")
+        if (value < low or (low_open and value == low)) or (value > high or (high_open and value == high)):
+            fail(field, f"must be in {'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}")
+
+    # what to run
+    choice("task", registries.get("tasks"))
+    ported = registries.get("ported_tasks")
+    if config.task not in ported:
+        fail("task", "is not ported to MJX yet; available now: " + ", ".join(ported))
+    choice("algo", registries.get("algos"))
+    parse_seeds(config.seeds)
+    integer("steps", 1)
+
+    # hyperparameters
+    integer("warmup", 0)
+    if config.warmup >= config.steps:
+        fail("warmup", f"must be below --steps ({config.steps}), or no update would ever run")
+    integer("buffer_size", 1)
+    integer("batch_size", 1)
+    if not isinstance(config.hidden_sizes, tuple) or not config.hidden_sizes or not all(
+        isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in config.hidden_sizes
+    ):
+        fail("hidden_sizes", "must be one or more positive integers, e.g. 256 256")
+    real("lr", 0.0, 1.0, low_open=True)
+    real("gamma", 0.0, 1.0, high_open=True)
+    real("tau", 0.0, 1.0, low_open=True)
+    real("exploration_noise", 0.0, math.inf)
+    real("target_noise", 0.0, math.inf)
+    real("target_noise_clip", 0.0, math.inf)
+    integer("policy_delay", 1)
+    real("init_temperature", 0.0, math.inf, low_open=True)
+    integer("redq_critics", 2)
+    integer("redq_subset", 1)
+    if config.redq_subset > config.redq_critics:
+        fail("redq_subset", f"must be at most --redq-critics ({config.redq_critics})")
+
+    # BOXD
+    integer("boxd_n", 1)
+    integer("boxd_k", 1)
+    real("dropout", 0.0, 1.0, high_open=True)
+    _check_schedule(config.schedule, registries.get("schedules"))
+    choice("explore_actor_reduction", registries.get("explore_reductions"))
+
+    # evaluation
+    integer("eval_every", 1)
+    integer("eval_episodes", 1)
+    integer("episode_length", 1)
+    integer("eval_horizon", 1, allow_none=True)
+
+    # outputs
+    integer("checkpoint_every", 1)
+    integer("keep_checkpoints", 1)
+    if not isinstance(config.out, str) or not config.out:
+        fail("out", "must be a directory path")
+    if config.name is not None and (not config.name or "/" in config.name or config.name in (".", "..")):
+        fail("name", "must be a plain directory name (no '/')")
+    if config.resume is not None and (not isinstance(config.resume, str) or not config.resume):
+        fail("resume", "must be a run directory")
+
+    # numerics and hardware
+    choice("matmul_precision", MATMUL_PRECISIONS)
+    choice("nonfinite", NONFINITE_POLICIES)
+    choice("solver", registries.get("solvers"))
+    choice("backend", registries.get("backends"))
+    integer("devices", 1, allow_none=True)
+    if config.devices is not None and config.devices > 1:
+        fail("devices", "only 1 device is supported so far (sharding seeds over devices is issue 5)")
+
+    if check_learner:
+        from boxd_mjx import trainer
+
+        try:
+            from boxd_mjx import learners
+
+            learners.make_learner(config.algo, **trainer.learner_settings(config))
+        except ValueError as error:
+            raise ConfigError(f"--algo {config.algo!r}: {error}") from error
+    return config
+
+
+def _check_schedule(text: Any, valid_names) -> None:
+    from boxd_mjx import schedule
+
+    try:
+        if not isinstance(text, str):
+            raise ValueError("must be a string")
+        schedule.parse_schedule(text)
+    except ValueError as error:
+        raise ConfigError(f"--schedule {text!r}: not a schedule ({error}); valid: {', '.join(valid_names)} "
+                          "(fixed:x with x in [0, 1], e.g. fixed:0 always explores)") from None

@@ -1,0 +1,231 @@
+"""The learner registry: `make_learner(name, **settings) -> Learner` for every algorithm name.
+
+Names: td3, sac, redq (baselines, plain-MLP critics) and boxd-td3, boxd-sac, boxd-redq (BOXD over that
+base, DroQ critics). Every setting is checked here, in Python, before anything is traced or compiled:
+an unknown name, an unknown setting or a value out of range raises `ValueError` naming the setting, the
+value and what is allowed.
+
+Settings (defaults in `DEFAULTS`, from SPEC §2 and the reference implementations):
+
+    all      hidden_sizes (256, 256); actor_hidden_sizes, critic_hidden_sizes (None: hidden_sizes);
+             lr 3e-4; actor_lr, critic_lr (None: lr); gamma 0.99; tau 0.005;
+             num_critics (2; REDQ 10; for BOXD, the task learner's)
+    td3      exploration_noise 0.1, target_noise 0.2, target_noise_clip 0.5, policy_delay 2
+    sac/redq temperature_lr (None: lr), init_temperature 1.0, target_entropy_per_action_dim -0.5
+    redq     target_subset 2 (M)
+    boxd-*   n 2, k 2, dropout 0.001, explore_actor_reduction "base" ("base" | "mean" | "max")
+
+A per-run number (a learning rate, gamma, tau, a noise scale, the temperature settings, dropout) may be
+given as a 1-D sequence of values instead of a number: that makes a sweep of S runs, and then *every*
+hyperparameter leaf of the returned `learner.config` has a leading axis of length S, so
+
+    jax.vmap(learner.init, in_axes=(0, None, None, 0))(keys, obs_size, action_size, learner.config)
+
+builds one state per value (several swept settings must have the same length; they are zipped).
+Shape and structure settings (sizes, counts, n, k, policy_delay, target_subset, the reduction) are static
+and cannot be swept.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import numpy as np
+
+from boxd_mjx import boxd, networks as nets, redq, sac, td3
+from boxd_mjx.types import Learner
+
+LEARNERS = ("td3", "sac", "redq", "boxd-td3", "boxd-sac", "boxd-redq")
+_BASES = {"td3": td3, "sac": sac, "redq": redq}
+
+_COMMON = {
+    "hidden_sizes": nets.DEFAULT_HIDDEN_SIZES,
+    "actor_hidden_sizes": None,
+    "critic_hidden_sizes": None,
+    "lr": 3e-4,
+    "actor_lr": None,
+    "critic_lr": None,
+    "gamma": 0.99,
+    "tau": 0.005,
+    "num_critics": 2,
+}
+_TD3 = {"exploration_noise": 0.1, "target_noise": 0.2, "target_noise_clip": 0.5, "policy_delay": 2}
+_SAC = {"temperature_lr": None, "init_temperature": 1.0, "target_entropy_per_action_dim": -0.5}
+_REDQ = {**_SAC, "num_critics": redq.NUM_CRITICS, "target_subset": redq.SUBSET_SIZE}
+_BOXD = {"n": 2, "k": 2, "dropout": 0.001, "explore_actor_reduction": "base"}
+
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "td3": {**_COMMON, **_TD3},
+    "sac": {**_COMMON, **_SAC},
+    "redq": {**_COMMON, **_REDQ},
+    "boxd-td3": {**_COMMON, **_TD3, **_BOXD},
+    "boxd-sac": {**_COMMON, **_SAC, **_BOXD},
+    "boxd-redq": {**_COMMON, **_REDQ, **_BOXD},
+}
+
+# Settings that are pytree leaves (may be swept); all others are static.
+SWEEPABLE = frozenset({
+    "lr", "actor_lr", "critic_lr", "temperature_lr", "gamma", "tau", "exploration_noise", "target_noise",
+    "target_noise_clip", "init_temperature", "target_entropy_per_action_dim", "dropout",
+})
+
+
+def default_settings(name: str) -> dict[str, Any]:
+    """A copy of `name`'s default settings."""
+    _check_name(name)
+    return dict(DEFAULTS[name])
+
+
+def make_learner(name: str, **settings: Any) -> Learner:
+    """The learner called `name` with `settings` over its defaults; see the module docstring."""
+    _check_name(name)
+    unknown = sorted(set(settings) - set(DEFAULTS[name]))
+    if unknown:
+        raise ValueError(
+            f"{name}: unknown setting {unknown[0]!r}; valid settings are {', '.join(sorted(DEFAULTS[name]))}"
+        )
+    values = {**DEFAULTS[name], **settings}
+    sweep_length = _validate(name, values)
+    # Swept values become arrays now, so a list is one leaf and not a pytree of leaves.
+    values = {k: np.asarray(v, np.float32) if k in SWEEPABLE and np.ndim(v) == 1 else v for k, v in values.items()}
+
+    base_name = name.removeprefix("boxd-")
+    base = _BASES[base_name]
+    config = _base_config(base_name, base, values)
+    if name.startswith("boxd-"):
+        learner = boxd.make_boxd(
+            base, values["n"], values["k"], values["dropout"], values["explore_actor_reduction"], base_config=config
+        )
+    else:
+        learner = Learner(name=name, config=config, init=base.init, update=base.update, act=base.act)
+    if sweep_length:
+        learner = learner._replace(config=_broadcast_leaves(learner.config, sweep_length))
+    return learner
+
+
+# --- building configs ------------------------------------------------------------------------------
+
+
+def _base_config(base_name: str, base: Any, values: dict[str, Any]) -> Any:
+    hidden = tuple(values["hidden_sizes"])
+    lr = values["lr"]
+    inherit = lambda key, fallback: fallback if values[key] is None else values[key]
+    config = base.default_config().replace(
+        actor_hidden_sizes=tuple(inherit("actor_hidden_sizes", hidden)),
+        critic_hidden_sizes=tuple(inherit("critic_hidden_sizes", hidden)),
+        num_critics=int(values["num_critics"]),
+    )
+    hparams = {
+        "actor_lr": inherit("actor_lr", lr),
+        "critic_lr": inherit("critic_lr", lr),
+        "gamma": values["gamma"],
+        "tau": values["tau"],
+    }
+    if base_name == "td3":
+        config = config.replace(policy_delay=int(values["policy_delay"]))
+        hparams.update({k: values[k] for k in ("exploration_noise", "target_noise", "target_noise_clip")})
+    else:
+        hparams.update({
+            "temperature_lr": inherit("temperature_lr", lr),
+            "init_temperature": values["init_temperature"],
+            "target_entropy_per_action_dim": values["target_entropy_per_action_dim"],
+        })
+    if base_name == "redq":
+        config = config.replace(target_reduction=redq.RandomSubsetMin(int(values["target_subset"])))
+    return config.replace(hparams=config.hparams.replace(**hparams))
+
+
+def _broadcast_leaves(config: Any, length: int) -> Any:
+    return jax.tree.map(lambda x: np.broadcast_to(np.asarray(x, np.float32), (length,)).copy(), config)
+
+
+# --- validation ------------------------------------------------------------------------------------
+
+
+def _check_name(name: str) -> None:
+    if name not in LEARNERS:
+        raise ValueError(f"unknown learner {name!r}; choose one of {', '.join(LEARNERS)}")
+
+
+def _fail(name: str, key: str, value: Any, expected: str) -> None:
+    raise ValueError(f"{name}: setting {key}={value!r} is invalid; expected {expected}")
+
+
+def _check_int(name: str, key: str, value: Any, minimum: int, maximum: int | None = None) -> None:
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+    ok = ok and value >= minimum and (maximum is None or value <= maximum)
+    if not ok:
+        bound = f"an integer >= {minimum}" if maximum is None else f"an integer in [{minimum}, {maximum}]"
+        _fail(name, key, value, bound)
+
+
+def _check_sizes(name: str, key: str, value: Any) -> None:
+    ok = isinstance(value, (tuple, list)) and len(value) > 0
+    ok = ok and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0 for v in value)
+    if not ok:
+        _fail(name, key, value, "a non-empty sequence of positive integers, e.g. (256, 256)")
+
+
+_RANGES = {
+    # key: (low, high, low_open, high_open, text)
+    "lr": (0.0, math.inf, False, True, "a finite number >= 0"),
+    "actor_lr": (0.0, math.inf, False, True, "a finite number >= 0"),
+    "critic_lr": (0.0, math.inf, False, True, "a finite number >= 0"),
+    "temperature_lr": (0.0, math.inf, False, True, "a finite number >= 0"),
+    "gamma": (0.0, 1.0, True, False, "a number in (0, 1]"),
+    "tau": (0.0, 1.0, True, False, "a number in (0, 1]"),
+    "exploration_noise": (0.0, math.inf, False, True, "a finite number >= 0"),
+    "target_noise": (0.0, math.inf, False, True, "a finite number >= 0"),
+    "target_noise_clip": (0.0, math.inf, False, True, "a finite number >= 0"),
+    "init_temperature": (0.0, math.inf, True, True, "a finite number > 0"),
+    "target_entropy_per_action_dim": (-math.inf, math.inf, True, True, "a finite number"),
+    "dropout": (0.0, 1.0, False, True, "a number in [0, 1)"),
+}
+
+
+def _as_values(name: str, key: str, value: Any) -> np.ndarray:
+    """A number or a 1-D sequence of numbers as a float64 array; anything else is an error."""
+    if isinstance(value, (bool, np.bool_, str)) or value is None:
+        _fail(name, key, value, _RANGES[key][4] + (" (or a 1-D sequence of such numbers, to sweep)"))
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        _fail(name, key, value, _RANGES[key][4] + " (or a 1-D sequence of such numbers, to sweep)")
+    if array.ndim > 1 or array.size == 0 or (array.ndim == 1 and key not in SWEEPABLE):
+        _fail(name, key, value, _RANGES[key][4] + " (or a non-empty 1-D sequence of such numbers, to sweep)")
+    return array
+
+
+def _validate(name: str, values: dict[str, Any]) -> int:
+    """Check every setting; return the sweep length (0 if nothing is swept)."""
+    _check_sizes(name, "hidden_sizes", values["hidden_sizes"])
+    for key in ("actor_hidden_sizes", "critic_hidden_sizes"):
+        if values[key] is not None:
+            _check_sizes(name, key, values[key])
+    _check_int(name, "num_critics", values["num_critics"], 1)
+    if "policy_delay" in values:
+        _check_int(name, "policy_delay", values["policy_delay"], 1)
+    if "target_subset" in values:
+        _check_int(name, "target_subset", values["target_subset"], 1, values["num_critics"])
+    if "n" in values:
+        _check_int(name, "n", values["n"], 1)
+        _check_int(name, "k", values["k"], 1)
+        if values["explore_actor_reduction"] not in boxd.EXPLORE_ACTOR_REDUCTIONS:
+            _fail(name, "explore_actor_reduction", values["explore_actor_reduction"],
+                  f"one of {', '.join(boxd.EXPLORE_ACTOR_REDUCTIONS)}")
+
+    lengths = {}
+    for key, (low, high, low_open, high_open, text) in _RANGES.items():
+        if key not in values or values[key] is None:
+            continue
+        array = _as_values(name, key, values[key])
+        above = array > low if low_open else array >= low
+        below = array < high if high_open else array <= high
+        if not (np.all(np.isfinite(array)) and np.all(above) and np.all(below)):
+            _fail(name, key, values[key], text)
+        if array.ndim == 1:
+            lengths[key] = array.shape[0]
+    if len(set(lengths.values())) > 1:
+        raise ValueError(f"{name}: swept settings have different lengths {lengths}; sweeps are zipped, not crossed")
+    return next(iter(lengths.values()), 0)

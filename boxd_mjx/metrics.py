@@ -1,0 +1,183 @@
+"""The run directory's logs: eval.csv, train.csv, summary.json and the learning-curve PNG.
+
+    RUN_DIR/
+      config.json     the full TrainConfig (python train.py --resume RUN_DIR reruns from it)
+      eval.csv        step, seed, return            (one row per seed per evaluation)
+      train.csv       step, seed, <learner metrics>, explore_share, updates, failed_step,
+                      seed_steps_per_s              (one row per seed per chunk; metrics are chunk means)
+      summary.json    final and best IQM, per-seed returns, failed seeds, timings, versions
+      curve.png       IQM +- IQM-std of the evaluation returns against env steps
+      checkpoints/    orbax checkpoints (boxd_mjx.checkpoint)
+
+Every file is rewritten atomically (temporary file + os.replace) or appended a whole row at a time,
+so a run killed at any moment leaves readable files; on resume, rows newer than the checkpoint are
+dropped so the logs match the restored state.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from boxd_mjx import evaluation
+
+CONFIG_FILE = "config.json"
+EVAL_FILE = "eval.csv"
+TRAIN_FILE = "train.csv"
+SUMMARY_FILE = "summary.json"
+CURVE_FILE = "curve.png"
+EVAL_COLUMNS = ("step", "seed", "return")
+
+
+def write_json(path: str, data: Any) -> None:
+    """Writes JSON atomically."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=2, sort_keys=True, default=_json_default)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def _json_default(value):
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (np.floating,)):
+        return float(value)
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, tuple):
+        return list(value)
+    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
+
+
+def read_csv(path: str) -> list[dict[str, str]]:
+    if not os.path.exists(path):
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def truncate_csv(path: str, max_step: int) -> None:
+    """Drops rows with step > max_step (written after the checkpoint a resume starts from)."""
+    if not os.path.exists(path):
+        return
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        columns = reader.fieldnames or []
+        rows = [row for row in reader if int(row["step"]) <= max_step]
+    tmp = f"{path}.tmp"
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)
+
+
+def _format(value) -> str:
+    if isinstance(value, float):
+        return repr(value) if math.isfinite(value) else str(value)
+    return str(value)
+
+
+class RunLogger:
+    """Appends to eval.csv / train.csv and redraws summary.json and curve.png after each eval."""
+
+    def __init__(self, run_dir: str, title: str):
+        self.run_dir = run_dir
+        self.title = title
+        os.makedirs(run_dir, exist_ok=True)
+        # step -> per-seed returns, rebuilt from eval.csv so a resumed run redraws the whole curve.
+        self.eval_history: dict[int, dict[int, float]] = {}
+        for row in read_csv(self.path(EVAL_FILE)):
+            self.eval_history.setdefault(int(row["step"]), {})[int(row["seed"])] = float(row["return"])
+
+    def path(self, name: str) -> str:
+        return os.path.join(self.run_dir, name)
+
+    def truncate(self, max_step: int) -> None:
+        """Forgets everything logged after `max_step` (used when resuming from that step)."""
+        for name in (EVAL_FILE, TRAIN_FILE):
+            truncate_csv(self.path(name), max_step)
+        self.eval_history = {s: r for s, r in self.eval_history.items() if s <= max_step}
+
+    def _append(self, name: str, columns: Sequence[str], rows: Iterable[Mapping[str, Any]]) -> None:
+        path = self.path(name)
+        new = not os.path.exists(path) or os.path.getsize(path) == 0
+        if not new:
+            with open(path, newline="") as f:
+                header = next(csv.reader(f), [])
+            if list(header) != list(columns):
+                raise ValueError(f"{path} has columns {header}, this run writes {list(columns)}")
+        with open(path, "a", newline="") as f:
+            writer = csv.writer(f)
+            if new:
+                writer.writerow(columns)
+            for row in rows:
+                writer.writerow([_format(row[c]) for c in columns])
+            f.flush()
+
+    def log_eval(self, step: int, seeds: Sequence[int], returns: Sequence[float]) -> dict[str, float]:
+        """Records each seed's mean return at `step`; returns the IQM and IQM-std over seeds."""
+        returns = [float(r) for r in returns]
+        self._append(EVAL_FILE, EVAL_COLUMNS, (
+            {"step": step, "seed": seed, "return": ret} for seed, ret in zip(seeds, returns)
+        ))
+        self.eval_history[int(step)] = dict(zip(map(int, seeds), returns))
+        return {"iqm": evaluation.iqm(returns), "iqm_std": evaluation.iqm_std(returns)}
+
+    def log_train(self, step: int, seeds: Sequence[int], per_seed: Mapping[str, np.ndarray],
+                  shared: Mapping[str, float]) -> None:
+        """One row per seed: `per_seed` maps a column to an array over seeds, `shared` to a number."""
+        columns = ["step", "seed", *sorted(per_seed), *sorted(shared)]
+        rows = []
+        for i, seed in enumerate(seeds):
+            row = {"step": step, "seed": seed, **shared}
+            row.update({name: _scalar(values[i]) for name, values in per_seed.items()})
+            rows.append(row)
+        self._append(TRAIN_FILE, columns, rows)
+
+    def curve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Steps, IQM and IQM-std of the evaluations so far."""
+        steps = np.array(sorted(self.eval_history), dtype=np.int64)
+        scores = [list(self.eval_history[s].values()) for s in steps]
+        return (
+            steps,
+            np.array([evaluation.iqm(x) for x in scores]),
+            np.array([evaluation.iqm_std(x) for x in scores]),
+        )
+
+    def plot(self) -> str:
+        """Redraws curve.png (IQM +- IQM-std against steps) atomically; returns its path."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        steps, mean, spread = self.curve()
+        fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+        ax.plot(steps, mean, marker="o" if len(steps) < 30 else None, label="IQM")
+        ax.fill_between(steps, mean - spread, mean + spread, alpha=0.25, label="IQM-std")
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("evaluation return")
+        ax.set_title(self.title)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right")
+        fig.tight_layout()
+        path = self.path(CURVE_FILE)
+        tmp = f"{path}.tmp.png"
+        fig.savefig(tmp, format="png")
+        plt.close(fig)
+        os.replace(tmp, path)
+        return path
+
+    def write_summary(self, summary: Mapping[str, Any]) -> None:
+        write_json(self.path(SUMMARY_FILE), dict(summary))
+
+
+def _scalar(value):
+    value = np.asarray(value)
+    return value.item() if value.dtype.kind in "iub" else float(value)

@@ -1,0 +1,239 @@
+"""Function approximators for every learner: actors, critic ensembles, and how their parameters move.
+
+- `DeterministicActor` (TD3): an MLP whose output is squashed by tanh into [-1, 1].
+- `TanhGaussianActor` (SAC, REDQ): an MLP giving a Gaussian's mean and clamped log-std; actions are
+  tanh of a Gaussian sample, with the change-of-variables correction in the log-probability.
+- `Critic`: Q(s, a) as an MLP on [obs, action]. Plain (`droq=False`): Linear -> ReLU per hidden layer.
+  DroQ (`droq=True`): Linear -> Dropout(p) -> LayerNorm -> ReLU per hidden layer. The final layer is a
+  plain Linear in both.
+
+Critic ensembles are a vmapped init: the parameters of all members carry a leading ensemble axis, so
+`critic_values` evaluates every member in one batched matmul per layer. The dropout rate is a traced
+argument (a per-run hyperparameter leaf), so dropout masks are drawn here with `jax.random.bernoulli`
+instead of `nn.Dropout`, whose rate is a static module attribute. The `k` dropout samples of one member
+are a vmap over mask keys with the parameters and inputs shared, so they too are one batched pass.
+
+The ensemble reductions at the bottom are the hooks the learners are built on: a *target reduction*
+maps the target critics' next-state values `[ensemble, samples, batch]` to a `[batch]` bootstrap value
+(TD3/SAC: min; REDQ: min over a random subset; BOXD's explore learner: max over members of the mean
+over samples), and an *actor reduction* maps `[ensemble, batch]` to the `[batch]` value an actor
+climbs. `Trainable`, `adam_step` and `polyak` are the parameter updates every learner shares; the
+learning rate is an argument (a traced leaf) rather than baked into an optax chain, so one program can
+vmap over it.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+DEFAULT_HIDDEN_SIZES = (256, 256)
+# jaxrl's bounds: wide enough never to bind in practice, and they keep exp(log_std) finite.
+LOG_STD_MIN = -10.0
+LOG_STD_MAX = 2.0
+
+
+def _hidden_init() -> Callable[..., jax.Array]:
+    # Orthogonal with gain sqrt(2), the ReLU-preserving init the jaxrl learners the paper follows use.
+    return nn.initializers.orthogonal(jnp.sqrt(2.0))
+
+
+def _output_init() -> Callable[..., jax.Array]:
+    return nn.initializers.orthogonal(1.0)
+
+
+def dropout(x: jax.Array, rate: jax.Array, key: jax.Array) -> jax.Array:
+    """Inverted dropout with a traced `rate` in [0, 1): zero each unit w.p. `rate`, rescale the rest."""
+    keep = 1.0 - rate
+    mask = jax.random.bernoulli(key, keep, x.shape)
+    return jnp.where(mask, x / keep, 0.0)
+
+
+class DeterministicActor(nn.Module):
+    """a = tanh(MLP(obs)); the TD3 policy."""
+
+    action_size: int
+    hidden_sizes: Sequence[int] = DEFAULT_HIDDEN_SIZES
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        x = obs
+        for size in self.hidden_sizes:
+            x = nn.relu(nn.Dense(size, kernel_init=_hidden_init())(x))
+        return jnp.tanh(nn.Dense(self.action_size, kernel_init=_output_init())(x))
+
+
+class TanhGaussianActor(nn.Module):
+    """Mean and clamped log-std of the pre-tanh Gaussian; the SAC/REDQ policy."""
+
+    action_size: int
+    hidden_sizes: Sequence[int] = DEFAULT_HIDDEN_SIZES
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        x = obs
+        for size in self.hidden_sizes:
+            x = nn.relu(nn.Dense(size, kernel_init=_hidden_init())(x))
+        mean = nn.Dense(self.action_size, kernel_init=_output_init(), name="mean")(x)
+        log_std = nn.Dense(self.action_size, kernel_init=_output_init(), name="log_std")(x)
+        return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+
+def tanh_gaussian_sample(
+    mean: jax.Array, log_std: jax.Array, key: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """A reparameterised sample a = tanh(mean + std * eps) and its log-density (summed over the last axis).
+
+    log pi(a) = log N(u; mean, std) - sum log(1 - tanh(u)^2), with the correction written as
+    2 (log 2 - u - softplus(-2u)), which is exact and stays finite where tanh saturates.
+    """
+    eps = jax.random.normal(key, mean.shape, mean.dtype)
+    pre_tanh = mean + jnp.exp(log_std) * eps
+    gaussian_log_prob = -0.5 * eps**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi)
+    log_det_jacobian = 2.0 * (jnp.log(2.0) - pre_tanh - jax.nn.softplus(-2.0 * pre_tanh))
+    return jnp.tanh(pre_tanh), jnp.sum(gaussian_log_prob - log_det_jacobian, axis=-1)
+
+
+class Critic(nn.Module):
+    """Q(s, a) -> [...]; with `droq`, Linear -> Dropout -> LayerNorm -> ReLU per hidden layer.
+
+    `dropout_key=None` turns dropout off (only useful for inspection: every training pass, target
+    included, passes a key). Each hidden layer folds its index into the key, so layers get independent
+    masks from one key.
+    """
+
+    hidden_sizes: Sequence[int] = DEFAULT_HIDDEN_SIZES
+    droq: bool = False
+
+    @nn.compact
+    def __call__(
+        self,
+        obs: jax.Array,
+        action: jax.Array,
+        dropout_rate: jax.Array | float = 0.0,
+        dropout_key: jax.Array | None = None,
+    ) -> jax.Array:
+        x = jnp.concatenate([obs, action], axis=-1)
+        for layer, size in enumerate(self.hidden_sizes):
+            x = nn.Dense(size, kernel_init=_hidden_init())(x)
+            if self.droq:
+                if dropout_key is not None:
+                    x = dropout(x, dropout_rate, jax.random.fold_in(dropout_key, layer))
+                x = nn.LayerNorm()(x)
+            x = nn.relu(x)
+        return nn.Dense(1, kernel_init=_output_init())(x)[..., 0]
+
+
+def init_critic_ensemble(
+    critic: Critic, key: jax.Array, num_critics: int, obs_size: int, action_size: int
+) -> Any:
+    """Parameters of `num_critics` independently initialised critics, stacked on a leading axis."""
+    obs = jnp.zeros((1, obs_size), jnp.float32)
+    action = jnp.zeros((1, action_size), jnp.float32)
+    return jax.vmap(lambda k: critic.init(k, obs, action))(jax.random.split(key, num_critics))
+
+
+def ensemble_size(params: Any) -> int:
+    """The leading (ensemble) axis length of stacked critic parameters."""
+    return jax.tree_util.tree_leaves(params)[0].shape[0]
+
+
+def critic_values(
+    critic: Critic,
+    params: Any,
+    obs: jax.Array,
+    action: jax.Array,
+    dropout_rate: jax.Array | float,
+    key: jax.Array,
+    num_samples: int = 1,
+) -> jax.Array:
+    """Q of every member under `num_samples` independent dropout masks each: [ensemble, samples, batch].
+
+    The ensemble is a vmap over stacked parameters (one batched matmul per layer); the samples are a
+    vmap over mask keys with parameters and inputs shared, so the first matmul is computed once and
+    the rest are batched over samples. Without dropout (`droq=False`) the keys are dead code.
+    """
+    member_keys = jax.random.split(key, ensemble_size(params))
+
+    def member(member_params, member_key):
+        sample_keys = jax.random.split(member_key, num_samples)
+        return jax.vmap(lambda k: critic.apply(member_params, obs, action, dropout_rate, k))(sample_keys)
+
+    return jax.vmap(member)(params, member_keys)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Ensemble reductions: the hooks. Target reductions take (q_next [E, K, B], key) -> [B]; actor
+# reductions take q [E, B] -> [B]. Module-level functions (or frozen dataclasses) so that configs
+# holding them compare equal and never trigger a recompile.
+
+
+def target_min(q_next: jax.Array, key: jax.Array) -> jax.Array:
+    """TD3/SAC target: min over members of each member's mean over dropout samples (K = 1: its value)."""
+    del key  # deterministic reduction; the key is part of the hook signature for REDQ's subset
+    return jnp.min(jnp.mean(q_next, axis=1), axis=0)
+
+
+def actor_first(q: jax.Array) -> jax.Array:
+    """TD3's actor objective: the first critic only (Fujimoto et al.)."""
+    return q[0]
+
+
+def actor_min(q: jax.Array) -> jax.Array:
+    """SAC's actor objective: min over members."""
+    return jnp.min(q, axis=0)
+
+
+def actor_mean(q: jax.Array) -> jax.Array:
+    """REDQ's actor objective: mean over all members."""
+    return jnp.mean(q, axis=0)
+
+
+def actor_max(q: jax.Array) -> jax.Array:
+    """An optimistic actor objective (BOXD ablation): max over members."""
+    return jnp.max(q, axis=0)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Parameter updates shared by every learner.
+
+
+@struct.dataclass
+class Trainable:
+    """Parameters and their Adam moments."""
+
+    params: Any
+    opt_state: optax.ScaleByAdamState
+
+
+_ADAM = optax.scale_by_adam()  # b1 0.9, b2 0.999, eps 1e-8: Adam's (and jaxrl's) defaults
+
+
+def trainable(params: Any) -> Trainable:
+    return Trainable(params=params, opt_state=_ADAM.init(params))
+
+
+def adam_step(state: Trainable, grads: Any, learning_rate: jax.Array) -> Trainable:
+    """One Adam step with a traced learning rate (so runs may differ in it under vmap)."""
+    direction, opt_state = _ADAM.update(grads, state.opt_state, state.params)
+    params = jax.tree.map(lambda p, d: p - learning_rate * d, state.params, direction)
+    return Trainable(params=params, opt_state=opt_state)
+
+
+def polyak(target: Any, online: Any, tau: jax.Array) -> Any:
+    """target <- tau * online + (1 - tau) * target."""
+    return jax.tree.map(lambda t, o: tau * o + (1.0 - tau) * t, target, online)
+
+
+def select(flag: jax.Array, on_true: Any, on_false: Any) -> Any:
+    """Leafwise jnp.where over two pytrees of the same structure."""
+    return jax.tree.map(lambda a, b: jnp.where(flag, a, b), on_true, on_false)
+
+
+def float32_leaves(tree: Any) -> Any:
+    """Every leaf as a float32 array, so hyperparameter leaves have one dtype whether or not traced."""
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), tree)

@@ -1,0 +1,658 @@
+"""The training program: act, step, store and update for every seed in one compiled `lax` loop.
+
+`make_train(config)` does the static set-up in Python (env, learner, shapes, schedule) and returns a
+`TrainProgram` of pure functions over named dataclass carries, PureJaxRL style:
+
+    init_fn(seed_ints)        -> TrainState               seed i's part depends on seed_ints[i] alone
+    chunk_fn(state, n)        -> TrainState, ChunkStats   n more steps of every seed
+    evaluate_fn(state)        -> returns[seeds, episodes] deterministic task policy
+    init / run_chunk / evaluate: the same, jitted (run_chunk donates `state`)
+
+One loop iteration (`train_step`), for all seeds at once:
+    1. choose the acting policy (dual learners: the annealing schedule, Eq. 9, per seed)
+    2. act: uniform random for the first `warmup` steps, else the learner's exploring policy
+    3. step the env; the auto-reset wrapper restarts a finished episode from a fresh initial state
+    4. add (obs, action, reward, true next obs, terminated = done & ~truncation) to the buffer
+    5. after warm-up, one learner update per env step; non-finite results freeze that seed
+
+The per-seed pieces (learner init/act/update, buffer add/sample, schedule draw, finiteness) are
+written for one seed and `jax.vmap`ped over the leading seed axis; the env alone is stepped as one
+batch of all seeds (envs.wrappers.wrap(..., batched=True)), so its auto-reset `lax.cond(any(done))`
+stays a real branch taken once per episode rather than a reset computed every step. The batched env
+is also what a host-physics callback (issue 6) and a seed-sharded mesh (issue 5) want.
+
+Design choices:
+- **Update gating.** The step counter `TrainState.step` is one unbatched scalar shared by all seeds,
+  and the loop index is unbatched too, so `step >= warmup` is an unbatched predicate and
+  `lax.cond(learning, vmap(update), skip)` runs one branch. (Had the counter been a per-seed,
+  vmapped value, vmap would turn the cond into a select that runs the update during warm-up as well.)
+  A test checks the compiled program keeps the `cond`. Random-vs-policy actions are gated the same way.
+- **Compile once.** The chunk length `n` is a traced argument of a `fori_loop`, so every chunk, the
+  last partial one included, runs the same executable; `run` compiles it ahead of time and calls the
+  compiled object, which cannot silently recompile.
+- **Donation.** `run_chunk` donates its input state, so the buffers (the bulk of the memory) are
+  updated in place and never copied; callers must use only the returned state.
+- **Non-finite values.** After each update, every seed's losses, its new learner state and its env
+  step are checked. A seed's first non-finite value freezes its learner at its last finite state
+  (later updates are discarded), and records the step and a reason code; the other seeds go on
+  untouched, and the frozen seed keeps being evaluated with its last finite policy (so IQM is not
+  biased by dropping it). The host reports it with seed and step; with `nonfinite="stop"` it ends
+  the run without writing a checkpoint for that chunk, so the last good checkpoint remains.
+- **Precision.** Each program body runs under `jax.default_matmul_precision(config.matmul_precision)`,
+  which is baked into the traced matmuls whoever calls it.
+- **Keys.** Seed s's streams all come from PRNGKey(s) (fold_in of a stream id), so a seed's run does
+  not depend on which other seeds share the program; evaluation keys depend on (seed, step) only, so
+  evaluating never perturbs training.
+"""
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import os
+import platform
+import sys
+import time
+from typing import Any, Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from boxd_mjx import buffer as buffer_lib
+from boxd_mjx import checkpoint as checkpoint_lib
+from boxd_mjx import config as config_lib
+from boxd_mjx import evaluation
+from boxd_mjx import metrics as metrics_lib
+from boxd_mjx.config import TrainConfig
+from boxd_mjx.types import Learner
+
+# Independent PRNG streams of one seed, all derived from PRNGKey(seed).
+INIT_STREAM, ENV_STREAM, RUN_STREAM, EVAL_STREAM = 0, 1, 2, 3
+
+# Reason codes of a seed's first non-finite value (a bitmask).
+NONFINITE_LOSS, NONFINITE_PARAMS, NONFINITE_ENV = 1, 2, 4
+NONFINITE_REASONS = {NONFINITE_LOSS: "loss", NONFINITE_PARAMS: "parameters", NONFINITE_ENV: "env observation/reward"}
+
+
+@struct.dataclass
+class SeedState:
+    """Everything one seed carries from step to step. Under the trainer, each leaf has a leading seed axis."""
+
+    learner: Any  # the learner's state (for BOXD: both learners)
+    env: Any  # brax State of the auto-resetting, time-limited env
+    buffer: buffer_lib.ReplayBuffer
+    schedule: Any  # the annealing schedule (numeric leaves), or None for single-policy learners
+    key: jax.Array  # this seed's PRNG key for the training loop
+    episode_return: jax.Array  # [] float32, return of the episode in progress
+    failed_step: jax.Array  # [] int32, step of the first non-finite value; -1 while healthy
+    failed_reason: jax.Array  # [] int32, NONFINITE_* bitmask of that step
+
+
+@struct.dataclass
+class TrainState:
+    """The carry of the whole program: all seeds, and the env-step counter they share."""
+
+    seeds: SeedState  # leading seed axis on every leaf
+    step: jax.Array  # [] int32, unbatched: steps every seed has taken so far
+
+
+@struct.dataclass
+class ChunkStats:
+    """Per-seed sums over one chunk; the host turns them into means for train.csv."""
+
+    metric_sums: dict  # learner metric -> sum over the steps whose update was kept
+    updates: jax.Array  # [] int32, updates kept
+    policy_steps: jax.Array  # [] int32, steps acted by a learned policy (after warm-up)
+    explore_steps: jax.Array  # [] int32, of those, steps acted by the explore policy
+    episodes: jax.Array  # [] int32, episodes finished
+    return_sum: jax.Array  # [] float32, sum of the finished episodes' returns
+
+
+@struct.dataclass
+class _LoopCarry:
+    seed: SeedState
+    stats: ChunkStats
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainProgram:
+    """What `make_train` builds: the static set-up and the pure/jitted functions over it."""
+
+    config: TrainConfig
+    seeds: tuple[int, ...]
+    env: Any
+    eval_env: Any
+    learner: Learner
+    obs_size: int
+    action_size: int
+    metric_names: tuple[str, ...]  # the learner's metrics, as logged to train.csv
+    # Pure functions (re-jit them with other shardings or inside a benchmark):
+    init_fn: Callable[[jax.Array], TrainState]  # seed ints [S] -> initial state
+    chunk_fn: Callable[[TrainState, jax.Array], tuple[TrainState, ChunkStats]]  # (state, n) -> n steps on
+    evaluate_fn: Callable[[TrainState], jax.Array]  # state -> returns [S, episodes]
+    # The same, jitted; run_chunk donates its state argument:
+    init: Callable[[jax.Array], TrainState]
+    run_chunk: Callable[[TrainState, jax.Array], tuple[TrainState, ChunkStats]]
+    evaluate: Callable[[TrainState], jax.Array]
+
+    def seed_array(self) -> jax.Array:
+        return jnp.asarray(self.seeds, jnp.uint32)
+
+    def abstract_state(self) -> TrainState:
+        """Shapes and dtypes of the TrainState, without allocating it (checkpoint restore target)."""
+        return jax.eval_shape(self.init, self.seed_array())
+
+    def buffer_bytes(self) -> int:
+        return buffer_lib.memory_bytes(len(self.seeds), self.config.buffer_size, self.obs_size, self.action_size)
+
+
+# ---------------------------------------------------------------------------------------------
+# Building the env and learner from the config
+# ---------------------------------------------------------------------------------------------
+
+
+def make_envs(config: TrainConfig) -> tuple[Any, Any]:
+    """(training env: all seeds as one batch, time limit, fresh auto-reset; evaluation env: plain)."""
+    import envs
+
+    raw = envs.make(config.task, **env_settings(config))
+    return envs.wrappers.wrap(raw, episode_length=config.episode_length, batched=True), raw
+
+
+def env_settings(config: TrainConfig) -> dict[str, Any]:
+    return {"solver": config.solver, "backend": config.backend}
+
+
+def make_learner(config: TrainConfig) -> Learner:
+    from boxd_mjx import learners
+
+    return learners.make_learner(config.algo, **learner_settings(config))
+
+
+def learner_settings(config: TrainConfig) -> dict[str, Any]:
+    """The TrainConfig fields the learner registry takes, by its names."""
+    from boxd_mjx import learners
+
+    wanted = {
+        "hidden_sizes": tuple(config.hidden_sizes),
+        "lr": config.lr,
+        "gamma": config.gamma,
+        "tau": config.tau,
+        "exploration_noise": config.exploration_noise,
+        "target_noise": config.target_noise,
+        "target_noise_clip": config.target_noise_clip,
+        "policy_delay": config.policy_delay,
+        "init_temperature": config.init_temperature,
+        "num_critics": config.redq_critics if config.algo.endswith("redq") else 2,
+        "target_subset": config.redq_subset,
+        "n": config.boxd_n,
+        "k": config.boxd_k,
+        "dropout": config.dropout,
+        "explore_actor_reduction": config.explore_actor_reduction,
+    }
+    # Each algorithm takes only its own settings (TD3's noises mean nothing to SAC).
+    accepted = learners.default_settings(config.algo)
+    return {name: value for name, value in wanted.items() if name in accepted}
+
+
+def make_schedule(config: TrainConfig) -> Any:
+    from boxd_mjx import schedule
+
+    return schedule.parse_schedule(config.schedule)
+
+
+def seed_key(seed: jax.Array | int) -> jax.Array:
+    """The root key of one seed: PRNGKey(seed), independent of which other seeds run beside it."""
+    return jax.random.PRNGKey(seed)
+
+
+def _is_finite_tree(tree: Any) -> jax.Array:
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
+              if jnp.issubdtype(jnp.asarray(x).dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+# ---------------------------------------------------------------------------------------------
+# The program
+# ---------------------------------------------------------------------------------------------
+
+
+def make_train(
+    config: TrainConfig,
+    env: Any = None,
+    eval_env: Any = None,
+    learner: Optional[Learner] = None,
+    schedule: Any = None,
+) -> TrainProgram:
+    """Builds the training program for `config`.
+
+    `env` must take a batch of seeds (reset: keys [S, 2]; step: actions [S, A]) with a time limit
+    and auto-reset; `eval_env` is a single, unwrapped env. They, `learner` and `schedule` default to
+    what the config names; tests and benchmarks inject their own."""
+    if env is None or eval_env is None:
+        made_env, made_eval_env = make_envs(config)
+        env = made_env if env is None else env
+        eval_env = made_eval_env if eval_env is None else eval_env
+    learner = make_learner(config) if learner is None else learner
+    if not learner.dual:
+        schedule = None
+    elif schedule is None:
+        schedule = make_schedule(config)
+
+    obs_size, action_size = int(env.observation_size), int(env.action_size)
+    warmup, total_steps, batch_size = config.warmup, config.steps, config.batch_size
+    precision = config.matmul_precision
+    seeds = tuple(config.seed_list)
+    per_seed = jax.vmap
+
+    # --- per-seed pieces (vmapped over the seed axis below) -------------------------------------
+    def init_learner(seed: jax.Array) -> Any:
+        return learner.init(jax.random.fold_in(seed_key(seed), INIT_STREAM), obs_size, action_size, learner.config)
+
+    def env_reset_key(seed: jax.Array) -> jax.Array:
+        return jax.random.fold_in(seed_key(seed), ENV_STREAM)
+
+    def empty_buffer(seed: jax.Array) -> buffer_lib.ReplayBuffer:
+        del seed
+        return buffer_lib.init(config.buffer_size, obs_size, action_size)
+
+    def policy_action(learner_state, obs, key, explore):
+        return learner.act(learner_state, obs, key, False, explore=explore)
+
+    def random_action(key):
+        return jax.random.uniform(key, (action_size,), jnp.float32, -1.0, 1.0)
+
+    def choose_explore(seed_schedule, key, step):
+        return seed_schedule.choose_explore(key, step, total_steps)
+
+    def update_learner(learner_state, replay, key):
+        sample_key, update_key = jax.random.split(key)
+        batch = buffer_lib.sample(replay, sample_key, batch_size)
+        new_state, metrics = learner.update(learner_state, batch, update_key)
+        metrics = {name: jnp.asarray(value, jnp.float32) for name, value in metrics.items()}
+        return new_state, metrics
+
+    # The metrics' names come from the learner; their zeros are a skipped update's output.
+    abstract_learner = jax.eval_shape(init_learner, jnp.zeros((), jnp.uint32))
+    abstract_buffer = jax.eval_shape(empty_buffer, jnp.zeros((), jnp.uint32))
+    _, metric_shapes = jax.eval_shape(update_learner, abstract_learner, abstract_buffer, jax.random.PRNGKey(0))
+    metric_names = tuple(sorted(metric_shapes))
+
+    def empty_stats(num_seeds: int) -> ChunkStats:
+        zeros = jnp.zeros((num_seeds,), jnp.float32)
+        counts = jnp.zeros((num_seeds,), jnp.int32)
+        return ChunkStats(
+            metric_sums={name: zeros for name in metric_names}, updates=counts, policy_steps=counts,
+            explore_steps=counts, episodes=counts, return_sum=zeros,
+        )
+
+    # --- one step of every seed -----------------------------------------------------------------
+    def train_step(step: jax.Array, carry: _LoopCarry) -> _LoopCarry:
+        seed, stats = carry.seed, carry.stats
+        num_seeds = seed.key.shape[0]
+        keys = per_seed(lambda k: jax.random.split(k, 4))(seed.key)
+        next_key, choose_key, act_key, update_key = keys[:, 0], keys[:, 1], keys[:, 2], keys[:, 3]
+        learning = step >= warmup  # unbatched: one branch runs (module docstring)
+
+        # CHOOSE THE ACTING POLICY
+        if schedule is not None:
+            explore = per_seed(choose_explore, in_axes=(0, 0, None))(seed.schedule, choose_key, step)
+        else:
+            explore = jnp.zeros((num_seeds,), bool)
+
+        # ACT
+        action = jax.lax.cond(
+            learning,
+            lambda: per_seed(policy_action)(seed.learner, seed.env.obs, act_key, explore),
+            lambda: per_seed(random_action)(act_key),
+        )
+
+        # STEP THE ENV: one batch of all seeds, so the auto-reset's cond stays a real branch
+        env_state = env.step(seed.env, action)
+        done = env_state.done.astype(jnp.float32)
+        truncated = env_state.info["truncation"].astype(jnp.float32)
+        next_obs = jnp.where(done[:, None] > 0, env_state.info["final_obs"], env_state.obs)
+        env_finite = jnp.all(jnp.isfinite(next_obs), axis=-1) & jnp.isfinite(env_state.reward)
+
+        # STORE
+        replay = per_seed(buffer_lib.add)(seed.buffer, buffer_lib.Transition(
+            obs=seed.env.obs,
+            action=action,
+            reward=env_state.reward,
+            next_obs=next_obs,
+            terminated=done * (1.0 - truncated),
+            truncated=truncated,
+        ))
+
+        # UPDATE: once per env step after warm-up
+        def skip(learner_state, replay, key):
+            return learner_state, {name: jnp.zeros((num_seeds,), jnp.float32) for name in metric_names}
+
+        new_learner, metrics = jax.lax.cond(
+            learning, per_seed(update_learner), skip, seed.learner, replay, update_key
+        )
+
+        # NON-FINITE CHECK: a failing seed keeps its last finite learner state
+        reason = (
+            jnp.where(per_seed(_is_finite_tree)(metrics), 0, NONFINITE_LOSS)
+            | jnp.where(per_seed(_is_finite_tree)(new_learner), 0, NONFINITE_PARAMS)
+            | jnp.where(env_finite, 0, NONFINITE_ENV)
+        ).astype(jnp.int32)
+        healthy = seed.failed_step < 0
+        keep = healthy & (reason == 0)
+        first_failure = healthy & (reason != 0)
+        new_learner = jax.tree_util.tree_map(
+            lambda new, old: jnp.where(jnp.reshape(keep, keep.shape + (1,) * (new.ndim - 1)), new, old),
+            new_learner, seed.learner,
+        )
+
+        # LOG: per-seed sums over the chunk
+        episode_return = seed.episode_return + env_state.reward
+        kept = keep & learning
+        stats = ChunkStats(
+            metric_sums={name: total + jnp.where(kept, metrics[name], 0.0) for name, total in stats.metric_sums.items()},
+            updates=stats.updates + kept.astype(jnp.int32),
+            policy_steps=stats.policy_steps + learning.astype(jnp.int32),
+            explore_steps=stats.explore_steps + (learning & explore).astype(jnp.int32),
+            episodes=stats.episodes + done.astype(jnp.int32),
+            return_sum=stats.return_sum + done * episode_return,
+        )
+        seed = seed.replace(
+            learner=new_learner,
+            env=env_state,
+            buffer=replay,
+            key=next_key,
+            episode_return=jnp.where(done > 0, 0.0, episode_return),
+            failed_step=jnp.where(first_failure, step, seed.failed_step).astype(jnp.int32),
+            failed_reason=jnp.where(first_failure, reason, seed.failed_reason).astype(jnp.int32),
+        )
+        return _LoopCarry(seed=seed, stats=stats)
+
+    # --- the whole program --------------------------------------------------------------------
+    def init_fn(seed_ints: jax.Array) -> TrainState:
+        """Every seed's initial state; seed i's part depends on the integer seed_ints[i] alone."""
+        with jax.default_matmul_precision(precision):
+            num_seeds = seed_ints.shape[0]
+            seed_state = SeedState(
+                learner=per_seed(init_learner)(seed_ints),
+                env=env.reset(per_seed(env_reset_key)(seed_ints)),
+                buffer=per_seed(empty_buffer)(seed_ints),
+                schedule=None if schedule is None else jax.tree_util.tree_map(
+                    lambda x: jnp.broadcast_to(x, (num_seeds,) + jnp.shape(x)), schedule
+                ),
+                key=per_seed(lambda s: jax.random.fold_in(seed_key(s), RUN_STREAM))(seed_ints),
+                episode_return=jnp.zeros((num_seeds,), jnp.float32),
+                failed_step=jnp.full((num_seeds,), -1, jnp.int32),
+                failed_reason=jnp.zeros((num_seeds,), jnp.int32),
+            )
+            return TrainState(seeds=seed_state, step=jnp.zeros((), jnp.int32))
+
+    def chunk_fn(state: TrainState, num_steps: jax.Array) -> tuple[TrainState, ChunkStats]:
+        """`num_steps` (traced: any value, one compiled program) iterations of every seed."""
+        with jax.default_matmul_precision(precision):
+            num_steps = jnp.asarray(num_steps, jnp.int32)
+            start = state.step
+            carry = _LoopCarry(seed=state.seeds, stats=empty_stats(len(seeds)))
+            carry = jax.lax.fori_loop(0, num_steps, lambda i, c: train_step(start + i, c), carry)
+            return TrainState(seeds=carry.seed, step=start + num_steps), carry.stats
+
+    evaluate_seeds = evaluation.make_evaluate(eval_env, learner.act, config.eval_episodes, config.horizon)
+    seed_ints = np.asarray(seeds, np.uint32)
+
+    def evaluate_fn(state: TrainState) -> jax.Array:
+        """Returns [seeds, episodes]; episode keys depend only on (seed, step), not on training."""
+        with jax.default_matmul_precision(precision):
+            keys = per_seed(lambda s: jax.random.fold_in(jax.random.fold_in(seed_key(s), EVAL_STREAM), state.step))(
+                jnp.asarray(seed_ints)
+            )
+            return evaluate_seeds(state.seeds.learner, keys)
+
+    return TrainProgram(
+        config=config,
+        seeds=seeds,
+        env=env,
+        eval_env=eval_env,
+        learner=learner,
+        obs_size=obs_size,
+        action_size=action_size,
+        metric_names=metric_names,
+        init_fn=init_fn,
+        chunk_fn=chunk_fn,
+        evaluate_fn=evaluate_fn,
+        init=jax.jit(init_fn),
+        run_chunk=jax.jit(chunk_fn, donate_argnums=0),
+        evaluate=jax.jit(evaluate_fn),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# The host loop: chunks of eval_every steps, then evaluate, log, checkpoint
+# ---------------------------------------------------------------------------------------------
+
+
+class NonFiniteError(RuntimeError):
+    """With nonfinite="stop": a seed went non-finite; the run ended with its last good checkpoint kept."""
+
+
+@dataclasses.dataclass
+class RunResult:
+    run_dir: str
+    summary: dict
+    state: Optional[TrainState]  # the final training state (None if not kept)
+
+
+def chunk_plan(start: int, total: int, every: int) -> list[int]:
+    """Chunk lengths from `start` to `total`, each ending on a multiple of `every` or at `total`.
+
+    Resuming from any checkpoint (always at a chunk end) replays the very same chunk boundaries."""
+    lengths, step = [], start
+    while step < total:
+        end = min((step // every + 1) * every, total)
+        lengths.append(end - step)
+        step = end
+    return lengths
+
+
+def _auto_run_name(config: TrainConfig) -> str:
+    return f"{config.task}_{config.algo}_{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+
+
+def prepare_run_dir(config: TrainConfig) -> tuple[str, TrainConfig, bool]:
+    """(run_dir, config, resuming). For a resume, checks the config against the run's config.json."""
+    if config.resume is not None:
+        run_dir = config.resume
+        config_path = os.path.join(run_dir, metrics_lib.CONFIG_FILE)
+        if not os.path.isdir(run_dir):
+            raise checkpoint_lib.CheckpointError(f"--resume {run_dir!r}: no such run directory")
+        if not os.path.exists(config_path):
+            raise checkpoint_lib.CheckpointError(f"--resume {run_dir!r}: no {metrics_lib.CONFIG_FILE} there, not a run directory")
+        with open(config_path) as f:
+            saved = TrainConfig.from_dict(json.load(f))
+        mismatches = checkpoint_lib.config_mismatches(saved.identity(), config.identity())
+        if mismatches:
+            raise config_lib.ConfigError(
+                f"--resume {run_dir!r}: the config differs from the run's {metrics_lib.CONFIG_FILE} "
+                "(drop these flags to resume as it was):\n  " + "\n  ".join(mismatches)
+            )
+        return run_dir, config, True
+    run_dir = os.path.join(config.out, config.name or _auto_run_name(config))
+    if config.name is None:
+        base, suffix = run_dir, 1
+        while os.path.exists(run_dir):
+            run_dir, suffix = f"{base}-{suffix}", suffix + 1
+    elif os.path.exists(run_dir) and os.listdir(run_dir):
+        raise config_lib.ConfigError(
+            f"--name {config.name!r}: {run_dir} already holds a run; use --resume {run_dir} to continue it, "
+            "or choose another --name"
+        )
+    os.makedirs(run_dir, exist_ok=True)
+    metrics_lib.write_json(os.path.join(run_dir, metrics_lib.CONFIG_FILE), config.replace(resume=None).to_dict())
+    return run_dir, config, False
+
+
+def _versions() -> dict[str, str]:
+    versions = {"python": platform.python_version()}
+    for name in ("jax", "jaxlib", "flax", "optax", "orbax.checkpoint", "mujoco", "mujoco.mjx", "brax"):
+        module = sys.modules.get(name)
+        if module is not None and hasattr(module, "__version__"):
+            versions[name] = str(module.__version__)
+    return versions
+
+
+def _chunk_means(stats: ChunkStats) -> dict[str, np.ndarray]:
+    """Per-seed chunk means for train.csv (NaN where a chunk had no update or no finished episode)."""
+    stats = jax.device_get(stats)
+    updates = np.asarray(stats.updates, np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        means = {name: np.where(updates > 0, np.asarray(total) / updates, np.nan)
+                 for name, total in stats.metric_sums.items()}
+        policy = np.asarray(stats.policy_steps, np.float64)
+        means["charts/explore_share"] = np.where(policy > 0, np.asarray(stats.explore_steps) / policy, np.nan)
+        episodes = np.asarray(stats.episodes, np.float64)
+        means["charts/episode_return"] = np.where(episodes > 0, np.asarray(stats.return_sum) / episodes, np.nan)
+    means["charts/updates"] = np.asarray(stats.updates)
+    return means
+
+
+def run(
+    config: TrainConfig,
+    *,
+    stop_at_step: Optional[int] = None,
+    program: Optional[TrainProgram] = None,
+    log: Callable[[str], None] = print,
+    keep_state: bool = True,
+) -> RunResult:
+    """Trains `config` end to end in a run directory (see `boxd_mjx.metrics` for its files).
+
+    `stop_at_step` ends the loop after the chunk reaching that step, as if the process were killed
+    there right after its checkpoint (tests use it). `program` injects a prebuilt `make_train`."""
+    config_lib.validate(config)
+    run_dir, config, resuming = prepare_run_dir(config)
+    program = make_train(config) if program is None else program
+    seeds = list(program.seeds)
+
+    # Memory, before compiling anything.
+    log(buffer_lib.check_fits(len(seeds), config.buffer_size, program.obs_size, program.action_size))
+
+    logger = metrics_lib.RunLogger(run_dir, f"{config.task} / {config.algo} ({len(seeds)} seeds)")
+    checkpointer = checkpoint_lib.Checkpointer(run_dir, config.identity(), keep=config.keep_checkpoints)
+    abstract = program.abstract_state()
+
+    # Compile once: the chunk (any length) and the evaluation.
+    compile_start = time.perf_counter()
+    run_chunk = program.run_chunk.lower(abstract, jax.ShapeDtypeStruct((), jnp.int32)).compile()
+    evaluate = program.evaluate.lower(abstract).compile()
+    compile_s = time.perf_counter() - compile_start
+    log(f"compiled the training chunk and the evaluation in {compile_s:.1f} s")
+
+    previous = {"train_s": 0.0, "failed": {}}
+    if resuming:
+        state, start_step, previous = checkpointer.restore(abstract)
+        logger.truncate(start_step)
+        log(f"resumed {run_dir} at step {start_step:,}")
+    else:
+        state, start_step = program.init(program.seed_array()), 0
+        if checkpointer.steps():
+            raise checkpoint_lib.CheckpointError(f"{checkpointer.directory} already holds checkpoints")
+    failed: dict[str, dict] = dict(previous.get("failed", {}))
+    train_s = float(previous.get("train_s", 0.0))
+    last_checkpoint = start_step
+    status = "running"
+    summary: dict = {}
+    last_iqm = float("nan")
+
+    bar = None
+    if config.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.steps, initial=start_step, unit="step", dynamic_ncols=True, desc=config.algo)
+
+    def summarise(step: int, seed_steps_per_s: float) -> dict:
+        steps_logged, iqms, iqm_stds = logger.curve()
+        final_returns = logger.eval_history.get(step, {})
+        return {
+            "run_dir": os.path.abspath(run_dir),
+            "status": status,
+            "task": config.task,
+            "algo": config.algo,
+            "seeds": seeds,
+            "step": step,
+            "steps": config.steps,
+            "final": {
+                "step": int(steps_logged[-1]) if len(steps_logged) else None,
+                "iqm": float(iqms[-1]) if len(iqms) else None,
+                "iqm_std": float(iqm_stds[-1]) if len(iqm_stds) else None,
+                "returns": {str(s): r for s, r in final_returns.items()},
+            },
+            "best_iqm": float(np.max(iqms)) if len(iqms) else None,
+            "failed_seeds": failed,
+            "nonfinite_policy": config.nonfinite,
+            "timing": {"compile_s": compile_s, "train_s": train_s, "seed_steps_per_s": seed_steps_per_s},
+            "buffer_bytes": program.buffer_bytes(),
+            "device": str(jax.devices()[0]),
+            "versions": _versions(),
+            "config": config.to_dict(),
+        }
+
+    step = start_step
+    seed_steps_per_s = float("nan")
+    try:
+        for length in chunk_plan(start_step, config.steps, config.eval_every):
+            # TRAIN one chunk (the state is donated: only the returned one is valid)
+            tick = time.perf_counter()
+            state, stats = run_chunk(state, jnp.asarray(length, jnp.int32))
+            means = _chunk_means(stats)  # device_get blocks until the chunk is done
+            elapsed = time.perf_counter() - tick
+            train_s += elapsed
+            step += length
+            seed_steps_per_s = len(seeds) * length / elapsed
+
+            # NON-FINITE seeds, reported once with their seed and step
+            failed_step = np.asarray(jax.device_get(state.seeds.failed_step))
+            failed_reason = np.asarray(jax.device_get(state.seeds.failed_reason))
+            newly_failed = [i for i, s in enumerate(seeds) if failed_step[i] >= 0 and str(s) not in failed]
+            for i in newly_failed:
+                reasons = [name for bit, name in NONFINITE_REASONS.items() if failed_reason[i] & bit]
+                failed[str(seeds[i])] = {"step": int(failed_step[i]), "reason": ", ".join(reasons)}
+                log(f"WARNING: seed {seeds[i]} produced a non-finite {' and '.join(reasons)} at step "
+                    f"{int(failed_step[i]):,}; " + ("its learner is frozen at its last finite state, the other "
+                    "seeds go on" if config.nonfinite == "freeze" else "stopping the run"))
+
+            # EVALUATE and LOG
+            returns = np.asarray(jax.device_get(evaluate(state))).mean(axis=1)
+            aggregate = logger.log_eval(step, seeds, returns)
+            last_iqm = aggregate["iqm"]
+            means["failed_step"] = failed_step
+            logger.log_train(step, seeds, means, {"charts/seed_steps_per_s": seed_steps_per_s})
+            logger.plot()
+
+            if newly_failed and config.nonfinite == "stop":
+                status = "stopped: non-finite values"
+                logger.write_summary(summarise(step, seed_steps_per_s))
+                raise NonFiniteError(
+                    f"seeds {[seeds[i] for i in newly_failed]} went non-finite "
+                    f"({', '.join(f'seed {seeds[i]} at step {int(failed_step[i]):,}' for i in newly_failed)}); "
+                    f"the last good checkpoint is step {checkpointer.latest_step()} in {checkpointer.directory}"
+                )
+
+            # CHECKPOINT at the first chunk end past each multiple of checkpoint_every, and at the end
+            if step == config.steps or step // config.checkpoint_every > last_checkpoint // config.checkpoint_every:
+                checkpointer.save(step, state, {"train_s": train_s, "failed": failed})
+                last_checkpoint = step
+
+            status = "finished" if step == config.steps else "running"
+            logger.write_summary(summarise(step, seed_steps_per_s))
+            if bar is not None:
+                bar.update(length)
+                bar.set_postfix_str(f"{seed_steps_per_s:,.0f} seed-steps/s, eval IQM {last_iqm:.1f}")
+            if stop_at_step is not None and step >= stop_at_step:
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+        checkpointer.close()
+    if not summary:
+        summary = summarise(step, seed_steps_per_s)
+    return RunResult(run_dir=run_dir, summary=summary, state=state if keep_state else None)

@@ -1,0 +1,38 @@
+"""MJX ports of the DeepMind Control Suite tasks used by BOXD, with dm_control's semantics.
+
+    import envs
+    env = envs.make("cheetah-run")               # Brax Env: reset(key), step(state, action)
+    env = envs.wrappers.wrap(env)                # 1000-step limit + fresh auto-reset
+    state = envs.from_dm_control(env, physics)   # parity hook against dm_control
+
+See envs/README.md for model edits, solver settings and measured parity.
+"""
+
+from envs import base, rewards, wrappers
+from envs.base import DEFAULT_SOLVER, SOLVER_SETTINGS, DMCEnv, SolverSetting
+from envs.registry import (
+    ALL_TASKS,
+    TASKS,
+    TEST_TASKS,
+    available_tasks,
+    from_dm_control,
+    make,
+    task_class,
+)
+
+__all__ = [
+    "ALL_TASKS",
+    "DEFAULT_SOLVER",
+    "DMCEnv",
+    "SOLVER_SETTINGS",
+    "SolverSetting",
+    "TASKS",
+    "TEST_TASKS",
+    "available_tasks",
+    "base",
+    "from_dm_control",
+    "make",
+    "rewards",
+    "task_class",
+    "wrappers",
+]

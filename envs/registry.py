@@ -1,0 +1,125 @@
+"""Task names, `make(name, **config)`, and registration with Brax's env registry.
+
+Adding a domain is one file plus one line here: write `envs/<domain>.py` with one `DMCEnv`
+subclass per task, and map each `domain-task` name to `"<domain>:<ClassName>"` in `_TASK_CLASSES`.
+The paper's tasks are listed already; a name whose domain file does not exist yet is reported by
+`make` as "not ported yet", and `available_tasks()` leaves it out (so the parameterised tests pick
+new domains up automatically).
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib
+import importlib.util
+from typing import Any
+
+import brax.envs
+
+from envs import base
+
+# The paper's 11 DeepMind Control tasks (Section 5), in the paper's order.
+TASKS: tuple[str, ...] = (
+    "cheetah-run",
+    "finger-turn_hard",
+    "fish-swim",
+    "hopper-hop",
+    "hopper-stand",
+    "humanoid-run",
+    "humanoid-stand",
+    "humanoid-walk",
+    "quadruped-run",
+    "quadruped-walk",
+    "walker-run",
+)
+
+# Two cheap tasks that learn fast, for our own end-to-end learning tests.
+TEST_TASKS: tuple[str, ...] = ("cartpole-balance", "point_mass-easy")
+
+ALL_TASKS: tuple[str, ...] = TASKS + TEST_TASKS
+
+# name -> "module:Class" inside the envs package. One line per task.
+_TASK_CLASSES: dict[str, str] = {
+    "cartpole-balance": "cartpole:Balance",
+    "cheetah-run": "cheetah:Run",
+    "finger-turn_hard": "finger:TurnHard",
+    "fish-swim": "fish:Swim",
+    "hopper-hop": "hopper:Hop",
+    "hopper-stand": "hopper:Stand",
+    "humanoid-run": "humanoid:Run",
+    "humanoid-stand": "humanoid:Stand",
+    "humanoid-walk": "humanoid:Walk",
+    "point_mass-easy": "point_mass:Easy",
+    "quadruped-run": "quadruped:Run",
+    "quadruped-walk": "quadruped:Walk",
+    "walker-run": "walker:Run",
+}
+
+# Config accepted by every task: key -> (default, description for errors and docs).
+CONFIG_KEYS: dict[str, tuple[Any, str]] = {
+    "solver": (base.DEFAULT_SOLVER, f"one of {sorted(base.SOLVER_SETTINGS)} or a SolverSetting"),
+    "backend": ("mjx", f"one of {sorted(base.BACKENDS)}"),
+}
+
+
+def _is_ported(name: str) -> bool:
+    module = _TASK_CLASSES[name].split(":")[0]
+    return importlib.util.find_spec(f"envs.{module}") is not None
+
+
+def available_tasks() -> tuple[str, ...]:
+    """The task names whose domain file exists, in `ALL_TASKS` order."""
+    return tuple(name for name in ALL_TASKS if _is_ported(name))
+
+
+def task_class(name: str) -> type[base.DMCEnv]:
+    """The `DMCEnv` subclass for `name`; ValueError for unknown or not-yet-ported names."""
+    if name not in _TASK_CLASSES:
+        raise ValueError(f"unknown task {name!r}; valid names: {', '.join(ALL_TASKS)}")
+    if not _is_ported(name):
+        raise ValueError(
+            f"task {name!r} is not ported yet (no envs/{_TASK_CLASSES[name].split(':')[0]}.py); "
+            f"available: {', '.join(available_tasks())}"
+        )
+    module_name, class_name = _TASK_CLASSES[name].split(":")
+    return getattr(importlib.import_module(f"envs.{module_name}"), class_name)
+
+
+def make(name: str, **config) -> base.DMCEnv:
+    """Builds task `name` (e.g. "cheetah-run") without a time limit; see `envs.wrappers.wrap`.
+
+    Config: `solver` ("fast" default, "faithful", or an `envs.base.SolverSetting`) and `backend`
+    ("mjx"). Unknown keys and bad values raise ValueError naming the key.
+    """
+    cls = task_class(name)
+    unknown = sorted(set(config) - set(CONFIG_KEYS))
+    if unknown:
+        valid = ", ".join(f"{k} ({doc})" for k, (_, doc) in CONFIG_KEYS.items())
+        raise ValueError(f"unknown config key(s) {unknown} for make({name!r}); valid keys: {valid}")
+    # Validate values here so errors name the key before any model is compiled.
+    solver = config.get("solver", CONFIG_KEYS["solver"][0])
+    if not isinstance(solver, (str, base.SolverSetting)):
+        raise ValueError(f"config 'solver' must be a str or SolverSetting, got {type(solver).__name__}")
+    base.resolve_solver(solver)
+    backend = config.get("backend", CONFIG_KEYS["backend"][0])
+    if backend not in base.BACKENDS:
+        raise ValueError(f"config 'backend'={backend!r} is not valid; choose one of {sorted(base.BACKENDS)}")
+    return cls(**config)
+
+
+def from_dm_control(env, physics, task=None):
+    """The port's `State` for the physical state of a dm_control `Physics` of the same task.
+
+    `env` may be wrapped (its `.unwrapped` is used). Per-episode task variables are read from
+    `physics` (and `task`, the dm_control Task, where a port needs it). `obs` and `reward` are
+    computed exactly as `step` computes them after a step; `done` is 0.
+    """
+    return env.unwrapped.from_dm_control(physics, task)
+
+
+def _register_with_brax() -> None:
+    for name in available_tasks():
+        brax.envs.register_environment(name, functools.partial(make, name))
+
+
+_register_with_brax()

@@ -1,0 +1,120 @@
+"""Time limit and fresh auto-reset for the DMC ports, batched or not.
+
+- `TimeLimit`: counts control steps in `info["steps"]`; at `episode_length` (1000 for every DMC
+  task) it sets `done = 1` and `info["truncation"] = 1`. DMC episodes never terminate, so a done
+  from the limit is always a truncation: learners must still bootstrap through it.
+- `AutoReset`: when an episode is done it draws a *fresh* initial state from a key carried in
+  `info["reset_key"]` (split on every reset), unlike Brax's AutoResetWrapper, which replays the
+  first state it cached. The observation before the reset is kept in `info["final_obs"]`, so a
+  replay buffer stores the true next observation. The returned state has the new episode's
+  pipeline state, obs and task variables, and the finished step's reward, done and truncation.
+
+Both work on a single env and on a batch (inner `VmapWrapper`; use `wrap(env, batched=True)`).
+On a batch, the reset runs under `lax.cond(any(done))`, so its cost (e.g. cheetah's 200 settling
+steps) is only paid on the steps where some episode ends — once every 1000 steps when the batch
+runs in lockstep. If the whole wrapped env is itself `vmap`ped from outside, JAX turns that cond
+into a select and the reset is computed every step: fold outer batch axes into the env batch instead.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State, Wrapper
+from brax.envs.wrappers.training import VmapWrapper
+
+from envs.base import DEFAULT_EPISODE_LENGTH
+
+
+class TimeLimit(Wrapper):
+    """Ends episodes after `episode_length` control steps as a truncation, never a termination."""
+
+    def __init__(self, env: Env, episode_length: int = DEFAULT_EPISODE_LENGTH):
+        super().__init__(env)
+        if episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+        self.episode_length = int(episode_length)
+
+    def reset(self, rng: jax.Array) -> State:
+        state = self.env.reset(rng)
+        info = dict(state.info)
+        info["steps"] = jnp.zeros(state.done.shape, jnp.int32)
+        info["truncation"] = jnp.zeros(state.done.shape, jnp.float32)
+        return state.replace(info=info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        state = self.env.step(state, action)
+        steps = state.info["steps"] + 1
+        at_limit = steps >= self.episode_length
+        # Brax's rule: a step that both terminates and hits the limit is a termination.
+        truncation = jnp.where(at_limit, 1.0 - state.done, 0.0).astype(jnp.float32)
+        done = jnp.where(at_limit, 1.0, state.done).astype(jnp.float32)
+        info = dict(state.info, steps=steps, truncation=truncation)
+        return state.replace(done=done, info=info)
+
+
+class AutoReset(Wrapper):
+    """Resets done episodes to a freshly sampled initial state (see the module docstring)."""
+
+    def reset(self, rng: jax.Array) -> State:
+        rng = _raw_keys(rng)
+        pairs = _split(rng)  # (..., 2, 2): one key for this reset, one carried for the next
+        state = self.env.reset(pairs[..., 0, :])
+        info = dict(state.info, reset_key=pairs[..., 1, :], final_obs=state.obs)
+        return state.replace(info=info)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        state = self.env.step(state, action)
+        done = state.done > 0
+
+        def reset_done(state: State) -> State:
+            pairs = _split(state.info["reset_key"])
+            fresh = self.env.reset(pairs[..., 0, :])
+            info = dict(state.info)
+            for key, value in fresh.info.items():
+                if key != "truncation":  # the finished step's flag stays visible to the learner
+                    info[key] = _select(done, value, info[key])
+            info["reset_key"] = _select(done, pairs[..., 1, :], state.info["reset_key"])
+            return state.replace(
+                pipeline_state=jax.tree.map(
+                    lambda a, b: _select(done, a, b), fresh.pipeline_state, state.pipeline_state
+                ),
+                obs=_select(done, fresh.obs, state.obs),
+                info=info,
+            )
+
+        final_obs = state.obs
+        state = jax.lax.cond(jnp.any(done), reset_done, lambda s: s, state)
+        return state.replace(info=dict(state.info, final_obs=final_obs))
+
+
+def wrap(
+    env: Env, episode_length: int = DEFAULT_EPISODE_LENGTH, batched: bool = False
+) -> Env:
+    """`AutoReset(TimeLimit(env))`, with an inner `VmapWrapper` if `batched`.
+
+    A batched env takes a batch of keys in `reset` (shape (B, 2)) and actions of shape (B, A).
+    """
+    if batched:
+        env = VmapWrapper(env)
+    return AutoReset(TimeLimit(env, episode_length))
+
+
+def _raw_keys(rng: jax.Array) -> jax.Array:
+    """uint32 key data, so keys can go through `jnp.where` like any other leaf."""
+    if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key):
+        return jax.random.key_data(rng)
+    return rng
+
+
+def _split(keys: jax.Array) -> jax.Array:
+    """`jax.random.split(k)` for every raw key in a (..., 2) array: returns (..., 2, 2)."""
+    batch_shape = keys.shape[:-1]
+    flat = keys.reshape((-1, keys.shape[-1]))
+    return jax.vmap(jax.random.split)(flat).reshape(batch_shape + (2, keys.shape[-1]))
+
+
+def _select(done: jax.Array, if_done: jax.Array, otherwise: jax.Array) -> jax.Array:
+    """Per-env choice; `done` has the batch shape, the leaves may have trailing dims."""
+    mask = jnp.reshape(done, done.shape + (1,) * (jnp.ndim(otherwise) - done.ndim))
+    return jnp.where(mask, if_done, otherwise)
