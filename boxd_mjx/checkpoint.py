@@ -66,11 +66,18 @@ class Checkpointer:
     # -- save / restore --------------------------------------------------------------------
     def save(self, step: int, state: Any, extra: Mapping[str, Any] | None = None) -> None:
         """Writes `state` (a pytree of arrays) at `step`, atomically; prunes to the last `keep`."""
-        meta = {"format_version": FORMAT_VERSION, "step": int(step), "identity": self.identity}
-        meta["extra"] = dict(extra or {})
+        meta = {
+            "format_version": FORMAT_VERSION,
+            "step": int(step),
+            "identity": self.identity,
+            "leaves": leaf_signature(state),
+            "extra": dict(extra or {}),
+        }
         self._manager.save(
             int(step),
-            args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(_storable(state)), meta=ocp.args.JsonSave(meta)
+            ),
             force=True,
         )
         self._manager.wait_until_finished()
@@ -110,25 +117,50 @@ class Checkpointer:
                 f"checkpoint {self.directory}/{step} was written by a different config:\n  "
                 + "\n  ".join(mismatches)
             )
+        saved_leaves, want_leaves = meta.get("leaves"), leaf_signature(abstract_state)
+        if saved_leaves != want_leaves:
+            differ = [f"{w[0]}: {s[1:]} (checkpoint) vs {w[1:]} (now)"
+                      for s, w in zip(saved_leaves or [], want_leaves) if s != w][:5]
+            raise CheckpointError(
+                f"checkpoint {self.directory}/{step} holds a differently shaped training state "
+                f"({len(saved_leaves or [])} arrays saved, {len(want_leaves)} now): " + "; ".join(differ)
+            )
         try:
             restored = self._manager.restore(
-                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state))
+                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(_storable(abstract_state)))
             )
         except Exception as error:
             raise CheckpointError(
-                f"checkpoint {self.directory}/{step} is incomplete or does not match the training "
-                f"state ({type(error).__name__}: {error})"
+                f"checkpoint {self.directory}/{step} is incomplete or unreadable "
+                f"({type(error).__name__}: {error})"
             ) from error
-        state = restored["state"]
-        _check_shapes(state, abstract_state, f"{self.directory}/{step}")
-        return state, step, dict(meta.get("extra", {}))
+        return _unstorable(restored["state"], abstract_state), step, dict(meta.get("extra", {}))
 
     def close(self) -> None:
         self._manager.close()
 
 
-def _check_shapes(state: Any, abstract_state: Any, where: str) -> None:
-    got = jax.tree_util.tree_map(lambda x: (tuple(x.shape), str(x.dtype)), state)
-    want = jax.tree_util.tree_map(lambda x: (tuple(x.shape), str(x.dtype)), abstract_state)
-    if got != want:
-        raise CheckpointError(f"checkpoint {where} holds arrays of other shapes than this run's state")
+def leaf_signature(tree: Any) -> list[list]:
+    """[path, shape, dtype] of every array leaf: what a restore must match."""
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return [[jax.tree_util.keystr(path), list(x.shape), str(x.dtype)] for path, x in flat]
+
+
+def _storable(tree: Any) -> dict[str, Any]:
+    """The non-empty leaves by flat index (orbax refuses zero-size arrays, e.g. MJX's empty fields)."""
+    leaves = jax.tree_util.tree_leaves(tree)
+    return {f"{i:05d}": x for i, x in enumerate(leaves) if _size(x) > 0}
+
+
+def _unstorable(stored: Mapping[str, Any], abstract_state: Any) -> Any:
+    """Rebuilds the pytree of `abstract_state` from `_storable` output, empty leaves as zeros."""
+    leaves, treedef = jax.tree_util.tree_flatten(abstract_state)
+    rebuilt = [stored[f"{i:05d}"] if _size(x) > 0 else jax.numpy.zeros(x.shape, x.dtype) for i, x in enumerate(leaves)]
+    return jax.tree_util.tree_unflatten(treedef, rebuilt)
+
+
+def _size(x: Any) -> int:
+    size = 1
+    for d in x.shape:
+        size *= d
+    return size

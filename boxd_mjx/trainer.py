@@ -225,12 +225,14 @@ def make_train(
     eval_env: Any = None,
     learner: Optional[Learner] = None,
     schedule: Any = None,
+    compiler_options: Optional[dict] = None,
 ) -> TrainProgram:
     """Builds the training program for `config`.
 
     `env` must take a batch of seeds (reset: keys [S, 2]; step: actions [S, A]) with a time limit
     and auto-reset; `eval_env` is a single, unwrapped env. They, `learner` and `schedule` default to
-    what the config names; tests and benchmarks inject their own."""
+    what the config names; tests and benchmarks inject their own. `compiler_options` go to every
+    `jax.jit` (tests lower XLA's optimisation level to compile faster)."""
     if env is None or eval_env is None:
         made_env, made_eval_env = make_envs(config)
         env = made_env if env is None else env
@@ -310,7 +312,9 @@ def make_train(
         )
 
         # STEP THE ENV: one batch of all seeds, so the auto-reset's cond stays a real branch
-        env_state = env.step(seed.env, action)
+        # The previous step's done is consumed here: zeroing it keeps an env that carries `done`
+        # through `step` (as envs.base.DMCEnv does) from re-triggering the reset on every step.
+        env_state = env.step(seed.env.replace(done=jnp.zeros_like(seed.env.done)), action)
         done = env_state.done.astype(jnp.float32)
         truncated = env_state.info["truncation"].astype(jnp.float32)
         next_obs = jnp.where(done[:, None] > 0, env_state.info["final_obs"], env_state.obs)
@@ -421,9 +425,9 @@ def make_train(
         init_fn=init_fn,
         chunk_fn=chunk_fn,
         evaluate_fn=evaluate_fn,
-        init=jax.jit(init_fn),
-        run_chunk=jax.jit(chunk_fn, donate_argnums=0),
-        evaluate=jax.jit(evaluate_fn),
+        init=jax.jit(init_fn, compiler_options=compiler_options),
+        run_chunk=jax.jit(chunk_fn, donate_argnums=0, compiler_options=compiler_options),
+        evaluate=jax.jit(evaluate_fn, compiler_options=compiler_options),
     )
 
 

@@ -239,12 +239,20 @@ class MjxPhysics:
         """dm_control `Physics.step(nstep)` with legacy_step, on data whose step1 is up to date."""
         m = self.model
         if self._is_rk4:
-            data = jax.lax.fori_loop(0, nstep, lambda _, d: mjx.step(m, d), data)
-        else:
-            data = self._integrate(m, self._acceleration(m, data))  # mj_step2
-            if nstep > 1:
-                data = jax.lax.fori_loop(0, nstep - 1, lambda _, d: mjx.step(m, d), data)
-        return self._position_velocity(m, data)  # mj_step1
+            # RK4 needs a full forward per step anyway: n x mj_step, then mj_step1.
+            substep = lambda d: mjx.step(m, d)
+            return self._position_velocity(m, _repeat(substep, nstep, data))
+        # mj_step2, (n-1) x mj_step, mj_step1 == n x (mj_step2 then mj_step1): the same sequence
+        # of stage calls, written so the loop body is one physics step (one copy to compile).
+        substep = lambda d: self._position_velocity(m, self._integrate(m, self._acceleration(m, d)))
+        return _repeat(substep, nstep, data)
+
+
+def _repeat(fn: Callable[[Any], Any], n: int, x: Any) -> Any:
+    """fn applied n times; a single call is inlined, more run in a loop (compiled once)."""
+    if n == 1:
+        return fn(x)
+    return jax.lax.fori_loop(0, n, lambda _, y: fn(y), x)
 
 
 BACKENDS: Mapping[str, type] = {"mjx": MjxPhysics}

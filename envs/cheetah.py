@@ -8,6 +8,7 @@ The model loads in MJX unchanged.
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
 from envs import base, rewards
 
@@ -45,7 +46,7 @@ class Run(base.DMCEnv):
         )
         data = data.replace(qpos=data.qpos.at[self._limited_qpos].set(angles))
         data = self._physics.step(data, _STABILIZE_STEPS)
-        return data.replace(time=jax.numpy.zeros_like(data.time)), {}
+        return data.replace(time=jnp.zeros_like(data.time)), {}
 
     def _get_obs(self, data, info):
         del info

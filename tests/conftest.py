@@ -1,0 +1,96 @@
+"""Test-session set-up: a persistent JAX compilation cache, headless dm_control, shared env handles.
+
+CPU compilation of an MJX step takes tens of seconds, so everything compiled is cached on disk at
+~/.cache/boxd-mjx/jax (second runs skip XLA), and the env tests share one set of jitted functions
+per (task, solver) through the `env_handle` fixture.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+
+# dm_control picks an OpenGL backend at import; the tests never render, so ask for none (this
+# also silences GLFW's "DISPLAY missing" warning). A value set by the user wins.
+os.environ.setdefault("MUJOCO_GL", "disabled")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+JAX_CACHE_DIR = os.path.expanduser("~/.cache/boxd-mjx/jax")
+jax.config.update("jax_compilation_cache_dir", JAX_CACHE_DIR)
+# Cache every executable, however quick to compile or small.
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+
+# Env functions in tests are compiled without LLVM optimisation: on CPU this roughly halves the
+# compile time of an MJX step, which dominates these tests, and does not slow the short runs.
+TEST_JIT_OPTIONS = {"xla_backend_optimization_level": 0}
+
+# Batch of the wrapped env in the env tests; the initial-state distribution test uses it as its
+# sample size, so one compiled reset serves the smoke, auto-reset and distribution tests.
+ENV_TEST_BATCH = 500
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: long cases; run with BOXD_SLOW=1 / -m slow")
+
+
+def test_jit(fn, **kwargs):
+    return jax.jit(fn, compiler_options=TEST_JIT_OPTIONS, **kwargs)
+
+
+test_jit.__test__ = False  # not a test despite the name
+
+
+@dataclasses.dataclass
+class EnvHandle:
+    """One env and its lazily compiled functions, shared by every env test of the session."""
+
+    name: str
+    solver: str
+
+    @functools.cached_property
+    def env(self):
+        import envs
+
+        return envs.make(self.name, solver=self.solver)
+
+    @functools.cached_property
+    def step(self):
+        return test_jit(self.env.step)
+
+    @functools.cached_property
+    def wrapped(self):
+        import envs
+
+        return envs.wrappers.wrap(self.env, batched=True)
+
+    @functools.cached_property
+    def wrapped_reset(self):
+        return test_jit(self.wrapped.reset)
+
+    @functools.cached_property
+    def wrapped_step(self):
+        return test_jit(self.wrapped.step)
+
+    def batch_keys(self, seed: int, n: int = ENV_TEST_BATCH):
+        return jax.random.split(jax.random.PRNGKey(seed), n)
+
+
+@functools.lru_cache(maxsize=None)
+def _env_handle(name: str, solver: str) -> EnvHandle:
+    return EnvHandle(name, solver)
+
+
+@pytest.fixture(scope="session")
+def env_handle():
+    """`env_handle(name, solver="fast") -> EnvHandle`, cached for the session."""
+
+    def get(name: str, solver: str | None = None) -> EnvHandle:
+        import envs
+
+        return _env_handle(name, solver or envs.DEFAULT_SOLVER)
+
+    return get

@@ -1,0 +1,293 @@
+"""The training program's mechanics on a tiny jnp env with the real wrappers and learners:
+update gating, compile-once chunks, determinism, exact resume, seed independence, the non-finite
+policy, the stored transitions and the precision setting."""
+import csv
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import trainer_fakes as fakes
+from boxd_mjx import checkpoint, trainer
+from boxd_mjx.config import ConfigError
+
+
+def tree_equal(a, b) -> bool:
+    leaves_a, tree_a = jax.tree_util.tree_flatten(a)
+    leaves_b, tree_b = jax.tree_util.tree_flatten(b)
+    return tree_a == tree_b and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(leaves_a, leaves_b))
+
+
+def seed_slice(tree, i):
+    return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+
+def params_of(state):
+    return jax.device_get(state.seeds.learner)
+
+
+# --- the program -------------------------------------------------------------------------------
+
+
+def test_update_gating_is_a_real_branch_and_respects_warmup(tmp_path):
+    config = fakes.small_config(tmp_path, warmup=30)
+    program = fakes.make_program(config)
+    state = program.init(program.seed_array())
+
+    # The update and the act stay conditionals under vmap (an unbatched predicate): no select of
+    # the learner state, and the update's matmuls live only inside a cond branch.
+    jaxpr = jax.make_jaxpr(program.chunk_fn)(state, jnp.int32(5))
+    text = str(jaxpr)
+    assert text.count("cond[") >= 2, "expected lax.cond for act and update"
+
+    initial = params_of(state)
+    state, stats = program.run_chunk(state, jnp.int32(30))  # exactly the warm-up
+    assert tree_equal(params_of(state), initial), "an update ran during warm-up"
+    assert np.all(np.asarray(stats.updates) == 0) and np.all(np.asarray(stats.policy_steps) == 0)
+    state, stats = program.run_chunk(state, jnp.int32(7))
+    np.testing.assert_array_equal(stats.updates, [7, 7, 7])
+    assert int(state.step) == 37
+    assert not tree_equal(params_of(state), initial)
+
+
+def test_one_compiled_program_for_every_chunk_length(tmp_path):
+    config = fakes.small_config(tmp_path)
+    program = fakes.make_program(config)
+    state = program.init(program.seed_array())
+    for n in (40, 40, 13, 1):
+        state, _ = program.run_chunk(state, jnp.int32(n))
+    assert program.run_chunk._cache_size() == 1
+    assert trainer.chunk_plan(0, 120, 40) == [40, 40, 40]
+    assert trainer.chunk_plan(0, 100, 40) == [40, 40, 20]
+    assert trainer.chunk_plan(80, 100, 40) == [20]
+    assert trainer.chunk_plan(35, 100, 40) == [5, 40, 20]
+
+
+def test_state_is_donated(tmp_path):
+    program = fakes.make_program(fakes.small_config(tmp_path))
+    state = program.init(program.seed_array())
+    buffer_obs = state.seeds.buffer.obs
+    state, _ = program.run_chunk(state, jnp.int32(3))
+    assert buffer_obs.is_deleted(), "the buffer was copied instead of donated"
+
+
+def test_matmul_precision_is_baked_into_the_program(tmp_path):
+    for precision, expected in (("highest", "HIGHEST"), ("default", "DEFAULT")):
+        program = fakes.make_program(fakes.small_config(tmp_path, matmul_precision=precision))
+        state = program.init(program.seed_array())
+        hlo = program.run_chunk.lower(state, jnp.int32(1)).as_text()
+        precisions = {p.split("]")[0] for p in hlo.split("precision = [")[1:]}
+        assert precisions == {f"{expected}, {expected}"}, precisions
+
+
+def test_transitions_stored_with_true_next_obs_and_truncation(tmp_path):
+    config = fakes.small_config(tmp_path, episode_length=10, buffer_size=64, warmup=30)
+    program = fakes.make_program(config)
+    state, _ = program.run_chunk(program.init(program.seed_array()), jnp.int32(25))
+    replay = jax.device_get(state.seeds.buffer)
+    assert np.all(replay.size == 25)
+    truncated = replay.truncated[:, :25]
+    np.testing.assert_array_equal(np.nonzero(truncated[0])[0], [9, 19])  # every 10th step
+    assert np.all(replay.terminated == 0), "a time limit was stored as a termination"
+    # Within an episode next_obs[t] == obs[t+1]; across a reset it is the pre-reset observation.
+    for t in range(24):
+        same = np.all(replay.next_obs[:, t] == replay.obs[:, t + 1], axis=-1)
+        if t in (9, 19):
+            assert not np.any(same), "next_obs of a truncated step is the reset observation"
+        else:
+            assert np.all(same)
+    # The pre-reset observation follows the dynamics from obs[t] with action[t].
+    t = 9
+    expected = np.clip(replay.obs[:, t] + 0.2 * replay.action[:, t], -1, 1)
+    np.testing.assert_allclose(replay.next_obs[:, t], expected, rtol=1e-6)
+
+
+def test_explore_share_follows_the_schedule(tmp_path):
+    shares = {}
+    for schedule in ("fixed:0", "fixed:1", "fixed:0.5"):
+        config = fakes.small_config(tmp_path, algo="boxd-td3", schedule=schedule, boxd_n=2, boxd_k=2)
+        program = fakes.make_program(config)
+        state = program.init(program.seed_array())
+        state, _ = program.run_chunk(state, jnp.int32(config.warmup))
+        _, stats = program.run_chunk(state, jnp.int32(60))
+        shares[schedule] = np.asarray(stats.explore_steps) / np.asarray(stats.policy_steps)
+    np.testing.assert_array_equal(shares["fixed:0"], 1.0)
+    np.testing.assert_array_equal(shares["fixed:1"], 0.0)
+    assert np.all((shares["fixed:0.5"] > 0.2) & (shares["fixed:0.5"] < 0.8))
+
+
+# --- seeds -------------------------------------------------------------------------------------
+
+
+def test_seed_keys_derive_from_the_integer_and_seeds_differ(tmp_path):
+    program = fakes.make_program(fakes.small_config(tmp_path, seeds="0-3"))
+    state = program.init(program.seed_array())
+    assert tree_equal(trainer.seed_key(3), jax.random.PRNGKey(3))
+    np.testing.assert_array_equal(
+        state.seeds.key[3], jax.random.fold_in(jax.random.PRNGKey(3), trainer.RUN_STREAM)
+    )
+    learners = params_of(state)
+    for i in range(4):
+        for j in range(i + 1, 4):
+            assert not tree_equal(seed_slice(learners.actor.params, i), seed_slice(learners.actor.params, j))
+    state, _ = program.run_chunk(state, jnp.int32(60))
+    final = params_of(state)
+    assert not tree_equal(seed_slice(final.critic.params, 0), seed_slice(final.critic.params, 1))
+
+
+def test_seed_three_alone_equals_seed_three_among_others(tmp_path):
+    together = fakes.make_program(fakes.small_config(tmp_path, seeds="0-9"))
+    alone = fakes.make_program(fakes.small_config(tmp_path, seeds="3"))
+    state_together = together.init(together.seed_array())
+    state_alone = alone.init(alone.seed_array())
+    assert tree_equal(seed_slice(state_together.seeds.learner, 3), seed_slice(state_alone.seeds.learner, 0))
+    assert tree_equal(seed_slice(state_together.seeds.env.obs, 3), seed_slice(state_alone.seeds.env.obs, 0))
+    # Also for a seed list out of order.
+    listed = fakes.make_program(fakes.small_config(tmp_path, seeds="7,3"))
+    state_listed = listed.init(listed.seed_array())
+    assert tree_equal(seed_slice(state_listed.seeds.learner, 1), seed_slice(state_alone.seeds.learner, 0))
+
+
+# --- whole runs --------------------------------------------------------------------------------
+
+
+def run(config, **kwargs):
+    return trainer.run(config, program=fakes.make_program(config, kwargs.pop("learner", None)), log=lambda _: None, **kwargs)
+
+
+def test_same_config_twice_gives_identical_results(tmp_path):
+    first = run(fakes.small_config(tmp_path, name="a"))
+    second = run(fakes.small_config(tmp_path, name="b"))
+    assert tree_equal(jax.device_get(first.state), jax.device_get(second.state))
+    assert open(tmp_path / "a" / "eval.csv").read() == open(tmp_path / "b" / "eval.csv").read()
+
+
+@pytest.mark.parametrize("checkpoint_every", [40, 80])
+def test_resume_after_interruption_is_bitwise_exact(tmp_path, checkpoint_every):
+    config = fakes.small_config(tmp_path, steps=160, checkpoint_every=checkpoint_every)
+    reference = run(config.replace(name="whole"))
+
+    interrupted = config.replace(name="parts")
+    # "Killed" after the chunk ending at step 120: with checkpoint_every=80 the last checkpoint is
+    # step 80, and the logs already hold step 120, which the resume must drop and redo.
+    run(interrupted, stop_at_step=120)
+    steps = checkpoint.Checkpointer(str(tmp_path / "parts"), interrupted.identity(), create=False).steps()
+    assert steps[-1] == (120 if checkpoint_every == 40 else 80)
+    resumed = run(interrupted.replace(resume=str(tmp_path / "parts")))
+
+    assert tree_equal(jax.device_get(resumed.state), jax.device_get(reference.state))
+    assert open(tmp_path / "parts" / "eval.csv").read() == open(tmp_path / "whole" / "eval.csv").read()
+    rows = list(csv.DictReader(open(tmp_path / "parts" / "train.csv")))
+    assert [int(r["step"]) for r in rows[::3]] == [40, 80, 120, 160]
+
+
+def test_checkpoints_keep_the_last_few(tmp_path):
+    result = run(fakes.small_config(tmp_path, steps=200, checkpoint_every=40, keep_checkpoints=2))
+    steps = checkpoint.Checkpointer(result.run_dir, {}, create=False).steps()
+    assert steps == [160, 200]
+
+
+def test_resume_errors_are_clear(tmp_path):
+    config = fakes.small_config(tmp_path, steps=80)
+    with pytest.raises(checkpoint.CheckpointError, match="no such run directory"):
+        run(config.replace(resume=str(tmp_path / "missing")))
+    os.makedirs(tmp_path / "empty")
+    with pytest.raises(checkpoint.CheckpointError, match="no config.json"):
+        run(config.replace(resume=str(tmp_path / "empty")))
+
+    run(config, stop_at_step=40)
+    run_dir = str(tmp_path / "run")
+    with pytest.raises(ConfigError, match="batch_size: 8 .*checkpoint.* vs 16"):
+        run(config.replace(resume=run_dir, batch_size=16))
+    with pytest.raises(ConfigError, match="steps"):
+        run(config.replace(resume=run_dir, steps=400))
+    with pytest.raises(ConfigError, match="already holds a run"):
+        run(config)
+
+    # A checkpoint written by other code / another config is refused by the checkpoint itself.
+    other = config.replace(hidden_sizes=(4,))
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(other.to_dict(), f)
+    with pytest.raises(checkpoint.CheckpointError, match="different config"):
+        run(other.replace(resume=run_dir))
+
+    # A partial checkpoint (files missing) and no checkpoint at all.
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(config.to_dict(), f)
+    step_dir = os.path.join(run_dir, "checkpoints", "40")
+    for root, _, files in os.walk(os.path.join(step_dir, "state")):
+        for name in files:
+            os.remove(os.path.join(root, name))
+    with pytest.raises(checkpoint.CheckpointError, match="incomplete or unreadable"):
+        run(config.replace(resume=run_dir))
+    import shutil
+
+    shutil.rmtree(step_dir)
+    with pytest.raises(checkpoint.CheckpointError, match="no completed checkpoint"):
+        run(config.replace(resume=run_dir))
+
+
+# --- non-finite values -------------------------------------------------------------------------
+
+
+def poisoned_run(tmp_path, name, nonfinite="freeze", poison_seed=1, poison_after=10):
+    config = fakes.small_config(tmp_path, name=name, nonfinite=nonfinite)
+    learner = fakes.poisoned(fakes.real_learner(config), poison_after=poison_after)
+    program = fakes.make_program(config, learner)
+    logs = []
+    original_init = program.init
+
+    def init(seeds):  # mark one seed for poisoning
+        state = original_init(seeds)
+        poison = jnp.arange(len(seeds)) == poison_seed if poison_seed is not None else jnp.zeros(len(seeds), bool)
+        return state.replace(seeds=state.seeds.replace(learner=state.seeds.learner.replace(poison=poison)))
+
+    import dataclasses
+
+    program = dataclasses.replace(program, init=init)
+    result = trainer.run(config, program=program, log=logs.append)
+    return result, logs
+
+
+def test_nonfinite_seed_is_frozen_and_reported_others_untouched(tmp_path):
+    clean, _ = poisoned_run(tmp_path, "clean", poison_seed=None)
+    bad, logs = poisoned_run(tmp_path, "bad")
+    warmup, poison_after = 40, 10
+    failure_step = warmup + poison_after  # its update number 10 happens at env step 50
+    assert bad.summary["failed_seeds"] == {"1": {"step": failure_step, "reason": "loss, parameters"}}
+    assert any("seed 1" in line and f"step {failure_step}" in line for line in logs)
+    final = jax.device_get(bad.state.seeds)
+    np.testing.assert_array_equal(final.failed_step, [-1, failure_step, -1])
+    # The frozen seed's learner is finite (its last good state) and stopped changing.
+    assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(seed_slice(final.learner, 1)))
+    assert int(final.learner.inner.step[1]) == poison_after
+    # The other seeds are bitwise what they would have been without the poisoned one.
+    clean_seeds = jax.device_get(clean.state.seeds)
+    for i in (0, 2):
+        assert tree_equal(seed_slice(final.learner, i), seed_slice(clean_seeds.learner, i))
+    # It is still evaluated with its frozen policy, so every seed has a finite return.
+    rows = list(csv.DictReader(open(os.path.join(bad.run_dir, "eval.csv"))))
+    assert len(rows) == 9 and all(np.isfinite(float(r["return"])) for r in rows)
+    train_rows = list(csv.DictReader(open(os.path.join(bad.run_dir, "train.csv"))))
+    assert [r["failed_step"] for r in train_rows[-3:]] == ["-1", str(failure_step), "-1"]
+
+
+def test_nonfinite_stop_policy_keeps_last_good_checkpoint(tmp_path):
+    with pytest.raises(trainer.NonFiniteError, match=r"seed 1 at step 50.*last good checkpoint is step 40"):
+        poisoned_run(tmp_path, "stop", nonfinite="stop")
+    run_dir = tmp_path / "stop"
+    steps = checkpoint.Checkpointer(str(run_dir), {}, create=False).steps()
+    assert steps == [40]
+    summary = json.load(open(run_dir / "summary.json"))
+    assert summary["status"].startswith("stopped") and summary["failed_seeds"]["1"]["step"] == 50
+
+
+def test_memory_check_fails_before_compiling(tmp_path):
+    config = fakes.small_config(tmp_path, buffer_size=10**12)
+    program = fakes.make_program(config)
+    with pytest.raises(MemoryError, match="buffer_size to at most"):
+        trainer.run(config, program=program, log=lambda _: None)
+    assert program.run_chunk._cache_size() == 0

@@ -1,0 +1,109 @@
+"""Test doubles for the trainer tests: a tiny pure-jnp env (so tests compile in seconds, not the
+minutes an MJX step takes on this CPU) and a learner wrapper that turns one seed non-finite.
+
+The env goes through the real `envs.wrappers` (time limit, fresh auto-reset, batched), and the
+learners are the real registry's, so only the physics is fake.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State
+from flax import struct
+
+import envs
+from boxd_mjx import learners
+from boxd_mjx.config import TrainConfig
+from boxd_mjx.types import Learner
+
+TEST_JIT_OPTIONS = {"xla_backend_optimization_level": 0}
+
+
+class PointEnv(Env):
+    """A point in [-1, 1]^2 pushed by the action; reward is higher near the origin. Never terminates."""
+
+    def reset(self, rng: jax.Array) -> State:
+        position = jax.random.uniform(rng, (2,), minval=-1.0, maxval=1.0)
+        zero = jnp.zeros((), jnp.float32)
+        return State(pipeline_state=position, obs=position, reward=zero, done=zero, metrics={}, info={})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        position = jnp.clip(state.pipeline_state + 0.2 * action, -1.0, 1.0)
+        reward = 1.0 - jnp.mean(jnp.abs(position))
+        return state.replace(pipeline_state=position, obs=position, reward=reward, info=dict(state.info))
+
+    @property
+    def observation_size(self) -> int:
+        return 2
+
+    @property
+    def action_size(self) -> int:
+        return 2
+
+    @property
+    def backend(self) -> str:
+        return "jnp"
+
+
+def small_config(tmp_path, **overrides) -> TrainConfig:
+    values = dict(
+        task="point_mass-easy",  # a registered name; the program is built with PointEnv
+        algo="td3",
+        seeds="0-2",
+        steps=120,
+        warmup=40,
+        buffer_size=64,
+        batch_size=8,
+        hidden_sizes=(8,),
+        eval_every=40,
+        eval_episodes=2,
+        episode_length=25,
+        eval_horizon=10,
+        checkpoint_every=40,
+        out=str(tmp_path),
+        name="run",
+        progress=False,
+    )
+    values.update(overrides)
+    return TrainConfig(**values)
+
+
+def make_program(config: TrainConfig, learner: Learner | None = None):
+    from boxd_mjx import trainer
+
+    raw = PointEnv()
+    env = envs.wrappers.wrap(raw, episode_length=config.episode_length, batched=True)
+    return trainer.make_train(config, env=env, eval_env=raw, learner=learner, compiler_options=TEST_JIT_OPTIONS)
+
+
+@struct.dataclass
+class PoisonState:
+    inner: object
+    poison: jax.Array  # [] bool: this seed's updates turn non-finite once inner.step >= poison_after
+
+
+def poisoned(learner: Learner, poison_after: int) -> Learner:
+    """`learner`, except that seeds whose state has `poison` set produce a NaN loss and NaN critic
+    parameters on their update number `poison_after` (counting from 0) and later."""
+
+    def init(key, obs_size, action_size, config):
+        return PoisonState(inner=learner.init(key, obs_size, action_size, config), poison=jnp.asarray(False))
+
+    def update(state, batch, key):
+        inner, metrics = learner.update(state.inner, batch, key)
+        bad = state.poison & (state.inner.step >= poison_after)
+        nan_if_bad = lambda x: jnp.where(bad, jnp.nan, x) if jnp.issubdtype(x.dtype, jnp.floating) else x
+        inner = inner.replace(critic=jax.tree_util.tree_map(nan_if_bad, inner.critic))
+        metrics = dict(metrics, **{"critic/loss": nan_if_bad(metrics["critic/loss"])})
+        return state.replace(inner=inner), metrics
+
+    def act(state, obs, key, deterministic, explore=False):
+        return learner.act(state.inner, obs, key, deterministic, explore=explore)
+
+    return Learner(name=learner.name, config=learner.config, init=init, update=update, act=act, dual=learner.dual)
+
+
+def real_learner(config: TrainConfig) -> Learner:
+    from boxd_mjx import trainer
+
+    return learners.make_learner(config.algo, **trainer.learner_settings(config))

@@ -1,0 +1,95 @@
+#!/usr/bin/env python3
+"""Train an algorithm on a DeepMind Control task for many seeds at once, in one compiled program.
+
+    python train.py                                  # boxd-td3 on cheetah-run, seeds 0-9
+    python train.py --task hopper-hop --algo boxd-sac --seeds 0-9 --steps 3000000   # the paper
+    python train.py --resume runs/cheetah-run_boxd-td3_20261214-101500              # continue a run
+    python train.py --help                           # every setting, the tasks and the algorithms
+
+All the work is in `boxd_mjx.trainer.run`; this file only turns the command line into a
+`boxd_mjx.config.TrainConfig` (with tyro) and reports where the outputs went.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+from typing import Optional, Sequence
+
+PAPER_COMMAND = "python train.py --task TASK --algo ALGO --seeds 0-9 --steps 3000000"
+
+
+def _description() -> str:
+    import envs
+    from boxd_mjx import learners
+    from boxd_mjx.config import TrainConfig
+
+    ported = envs.available_tasks()
+    tasks = ", ".join(t if t in ported else f"{t} (not ported yet)" for t in envs.ALL_TASKS)
+    return (
+        f"{TrainConfig.__doc__}\n\n"
+        f"Tasks: {tasks}.\n"
+        f"Algorithms: {', '.join(learners.LEARNERS)}.\n"
+        f"The paper's protocol: {PAPER_COMMAND} (10,000 random steps, eval every 10,000 steps, "
+        "20 episodes, IQM over seeds). Outputs go to --out/<task>_<algo>_<time>/: config.json, "
+        "eval.csv, train.csv, summary.json, curve.png, checkpoints/."
+    )
+
+
+def _resume_dir(argv: Sequence[str]) -> Optional[str]:
+    """The value of --resume in argv, if any (read before tyro, to take the run's config as defaults)."""
+    for i, arg in enumerate(argv):
+        if arg == "--resume" and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith("--resume="):
+            return arg.split("=", 1)[1]
+    return None
+
+
+def parse_args(argv: Optional[Sequence[str]] = None):
+    """TrainConfig from the command line. With --resume RUN_DIR, the run's config.json supplies the
+    defaults, so only flags that differ from it are reported as a mismatch."""
+    import tyro
+
+    from boxd_mjx.config import TrainConfig
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    default = TrainConfig()
+    resume = _resume_dir(argv)
+    if resume is not None:
+        config_path = os.path.join(resume, "config.json")
+        if os.path.exists(config_path):
+            with open(config_path) as f:
+                default = TrainConfig.from_dict(json.load(f)).replace(resume=resume)
+    description = _description() if any(a in ("-h", "--help") for a in argv) else TrainConfig.__doc__
+    return tyro.cli(TrainConfig, args=argv, default=default, description=description)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    from boxd_mjx import checkpoint, config, trainer
+
+    cfg = parse_args(argv)
+    try:
+        config.validate(cfg)
+        result = trainer.run(cfg)
+    except (config.ConfigError, checkpoint.CheckpointError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except MemoryError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except trainer.NonFiniteError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 3
+    final = result.summary["final"]
+    iqm = "n/a" if final["iqm"] is None else f"{final['iqm']:.1f} +- {final['iqm_std']:.1f}"
+    print(f"final eval IQM over {len(result.summary['seeds'])} seeds at step {final['step']:,}: {iqm}")
+    print(f"outputs: {os.path.abspath(result.run_dir)}")
+    for name in ("config.json", "eval.csv", "train.csv", "summary.json", "curve.png", "checkpoints/"):
+        print(f"  {name}")
+    print(f"resume with: python train.py --resume {result.run_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
