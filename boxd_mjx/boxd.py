@@ -20,8 +20,9 @@ to both learners, each on its own step counter (they advance together).
 """
 from __future__ import annotations
 
+import functools
 from types import ModuleType
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -83,8 +84,24 @@ def make_boxd(
     config = boxd_config(
         base.default_config() if base_config is None else base_config, n, k, dropout, explore_actor_reduction
     )
+    init, update, act = _dual_functions(base)
+    return Learner(
+        name=f"boxd-{base.__name__.rsplit('.', 1)[-1]}",
+        config=config,
+        init=init,
+        update=update,
+        act=act,
+        dual=True,
+    )
 
-    def init(key: jax.Array, obs_size: int, action_size: int, config: BoxdConfig = config) -> BoxdState:
+
+@functools.cache
+def _dual_functions(base: ModuleType) -> tuple[Callable, Callable, Callable]:
+    """BOXD's init, update and act over `base`. Built once per base module, so every BOXD learner of
+    that base shares the same function objects and jit reuses compiled programs across them (n, k and
+    the reductions live in the state's static config, dropout in its leaves)."""
+
+    def init(key: jax.Array, obs_size: int, action_size: int, config: BoxdConfig) -> BoxdState:
         task_key, explore_key = jax.random.split(key)
         return BoxdState(
             task=base.init(task_key, obs_size, action_size, config.task),
@@ -117,11 +134,4 @@ def make_boxd(
         # A trailing axis so a scalar or per-row choice broadcasts against [..., action_size].
         return jnp.where(jnp.expand_dims(jnp.asarray(explore), -1), explore_action, task_action)
 
-    return Learner(
-        name=f"boxd-{base.__name__.rsplit('.', 1)[-1]}",
-        config=config,
-        init=init,
-        update=update,
-        act=act,
-        dual=True,
-    )
+    return init, update, act

@@ -93,12 +93,11 @@ class Checkpointer:
             ) from error
         return dict(restored["meta"])
 
-    def restore(self, abstract_state: Any, step: int | None = None) -> tuple[Any, int, dict]:
-        """The state at `step` (default: the latest), shaped like `abstract_state` (a pytree of
-        `jax.ShapeDtypeStruct`s, e.g. from `jax.eval_shape`; their shardings place the arrays).
-
-        Returns (state, step, extra). Raises CheckpointError with a specific message when there is
-        no checkpoint, when it is incomplete, or when it was written by a different config."""
+    def check(self, abstract_state: Any, step: int | None = None) -> tuple[int, dict]:
+        """Validates the checkpoint at `step` (default: the latest) against this run without reading
+        its arrays: it exists and is complete, and it was written by the same config for a state
+        shaped like `abstract_state`. Returns (step, meta); raises CheckpointError saying what is wrong.
+        """
         steps = self.steps()
         if not steps:
             raise CheckpointError(f"no completed checkpoint in {self.directory}: nothing to resume")
@@ -125,6 +124,15 @@ class Checkpointer:
                 f"checkpoint {self.directory}/{step} holds a differently shaped training state "
                 f"({len(saved_leaves or [])} arrays saved, {len(want_leaves)} now): " + "; ".join(differ)
             )
+        return step, meta
+
+    def restore(self, abstract_state: Any, step: int | None = None) -> tuple[Any, int, dict]:
+        """The state at `step` (default: the latest), shaped like `abstract_state` (a pytree of
+        `jax.ShapeDtypeStruct`s, e.g. from `jax.eval_shape`; their shardings place the arrays).
+
+        Returns (state, step, extra). Raises CheckpointError with a specific message when there is
+        no checkpoint, when it is incomplete, or when it was written by a different config."""
+        step, meta = self.check(abstract_state, step)
         try:
             restored = self._manager.restore(
                 step, args=ocp.args.Composite(state=ocp.args.StandardRestore(_storable(abstract_state)))

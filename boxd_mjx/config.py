@@ -161,6 +161,7 @@ class TrainConfig:
 
 _SEED_PART = re.compile(r"^\s*(\d+)\s*(?:-\s*(\d+)\s*)?$")
 MAX_SEED = 2**31 - 1
+MAX_BUFFER = 2**31 - 1
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -269,6 +270,8 @@ def validate(config: TrainConfig, registries: Registries | None = None, check_le
     if config.warmup >= config.steps:
         fail("warmup", f"must be below --steps ({config.steps}), or no update would ever run")
     integer("buffer_size", 1)
+    if config.buffer_size > MAX_BUFFER:
+        fail("buffer_size", f"must be at most {MAX_BUFFER:,} (int32 slot indices)")
     integer("batch_size", 1)
     if not isinstance(config.hidden_sizes, tuple) or not config.hidden_sizes or not all(
         isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in config.hidden_sizes

@@ -27,6 +27,8 @@ Design choices:
   `lax.cond(learning, vmap(update), skip)` runs one branch. (Had the counter been a per-seed,
   vmapped value, vmap would turn the cond into a select that runs the update during warm-up as well.)
   A test checks the compiled program keeps the `cond`. Random-vs-policy actions are gated the same way.
+  `warmup` and the schedule's `T` are unbatched leaves of `TrainState` too, not baked-in constants,
+  so runs that differ only in step budget or warm-up share one compiled program.
 - **Compile once.** The chunk length `n` is a traced argument of a `fori_loop`, so every chunk, the
   last partial one included, runs the same executable; `run` compiles it ahead of time and calls the
   compiled object, which cannot silently recompile.
@@ -96,6 +98,10 @@ class TrainState:
 
     seeds: SeedState  # leading seed axis on every leaf
     step: jax.Array  # [] int32, unbatched: steps every seed has taken so far
+    # Run constants as unbatched leaves rather than baked-in constants, so runs that differ only
+    # in their step budget or warm-up share one compiled program (and the compile cache).
+    warmup: jax.Array  # [] int32, steps of uniform-random acting before updates start
+    total_steps: jax.Array  # [] int32, T of the annealing schedule
 
 
 @struct.dataclass
@@ -136,13 +142,24 @@ class TrainProgram:
     init: Callable[[jax.Array], TrainState]
     run_chunk: Callable[[TrainState, jax.Array], tuple[TrainState, ChunkStats]]
     evaluate: Callable[[TrainState], jax.Array]
+    _compiled: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
     def seed_array(self) -> jax.Array:
         return jnp.asarray(self.seeds, jnp.uint32)
 
     def abstract_state(self) -> TrainState:
         """Shapes and dtypes of the TrainState, without allocating it (checkpoint restore target)."""
-        return jax.eval_shape(self.init, self.seed_array())
+        return jax.eval_shape(self.init_fn, self.seed_array())
+
+    def compiled(self) -> tuple[Callable, Callable]:
+        """(run_chunk, evaluate) compiled ahead of time for this program's state, once per program.
+
+        The executables accept only these exact shapes, so a chunk can never silently recompile."""
+        if "run_chunk" not in self._compiled:
+            abstract = self.abstract_state()
+            self._compiled["run_chunk"] = self.run_chunk.lower(abstract, jax.ShapeDtypeStruct((), jnp.int32)).compile()
+            self._compiled["evaluate"] = self.evaluate.lower(abstract).compile()
+        return self._compiled["run_chunk"], self._compiled["evaluate"]
 
     def buffer_bytes(self) -> int:
         return buffer_lib.memory_bytes(len(self.seeds), self.config.buffer_size, self.obs_size, self.action_size)
@@ -244,7 +261,7 @@ def make_train(
         schedule = make_schedule(config)
 
     obs_size, action_size = int(env.observation_size), int(env.action_size)
-    warmup, total_steps, batch_size = config.warmup, config.steps, config.batch_size
+    batch_size = config.batch_size
     precision = config.matmul_precision
     seeds = tuple(config.seed_list)
     per_seed = jax.vmap
@@ -266,7 +283,7 @@ def make_train(
     def random_action(key):
         return jax.random.uniform(key, (action_size,), jnp.float32, -1.0, 1.0)
 
-    def choose_explore(seed_schedule, key, step):
+    def choose_explore(seed_schedule, key, step, total_steps):
         return seed_schedule.choose_explore(key, step, total_steps)
 
     def update_learner(learner_state, replay, key):
@@ -291,7 +308,7 @@ def make_train(
         )
 
     # --- one step of every seed -----------------------------------------------------------------
-    def train_step(step: jax.Array, carry: _LoopCarry) -> _LoopCarry:
+    def train_step(step: jax.Array, warmup: jax.Array, total_steps: jax.Array, carry: _LoopCarry) -> _LoopCarry:
         seed, stats = carry.seed, carry.stats
         num_seeds = seed.key.shape[0]
         keys = per_seed(lambda k: jax.random.split(k, 4))(seed.key)
@@ -300,7 +317,7 @@ def make_train(
 
         # CHOOSE THE ACTING POLICY
         if schedule is not None:
-            explore = per_seed(choose_explore, in_axes=(0, 0, None))(seed.schedule, choose_key, step)
+            explore = per_seed(choose_explore, in_axes=(0, 0, None, None))(seed.schedule, choose_key, step, total_steps)
         else:
             explore = jnp.zeros((num_seeds,), bool)
 
@@ -391,7 +408,12 @@ def make_train(
                 failed_step=jnp.full((num_seeds,), -1, jnp.int32),
                 failed_reason=jnp.zeros((num_seeds,), jnp.int32),
             )
-            return TrainState(seeds=seed_state, step=jnp.zeros((), jnp.int32))
+            return TrainState(
+                seeds=seed_state,
+                step=jnp.zeros((), jnp.int32),
+                warmup=jnp.asarray(config.warmup, jnp.int32),
+                total_steps=jnp.asarray(config.steps, jnp.int32),
+            )
 
     def chunk_fn(state: TrainState, num_steps: jax.Array) -> tuple[TrainState, ChunkStats]:
         """`num_steps` (traced: any value, one compiled program) iterations of every seed."""
@@ -399,8 +421,9 @@ def make_train(
             num_steps = jnp.asarray(num_steps, jnp.int32)
             start = state.step
             carry = _LoopCarry(seed=state.seeds, stats=empty_stats(len(seeds)))
-            carry = jax.lax.fori_loop(0, num_steps, lambda i, c: train_step(start + i, c), carry)
-            return TrainState(seeds=carry.seed, step=start + num_steps), carry.stats
+            body = lambda i, c: train_step(start + i, state.warmup, state.total_steps, c)
+            carry = jax.lax.fori_loop(0, num_steps, body, carry)
+            return state.replace(seeds=carry.seed, step=start + num_steps), carry.stats
 
     evaluate_seeds = evaluation.make_evaluate(eval_env, learner.act, config.eval_episodes, config.horizon)
     seed_ints = np.asarray(seeds, np.uint32)
@@ -525,16 +548,19 @@ def run(
     *,
     stop_at_step: Optional[int] = None,
     program: Optional[TrainProgram] = None,
+    build: Optional[Callable[[TrainConfig], TrainProgram]] = None,
     log: Callable[[str], None] = print,
     keep_state: bool = True,
 ) -> RunResult:
     """Trains `config` end to end in a run directory (see `boxd_mjx.metrics` for its files).
 
     `stop_at_step` ends the loop after the chunk reaching that step, as if the process were killed
-    there right after its checkpoint (tests use it). `program` injects a prebuilt `make_train`."""
+    there right after its checkpoint (tests use it). `program` injects a prebuilt `make_train`
+    result, `build` a function making one from the (validated) config."""
     config_lib.validate(config)
     run_dir, config, resuming = prepare_run_dir(config)
-    program = make_train(config) if program is None else program
+    if program is None:
+        program = (build or make_train)(config)
     seeds = list(program.seeds)
 
     # Memory, before compiling anything.
@@ -543,11 +569,14 @@ def run(
     logger = metrics_lib.RunLogger(run_dir, f"{config.task} / {config.algo} ({len(seeds)} seeds)")
     checkpointer = checkpoint_lib.Checkpointer(run_dir, config.identity(), keep=config.keep_checkpoints)
     abstract = program.abstract_state()
+    if resuming:
+        checkpointer.check(abstract)  # a missing, partial or mismatched checkpoint fails before compiling
+    elif checkpointer.steps():
+        raise checkpoint_lib.CheckpointError(f"{checkpointer.directory} already holds checkpoints")
 
     # Compile once: the chunk (any length) and the evaluation.
     compile_start = time.perf_counter()
-    run_chunk = program.run_chunk.lower(abstract, jax.ShapeDtypeStruct((), jnp.int32)).compile()
-    evaluate = program.evaluate.lower(abstract).compile()
+    run_chunk, evaluate = program.compiled()
     compile_s = time.perf_counter() - compile_start
     log(f"compiled the training chunk and the evaluation in {compile_s:.1f} s")
 
@@ -558,8 +587,8 @@ def run(
         log(f"resumed {run_dir} at step {start_step:,}")
     else:
         state, start_step = program.init(program.seed_array()), 0
-        if checkpointer.steps():
-            raise checkpoint_lib.CheckpointError(f"{checkpointer.directory} already holds checkpoints")
+        # A program may serve configs that differ only in these two leaves (see TrainState).
+        state = state.replace(warmup=jnp.asarray(config.warmup, jnp.int32), total_steps=jnp.asarray(config.steps, jnp.int32))
     failed: dict[str, dict] = dict(previous.get("failed", {}))
     train_s = float(previous.get("train_s", 0.0))
     last_checkpoint = start_step

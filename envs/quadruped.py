@@ -45,7 +45,8 @@ _TOES = ("toe_front_left", "toe_back_left", "toe_back_right", "toe_front_right")
 
 def _sensor_ids(mj_model: mujoco.MjModel, *sensor_types: mujoco.mjtSensor) -> list[int]:
     """Ids of the sensors of the given types, in id order (dm_control's _get_sensor_names)."""
-    return [i for i in range(mj_model.nsensor) if mj_model.sensor_type[i] in sensor_types]
+    wanted = {int(t) for t in sensor_types}
+    return [i for i in range(mj_model.nsensor) if int(mj_model.sensor_type[i]) in wanted]
 
 
 class Move(base.DMCEnv):
@@ -82,8 +83,10 @@ class Move(base.DMCEnv):
         """sensordata entries of all sensors of these types, in sensor id order."""
         m = self.mj_model
         ids = _sensor_ids(m, *sensor_types)
+        assert ids, f"no sensors of types {sensor_types}"
         return jnp.asarray(
-            [k for i in ids for k in range(m.sensor_adr[i], m.sensor_adr[i] + m.sensor_dim[i])]
+            [k for i in ids for k in range(m.sensor_adr[i], m.sensor_adr[i] + m.sensor_dim[i])],
+            jnp.int32,
         )
 
     # -- initialize_episode -----------------------------------------------------------------

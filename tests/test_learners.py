@@ -6,6 +6,7 @@ networks and batches keep the file fast on the CPU.
 """
 from __future__ import annotations
 
+import functools
 import itertools
 
 import jax
@@ -43,9 +44,22 @@ def constant_critics(params, values):
     return {"params": inner}
 
 
+@functools.cache
+def jit(fn, static_argnums=()):
+    """One jitted wrapper per function: settings that are leaves (gamma, lr, ...) never recompile."""
+    return jax.jit(fn, static_argnums=static_argnums)
+
+
 def init_state(name, key=0, **settings):
     learner = make_learner(name, hidden_sizes=HIDDEN, **settings)
-    return learner, learner.init(jax.random.key(key), OBS, ACT, learner.config)
+    return learner, jit(learner.init, (1, 2))(jax.random.key(key), OBS, ACT, learner.config)
+
+
+def values_of(fn, *args):
+    return jit(fn)(*args)
+
+
+critic_values = jit(nets.critic_values, (0, 6))
 
 
 def leaves_equal(a, b):
@@ -65,7 +79,7 @@ def test_td3_target_is_min_and_terminal_does_not_bootstrap(name):
     task = state.task if name.startswith("boxd") else state
     task = task.replace(target_critic_params=constant_critics(task.target_critic_params, [3.0, 5.0]))
     batch = make_batch(jax.random.key(1), terminated=[0, 1, 0, 1, 0])
-    target = td3.critic_target(task, batch, jax.random.key(2))
+    target = values_of(td3.critic_target, task, batch, jax.random.key(2))
     expected = batch.reward + 0.9 * (1.0 - batch.terminated) * 3.0
     np.testing.assert_allclose(target, expected, rtol=1e-6)
     np.testing.assert_array_equal(target[1], batch.reward[1])  # terminated: the reward, exactly
@@ -78,17 +92,17 @@ def test_sac_target_is_min_minus_entropy_term_in_every_row(name):
     task = task.replace(target_critic_params=constant_critics(task.target_critic_params, [2.0, -1.0]))
     batch = make_batch(jax.random.key(1), terminated=[0, 0, 1, 0, 0])
     key = jax.random.key(2)
-    target = sac.critic_target(task, batch, key)
+    target = values_of(sac.critic_target, task, batch, key)
 
     action_key, _ = jax.random.split(key)  # critic_target's documented key order
-    _, log_prob = sac.next_action(task, batch.next_obs, action_key)
+    _, log_prob = values_of(sac.next_action, task, batch.next_obs, action_key)
     assert np.all(np.abs(log_prob) > 1e-3)  # the entropy term is not trivially zero
     expected = batch.reward + 0.9 * (1.0 - batch.terminated) * (-1.0 - 0.7 * log_prob)
     np.testing.assert_allclose(target, expected, rtol=1e-5, atol=1e-6)
 
     # The hook itself, with log-probabilities we choose.
     chosen = jnp.array([0.5, -1.0, 2.0, 0.0, 3.0])
-    value = sac.bootstrap_value(task, batch.next_obs, batch.action, chosen, jax.random.key(3))
+    value = values_of(sac.bootstrap_value, task, batch.next_obs, batch.action, chosen, jax.random.key(3))
     np.testing.assert_allclose(value, -1.0 - 0.7 * chosen, rtol=1e-6)
 
 
@@ -131,7 +145,7 @@ def test_redq_target_is_min_over_the_drawn_subset():
     batch = make_batch(jax.random.key(1))
     pair_mins = {float(min(a, b)) for a, b in itertools.combinations(np.asarray(values), 2)}
     for seed in range(10):
-        target = sac.critic_target(state, batch, jax.random.key(seed))  # REDQ runs SAC's update
+        target = values_of(sac.critic_target, state, batch, jax.random.key(seed))  # REDQ runs SAC's update
         bootstrap = np.asarray((target - batch.reward) / 0.5)
         assert np.allclose(bootstrap, bootstrap[0], atol=1e-4)  # one subset for the whole batch
         assert min(abs(bootstrap[0] - m) for m in pair_mins) < 1e-3
@@ -145,28 +159,30 @@ def test_boxd_target_is_max_over_critics_of_mean_over_samples():
         [[0.0, 6.0], [2.0, 2.0]],   # means 1.0, 4.0
     ])
     np.testing.assert_allclose(boxd.target_max_of_means(q_next, jax.random.key(0)), [2.0, 4.0])
-    # Not the max over samples then mean, nor the mean of maxima.
-    assert float(jnp.max(q_next[:, :, 0])) == 4.0
+    # Neither the max over all samples (4.0) nor the mean over samples of the max over critics (3.5).
+    assert float(jnp.max(q_next[:, :, 0])) == 4.0 and float(jnp.mean(jnp.max(q_next[:, :, 0], axis=0))) == 3.5
+
+
+def _sac_value_without_entropy(state, next_obs, next_action, key):
+    return sac.bootstrap_value(state, next_obs, next_action, jnp.zeros(next_obs.shape[0]), key)
 
 
 @pytest.mark.parametrize("name", ["boxd-td3", "boxd-sac", "boxd-redq"])
 def test_boxd_explore_target_end_to_end(name):
-    _, state = init_state(name, n=3, k=3, dropout=0.3, gamma=0.9)
+    _, state = init_state(name, dropout=0.3, gamma=0.9)  # n = k = 2
     base = td3 if name == "boxd-td3" else sac
+    hook = jit(td3.bootstrap_value) if base is td3 else jit(_sac_value_without_entropy)
     batch = make_batch(jax.random.key(1))
     key = jax.random.key(2)
     explore = state.explore
 
     # Constant critics: max over the explore ensemble, min over the task ensemble.
-    constant = explore.replace(target_critic_params=constant_critics(explore.target_critic_params, [1.0, 4.0, 2.0]))
-    values = (base.bootstrap_value(constant, batch.next_obs, batch.action, key) if base is td3
-              else base.bootstrap_value(constant, batch.next_obs, batch.action, jnp.zeros(5), key))
-    np.testing.assert_allclose(values, 4.0, rtol=1e-6)
+    constant = explore.replace(target_critic_params=constant_critics(explore.target_critic_params, [1.0, 4.0]))
+    np.testing.assert_allclose(hook(constant, batch.next_obs, batch.action, key), 4.0, rtol=1e-6)
     task = state.task
     num_task = task.config.num_critics
     task = task.replace(target_critic_params=constant_critics(task.target_critic_params, np.linspace(1, 4, num_task)))
-    values = (base.bootstrap_value(task, batch.next_obs, batch.action, key) if base is td3
-              else base.bootstrap_value(task, batch.next_obs, batch.action, jnp.zeros(5), key))
+    values = hook(task, batch.next_obs, batch.action, key)
     if name == "boxd-redq":
         assert np.all(values < 4.0 - 1e-3)  # a pair min, never the max member
     else:
@@ -174,12 +190,11 @@ def test_boxd_explore_target_end_to_end(name):
 
     # Real random DroQ critics: the hook's value is max_j mean_k over the k masks it drew.
     dropout_key, _ = jax.random.split(key)  # bootstrap_value's documented key order
-    q = nets.critic_values(base.critic_module(explore.config), explore.target_critic_params,
-                           batch.next_obs, batch.action, 0.3, dropout_key, 3)
-    assert q.shape == (3, 3, 5)
+    q = critic_values(base.critic_module(explore.config), explore.target_critic_params,
+                      batch.next_obs, batch.action, 0.3, dropout_key, 2)
+    assert q.shape == (2, 2, 5)
     assert not np.allclose(q[:, 0], q[:, 1])  # the k masks differ
-    values = (base.bootstrap_value(explore, batch.next_obs, batch.action, key) if base is td3
-              else base.bootstrap_value(explore, batch.next_obs, batch.action, jnp.zeros(5), key))
+    values = hook(explore, batch.next_obs, batch.action, key)
     np.testing.assert_allclose(values, np.max(np.mean(q, axis=1), axis=0), rtol=1e-5, atol=1e-6)
 
 
@@ -187,11 +202,11 @@ def test_dropout_zero_gives_identical_samples_and_positive_rate_does_not():
     critic = nets.Critic(hidden_sizes=HIDDEN, droq=True)
     params = nets.init_critic_ensemble(critic, jax.random.key(0), 2, OBS, ACT)
     batch = make_batch(jax.random.key(1))
-    q0 = nets.critic_values(critic, params, batch.obs, batch.action, 0.0, jax.random.key(2), 4)
+    q0 = critic_values(critic, params, batch.obs, batch.action, 0.0, jax.random.key(2), 4)
     assert q0.shape == (2, 4, 5)
     np.testing.assert_allclose(q0, jnp.broadcast_to(q0[:, :1], q0.shape), rtol=1e-6, atol=1e-6)
     assert not np.allclose(q0[0], q0[1])  # vmapped init: members differ
-    q_half = nets.critic_values(critic, params, batch.obs, batch.action, 0.5, jax.random.key(2), 4)
+    q_half = critic_values(critic, params, batch.obs, batch.action, 0.5, jax.random.key(2), 4)
     assert not np.allclose(q_half[:, 0], q_half[:, 1])
 
 
@@ -201,7 +216,7 @@ def test_terminal_transitions_do_not_bootstrap_for_every_learner():
         _, state = init_state(name)
         for learner_state in ([state.task, state.explore] if name.startswith("boxd") else [state]):
             base = td3 if isinstance(learner_state, td3.TD3State) else sac
-            target = base.critic_target(learner_state, batch, jax.random.key(3))
+            target = values_of(base.critic_target, learner_state, batch, jax.random.key(3))
             np.testing.assert_array_equal(target, batch.reward)
 
 
@@ -237,7 +252,7 @@ def test_each_sac_loss_differentiates_only_its_own_parameters():
         return sac.temperature_loss(log_alpha, -jnp.mean(log_prob), sac.target_entropy(s))
 
     def norms(objective):
-        grads = jax.grad(objective, argnums=(0, 1, 2, 3))(*everything)
+        grads = jax.jit(jax.grad(objective, argnums=(0, 1, 2, 3)))(*everything)
         return [float(np.abs(flat(g)).max()) for g in grads]
 
     actor_g, critic_g, target_g, alpha_g = norms(critic_objective)
@@ -258,7 +273,7 @@ def test_td3_critic_loss_ignores_actor_and_targets_are_constants():
         return td3.critic_loss(s.critic.params, s, batch, td3.critic_target(s, batch, jax.random.key(2)),
                                jax.random.key(3))[0]
 
-    grads = jax.grad(critic_objective, argnums=(0, 1, 2))(
+    grads = jax.jit(jax.grad(critic_objective, argnums=(0, 1, 2)))(
         state.actor.params, state.target_actor_params, state.target_critic_params
     )
     assert all(np.abs(flat(g)).max() == 0 for g in grads)
@@ -267,7 +282,9 @@ def test_td3_critic_loss_ignores_actor_and_targets_are_constants():
 @pytest.mark.parametrize("name", ["td3", "sac", "redq", "boxd-sac"])
 def test_each_optimiser_moves_only_its_own_parameters(name):
     batch = make_batch(jax.random.key(1))
-    two_steps = lambda learner, s: learner.update(learner.update(s, batch, jax.random.key(5))[0], batch, jax.random.key(6))[0]
+    def two_steps(learner, s):
+        update = jit(learner.update)
+        return update(update(s, batch, jax.random.key(5))[0], batch, jax.random.key(6))[0]
     temperature = {} if "td3" in name else {"temperature_lr": 0.0}
 
     learner, state = init_state(name, critic_lr=0.0, **temperature)
@@ -302,7 +319,7 @@ def test_targets_move_by_tau(name):
     for i in range(steps):
         if i == steps - 1:
             old = state
-        state, _ = learner.update(state, batch, jax.random.key(10 + i))
+        state, _ = jit(learner.update)(state, batch, jax.random.key(10 + i))
     pairs = [(old.task, state.task), (old.explore, state.explore)] if name.startswith("boxd") else [(old, state)]
     for before, after in pairs:
         expected = nets.polyak(before.target_critic_params, after.critic.params, 0.1)
@@ -318,7 +335,7 @@ def test_targets_move_by_tau(name):
 def test_td3_delay_leaves_actor_and_targets_unchanged_on_off_steps(name):
     learner, state = init_state(name)
     batch = make_batch(jax.random.key(1))
-    update = jax.jit(learner.update)
+    update = jit(learner.update)
     first, metrics = update(state, batch, jax.random.key(2))
     second, metrics2 = update(first, batch, jax.random.key(3))
     split = (lambda s: [s.task, s.explore]) if name.startswith("boxd") else (lambda s: [s])
@@ -336,7 +353,7 @@ def test_td3_delay_leaves_actor_and_targets_unchanged_on_off_steps(name):
 def test_temperature_moves_toward_the_entropy_target(entropy_target, direction):
     learner, state = init_state("sac", target_entropy_per_action_dim=entropy_target)
     batch = make_batch(jax.random.key(1))
-    new, metrics = learner.update(state, batch, jax.random.key(2))
+    new, metrics = jit(learner.update)(state, batch, jax.random.key(2))
     change = float(new.log_temperature.params - state.log_temperature.params)
     assert np.sign(change) == direction, (change, float(metrics["actor/entropy"]))
 
@@ -393,17 +410,18 @@ def test_act_shapes_bounds_and_dual_selection(name):
     obs = jax.random.normal(jax.random.key(1), (4, OBS))
     key = jax.random.key(2)
     for deterministic in (True, False):
-        action = learner.act(state, obs, key, deterministic)
+        action = jit(learner.act)(state, obs, key, deterministic)
         assert action.shape == (4, ACT) and np.all(np.abs(action) <= 1.0)
-    single = learner.act(state, obs[0], key, True)
+    single = jit(learner.act)(state, obs[0], key, True)
     assert single.shape == (ACT,)
     if learner.dual:
         base = td3 if name == "boxd-td3" else sac
-        task = base.act(state.task, obs, key, True)
-        explore = base.act(state.explore, obs, key, True)
+        task = jit(base.act)(state.task, obs, key, True)
+        explore = jit(base.act)(state.explore, obs, key, True)
         assert not np.allclose(task, explore)
-        np.testing.assert_array_equal(learner.act(state, obs, key, True, explore=False), task)
-        np.testing.assert_array_equal(learner.act(state, obs, key, True, explore=True), explore)
+        act = jit(learner.act)
+        np.testing.assert_array_equal(act(state, obs, key, True, False), task)
+        np.testing.assert_array_equal(act(state, obs, key, True, True), explore)
         per_row = jnp.array([True, False, True, False])
-        mixed = jax.jit(learner.act, static_argnums=3)(state, obs, key, True, per_row)
+        mixed = act(state, obs, key, True, per_row)
         np.testing.assert_allclose(mixed, jnp.where(per_row[:, None], explore, task), rtol=1e-6)

@@ -33,8 +33,8 @@ def params_of(state):
 
 
 def test_update_gating_is_a_real_branch_and_respects_warmup(tmp_path):
-    config = fakes.small_config(tmp_path, warmup=30)
-    program = fakes.make_program(config)
+    config = fakes.small_config(tmp_path)
+    program = fakes.shared_program(config)
     state = program.init(program.seed_array())
 
     # The update and the act stay conditionals under vmap (an unbatched predicate): no select of
@@ -44,22 +44,26 @@ def test_update_gating_is_a_real_branch_and_respects_warmup(tmp_path):
     assert text.count("cond[") >= 2, "expected lax.cond for act and update"
 
     initial = params_of(state)
-    state, stats = program.run_chunk(state, jnp.int32(30))  # exactly the warm-up
+    run_chunk, _ = program.compiled()
+    state, stats = run_chunk(state, jnp.int32(config.warmup))  # exactly the warm-up
     assert tree_equal(params_of(state), initial), "an update ran during warm-up"
     assert np.all(np.asarray(stats.updates) == 0) and np.all(np.asarray(stats.policy_steps) == 0)
-    state, stats = program.run_chunk(state, jnp.int32(7))
+    state, stats = run_chunk(state, jnp.int32(7))
     np.testing.assert_array_equal(stats.updates, [7, 7, 7])
-    assert int(state.step) == 37
+    assert int(state.step) == config.warmup + 7
     assert not tree_equal(params_of(state), initial)
 
 
 def test_one_compiled_program_for_every_chunk_length(tmp_path):
     config = fakes.small_config(tmp_path)
-    program = fakes.make_program(config)
+    program = fakes.shared_program(config)
     state = program.init(program.seed_array())
     for n in (40, 40, 13, 1):
         state, _ = program.run_chunk(state, jnp.int32(n))
-    assert program.run_chunk._cache_size() == 1
+    assert program.run_chunk._cache_size() == 1  # the jitted function traced and compiled once
+    run_chunk, _ = program.compiled()  # and the ahead-of-time executable takes any length
+    state, _ = run_chunk(state, jnp.int32(3))
+    assert int(state.step) == 97
     assert trainer.chunk_plan(0, 120, 40) == [40, 40, 40]
     assert trainer.chunk_plan(0, 100, 40) == [40, 40, 20]
     assert trainer.chunk_plan(80, 100, 40) == [20]
@@ -67,73 +71,83 @@ def test_one_compiled_program_for_every_chunk_length(tmp_path):
 
 
 def test_state_is_donated(tmp_path):
-    program = fakes.make_program(fakes.small_config(tmp_path))
+    program = fakes.shared_program(fakes.small_config(tmp_path))
     state = program.init(program.seed_array())
     buffer_obs = state.seeds.buffer.obs
-    state, _ = program.run_chunk(state, jnp.int32(3))
+    state, _ = program.compiled()[0](state, jnp.int32(3))
     assert buffer_obs.is_deleted(), "the buffer was copied instead of donated"
 
 
 def test_matmul_precision_is_baked_into_the_program(tmp_path):
     for precision, expected in (("highest", "HIGHEST"), ("default", "DEFAULT")):
         program = fakes.make_program(fakes.small_config(tmp_path, matmul_precision=precision))
-        state = program.init(program.seed_array())
-        hlo = program.run_chunk.lower(state, jnp.int32(1)).as_text()
+        hlo = program.run_chunk.lower(program.abstract_state(), jnp.int32(1)).as_text()
         precisions = {p.split("]")[0] for p in hlo.split("precision = [")[1:]}
         assert precisions == {f"{expected}, {expected}"}, precisions
 
 
 def test_transitions_stored_with_true_next_obs_and_truncation(tmp_path):
-    config = fakes.small_config(tmp_path, episode_length=10, buffer_size=64, warmup=30)
-    program = fakes.make_program(config)
-    state, _ = program.run_chunk(program.init(program.seed_array()), jnp.int32(25))
+    config = fakes.small_config(tmp_path)  # episodes of 25 steps, a buffer of 64
+    program = fakes.shared_program(config)
+    state, _ = program.compiled()[0](program.init(program.seed_array()), jnp.int32(60))
     replay = jax.device_get(state.seeds.buffer)
-    assert np.all(replay.size == 25)
-    truncated = replay.truncated[:, :25]
-    np.testing.assert_array_equal(np.nonzero(truncated[0])[0], [9, 19])  # every 10th step
+    assert np.all(replay.size == 60)
+    truncated = replay.truncated[:, :60]
+    for seed in range(3):
+        np.testing.assert_array_equal(np.nonzero(truncated[seed])[0], [24, 49])  # every 25th step
     assert np.all(replay.terminated == 0), "a time limit was stored as a termination"
     # Within an episode next_obs[t] == obs[t+1]; across a reset it is the pre-reset observation.
-    for t in range(24):
+    for t in range(59):
         same = np.all(replay.next_obs[:, t] == replay.obs[:, t + 1], axis=-1)
-        if t in (9, 19):
+        if t in (24, 49):
             assert not np.any(same), "next_obs of a truncated step is the reset observation"
         else:
             assert np.all(same)
     # The pre-reset observation follows the dynamics from obs[t] with action[t].
-    t = 9
+    t = 24
     expected = np.clip(replay.obs[:, t] + 0.2 * replay.action[:, t], -1, 1)
     np.testing.assert_allclose(replay.next_obs[:, t], expected, rtol=1e-6)
 
 
 def test_explore_share_follows_the_schedule(tmp_path):
-    shares = {}
-    for schedule in ("fixed:0", "fixed:1", "fixed:0.5"):
-        config = fakes.small_config(tmp_path, algo="boxd-td3", schedule=schedule, boxd_n=2, boxd_k=2)
-        program = fakes.make_program(config)
-        state = program.init(program.seed_array())
-        state, _ = program.run_chunk(state, jnp.int32(config.warmup))
-        _, stats = program.run_chunk(state, jnp.int32(60))
-        shares[schedule] = np.asarray(stats.explore_steps) / np.asarray(stats.policy_steps)
-    np.testing.assert_array_equal(shares["fixed:0"], 1.0)
-    np.testing.assert_array_equal(shares["fixed:1"], 0.0)
-    assert np.all((shares["fixed:0.5"] > 0.2) & (shares["fixed:0.5"] < 0.8))
+    """The schedule is a per-seed leaf of the state: here each seed runs another one."""
+    from boxd_mjx import schedule
+
+    config = fakes.small_config(tmp_path, algo="boxd-td3")
+    program = fakes.shared_program(config)
+    state = program.init(program.seed_array())
+    per_seed = schedule.stack_schedules([schedule.parse_schedule(s) for s in ("fixed:0", "fixed:1", "fixed:0.5")])
+    state = state.replace(seeds=state.seeds.replace(schedule=per_seed))
+    run_chunk, _ = program.compiled()
+    state, stats = run_chunk(state, jnp.int32(config.warmup))
+    assert np.all(np.asarray(stats.policy_steps) == 0)
+    _, stats = run_chunk(state, jnp.int32(80))
+    share = np.asarray(stats.explore_steps) / np.asarray(stats.policy_steps)
+    assert share[0] == 1.0 and share[1] == 0.0 and 0.25 < share[2] < 0.75, share
+    # The default step schedule (Eq. 9): over steps 40..119 of 120, P(explore) = 1 - floor(10 t / T) / 10.
+    default_state = program.init(program.seed_array())
+    default_state, _ = run_chunk(default_state, jnp.int32(config.warmup))
+    _, stats = run_chunk(default_state, jnp.int32(80))
+    expected = np.mean([1 - np.floor(10 * t / config.steps) / 10 for t in range(40, 120)])
+    share = np.sum(stats.explore_steps) / np.sum(stats.policy_steps)
+    assert abs(share - expected) < 0.12, (share, expected)
 
 
 # --- seeds -------------------------------------------------------------------------------------
 
 
 def test_seed_keys_derive_from_the_integer_and_seeds_differ(tmp_path):
-    program = fakes.make_program(fakes.small_config(tmp_path, seeds="0-3"))
+    program = fakes.shared_program(fakes.small_config(tmp_path))
     state = program.init(program.seed_array())
-    assert tree_equal(trainer.seed_key(3), jax.random.PRNGKey(3))
+    assert tree_equal(trainer.seed_key(2), jax.random.PRNGKey(2))
     np.testing.assert_array_equal(
-        state.seeds.key[3], jax.random.fold_in(jax.random.PRNGKey(3), trainer.RUN_STREAM)
+        state.seeds.key[2], jax.random.fold_in(jax.random.PRNGKey(2), trainer.RUN_STREAM)
     )
     learners = params_of(state)
-    for i in range(4):
-        for j in range(i + 1, 4):
+    for i in range(3):
+        for j in range(i + 1, 3):
             assert not tree_equal(seed_slice(learners.actor.params, i), seed_slice(learners.actor.params, j))
-    state, _ = program.run_chunk(state, jnp.int32(60))
+    state, _ = program.compiled()[0](state, jnp.int32(60))
     final = params_of(state)
     assert not tree_equal(seed_slice(final.critic.params, 0), seed_slice(final.critic.params, 1))
 
@@ -154,13 +168,14 @@ def test_seed_three_alone_equals_seed_three_among_others(tmp_path):
 # --- whole runs --------------------------------------------------------------------------------
 
 
-def run(config, **kwargs):
-    return trainer.run(config, program=fakes.make_program(config, kwargs.pop("learner", None)), log=lambda _: None, **kwargs)
+def run(config, fresh=False, **kwargs):
+    build = fakes.make_program if fresh else fakes.shared_program
+    return trainer.run(config, build=build, log=lambda _: None, **kwargs)
 
 
 def test_same_config_twice_gives_identical_results(tmp_path):
     first = run(fakes.small_config(tmp_path, name="a"))
-    second = run(fakes.small_config(tmp_path, name="b"))
+    second = run(fakes.small_config(tmp_path, name="b"), fresh=True)  # built and compiled anew
     assert tree_equal(jax.device_get(first.state), jax.device_get(second.state))
     assert open(tmp_path / "a" / "eval.csv").read() == open(tmp_path / "b" / "eval.csv").read()
 
@@ -235,10 +250,9 @@ def test_resume_errors_are_clear(tmp_path):
 
 def poisoned_run(tmp_path, name, nonfinite="freeze", poison_seed=1, poison_after=10):
     config = fakes.small_config(tmp_path, name=name, nonfinite=nonfinite)
-    learner = fakes.poisoned(fakes.real_learner(config), poison_after=poison_after)
-    program = fakes.make_program(config, learner)
+    program = fakes.shared_program(config, poison_after=poison_after)
     logs = []
-    original_init = program.init
+    original_init = program.init_fn
 
     def init(seeds):  # mark one seed for poisoning
         state = original_init(seeds)
@@ -247,7 +261,7 @@ def poisoned_run(tmp_path, name, nonfinite="freeze", poison_seed=1, poison_after
 
     import dataclasses
 
-    program = dataclasses.replace(program, init=init)
+    program = dataclasses.replace(program, init_fn=init, init=jax.jit(init))
     result = trainer.run(config, program=program, log=logs.append)
     return result, logs
 
@@ -286,8 +300,8 @@ def test_nonfinite_stop_policy_keeps_last_good_checkpoint(tmp_path):
 
 
 def test_memory_check_fails_before_compiling(tmp_path):
-    config = fakes.small_config(tmp_path, buffer_size=10**12)
+    config = fakes.small_config(tmp_path, buffer_size=2 * 10**9)  # 3 seeds: ~460 GB
     program = fakes.make_program(config)
     with pytest.raises(MemoryError, match="buffer_size to at most"):
         trainer.run(config, program=program, log=lambda _: None)
-    assert program.run_chunk._cache_size() == 0
+    assert program.run_chunk._cache_size() == 0 and not program._compiled

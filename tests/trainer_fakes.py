@@ -69,11 +69,33 @@ def small_config(tmp_path, **overrides) -> TrainConfig:
 
 
 def make_program(config: TrainConfig, learner: Learner | None = None):
+    """A fresh TrainProgram for `config` on PointEnv (compiled lazily)."""
     from boxd_mjx import trainer
 
     raw = PointEnv()
     env = envs.wrappers.wrap(raw, episode_length=config.episode_length, batched=True)
     return trainer.make_train(config, env=env, eval_env=raw, learner=learner, compiler_options=TEST_JIT_OPTIONS)
+
+
+_PROGRAMS: dict = {}
+
+
+def shared_program(config: TrainConfig, poison_after: int | None = None):
+    """One TrainProgram (and its compiled executables) per computation-defining config in this test
+    session: tests that differ only in output paths, step budget or resume reuse it.
+
+    With `poison_after`, the learner is `poisoned(...)` and `init` marks no seed; tests set the
+    per-seed `poison` leaves themselves."""
+    import json
+
+    identity = config.identity()
+    for name in ("steps", "warmup", "checkpoint_every", "keep_checkpoints", "nonfinite"):  # leaves or host-side
+        identity.pop(name)
+    key = (json.dumps(identity, sort_keys=True), poison_after)
+    if key not in _PROGRAMS:
+        learner = None if poison_after is None else poisoned(real_learner(config), poison_after)
+        _PROGRAMS[key] = make_program(config, learner)
+    return _PROGRAMS[key]
 
 
 @struct.dataclass

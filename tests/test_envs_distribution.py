@@ -1,0 +1,52 @@
+"""Initial-state distributions: many resets of ours against dm_control's, per obs dimension.
+
+Two-sample Kolmogorov-Smirnov tests per observation dimension, Holm-corrected at family-wise level
+ALPHA. Negative controls on the same samples show the test has power: a sample scaled by 1.5 (a
+wrong range) and a sample with the randomisation removed must both be rejected.
+"""
+
+import numpy as np
+import pytest
+
+import envs
+from envs import parity
+
+AVAILABLE = envs.available_tasks()
+ALPHA = 0.01  # family-wise error rate per task
+WRONG_RANGE_SCALE = 1.5
+
+
+_SAMPLES = {}  # name -> (ours, dm_control), shared by the two tests of a task
+
+
+def _samples(name, handle):
+    if name not in _SAMPLES:
+        # The wrapped, batched reset is the one the smoke tests compile: one reset, two uses.
+        ours = np.asarray(handle.wrapped_reset(handle.batch_keys(seed=2)).obs, np.float64)
+        _SAMPLES[name] = ours, parity.initial_obs_dm_control(name, len(ours), seed=2)
+    return _SAMPLES[name]
+
+
+@pytest.mark.parametrize("name", AVAILABLE)
+def test_initial_state_distribution_matches(name, env_handle):
+    ours, ref = _samples(name, env_handle(name))
+    result = parity.two_sample_tests(ours, ref, ALPHA)
+    worst = int(np.argmin(result.adjusted))
+    assert not result.any_rejected, (
+        f"{name}: obs dims {np.flatnonzero(result.rejected).tolist()} differ; "
+        f"dim {worst}: Holm p={result.adjusted[worst]:.1e}"
+    )
+
+
+@pytest.mark.parametrize("name", AVAILABLE)
+def test_distribution_test_catches_wrong_range_and_missing_randomisation(name, env_handle):
+    ours, ref = _samples(name, env_handle(name))
+    centre = np.mean(ref, axis=0)
+    wrong_range = centre + WRONG_RANGE_SCALE * (ours - centre)
+    assert parity.two_sample_tests(wrong_range, ref, ALPHA).any_rejected
+    not_random = np.repeat(ours[:1], len(ours), axis=0)
+    assert parity.two_sample_tests(not_random, ref, ALPHA).any_rejected
+
+
+def test_holm_correction():
+    np.testing.assert_allclose(parity.holm(np.array([0.01, 0.04, 0.03])), [0.03, 0.06, 0.06])

@@ -1,0 +1,113 @@
+"""The host MuJoCo C backend (envs/host.py, backend="mujoco") against dm_control itself.
+
+It is dm_control's own model and solver in float64, so from the same (float32-representable)
+state one control step must equal dm_control's `env.step` up to the float32 cast of the result.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "disabled")
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import envs
+from envs import parity
+
+TASKS = [t for t in ("cheetah-run", "hopper-stand", "walker-run") if t in envs.available_tasks()][:2]
+
+
+@pytest.fixture(scope="module", params=TASKS)
+def case(request):
+    name = request.param
+    env = envs.make(name, backend="mujoco")
+    return name, env, jax.jit(env.step)
+
+
+def _round_state_to_float32(physics) -> None:
+    """Makes dm_control's state exactly what a float32 mjx.Data holds, and recomputes step1."""
+    d = physics.data.ptr
+    for field in ("qpos", "qvel", "act", "qacc_warmstart"):
+        arr = getattr(d, field)
+        arr[:] = arr.astype(np.float32).astype(np.float64)
+    d.time = float(np.float32(d.time))
+    mujoco.mj_step1(physics.model.ptr, d)
+
+
+def test_registered():
+    assert "mujoco" in envs.base.BACKENDS
+    env = envs.make("cheetah-run", backend="mujoco")
+    assert env.backend == "mujoco"
+    # dm_control's own solver options on the host, whatever MJX solver the env uses.
+    assert env._physics.host_model.opt.iterations == 100
+    assert env.mj_model.opt.iterations == 4
+
+
+def test_step_matches_dm_control(case):
+    name, env, step = case
+    dm_env = parity.load_dm_control(name, seed=3)
+    physics = dm_env.physics
+    spec = dm_env.action_spec()
+    rng = np.random.RandomState(0)
+    dm_env.reset()
+    worst_state, worst_obs, worst_reward = 0.0, 0.0, 0.0
+    for t in range(30):
+        action = rng.uniform(spec.minimum, spec.maximum).astype(np.float32)
+        if t % 3 == 0:  # compare from here (a generic, mid-rollout state)
+            _round_state_to_float32(physics)
+            ours = step(envs.from_dm_control(env, physics, dm_env.task), jnp.asarray(action))
+            time_step = dm_env.step(action)
+            ref_state = np.concatenate([physics.data.qpos, physics.data.qvel])
+            ours_state = np.concatenate([ours.pipeline_state.qpos, ours.pipeline_state.qvel])
+            worst_state = max(worst_state, parity.scaled_error(ours_state, ref_state))
+            worst_obs = max(
+                worst_obs, parity.scaled_error(ours.obs, parity.flat_dm_observation(time_step.observation))
+            )
+            worst_reward = max(worst_reward, abs(float(ours.reward) - time_step.reward))
+        else:
+            dm_env.step(action)
+    # float32 output rounding is ~6e-8 relative; allow the 1e-5 the issue asks for.
+    assert worst_state < 1e-5, worst_state
+    assert worst_obs < 1e-5, worst_obs
+    assert worst_reward < 1e-5, worst_reward
+
+
+def test_obs_reward_parity_via_from_dm_control(case):
+    name, env, step = case
+    errors = parity.rollout_parity(env, name, seeds=[1], n_steps=20, step_fn=step)
+    assert max(errors.obs) < 1e-5
+    assert max(errors.reward) < 1e-5
+    # Unrounded float64 states enter as float32: only that rounding separates the two steps.
+    assert max(errors.step_state) < 1e-3, max(errors.step_state)
+
+
+def test_jit_vmap_batch_and_scan(case):
+    name, env, _ = case
+    batch = envs.wrappers.wrap(env, batched=True)
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    state = jax.jit(batch.reset)(keys)
+    actions = jnp.linspace(-0.5, 0.5, 3 * env.action_size).reshape(3, env.action_size)
+
+    @jax.jit
+    def rollout(state):
+        def body(s, _):
+            s = batch.step(s, actions)
+            return s, s.reward
+        return jax.lax.scan(body, state, None, length=4)
+
+    final, rewards = rollout(state)
+    assert rewards.shape == (4, 3)
+    assert np.all(np.isfinite(np.asarray(final.obs)))
+    # Each env of the batch equals the same env stepped alone (one callback serves the batch).
+    single = jax.tree.map(lambda x: x[1], state)
+    single = single.replace(info={k: v for k, v in single.info.items() if k in state.info})
+    s1 = env.step(jax.tree.map(lambda x: x[1], state), actions[1])
+    s_b = jax.jit(batch.step)(state, actions)
+    np.testing.assert_allclose(np.asarray(s_b.obs[1]), np.asarray(s1.obs), rtol=1e-6, atol=1e-6)
+    # The three envs started from different keys, so they differ.
+    assert not np.allclose(np.asarray(final.obs[0]), np.asarray(final.obs[2]))

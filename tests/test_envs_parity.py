@@ -1,0 +1,50 @@
+"""Observation/reward parity and one-step dynamics parity against dm_control.
+
+From states dm_control reaches under random actions (several seeds):
+- `from_dm_control(env, physics)` must say what dm_control's time step says:
+  obs max |Δ| <= 1e-4 * (1 + |ref|), reward |Δ| <= 1e-4;
+- our `step` from such a state, with the same action, must land where dm_control's `step` lands,
+  within the per-task tolerance stated below (error = max |Δ| / (1 + |ref|) over qpos and qvel).
+`python -m envs.parity` prints the median/max table quoted in envs/README.md.
+"""
+
+import numpy as np
+import pytest
+
+import envs
+from envs import parity
+
+AVAILABLE = envs.available_tasks()
+OBS_TOLERANCE = 1e-4
+REWARD_TOLERANCE = 1e-4
+SEEDS = (0, 1, 2)
+OBS_STEPS = 100  # random-action steps per seed for the obs/reward check (cheap: no physics)
+DYNAMICS_STEPS = 40  # per seed for the one-step check (one jitted step per state)
+
+# One-step tolerance per (task, solver): the largest scaled (qpos, qvel) error allowed after one
+# control step from a dm_control state. float32 MJX against float64 C sits near 1e-6..1e-4;
+# the bound leaves room over the maxima measured in envs/README.md. Tasks not listed use DEFAULT.
+DEFAULT_DYNAMICS_TOLERANCE = 1e-3
+DYNAMICS_TOLERANCE = {}
+
+
+@pytest.mark.parametrize("name", AVAILABLE)
+def test_obs_and_reward_parity(name, env_handle):
+    env = env_handle(name).env
+    errors = parity.rollout_parity(env, name, SEEDS, OBS_STEPS)
+    assert max(errors.obs) <= OBS_TOLERANCE, f"obs error {max(errors.obs):.2e}"
+    assert max(errors.reward) <= REWARD_TOLERANCE, f"reward error {max(errors.reward):.2e}"
+
+
+@pytest.mark.parametrize("solver", sorted(envs.SOLVER_SETTINGS))
+@pytest.mark.parametrize("name", AVAILABLE)
+def test_one_step_dynamics_parity(name, solver, env_handle):
+    handle = env_handle(name, solver)
+    errors = parity.rollout_parity(handle.env, name, SEEDS, DYNAMICS_STEPS, handle.step)
+    tolerance = DYNAMICS_TOLERANCE.get((name, solver), DEFAULT_DYNAMICS_TOLERANCE)
+    worst = max(errors.step_state)
+    assert worst <= tolerance, (
+        f"{name}/{solver}: one-step error median {np.median(errors.step_state):.1e}, "
+        f"max {worst:.1e} > {tolerance:.0e}"
+    )
+    assert max(errors.step_reward) <= 10 * tolerance

@@ -1,0 +1,106 @@
+"""Smoke test over every available task, through the shipped wrappers on a batch of envs.
+
+Jitted reset and step, shapes and dtypes, no NaN over a random-action rollout, truncation at step
+1000, and a fresh initial state on auto-reset. New domains are covered as soon as their file exists.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+
+AVAILABLE = envs.available_tasks()
+ROLLOUT_STEPS = 20  # random-action steps in the smoke rollout
+CHEAPEST_TASK = "point_mass-easy"  # the one task run for a real full 1000-step episode
+
+
+def _random_actions(key, batch, action_size):
+    return jax.random.uniform(key, (batch, action_size), minval=-1.0, maxval=1.0)
+
+
+@pytest.fixture(scope="module")
+def reset_states(env_handle):
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            handle = env_handle(name)
+            cache[name] = handle.wrapped_reset(handle.batch_keys(seed=0))
+        return cache[name]
+
+    return get
+
+
+@pytest.mark.parametrize("name", AVAILABLE)
+def test_reset_and_rollout(name, env_handle, reset_states):
+    handle = env_handle(name)
+    env = handle.env
+    state = reset_states(name)
+    batch = state.obs.shape[0]
+    assert state.obs.shape == (batch, env.observation_size) and state.obs.dtype == jnp.float32
+    assert state.reward.shape == state.done.shape == (batch,)
+    assert np.all(np.isfinite(state.obs))
+    keys = jax.random.split(jax.random.PRNGKey(1), ROLLOUT_STEPS)
+    for i, key in enumerate(keys):
+        state = handle.wrapped_step(state, _random_actions(key, batch, env.action_size))
+        assert state.obs.dtype == state.reward.dtype == jnp.float32
+        assert np.all(np.isfinite(state.obs)), f"NaN/inf obs at step {i + 1}"
+        # Every Control Suite reward lies in [0, 1].
+        assert np.all((state.reward >= 0) & (state.reward <= 1 + 1e-6)), f"reward at step {i + 1}"
+        assert not np.any(state.done)
+    np.testing.assert_array_equal(state.info["steps"], ROLLOUT_STEPS)
+
+
+@pytest.mark.parametrize("name", AVAILABLE)
+def test_truncation_at_1000_and_fresh_auto_reset(name, env_handle, reset_states):
+    """Half of the batch is moved to step 998; two steps later exactly those envs truncate and
+    restart from fresh initial states, the rest carry on untouched."""
+    handle = env_handle(name)
+    first = reset_states(name)
+    batch = first.obs.shape[0]
+    near_end = np.arange(batch) % 2 == 0
+    steps = jnp.where(near_end, handle.env.episode_length - 2, 0).astype(jnp.int32)
+    state = first.replace(info=dict(first.info, steps=steps))
+    zeros = jnp.zeros((batch, handle.env.action_size))
+    state = handle.wrapped_step(state, zeros)
+    assert not np.any(state.done)
+    np.testing.assert_array_equal(state.info["steps"], np.where(near_end, 999, 1))
+    before = state
+    state = handle.wrapped_step(state, zeros)
+    np.testing.assert_array_equal(state.done, near_end.astype(np.float32))
+    np.testing.assert_array_equal(state.info["truncation"], near_end.astype(np.float32))
+    np.testing.assert_array_equal(state.info["steps"], np.where(near_end, 0, 2))
+    obs, final_obs = np.asarray(state.obs), np.asarray(state.info["final_obs"])
+    np.testing.assert_array_equal(obs[~near_end], final_obs[~near_end])
+    # The restarted envs hold new initial states: neither the last obs nor the first reset's.
+    assert np.all(np.any(obs[near_end] != final_obs[near_end], axis=-1))
+    assert np.all(np.any(obs[near_end] != np.asarray(first.obs)[near_end], axis=-1))
+    np.testing.assert_array_equal(state.info["reset_key"][~near_end], before.info["reset_key"][~near_end])
+
+
+@pytest.mark.skipif(CHEAPEST_TASK not in AVAILABLE, reason="needs point_mass")
+def test_full_episode_is_1000_steps(env_handle, reset_states):
+    handle = env_handle(CHEAPEST_TASK)
+    state = reset_states(CHEAPEST_TASK)
+    zeros = jnp.zeros((state.obs.shape[0], handle.env.action_size))
+    first_done = None
+    for t in range(1, handle.env.episode_length + 1):
+        state = handle.wrapped_step(state, zeros)
+        if first_done is None and np.any(state.done):
+            first_done = t
+    assert first_done == 1000 == handle.env.episode_length
+    assert np.all(state.done) and np.all(state.info["truncation"] == 1)
+
+
+@pytest.mark.parametrize("name", AVAILABLE)
+def test_raw_env_actions_are_clipped(name, env_handle):
+    """Out-of-range actions act like the clipped ones (MuJoCo clamps ctrl the same way)."""
+    handle = env_handle(name)
+    env = handle.env
+    state = jax.jit(env.reset)(jax.random.PRNGKey(3))
+    action = jnp.linspace(-3.0, 3.0, env.action_size)
+    wild, clipped = handle.step(state, action), handle.step(state, jnp.clip(action, -1, 1))
+    np.testing.assert_array_equal(wild.obs, clipped.obs)
+    np.testing.assert_array_equal(wild.pipeline_state.ctrl, jnp.clip(action, -1, 1))
