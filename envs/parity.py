@@ -30,6 +30,7 @@ import numpy as np
 import scipy.stats
 
 from envs import registry
+from envs.base import SolverSetting
 
 # Absolute-or-relative error: |ours - ref| / (1 + |ref|), the form of the issue's obs criterion.
 
@@ -160,13 +161,21 @@ def two_sample_tests(ours: np.ndarray, ref: np.ndarray, alpha: float = 0.01) -> 
 # ---------------------------------------------------------------------------------------------
 
 
+def parse_solver(text: str) -> str | SolverSetting:
+    """A setting name ("fast") or "ITERATIONS/LS_ITERATIONS" (e.g. "8/8") for a custom one."""
+    if "/" not in text:
+        return text
+    iterations, ls_iterations = (int(v) for v in text.split("/"))
+    return SolverSetting(text, iterations=iterations, ls_iterations=ls_iterations)
+
+
 def one_step_table(
     tasks: Sequence[str], solvers: Sequence[str], seeds: Sequence[int], n_steps: int
 ) -> list[dict]:
     rows = []
     for name in tasks:
         for solver in solvers:
-            env = registry.make(name, solver=solver)
+            env = registry.make(name, solver=parse_solver(solver))
             step_fn = jax.jit(env.step)
             start = time.time()
             errors = rollout_parity(env, name, seeds, n_steps, step_fn)
@@ -206,7 +215,9 @@ def _format_row(row: dict) -> str:
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", nargs="+", default=list(registry.available_tasks()))
-    parser.add_argument("--solvers", nargs="+", default=["fast", "faithful"])
+    parser.add_argument(
+        "--solvers", nargs="+", default=["fast", "faithful"], help='names or "ITER/LS_ITER"'
+    )
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=200, help="control steps per seed")
     parser.add_argument("--json", default=None, help="also write the rows to this JSON file")

@@ -37,6 +37,28 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "slow: long cases; run with BOXD_SLOW=1 / -m slow")
 
 
+def dmc_tasks_under_test() -> tuple[str, ...]:
+    """Every ported task, or the comma-separated subset in $BOXD_ENV_TASKS (e.g. while porting)."""
+    import envs
+
+    available = envs.available_tasks()
+    selected = os.environ.get("BOXD_ENV_TASKS")
+    if not selected:
+        return available
+    wanted = tuple(name.strip() for name in selected.split(",") if name.strip())
+    unknown = [name for name in wanted if name not in available]
+    if unknown:
+        raise ValueError(f"BOXD_ENV_TASKS names {unknown}; available: {', '.join(available)}")
+    return wanted
+
+
+def pytest_generate_tests(metafunc):
+    # Any test taking `dmc_task` runs once per task under test, so new domains are covered as soon
+    # as their file exists.
+    if "dmc_task" in metafunc.fixturenames:
+        metafunc.parametrize("dmc_task", dmc_tasks_under_test())
+
+
 def test_jit(fn, **kwargs):
     return jax.jit(fn, compiler_options=TEST_JIT_OPTIONS, **kwargs)
 

@@ -11,7 +11,6 @@ import pytest
 import envs
 from envs import parity
 
-AVAILABLE = envs.available_tasks()
 ALPHA = 0.01  # family-wise error rate per task
 WRONG_RANGE_SCALE = 1.5
 
@@ -27,20 +26,18 @@ def _samples(name, handle):
     return _SAMPLES[name]
 
 
-@pytest.mark.parametrize("name", AVAILABLE)
-def test_initial_state_distribution_matches(name, env_handle):
-    ours, ref = _samples(name, env_handle(name))
+def test_initial_state_distribution_matches(dmc_task, env_handle):
+    ours, ref = _samples(dmc_task, env_handle(dmc_task))
     result = parity.two_sample_tests(ours, ref, ALPHA)
     worst = int(np.argmin(result.adjusted))
     assert not result.any_rejected, (
-        f"{name}: obs dims {np.flatnonzero(result.rejected).tolist()} differ; "
+        f"{dmc_task}: obs dims {np.flatnonzero(result.rejected).tolist()} differ; "
         f"dim {worst}: Holm p={result.adjusted[worst]:.1e}"
     )
 
 
-@pytest.mark.parametrize("name", AVAILABLE)
-def test_distribution_test_catches_wrong_range_and_missing_randomisation(name, env_handle):
-    ours, ref = _samples(name, env_handle(name))
+def test_distribution_test_catches_wrong_range_and_missing_randomisation(dmc_task, env_handle):
+    ours, ref = _samples(dmc_task, env_handle(dmc_task))
     centre = np.mean(ref, axis=0)
     wrong_range = centre + WRONG_RANGE_SCALE * (ours - centre)
     assert parity.two_sample_tests(wrong_range, ref, ALPHA).any_rejected

@@ -14,7 +14,6 @@ import pytest
 import envs
 from envs import parity
 
-AVAILABLE = envs.available_tasks()
 OBS_TOLERANCE = 1e-4
 REWARD_TOLERANCE = 1e-4
 SEEDS = (0, 1, 2)
@@ -28,23 +27,21 @@ DEFAULT_DYNAMICS_TOLERANCE = 1e-3
 DYNAMICS_TOLERANCE = {}
 
 
-@pytest.mark.parametrize("name", AVAILABLE)
-def test_obs_and_reward_parity(name, env_handle):
-    env = env_handle(name).env
-    errors = parity.rollout_parity(env, name, SEEDS, OBS_STEPS)
+def test_obs_and_reward_parity(dmc_task, env_handle):
+    env = env_handle(dmc_task).env
+    errors = parity.rollout_parity(env, dmc_task, SEEDS, OBS_STEPS)
     assert max(errors.obs) <= OBS_TOLERANCE, f"obs error {max(errors.obs):.2e}"
     assert max(errors.reward) <= REWARD_TOLERANCE, f"reward error {max(errors.reward):.2e}"
 
 
 @pytest.mark.parametrize("solver", sorted(envs.SOLVER_SETTINGS))
-@pytest.mark.parametrize("name", AVAILABLE)
-def test_one_step_dynamics_parity(name, solver, env_handle):
-    handle = env_handle(name, solver)
-    errors = parity.rollout_parity(handle.env, name, SEEDS, DYNAMICS_STEPS, handle.step)
-    tolerance = DYNAMICS_TOLERANCE.get((name, solver), DEFAULT_DYNAMICS_TOLERANCE)
+def test_one_step_dynamics_parity(dmc_task, solver, env_handle):
+    handle = env_handle(dmc_task, solver)
+    errors = parity.rollout_parity(handle.env, dmc_task, SEEDS, DYNAMICS_STEPS, handle.step)
+    tolerance = DYNAMICS_TOLERANCE.get((dmc_task, solver), DEFAULT_DYNAMICS_TOLERANCE)
     worst = max(errors.step_state)
     assert worst <= tolerance, (
-        f"{name}/{solver}: one-step error median {np.median(errors.step_state):.1e}, "
+        f"{dmc_task}/{solver}: one-step error median {np.median(errors.step_state):.1e}, "
         f"max {worst:.1e} > {tolerance:.0e}"
     )
     assert max(errors.step_reward) <= 10 * tolerance

@@ -69,17 +69,15 @@ def test_custom_solver_setting():
     assert (faithful.mj_model.opt.iterations, faithful.mj_model.opt.ls_iterations) == (100, 50)
 
 
-@pytest.mark.parametrize("name", AVAILABLE)
-def test_registered_with_brax(name):
-    env = brax.envs.get_environment(name, solver="faithful")
-    assert isinstance(env, envs.DMCEnv) and env.name == name and env.backend == "mjx"
+def test_registered_with_brax(dmc_task):
+    env = brax.envs.get_environment(dmc_task, solver="faithful")
+    assert isinstance(env, envs.DMCEnv) and env.dmc_task == dmc_task and env.backend == "mjx"
 
 
-@pytest.mark.parametrize("name", AVAILABLE)
-def test_model_and_timing_match_dm_control(name):
+def test_model_and_timing_match_dm_control(dmc_task):
     """Same compiled model (bar documented edits), substeps, episode length and sizes."""
-    env = envs.make(name, solver="faithful")
-    dm_env = parity.load_dm_control(name, seed=0)
+    env = envs.make(dmc_task, solver="faithful")
+    dm_env = parity.load_dm_control(dmc_task, seed=0)
     ref = dm_env.physics.model.ptr
     for field in MODEL_FIELDS:
         np.testing.assert_array_equal(getattr(env.mj_model, field), getattr(ref, field), field)

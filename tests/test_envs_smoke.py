@@ -11,7 +11,7 @@ import pytest
 
 import envs
 
-AVAILABLE = envs.available_tasks()
+AVAILABLE = envs.available_tasks()  # the full-episode check needs point_mass ported
 ROLLOUT_STEPS = 20  # random-action steps in the smoke rollout
 CHEAPEST_TASK = "point_mass-easy"  # the one task run for a real full 1000-step episode
 
@@ -33,11 +33,10 @@ def reset_states(env_handle):
     return get
 
 
-@pytest.mark.parametrize("name", AVAILABLE)
-def test_reset_and_rollout(name, env_handle, reset_states):
-    handle = env_handle(name)
+def test_reset_and_rollout(dmc_task, env_handle, reset_states):
+    handle = env_handle(dmc_task)
     env = handle.env
-    state = reset_states(name)
+    state = reset_states(dmc_task)
     batch = state.obs.shape[0]
     assert state.obs.shape == (batch, env.observation_size) and state.obs.dtype == jnp.float32
     assert state.reward.shape == state.done.shape == (batch,)
@@ -53,12 +52,11 @@ def test_reset_and_rollout(name, env_handle, reset_states):
     np.testing.assert_array_equal(state.info["steps"], ROLLOUT_STEPS)
 
 
-@pytest.mark.parametrize("name", AVAILABLE)
-def test_truncation_at_1000_and_fresh_auto_reset(name, env_handle, reset_states):
+def test_truncation_at_1000_and_fresh_auto_reset(dmc_task, env_handle, reset_states):
     """Half of the batch is moved to step 998; two steps later exactly those envs truncate and
     restart from fresh initial states, the rest carry on untouched."""
-    handle = env_handle(name)
-    first = reset_states(name)
+    handle = env_handle(dmc_task)
+    first = reset_states(dmc_task)
     batch = first.obs.shape[0]
     near_end = np.arange(batch) % 2 == 0
     steps = jnp.where(near_end, handle.env.episode_length - 2, 0).astype(jnp.int32)
@@ -94,10 +92,9 @@ def test_full_episode_is_1000_steps(env_handle, reset_states):
     assert np.all(state.done) and np.all(state.info["truncation"] == 1)
 
 
-@pytest.mark.parametrize("name", AVAILABLE)
-def test_raw_env_actions_are_clipped(name, env_handle):
+def test_raw_env_actions_are_clipped(dmc_task, env_handle):
     """Out-of-range actions act like the clipped ones (MuJoCo clamps ctrl the same way)."""
-    handle = env_handle(name)
+    handle = env_handle(dmc_task)
     env = handle.env
     state = jax.jit(env.reset)(jax.random.PRNGKey(3))
     action = jnp.linspace(-3.0, 3.0, env.action_size)

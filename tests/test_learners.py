@@ -20,6 +20,8 @@ from boxd_mjx.learners import LEARNERS, make_learner
 from boxd_mjx.types import Batch
 
 OBS, ACT, HIDDEN = 3, 2, (8, 8)
+# As in conftest's test_jit: no LLVM optimisation, which cuts CPU compile time severalfold here.
+JIT_OPTIONS = {"xla_backend_optimization_level": 0}
 
 
 def make_batch(key, size=5, terminated=None):
@@ -47,7 +49,7 @@ def constant_critics(params, values):
 @functools.cache
 def jit(fn, static_argnums=()):
     """One jitted wrapper per function: settings that are leaves (gamma, lr, ...) never recompile."""
-    return jax.jit(fn, static_argnums=static_argnums)
+    return jax.jit(fn, static_argnums=static_argnums, compiler_options=JIT_OPTIONS)
 
 
 def init_state(name, key=0, **settings):
@@ -252,7 +254,7 @@ def test_each_sac_loss_differentiates_only_its_own_parameters():
         return sac.temperature_loss(log_alpha, -jnp.mean(log_prob), sac.target_entropy(s))
 
     def norms(objective):
-        grads = jax.jit(jax.grad(objective, argnums=(0, 1, 2, 3)))(*everything)
+        grads = jax.jit(jax.grad(objective, argnums=(0, 1, 2, 3)), compiler_options=JIT_OPTIONS)(*everything)
         return [float(np.abs(flat(g)).max()) for g in grads]
 
     actor_g, critic_g, target_g, alpha_g = norms(critic_objective)
@@ -273,7 +275,7 @@ def test_td3_critic_loss_ignores_actor_and_targets_are_constants():
         return td3.critic_loss(s.critic.params, s, batch, td3.critic_target(s, batch, jax.random.key(2)),
                                jax.random.key(3))[0]
 
-    grads = jax.jit(jax.grad(critic_objective, argnums=(0, 1, 2)))(
+    grads = jax.jit(jax.grad(critic_objective, argnums=(0, 1, 2)), compiler_options=JIT_OPTIONS)(
         state.actor.params, state.target_actor_params, state.target_critic_params
     )
     assert all(np.abs(flat(g)).max() == 0 for g in grads)
@@ -381,7 +383,7 @@ def test_jit_vmap_over_seeds_and_learning_rate(name):
         state, metrics = jax.lax.scan(step, state, jax.random.split(update_key, 3))
         return state, metrics
 
-    program = jax.jit(jax.vmap(jax.vmap(run, in_axes=(0, None)), in_axes=(None, 0)))
+    program = jax.jit(jax.vmap(jax.vmap(run, in_axes=(0, None)), in_axes=(None, 0)), compiler_options=JIT_OPTIONS)
     state, metrics = program(jnp.array(seeds), learner.config)
     again, _ = program(jnp.array(seeds), learner.config)
     assert all(np.all(np.isfinite(m)) for m in metrics.values())

@@ -22,6 +22,8 @@ from boxd_mjx.learners import LEARNERS, make_learner
 from boxd_mjx.types import Batch
 
 OBS, ACT, BATCH, UPDATES = 2, 1, 64, 1500
+# As in conftest's test_jit: no LLVM optimisation, which cuts CPU compile time severalfold here.
+JIT_OPTIONS = {"xla_backend_optimization_level": 0}
 TOLERANCE = 0.15  # mean |Q - Q*| over a fresh batch, per critic
 
 
@@ -71,7 +73,7 @@ def test_q_approaches_the_truth_on_probe_problems(name):
         return jnp.concatenate([critic_errors(s, batch, truth, dropout_key) for s in states])
 
     probes = jnp.array([True, False])
-    errors = np.asarray(jax.jit(jax.vmap(run))(probes, jax.random.split(jax.random.key(0), 2)))
+    errors = np.asarray(jax.jit(jax.vmap(run), compiler_options=JIT_OPTIONS)(probes, jax.random.split(jax.random.key(0), 2)))
     assert np.all(np.isfinite(errors))
     assert np.all(errors[0] < TOLERANCE), f"terminal probe, Q* = 1 - a^2: mean |Q - Q*| per critic {errors[0]}"
     assert np.all(errors[1] < TOLERANCE), f"discount probe, Q* = 2: mean |Q - Q*| per critic {errors[1]}"

@@ -1,0 +1,200 @@
+"""Control steps per second of the ports, per task, batch size and solver setting, beside dm_control.
+
+    python -m envs.bench                                   # every task, batches 1 10 100 1000
+    python -m envs.bench --tasks cheetah-run --batches 1 10 --steps 50
+
+For each (task, solver, batch) one jitted program runs `--steps` control steps of the vmapped raw
+env (no time limit, random actions drawn on device) in a `lax.scan`; its wall time after a warm-up
+call gives steps/s (batch x steps / seconds) and the time of one sequential iteration, which is
+what bounds a 3M-step training run at small batch. dm_control runs the same task in this process,
+pinned to one CPU core. The table is printed and written as JSON to benchmarks/results/ with the
+device, library versions and date.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import importlib.metadata
+import json
+import os
+import platform
+import sys
+import time
+from typing import Sequence
+
+os.environ.setdefault("MUJOCO_GL", "disabled")  # dm_control rendering is never needed here
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import parity, registry
+
+DEFAULT_BATCHES = (1, 10, 100, 1000)
+DEFAULT_STEPS = 100  # control steps per timed MJX call
+DEFAULT_DM_STEPS = 1000  # control steps timed for dm_control (one episode)
+RESULTS_DIR = os.path.join("benchmarks", "results")
+_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "dm-control", "numpy")
+
+
+def time_mjx(env, batch: int, steps: int, repeats: int = 2) -> dict:
+    """Compile and time `steps` control steps of `batch` envs; best of `repeats` timed calls."""
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    # Every env starts from the same reset state; the random actions make them diverge at once.
+    state = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + jnp.shape(x)), state)
+    step = jax.vmap(env.step)
+
+    @jax.jit
+    def run(state, key):
+        def body(state, key):
+            action = jax.random.uniform(key, (batch, env.action_size), minval=-1.0, maxval=1.0)
+            state = step(state, action)
+            return state, state.reward
+
+        return jax.lax.scan(body, state, jax.random.split(key, steps))
+
+    start = time.perf_counter()
+    compiled = run.lower(state, jax.random.PRNGKey(1)).compile()
+    compile_s = time.perf_counter() - start
+    state, _ = jax.block_until_ready(compiled(state, jax.random.PRNGKey(2)))  # warm-up
+    best = float("inf")
+    for i in range(repeats):
+        start = time.perf_counter()
+        state, rewards = jax.block_until_ready(compiled(state, jax.random.PRNGKey(3 + i)))
+        best = min(best, time.perf_counter() - start)
+    if not np.all(np.isfinite(np.asarray(rewards))):
+        raise FloatingPointError(f"{env.name}: non-finite reward at batch {batch}")
+    return dict(
+        batch=batch,
+        steps=steps,
+        compile_s=round(compile_s, 2),
+        seconds=best,
+        steps_per_s=batch * steps / best,
+        ms_per_iteration=1000 * best / steps,
+    )
+
+
+def time_dm_control(name: str, steps: int) -> dict:
+    """dm_control steps/s on one CPU core (the process is pinned while it runs)."""
+    env = parity.load_dm_control(name, seed=0)
+    spec = env.action_spec()
+    rng = np.random.RandomState(0)
+    actions = rng.uniform(spec.minimum, spec.maximum, (steps,) + spec.shape)
+    previous = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    if previous:
+        os.sched_setaffinity(0, {min(previous)})
+    try:
+        env.reset()
+        start = time.perf_counter()
+        for action in actions:
+            if env.step(action).last():
+                env.reset()
+        seconds = time.perf_counter() - start
+    finally:
+        if previous:
+            os.sched_setaffinity(0, previous)
+    return dict(steps=steps, seconds=seconds, steps_per_s=steps / seconds)
+
+
+def device_description() -> dict:
+    device = jax.devices()[0]
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return dict(
+        platform=device.platform,
+        device_kind=device.device_kind,
+        device_count=jax.device_count(),
+        cpu=cpu,
+        cpu_count=os.cpu_count(),
+    )
+
+
+def versions() -> dict:
+    found = {}
+    for package in _PACKAGES:
+        try:
+            found[package] = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            found[package] = None
+    found["python"] = platform.python_version()
+    return found
+
+
+def format_table(results: list[dict], dm_results: dict, batches: Sequence[int]) -> str:
+    header = "| task | solver | dm_control 1 core | " + " | ".join(f"batch {b}" for b in batches)
+    lines = [header + " |", "|" + "---|" * (3 + len(batches))]
+    keyed = {(r["task"], r["solver"], r["batch"]): r for r in results}
+    for task, solver in dict.fromkeys((r["task"], r["solver"]) for r in results):
+        dm = dm_results.get(task)
+        cells = [f"{dm['steps_per_s']:,.0f}" if dm else "-"]
+        for b in batches:
+            r = keyed.get((task, solver, b))
+            cells.append(f"{r['steps_per_s']:,.0f} ({r['ms_per_iteration']:.2f} ms)" if r else "-")
+        lines.append(f"| {task} | {solver} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n\nsteps/s (ms per sequential iteration of the whole batch)"
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tasks", nargs="+", default=list(registry.available_tasks()))
+    parser.add_argument(
+        "--solvers", nargs="+", default=["fast", "faithful"], help='names or "ITER/LS_ITER"'
+    )
+    parser.add_argument("--batches", nargs="+", type=int, default=list(DEFAULT_BATCHES))
+    parser.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="control steps per timing")
+    parser.add_argument("--dm-steps", type=int, default=DEFAULT_DM_STEPS)
+    parser.add_argument("--no-dm-control", action="store_true", help="skip the dm_control column")
+    parser.add_argument("--out", default=RESULTS_DIR, help="directory for the JSON file")
+    parser.add_argument("--tag", default="", help="suffix for the JSON file name")
+    args = parser.parse_args(argv)
+
+    results, dm_results = [], {}
+    for task in args.tasks:
+        if not args.no_dm_control:
+            dm_results[task] = time_dm_control(task, args.dm_steps)
+            print(f"{task} dm_control: {dm_results[task]['steps_per_s']:,.0f} steps/s", flush=True)
+        for solver in args.solvers:
+            env = registry.make(task, solver=parity.parse_solver(solver))
+            for batch in args.batches:
+                row = dict(task=task, solver=solver, **time_mjx(env, batch, args.steps))
+                results.append(row)
+                print(
+                    f"{task} {solver} batch {batch}: {row['steps_per_s']:,.0f} steps/s, "
+                    f"{row['ms_per_iteration']:.2f} ms/iteration (compile {row['compile_s']} s)",
+                    flush=True,
+                )
+
+    now = datetime.datetime.now(datetime.timezone.utc)
+    report = dict(
+        meta=dict(
+            date=now.isoformat(timespec="seconds"),
+            device=device_description(),
+            versions=versions(),
+            argv=list(argv) if argv is not None else sys.argv[1:],
+            steps=args.steps,
+            dm_steps=args.dm_steps,
+        ),
+        mjx=results,
+        dm_control=dm_results,
+    )
+    table = format_table(results, dm_results, args.batches)
+    print(table)
+    os.makedirs(args.out, exist_ok=True)
+    device = report["meta"]["device"]
+    tag = f"_{args.tag}" if args.tag else ""
+    path = os.path.join(
+        args.out, f"envs_bench_{device['platform']}_{now.strftime('%Y%m%dT%H%M%S')}{tag}.json"
+    )
+    with open(path, "w") as f:
+        json.dump(report, f, indent=2)
+    print(f"wrote {path}")
+    return report
+
+
+if __name__ == "__main__":
+    main()

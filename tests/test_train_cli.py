@@ -1,0 +1,145 @@
+"""train.py: parsing, --help, and every bad value rejected (with the field named) before compiling."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+import train
+from boxd_mjx import config as C
+from boxd_mjx import trainer
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_defaults_are_the_documented_run():
+    cfg = train.parse_args([])
+    assert (cfg.task, cfg.algo, cfg.seeds) == ("cheetah-run", "boxd-td3", "0-9")
+    assert cfg.seed_list == list(range(10))
+    assert (cfg.warmup, cfg.buffer_size, cfg.batch_size, cfg.hidden_sizes) == (10_000, 1_000_000, 256, (256, 256))
+    assert (cfg.lr, cfg.gamma, cfg.tau, cfg.eval_every, cfg.eval_episodes) == (3e-4, 0.99, 0.005, 10_000, 20)
+    assert (cfg.boxd_n, cfg.boxd_k, cfg.dropout, cfg.schedule) == (2, 2, 0.001, "step")
+    assert cfg.matmul_precision == "highest"
+    C.validate(cfg)
+
+
+def test_flags_parse_into_the_config():
+    cfg = train.parse_args([
+        "--task", "cartpole-balance", "--algo", "sac", "--seeds", "0,3,7", "--steps", "5000", "--warmup", "500",
+        "--hidden-sizes", "32", "32", "--batch-size", "32", "--eval-horizon", "50", "--no-progress",
+        "--schedule", "fixed:0.1", "--boxd-n", "3",
+    ])
+    assert cfg.seed_list == [0, 3, 7] and cfg.hidden_sizes == (32, 32) and cfg.eval_horizon == 50
+    assert not cfg.progress and cfg.schedule == "fixed:0.1" and cfg.boxd_n == 3
+    assert C.validate(cfg) is cfg
+
+
+def test_help_lists_tasks_and_algorithms():
+    out = subprocess.run([sys.executable, "train.py", "--help"], cwd=ROOT, capture_output=True, text=True,
+                         env={**os.environ, "COLUMNS": "200"}, timeout=300)
+    assert out.returncode == 0, out.stderr
+    text = " ".join(out.stdout.split())
+    import envs
+    from boxd_mjx import learners
+
+    for name in envs.ALL_TASKS + learners.LEARNERS:
+        assert name in text, name
+    for flag in ("--seeds", "--steps", "--resume", "--boxd-n", "--boxd-k", "--dropout", "--schedule", "--out"):
+        assert flag in text
+
+
+@pytest.mark.parametrize("flags, field, words", [
+    (["--task", "cartpole-swingup"], "--task", "not one of"),
+    (["--algo", "ppo"], "--algo", "boxd-td3"),
+    (["--seeds", "3-1"], "--seeds", "backwards"),
+    (["--seeds", "a,b"], "--seeds", "cannot read"),
+    (["--seeds", "1,1"], "--seeds", "more than once"),
+    (["--steps", "0"], "--steps", "at least 1"),
+    (["--warmup", "-1"], "--warmup", "at least 0"),
+    (["--warmup", "200000"], "--warmup", "below --steps"),
+    (["--buffer-size", "0"], "--buffer-size", "at least 1"),
+    (["--buffer-size", "3000000000"], "--buffer-size", "at most"),
+    (["--batch-size", "0"], "--batch-size", "at least 1"),
+    (["--hidden-sizes", "0"], "--hidden-sizes", "positive integers"),
+    (["--lr", "0"], "--lr", "(0.0, 1.0]"),
+    (["--gamma", "1.5"], "--gamma", "[0.0, 1.0)"),
+    (["--tau", "nan"], "--tau", "finite"),
+    (["--exploration-noise", "-0.1"], "--exploration-noise", "[0.0"),
+    (["--policy-delay", "0"], "--policy-delay", "at least 1"),
+    (["--init-temperature", "0"], "--init-temperature", "(0.0"),
+    (["--redq-subset", "11"], "--redq-subset", "at most --redq-critics"),
+    (["--boxd-n", "0"], "--boxd-n", "at least 1"),
+    (["--boxd-k", "0"], "--boxd-k", "at least 1"),
+    (["--dropout", "1.0"], "--dropout", "[0.0, 1.0)"),
+    (["--schedule", "cosine"], "--schedule", "step, linear"),
+    (["--schedule", "fixed:1.5"], "--schedule", "[0, 1]"),
+    (["--explore-actor-reduction", "median"], "--explore-actor-reduction", "base, mean, max"),
+    (["--eval-every", "0"], "--eval-every", "at least 1"),
+    (["--eval-episodes", "0"], "--eval-episodes", "at least 1"),
+    (["--episode-length", "0"], "--episode-length", "at least 1"),
+    (["--eval-horizon", "0"], "--eval-horizon", "at least 1"),
+    (["--checkpoint-every", "0"], "--checkpoint-every", "at least 1"),
+    (["--keep-checkpoints", "0"], "--keep-checkpoints", "at least 1"),
+    (["--name", "a/b"], "--name", "plain directory name"),
+    (["--matmul-precision", "tf32"], "--matmul-precision", "default, high, highest"),
+    (["--nonfinite", "ignore"], "--nonfinite", "freeze, stop"),
+    (["--solver", "exact"], "--solver", "fast"),
+    (["--backend", "warp"], "--backend", "mjx"),
+    (["--devices", "0"], "--devices", "at least 1"),
+    (["--devices", "4"], "--devices", "issue 5"),
+])
+def test_bad_value_is_rejected_before_compiling(flags, field, words, monkeypatch, capsys, tmp_path):
+    def no_build(*args, **kwargs):
+        raise AssertionError("the program was built despite a bad value")
+
+    monkeypatch.setattr(trainer, "make_train", no_build)
+    code = train.main(flags + ["--out", str(tmp_path), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert f"error: {field} " in err and words in err, err
+    assert not os.listdir(tmp_path), "a run directory was created for a bad config"
+
+
+def test_resume_of_a_missing_run_is_a_clear_error(capsys, tmp_path):
+    assert train.main(["--resume", str(tmp_path / "nope")]) == 2
+    assert "no such run directory" in capsys.readouterr().err
+
+
+def test_resume_takes_the_runs_config_and_reports_changed_flags(tmp_path, monkeypatch, capsys):
+    run_dir = tmp_path / "old"
+    os.makedirs(run_dir)
+    saved = C.TrainConfig(task="cartpole-balance", algo="td3", seeds="0-2", steps=3000, warmup=100, out=str(tmp_path), name="old")
+    with open(run_dir / "config.json", "w") as f:
+        json.dump(saved.to_dict(), f)
+    cfg = train.parse_args(["--resume", str(run_dir)])
+    assert cfg.replace(resume=None) == saved and cfg.resume == str(run_dir)
+
+    monkeypatch.setattr(trainer, "make_train", lambda *a, **k: (_ for _ in ()).throw(AssertionError("built")))
+    assert train.main(["--resume", str(run_dir), "--steps", "6000"]) == 2
+    err = capsys.readouterr().err
+    assert "steps: 3000 (checkpoint) vs 6000 (now)" in err
+
+
+def test_parse_seeds():
+    assert C.parse_seeds("0-9") == list(range(10))
+    assert C.parse_seeds("0,3,7") == [0, 3, 7]
+    assert C.parse_seeds(" 0-2, 5 ") == [0, 1, 2, 5]
+    assert C.parse_seeds("42") == [42]
+    for bad in ("", "-1", "1-", "0-9,5", "x"):
+        with pytest.raises(C.ConfigError, match="--seeds"):
+            C.parse_seeds(bad)
+
+
+def test_config_round_trips_through_json():
+    cfg = C.TrainConfig(hidden_sizes=(64, 64, 64), eval_horizon=10)
+    assert C.TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    with pytest.raises(C.ConfigError, match="unknown fields"):
+        C.TrainConfig.from_dict({"nonsense": 1})
+    assert "out" not in cfg.identity() and "resume" not in cfg.identity() and "steps" in cfg.identity()
+
+
+def test_library_imports_without_tyro():
+    code = "import sys; sys.modules['tyro'] = None; import boxd_mjx.trainer, boxd_mjx.config; print('ok')"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr

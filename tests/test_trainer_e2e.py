@@ -1,0 +1,106 @@
+"""End to end on a real MJX task: `train.py` writes every output, and BOXD-TD3 / TD3 learn cartpole.
+
+MJX programs take minutes to compile on this CPU, so the non-slow tests share one program shape
+(the runs differ only in step budget and warm-up, which are leaves of the state, not constants),
+and are compiled without LLVM optimisation. The persistent compile cache of conftest.py makes
+second runs fast.
+"""
+import csv
+import functools
+import json
+import os
+
+import numpy as np
+import pytest
+
+import train
+from boxd_mjx import trainer
+
+TEST_JIT_OPTIONS = {"xla_backend_optimization_level": 0}
+
+# One program shape for the non-slow runs: cartpole-balance, 2 seeds, small networks.
+SHAPE_FLAGS = [
+    "--task", "cartpole-balance", "--algo", "boxd-td3", "--seeds", "0-1",
+    "--hidden-sizes", "32", "32", "--batch-size", "32", "--buffer-size", "5000",
+    "--eval-episodes", "2", "--eval-horizon", "1000", "--no-progress",
+]
+
+
+@pytest.fixture
+def fast_compile(monkeypatch):
+    monkeypatch.setattr(trainer, "make_train", functools.partial(trainer.make_train, compiler_options=TEST_JIT_OPTIONS))
+
+
+def test_train_py_writes_every_output(tmp_path, fast_compile, capsys):
+    flags = SHAPE_FLAGS + ["--steps", "600", "--warmup", "200", "--eval-every", "250", "--checkpoint-every", "250",
+                           "--keep-checkpoints", "2", "--out", str(tmp_path), "--name", "e2e"]
+    assert train.main(flags) == 0
+    out = capsys.readouterr().out
+    run_dir = tmp_path / "e2e"
+    assert str(run_dir) in out and "replay buffers: 2 seeds x 5,000 transitions" in out
+
+    config = json.load(open(run_dir / "config.json"))
+    assert config["task"] == "cartpole-balance" and config["steps"] == 600 and config["hidden_sizes"] == [32, 32]
+
+    rows = list(csv.DictReader(open(run_dir / "eval.csv")))
+    assert [(int(r["step"]), int(r["seed"])) for r in rows] == [(s, i) for s in (250, 500, 600) for i in (0, 1)]
+    returns = np.array([float(r["return"]) for r in rows])
+    assert np.all(np.isfinite(returns)) and np.all((returns >= 0) & (returns <= 1000))
+
+    train_rows = list(csv.DictReader(open(run_dir / "train.csv")))
+    assert len(train_rows) == 6
+    for column in ("critic/loss", "critic/q_mean", "explore/critic/q_mean", "charts/explore_share",
+                   "charts/seed_steps_per_s", "failed_step"):
+        assert column in train_rows[0], column
+    last = train_rows[-1]
+    assert np.isfinite(float(last["critic/loss"])) and 0.0 <= float(last["charts/explore_share"]) <= 1.0
+    assert int(last["charts/updates"]) == 100 and float(last["charts/seed_steps_per_s"]) > 0
+
+    summary = json.load(open(run_dir / "summary.json"))
+    assert summary["status"] == "finished" and summary["step"] == 600 and summary["failed_seeds"] == {}
+    assert summary["final"]["step"] == 600 and np.isfinite(summary["final"]["iqm"])
+    assert summary["final"]["iqm"] == pytest.approx(np.mean(returns[-2:]))  # IQM of 2 is their mean
+
+    png = run_dir / "curve.png"
+    assert open(png, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+    import matplotlib.image
+
+    image = matplotlib.image.imread(str(png))
+    assert image.ndim == 3 and image.shape[0] > 100 and image.shape[1] > 100
+
+    from boxd_mjx import checkpoint
+
+    assert checkpoint.Checkpointer(str(run_dir), {}, create=False).steps() == [500, 600]
+
+
+# --- learning ----------------------------------------------------------------------------------
+
+# Returns measured for these settings are in the report of issue 4; the thresholds leave margin.
+RANDOM_POLICY_RETURN = 400  # roughly what an untrained cartpole-balance policy scores (of 1000)
+
+
+def learning_run(tmp_path, algo, steps, compiler_options=None, seeds="0-1"):
+    from boxd_mjx.config import TrainConfig
+
+    config = TrainConfig(
+        task="cartpole-balance", algo=algo, seeds=seeds, steps=steps, warmup=200, buffer_size=5000, batch_size=32,
+        hidden_sizes=(32, 32), eval_every=steps // 2, eval_episodes=2, eval_horizon=1000,
+        checkpoint_every=10**9, out=str(tmp_path), name=algo, progress=False,
+    )
+    build = functools.partial(trainer.make_train, compiler_options=compiler_options)
+    result = trainer.run(config, build=build, log=lambda _: None)
+    return result.summary["final"]["returns"]
+
+
+def test_boxd_td3_learns_cartpole_balance_light(tmp_path):
+    """The light, non-slow version: BOXD-TD3 beats an untrained policy within 2,000 steps."""
+    returns = learning_run(tmp_path, "boxd-td3", 2000, TEST_JIT_OPTIONS)
+    assert min(returns.values()) > RANDOM_POLICY_RETURN, returns
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["td3", "boxd-td3"])
+def test_learns_cartpole_balance(tmp_path, algo):
+    """TD3 and its BOXD version reach an IQM of 800 (of 1000) on cartpole-balance within 8,000 steps."""
+    returns = learning_run(tmp_path, algo, 8000)
+    assert np.mean(list(returns.values())) > 800, returns
