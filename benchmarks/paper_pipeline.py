@@ -58,7 +58,8 @@ def _worker(task: str, algo: str, seed: int, warmup: int, steps: int, batch_size
         key, init_key = jax.random.split(key)
         state = learner.init(init_key, obs_size, action_size, learner.config)
         act = jax.jit(lambda s, o, k: learner.act(s, o, k, False, explore=False))
-        update = jax.jit(lambda s, b, k: learner.update(s, b, k)[0], donate_argnums=0)
+        # No donation: a fresh learner state shares buffers between leaves (targets = params).
+        update = jax.jit(lambda s, b, k: learner.update(s, b, k)[0])
 
         capacity = warmup + steps + 1
         buf_obs = np.zeros((capacity, obs_size), np.float32)

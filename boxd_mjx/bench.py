@@ -93,7 +93,8 @@ def _timed(fn, state, n: int, reps: int) -> tuple[list[float], Any]:
 
 
 def bench_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, reps: int,
-               solver: str, precision: str, buffer_size: int, episode_length: int) -> dict:
+               solver: str, precision: str, buffer_size: int, episode_length: int,
+               compiler_options: dict | None = None) -> dict:
     from boxd_mjx import trainer
 
     config = TrainConfig(
@@ -101,7 +102,7 @@ def bench_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, r
         buffer_size=buffer_size, solver=solver, backend=backend, matmul_precision=precision,
         episode_length=episode_length, progress=False,
     )
-    program = trainer.make_train(config)
+    program = trainer.make_train(config, compiler_options=compiler_options)
     n = jnp.asarray(iters, jnp.int32)
     row: dict[str, Any] = {"task": task, "algo": algo, "backend": backend, "seeds": num_seeds,
                            "iters": iters, "reps": reps, "solver": solver, "matmul_precision": precision,
@@ -136,7 +137,7 @@ def bench_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, r
             return jax.lax.fori_loop(0, k, body, carry)
 
     seeds_learner = seeds_state.learner
-    env_jit = jax.jit(env_chunk)
+    env_jit = jax.jit(env_chunk, compiler_options=compiler_options)
     env_times, _ = _timed(env_jit, (seeds_state.env, jax.random.PRNGKey(1)), n, reps)
     row["env_ms"] = 1e3 * statistics.median(env_times)
 
@@ -156,7 +157,7 @@ def bench_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, r
             return jax.lax.fori_loop(0, k, body, carry)
 
     replay = seeds_state.buffer
-    update_jit = jax.jit(update_chunk)
+    update_jit = jax.jit(update_chunk, compiler_options=compiler_options)
     upd_times, _ = _timed(update_jit, (seeds_learner, jax.random.PRNGKey(2)), n, reps)
     row["update_ms"] = 1e3 * statistics.median(upd_times)
 
@@ -164,7 +165,7 @@ def bench_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, r
         with jax.default_matmul_precision(precision):
             return jax.vmap(one_update)(learner_state, replay, keys)
 
-    compiled_update = jax.jit(single_update).lower(
+    compiled_update = jax.jit(single_update, compiler_options=compiler_options).lower(
         seeds_learner, replay, jax.random.split(jax.random.PRNGKey(3), num_seeds)).compile()
     flops = _flops(compiled_update)
     row["update_flops"] = flops
@@ -202,12 +203,16 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--precision", default="highest", help="matmul precision (the trainer's default)")
     p.add_argument("--buffer-size", type=int, default=100_000)
     p.add_argument("--episode-length", type=int, default=1000)
+    p.add_argument("--opt-level", type=int, default=None,
+                   help="XLA backend optimisation level (0 compiles much faster on a loaded CPU; timings then "
+                        "understate optimised code). Default: XLA's own")
     p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/<date>_<device>_bench.json)")
     args = p.parse_args(argv)
 
     date = datetime.date.today().isoformat()
     out = args.out or os.path.join("benchmarks", "results", f"{date}_{device_tag()}_bench.json")
     rows: list[dict] = []
+    compiler_options = None if args.opt_level is None else {"xla_backend_optimization_level": args.opt_level}
 
     def write() -> dict:
         result = {
@@ -219,6 +224,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             "host_threads": int(os.environ.get("BOXD_HOST_THREADS", 0)) or None,
             "versions": versions(),
             "matmul_precision": args.precision,
+            "xla_backend_optimization_level": args.opt_level,
             "argv": list(sys.argv[1:] if argv is None else argv),
             "rows": rows,
         }
@@ -232,7 +238,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             for s in args.seeds:
                 try:
                     row = bench_case(task, args.algo, backend, s, args.iters, args.reps, args.solver,
-                                     args.precision, args.buffer_size, args.episode_length)
+                                     args.precision, args.buffer_size, args.episode_length, compiler_options)
                 except Exception as e:  # noqa: BLE001 - report and go on with the other cases
                     row = {"task": task, "backend": backend, "seeds": s, "error": f"{type(e).__name__}: {e}"}
                 rows.append(row)

@@ -104,8 +104,6 @@ def test_jit_vmap_batch_and_scan(case):
     assert rewards.shape == (4, 3)
     assert np.all(np.isfinite(np.asarray(final.obs)))
     # Each env of the batch equals the same env stepped alone (one callback serves the batch).
-    single = jax.tree.map(lambda x: x[1], state)
-    single = single.replace(info={k: v for k, v in single.info.items() if k in state.info})
     s1 = env.step(jax.tree.map(lambda x: x[1], state), actions[1])
     s_b = jax.jit(batch.step)(state, actions)
     np.testing.assert_allclose(np.asarray(s_b.obs[1]), np.asarray(s1.obs), rtol=1e-6, atol=1e-6)

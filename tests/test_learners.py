@@ -19,12 +19,13 @@ from boxd_mjx import boxd, networks as nets, redq, sac, td3
 from boxd_mjx.learners import LEARNERS, make_learner
 from boxd_mjx.types import Batch
 
-OBS, ACT, HIDDEN = 3, 2, (8, 8)
+# test_learners_learning.py uses the same shapes, so one pytest process compiles each update once.
+OBS, ACT, HIDDEN, BATCH = 3, 2, (16, 16), 8
 # As in conftest's test_jit: no LLVM optimisation, which cuts CPU compile time severalfold here.
 JIT_OPTIONS = {"xla_backend_optimization_level": 0}
 
 
-def make_batch(key, size=5, terminated=None):
+def make_batch(key, size=BATCH, terminated=None):
     obs_key, action_key, reward_key, next_key = jax.random.split(key, 4)
     if terminated is None:
         terminated = jnp.zeros(size)
@@ -54,7 +55,7 @@ def jit(fn, static_argnums=()):
 
 def init_state(name, key=0, **settings):
     learner = make_learner(name, hidden_sizes=HIDDEN, **settings)
-    return learner, jit(learner.init, (1, 2))(jax.random.key(key), OBS, ACT, learner.config)
+    return learner, jit(learner.init, (1, 2))(jax.random.PRNGKey(key), OBS, ACT, learner.config)
 
 
 def values_of(fn, *args):
@@ -80,8 +81,8 @@ def test_td3_target_is_min_and_terminal_does_not_bootstrap(name):
     _, state = init_state(name, gamma=0.9)
     task = state.task if name.startswith("boxd") else state
     task = task.replace(target_critic_params=constant_critics(task.target_critic_params, [3.0, 5.0]))
-    batch = make_batch(jax.random.key(1), terminated=[0, 1, 0, 1, 0])
-    target = values_of(td3.critic_target, task, batch, jax.random.key(2))
+    batch = make_batch(jax.random.PRNGKey(1), terminated=[0, 1, 0, 1, 0, 0, 0, 1])
+    target = values_of(td3.critic_target, task, batch, jax.random.PRNGKey(2))
     expected = batch.reward + 0.9 * (1.0 - batch.terminated) * 3.0
     np.testing.assert_allclose(target, expected, rtol=1e-6)
     np.testing.assert_array_equal(target[1], batch.reward[1])  # terminated: the reward, exactly
@@ -92,8 +93,8 @@ def test_sac_target_is_min_minus_entropy_term_in_every_row(name):
     _, state = init_state(name, gamma=0.9, init_temperature=0.7)
     task = state.task if name.startswith("boxd") else state
     task = task.replace(target_critic_params=constant_critics(task.target_critic_params, [2.0, -1.0]))
-    batch = make_batch(jax.random.key(1), terminated=[0, 0, 1, 0, 0])
-    key = jax.random.key(2)
+    batch = make_batch(jax.random.PRNGKey(1), terminated=[0, 0, 1, 0, 0, 0, 0, 0])
+    key = jax.random.PRNGKey(2)
     target = values_of(sac.critic_target, task, batch, key)
 
     action_key, _ = jax.random.split(key)  # critic_target's documented key order
@@ -103,15 +104,15 @@ def test_sac_target_is_min_minus_entropy_term_in_every_row(name):
     np.testing.assert_allclose(target, expected, rtol=1e-5, atol=1e-6)
 
     # The hook itself, with log-probabilities we choose.
-    chosen = jnp.array([0.5, -1.0, 2.0, 0.0, 3.0])
-    value = values_of(sac.bootstrap_value, task, batch.next_obs, batch.action, chosen, jax.random.key(3))
+    chosen = jnp.array([0.5, -1.0, 2.0, 0.0, 3.0, -4.0, 1.5, 0.25])
+    value = values_of(sac.bootstrap_value, task, batch.next_obs, batch.action, chosen, jax.random.PRNGKey(3))
     np.testing.assert_allclose(value, -1.0 - 0.7 * chosen, rtol=1e-6)
 
 
 def test_tanh_gaussian_log_prob_matches_change_of_variables():
     mean = jnp.array([[0.3], [-1.2], [2.0]])
     log_std = jnp.array([[-0.5], [0.2], [-1.0]])
-    action, log_prob = nets.tanh_gaussian_sample(mean, log_std, jax.random.key(0))
+    action, log_prob = nets.tanh_gaussian_sample(mean, log_std, jax.random.PRNGKey(0))
     a = np.asarray(action[:, 0], np.float64)
     u = np.arctanh(a)
     expected = scipy.stats.norm.logpdf(u, np.asarray(mean[:, 0]), np.exp(np.asarray(log_std[:, 0]))) - np.log1p(-a**2)
@@ -120,7 +121,7 @@ def test_tanh_gaussian_log_prob_matches_change_of_variables():
 
 def test_redq_subset_has_m_distinct_members_drawn_uniformly():
     num_critics, subset_size, draws = 10, 2, 9000
-    keys = jax.random.split(jax.random.key(0), draws)
+    keys = jax.random.split(jax.random.PRNGKey(0), draws)
     chosen = np.asarray(jax.vmap(redq.subset_indices, (0, None, None))(keys, num_critics, subset_size))
     assert chosen.shape == (draws, subset_size)
     assert np.all(chosen[:, 0] != chosen[:, 1])
@@ -137,17 +138,17 @@ def test_redq_target_is_min_over_the_drawn_subset():
     q_next = jnp.broadcast_to(values[:, None, None], (10, 1, 4))
     reduction = redq.RandomSubsetMin(2)
     for seed in range(20):
-        key = jax.random.key(seed)
+        key = jax.random.PRNGKey(seed)
         expected = np.min(np.asarray(values)[np.asarray(redq.subset_indices(key, 10, 2))])
         np.testing.assert_array_equal(reduction(q_next, key), np.full(4, expected))
 
     # End to end through a REDQ state with constant critics: always the min of some pair.
     _, state = init_state("redq", gamma=0.5, init_temperature=1e-8)
     state = state.replace(target_critic_params=constant_critics(state.target_critic_params, values))
-    batch = make_batch(jax.random.key(1))
+    batch = make_batch(jax.random.PRNGKey(1))
     pair_mins = {float(min(a, b)) for a, b in itertools.combinations(np.asarray(values), 2)}
     for seed in range(10):
-        target = values_of(sac.critic_target, state, batch, jax.random.key(seed))  # REDQ runs SAC's update
+        target = values_of(sac.critic_target, state, batch, jax.random.PRNGKey(seed))  # REDQ runs SAC's update
         bootstrap = np.asarray((target - batch.reward) / 0.5)
         assert np.allclose(bootstrap, bootstrap[0], atol=1e-4)  # one subset for the whole batch
         assert min(abs(bootstrap[0] - m) for m in pair_mins) < 1e-3
@@ -160,7 +161,7 @@ def test_boxd_target_is_max_over_critics_of_mean_over_samples():
         [[4.0, -1.0], [-1.0, -1.0]],  # means 1.5, -1.0
         [[0.0, 6.0], [2.0, 2.0]],   # means 1.0, 4.0
     ])
-    np.testing.assert_allclose(boxd.target_max_of_means(q_next, jax.random.key(0)), [2.0, 4.0])
+    np.testing.assert_allclose(boxd.target_max_of_means(q_next, jax.random.PRNGKey(0)), [2.0, 4.0])
     # Neither the max over all samples (4.0) nor the mean over samples of the max over critics (3.5).
     assert float(jnp.max(q_next[:, :, 0])) == 4.0 and float(jnp.mean(jnp.max(q_next[:, :, 0], axis=0))) == 3.5
 
@@ -174,8 +175,8 @@ def test_boxd_explore_target_end_to_end(name):
     _, state = init_state(name, dropout=0.3, gamma=0.9)  # n = k = 2
     base = td3 if name == "boxd-td3" else sac
     hook = jit(td3.bootstrap_value) if base is td3 else jit(_sac_value_without_entropy)
-    batch = make_batch(jax.random.key(1))
-    key = jax.random.key(2)
+    batch = make_batch(jax.random.PRNGKey(1))
+    key = jax.random.PRNGKey(2)
     explore = state.explore
 
     # Constant critics: max over the explore ensemble, min over the task ensemble.
@@ -194,7 +195,7 @@ def test_boxd_explore_target_end_to_end(name):
     dropout_key, _ = jax.random.split(key)  # bootstrap_value's documented key order
     q = critic_values(base.critic_module(explore.config), explore.target_critic_params,
                       batch.next_obs, batch.action, 0.3, dropout_key, 2)
-    assert q.shape == (2, 2, 5)
+    assert q.shape == (2, 2, BATCH)
     assert not np.allclose(q[:, 0], q[:, 1])  # the k masks differ
     values = hook(explore, batch.next_obs, batch.action, key)
     np.testing.assert_allclose(values, np.max(np.mean(q, axis=1), axis=0), rtol=1e-5, atol=1e-6)
@@ -202,23 +203,23 @@ def test_boxd_explore_target_end_to_end(name):
 
 def test_dropout_zero_gives_identical_samples_and_positive_rate_does_not():
     critic = nets.Critic(hidden_sizes=HIDDEN, droq=True)
-    params = nets.init_critic_ensemble(critic, jax.random.key(0), 2, OBS, ACT)
-    batch = make_batch(jax.random.key(1))
-    q0 = critic_values(critic, params, batch.obs, batch.action, 0.0, jax.random.key(2), 4)
-    assert q0.shape == (2, 4, 5)
+    params = nets.init_critic_ensemble(critic, jax.random.PRNGKey(0), 2, OBS, ACT)
+    batch = make_batch(jax.random.PRNGKey(1))
+    q0 = critic_values(critic, params, batch.obs, batch.action, 0.0, jax.random.PRNGKey(2), 4)
+    assert q0.shape == (2, 4, BATCH)
     np.testing.assert_allclose(q0, jnp.broadcast_to(q0[:, :1], q0.shape), rtol=1e-6, atol=1e-6)
     assert not np.allclose(q0[0], q0[1])  # vmapped init: members differ
-    q_half = critic_values(critic, params, batch.obs, batch.action, 0.5, jax.random.key(2), 4)
+    q_half = critic_values(critic, params, batch.obs, batch.action, 0.5, jax.random.PRNGKey(2), 4)
     assert not np.allclose(q_half[:, 0], q_half[:, 1])
 
 
 def test_terminal_transitions_do_not_bootstrap_for_every_learner():
-    batch = make_batch(jax.random.key(1), terminated=np.ones(5))
+    batch = make_batch(jax.random.PRNGKey(1), terminated=np.ones(BATCH))
     for name in LEARNERS:
         _, state = init_state(name)
         for learner_state in ([state.task, state.explore] if name.startswith("boxd") else [state]):
             base = td3 if isinstance(learner_state, td3.TD3State) else sac
-            target = values_of(base.critic_target, learner_state, batch, jax.random.key(3))
+            target = values_of(base.critic_target, learner_state, batch, jax.random.PRNGKey(3))
             np.testing.assert_array_equal(target, batch.reward)
 
 
@@ -227,8 +228,8 @@ def test_terminal_transitions_do_not_bootstrap_for_every_learner():
 
 def test_each_sac_loss_differentiates_only_its_own_parameters():
     _, state = init_state("sac")
-    batch = make_batch(jax.random.key(1))
-    keys = jax.random.split(jax.random.key(2), 3)
+    batch = make_batch(jax.random.PRNGKey(1))
+    keys = jax.random.split(jax.random.PRNGKey(2), 3)
 
     def with_params(actor, critic, target_critic, log_alpha):
         return state.replace(
@@ -267,13 +268,13 @@ def test_each_sac_loss_differentiates_only_its_own_parameters():
 
 def test_td3_critic_loss_ignores_actor_and_targets_are_constants():
     _, state = init_state("td3")
-    batch = make_batch(jax.random.key(1))
+    batch = make_batch(jax.random.PRNGKey(1))
 
     def critic_objective(actor, target_actor, target_critic):
         s = state.replace(actor=state.actor.replace(params=actor), target_actor_params=target_actor,
                           target_critic_params=target_critic)
-        return td3.critic_loss(s.critic.params, s, batch, td3.critic_target(s, batch, jax.random.key(2)),
-                               jax.random.key(3))[0]
+        return td3.critic_loss(s.critic.params, s, batch, td3.critic_target(s, batch, jax.random.PRNGKey(2)),
+                               jax.random.PRNGKey(3))[0]
 
     grads = jax.jit(jax.grad(critic_objective, argnums=(0, 1, 2)), compiler_options=JIT_OPTIONS)(
         state.actor.params, state.target_actor_params, state.target_critic_params
@@ -283,10 +284,10 @@ def test_td3_critic_loss_ignores_actor_and_targets_are_constants():
 
 @pytest.mark.parametrize("name", ["td3", "sac", "redq", "boxd-sac"])
 def test_each_optimiser_moves_only_its_own_parameters(name):
-    batch = make_batch(jax.random.key(1))
+    batch = make_batch(jax.random.PRNGKey(1))
     def two_steps(learner, s):
         update = jit(learner.update)
-        return update(update(s, batch, jax.random.key(5))[0], batch, jax.random.key(6))[0]
+        return update(update(s, batch, jax.random.PRNGKey(5))[0], batch, jax.random.PRNGKey(6))[0]
     temperature = {} if "td3" in name else {"temperature_lr": 0.0}
 
     learner, state = init_state(name, critic_lr=0.0, **temperature)
@@ -309,7 +310,7 @@ def test_each_optimiser_moves_only_its_own_parameters(name):
 @pytest.mark.parametrize("name", ["sac", "redq", "boxd-sac", "boxd-td3"])
 def test_targets_move_by_tau(name):
     learner, state = init_state(name, tau=0.1)
-    batch = make_batch(jax.random.key(1))
+    batch = make_batch(jax.random.PRNGKey(1))
     # Make target != online first so the check is not trivially the same point.
     perturb = lambda s: s.replace(target_critic_params=jax.tree.map(lambda x: x + 0.01, s.target_critic_params))
     if name.startswith("boxd"):
@@ -321,7 +322,7 @@ def test_targets_move_by_tau(name):
     for i in range(steps):
         if i == steps - 1:
             old = state
-        state, _ = jit(learner.update)(state, batch, jax.random.key(10 + i))
+        state, _ = jit(learner.update)(state, batch, jax.random.PRNGKey(10 + i))
     pairs = [(old.task, state.task), (old.explore, state.explore)] if name.startswith("boxd") else [(old, state)]
     for before, after in pairs:
         expected = nets.polyak(before.target_critic_params, after.critic.params, 0.1)
@@ -336,10 +337,10 @@ def test_targets_move_by_tau(name):
 @pytest.mark.parametrize("name", ["td3", "boxd-td3"])
 def test_td3_delay_leaves_actor_and_targets_unchanged_on_off_steps(name):
     learner, state = init_state(name)
-    batch = make_batch(jax.random.key(1))
+    batch = make_batch(jax.random.PRNGKey(1))
     update = jit(learner.update)
-    first, metrics = update(state, batch, jax.random.key(2))
-    second, metrics2 = update(first, batch, jax.random.key(3))
+    first, metrics = update(state, batch, jax.random.PRNGKey(2))
+    second, metrics2 = update(first, batch, jax.random.PRNGKey(3))
     split = (lambda s: [s.task, s.explore]) if name.startswith("boxd") else (lambda s: [s])
     for s0, s1, s2 in zip(split(state), split(first), split(second)):
         assert leaves_equal(s0.actor, s1.actor)  # params and Adam moments
@@ -354,8 +355,8 @@ def test_td3_delay_leaves_actor_and_targets_unchanged_on_off_steps(name):
 @pytest.mark.parametrize("entropy_target, direction", [(-50.0, -1), (50.0, +1)])
 def test_temperature_moves_toward_the_entropy_target(entropy_target, direction):
     learner, state = init_state("sac", target_entropy_per_action_dim=entropy_target)
-    batch = make_batch(jax.random.key(1))
-    new, metrics = jit(learner.update)(state, batch, jax.random.key(2))
+    batch = make_batch(jax.random.PRNGKey(1))
+    new, metrics = jit(learner.update)(state, batch, jax.random.PRNGKey(2))
     change = float(new.log_temperature.params - state.log_temperature.params)
     assert np.sign(change) == direction, (change, float(metrics["actor/entropy"]))
 
@@ -369,10 +370,10 @@ def test_jit_vmap_over_seeds_and_learning_rate(name):
     learning_rates = [1e-4, 1e-2]
     learner = make_learner(name, hidden_sizes=HIDDEN, lr=learning_rates)
     seeds = list(range(10)) + [0]
-    batch = make_batch(jax.random.key(1), size=4)
+    batch = make_batch(jax.random.PRNGKey(1))
 
     def run(seed, config):
-        key = jax.random.key(seed)
+        key = jax.random.PRNGKey(seed)
         init_key, update_key = jax.random.split(key)
         state = learner.init(init_key, OBS, ACT, config)
 
@@ -409,8 +410,8 @@ def flat_jnp(tree):
 @pytest.mark.parametrize("name", LEARNERS)
 def test_act_shapes_bounds_and_dual_selection(name):
     learner, state = init_state(name)
-    obs = jax.random.normal(jax.random.key(1), (4, OBS))
-    key = jax.random.key(2)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (4, OBS))
+    key = jax.random.PRNGKey(2)
     for deterministic in (True, False):
         action = jit(learner.act)(state, obs, key, deterministic)
         assert action.shape == (4, ACT) and np.all(np.abs(action) <= 1.0)

@@ -55,7 +55,7 @@ def test_fraction_of_explore_steps_per_decile_is_one_minus_s_for_every_variant()
     """All five schedules as one vmapped leaf; per decile, the explore share within binomial error."""
     schedules = sched.stack_schedules([sched.parse_schedule(spec) for spec in VARIANTS])
     t = jnp.arange(TOTAL)
-    keys = jax.random.split(jax.random.key(0), TOTAL)
+    keys = jax.random.split(jax.random.PRNGKey(0), TOTAL)
     choose = lambda schedule: jax.vmap(lambda k, step: schedule.choose_explore(k, step, TOTAL))(keys, t)
     explored = np.asarray(jax.jit(jax.vmap(choose))(schedules))
     assert explored.shape == (len(VARIANTS), TOTAL) and explored.dtype == bool
@@ -74,7 +74,7 @@ def test_fraction_of_explore_steps_per_decile_is_one_minus_s_for_every_variant()
 
 def test_seeds_draw_independently():
     schedule = sched.parse_schedule("fixed:0.5")
-    keys = jax.random.split(jax.random.key(1), 10)
+    keys = jax.random.split(jax.random.PRNGKey(1), 10)
     draws = jax.vmap(lambda k: jax.vmap(lambda kk: schedule.choose_explore(kk, 0, TOTAL))(jax.random.split(k, 64)))(keys)
     assert len({np.asarray(d).tobytes() for d in draws}) == 10
 
