@@ -81,6 +81,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except trainer.NonFiniteError as error:
         print(f"error: {error}", file=sys.stderr)
         return 3
+    except KeyboardInterrupt:
+        print("\ninterrupted: resume from the last checkpoint with --resume RUN_DIR (printed above)", file=sys.stderr)
+        return 130
     final = result.summary["final"]
     iqm = "n/a" if final["iqm"] is None else f"{final['iqm']:.1f} +- {final['iqm_std']:.1f}"
     print(f"final eval IQM over {len(result.summary['seeds'])} seeds at step {final['step']:,}: {iqm}")

@@ -562,6 +562,8 @@ def run(
     if program is None:
         program = (build or make_train)(config)
     seeds = list(program.seeds)
+    log(f"{'resuming' if resuming else 'training'} {config.algo} on {config.task}, seeds {config.seeds}: "
+        f"outputs in {os.path.abspath(run_dir)}")
 
     # Memory, before compiling anything.
     log(buffer_lib.check_fits(len(seeds), config.buffer_size, program.obs_size, program.action_size))
