@@ -9,9 +9,10 @@
 
 Critic ensembles are a vmapped init: the parameters of all members carry a leading ensemble axis, so
 `critic_values` evaluates every member in one batched matmul per layer. The dropout rate is a traced
-argument (a per-run hyperparameter leaf), so dropout masks are drawn here with `jax.random.bernoulli`
+argument (a per-run hyperparameter leaf), so dropout masks are drawn here from `jax.random.uniform`
 instead of `nn.Dropout`, whose rate is a static module attribute. The `k` dropout samples of one member
-are a vmap over mask keys with the parameters and inputs shared, so they too are one batched pass.
+are a vmap over mask noise with the parameters and inputs shared, so they too are one batched pass,
+and one random draw serves every member, sample and layer of a pass.
 
 The ensemble reductions at the bottom are the hooks the learners are built on: a *target reduction*
 maps the target critics' next-state values `[ensemble, samples, batch]` to a `[batch]` bootstrap value
@@ -46,11 +47,10 @@ def _output_init() -> Callable[..., jax.Array]:
     return nn.initializers.orthogonal(1.0)
 
 
-def dropout(x: jax.Array, rate: jax.Array, key: jax.Array) -> jax.Array:
-    """Inverted dropout with a traced `rate` in [0, 1): zero each unit w.p. `rate`, rescale the rest."""
-    keep = 1.0 - rate
-    mask = jax.random.bernoulli(key, keep, x.shape)
-    return jnp.where(mask, x / keep, 0.0)
+def dropout(x: jax.Array, rate: jax.Array, uniform_noise: jax.Array) -> jax.Array:
+    """Inverted dropout with a traced `rate` in [0, 1): keep a unit iff its U[0, 1) draw is >= rate
+    (probability 1 - rate) and rescale the kept ones by 1 / (1 - rate)."""
+    return jnp.where(uniform_noise >= rate, x / (1.0 - rate), 0.0)
 
 
 class DeterministicActor(nn.Module):
@@ -101,9 +101,9 @@ def tanh_gaussian_sample(
 class Critic(nn.Module):
     """Q(s, a) -> [...]; with `droq`, Linear -> Dropout -> LayerNorm -> ReLU per hidden layer.
 
-    `dropout_key=None` turns dropout off (only useful for inspection: every training pass, target
-    included, passes a key). Each hidden layer folds its index into the key, so layers get independent
-    masks from one key.
+    `dropout_noise` holds U[0, 1) draws of shape [..., sum(hidden_sizes)], one per hidden unit and
+    row; layer l reads its own slice, so one random call serves every layer. `None` turns dropout off
+    (only for inspection: every training pass, target included, passes noise).
     """
 
     hidden_sizes: Sequence[int] = DEFAULT_HIDDEN_SIZES
@@ -115,15 +115,17 @@ class Critic(nn.Module):
         obs: jax.Array,
         action: jax.Array,
         dropout_rate: jax.Array | float = 0.0,
-        dropout_key: jax.Array | None = None,
+        dropout_noise: jax.Array | None = None,
     ) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
-        for layer, size in enumerate(self.hidden_sizes):
+        offset = 0
+        for size in self.hidden_sizes:
             x = nn.Dense(size, kernel_init=_hidden_init())(x)
             if self.droq:
-                if dropout_key is not None:
-                    x = dropout(x, dropout_rate, jax.random.fold_in(dropout_key, layer))
+                if dropout_noise is not None:
+                    x = dropout(x, dropout_rate, dropout_noise[..., offset : offset + size])
                 x = nn.LayerNorm()(x)
+            offset += size
             x = nn.relu(x)
         return nn.Dense(1, kernel_init=_output_init())(x)[..., 0]
 
@@ -154,16 +156,21 @@ def critic_values(
     """Q of every member under `num_samples` independent dropout masks each: [ensemble, samples, batch].
 
     The ensemble is a vmap over stacked parameters (one batched matmul per layer); the samples are a
-    vmap over mask keys with parameters and inputs shared, so the first matmul is computed once and
-    the rest are batched over samples. Without dropout (`droq=False`) the keys are dead code.
+    vmap over mask noise with parameters and inputs shared, so the first matmul is computed once and
+    the rest are batched over samples. All masks of the call (every member, sample, row and layer) come
+    from one `uniform` draw. A plain critic has no randomness: its value is computed once per member
+    and repeated over samples.
     """
-    member_keys = jax.random.split(key, ensemble_size(params))
+    if not critic.droq:
+        q = jax.vmap(lambda p: critic.apply(p, obs, action))(params)
+        return jnp.broadcast_to(q[:, None], (q.shape[0], num_samples) + q.shape[1:])
+    rows = jnp.broadcast_shapes(obs.shape[:-1], action.shape[:-1])
+    noise = jax.random.uniform(key, (ensemble_size(params), num_samples) + rows + (sum(critic.hidden_sizes),))
 
-    def member(member_params, member_key):
-        sample_keys = jax.random.split(member_key, num_samples)
-        return jax.vmap(lambda k: critic.apply(member_params, obs, action, dropout_rate, k))(sample_keys)
+    def member(member_params, member_noise):
+        return jax.vmap(lambda n: critic.apply(member_params, obs, action, dropout_rate, n))(member_noise)
 
-    return jax.vmap(member)(params, member_keys)
+    return jax.vmap(member)(params, noise)
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -47,11 +47,12 @@ def randomize_limited_and_rotational_joints(
     keys = jax.random.split(key, max(mj_model.njnt, 1))
     for joint_id in range(mj_model.njnt):
         adr = int(mj_model.jnt_qposadr[joint_id])
-        joint_type = mj_model.jnt_type[joint_id]
+        # int(): numpy ints do not compare equal to mjtJoint members inside `in (...)` tests.
+        joint_type = int(mj_model.jnt_type[joint_id])
         range_min, range_max = (float(v) for v in mj_model.jnt_range[joint_id])
         k = keys[joint_id]
         if mj_model.jnt_limited[joint_id]:
-            if joint_type in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE):
+            if joint_type in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
                 qpos = qpos.at[adr].set(jax.random.uniform(k, minval=range_min, maxval=range_max))
             elif joint_type == mujoco.mjtJoint.mjJNT_BALL:
                 qpos = qpos.at[adr : adr + 4].set(random_limited_quaternion(k, range_max))

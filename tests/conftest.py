@@ -28,9 +28,10 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 # compile time of an MJX step, which dominates these tests, and does not slow the short runs.
 TEST_JIT_OPTIONS = {"xla_backend_optimization_level": 0}
 
-# Batch of the wrapped env in the env tests; the initial-state distribution test uses it as its
-# sample size, so one compiled reset serves the smoke, auto-reset and distribution tests.
-ENV_TEST_BATCH = 500
+# Batch of the wrapped env in the env tests. It is small because MJX on CPU costs about the same
+# per env whatever the batch; the distribution test draws its many resets by calling this one
+# compiled batched reset repeatedly, so smoke, auto-reset and distribution tests share one compile.
+ENV_TEST_BATCH = 8
 
 
 def pytest_configure(config):
@@ -97,8 +98,18 @@ class EnvHandle:
     def wrapped_step(self):
         return test_jit(self.wrapped.step)
 
-    def batch_keys(self, seed: int, n: int = ENV_TEST_BATCH):
-        return jax.random.split(jax.random.PRNGKey(seed), n)
+    def batch_keys(self, seed: int):
+        return jax.random.split(jax.random.PRNGKey(seed), ENV_TEST_BATCH)
+
+    def initial_obs(self, n: int, seed: int):
+        """(n, obs_dim) float64 reset observations from n independent keys."""
+        import numpy as np
+
+        calls = -(-n // ENV_TEST_BATCH)
+        keys = jax.random.split(jax.random.PRNGKey(seed), calls * ENV_TEST_BATCH)
+        keys = keys.reshape(calls, ENV_TEST_BATCH, -1)
+        obs = [np.asarray(self.wrapped_reset(k).obs, np.float64) for k in keys]
+        return np.concatenate(obs)[:n]
 
 
 @functools.lru_cache(maxsize=None)

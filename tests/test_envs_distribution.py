@@ -8,10 +8,12 @@ wrong range) and a sample with the randomisation removed must both be rejected.
 import numpy as np
 import pytest
 
-import envs
 from envs import parity
 
 ALPHA = 0.01  # family-wise error rate per task
+# Resets per side. At this size KS (Holm over ~20 dims) detects a CDF gap of about 0.2; a uniform
+# range widened 1.5 times opens a gap of 0.33. Kept small: a cheetah reset is 200 physics steps.
+N_SAMPLES = 200
 WRONG_RANGE_SCALE = 1.5
 
 
@@ -20,9 +22,9 @@ _SAMPLES = {}  # name -> (ours, dm_control), shared by the two tests of a task
 
 def _samples(name, handle):
     if name not in _SAMPLES:
-        # The wrapped, batched reset is the one the smoke tests compile: one reset, two uses.
-        ours = np.asarray(handle.wrapped_reset(handle.batch_keys(seed=2)).obs, np.float64)
-        _SAMPLES[name] = ours, parity.initial_obs_dm_control(name, len(ours), seed=2)
+        # The wrapped, batched reset is the one the smoke tests compile.
+        ours = handle.initial_obs(N_SAMPLES, seed=2)
+        _SAMPLES[name] = ours, parity.initial_obs_dm_control(name, N_SAMPLES, seed=2)
     return _SAMPLES[name]
 
 
