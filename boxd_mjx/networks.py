@@ -33,7 +33,7 @@ import optax
 from flax import struct
 
 DEFAULT_HIDDEN_SIZES = (256, 256)
-# jaxrl's bounds: wide enough never to bind in practice, and they keep exp(log_std) finite.
+# jaxrl's bounds on the log-std: they keep exp(log_std) finite and the policy from collapsing to a point.
 LOG_STD_MIN = -10.0
 LOG_STD_MAX = 2.0
 

@@ -364,10 +364,12 @@ def make_train(
         healthy = seed.failed_step < 0
         keep = healthy & (reason == 0)
         first_failure = healthy & (reason != 0)
-        new_learner = jax.tree_util.tree_map(
-            lambda new, old: jnp.where(jnp.reshape(keep, keep.shape + (1,) * (new.ndim - 1)), new, old),
-            new_learner, seed.learner,
-        )
+        def freeze_failed(new, old):
+            per_leaf = lambda n, o: jnp.where(jnp.reshape(keep, keep.shape + (1,) * (n.ndim - 1)), n, o)
+            return jax.tree_util.tree_map(per_leaf, new, old)
+
+        # Unbatched predicate: the select over every parameter runs only once some seed has failed.
+        new_learner = jax.lax.cond(jnp.all(keep), lambda new, old: new, freeze_failed, new_learner, seed.learner)
 
         # LOG: per-seed sums over the chunk
         episode_return = seed.episode_return + env_state.reward

@@ -76,11 +76,14 @@ SOLVER_SETTINGS: Mapping[str, SolverSetting] = {
     "faithful": SolverSetting(
         "faithful", description="dm_control's own solver options, untouched (Newton, 100/50)."
     ),
+    # 8/16 is the smallest cap we tried at which MuJoCo C's own solver, from dm_control states of every
+    # paper task, reaches the same one-step result as 100/50; 4/8 is off by up to 45 (humanoid).
+    # The measurements are in envs/README.md.
     "fast": SolverSetting(
         "fast",
-        iterations=4,
-        ls_iterations=8,
-        description="4 solver / 8 line-search iterations (one-step error: envs/README.md).",
+        iterations=8,
+        ls_iterations=16,
+        description="8 solver / 16 line-search iterations (one-step error: envs/README.md).",
     ),
 }
 

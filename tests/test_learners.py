@@ -2,7 +2,10 @@
 
 Critics whose outputs we control: zero every weight of a critic ensemble and set member j's final bias
 to c_j, so Q_j(s, a) = c_j for every input (a DroQ LayerNorm of a zero vector is zero too). Tiny
-networks and batches keep the file fast on the CPU.
+networks and batches keep the file fast on the CPU, and every function is jitted once per static
+config: settings that are hyperparameter leaves (gamma, lr, tau, ...) reuse the compiled program.
+Keys are raw `PRNGKey`s, as the trainer passes them. Where a test recomputes an inner value, it splits
+the key in the order the function's docstring states.
 """
 from __future__ import annotations
 

@@ -1,6 +1,7 @@
 """The learner registry: names, defaults, sweeps, and clear errors before anything compiles."""
 from __future__ import annotations
 
+import jax
 import numpy as np
 import pytest
 
@@ -56,8 +57,6 @@ def test_settings_override_and_inherit():
 
 def test_a_sweep_gives_every_leaf_the_same_leading_axis():
     learner = make_learner("boxd-td3", lr=[1e-4, 3e-4, 1e-3], dropout=[0.0, 0.001, 0.01])
-    import jax
-
     shapes = {np.shape(leaf) for leaf in jax.tree.leaves(learner.config)}
     assert shapes == {(3,)}
     np.testing.assert_allclose(learner.config.explore.hparams.dropout_rate, [0.0, 0.001, 0.01])

@@ -75,7 +75,8 @@ def test_fraction_of_explore_steps_per_decile_is_one_minus_s_for_every_variant()
 def test_seeds_draw_independently():
     schedule = sched.parse_schedule("fixed:0.5")
     keys = jax.random.split(jax.random.PRNGKey(1), 10)
-    draws = jax.vmap(lambda k: jax.vmap(lambda kk: schedule.choose_explore(kk, 0, TOTAL))(jax.random.split(k, 64)))(keys)
+    per_seed = lambda k: jax.vmap(lambda step_key: schedule.choose_explore(step_key, 0, TOTAL))(jax.random.split(k, 64))
+    draws = jax.jit(jax.vmap(per_seed))(keys)
     assert len({np.asarray(d).tobytes() for d in draws}) == 10
 
 
