@@ -48,14 +48,6 @@ class TurnHard(base.DMCEnv):
         self._tip = self.sensor_slice("tip")
         self._spinner = self.sensor_slice("spinner")
         self._touch = (self.sensor_slice("touchtop"), self.sensor_slice("touchbottom"))
-        # _random_joint_angles handles hinges and slides, the only joints this model has.
-        hinge_or_slide = (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)
-        assert all(int(t) in hinge_or_slide for t in self.mj_model.jnt_type)
-        # Limited joints are drawn here too: envs.randomizers currently leaves them at qpos0
-        # (its `jnt_type in (mjJNT_HINGE, ...)` is False for numpy ints). Drop once fixed there.
-        limited = self.mj_model.jnt_limited.astype(bool)
-        self._limited_qpos = self.mj_model.jnt_qposadr[limited]
-        self._limited_lower, self._limited_upper = self.mj_model.jnt_range[limited].T
 
         # The target lies on the circle swept by the spinner's tip: centred on the hinge anchor,
         # radius geom_size['cap1'].sum(). dm_control reads data.xanchor['hinge'] at reset; the
@@ -70,17 +62,6 @@ class TurnHard(base.DMCEnv):
 
     # -- initial state ----------------------------------------------------------------------
 
-    def _random_joint_angles(self, key, qpos):
-        """randomizers.randomize_limited_and_rotational_joints, for a model of hinges and slides."""
-        rotational_key, limited_key = jax.random.split(key)
-        qpos = randomizers.randomize_limited_and_rotational_joints(
-            rotational_key, qpos, self.mj_model
-        )
-        angles = base.uniform(
-            limited_key, self._limited_lower, self._limited_upper, self._limited_lower.shape
-        )
-        return qpos.at[self._limited_qpos].set(angles)
-
     def _initialize_episode(self, key, data, model):
         target_key, joints_key = jax.random.split(key)
         # Turn.initialize_episode: a target angle U[-pi, pi) on the tip's orbit (0 = straight up).
@@ -89,7 +70,7 @@ class TurnHard(base.DMCEnv):
 
         # _set_random_joint_angles: redraw all joints until the pose has no contact (ncon == 0).
         def propose(k):
-            return self._random_joint_angles(k, data.qpos)
+            return randomizers.randomize_limited_and_rotational_joints(k, data.qpos, self.mj_model)
 
         def collision_free(qpos):
             # Contacts depend on positions only: kinematics + collision, not a full forward.

@@ -8,9 +8,7 @@ The model loads in MJX unchanged.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
-import mujoco
 
 from envs import base, randomizers, rewards
 
@@ -35,31 +33,12 @@ class Run(base.DMCEnv):
     def _setup(self) -> None:
         self._torso = self.body_id("torso")
         self._torso_subtreelinvel = self.sensor_slice("torso_subtreelinvel")
-        # _random_joint_angles handles hinges and slides, the only joints this model has.
-        hinge_or_slide = (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)
-        assert all(int(t) in hinge_or_slide for t in self.mj_model.jnt_type)
-        # Limited joints are drawn here too: envs.randomizers currently leaves them at qpos0
-        # (its `jnt_type in (mjJNT_HINGE, ...)` is False for numpy ints). Drop once fixed there.
-        limited = self.mj_model.jnt_limited.astype(bool)
-        self._limited_qpos = self.mj_model.jnt_qposadr[limited]
-        self._limited_lower, self._limited_upper = self.mj_model.jnt_range[limited].T
-
-    def _random_joint_angles(self, key, qpos):
-        """randomizers.randomize_limited_and_rotational_joints, for a model of hinges and slides."""
-        rotational_key, limited_key = jax.random.split(key)
-        qpos = randomizers.randomize_limited_and_rotational_joints(
-            rotational_key, qpos, self.mj_model
-        )
-        angles = base.uniform(
-            limited_key, self._limited_lower, self._limited_upper, self._limited_lower.shape
-        )
-        return qpos.at[self._limited_qpos].set(angles)
 
     def _initialize_episode(self, key, data, model):
         del model
         # Limited hinges U[range], the unlimited root hinge U[-pi, pi]; the root slides are kept,
         # so the walker starts at the reference height in a random pose (no settling steps).
-        qpos = self._random_joint_angles(key, data.qpos)
+        qpos = randomizers.randomize_limited_and_rotational_joints(key, data.qpos, self.mj_model)
         return data.replace(qpos=qpos), {}
 
     # Physics helpers named as in dm_control's walker.Physics.

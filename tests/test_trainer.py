@@ -105,7 +105,7 @@ def test_transitions_stored_with_true_next_obs_and_truncation(tmp_path):
             assert np.all(same)
     # The pre-reset observation follows the dynamics from obs[t] with action[t].
     t = 24
-    expected = np.clip(replay.obs[:, t] + 0.2 * replay.action[:, t], -1, 1)
+    expected = np.clip(replay.obs[:, t] + 0.2 * replay.action[:, t], -2, 2)
     np.testing.assert_allclose(replay.next_obs[:, t], expected, rtol=1e-6)
 
 

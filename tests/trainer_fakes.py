@@ -20,7 +20,12 @@ TEST_JIT_OPTIONS = {"xla_backend_optimization_level": 0}
 
 
 class PointEnv(Env):
-    """A point in [-1, 1]^2 pushed by the action; reward is higher near the origin. Never terminates."""
+    """A point starting in [-1, 1]^2, pushed by the action (x' = clip(x + STEP a, -2, 2)), with
+    reward -mean(x'^2): steer to the origin. Never terminates. Like envs.base.DMCEnv, `step` carries
+    `done` through unchanged (the time-limit wrapper sets it)."""
+
+    STEP = 0.2
+    LIMIT = 2.0
 
     def reset(self, rng: jax.Array) -> State:
         position = jax.random.uniform(rng, (2,), minval=-1.0, maxval=1.0)
@@ -28,8 +33,8 @@ class PointEnv(Env):
         return State(pipeline_state=position, obs=position, reward=zero, done=zero, metrics={}, info={})
 
     def step(self, state: State, action: jax.Array) -> State:
-        position = jnp.clip(state.pipeline_state + 0.2 * action, -1.0, 1.0)
-        reward = 1.0 - jnp.mean(jnp.abs(position))
+        position = jnp.clip(state.pipeline_state + self.STEP * action, -self.LIMIT, self.LIMIT)
+        reward = -jnp.mean(position**2)
         return state.replace(pipeline_state=position, obs=position, reward=reward, info=dict(state.info))
 
     @property
