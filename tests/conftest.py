@@ -34,6 +34,10 @@ TEST_JIT_OPTIONS = {"xla_backend_optimization_level": 0}
 ENV_TEST_BATCH = 8
 
 
+# The tasks whose env tests run in the default (CI) selection.
+CI_TASKS = ("cartpole-balance", "point_mass-easy", "cheetah-run")
+
+
 def pytest_configure(config):
     config.addinivalue_line("markers", "slow: long cases; run with BOXD_SLOW=1 / -m slow")
 
@@ -56,8 +60,16 @@ def dmc_tasks_under_test() -> tuple[str, ...]:
 def pytest_generate_tests(metafunc):
     # Any test taking `dmc_task` runs once per task under test, so new domains are covered as soon
     # as their file exists.
+    # Tasks outside CI_TASKS are marked slow: CI (-m "not slow") checks the cheap tasks and the
+    # mechanism, `-m slow` checks every other domain (minutes of MJX compiles each on a 2-core CPU).
     if "dmc_task" in metafunc.fixturenames:
-        metafunc.parametrize("dmc_task", dmc_tasks_under_test())
+        metafunc.parametrize(
+            "dmc_task",
+            [
+                pytest.param(name, marks=() if name in CI_TASKS else pytest.mark.slow)
+                for name in dmc_tasks_under_test()
+            ],
+        )
 
 
 def test_jit(fn, **kwargs):

@@ -71,7 +71,7 @@ def test_custom_solver_setting():
 
 def test_registered_with_brax(dmc_task):
     env = brax.envs.get_environment(dmc_task, solver="faithful")
-    assert isinstance(env, envs.DMCEnv) and env.dmc_task == dmc_task and env.backend == "mjx"
+    assert isinstance(env, envs.DMCEnv) and env.name == dmc_task and env.backend == "mjx"
 
 
 def test_model_and_timing_match_dm_control(dmc_task):
