@@ -597,7 +597,6 @@ def run(
     train_s = float(previous.get("train_s", 0.0))
     last_checkpoint = start_step
     status = "running"
-    summary: dict = {}
     last_iqm = float("nan")
 
     bar = None
@@ -690,6 +689,8 @@ def run(
         if bar is not None:
             bar.close()
         checkpointer.close()
-    if not summary:
-        summary = summarise(step, seed_steps_per_s)
+    if step == config.steps:
+        status = "finished"
+    summary = summarise(step, seed_steps_per_s)
+    logger.write_summary(summary)
     return RunResult(run_dir=run_dir, summary=summary, state=state if keep_state else None)

@@ -11,7 +11,12 @@ it back through the `target` framepos sensor. An MJX model is shared by every el
 so this port never edits it: the target's world (x, z) lives in `State.info["target"]`, and the
 observations and reward that dm_control derives from the site (`target_position`,
 `dist_to_target`) are computed from that. The model's own `target` site and sensor keep the XML
-value and are never read.
+value and are never read. `from_dm_control` reads the target back from the dm_control model.
+
+Initial state. As in dm_control, the target angle is drawn first, then all three joints are redrawn
+until the pose has no contact. dm_control raises after 1000 colliding tries; the bounded on-device
+loop instead keeps the 1000th proposal. About 92 % of proposals are collision-free (measured with
+dm_control), so the cap is never reached in practice.
 
 All other observations are functions of sensors, as in dm_control (the XML's comment explains why:
 finite differencing); the touch sensors are acceleration-stage, see envs/base.py.

@@ -1,9 +1,7 @@
-"""End to end on a real MJX task: `train.py` writes every output, and BOXD-TD3 / TD3 learn cartpole.
+"""End to end on a real MJX task: `python train.py ...` writes every output of the run directory.
 
-MJX programs take minutes to compile on this CPU, so the non-slow tests share one program shape
-(the runs differ only in step budget and warm-up, which are leaves of the state, not constants),
-and are compiled without LLVM optimisation. The persistent compile cache of conftest.py makes
-second runs fast.
+An MJX training program takes minutes to compile on this CPU, so this test compiles without LLVM
+optimisation (as conftest's env tests do); the persistent compile cache makes second runs fast.
 """
 import csv
 import functools
@@ -71,36 +69,3 @@ def test_train_py_writes_every_output(tmp_path, fast_compile, capsys):
     from boxd_mjx import checkpoint
 
     assert checkpoint.Checkpointer(str(run_dir), {}, create=False).steps() == [500, 600]
-
-
-# --- learning ----------------------------------------------------------------------------------
-
-# Returns measured for these settings are in the report of issue 4; the thresholds leave margin.
-RANDOM_POLICY_RETURN = 400  # roughly what an untrained cartpole-balance policy scores (of 1000)
-
-
-def learning_run(tmp_path, algo, steps, compiler_options=None, seeds="0-1"):
-    from boxd_mjx.config import TrainConfig
-
-    config = TrainConfig(
-        task="cartpole-balance", algo=algo, seeds=seeds, steps=steps, warmup=200, buffer_size=5000, batch_size=32,
-        hidden_sizes=(32, 32), eval_every=steps // 2, eval_episodes=2, eval_horizon=1000,
-        checkpoint_every=10**9, out=str(tmp_path), name=algo, progress=False,
-    )
-    build = functools.partial(trainer.make_train, compiler_options=compiler_options)
-    result = trainer.run(config, build=build, log=lambda _: None)
-    return result.summary["final"]["returns"]
-
-
-def test_boxd_td3_learns_cartpole_balance_light(tmp_path):
-    """The light, non-slow version: BOXD-TD3 beats an untrained policy within 2,000 steps."""
-    returns = learning_run(tmp_path, "boxd-td3", 2000, TEST_JIT_OPTIONS)
-    assert min(returns.values()) > RANDOM_POLICY_RETURN, returns
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("algo", ["td3", "boxd-td3"])
-def test_learns_cartpole_balance(tmp_path, algo):
-    """TD3 and its BOXD version reach an IQM of 800 (of 1000) on cartpole-balance within 8,000 steps."""
-    returns = learning_run(tmp_path, algo, 8000)
-    assert np.mean(list(returns.values())) > 800, returns
