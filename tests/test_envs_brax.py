@@ -1,5 +1,6 @@
 """A real client: Brax's own PPO trains for a few hundred steps on a port via Brax's registry."""
 
+import pytest
 import brax.envs
 import numpy as np
 from brax.training.agents.ppo import train as ppo
