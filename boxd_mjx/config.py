@@ -115,7 +115,7 @@ class TrainConfig:
     nonfinite: str = "freeze"
     """On a non-finite loss or parameter in a seed: freeze (keep that seed's last finite learner and go on) or stop (end the run, keep the last good checkpoint)."""
     solver: str = "fast"
-    """Physics solver: fast (4 solver / 8 line-search iterations) or faithful (dm_control's own, Newton 100/50)."""
+    """Physics solver: fast (8 solver / 16 line-search iterations) or faithful (dm_control's own, Newton 100/50)."""
     backend: str = "mjx"
     """Physics backend: mjx (JAX on the device)."""
     devices: Optional[int] = None
