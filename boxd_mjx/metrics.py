@@ -3,8 +3,11 @@
     RUN_DIR/
       config.json     the full TrainConfig (python train.py --resume RUN_DIR reruns from it)
       eval.csv        step, seed, return            (one row per seed per evaluation)
-      train.csv       step, seed, <learner metrics>, explore_share, updates, failed_step,
-                      seed_steps_per_s              (one row per seed per chunk; metrics are chunk means)
+      train.csv       step, seed, the learner's metrics (losses, Q means, ...; means over the chunk's
+                      updates), charts/explore_share (share of post-warm-up steps acted by the explore
+                      policy), charts/episode_return (mean of episodes finished in the chunk),
+                      charts/updates, failed_step (-1 while finite), charts/seed_steps_per_s
+                                                    (one row per seed per chunk)
       summary.json    final and best IQM, per-seed returns, failed seeds, timings, versions
       curve.png       IQM +- IQM-std of the evaluation returns against env steps
       checkpoints/    orbax checkpoints (boxd_mjx.checkpoint)

@@ -1,0 +1,97 @@
+"""Checkpoints: exact round trip (empty leaves and keys too), pruning, atomicity, clear errors."""
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from boxd_mjx import checkpoint
+
+
+@struct.dataclass
+class Toy:
+    params: dict
+    key: jax.Array
+    empty: jax.Array  # like MJX's zero-size Data fields, which orbax refuses to write
+    step: jax.Array
+
+
+def toy(seed=0, width=3):
+    k = jax.random.PRNGKey(seed)
+    return Toy(
+        params={"w": jax.random.normal(k, (2, width)), "b": jnp.arange(width, dtype=jnp.float32) / 7},
+        key=jax.random.split(k, 4),
+        empty=jnp.zeros((4, 0)),
+        step=jnp.asarray(11, jnp.int32),
+    )
+
+
+def abstract(tree):
+    return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
+
+
+def leaves_equal(a, b):
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) and np.asarray(x).dtype == np.asarray(y).dtype
+               for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+def test_round_trip_is_bitwise(tmp_path):
+    state = toy()
+    ckpt = checkpoint.Checkpointer(str(tmp_path), {"a": 1})
+    ckpt.save(100, state, {"train_s": 1.5})
+    restored, step, extra = ckpt.restore(abstract(state))
+    assert step == 100 and extra == {"train_s": 1.5}
+    assert jax.tree_util.tree_structure(restored) == jax.tree_util.tree_structure(state)
+    assert leaves_equal(restored, state) and restored.empty.shape == (4, 0)
+
+
+def test_keeps_the_last_few_and_restores_the_latest(tmp_path):
+    ckpt = checkpoint.Checkpointer(str(tmp_path), {}, keep=2)
+    for step in (10, 20, 30):
+        ckpt.save(step, toy(step))
+    assert ckpt.steps() == [20, 30]
+    restored, step, _ = ckpt.restore(abstract(toy()))
+    assert step == 30 and leaves_equal(restored, toy(30))
+    restored, step, _ = ckpt.restore(abstract(toy()), step=20)
+    assert leaves_equal(restored, toy(20))
+
+
+def test_unfinished_temporary_checkpoint_is_ignored(tmp_path):
+    ckpt = checkpoint.Checkpointer(str(tmp_path), {})
+    ckpt.save(10, toy())
+    ckpt.close()
+    # What a process killed mid-save leaves: orbax's temporary directory, never renamed into place.
+    os.makedirs(tmp_path / "checkpoints" / "20.orbax-checkpoint-tmp-123" / "state")
+    reopened = checkpoint.Checkpointer(str(tmp_path), {})
+    assert reopened.steps() == [10]
+    _, step, _ = reopened.restore(abstract(toy()))
+    assert step == 10
+
+
+def test_clear_errors(tmp_path):
+    ckpt = checkpoint.Checkpointer(str(tmp_path), {"hidden": [32]})
+    with pytest.raises(checkpoint.CheckpointError, match="no completed checkpoint"):
+        ckpt.restore(abstract(toy()))
+    ckpt.save(5, toy())
+    with pytest.raises(checkpoint.CheckpointError, match="no checkpoint for step 6"):
+        ckpt.restore(abstract(toy()), step=6)
+    other = checkpoint.Checkpointer(str(tmp_path), {"hidden": [64]})
+    with pytest.raises(checkpoint.CheckpointError, match=r"different config:\n  hidden: \[32\] \(checkpoint\) vs \[64\] \(now\)"):
+        other.restore(abstract(toy()))
+    with pytest.raises(checkpoint.CheckpointError, match="differently shaped training state"):
+        ckpt.restore(abstract(toy(width=4)))
+    # Arrays deleted from a completed checkpoint.
+    state_dir = tmp_path / "checkpoints" / "5" / "state"
+    for root, _, files in os.walk(state_dir):
+        for name in files:
+            if not name.startswith("_"):
+                os.remove(os.path.join(root, name))
+    with pytest.raises(checkpoint.CheckpointError, match="incomplete or unreadable"):
+        ckpt.restore(abstract(toy()))
+
+
+def test_config_mismatches_lists_every_field():
+    lines = checkpoint.config_mismatches({"a": 1, "b": 2}, {"a": 1, "b": 3, "c": 4})
+    assert lines == ["b: 2 (checkpoint) vs 3 (now)", "c: '<absent>' (checkpoint) vs 4 (now)"]
