@@ -4,6 +4,7 @@
     python train.py                                  # boxd-td3 on cheetah-run, seeds 0-9
     python train.py --task hopper-hop --algo boxd-sac --seeds 0-9 --steps 3000000   # the paper
     python train.py --resume runs/cheetah-run_boxd-td3_20261214-101500              # continue a run
+    python train.py --seeds 0-39 --devices 4         # seeds split over 4 GPUs (default: all of them)
     python train.py --help                           # every setting, the tasks and the algorithms
 
 All the work is in `boxd_mjx.trainer.run`; this file only turns the command line into a

@@ -5,6 +5,11 @@ buffer and PRNG key, the shared step counter, and a JSON record of the run confi
 running the remaining chunks is the same computation as never having stopped, so on the CPU a
 resumed run ends bitwise equal to an uninterrupted one.
 
+Arrays are written as host (numpy) arrays and restored as numpy arrays, so a checkpoint knows
+nothing of devices or shardings: the trainer saves the real seeds only (`TrainProgram.host_state`)
+and places a restored state with the current run's shardings (`TrainProgram.place_state`), so a run
+written on 4 GPUs resumes on 1 and vice versa.
+
 Orbax writes each step to a temporary directory and renames it into place when complete, so a run
 killed mid-save leaves either the previous checkpoint or the new one, never half of one; leftover
 temporary directories are removed when the manager opens. Saves are synchronous: the trainer donates
@@ -16,9 +21,11 @@ import os
 from typing import Any, Mapping
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
-FORMAT_VERSION = 1
+# 2: host arrays, real seeds only, and SeedState.seed (1: device arrays, no seed integers).
+FORMAT_VERSION = 2
 CHECKPOINT_DIR = "checkpoints"
 
 
@@ -65,7 +72,9 @@ class Checkpointer:
 
     # -- save / restore --------------------------------------------------------------------
     def save(self, step: int, state: Any, extra: Mapping[str, Any] | None = None) -> None:
-        """Writes `state` (a pytree of arrays) at `step`, atomically; prunes to the last `keep`."""
+        """Writes `state` (a pytree of host or fully addressable device arrays) at `step` as host
+        arrays, atomically; prunes to the last `keep`."""
+        state = jax.tree_util.tree_map(np.asarray, state)
         meta = {
             "format_version": FORMAT_VERSION,
             "step": int(step),
@@ -127,15 +136,15 @@ class Checkpointer:
         return step, meta
 
     def restore(self, abstract_state: Any, step: int | None = None) -> tuple[Any, int, dict]:
-        """The state at `step` (default: the latest), shaped like `abstract_state` (a pytree of
-        `jax.ShapeDtypeStruct`s, e.g. from `jax.eval_shape`; their shardings place the arrays).
+        """The state at `step` (default: the latest) as host numpy arrays, shaped like `abstract_state`
+        (a pytree of `jax.ShapeDtypeStruct`s, e.g. from `jax.eval_shape`).
 
         Returns (state, step, extra). Raises CheckpointError with a specific message when there is
         no checkpoint, when it is incomplete, or when it was written by a different config."""
         step, meta = self.check(abstract_state, step)
         try:
             restored = self._manager.restore(
-                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(_storable(abstract_state)))
+                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(_storable(_host_targets(abstract_state))))
             )
         except Exception as error:
             raise CheckpointError(
@@ -163,8 +172,14 @@ def _storable(tree: Any) -> dict[str, Any]:
 def _unstorable(stored: Mapping[str, Any], abstract_state: Any) -> Any:
     """Rebuilds the pytree of `abstract_state` from `_storable` output, empty leaves as zeros."""
     leaves, treedef = jax.tree_util.tree_flatten(abstract_state)
-    rebuilt = [stored[f"{i:05d}"] if _size(x) > 0 else jax.numpy.zeros(x.shape, x.dtype) for i, x in enumerate(leaves)]
+    rebuilt = [np.asarray(stored[f"{i:05d}"]) if _size(x) > 0 else np.zeros(x.shape, x.dtype)
+               for i, x in enumerate(leaves)]
     return jax.tree_util.tree_unflatten(treedef, rebuilt)
+
+
+def _host_targets(abstract_state: Any) -> Any:
+    """Unallocated numpy arrays of the abstract leaves' shapes: orbax restores into numpy, not devices."""
+    return jax.tree_util.tree_map(lambda x: np.empty(x.shape, x.dtype), abstract_state)
 
 
 def _size(x: Any) -> int:

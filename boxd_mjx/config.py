@@ -5,8 +5,8 @@ its defaults are the paper's protocol (SPEC §2) except `steps`, which defaults 
 finishes in minutes on one GPU. `validate(config)` checks every value before anything is built or
 compiled and raises `ConfigError` naming the field, the value and what would be valid.
 
-This module imports neither tyro nor the envs/learners at import time, so the library works without
-the CLI; the task and algorithm lists are read from `envs.ALL_TASKS` and
+This module imports neither tyro nor the envs/learners (nor starts a JAX backend) at import time, so
+the library works without the CLI; the task and algorithm lists are read from `envs.ALL_TASKS` and
 `boxd_mjx.learners.LEARNERS` when validating.
 """
 from __future__ import annotations
@@ -119,7 +119,7 @@ class TrainConfig:
     backend: str = "mjx"
     """Physics backend: mjx (JAX on the device)."""
     devices: Optional[int] = None
-    """Devices to spread seeds over (default: all local devices; only 1 is supported so far)."""
+    """Devices to spread the seeds over (default: all); seeds are padded to a multiple of it with discarded copies."""
     progress: bool = True
     """Show a progress bar."""
 
@@ -227,7 +227,8 @@ class Registries:
 def validate(config: TrainConfig, registries: Registries | None = None, check_learner: bool = True) -> TrainConfig:
     """Checks every field; returns the config unchanged or raises ConfigError.
 
-    Pure Python, nothing is traced or compiled. The names are checked against `registries`
+    Nothing is traced or compiled (`devices` is checked against the backend's device count, which
+    starts the backend). The names are checked against `registries`
     (default: the envs and learner registries). With `check_learner`, the learner registry also
     checks its settings (`boxd_mjx.learners.make_learner`)."""
     registries = registries or Registries()
@@ -318,9 +319,13 @@ def validate(config: TrainConfig, registries: Registries | None = None, check_le
     choice("nonfinite", NONFINITE_POLICIES)
     choice("solver", registries.get("solvers"))
     choice("backend", registries.get("backends"))
-    integer("devices", 1, allow_none=True)
-    if config.devices is not None and config.devices > 1:
-        fail("devices", "only 1 device is supported so far (sharding seeds over devices is issue 5)")
+    if config.devices is not None:  # asks the backend for its device count (compiles nothing)
+        from boxd_mjx import sharding
+
+        try:
+            sharding.check_device_count(config.devices)
+        except sharding.DeviceCountError as error:
+            raise ConfigError(str(error)) from None
 
     if check_learner:
         from boxd_mjx import trainer

@@ -19,7 +19,13 @@ The per-seed pieces (learner init/act/update, buffer add/sample, schedule draw, 
 written for one seed and `jax.vmap`ped over the leading seed axis; the env alone is stepped as one
 batch of all seeds (envs.wrappers.wrap(..., batched=True)), so its auto-reset `lax.cond(any(done))`
 stays a real branch taken once per episode rather than a reset computed every step. The batched env
-is also what a host-physics callback (issue 6) and a seed-sharded mesh (issue 5) want.
+is also what a host-physics callback (issue 6) wants.
+
+Several devices (`boxd_mjx.sharding`): the seed axis of every carried leaf is split over a 1-D mesh
+of the devices (`config.devices`, default all), padded with discarded copies of the last seed to a
+multiple of the device count. The jitted `init` / `run_chunk` / `evaluate` run the pure functions
+below under `shard_map`, so each device runs the one-device program on its block of seeds; the host
+loop gathers stats, returns and checkpoints to host arrays of the real seeds only.
 
 Design choices:
 - **Update gating.** The step counter `TrainState.step` is one unbatched scalar shared by all seeds,
@@ -43,8 +49,9 @@ Design choices:
 - **Precision.** Each program body runs under `jax.default_matmul_precision(config.matmul_precision)`,
   which is baked into the traced matmuls whoever calls it.
 - **Keys.** Seed s's streams all come from PRNGKey(s) (fold_in of a stream id), so a seed's run does
-  not depend on which other seeds share the program; evaluation keys depend on (seed, step) only, so
-  evaluating never perturbs training.
+  not depend on which other seeds share the program, nor on which device runs it; evaluation keys
+  depend on (seed, step) only, so evaluating never perturbs training. The seed's integer travels in
+  its state (`SeedState.seed`), so every function is a function of its block of seeds alone.
 """
 from __future__ import annotations
 
@@ -67,7 +74,9 @@ from boxd_mjx import checkpoint as checkpoint_lib
 from boxd_mjx import config as config_lib
 from boxd_mjx import evaluation
 from boxd_mjx import metrics as metrics_lib
+from boxd_mjx import sharding as sharding_lib
 from boxd_mjx.config import TrainConfig
+from boxd_mjx.sharding import REPLICATED, SEEDS
 from boxd_mjx.types import Learner
 
 # Independent PRNG streams of one seed, all derived from PRNGKey(seed).
@@ -87,6 +96,7 @@ class SeedState:
     buffer: buffer_lib.ReplayBuffer
     schedule: Any  # the annealing schedule (numeric leaves), or None for single-policy learners
     key: jax.Array  # this seed's PRNG key for the training loop
+    seed: jax.Array  # [] uint32, the seed's integer (evaluation keys derive from it)
     episode_return: jax.Array  # [] float32, return of the episode in progress
     failed_step: jax.Array  # [] int32, step of the first non-finite value; -1 while healthy
     failed_reason: jax.Array  # [] int32, NONFINITE_* bitmask of that step
@@ -102,6 +112,10 @@ class TrainState:
     # in their step budget or warm-up share one compiled program (and the compile cache).
     warmup: jax.Array  # [] int32, steps of uniform-random acting before updates start
     total_steps: jax.Array  # [] int32, T of the annealing schedule
+
+
+# How TrainState is laid out over the devices: the seed axis split, the shared scalars replicated.
+STATE_SPECS = TrainState(seeds=SEEDS, step=REPLICATED, warmup=REPLICATED, total_steps=REPLICATED)
 
 
 @struct.dataclass
@@ -124,32 +138,57 @@ class _LoopCarry:
 
 @dataclasses.dataclass(frozen=True)
 class TrainProgram:
-    """What `make_train` builds: the static set-up and the pure/jitted functions over it."""
+    """What `make_train` builds: the static set-up and the pure/jitted functions over it.
+
+    The pure functions work on any number of seeds (one device's block); the jitted ones run them on
+    the padded seed list `layout.run_seeds`, split over `layout.mesh`. `host_state` / `place_state`
+    convert between that and host arrays of the real seeds only (what checkpoints hold)."""
 
     config: TrainConfig
-    seeds: tuple[int, ...]
+    seeds: tuple[int, ...]  # the real seeds, as configured
+    layout: sharding_lib.SeedLayout
     env: Any
     eval_env: Any
     learner: Learner
     obs_size: int
     action_size: int
     metric_names: tuple[str, ...]  # the learner's metrics, as logged to train.csv
-    # Pure functions (re-jit them with other shardings or inside a benchmark):
+    # Pure functions of a block of seeds (re-jit them with other shardings or inside a benchmark;
+    # `jax.jit(chunk_fn, donate_argnums=0)` is the unsharded one-device program):
     init_fn: Callable[[jax.Array], TrainState]  # seed ints [S] -> initial state
     chunk_fn: Callable[[TrainState, jax.Array], tuple[TrainState, ChunkStats]]  # (state, n) -> n steps on
     evaluate_fn: Callable[[TrainState], jax.Array]  # state -> returns [S, episodes]
-    # The same, jitted; run_chunk donates its state argument:
+    # The same over all devices, jitted with the layout's shardings; run_chunk donates its state:
     init: Callable[[jax.Array], TrainState]
     run_chunk: Callable[[TrainState, jax.Array], tuple[TrainState, ChunkStats]]
     evaluate: Callable[[TrainState], jax.Array]
     _compiled: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
     def seed_array(self) -> jax.Array:
-        return jnp.asarray(self.seeds, jnp.uint32)
+        """The padded seed integers, placed on the devices: `init`'s argument."""
+        return self.layout.place(np.asarray(self.layout.run_seeds, np.uint32), SEEDS)
 
     def abstract_state(self) -> TrainState:
-        """Shapes and dtypes of the TrainState, without allocating it (checkpoint restore target)."""
-        return jax.eval_shape(self.init_fn, self.seed_array())
+        """Shapes, dtypes and shardings of the TrainState as run (padded seeds), without allocating it."""
+        if "abstract" not in self._compiled:
+            abstract = self._abstract(len(self.layout.run_seeds))
+            shardings = jax.tree_util.tree_broadcast(self.layout.shardings(STATE_SPECS), abstract)
+            self._compiled["abstract"] = jax.tree_util.tree_map(
+                lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract, shardings)
+        return self._compiled["abstract"]
+
+    def saved_abstract_state(self) -> TrainState:
+        """Shapes and dtypes of the state of the real seeds only: what a checkpoint holds, whatever
+        the device count."""
+        return self._abstract(len(self.seeds))
+
+    def _abstract(self, num_seeds: int) -> TrainState:
+        abstract = jax.eval_shape(self.init_fn, jax.ShapeDtypeStruct((num_seeds,), jnp.uint32))
+        for path, leaf in jax.tree_util.tree_flatten_with_path(abstract.seeds)[0]:
+            if leaf.ndim == 0 or leaf.shape[0] != num_seeds:  # it could not be split by seed
+                raise ValueError(f"SeedState{jax.tree_util.keystr(path)} has shape {leaf.shape}, "
+                                 f"without the leading seed axis ({num_seeds})")
+        return abstract
 
     def compiled(self) -> tuple[Callable, Callable]:
         """(run_chunk, evaluate) compiled ahead of time for this program's state, once per program.
@@ -157,12 +196,32 @@ class TrainProgram:
         The executables accept only these exact shapes, so a chunk can never silently recompile."""
         if "run_chunk" not in self._compiled:
             abstract = self.abstract_state()
-            self._compiled["run_chunk"] = self.run_chunk.lower(abstract, jax.ShapeDtypeStruct((), jnp.int32)).compile()
+            steps = jax.ShapeDtypeStruct((), jnp.int32, sharding=self.layout.replicated)
+            self._compiled["run_chunk"] = self.run_chunk.lower(abstract, steps).compile()
             self._compiled["evaluate"] = self.evaluate.lower(abstract).compile()
         return self._compiled["run_chunk"], self._compiled["evaluate"]
 
+    # --- host <-> devices ---------------------------------------------------------------------
+    def host_state(self, state: TrainState) -> TrainState:
+        """`state` as host numpy arrays of the real seeds only (padding dropped)."""
+        host = sharding_lib.to_host(state)
+        return host.replace(seeds=self.layout.trim(host.seeds))
+
+    def place_state(self, host: TrainState) -> TrainState:
+        """The inverse of `host_state`: pads the seeds and places the state with this run's shardings."""
+        return self.layout.place(host.replace(seeds=self.layout.pad(host.seeds)), STATE_SPECS)
+
+    def host_seeds(self, tree: Any) -> Any:
+        """Per-seed outputs (stats, returns) as host arrays of the real seeds only."""
+        return self.layout.trim(sharding_lib.to_host(tree))
+
+    def steps_array(self, n: int) -> jax.Array:
+        """A chunk length, placed as `run_chunk` takes it."""
+        return jax.device_put(np.int32(n), self.layout.replicated)
+
     def buffer_bytes(self) -> int:
-        return buffer_lib.memory_bytes(len(self.seeds), self.config.buffer_size, self.obs_size, self.action_size)
+        """Replay memory of all seeds run (padding included), over all devices."""
+        return buffer_lib.memory_bytes(len(self.layout.run_seeds), self.config.buffer_size, self.obs_size, self.action_size)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -263,7 +322,7 @@ def make_train(
     obs_size, action_size = int(env.observation_size), int(env.action_size)
     batch_size = config.batch_size
     precision = config.matmul_precision
-    seeds = tuple(config.seed_list)
+    layout = sharding_lib.make_layout(config.seed_list, config.devices)
     per_seed = jax.vmap
 
     # --- per-seed pieces (vmapped over the seed axis below) -------------------------------------
@@ -406,6 +465,7 @@ def make_train(
                     lambda x: jnp.broadcast_to(x, (num_seeds,) + jnp.shape(x)), schedule
                 ),
                 key=per_seed(lambda s: jax.random.fold_in(seed_key(s), RUN_STREAM))(seed_ints),
+                seed=seed_ints.astype(jnp.uint32),
                 episode_return=jnp.zeros((num_seeds,), jnp.float32),
                 failed_step=jnp.full((num_seeds,), -1, jnp.int32),
                 failed_reason=jnp.zeros((num_seeds,), jnp.int32),
@@ -422,25 +482,26 @@ def make_train(
         with jax.default_matmul_precision(precision):
             num_steps = jnp.asarray(num_steps, jnp.int32)
             start = state.step
-            carry = _LoopCarry(seed=state.seeds, stats=empty_stats(len(seeds)))
+            carry = _LoopCarry(seed=state.seeds, stats=empty_stats(state.seeds.key.shape[0]))
             body = lambda i, c: train_step(start + i, state.warmup, state.total_steps, c)
             carry = jax.lax.fori_loop(0, num_steps, body, carry)
             return state.replace(seeds=carry.seed, step=start + num_steps), carry.stats
 
     evaluate_seeds = evaluation.make_evaluate(eval_env, learner.act, config.eval_episodes, config.horizon)
-    seed_ints = np.asarray(seeds, np.uint32)
 
     def evaluate_fn(state: TrainState) -> jax.Array:
         """Returns [seeds, episodes]; episode keys depend only on (seed, step), not on training."""
         with jax.default_matmul_precision(precision):
             keys = per_seed(lambda s: jax.random.fold_in(jax.random.fold_in(seed_key(s), EVAL_STREAM), state.step))(
-                jnp.asarray(seed_ints)
+                state.seeds.seed
             )
             return evaluate_seeds(state.seeds.learner, keys)
 
+    jit_options = {"compiler_options": compiler_options}
     return TrainProgram(
         config=config,
-        seeds=seeds,
+        seeds=layout.seeds,
+        layout=layout,
         env=env,
         eval_env=eval_env,
         learner=learner,
@@ -450,9 +511,10 @@ def make_train(
         init_fn=init_fn,
         chunk_fn=chunk_fn,
         evaluate_fn=evaluate_fn,
-        init=jax.jit(init_fn, compiler_options=compiler_options),
-        run_chunk=jax.jit(chunk_fn, donate_argnums=0, compiler_options=compiler_options),
-        evaluate=jax.jit(evaluate_fn, compiler_options=compiler_options),
+        init=layout.compile_fn(init_fn, (SEEDS,), STATE_SPECS, **jit_options),
+        run_chunk=layout.compile_fn(chunk_fn, (STATE_SPECS, REPLICATED), (STATE_SPECS, SEEDS), donate_argnums=0,
+                                    **jit_options),
+        evaluate=layout.compile_fn(evaluate_fn, (STATE_SPECS,), SEEDS, **jit_options),
     )
 
 
@@ -469,7 +531,12 @@ class NonFiniteError(RuntimeError):
 class RunResult:
     run_dir: str
     summary: dict
-    state: Optional[TrainState]  # the final training state (None if not kept)
+    state: Optional[TrainState]  # the final training state on the devices, padding included (None if not kept)
+    program: Optional[TrainProgram] = None
+
+    def host_state(self) -> TrainState:
+        """The final state as host arrays of the real seeds only (as a checkpoint holds it)."""
+        return self.program.host_state(self.state)
 
 
 def chunk_plan(start: int, total: int, every: int) -> list[int]:
@@ -531,8 +598,8 @@ def _versions() -> dict[str, str]:
 
 
 def _chunk_means(stats: ChunkStats) -> dict[str, np.ndarray]:
-    """Per-seed chunk means for train.csv (NaN where a chunk had no update or no finished episode)."""
-    stats = jax.device_get(stats)
+    """Per-seed chunk means for train.csv from host stats (NaN where a chunk had no update or no
+    finished episode)."""
     updates = np.asarray(stats.updates, np.float64)
     with np.errstate(invalid="ignore", divide="ignore"):
         means = {name: np.where(updates > 0, np.asarray(total) / updates, np.nan)
@@ -564,17 +631,20 @@ def run(
     if program is None:
         program = (build or make_train)(config)
     seeds = list(program.seeds)
+    layout = program.layout
     log(f"{'resuming' if resuming else 'training'} {config.algo} on {config.task}, seeds {config.seeds}: "
         f"outputs in {os.path.abspath(run_dir)}")
+    log(layout.describe())
 
-    # Memory, before compiling anything.
-    log(buffer_lib.check_fits(len(seeds), config.buffer_size, program.obs_size, program.action_size))
+    # Memory, before compiling anything: each device holds its own block of seeds' buffers.
+    report = buffer_lib.check_fits(layout.seeds_per_device, config.buffer_size, program.obs_size, program.action_size)
+    log(report if layout.num_devices == 1 else f"per device: {report}")
 
     logger = metrics_lib.RunLogger(run_dir, f"{config.task} / {config.algo} ({len(seeds)} seeds)")
     checkpointer = checkpoint_lib.Checkpointer(run_dir, config.identity(), keep=config.keep_checkpoints)
-    abstract = program.abstract_state()
+    saved_abstract = program.saved_abstract_state()  # the real seeds only, whatever the device count
     if resuming:
-        checkpointer.check(abstract)  # a missing, partial or mismatched checkpoint fails before compiling
+        checkpointer.check(saved_abstract)  # a missing, partial or mismatched checkpoint fails before compiling
     elif checkpointer.steps():
         raise checkpoint_lib.CheckpointError(f"{checkpointer.directory} already holds checkpoints")
 
@@ -586,13 +656,14 @@ def run(
 
     previous = {"train_s": 0.0, "failed": {}}
     if resuming:
-        state, start_step, previous = checkpointer.restore(abstract)
+        host_state, start_step, previous = checkpointer.restore(saved_abstract)
+        state = program.place_state(host_state)  # onto this run's devices, whichever wrote it
         logger.truncate(start_step)
         log(f"resumed {run_dir} at step {start_step:,}")
     else:
         state, start_step = program.init(program.seed_array()), 0
         # A program may serve configs that differ only in these two leaves (see TrainState).
-        state = state.replace(warmup=jnp.asarray(config.warmup, jnp.int32), total_steps=jnp.asarray(config.steps, jnp.int32))
+        state = state.replace(warmup=program.steps_array(config.warmup), total_steps=program.steps_array(config.steps))
     failed: dict[str, dict] = dict(previous.get("failed", {}))
     train_s = float(previous.get("train_s", 0.0))
     last_checkpoint = start_step
@@ -627,7 +698,10 @@ def run(
             "nonfinite_policy": config.nonfinite,
             "timing": {"compile_s": compile_s, "train_s": train_s, "seed_steps_per_s": seed_steps_per_s},
             "buffer_bytes": program.buffer_bytes(),
-            "device": str(jax.devices()[0]),
+            "device": str(layout.mesh.devices.ravel()[0]),
+            "devices": [str(d) for d in layout.mesh.devices.ravel()],
+            "seeds_per_device": layout.seeds_per_device,
+            "padding_seeds": layout.padding,
             "versions": _versions(),
             "config": config.to_dict(),
         }
@@ -638,16 +712,15 @@ def run(
         for length in chunk_plan(start_step, config.steps, config.eval_every):
             # TRAIN one chunk (the state is donated: only the returned one is valid)
             tick = time.perf_counter()
-            state, stats = run_chunk(state, jnp.asarray(length, jnp.int32))
-            means = _chunk_means(stats)  # device_get blocks until the chunk is done
+            state, stats = run_chunk(state, program.steps_array(length))
+            means = _chunk_means(program.host_seeds(stats))  # the gather blocks until the chunk is done
             elapsed = time.perf_counter() - tick
             train_s += elapsed
             step += length
             seed_steps_per_s = len(seeds) * length / elapsed
 
             # NON-FINITE seeds, reported once with their seed and step
-            failed_step = np.asarray(jax.device_get(state.seeds.failed_step))
-            failed_reason = np.asarray(jax.device_get(state.seeds.failed_reason))
+            failed_step, failed_reason = program.host_seeds((state.seeds.failed_step, state.seeds.failed_reason))
             newly_failed = [i for i, s in enumerate(seeds) if failed_step[i] >= 0 and str(s) not in failed]
             for i in newly_failed:
                 reasons = [name for bit, name in NONFINITE_REASONS.items() if failed_reason[i] & bit]
@@ -657,7 +730,7 @@ def run(
                     "seeds go on" if config.nonfinite == "freeze" else "stopping the run"))
 
             # EVALUATE and LOG
-            returns = np.asarray(jax.device_get(evaluate(state))).mean(axis=1)
+            returns = program.host_seeds(evaluate(state)).mean(axis=1)
             aggregate = logger.log_eval(step, seeds, returns)
             last_iqm = aggregate["iqm"]
             means["failed_step"] = failed_step
@@ -675,7 +748,7 @@ def run(
 
             # CHECKPOINT at the first chunk end past each multiple of checkpoint_every, and at the end
             if step == config.steps or step // config.checkpoint_every > last_checkpoint // config.checkpoint_every:
-                checkpointer.save(step, state, {"train_s": train_s, "failed": failed})
+                checkpointer.save(step, program.host_state(state), {"train_s": train_s, "failed": failed})
                 last_checkpoint = step
 
             status = "finished" if step == config.steps else "running"
@@ -693,4 +766,4 @@ def run(
         status = "finished"
     summary = summarise(step, seed_steps_per_s)
     logger.write_summary(summary)
-    return RunResult(run_dir=run_dir, summary=summary, state=state if keep_state else None)
+    return RunResult(run_dir=run_dir, summary=summary, state=state if keep_state else None, program=program)

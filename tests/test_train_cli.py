@@ -86,8 +86,8 @@ def test_help_lists_tasks_and_algorithms():
     (["--nonfinite", "ignore"], "--nonfinite", "freeze, stop"),
     (["--solver", "exact"], "--solver", "fast"),
     (["--backend", "warp"], "--backend", "mjx"),
-    (["--devices", "0"], "--devices", "at least 1"),
-    (["--devices", "4"], "--devices", "issue 5"),
+    (["--devices", "0"], "--devices", "use a number from 1 to 1"),  # this CPU has one device
+    (["--devices", "4"], "--devices", "has 1 cpu device; use a number from 1 to 1"),
 ])
 def test_bad_value_is_rejected_before_compiling(flags, field, words, monkeypatch, capsys, tmp_path):
     def no_build(*args, **kwargs):

@@ -96,7 +96,7 @@ def shared_program(config: TrainConfig, poison_after: int | None = None):
     identity = config.identity()
     for name in ("steps", "warmup", "checkpoint_every", "keep_checkpoints", "nonfinite"):  # leaves or host-side
         identity.pop(name)
-    key = (json.dumps(identity, sort_keys=True), poison_after)
+    key = (json.dumps(identity, sort_keys=True), config.devices, poison_after)  # devices: not identity, but the mesh
     if key not in _PROGRAMS:
         learner = None if poison_after is None else poisoned(real_learner(config), poison_after)
         _PROGRAMS[key] = make_program(config, learner)
