@@ -15,7 +15,6 @@ What is equal, and how exactly:
   are bitwise reproducible (tests/test_trainer.py), and a checkpoint's arrays move between device
   counts bitwise (checked below).
 """
-import collections
 import csv
 import json
 import os
@@ -28,7 +27,7 @@ import numpy as np
 import pytest
 
 import trainer_fakes as fakes
-from boxd_mjx import checkpoint, trainer
+from boxd_mjx import checkpoint, sharding, trainer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WORKER = os.path.join(ROOT, "tests", "sharding_worker.py")
@@ -157,12 +156,6 @@ print(sharding.make_layout(range(4), 2).describe())
     assert "4 seeds on 2 cpu devices, 2 per device\n" in out.stdout
 
 
-def instructions(hlo_text: str) -> collections.Counter:
-    """(opcode, shape) of every HLO instruction: the program with names, metadata and attributes dropped."""
-    found = re.findall(r"^\s*(?:ROOT )?%\S+ = (.+?) ([a-z][\w\-]*)\(", hlo_text, flags=re.M)
-    return collections.Counter((opcode, shape) for shape, opcode in found)
-
-
 def test_on_one_device_the_sharded_program_is_the_plain_one(tmp_path):
     """On one device the mesh costs nothing: the compiled chunk is the unsharded jit's, instruction
     for instruction (only names and sharding attributes differ)."""
@@ -171,5 +164,5 @@ def test_on_one_device_the_sharded_program_is_the_plain_one(tmp_path):
     sharded = program.compiled()[0].as_text()
     plain = jax.jit(program.chunk_fn, donate_argnums=0, compiler_options=fakes.TEST_JIT_OPTIONS).lower(
         program.abstract_state(), program.steps_array(1)).compile().as_text()
-    assert instructions(sharded) == instructions(plain)
-    assert sum(instructions(plain).values()) > 1000
+    assert sharding.hlo_instructions(sharded) == sharding.hlo_instructions(plain)
+    assert sum(sharding.hlo_instructions(plain).values()) > 1000
