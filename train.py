@@ -49,7 +49,7 @@ def _resume_dir(argv: Sequence[str]) -> Optional[str]:
 
 def parse_args(argv: Optional[Sequence[str]] = None):
     """TrainConfig from the command line. With --resume RUN_DIR, the run's config.json supplies the
-    defaults, so only flags that differ from it are reported as a mismatch."""
+    defaults (except --devices), so only flags that differ from it are reported as a mismatch."""
     import tyro
 
     from boxd_mjx.config import TrainConfig
@@ -61,7 +61,9 @@ def parse_args(argv: Optional[Sequence[str]] = None):
         config_path = os.path.join(resume, "config.json")
         if os.path.exists(config_path):
             with open(config_path) as f:
-                default = TrainConfig.from_dict(json.load(f)).replace(resume=resume)
+                # The device count is the new machine's business: a run written on 4 GPUs resumes on all
+                # the GPUs present unless --devices says otherwise.
+                default = TrainConfig.from_dict(json.load(f)).replace(resume=resume, devices=None)
     description = _description() if any(a in ("-h", "--help") for a in argv) else TrainConfig.__doc__
     return tyro.cli(TrainConfig, args=argv, default=default, description=description)
 

@@ -121,6 +121,16 @@ def test_resume_takes_the_runs_config_and_reports_changed_flags(tmp_path, monkey
     assert "steps: 3000 (checkpoint) vs 6000 (now)" in err
 
 
+def test_resume_does_not_inherit_the_device_count(tmp_path):
+    run_dir = tmp_path / "on_four"
+    os.makedirs(run_dir)
+    saved = C.TrainConfig(task="cartpole-balance", devices=4, out=str(tmp_path), name="on_four")
+    with open(run_dir / "config.json", "w") as f:
+        json.dump(saved.to_dict(), f)
+    assert train.parse_args(["--resume", str(run_dir)]).devices is None  # all devices of this machine
+    assert train.parse_args(["--resume", str(run_dir), "--devices", "1"]).devices == 1
+
+
 def test_parse_seeds():
     assert C.parse_seeds("0-9") == list(range(10))
     assert C.parse_seeds("0,3,7") == [0, 3, 7]
