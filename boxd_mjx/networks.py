@@ -24,11 +24,13 @@ vmap over it.
 """
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -38,13 +40,53 @@ LOG_STD_MIN = -10.0
 LOG_STD_MAX = 2.0
 
 
+def orthogonal(scale: float = 1.0) -> Callable[..., jax.Array]:
+    """`jax.nn.initializers.orthogonal(scale)`'s matrices, computed without LAPACK.
+
+    The same draw (a Gaussian of shape (max(r, c), min(r, c)) from the same key), orthonormalised
+    by Gram-Schmidt with re-orthogonalisation (CGS2) in a loop over the short side. That Q is the
+    sign-corrected Householder Q jax returns (both have diag(R) > 0), to float rounding
+    (tests/test_networks.py). Why not jax's: on the CPU, jaxlib runs a vmapped QR (critics x seeds)
+    as a LAPACK kernel that farms its batch out to XLA's intra-op thread pool and waits; two such
+    kernels running at once (BOXD's two learners) hold both threads of a 2-core machine and
+    deadlock. Measured with jax 0.10.2 on the 2-core box: a 2-seed BOXD-TD3 init never returned.
+    """
+
+    def init(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32) -> jax.Array:
+        if len(shape) < 2:
+            raise ValueError(f"orthogonal init needs a shape of rank >= 2, got {tuple(shape)}")
+        rows, cols = int(np.prod(shape[:-1])), int(shape[-1])
+        z = jax.random.normal(key, (max(rows, cols), min(rows, cols)), dtype)
+        q = _orthonormal_columns(z)
+        q = q.T if rows < cols else q
+        return (scale * q).astype(dtype).reshape(shape)
+
+    return init
+
+
+def _orthonormal_columns(z: jax.Array) -> jax.Array:
+    """Q of z = QR (z tall, full column rank) with diag(R) > 0, by CGS2, full float32 matmuls."""
+    dot = functools.partial(jnp.dot, precision=jax.lax.Precision.HIGHEST)
+    num_cols = z.shape[1]
+    columns = jnp.arange(num_cols)
+
+    def add_column(j, q):
+        v = jax.lax.dynamic_index_in_dim(z, j, axis=1, keepdims=False)
+        earlier = (columns < j).astype(z.dtype)  # q's columns from j on are still zero
+        for _ in range(2):  # the second pass removes what rounding left of the first
+            v = v - dot(q, earlier * dot(q.T, v))
+        return jax.lax.dynamic_update_index_in_dim(q, v / jnp.linalg.norm(v), j, axis=1)
+
+    return jax.lax.fori_loop(0, num_cols, add_column, jnp.zeros_like(z))
+
+
 def _hidden_init() -> Callable[..., jax.Array]:
     # Orthogonal with gain sqrt(2), the ReLU-preserving init the jaxrl learners the paper follows use.
-    return nn.initializers.orthogonal(jnp.sqrt(2.0))
+    return orthogonal(float(np.sqrt(2.0)))
 
 
 def _output_init() -> Callable[..., jax.Array]:
-    return nn.initializers.orthogonal(1.0)
+    return orthogonal(1.0)
 
 
 def dropout(x: jax.Array, rate: jax.Array, uniform_noise: jax.Array) -> jax.Array:
