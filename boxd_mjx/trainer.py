@@ -458,7 +458,10 @@ def make_train(
         with jax.default_matmul_precision(precision):
             num_seeds = seed_ints.shape[0]
             seed_state = SeedState(
-                learner=per_seed(init_learner)(seed_ints),
+                # lax.map, not vmap: one seed's init is then the same program whatever the seed
+                # count, so its weights are bitwise those of a run of that seed alone (a vmapped
+                # init's matmuls may round differently at another batch size).
+                learner=jax.lax.map(init_learner, seed_ints),
                 env=env.reset(per_seed(env_reset_key)(seed_ints)),
                 buffer=per_seed(empty_buffer)(seed_ints),
                 schedule=None if schedule is None else jax.tree_util.tree_map(
