@@ -9,7 +9,9 @@
 #
 # From the project root, with .device/ filled (../shared/device/pack.sh), through the device tool:
 #   run(command="bash benchmarks/gpu_suite.sh", carry=[".device"], timeout_s=600)
-# Budget knobs (seconds): T_ENVS T_BENCH T_PIPE; ITERS (iterations per timed chunk).
+# Budget knobs (seconds): T_ENVS T_BENCH T_PIPE T_SHARD; ITERS (iterations per timed chunk).
+# PARTS picks the pieces (default all four, which no longer fit one 10-minute call):
+#   PARTS="bench"  then  PARTS="envs pipeline sharding"
 set -u
 : "${OUT:=/tmp/gpu_suite_out}"
 mkdir -p "$OUT"
@@ -18,6 +20,9 @@ T_ENVS=${T_ENVS:-65}
 T_BENCH=${T_BENCH:-125}
 T_PIPE=${T_PIPE:-90}
 ITERS=${ITERS:-100}
+T_SHARD=${T_SHARD:-90}
+PARTS=${PARTS:-"envs bench pipeline sharding"}
+has() { case " $PARTS " in *" $1 "*) return 0;; esac; return 1; }
 
 if [ -d .device ] && ls .device/*.whl >/dev/null 2>&1; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .device/*.whl \
@@ -33,22 +38,31 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
   echo "== $(date -Is) $(nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null) / $(nproc) CPUs"
   python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
 
-  for task in cheetah-run humanoid-run; do  # one process per task: envs.bench writes JSON at its end
+  has envs && for task in cheetah-run humanoid-run; do  # one process (and JSON file) per task
     echo "== envs.bench $task"
     timeout -k 5 "$T_ENVS" python3 -m envs.bench --tasks "$task" --solvers fast faithful \
       --batches 1 10 100 1000 --steps 50 --dm-steps 300 --out "$OUT" --tag "$task" || echo "envs.bench $task rc=$?"
   done
 
-  for task in cheetah-run humanoid-run; do
+  has bench && for task in cheetah-run humanoid-run; do
     echo "== boxd_mjx.bench $task"
     timeout -k 5 "$T_BENCH" python3 -m boxd_mjx.bench --tasks "$task" --algo boxd-td3 \
       --backends mujoco mjx --seeds 10 100 --iters "$ITERS" --reps 3 --buffer-size 100000 \
       --out "$OUT/bench_${task}.json" || echo "boxd_mjx.bench $task rc=$?"
   done
 
-  echo "== paper_pipeline"
-  timeout -k 5 "$T_PIPE" python3 benchmarks/paper_pipeline.py --tasks cheetah-run humanoid-run \
-    --procs 1 10 --warmup 50 --steps 300 --out "$OUT/paper_pipeline.json" || echo "paper_pipeline rc=$?"
+  if has pipeline; then
+    echo "== paper_pipeline"
+    timeout -k 5 "$T_PIPE" python3 benchmarks/paper_pipeline.py --tasks cheetah-run humanoid-run \
+      --procs 1 10 --warmup 50 --steps 300 --out "$OUT/paper_pipeline.json" || echo "paper_pipeline rc=$?"
+  fi
+
+  if has sharding; then  # the sharded chunk against plain jit(chunk_fn) on one GPU
+    echo "== boxd_mjx.sharding"
+    timeout -k 5 "$T_SHARD" python3 -m boxd_mjx.sharding --task cheetah-run --algo boxd-td3 --seeds 0-9 \
+      --iters 200 --reps 5 --buffer-size 100000 > "$OUT/sharding_1gpu.json" || echo "sharding rc=$?"
+    cat "$OUT/sharding_1gpu.json"
+  fi
 } 2>&1 | grep -v -i "glfw\|settotalmass\|Failed to import warp\|Failed to import mujoco_warp" | tee -a "$LOG"
 
 echo

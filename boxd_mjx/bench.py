@@ -7,7 +7,7 @@ For each (task, backend, seed count) it builds the trainer's own program (`make_
 `TrainConfig`, warm-up 0 so every iteration acts, steps, stores and updates) and reports:
 
 - `iter_ms`: one full iteration of all seeds: the median over `--reps` timed chunks of `--iters`
-  iterations, after one warm-up chunk; the clock is read after `block_until_ready`;
+  iterations, after two warm-up chunks; the clock is read after `block_until_ready`;
 - `seed_steps_per_s`: seeds x iterations / time;
 - `env_ms`: a scan of act + batched env step (auto-reset included), no store, no update;
 - `update_ms`: a scan of sample + update of every seed on the (filled) buffer, no env;
@@ -82,8 +82,13 @@ def _flops(compiled) -> float | None:
 
 
 def _timed(fn, state, n: int, reps: int) -> tuple[list[float], Any]:
-    """Per-iteration seconds of `reps` calls of fn(state, n) after one warm-up call."""
-    state = jax.block_until_ready(fn(state, n))
+    """Per-iteration seconds of `reps` calls of fn(state, n) after two warm-up calls.
+
+    Two, because the first call's output can carry another sharding than its input (e.g. the
+    trainer's sharded state into a plain jit), and jit compiles again for that; the second warm-up
+    call pays it, so no timed call ever includes a compilation."""
+    for _ in range(2):
+        state = jax.block_until_ready(fn(state, n))
     times = []
     for _ in range(reps):
         tick = time.perf_counter()
@@ -123,7 +128,9 @@ def bench_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, r
     batch_size = config.batch_size
 
     # --- env only: act + batched env step ----------------------------------------------------
-    def env_chunk(carry, k):
+    # Arrays go in as arguments, never closed over: a closed-over buffer or parameter set would be
+    # baked into the executable as a constant (gigabytes at 100 seeds; minutes of compilation).
+    def env_chunk(carry, seeds_learner, k):
         def body(_, c):
             env_state, key = c
             key, act_key = jax.random.split(key)
@@ -138,7 +145,7 @@ def bench_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, r
 
     seeds_learner = seeds_state.learner
     env_jit = jax.jit(env_chunk, compiler_options=compiler_options)
-    env_times, _ = _timed(env_jit, (seeds_state.env, jax.random.PRNGKey(1)), n, reps)
+    env_times, _ = _timed(lambda c, k: env_jit(c, seeds_learner, k), (seeds_state.env, jax.random.PRNGKey(1)), n, reps)
     row["env_ms"] = 1e3 * statistics.median(env_times)
 
     # --- update only: sample + update of every seed -----------------------------------------
@@ -147,7 +154,7 @@ def bench_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, r
         batch = buffer_lib.sample(replay, sample_key, batch_size)
         return learner.update(learner_state, batch, update_key)[0]
 
-    def update_chunk(carry, k):
+    def update_chunk(carry, replay, k):
         def body(_, c):
             learner_state, key = c
             key, sub = jax.random.split(key)
@@ -158,7 +165,7 @@ def bench_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, r
 
     replay = seeds_state.buffer
     update_jit = jax.jit(update_chunk, compiler_options=compiler_options)
-    upd_times, _ = _timed(update_jit, (seeds_learner, jax.random.PRNGKey(2)), n, reps)
+    upd_times, _ = _timed(lambda c, k: update_jit(c, replay, k), (seeds_learner, jax.random.PRNGKey(2)), n, reps)
     row["update_ms"] = 1e3 * statistics.median(upd_times)
 
     def single_update(learner_state, replay, keys):
@@ -198,7 +205,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--backends", nargs="+", default=["mjx", "mujoco"])
     p.add_argument("--seeds", nargs="+", type=int, default=[10])
     p.add_argument("--iters", type=int, default=200, help="iterations per timed chunk")
-    p.add_argument("--reps", type=int, default=3, help="timed chunks (median) after one warm-up chunk")
+    p.add_argument("--reps", type=int, default=3, help="timed chunks (median) after two warm-up chunks")
     p.add_argument("--solver", default="fast")
     p.add_argument("--precision", default="highest", help="matmul precision (the trainer's default)")
     p.add_argument("--buffer-size", type=int, default=100_000)

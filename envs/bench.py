@@ -111,6 +111,8 @@ def device_description() -> dict:
         device_count=jax.device_count(),
         cpu=cpu,
         cpu_count=os.cpu_count(),
+        # A shared machine's other work slows every column alike; record how busy it was.
+        load_average_1m=os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
     )
 
 
@@ -154,10 +156,38 @@ def main(argv: Sequence[str] | None = None) -> dict:
     args = parser.parse_args(argv)
 
     results, dm_results = [], {}
+    now = datetime.datetime.now(datetime.timezone.utc)
+    device = device_description()
+    tag = f"_{args.tag}" if args.tag else ""
+    path = os.path.join(
+        args.out, f"envs_bench_{device['platform']}_{now.strftime('%Y%m%dT%H%M%S')}{tag}.json"
+    )
+    os.makedirs(args.out, exist_ok=True)
+
+    def write() -> dict:
+        # Rewritten after every row, so a run cut short by a time limit keeps what it measured.
+        report = dict(
+            meta=dict(
+                date=now.isoformat(timespec="seconds"),
+                device=device,
+                versions=versions(),
+                argv=list(argv) if argv is not None else sys.argv[1:],
+                steps=args.steps,
+                dm_steps=args.dm_steps,
+            ),
+            mjx=results,
+            dm_control=dm_results,
+        )
+        with open(path + ".tmp", "w") as f:
+            json.dump(report, f, indent=2)
+        os.replace(path + ".tmp", path)
+        return report
+
     for task in args.tasks:
         if not args.no_dm_control:
             dm_results[task] = time_dm_control(task, args.dm_steps)
             print(f"{task} dm_control: {dm_results[task]['steps_per_s']:,.0f} steps/s", flush=True)
+            write()
         for solver in args.solvers:
             env = registry.make(task, solver=parity.parse_solver(solver))
             for batch in args.batches:
@@ -168,30 +198,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
                     f"{row['ms_per_iteration']:.2f} ms/iteration (compile {row['compile_s']} s)",
                     flush=True,
                 )
+                write()
 
-    now = datetime.datetime.now(datetime.timezone.utc)
-    report = dict(
-        meta=dict(
-            date=now.isoformat(timespec="seconds"),
-            device=device_description(),
-            versions=versions(),
-            argv=list(argv) if argv is not None else sys.argv[1:],
-            steps=args.steps,
-            dm_steps=args.dm_steps,
-        ),
-        mjx=results,
-        dm_control=dm_results,
-    )
-    table = format_table(results, dm_results, args.batches)
-    print(table)
-    os.makedirs(args.out, exist_ok=True)
-    device = report["meta"]["device"]
-    tag = f"_{args.tag}" if args.tag else ""
-    path = os.path.join(
-        args.out, f"envs_bench_{device['platform']}_{now.strftime('%Y%m%dT%H%M%S')}{tag}.json"
-    )
-    with open(path, "w") as f:
-        json.dump(report, f, indent=2)
+    report = write()
+    print(format_table(results, dm_results, args.batches))
     print(f"wrote {path}")
     return report
 
