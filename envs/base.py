@@ -37,6 +37,7 @@ import mujoco
 import numpy as np
 from brax.envs import base as brax_base
 from mujoco import mjx
+from mujoco.mjx._src import constraint as mjx_constraint
 
 # dm_control's Environment checks that the control timestep is an integer multiple of the physics
 # timestep with this tolerance (dm_control.rl.control.compute_n_steps).
@@ -183,6 +184,11 @@ class MjxPhysics:
         )
         self._is_rk4 = mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
         self._template = mjx.make_data(self.model)
+        # (plane, capsule) geom pairs that can touch: their contact frames are MuJoCo C's (below).
+        self._plane_capsule = _plane_capsule_pairs(mj_model)
+        if self._plane_capsule and self._is_rk4:
+            # mjx.step runs MJX's own fwd_position, which would skip the frame correction.
+            raise NotImplementedError("RK4 with plane-capsule contacts is not supported")
 
     # -- data construction ------------------------------------------------------------------
 
@@ -203,10 +209,11 @@ class MjxPhysics:
 
     # -- stages -----------------------------------------------------------------------------
 
-    @staticmethod
-    def _position_velocity(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    def _position_velocity(self, m: mjx.Model, d: mjx.Data) -> mjx.Data:
         """mj_step1: position and velocity stages, including their sensors."""
         d = mjx.fwd_position(m, d)
+        if self._plane_capsule:
+            d = _with_c_plane_capsule_frames(m, d, self._plane_capsule)
         d = mjx.sensor_pos(m, d)
         d = mjx.fwd_velocity(m, d)
         return mjx.sensor_vel(m, d)
@@ -249,6 +256,55 @@ class MjxPhysics:
         # of stage calls, written so the loop body is one physics step (one copy to compile).
         substep = lambda d: self._position_velocity(m, self._integrate(m, self._acceleration(m, d)))
         return _repeat(substep, nstep, data)
+
+
+def _plane_capsule_pairs(mj_model: mujoco.MjModel) -> tuple[tuple[int, int], ...]:
+    """(plane, capsule) geom id pairs that pass MuJoCo's contype/conaffinity filter."""
+    no_contacts = mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+    if mj_model.opt.disableflags & int(no_contacts):
+        return ()
+    types = mj_model.geom_type
+    planes = np.flatnonzero(types == mujoco.mjtGeom.mjGEOM_PLANE)
+    capsules = np.flatnonzero(types == mujoco.mjtGeom.mjGEOM_CAPSULE)
+    contype, conaffinity = mj_model.geom_contype, mj_model.geom_conaffinity
+    return tuple(
+        (int(p), int(c))
+        for p in planes
+        for c in capsules
+        if (contype[p] & conaffinity[c]) or (contype[c] & conaffinity[p])
+    )
+
+
+def _with_c_plane_capsule_frames(
+    m: mjx.Model, d: mjx.Data, pairs: tuple[tuple[int, int], ...]
+) -> mjx.Data:
+    """Gives plane-capsule contacts MuJoCo C's tangent frame, then rebuilds the constraints.
+
+    C (mjc_PlaneCapsule + mju_makeFrame) takes the first tangent as the capsule axis made
+    orthogonal to the plane normal. MJX (collision_primitive.plane_capsule) does the same only while
+    that projection has norm >= 0.5, i.e. for capsules more than 30 degrees from the normal; a
+    steeper capsule gets the fixed axis (0, 1, 0). The pyramidal friction cone (dm_control's
+    default) is not rotation invariant, so such a contact (a humanoid foot or a quadruped leg
+    pointing down) pushes differently: one-step velocity errors up to 0.7 (envs/README.md).
+    `make_constraint` runs again on the corrected frames; XLA drops the first, unused, one.
+    """
+    contact = d._impl.contact
+    plane_ids = jnp.asarray([p for p, _ in pairs])
+    capsule_ids = jnp.asarray([c for _, c in pairs])
+    geom = contact.geom
+    is_pair = jnp.any(
+        (geom[:, :1] == plane_ids[None]) & (geom[:, 1:] == capsule_ids[None]), axis=1
+    )
+    normal = contact.frame[:, 0]
+    axis = d.geom_xmat[geom[:, 1], :, 2]
+    tangent = axis - normal * jnp.sum(normal * axis, axis=-1, keepdims=True)
+    norm = jnp.linalg.norm(tangent, axis=-1, keepdims=True)
+    # A capsule exactly along the normal has no projected axis; keep MJX's fallback there.
+    use = is_pair[:, None] & (norm > 1e-6)
+    tangent = jnp.where(use, tangent / jnp.where(use, norm, 1.0), contact.frame[:, 1])
+    frame = jnp.stack([normal, tangent, jnp.cross(normal, tangent)], axis=1)
+    d = d.tree_replace({"_impl.contact.frame": frame})
+    return mjx_constraint.make_constraint(m, d)
 
 
 def _repeat(fn: Callable[[Any], Any], n: int, x: Any) -> Any:

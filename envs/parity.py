@@ -3,13 +3,16 @@
 - `rollout_parity`: run dm_control with random actions; at every state compare
   `from_dm_control(env, physics)` (obs, reward) with dm_control's time step, and, given a jitted
   `step`, our one control step against dm_control's from the same state with the same action.
-- `initial_obs_ours` / `initial_obs_dm_control` + `two_sample_tests`: per-dimension KS tests of
-  reset observations with Holm's multiplicity correction.
+- `initial_states_dm_control` + `two_sample_tests`: per-dimension KS tests of reset observations
+  and qpos (a randomised joint may not show in the observation) with Holm's multiplicity
+  correction.
 
 `python -m envs.parity` prints the one-step table (median / max error per task and solver setting)
 that envs/README.md quotes, e.g.
 
     python -m envs.parity --tasks cheetah-run --solvers fast faithful --seeds 0 1 2 --steps 200
+
+and, with `--distributions`, the initial-state test's outcome per task.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.stats
 
-from envs import registry
+from envs import registry, wrappers
 from envs.base import SolverSetting
 
 # Absolute-or-relative error: |ours - ref| / (1 + |ref|), the form of the issue's obs criterion.
@@ -105,17 +108,33 @@ def rollout_parity(
 # ---------------------------------------------------------------------------------------------
 
 
-def initial_obs_ours(env, n: int, seed: int, reset_fn: Callable | None = None) -> np.ndarray:
-    """(n, obs_dim) reset observations from n independent keys (one vmapped reset)."""
-    keys = jax.random.split(jax.random.PRNGKey(seed), n)
-    reset_fn = reset_fn or jax.jit(jax.vmap(env.reset))
-    return np.asarray(reset_fn(keys).obs, np.float64)
+# The initial-state test (tests/test_envs_distribution.py) and `--distributions` use these.
+DISTRIBUTION_ALPHA = 0.01  # family-wise error rate per task
+# Resets per side. At this size KS (Holm over 10-160 dims) detects a CDF gap of about 0.2; a
+# uniform range widened 1.5 times opens a gap of 0.33. Kept small: a cheetah reset is 200 steps.
+DISTRIBUTION_SAMPLES = 200
+DISTRIBUTION_SEED = 2
+WRONG_RANGE_SCALE = 1.5
 
 
-def initial_obs_dm_control(name: str, n: int, seed: int) -> np.ndarray:
-    """(n, obs_dim) observations of n successive dm_control resets."""
+def initial_states_ours(env, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n, obs_dim) observations and (n, nq) qpos of the wrapped, batched reset of n keys.
+
+    The keys are `split(PRNGKey(seed), n)`, the ones the test draws in batches of 8.
+    """
+    reset = jax.jit(wrappers.wrap(env, batched=True).reset)
+    state = reset(jax.random.split(jax.random.PRNGKey(seed), n))
+    return np.asarray(state.obs, np.float64), np.asarray(state.pipeline_state.qpos, np.float64)
+
+
+def initial_states_dm_control(name: str, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n, obs_dim) observations and (n, nq) `physics.data.qpos` of n dm_control resets."""
     dm_env = load_dm_control(name, seed)
-    return np.stack([flat_dm_observation(dm_env.reset().observation) for _ in range(n)])
+    obs, qpos = [], []
+    for _ in range(n):
+        obs.append(flat_dm_observation(dm_env.reset().observation))
+        qpos.append(np.array(dm_env.physics.data.qpos, np.float64))
+    return np.stack(obs), np.stack(qpos)
 
 
 @dataclasses.dataclass
@@ -123,6 +142,7 @@ class TwoSampleResult:
     p_values: np.ndarray  # raw per-dimension KS p-values
     adjusted: np.ndarray  # Holm-adjusted p-values
     rejected: np.ndarray  # bool per dimension, at family-wise level alpha
+    tested: np.ndarray  # bool per dimension: False where both samples are one constant
 
     @property
     def any_rejected(self) -> bool:
@@ -140,20 +160,56 @@ def holm(p_values: np.ndarray) -> np.ndarray:
     return adjusted
 
 
-def two_sample_tests(ours: np.ndarray, ref: np.ndarray, alpha: float = 0.01) -> TwoSampleResult:
+def two_sample_tests(
+    ours: np.ndarray, ref: np.ndarray, alpha: float = 0.01, atol: float = 1e-4
+) -> TwoSampleResult:
     """Per-dimension two-sample Kolmogorov-Smirnov tests, Holm-corrected at level `alpha`.
 
-    A dimension that is constant and equal in both samples (e.g. zero initial velocity) is a
-    perfect match (p = 1); KS is not defined usefully there.
+    A dimension on which every value of both samples lies within `atol * (1 + |c|)` of one
+    constant c (dm_control's median) is a match (p = 1): KS would compare rounding noise there.
+    E.g. a free-falling quadruped's accelerometer and toe force sensors read 0 after reset, as
+    1e-15 in float64 and 1e-7 in float32. The bound is the observation parity criterion.
     """
     p_values = np.ones(ours.shape[1])
+    tested = np.zeros(ours.shape[1], bool)
     for i in range(ours.shape[1]):
         a, b = ours[:, i], ref[:, i]
-        if np.ptp(a) == 0 and np.ptp(b) == 0 and np.allclose(a[0], b[0], atol=1e-6):
+        centre = np.median(b)
+        bound = atol * (1.0 + abs(centre))
+        if max(np.max(np.abs(a - centre)), np.max(np.abs(b - centre))) <= bound:
             continue
+        tested[i] = True
         p_values[i] = scipy.stats.ks_2samp(a, b).pvalue
-    adjusted = holm(p_values)
-    return TwoSampleResult(p_values, adjusted, adjusted < alpha)
+    adjusted = np.ones_like(p_values)
+    if np.any(tested):  # the family is the tested dimensions
+        adjusted[tested] = holm(p_values[tested])
+    return TwoSampleResult(p_values, adjusted, adjusted < alpha, tested)
+
+
+def distribution_check(
+    ours: np.ndarray,
+    ref: np.ndarray,
+    alpha: float = DISTRIBUTION_ALPHA,
+    wrong_range_scale: float = WRONG_RANGE_SCALE,
+) -> dict:
+    """The test and its two negative controls on (n, dims) samples of ours and dm_control's.
+
+    Controls: our sample widened `wrong_range_scale` times about dm_control's mean (a wrong
+    range), and our first sample repeated n times (no randomisation); both must be rejected.
+    """
+    result = two_sample_tests(ours, ref, alpha)
+    centre = np.mean(ref, axis=0)
+    wrong_range = centre + wrong_range_scale * (ours - centre)
+    not_random = np.repeat(ours[:1], len(ours), axis=0)
+    return dict(
+        dims=int(ours.shape[1]),
+        tested_dims=int(np.sum(result.tested)),
+        rejected=np.flatnonzero(result.rejected).tolist(),
+        worst_dim=int(np.argmin(result.adjusted)),
+        min_adjusted_p=float(np.min(result.adjusted)),
+        wrong_range_rejected=two_sample_tests(wrong_range, ref, alpha).any_rejected,
+        not_random_rejected=two_sample_tests(not_random, ref, alpha).any_rejected,
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -212,6 +268,39 @@ def _format_row(row: dict) -> str:
     )
 
 
+def distribution_table(tasks: Sequence[str], n: int, seed: int) -> list[dict]:
+    """`distribution_check` per task on n resets of ours and of dm_control's (obs, then qpos)."""
+    rows = []
+    for name in tasks:
+        start = time.time()
+        env = registry.make(name)
+        ours = np.concatenate(initial_states_ours(env, n, seed), axis=1)
+        ref = np.concatenate(initial_states_dm_control(name, n, seed), axis=1)
+        row = dict(task=name, samples=n, obs_dims=env.observation_size, nq=env.mj_model.nq)
+        row.update(distribution_check(ours, ref), seconds=time.time() - start)
+        rows.append(row)
+        print(_format_distribution_row(rows[-1]), flush=True)
+    return rows
+
+
+_DISTRIBUTION_HEADER = (
+    "| task | dims (obs + qpos) | tested | min Holm p | rejected | wider range rejected "
+    "| no randomisation rejected |\n|---|---|---|---|---|---|---|"
+)
+
+
+def _format_distribution_row(row: dict) -> str:
+    dim = row["worst_dim"]
+    worst = f"obs {dim}" if dim < row["obs_dims"] else f"qpos {dim - row['obs_dims']}"
+    yes_no = {True: "yes", False: "**no**"}
+    return (
+        f"| {row['task']} | {row['dims']} ({row['obs_dims']} + {row['nq']}) "
+        f"| {row['tested_dims']} | {row['min_adjusted_p']:.2g} ({worst}) "
+        f"| {len(row['rejected']) or 'none'} | {yes_no[row['wrong_range_rejected']]} "
+        f"| {yes_no[row['not_random_rejected']]} |"
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", nargs="+", default=list(registry.available_tasks()))
@@ -221,13 +310,25 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=200, help="control steps per seed")
     parser.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    parser.add_argument(
+        "--distributions",
+        action="store_true",
+        help=f"instead, the initial-state test per task ({DISTRIBUTION_SAMPLES} resets a side, "
+        f"seed {DISTRIBUTION_SEED}, as in tests/test_envs_distribution.py)",
+    )
     args = parser.parse_args(argv)
-    print(_HEADER)
-    rows = one_step_table(args.tasks, args.solvers, args.seeds, args.steps)
+    meta = dict(date=datetime.datetime.now().isoformat(), device=str(jax.devices()[0]))
+    if args.distributions:
+        print(_DISTRIBUTION_HEADER)
+        rows = distribution_table(args.tasks, DISTRIBUTION_SAMPLES, DISTRIBUTION_SEED)
+        report = dict(meta=meta, samples=DISTRIBUTION_SAMPLES, seed=DISTRIBUTION_SEED, rows=rows)
+    else:
+        print(_HEADER)
+        rows = one_step_table(args.tasks, args.solvers, args.seeds, args.steps)
+        report = dict(meta=meta, seeds=args.seeds, steps=args.steps, rows=rows)
     if args.json:
         with open(args.json, "w") as f:
-            meta = dict(date=datetime.datetime.now().isoformat(), device=str(jax.devices()[0]))
-            json.dump(dict(meta=meta, seeds=args.seeds, steps=args.steps, rows=rows), f, indent=2)
+            json.dump(report, f, indent=2)
 
 
 if __name__ == "__main__":

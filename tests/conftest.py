@@ -113,15 +113,17 @@ class EnvHandle:
     def batch_keys(self, seed: int):
         return jax.random.split(jax.random.PRNGKey(seed), ENV_TEST_BATCH)
 
-    def initial_obs(self, n: int, seed: int):
-        """(n, obs_dim) float64 reset observations from n independent keys."""
+    def initial_states(self, n: int, seed: int):
+        """(n, obs_dim) reset observations and (n, nq) qpos, float64, from n independent keys."""
         import numpy as np
 
         calls = -(-n // ENV_TEST_BATCH)
         keys = jax.random.split(jax.random.PRNGKey(seed), calls * ENV_TEST_BATCH)
         keys = keys.reshape(calls, ENV_TEST_BATCH, -1)
-        obs = [np.asarray(self.wrapped_reset(k).obs, np.float64) for k in keys]
-        return np.concatenate(obs)[:n]
+        states = [self.wrapped_reset(k) for k in keys]
+        obs = np.concatenate([np.asarray(s.obs, np.float64) for s in states])[:n]
+        qpos = np.concatenate([np.asarray(s.pipeline_state.qpos, np.float64) for s in states])[:n]
+        return obs, qpos
 
 
 @functools.lru_cache(maxsize=None)

@@ -1,50 +1,47 @@
-"""Initial-state distributions: many resets of ours against dm_control's, per obs dimension.
+"""Initial-state distributions: many resets of ours against dm_control's, per dimension.
 
-Two-sample Kolmogorov-Smirnov tests per observation dimension, Holm-corrected at family-wise level
-ALPHA. Negative controls on the same samples show the test has power: a sample scaled by 1.5 (a
-wrong range) and a sample with the randomisation removed must both be rejected.
+Two-sample Kolmogorov-Smirnov tests per observation dimension and per qpos entry (dm_control's
+`physics.data.qpos` after reset; a randomised joint need not show in the observation, e.g. a root
+position), Holm-corrected over all of them together at family-wise level 0.01. Negative controls
+on the same samples show the test has power: a sample scaled by 1.5 (a wrong range) and a sample
+with the randomisation removed must both be rejected. Level, sample size and seed:
+`envs.parity.DISTRIBUTION_*`; `python -m envs.parity --distributions` prints the same checks.
 """
 
 import numpy as np
-import pytest
 
 from envs import parity
 
-ALPHA = 0.01  # family-wise error rate per task
-# Resets per side. At this size KS (Holm over ~20 dims) detects a CDF gap of about 0.2; a uniform
-# range widened 1.5 times opens a gap of 0.33. Kept small: a cheetah reset is 200 physics steps.
-N_SAMPLES = 200
-WRONG_RANGE_SCALE = 1.5
-
-
-_SAMPLES = {}  # name -> (ours, dm_control), shared by the two tests of a task
+_SAMPLES = {}  # name -> (ours, dm_control, dimension labels), shared by the two tests of a task
 
 
 def _samples(name, handle):
+    """(n, obs_dim + nq) arrays: each reset's observation, then its qpos."""
     if name not in _SAMPLES:
+        n, seed = parity.DISTRIBUTION_SAMPLES, parity.DISTRIBUTION_SEED
         # The wrapped, batched reset is the one the smoke tests compile.
-        ours = handle.initial_obs(N_SAMPLES, seed=2)
-        _SAMPLES[name] = ours, parity.initial_obs_dm_control(name, N_SAMPLES, seed=2)
+        ours = np.concatenate(handle.initial_states(n, seed), axis=1)
+        ref = np.concatenate(parity.initial_states_dm_control(name, n, seed), axis=1)
+        nq = handle.env.mj_model.nq
+        labels = [f"obs {i}" for i in range(ours.shape[1] - nq)] + [f"qpos {i}" for i in range(nq)]
+        _SAMPLES[name] = ours, ref, labels
     return _SAMPLES[name]
 
 
 def test_initial_state_distribution_matches(dmc_task, env_handle):
-    ours, ref = _samples(dmc_task, env_handle(dmc_task))
-    result = parity.two_sample_tests(ours, ref, ALPHA)
-    worst = int(np.argmin(result.adjusted))
-    assert not result.any_rejected, (
-        f"{dmc_task}: obs dims {np.flatnonzero(result.rejected).tolist()} differ; "
-        f"dim {worst}: Holm p={result.adjusted[worst]:.1e}"
+    ours, ref, labels = _samples(dmc_task, env_handle(dmc_task))
+    check = parity.distribution_check(ours, ref)
+    assert not check["rejected"], (
+        f"{dmc_task}: {[labels[i] for i in check['rejected']]} differ; "
+        f"{labels[check['worst_dim']]}: Holm p={check['min_adjusted_p']:.1e}"
     )
 
 
 def test_distribution_test_catches_wrong_range_and_missing_randomisation(dmc_task, env_handle):
-    ours, ref = _samples(dmc_task, env_handle(dmc_task))
-    centre = np.mean(ref, axis=0)
-    wrong_range = centre + WRONG_RANGE_SCALE * (ours - centre)
-    assert parity.two_sample_tests(wrong_range, ref, ALPHA).any_rejected
-    not_random = np.repeat(ours[:1], len(ours), axis=0)
-    assert parity.two_sample_tests(not_random, ref, ALPHA).any_rejected
+    ours, ref, _ = _samples(dmc_task, env_handle(dmc_task))
+    check = parity.distribution_check(ours, ref)
+    assert check["wrong_range_rejected"]
+    assert check["not_random_rejected"]
 
 
 def test_holm_correction():

@@ -98,6 +98,10 @@ def test_raw_env_actions_are_clipped(dmc_task, env_handle):
     env = handle.env
     state = jax.jit(env.reset)(jax.random.PRNGKey(3))
     action = jnp.linspace(-3.0, 3.0, env.action_size)
-    wild, clipped = handle.step(state, action), handle.step(state, jnp.clip(action, -1, 1))
+    # The ctrlrange, not [-1, 1]: quadruped's lift actuators go to 1.1, its yaw ones to 0.8.
+    limited = env.mj_model.actuator_ctrllimited.astype(bool)
+    low, high = np.where(limited[:, None], env.mj_model.actuator_ctrlrange, [-np.inf, np.inf]).T
+    in_range = jnp.clip(action, low, high)
+    wild, clipped = handle.step(state, action), handle.step(state, in_range)
     np.testing.assert_array_equal(wild.obs, clipped.obs)
-    np.testing.assert_array_equal(wild.pipeline_state.ctrl, jnp.clip(action, -1, 1))
+    np.testing.assert_array_equal(wild.pipeline_state.ctrl, in_range)
