@@ -24,7 +24,13 @@ DYNAMICS_STEPS = 40  # per seed for the one-step check (one jitted step per stat
 # control step from a dm_control state. float32 MJX against float64 C sits near 1e-6..1e-4;
 # the bound leaves room over the maxima measured in envs/README.md. Tasks not listed use DEFAULT.
 DEFAULT_DYNAMICS_TOLERANCE = 1e-3
-DYNAMICS_TOLERANCE = {}
+# humanoid: 2.8e-3 on 1 of 600 states (envs/README.md) from float32 arithmetic in the contact
+# solve; float64 MJX gives at most 2.7e-4 on the same states.
+DYNAMICS_TOLERANCE = {
+    (f"humanoid-{task}", solver): 5e-3
+    for task in ("stand", "walk", "run")
+    for solver in ("fast", "faithful")
+}
 
 
 def test_obs_and_reward_parity(dmc_task, env_handle):
