@@ -361,6 +361,9 @@ class DMCEnv(brax_base.Env):
         self._ctrl_upper = jnp.asarray(np.where(limited, upper, np.inf), jnp.float32)
         self._setup()
         self._observe_jit = jax.jit(self._observe)
+        bind = getattr(self._physics, "bind", None)  # a backend that needs the task (host.py)
+        if bind is not None:
+            bind(self)
 
     # -- hooks for subclasses ---------------------------------------------------------------
 

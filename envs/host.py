@@ -25,8 +25,13 @@ Step semantics (dm_control's legacy `Physics.step(n)`, non-RK4): for each env th
 The state crosses the callback in float32 (the device's dtype), so consecutive steps differ from
 a float64-throughout dm_control run only by that rounding of the state once per control step.
 
-Contacts and constraint rows (`data._impl.contact`, `efc_*`, `ncon`) are NOT returned: they keep
-the template's values. No task reads them after reset.
+Only what is read crosses back. When the env binds itself (`DMCEnv.__init__` calls `bind`), the
+backend traces the task's observation and reward code once and returns, of `OUTPUT_FIELDS`, only
+the fields that code reads, plus the integration state (`STATE_FIELDS`). Every other field of the
+returned `mjx.Data` keeps the template's (reset-time) value: contacts, constraint rows and, e.g.,
+`cvel` on a task whose obs and reward do not read it. Inputs and outputs each cross as one packed
+float32 array per env, so a step is one device-to-host and one host-to-device copy, whatever the
+number of fields.
 
 Reset. `DMCEnv.reset` and the tasks' `_initialize_episode` run unchanged: the rejection-sampling
 tasks (finger, humanoid, quadruped) test contacts with `mjx.kinematics`/`mjx.collision` on the MJX
@@ -42,7 +47,6 @@ from __future__ import annotations
 import concurrent.futures
 import functools
 import os
-import sys
 import threading
 from typing import Sequence
 
@@ -71,6 +75,9 @@ OUTPUT_FIELDS: tuple[str, ...] = (
     "_impl.cfrc_ext", "_impl.cacc", "_impl.cfrc_int",
 )
 
+# Always returned: what the next step's inputs and the time limit are made of.
+STATE_FIELDS: tuple[str, ...] = ("qpos", "qvel", "act", "qacc_warmstart", "time")
+
 _SIZES = ("nq", "nv", "na", "nu", "nbody", "ngeom", "nsite", "nsensordata", "nmocap", "ncam")
 
 
@@ -89,19 +96,6 @@ def _get(data, field: str):
     if field.startswith("_impl."):
         return getattr(data._impl, field[len("_impl."):], None)
     return getattr(data, field, None)
-
-
-def _constructing_env():
-    """The `DMCEnv` whose `__init__` is building this backend (it passes only its MjModel)."""
-    frame = sys._getframe(2)
-    for _ in range(4):
-        if frame is None:
-            break
-        obj = frame.f_locals.get("self")
-        if isinstance(obj, base.DMCEnv):
-            return obj
-        frame = frame.f_back
-    return None
 
 
 def faithful_host_model(env: base.DMCEnv) -> mujoco.MjModel:
@@ -164,32 +158,48 @@ class MujocoPhysics:
     ):
         self.mj_model = mj_model  # the env's (MJX-edited, solver-set) model, for MJX-side resets
         self.model = mjx.put_model(mj_model)
-        if host_model is None:
-            env = _constructing_env()
-            host_model = faithful_host_model(env) if env is not None else _copy_model(mj_model)
+        self._template = mjx.make_data(self.model)
+        self._threads = threads or default_threads()
+        self._set_host_model(host_model if host_model is not None else _copy_model(mj_model))
+        self._set_outputs(OUTPUT_FIELDS)
+
+    def bind(self, env: base.DMCEnv) -> None:
+        """Called by the env at the end of its __init__: step dm_control's unedited model with its
+        own solver, and return only what the env's observation and reward read."""
+        self._set_host_model(faithful_host_model(env))
+        info = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).info
+        read = fields_read(lambda data: env._observe(data, info), self._template, self._outputs)
+        self._set_outputs(tuple(f for f in self._outputs if f in STATE_FIELDS or f in read))
+
+    def _set_host_model(self, host_model: mujoco.MjModel) -> None:
         for size in _SIZES:
-            if getattr(host_model, size) != getattr(mj_model, size):
+            if getattr(host_model, size) != getattr(self.mj_model, size):
                 raise ValueError(
                     f"host model and MJX model differ in {size}: "
-                    f"{getattr(host_model, size)} vs {getattr(mj_model, size)}"
+                    f"{getattr(host_model, size)} vs {getattr(self.mj_model, size)}"
                 )
         self.host_model = host_model
         self._is_rk4 = host_model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
-        self._template = mjx.make_data(self.model)
-        self._pool = _HostPool(host_model, threads or default_threads())
+        self._pool = _HostPool(host_model, self._threads)
         probe = mujoco.MjData(host_model)
         self._inputs = tuple(
             f for f in INPUT_FIELDS if _get(self._template, f) is not None and hasattr(probe, f)
         )
+        self._in_layout = _layout(self._template, self._inputs)
+
+    def _set_outputs(self, fields: Sequence[str]) -> None:
+        probe = mujoco.MjData(self.host_model)
         self._outputs = tuple(
-            f for f in OUTPUT_FIELDS
+            f for f in fields
             if _get(self._template, f) is not None and hasattr(probe, f.split(".")[-1])
             and np.size(_get(self._template, f)) == np.size(getattr(probe, f.split(".")[-1]))
         )
-        self._out_specs = tuple(
-            jax.ShapeDtypeStruct(np.shape(_get(self._template, f)), _get(self._template, f).dtype)
-            for f in self._outputs
-        )
+        self._out_layout = _layout(self._template, self._outputs)
+
+    @property
+    def output_fields(self) -> tuple[str, ...]:
+        """The mjx.Data fields a step or forward writes; the others keep the template's values."""
+        return self._outputs
 
     # -- data construction (as MjxPhysics) --------------------------------------------------
 
@@ -215,10 +225,15 @@ class MujocoPhysics:
     # -- the callback -----------------------------------------------------------------------
 
     def _call(self, data: mjx.Data, host_fn) -> mjx.Data:
-        inputs = [jnp.asarray(_get(data, f)) for f in self._inputs]
-        outputs = jax.pure_callback(host_fn, self._out_specs, *inputs, vmap_method="broadcast_all")
+        packed = jnp.concatenate(
+            [jnp.ravel(_get(data, f)).astype(jnp.float32) for f in self._inputs]
+        )
+        spec = jax.ShapeDtypeStruct((self._out_layout.size,), jnp.float32)
+        flat = jax.pure_callback(host_fn, spec, packed, vmap_method="broadcast_all")
         top, impl = {}, {}
-        for f, value in zip(self._outputs, outputs):
+        for f, (a, b) in zip(self._outputs, self._out_layout.bounds):
+            t = _get(self._template, f)
+            value = flat[..., a:b].reshape(flat.shape[:-1] + t.shape).astype(t.dtype)
             if f.startswith("_impl."):
                 impl[f[len("_impl."):]] = value
             else:
@@ -227,31 +242,27 @@ class MujocoPhysics:
             top["_impl"] = data._impl.replace(**impl)
         return data.replace(**top)
 
-    def _host(self, *arrays, mode: str, nstep: int, actuation: bool):
-        """Runs on the host: arrays are the input fields with any leading batch shape."""
-        arrays = [np.asarray(a) for a in arrays]
-        t_index = self._inputs.index("time")
-        batch_shape = arrays[t_index].shape  # time is a scalar per env
+    def _host(self, packed, *, mode: str, nstep: int, actuation: bool):
+        """Runs on the host: `packed` is [*batch, inputs] float32; returns [*batch, outputs]."""
+        packed = np.asarray(packed)
+        batch_shape = packed.shape[:-1]
         n = int(np.prod(batch_shape, dtype=np.int64))
-        flat_in = [
-            a.reshape((n,) + np.shape(_get(self._template, f))).reshape(n, -1) if a.size else a.reshape(n, 0)
-            for f, a in zip(self._inputs, arrays)
-        ]
-        out = [np.empty((n, int(np.prod(s.shape, dtype=np.int64))), np.float64) for s in self._out_specs]
+        flat_in = packed.reshape(n, -1).astype(np.float64)
+        out = np.empty((n, self._out_layout.size), np.float64)
         pool = self._pool
         m = pool.model if actuation else pool.model_no_actuation
-        inputs, outputs = self._inputs, self._outputs
-        out_attr = [f.split(".")[-1] for f in outputs]
+        setters = [(f, a, b) for f, (a, b) in zip(self._inputs, self._in_layout.bounds) if b > a]
+        getters = [(f.split(".")[-1], a, b) for f, (a, b) in zip(self._outputs, self._out_layout.bounds)]
         rk4 = self._is_rk4
 
         def run(start: int, stop: int) -> None:
             for i in range(start, stop):
-                d = pool.datas[i]
-                for f, a in zip(inputs, flat_in):
+                d, row, dst = pool.datas[i], flat_in[i], out[i]
+                for f, a, b in setters:
                     if f == "time":
-                        d.time = float(a[i, 0])
-                    elif a.shape[1]:
-                        getattr(d, f).flat[:] = a[i]
+                        d.time = row[a]
+                    else:
+                        getattr(d, f).flat[:] = row[a:b]
                 if mode == "forward":
                     mujoco.mj_forward(m, d)
                 elif rk4:
@@ -264,16 +275,60 @@ class MujocoPhysics:
                     for _ in range(nstep - 1):
                         mujoco.mj_step(m, d)
                     mujoco.mj_step1(m, d)
-                for k, attr in enumerate(out_attr):
+                for attr, a, b in getters:
                     if attr == "time":
-                        out[k][i, 0] = d.time
-                    elif out[k].shape[1]:
-                        out[k][i] = np.ravel(getattr(d, attr))
+                        dst[a] = d.time
+                    else:
+                        dst[a:b] = getattr(d, attr).flat
 
         pool.map(run, n)
-        return tuple(
-            o.astype(s.dtype).reshape(batch_shape + s.shape) for o, s in zip(out, self._out_specs)
-        )
+        return out.astype(np.float32).reshape(batch_shape + (self._out_layout.size,))
 
 
-__all__ = ["INPUT_FIELDS", "OUTPUT_FIELDS", "MujocoPhysics", "default_threads", "faithful_host_model"]
+class _Layout:
+    """Where each field lives in a packed per-env float32 vector."""
+
+    def __init__(self, sizes: Sequence[int]):
+        ends = np.cumsum([0, *sizes])
+        self.bounds = tuple((int(a), int(b)) for a, b in zip(ends[:-1], ends[1:]))
+        self.size = int(ends[-1])
+
+
+def _layout(template: mjx.Data, fields: Sequence[str]) -> _Layout:
+    return _Layout([int(np.size(_get(template, f))) for f in fields])
+
+
+def fields_read(fn, template: mjx.Data, candidates: Sequence[str]) -> frozenset[str]:
+    """The `candidates` (mjx.Data field names) whose values `fn(data)` depends on.
+
+    Traces fn once with each candidate field as an input and walks the jaxpr backwards from its
+    outputs; an equation with a nested jaxpr (cond, pjit, ...) counts as reading all its inputs.
+    """
+    candidates = tuple(candidates)
+
+    def with_fields(*values):
+        top, impl = {}, {}
+        for f, v in zip(candidates, values):
+            if f.startswith("_impl."):
+                impl[f[len("_impl."):]] = v
+            else:
+                top[f] = v
+        data = template
+        if impl:
+            top["_impl"] = template._impl.replace(**impl)
+        return fn(data.replace(**top))
+
+    closed = jax.make_jaxpr(with_fields)(*[_get(template, f) for f in candidates])
+    jaxpr = closed.jaxpr
+    is_var = lambda v: not hasattr(v, "val")  # Literals carry .val; Vars do not
+    live = {v for v in jaxpr.outvars if is_var(v)}
+    for eqn in reversed(jaxpr.eqns):
+        if any(v in live for v in eqn.outvars):
+            live.update(v for v in eqn.invars if is_var(v))
+    return frozenset(f for f, v in zip(candidates, jaxpr.invars) if v in live)
+
+
+__all__ = [
+    "INPUT_FIELDS", "OUTPUT_FIELDS", "STATE_FIELDS", "MujocoPhysics", "default_threads",
+    "faithful_host_model", "fields_read",
+]

@@ -39,14 +39,24 @@ def _round_state_to_float32(physics) -> None:
     mujoco.mj_step1(physics.model.ptr, d)
 
 
-@pytest.mark.slow  # failed in the last pre-stop CPU run, not yet diagnosed (see issue note)
 def test_registered():
     assert "mujoco" in envs.base.BACKENDS
     env = envs.make("cheetah-run", backend="mujoco")
     assert env.backend == "mujoco"
     # dm_control's own solver options on the host, whatever MJX solver the env uses.
     assert env._physics.host_model.opt.iterations == 100
-    assert env.mj_model.opt.iterations == 4
+    assert env.mj_model.opt.iterations == envs.base.SOLVER_SETTINGS["fast"].iterations
+    # Only what cheetah's obs and reward read comes back, plus the integration state.
+    assert set(env._physics.output_fields) == set(envs.host.STATE_FIELDS) | {"sensordata"}
+
+
+def test_fields_read_follows_the_dependencies():
+    env = envs.make("cheetah-run", backend="mujoco")
+    template = env._physics.make_data()
+    read = envs.host.fields_read(lambda d: d.xpos[1, 0] * 2.0 + d.qvel.sum(), template, ("xpos", "qvel", "xmat", "cvel"))
+    assert read == {"xpos", "qvel"}
+    read = envs.host.fields_read(lambda d: jnp.where(d.time > 0, d.qpos[0], 1.0), template, ("qpos", "time", "xmat"))
+    assert read == {"qpos", "time"}
 
 
 def test_step_matches_dm_control(case):
