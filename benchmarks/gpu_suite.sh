@@ -9,7 +9,8 @@
 #
 # From the project root, with .device/ filled (../shared/device/pack.sh), through the device tool:
 #   run(command="bash benchmarks/gpu_suite.sh", carry=[".device"], timeout_s=600)
-# Budget knobs (seconds): T_ENVS T_BENCH T_PIPE T_SHARD; ITERS (iterations per timed chunk).
+# Budget knobs (seconds): T_ENVS T_BENCH T_PIPE T_SHARD; ITERS (iterations per timed chunk);
+# BENCH_CASES, SEEDS (boxd_mjx.bench), ENV_TASKS, ENV_BATCHES (envs.bench).
 # PARTS picks the pieces (default all four, which no longer fit one 10-minute call):
 #   PARTS="bench"  then  PARTS="envs pipeline sharding"
 set -u
@@ -38,16 +39,12 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
   echo "== $(date -Is) $(nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null) / $(nproc) CPUs"
   python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
 
-  has envs && for task in cheetah-run humanoid-run; do  # one process (and JSON file) per task
-    echo "== envs.bench $task"
-    timeout -k 5 "$T_ENVS" python3 -m envs.bench --tasks "$task" --solvers fast faithful \
-      --batches 1 10 100 1000 --steps 50 --dm-steps 300 --out "$OUT" --tag "$task" || echo "envs.bench $task rc=$?"
-  done
-
-  has bench && for task in cheetah-run humanoid-run; do
-    echo "== boxd_mjx.bench $task"
-    timeout -k 5 "$T_BENCH" python3 -m boxd_mjx.bench --tasks "$task" --algo boxd-td3 \
-      --backends mujoco mjx --seeds 10 100 --iters "$ITERS" --reps 3 --buffer-size 100000 \
+  # BENCH_CASES: "task:backend,backend[:T]" words; T is that task's time limit (default T_BENCH).
+  has bench && for case in ${BENCH_CASES:-cheetah-run:mujoco,mjx humanoid-run:mujoco,mjx}; do
+    IFS=: read -r task backends limit <<<"$case"
+    echo "== boxd_mjx.bench $task (${backends})"
+    timeout -k 5 "${limit:-$T_BENCH}" python3 -m boxd_mjx.bench --tasks "$task" --algo boxd-td3 \
+      --backends ${backends//,/ } --seeds ${SEEDS:-10 100} --iters "$ITERS" --reps 3 --buffer-size 100000 \
       --out "$OUT/bench_${task}.json" || echo "boxd_mjx.bench $task rc=$?"
   done
 
@@ -56,6 +53,12 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
     timeout -k 5 "$T_PIPE" python3 benchmarks/paper_pipeline.py --tasks cheetah-run humanoid-run \
       --procs 1 10 --warmup 50 --steps 300 --out "$OUT/paper_pipeline.json" || echo "paper_pipeline rc=$?"
   fi
+
+  has envs && for task in ${ENV_TASKS:-cheetah-run humanoid-run}; do  # one process (and JSON file) per task
+    echo "== envs.bench $task"
+    timeout -k 5 "$T_ENVS" python3 -m envs.bench --tasks "$task" --solvers fast faithful \
+      --batches ${ENV_BATCHES:-1 10 100 1000} --steps 50 --dm-steps 300 --out "$OUT" --tag "$task" || echo "envs.bench $task rc=$?"
+  done
 
   if has sharding; then  # the sharded chunk against plain jit(chunk_fn) on one GPU
     echo "== boxd_mjx.sharding"
