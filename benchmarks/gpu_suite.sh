@@ -45,7 +45,7 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
     echo "== boxd_mjx.bench $task (${backends})"
     timeout -k 5 "${limit:-$T_BENCH}" python3 -m boxd_mjx.bench --tasks "$task" --algo boxd-td3 \
       --backends ${backends//,/ } --seeds ${SEEDS:-10 100} --iters "$ITERS" --reps 3 --buffer-size 100000 \
-      --out "$OUT/bench_${task}.json" || echo "boxd_mjx.bench $task rc=$?"
+      --out "$OUT/bench_${task}_${backends//,/-}.json" || echo "boxd_mjx.bench $task rc=$?"
   done
 
   if has pipeline; then
