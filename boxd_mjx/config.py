@@ -117,7 +117,7 @@ class TrainConfig:
     solver: str = "fast"
     """Physics solver: fast (8 solver / 16 line-search iterations) or faithful (dm_control's own, Newton 100/50)."""
     backend: str = "mjx"
-    """Physics backend: mjx (JAX on the device)."""
+    """Physics backend: mjx (JAX on the device), mujoco (MuJoCo C on host threads, dm_control's exact float64 physics), or auto (the faster one for this many seeds, envs.auto_backend)."""
     devices: Optional[int] = None
     """Devices to spread the seeds over (default: all); seeds are padded to a multiple of it with discarded copies."""
     progress: bool = True
@@ -207,7 +207,7 @@ class Registries:
                 "tasks": lambda: envs.ALL_TASKS,
                 "ported_tasks": envs.available_tasks,
                 "solvers": lambda: envs.SOLVER_SETTINGS,
-                "backends": lambda: envs.base.BACKENDS,
+                "backends": lambda: ("auto", *envs.base.BACKENDS),
             }[name]())
         if name == "algos":
             from boxd_mjx import learners

@@ -238,7 +238,18 @@ def make_envs(config: TrainConfig) -> tuple[Any, Any]:
 
 
 def env_settings(config: TrainConfig) -> dict[str, Any]:
-    return {"solver": config.solver, "backend": config.backend}
+    return {"solver": config.solver, "backend": resolved_backend(config)}
+
+
+def resolved_backend(config: TrainConfig) -> str:
+    """config.backend, with "auto" resolved for this run's batch (its seeds, all stepped at once)."""
+    if config.backend != "auto":
+        return config.backend
+    import envs
+
+    from boxd_mjx.config import parse_seeds
+
+    return envs.auto_backend(len(parse_seeds(config.seeds)))
 
 
 def make_learner(config: TrainConfig) -> Learner:
@@ -635,8 +646,9 @@ def run(
         program = (build or make_train)(config)
     seeds = list(program.seeds)
     layout = program.layout
-    log(f"{'resuming' if resuming else 'training'} {config.algo} on {config.task}, seeds {config.seeds}: "
-        f"outputs in {os.path.abspath(run_dir)}")
+    physics = getattr(getattr(program.env, "unwrapped", program.env), "backend", "?")
+    log(f"{'resuming' if resuming else 'training'} {config.algo} on {config.task} ({physics} physics), "
+        f"seeds {config.seeds}: outputs in {os.path.abspath(run_dir)}")
     log(layout.describe())
 
     # Memory, before compiling anything: each device holds its own block of seeds' buffers.
@@ -701,6 +713,7 @@ def run(
             "nonfinite_policy": config.nonfinite,
             "timing": {"compile_s": compile_s, "train_s": train_s, "seed_steps_per_s": seed_steps_per_s},
             "buffer_bytes": program.buffer_bytes(),
+            "physics_backend": physics,
             "device": str(layout.mesh.devices.ravel()[0]),
             "devices": [str(d) for d in layout.mesh.devices.ravel()],
             "seeds_per_device": layout.seeds_per_device,

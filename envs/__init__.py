@@ -12,8 +12,10 @@ from envs import base, rewards, wrappers
 from envs.base import DEFAULT_SOLVER, SOLVER_SETTINGS, DMCEnv, SolverSetting
 from envs.registry import (
     ALL_TASKS,
+    AUTO_MUJOCO_MAX_BATCH,
     TASKS,
     TEST_TASKS,
+    auto_backend,
     available_tasks,
     from_dm_control,
     make,
@@ -22,12 +24,14 @@ from envs.registry import (
 
 __all__ = [
     "ALL_TASKS",
+    "AUTO_MUJOCO_MAX_BATCH",
     "DEFAULT_SOLVER",
     "DMCEnv",
     "SOLVER_SETTINGS",
     "SolverSetting",
     "TASKS",
     "TEST_TASKS",
+    "auto_backend",
     "available_tasks",
     "base",
     "from_dm_control",

@@ -107,6 +107,25 @@ def make(name: str, **config) -> base.DMCEnv:
     return cls(**config)
 
 
+# The physics backend that serves a batch of envs fastest, from the benchmarks (docs/performance.md):
+# "mujoco" (MuJoCo C on host threads) up to and including this many envs, "mjx" above it.
+# - cpu: MJX's XLA-CPU step is ~9 ms for 10 cheetahs on the 2-core box; the host step 0.3 ms.
+# - gpu: MuJoCo C beat MJX with dm_control's solver at every batch measured up to 1000 envs
+#   (../shared/DEVICE.md, H100); our callback adds ~0.1 ms per step (benchmarks/results).
+AUTO_MUJOCO_MAX_BATCH: dict[str, float] = {"cpu": float("inf"), "gpu": 1000, "cuda": 1000, "tpu": 0}
+
+
+def auto_backend(batch_size: int, platform: str | None = None) -> str:
+    """`backend="auto"` resolved for `batch_size` envs stepped together on `platform`
+    (default: JAX's default backend)."""
+    if platform is None:
+        import jax
+
+        platform = jax.default_backend()
+    limit = AUTO_MUJOCO_MAX_BATCH.get(platform, 0)
+    return "mujoco" if batch_size <= limit else "mjx"
+
+
 def from_dm_control(env, physics, task=None):
     """The port's `State` for the physical state of a dm_control `Physics` of the same task.
 

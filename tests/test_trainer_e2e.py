@@ -6,7 +6,6 @@ optimisation (as conftest's env tests do); the persistent compile cache makes se
 import csv
 import functools
 import json
-import os
 
 import numpy as np
 import pytest
@@ -69,3 +68,17 @@ def test_train_py_writes_every_output(tmp_path, fast_compile, capsys):
     from boxd_mjx import checkpoint
 
     assert checkpoint.Checkpointer(str(run_dir), {}, create=False).steps() == [500, 600]
+
+
+def test_train_py_auto_backend_trains_on_host_physics(tmp_path, fast_compile, capsys):
+    # --backend auto on the CPU resolves to MuJoCo C on host threads (envs.auto_backend); the same
+    # scan, buffer and learners train on it.
+    flags = SHAPE_FLAGS + ["--backend", "auto", "--steps", "300", "--warmup", "100", "--eval-every", "300",
+                           "--checkpoint-every", "300", "--out", str(tmp_path), "--name", "host"]
+    assert train.main(flags) == 0
+    assert "(mujoco physics)" in capsys.readouterr().out
+    summary = json.load(open(tmp_path / "host" / "summary.json"))
+    assert summary["physics_backend"] == "mujoco" and summary["status"] == "finished"
+    assert summary["failed_seeds"] == {} and np.isfinite(summary["final"]["iqm"])
+    rows = list(csv.DictReader(open(tmp_path / "host" / "train.csv")))
+    assert np.isfinite(float(rows[-1]["critic/loss"])) and int(rows[-1]["charts/updates"]) == 200
