@@ -286,7 +286,8 @@ def _with_c_plane_capsule_frames(
     steeper capsule gets the fixed axis (0, 1, 0). The pyramidal friction cone (dm_control's
     default) is not rotation invariant, so such a contact (a humanoid foot or a quadruped leg
     pointing down) pushes differently: one-step velocity errors up to 0.7 (envs/README.md).
-    `make_constraint` runs again on the corrected frames; XLA drops the first, unused, one.
+    `make_constraint` runs again on the corrected frames; the first build's rows are unused, so
+    XLA can drop them.
     """
     contact = d._impl.contact
     plane_ids = jnp.asarray([p for p, _ in pairs])
