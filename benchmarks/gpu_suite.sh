@@ -50,7 +50,7 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
 
   if has pipeline; then
     echo "== paper_pipeline"
-    timeout -k 5 "$T_PIPE" python3 benchmarks/paper_pipeline.py --tasks cheetah-run humanoid-run \
+    timeout -k 5 "$T_PIPE" python3 benchmarks/paper_pipeline.py --tasks ${PIPE_TASKS:-cheetah-run humanoid-run} \
       --procs 1 10 --warmup 50 --steps 300 --out "$OUT/paper_pipeline.json" || echo "paper_pipeline rc=$?"
   fi
 
