@@ -1,8 +1,9 @@
 """A real client: Brax's own PPO trains for a few hundred steps on a port via Brax's registry."""
 
-import pytest
 import brax.envs
+import jax
 import numpy as np
+import pytest
 from brax.training.agents.ppo import train as ppo
 
 import envs  # noqa: F401  (registers the tasks with Brax)
@@ -10,8 +11,16 @@ import envs  # noqa: F401  (registers the tasks with Brax)
 NUM_TIMESTEPS = 320  # env steps: 4 PPO iterations of 4 envs x 2 minibatches x 10 unroll steps
 
 
-@pytest.mark.slow  # failed in the last pre-stop CPU run, not yet diagnosed (see issue note)
-def test_brax_ppo_trains_on_cartpole():
+def test_brax_ppo_trains_on_cartpole(monkeypatch):
+    # brax 0.14.2's trainers call jax.device_put_replicated, which jax 0.10 removed from the public
+    # namespace (the implementation is still in jax._src.api). Put it back for this test only.
+    if not hasattr(jax, "device_put_replicated"):
+        from jax._src import api as jax_api
+
+        replicate = getattr(jax_api, "device_put_replicated", None)
+        if replicate is None:
+            pytest.skip("this jax has no device_put_replicated, which brax 0.14.2's PPO calls")
+        monkeypatch.setattr(jax, "device_put_replicated", replicate, raising=False)
     env = brax.envs.get_environment("cartpole-balance")
     progress = []
     _, params, metrics = ppo.train(
