@@ -213,7 +213,7 @@ class MjxPhysics:
         """mj_step1: position and velocity stages, including their sensors."""
         d = mjx.fwd_position(m, d)
         if self._plane_capsule:
-            d = _with_c_plane_capsule_frames(m, d, self._plane_capsule)
+            d = _with_c_plane_capsule_frames(m, d, self.mj_model.geom_type)
         d = mjx.sensor_pos(m, d)
         d = mjx.fwd_velocity(m, d)
         return mjx.sensor_vel(m, d)
@@ -259,7 +259,10 @@ class MjxPhysics:
 
 
 def _plane_capsule_pairs(mj_model: mujoco.MjModel) -> tuple[tuple[int, int], ...]:
-    """(plane, capsule) geom id pairs that pass MuJoCo's contype/conaffinity filter."""
+    """(plane, capsule) geom id pairs that pass MuJoCo's contype/conaffinity filter.
+
+    Only says whether the frame correction is needed (no suite model has explicit `<pair>`s).
+    """
     no_contacts = mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
     if mj_model.opt.disableflags & int(no_contacts):
         return ()
@@ -275,9 +278,7 @@ def _plane_capsule_pairs(mj_model: mujoco.MjModel) -> tuple[tuple[int, int], ...
     )
 
 
-def _with_c_plane_capsule_frames(
-    m: mjx.Model, d: mjx.Data, pairs: tuple[tuple[int, int], ...]
-) -> mjx.Data:
+def _with_c_plane_capsule_frames(m: mjx.Model, d: mjx.Data, geom_type: np.ndarray) -> mjx.Data:
     """Gives plane-capsule contacts MuJoCo C's tangent frame, then rebuilds the constraints.
 
     C (mjc_PlaneCapsule + mju_makeFrame) takes the first tangent as the capsule axis made
@@ -290,11 +291,11 @@ def _with_c_plane_capsule_frames(
     XLA can drop them.
     """
     contact = d._impl.contact
-    plane_ids = jnp.asarray([p for p, _ in pairs])
-    capsule_ids = jnp.asarray([c for _, c in pairs])
     geom = contact.geom
-    is_pair = jnp.any(
-        (geom[:, :1] == plane_ids[None]) & (geom[:, 1:] == capsule_ids[None]), axis=1
+    # Both MJX and C order a pair's geoms by type, so the plane is geom 0 of the contact.
+    geom_type = jnp.asarray(geom_type)
+    is_pair = (geom_type[geom[:, 0]] == int(mujoco.mjtGeom.mjGEOM_PLANE)) & (
+        geom_type[geom[:, 1]] == int(mujoco.mjtGeom.mjGEOM_CAPSULE)
     )
     normal = contact.frame[:, 0]
     axis = d.geom_xmat[geom[:, 1], :, 2]

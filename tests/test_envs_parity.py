@@ -8,6 +8,7 @@ From states dm_control reaches under random actions (several seeds):
 `python -m envs.parity` prints the median/max table quoted in envs/README.md.
 """
 
+import jax
 import numpy as np
 import pytest
 
@@ -51,3 +52,40 @@ def test_one_step_dynamics_parity(dmc_task, solver, env_handle):
         f"max {worst:.1e} > {tolerance:.0e}"
     )
     assert max(errors.step_reward) <= 10 * tolerance
+
+
+_STEEP_CAPSULE_XML = """
+<mujoco>
+  <worldbody>
+    <geom name="floor" type="plane" size="5 5 .1"/>
+    <body pos="0 0 .18" euler="20 10 0">
+      <freejoint/>
+      <geom type="capsule" size=".05 .15" friction=".7"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_plane_capsule_contact_frame_is_mujocos():
+    """A capsule 22 degrees from the floor normal: MJX alone picks the tangent (0, 1, 0), MuJoCo C
+    the projected capsule axis; with the pyramidal cone that changes the friction forces."""
+    import mujoco
+
+    from envs import base
+
+    mj_model = mujoco.MjModel.from_xml_string(_STEEP_CAPSULE_XML)
+    mj_data = mujoco.MjData(mj_model)
+    # Sliding fast into the floor, so friction saturates on the pyramid's edges; without the
+    # correction MJX's qacc is off by 109 here.
+    mj_data.qvel[:3] = [3.0, -2.0, -0.5]
+    mujoco.mj_forward(mj_model, mj_data)
+    assert mj_data.ncon == 1
+    physics = base.MjxPhysics(mj_model)
+    data = jax.jit(physics.forward)(physics.put(mj_data))
+    contact = data._impl.contact
+    slot = int(np.argmin(np.asarray(contact.dist)))
+    np.testing.assert_allclose(
+        np.asarray(contact.frame[slot]).ravel(), mj_data.contact[0].frame, atol=1e-5
+    )
+    np.testing.assert_allclose(np.asarray(data.qacc), mj_data.qacc, rtol=1e-3, atol=1e-3)
