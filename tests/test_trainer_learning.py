@@ -4,12 +4,15 @@
   (tests/trainer_fakes.PointEnv): the deterministic policy's return over 25 steps goes from -10 to
   -50 (untrained; about -8 for doing nothing, -0.5 at best) to above -3 within 1,500 env steps, in
   each of 4 seeds (measured: -1.5 to -0.4).
-- Slow (BOXD_SLOW=1 / -m slow): TD3 and BOXD-TD3 on MJX cartpole-balance, 2 seeds, 20,000 steps,
-  small networks: the mean return of the seeds exceeds 300 (an untrained policy scores 130-270 of
-  1000). The bar is low because UTD-1 learners with 32-unit networks learn cartpole slowly; the
-  measured curves are in the issue-4 report.
+- Slow (BOXD_SLOW=1 / -m slow): TD3 and BOXD-TD3 on MJX cartpole-balance, seeds 0-1, 50,000 steps,
+  64-unit networks, batch 64, 1,000 warm-up steps, a 50,000-transition buffer, otherwise the
+  paper's hyperparameters. The mean final return of the two seeds must exceed 800 for TD3 and 500
+  for BOXD-TD3 (an untrained policy scores 130-330 of 1000). Measured on the 2-core CPU
+  (2026-12-14, final evaluation): TD3 [994, 992]; BOXD-TD3 [778, 701], whose DroQ (LayerNorm,
+  dropout) critics climb more slowly at UTD 1 (its curve: 290, 352, 423, 688, 740 at 10k-50k).
+  With 32-unit networks, batch 32 and a 5,000 buffer, TD3 reached [289, 295] after the init
+  changed to CGS2: too small a model to learn reliably. About 4 min per algorithm here.
 """
-import functools
 
 import numpy as np
 import pytest
@@ -35,13 +38,13 @@ def test_td3_learns_point_steering_light(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algo", ["td3", "boxd-td3"])
-def test_learns_cartpole_balance(tmp_path, algo):
+@pytest.mark.parametrize("algo, bar", [("td3", 800.0), ("boxd-td3", 500.0)])
+def test_learns_cartpole_balance(tmp_path, algo, bar):
     config = TrainConfig(
-        task="cartpole-balance", algo=algo, seeds="0-1", steps=20_000, warmup=200, buffer_size=5000,
-        batch_size=32, hidden_sizes=(32, 32), eval_every=5000, eval_episodes=2, checkpoint_every=10**9,
+        task="cartpole-balance", algo=algo, seeds="0-1", steps=50_000, warmup=1000, buffer_size=50_000,
+        batch_size=64, hidden_sizes=(64, 64), eval_every=10_000, eval_episodes=2, checkpoint_every=10**9,
         out=str(tmp_path), name=algo, progress=False,
     )
     result = trainer.run(config, log=lambda _: None)
     returns = final_returns(result)
-    assert np.mean(returns) > 300, returns
+    assert np.mean(returns) > bar, returns
