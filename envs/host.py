@@ -167,8 +167,8 @@ class MujocoPhysics:
         """Called by the env at the end of its __init__: step dm_control's unedited model with its
         own solver, and return only what the env's observation and reward read."""
         self._set_host_model(faithful_host_model(env))
-        info = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).info
-        read = fields_read(lambda data: env._observe(data, info), self._template, self._outputs)
+        info = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).info  # task variables (targets)
+        read = fields_read(env._observe, self._template, self._outputs, info)
         self._set_outputs(tuple(f for f in self._outputs if f in STATE_FIELDS or f in read))
 
     def _set_host_model(self, host_model: mujoco.MjModel) -> None:
@@ -298,15 +298,16 @@ def _layout(template: mjx.Data, fields: Sequence[str]) -> _Layout:
     return _Layout([int(np.size(_get(template, f))) for f in fields])
 
 
-def fields_read(fn, template: mjx.Data, candidates: Sequence[str]) -> frozenset[str]:
-    """The `candidates` (mjx.Data field names) whose values `fn(data)` depends on.
+def fields_read(fn, template: mjx.Data, candidates: Sequence[str], *args) -> frozenset[str]:
+    """The `candidates` (mjx.Data field names) whose values `fn(data, *args)` depends on.
 
+    `args` are further inputs (arrays or `jax.ShapeDtypeStruct` pytrees, e.g. the task's info).
     Traces fn once with each candidate field as an input and walks the jaxpr backwards from its
     outputs; an equation with a nested jaxpr (cond, pjit, ...) counts as reading all its inputs.
     """
     candidates = tuple(candidates)
 
-    def with_fields(*values):
+    def with_fields(values, *args):
         top, impl = {}, {}
         for f, v in zip(candidates, values):
             if f.startswith("_impl."):
@@ -316,9 +317,9 @@ def fields_read(fn, template: mjx.Data, candidates: Sequence[str]) -> frozenset[
         data = template
         if impl:
             top["_impl"] = template._impl.replace(**impl)
-        return fn(data.replace(**top))
+        return fn(data.replace(**top), *args)
 
-    closed = jax.make_jaxpr(with_fields)(*[_get(template, f) for f in candidates])
+    closed = jax.make_jaxpr(with_fields)([_get(template, f) for f in candidates], *args)
     jaxpr = closed.jaxpr
     is_var = lambda v: not hasattr(v, "val")  # Literals carry .val; Vars do not
     live = {v for v in jaxpr.outvars if is_var(v)}

@@ -19,7 +19,11 @@ import pytest
 import envs
 from envs import parity
 
-TASKS = [t for t in ("cheetah-run", "hopper-stand", "walker-run") if t in envs.available_tasks()][:2]
+# Two tasks in CI; every other task's one-step host parity runs with -m slow (its obs and reward read
+# other fields, which only the traced field selection returns).
+TASKS = ["cheetah-run", "hopper-stand"] + [
+    pytest.param(t, marks=pytest.mark.slow) for t in envs.ALL_TASKS if t not in ("cheetah-run", "hopper-stand")
+]
 
 
 @pytest.fixture(scope="module", params=TASKS)
