@@ -181,6 +181,16 @@ def init_critic_ensemble(
     return jax.vmap(lambda k: critic.init(k, obs, action))(jax.random.split(key, num_critics))
 
 
+def td_loss(
+    critic: Critic, params: Any, obs: jax.Array, action: jax.Array, target: jax.Array,
+    dropout_rate: jax.Array | float, key: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """Mean over members and batch of (Q_j(s, a) - y)^2, one fresh dropout mask per member; and Q
+    [ensemble, batch]. The critic loss of every base learner (TD3, SAC, REDQ)."""
+    q = critic_values(critic, params, obs, action, dropout_rate, key)[:, 0]
+    return jnp.mean((q - target[None]) ** 2), q
+
+
 def ensemble_size(params: Any) -> int:
     """The leading (ensemble) axis length of stacked critic parameters."""
     return jax.tree_util.tree_leaves(params)[0].shape[0]

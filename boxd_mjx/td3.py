@@ -141,12 +141,11 @@ def critic_target(state: TD3State, batch: Batch, key: jax.Array) -> jax.Array:
 def critic_loss(
     critic_params: Any, state: TD3State, batch: Batch, target: jax.Array, key: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
-    """Mean over members and batch of (Q_j(s, a) - y)^2, one fresh dropout mask per member; and Q."""
-    q = nets.critic_values(
-        critic_module(state.config), critic_params, batch.obs, batch.action,
+    """`networks.td_loss` of this learner's critics: the mean squared TD error, and Q."""
+    return nets.td_loss(
+        critic_module(state.config), critic_params, batch.obs, batch.action, target,
         state.config.hparams.dropout_rate, key,
-    )[:, 0]
-    return jnp.mean((q - target[None]) ** 2), q
+    )
 
 
 def actor_loss(actor_params: Any, critic_params: Any, state: TD3State, obs: jax.Array, key: jax.Array) -> jax.Array:
