@@ -1,6 +1,7 @@
 """envs.rewards.tolerance against dm_control's numpy original on many random inputs."""
 
 import itertools
+import zlib
 
 import jax
 import jax.numpy as jnp
@@ -12,7 +13,7 @@ from envs import rewards
 
 N_CASES = 25  # random (bounds, margin, value_at_margin) draws per sigmoid
 N_POINTS = 200  # x values per draw
-TOLERANCE = 2e-6  # float32 evaluation of the same formulas
+TOLERANCE = 2e-6  # float32 arithmetic on float32 inputs; the reference sees the same rounded inputs
 
 
 def _random_case(rng, sigmoid):
@@ -32,7 +33,8 @@ def _random_case(rng, sigmoid):
 
 @pytest.mark.parametrize("sigmoid", rewards.SIGMOIDS)
 def test_tolerance_matches_dm_control(sigmoid):
-    rng = np.random.RandomState(hash(sigmoid) % 2**32)
+    # crc32, not hash(): str hashes change per process (PYTHONHASHSEED), so the draw must not.
+    rng = np.random.RandomState(zlib.crc32(sigmoid.encode()))
     ours_fn = jax.jit(rewards.tolerance, static_argnames=("margin", "sigmoid", "value_at_margin"))
     for _ in range(N_CASES):
         bounds, margin, value_at_margin = _random_case(rng, sigmoid)
@@ -40,6 +42,10 @@ def test_tolerance_matches_dm_control(sigmoid):
         centre = np.mean(finite)
         x = centre + rng.uniform(-1, 1, N_POINTS) * (2 * margin + 3)
         x[:3] = finite[0]  # exactly on a bound
+        # Round inputs to float32 first: with a small margin, rounding x or a bound alone
+        # moves the reward by ~1e-5, which is the input's error, not the formula's.
+        x = x.astype(np.float32).astype(np.float64)
+        bounds = tuple(float(np.float32(b)) for b in bounds)
         ref = dm_rewards.tolerance(x, bounds, margin, sigmoid, value_at_margin)
         ours = ours_fn(
             jnp.asarray(x, jnp.float32), bounds, margin=margin, sigmoid=sigmoid,
