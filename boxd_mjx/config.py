@@ -22,7 +22,7 @@ NONFINITE_POLICIES = ("freeze", "stop")
 
 # Fields that only say where outputs go or how the run is driven: they may differ on resume.
 # Everything else defines the computation, and a checkpoint written under other values is refused.
-NON_IDENTITY_FIELDS = ("out", "name", "resume", "devices", "progress")
+NON_IDENTITY_FIELDS = ("out", "name", "resume", "devices", "progress", "progress_every")
 
 
 class ConfigError(ValueError):
@@ -122,6 +122,8 @@ class TrainConfig:
     """Devices to spread the seeds over (default: all); seeds are padded to a multiple of it with discarded copies."""
     progress: bool = True
     """Show a progress bar."""
+    progress_every: int = 1_000
+    """Steps between progress-bar updates: training runs in pieces this long between evaluations (the same compiled program; results are identical)."""
 
     # --- derived ------------------------------------------------------------------------------
     @property
@@ -307,6 +309,7 @@ def validate(config: TrainConfig, registries: Registries | None = None, check_le
     # outputs
     integer("checkpoint_every", 1)
     integer("keep_checkpoints", 1)
+    integer("progress_every", 1)
     if not isinstance(config.out, str) or not config.out:
         fail("out", "must be a directory path")
     if config.name is not None and (not config.name or "/" in config.name or config.name in (".", "..")):

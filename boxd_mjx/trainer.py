@@ -68,6 +68,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from tqdm import tqdm
 
 from boxd_mjx import buffer as buffer_lib
 from boxd_mjx import checkpoint as checkpoint_lib
@@ -565,6 +566,62 @@ def chunk_plan(start: int, total: int, every: int) -> list[int]:
     return lengths
 
 
+class Pace:
+    """Seconds per step of warm-up and of updating, measured apart, and the ETA they give.
+
+    An updating step costs many times a warm-up step (on the CPU, ~20x for boxd-td3), so one average
+    rate over both would promise a run ends hours before it does. A piece of training that straddles
+    the end of warm-up is split with the warm-up rate already measured."""
+
+    def __init__(self, warmup: int, total: int, eval_every: int):
+        self.warmup, self.total, self.eval_every = warmup, total, eval_every
+        self.seconds = {"warmup": 0.0, "update": 0.0}
+        self.steps = {"warmup": 0, "update": 0}
+        self.eval_s: Optional[float] = None  # the last evaluation's duration
+
+    def _split(self, start: int, length: int) -> tuple[int, int]:
+        warm = int(min(max(self.warmup - start, 0), length))
+        return warm, length - warm
+
+    def rate(self, phase: str) -> Optional[float]:
+        """Seconds per step of `phase` ('warmup' or 'update'), None before it was measured."""
+        return self.seconds[phase] / self.steps[phase] if self.steps[phase] else None
+
+    def add(self, start: int, length: int, seconds: float) -> None:
+        warm, update = self._split(start, length)
+        if not update:
+            phase_s = {"warmup": seconds}
+        elif not warm:
+            phase_s = {"update": seconds}
+        elif self.rate("warmup") is not None:
+            warm_s = min(warm * self.rate("warmup"), seconds)
+            phase_s = {"warmup": warm_s, "update": seconds - warm_s}
+        else:
+            return  # a straddling first piece: no rate to split it with, so it teaches nothing
+        for phase, t in phase_s.items():
+            self.seconds[phase] += t
+            self.steps[phase] += warm if phase == "warmup" else update
+
+    def eta(self, step: int, evals_done_at_step: bool = True) -> Optional[float]:
+        """Seconds left from `step`: the remaining warm-up and updating steps at their own measured
+        rates, plus one evaluation per remaining chunk end. None while a needed rate is unmeasured."""
+        warm, update = self._split(step, self.total - step)
+        seconds = 0.0
+        for phase, n in (("warmup", warm), ("update", update)):
+            if n:
+                rate = self.rate(phase)
+                if rate is None:
+                    return None
+                seconds += n * rate
+        evals = len(chunk_plan(step, self.total, self.eval_every)) + (0 if evals_done_at_step else 1)
+        return seconds + evals * (self.eval_s or 0.0)
+
+    def seed_steps_per_s(self, num_seeds: int) -> dict[str, Optional[float]]:
+        """{'warmup': ..., 'update': ...} seed-steps/s, None where unmeasured."""
+        rates = {phase: self.rate(phase) for phase in ("warmup", "update")}
+        return {phase: num_seeds / rate if rate else None for phase, rate in rates.items()}
+
+
 def _auto_run_name(config: TrainConfig) -> str:
     return f"{config.task}_{config.algo}_{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}"
 
@@ -609,6 +666,13 @@ def _versions() -> dict[str, str]:
         if module is not None and hasattr(module, "__version__"):
             versions[name] = str(module.__version__)
     return versions
+
+
+def _add_stats(total: Optional[ChunkStats], stats: ChunkStats) -> ChunkStats:
+    """Host-side sum of two pieces' stats (float sums in float64)."""
+    widen = lambda a: np.asarray(a, np.float64) if np.issubdtype(np.asarray(a).dtype, np.floating) else np.asarray(a)
+    stats = jax.tree_util.tree_map(widen, stats)
+    return stats if total is None else jax.tree_util.tree_map(np.add, total, stats)
 
 
 def _chunk_means(stats: ChunkStats) -> dict[str, np.ndarray]:
@@ -687,9 +751,9 @@ def run(
 
     bar = None
     if config.progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=config.steps, initial=start_step, unit="step", dynamic_ncols=True, desc=config.algo)
+        # tqdm's own rate and ETA average warm-up and updating steps; ours (Pace) keeps them apart.
+        bar = tqdm(total=config.steps, initial=start_step, unit="step", dynamic_ncols=True, desc=config.algo,
+                   bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
 
     def summarise(step: int, seed_steps_per_s: float) -> dict:
         steps_logged, iqms, iqm_stds = logger.curve()
@@ -711,7 +775,13 @@ def run(
             "best_iqm": float(np.max(iqms)) if len(iqms) else None,
             "failed_seeds": failed,
             "nonfinite_policy": config.nonfinite,
-            "timing": {"compile_s": compile_s, "train_s": train_s, "seed_steps_per_s": seed_steps_per_s},
+            "timing": {
+                "compile_s": compile_s, "train_s": train_s, "seed_steps_per_s": seed_steps_per_s,
+                # this process's pieces only (a resumed run measures its own part)
+                "warmup_seed_steps_per_s": pace.seed_steps_per_s(len(seeds))["warmup"],
+                "update_seed_steps_per_s": pace.seed_steps_per_s(len(seeds))["update"],
+                "eval_s": pace.eval_s,
+            },
             "buffer_bytes": program.buffer_bytes(),
             "physics_backend": physics,
             "device": str(layout.mesh.devices.ravel()[0]),
@@ -724,15 +794,37 @@ def run(
 
     step = start_step
     seed_steps_per_s = float("nan")
+    pace = Pace(config.warmup, config.steps, config.eval_every)
+
+    def show(step: int, evals_done: bool) -> None:
+        eta = pace.eta(step, evals_done)
+        rate = pace.seed_steps_per_s(len(seeds))
+        current = rate["update"] if step > config.warmup and rate["update"] else rate["warmup"]
+        bar.set_postfix_str(
+            f"{current or float('nan'):,.0f} seed-steps/s, "
+            f"ETA {'?' if eta is None else tqdm.format_interval(eta)}, eval IQM {last_iqm:.1f}", refresh=False
+        )
+        bar.update(step - bar.n)
+
     try:
         for length in chunk_plan(start_step, config.steps, config.eval_every):
-            # TRAIN one chunk (the state is donated: only the returned one is valid)
-            tick = time.perf_counter()
-            state, stats = run_chunk(state, program.steps_array(length))
-            means = _chunk_means(program.host_seeds(stats))  # the gather blocks until the chunk is done
-            elapsed = time.perf_counter() - tick
+            # TRAIN one chunk, in pieces of progress_every steps (the state is donated: only the
+            # returned one is valid). The same executable runs every piece, so the results do not
+            # depend on the piece length; the stats are sums, added up on the host.
+            chunk_stats, elapsed = None, 0.0
+            for piece in chunk_plan(step, step + length, min(config.progress_every, config.eval_every)):
+                tick = time.perf_counter()
+                state, stats = run_chunk(state, program.steps_array(piece))
+                stats = program.host_seeds(stats)  # the gather blocks until the piece is done
+                piece_s = time.perf_counter() - tick
+                pace.add(step, piece, piece_s)
+                elapsed += piece_s
+                step += piece
+                chunk_stats = _add_stats(chunk_stats, stats)
+                if bar is not None:
+                    show(step, evals_done=False)
+            means = _chunk_means(chunk_stats)
             train_s += elapsed
-            step += length
             seed_steps_per_s = len(seeds) * length / elapsed
 
             # NON-FINITE seeds, reported once with their seed and step
@@ -746,7 +838,9 @@ def run(
                     "seeds go on" if config.nonfinite == "freeze" else "stopping the run"))
 
             # EVALUATE and LOG
+            tick = time.perf_counter()
             returns = program.host_seeds(evaluate(state)).mean(axis=1)
+            pace.eval_s = time.perf_counter() - tick
             aggregate = logger.log_eval(step, seeds, returns)
             last_iqm = aggregate["iqm"]
             means["failed_step"] = failed_step
@@ -770,8 +864,7 @@ def run(
             status = "finished" if step == config.steps else "running"
             logger.write_summary(summarise(step, seed_steps_per_s))
             if bar is not None:
-                bar.update(length)
-                bar.set_postfix_str(f"{seed_steps_per_s:,.0f} seed-steps/s, eval IQM {last_iqm:.1f}")
+                show(step, evals_done=True)
             if stop_at_step is not None and step >= stop_at_step:
                 break
     finally:

@@ -81,6 +81,7 @@ def test_help_lists_tasks_and_algorithms():
     (["--eval-horizon", "0"], "--eval-horizon", "at least 1"),
     (["--checkpoint-every", "0"], "--checkpoint-every", "at least 1"),
     (["--keep-checkpoints", "0"], "--keep-checkpoints", "at least 1"),
+    (["--progress-every", "0"], "--progress-every", "at least 1"),
     (["--name", "a/b"], "--name", "plain directory name"),
     (["--matmul-precision", "tf32"], "--matmul-precision", "default, high, highest"),
     (["--nonfinite", "ignore"], "--nonfinite", "freeze, stop"),

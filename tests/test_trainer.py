@@ -199,6 +199,44 @@ def test_resume_after_interruption_is_bitwise_exact(tmp_path, checkpoint_every):
     assert [int(r["step"]) for r in rows[::3]] == [40, 80, 120, 160]
 
 
+def test_progress_pieces_do_not_change_results(tmp_path):
+    """Chunks run in progress_every-step pieces of the same executable: state and evaluations are
+    bitwise those of whole chunks, and train.csv's per-chunk means agree (summed on the host)."""
+    whole = run(fakes.small_config(tmp_path, name="whole"))
+    # 7-step pieces straddle the end of warm-up (step 40) and every chunk end; the bar is drawn.
+    pieces = run(fakes.small_config(tmp_path, name="pieces", progress_every=7, progress=True))
+    assert tree_equal(jax.device_get(pieces.state), jax.device_get(whole.state))
+    assert open(tmp_path / "pieces" / "eval.csv").read() == open(tmp_path / "whole" / "eval.csv").read()
+    rows = {name: list(csv.DictReader(open(tmp_path / name / "train.csv"))) for name in ("whole", "pieces")}
+    assert len(rows["whole"]) == len(rows["pieces"]) == 9  # 3 chunks x 3 seeds
+    for a, b in zip(rows["whole"], rows["pieces"]):
+        assert a["step"] == b["step"] and a["charts/updates"] == b["charts/updates"]
+        compared = [k for k in a if k.split("/")[0] in ("actor", "critic")]
+        assert "critic/loss" in compared
+        for key in compared:
+            np.testing.assert_allclose(float(b[key]), float(a[key]), rtol=1e-5, equal_nan=True)
+    timing = pieces.summary["timing"]
+    assert timing["warmup_seed_steps_per_s"] > 0 and timing["update_seed_steps_per_s"] > 0
+
+
+def test_pace_keeps_warmup_and_updating_rates_apart():
+    pace = trainer.Pace(warmup=100, total=1000, eval_every=250)
+    assert pace.eta(0) is None
+    pace.add(0, 50, 5.0)  # warm-up: 0.1 s/step
+    assert pace.rate("warmup") == pytest.approx(0.1) and pace.eta(50) is None  # updating unmeasured
+    pace.add(50, 100, 25.0)  # 50 warm-up steps (5 s at 0.1) + 50 updating steps (20 s): 0.4 s/step
+    assert pace.rate("warmup") == pytest.approx(0.1) and pace.rate("update") == pytest.approx(0.4)
+    pace.eval_s = 3.0
+    # from 150: 850 updating steps x 0.4 + 4 evaluations (250, 500, 750, 1000) x 3 s
+    assert pace.eta(150) == pytest.approx(850 * 0.4 + 4 * 3.0)
+    # at 250 with its evaluation still to run: 750 x 0.4 + (3 + 1) x 3
+    assert pace.eta(250, evals_done_at_step=False) == pytest.approx(750 * 0.4 + 4 * 3.0)
+    assert pace.seed_steps_per_s(10) == {"warmup": pytest.approx(100.0), "update": pytest.approx(25.0)}
+    fresh = trainer.Pace(warmup=100, total=1000, eval_every=250)
+    fresh.add(50, 100, 25.0)  # straddles warm-up's end with no warm-up rate to split it: ignored
+    assert fresh.rate("warmup") is None and fresh.rate("update") is None
+
+
 def test_checkpoints_keep_the_last_few(tmp_path):
     result = run(fakes.small_config(tmp_path, steps=200, checkpoint_every=40, keep_checkpoints=2))
     steps = checkpoint.Checkpointer(result.run_dir, {}, create=False).steps()
