@@ -99,19 +99,21 @@ def _timed(fn, state, n: int, reps: int) -> tuple[list[float], Any]:
 
 def bench_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, reps: int,
                solver: str, precision: str, buffer_size: int, episode_length: int,
-               compiler_options: dict | None = None) -> dict:
+               compiler_options: dict | None = None, overlap: bool = False, components: bool = True) -> dict:
+    """One row. `overlap`: the trainer's `overlap` setting. `components=False` times only the full
+    iteration (env_ms / update_ms / FLOPs do not depend on `overlap`, so its second row skips them)."""
     from boxd_mjx import trainer
 
     config = TrainConfig(
         task=task, algo=algo, seeds=f"0-{num_seeds - 1}", steps=10**7, warmup=0,
         buffer_size=buffer_size, solver=solver, backend=backend, matmul_precision=precision,
-        episode_length=episode_length, progress=False,
+        episode_length=episode_length, progress=False, overlap=overlap,
     )
     program = trainer.make_train(config, compiler_options=compiler_options)
     n = jnp.asarray(iters, jnp.int32)
     row: dict[str, Any] = {"task": task, "algo": algo, "backend": backend, "seeds": num_seeds,
                            "iters": iters, "reps": reps, "solver": solver, "matmul_precision": precision,
-                           "buffer_size": buffer_size, "episode_length": episode_length}
+                           "buffer_size": buffer_size, "episode_length": episode_length, "overlap": overlap}
 
     # --- the full iteration: the trainer's own chunk ----------------------------------------
     state = program.init(program.seed_array())
@@ -122,6 +124,9 @@ def bench_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, r
     row["iter_ms"] = 1e3 * statistics.median(times)
     row["iter_ms_all"] = [1e3 * t for t in times]
     row["seed_steps_per_s"] = num_seeds / statistics.median(times)
+    if not components:
+        row["peak_bytes"] = peak_bytes()
+        return row
 
     learner, env = program.learner, program.env
     seeds_state = state.seeds
@@ -182,7 +187,7 @@ def bench_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, r
 
 
 def format_table(rows: Sequence[dict]) -> str:
-    head = (f"{'task':<14} {'backend':<7} {'seeds':>5} {'iter ms':>8} {'seed-st/s':>10} {'env ms':>7} "
+    head = (f"{'task':<14} {'backend':<7} {'ovl':>3} {'seeds':>5} {'iter ms':>8} {'seed-st/s':>10} {'env ms':>7} "
             f"{'upd ms':>7} {'compile s':>9} {'GFLOP/upd':>9} {'TFLOP/s':>7} {'peak MB':>8}")
     lines = [head, "-" * len(head)]
     for r in rows:
@@ -192,9 +197,11 @@ def format_table(rows: Sequence[dict]) -> str:
         gf = f"{r['update_flops'] / 1e9:.2f}" if r.get("update_flops") else "-"
         tf = f"{r['update_tflops']:.3f}" if r.get("update_tflops") else "-"
         pk = f"{r['peak_bytes'] / 2**20:.0f}" if r.get("peak_bytes") else "-"
+        ms = lambda key: f"{r[key]:.3f}" if r.get(key) is not None else "-"
         lines.append(
-            f"{r['task']:<14} {r['backend']:<7} {r['seeds']:>5} {r['iter_ms']:>8.3f} {r['seed_steps_per_s']:>10.0f} "
-            f"{r['env_ms']:>7.3f} {r['update_ms']:>7.3f} {r['compile_s']:>9.1f} {gf:>9} {tf:>7} {pk:>8}")
+            f"{r['task']:<14} {r['backend']:<7} {'on' if r.get('overlap') else 'off':>3} {r['seeds']:>5} "
+            f"{r['iter_ms']:>8.3f} {r['seed_steps_per_s']:>10.0f} "
+            f"{ms('env_ms'):>7} {ms('update_ms'):>7} {r['compile_s']:>9.1f} {gf:>9} {tf:>7} {pk:>8}")
     return "\n".join(lines)
 
 
@@ -210,6 +217,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--precision", default="highest", help="matmul precision (the trainer's default)")
     p.add_argument("--buffer-size", type=int, default=100_000)
     p.add_argument("--episode-length", type=int, default=1000)
+    p.add_argument("--overlap", choices=("off", "on", "both"), default="off",
+                   help="the trainer's --overlap; 'both' adds an overlapped row (full iteration only) after each case")
     p.add_argument("--opt-level", type=int, default=None,
                    help="XLA backend optimisation level (0 compiles much faster on a loaded CPU; timings then "
                         "understate optimised code). Default: XLA's own")
@@ -243,14 +252,18 @@ def main(argv: Sequence[str] | None = None) -> dict:
     for task in args.tasks:
         for backend in args.backends:
             for s in args.seeds:
-                try:
-                    row = bench_case(task, args.algo, backend, s, args.iters, args.reps, args.solver,
-                                     args.precision, args.buffer_size, args.episode_length, compiler_options)
-                except Exception as e:  # noqa: BLE001 - report and go on with the other cases
-                    row = {"task": task, "backend": backend, "seeds": s, "error": f"{type(e).__name__}: {e}"}
-                rows.append(row)
-                write()
-                print(format_table([row]).splitlines()[-1], flush=True)
+                variants = {"off": [(False, True)], "on": [(True, True)], "both": [(False, True), (True, False)]}
+                for overlap, components in variants[args.overlap]:
+                    try:
+                        row = bench_case(task, args.algo, backend, s, args.iters, args.reps, args.solver,
+                                         args.precision, args.buffer_size, args.episode_length, compiler_options,
+                                         overlap=overlap, components=components)
+                    except Exception as e:  # noqa: BLE001 - report and go on with the other cases
+                        row = {"task": task, "backend": backend, "seeds": s, "overlap": overlap,
+                               "error": f"{type(e).__name__}: {e}"}
+                    rows.append(row)
+                    write()
+                    print(format_table([row]).splitlines()[-1], flush=True)
 
     result = write()
     print()

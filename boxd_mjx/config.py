@@ -118,6 +118,8 @@ class TrainConfig:
     """Physics solver: fast (8 solver / 16 line-search iterations) or faithful (dm_control's own, Newton 100/50)."""
     backend: str = "mjx"
     """Physics backend: mjx (JAX on the device), mujoco (MuJoCo C on host threads, dm_control's exact float64 physics), or auto (the faster one for this many seeds, envs.auto_backend)."""
+    overlap: bool = False
+    """Update on the replay buffer as it stood before this step's transition, so a step's host physics (--backend mujoco) runs during the update; with mjx only that order changes (the paper updates after adding)."""
     devices: Optional[int] = None
     """Devices to spread the seeds over (default: all); seeds are padded to a multiple of it with discarded copies."""
     progress: bool = True
@@ -318,6 +320,9 @@ def validate(config: TrainConfig, registries: Registries | None = None, check_le
         fail("resume", "must be a run directory")
 
     # numerics and hardware
+    for flag in ("overlap", "progress"):
+        if not isinstance(getattr(config, flag), bool):
+            fail(flag, "must be True or False")
     choice("matmul_precision", MATMUL_PRECISIONS)
     choice("nonfinite", NONFINITE_POLICIES)
     choice("solver", registries.get("solvers"))

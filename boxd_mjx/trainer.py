@@ -399,32 +399,49 @@ def make_train(
             lambda: per_seed(random_action)(act_key),
         )
 
-        # STEP THE ENV: one batch of all seeds, so the auto-reset's cond stays a real branch
-        # The previous step's done is consumed here: zeroing it keeps an env that carries `done`
+        # STEP THE ENV, STORE, UPDATE (once per env step after warm-up)
+        # The env is one batch of all seeds, so the auto-reset's cond stays a real branch. The
+        # previous step's done is consumed here: zeroing it keeps an env that carries `done`
         # through `step` (as envs.base.DMCEnv does) from re-triggering the reset on every step.
-        env_state = env.step(seed.env.replace(done=jnp.zeros_like(seed.env.done)), action)
-        done = env_state.done.astype(jnp.float32)
-        truncated = env_state.info["truncation"].astype(jnp.float32)
-        next_obs = jnp.where(done[:, None] > 0, env_state.info["final_obs"], env_state.obs)
-        env_finite = jnp.all(jnp.isfinite(next_obs), axis=-1) & jnp.isfinite(env_state.reward)
+        env_in = seed.env.replace(done=jnp.zeros_like(seed.env.done))
 
-        # STORE
-        replay = per_seed(buffer_lib.add)(seed.buffer, buffer_lib.Transition(
-            obs=seed.env.obs,
-            action=action,
-            reward=env_state.reward,
-            next_obs=next_obs,
-            terminated=done * (1.0 - truncated),
-            truncated=truncated,
-        ))
-
-        # UPDATE: once per env step after warm-up
         def skip(learner_state, replay, key):
             return learner_state, {name: jnp.zeros((num_seeds,), jnp.float32) for name in metric_names}
 
-        new_learner, metrics = jax.lax.cond(
-            learning, per_seed(update_learner), skip, seed.learner, replay, update_key
-        )
+        def update(learner_state, replay):
+            return jax.lax.cond(learning, per_seed(update_learner), skip, learner_state, replay, update_key)
+
+        def store(replay, env_state):
+            done = env_state.done.astype(jnp.float32)
+            truncated = env_state.info["truncation"].astype(jnp.float32)
+            next_obs = jnp.where(done[:, None] > 0, env_state.info["final_obs"], env_state.obs)
+            replay = per_seed(buffer_lib.add)(replay, buffer_lib.Transition(
+                obs=seed.env.obs,
+                action=action,
+                reward=env_state.reward,
+                next_obs=next_obs,
+                terminated=done * (1.0 - truncated),
+                truncated=truncated,
+            ))
+            return replay, done, next_obs
+
+        if config.overlap:
+            # The update samples the buffer as it stood before this step's transition, so it does
+            # not wait for the env: the barriers put it between the two halves of the step, and a
+            # host-physics step (--backend mujoco) runs on host threads meanwhile.
+            from envs import wrappers as env_wrappers
+
+            pending = env_wrappers.step_begin(env, env_in, action)
+            learner_in, replay, pending = jax.lax.optimization_barrier((seed.learner, seed.buffer, pending))
+            new_learner, metrics = update(learner_in, replay)
+            new_learner, metrics, replay, pending = jax.lax.optimization_barrier((new_learner, metrics, replay, pending))
+            env_state = env_wrappers.step_end(env, pending)
+            replay, done, next_obs = store(replay, env_state)
+        else:
+            env_state = env.step(env_in, action)
+            replay, done, next_obs = store(seed.buffer, env_state)
+            new_learner, metrics = update(seed.learner, replay)
+        env_finite = jnp.all(jnp.isfinite(next_obs), axis=-1) & jnp.isfinite(env_state.reward)
 
         # NON-FINITE CHECK: a failing seed keeps its last finite learner state
         reason = (

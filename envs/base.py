@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from brax.envs import base as brax_base
+from flax import struct
 from mujoco import mjx
 from mujoco.mjx._src import constraint as mjx_constraint
 
@@ -245,6 +246,14 @@ class MjxPhysics:
         m = self.model if actuation else self._model_no_actuation
         return self._acceleration(m, self._position_velocity(m, data))
 
+    def step_begin(self, data: mjx.Data, nstep: int) -> mjx.Data:
+        """The first half of a split `step` (see `DMCEnv.step_begin`): here, the whole step."""
+        return self.step(data, nstep)
+
+    def step_end(self, data: mjx.Data, pending: mjx.Data) -> mjx.Data:
+        del data
+        return pending
+
     def step(self, data: mjx.Data, nstep: int) -> mjx.Data:
         """dm_control `Physics.step(nstep)` with legacy_step, on data whose step1 is up to date."""
         m = self.model
@@ -322,6 +331,15 @@ BACKENDS: Mapping[str, type] = {"mjx": MjxPhysics}
 # ---------------------------------------------------------------------------------------------
 # The env base class
 # ---------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class PendingStep:
+    """A step between `DMCEnv.step_begin` and `step_end`: the state with its new ctrl, and what the
+    backend's `step_begin` returned (MJX: the stepped data; host: a ticket for the running job)."""
+
+    state: brax_base.State
+    physics: Any
 
 
 class DMCEnv(brax_base.Env):
@@ -413,9 +431,19 @@ class DMCEnv(brax_base.Env):
         )
 
     def step(self, state: brax_base.State, action: jax.Array) -> brax_base.State:
+        return self.step_end(self.step_begin(state, action))
+
+    def step_begin(self, state: brax_base.State, action: jax.Array) -> PendingStep:
+        """`step` in two halves, `step_end(step_begin(s, a)) == step(s, a)`: with the host backend
+        the physics runs on host threads between the two, so device work placed between them (the
+        trainer's update, `envs.wrappers.step_begin`) overlaps it. With MJX the step is all here."""
         ctrl = jnp.clip(action, self._ctrl_lower, self._ctrl_upper).astype(jnp.float32)
-        data = state.pipeline_state.replace(ctrl=ctrl)
-        data = self._physics.step(data, self.n_substeps)
+        state = state.replace(pipeline_state=state.pipeline_state.replace(ctrl=ctrl))
+        return PendingStep(state=state, physics=self._physics.step_begin(state.pipeline_state, self.n_substeps))
+
+    def step_end(self, pending: PendingStep) -> brax_base.State:
+        state = pending.state
+        data = self._physics.step_end(state.pipeline_state, pending.physics)
         obs, reward = self._observe(data, state.info)
         # A fresh dict: Brax's wrappers update info in place.
         return state.replace(pipeline_state=data, obs=obs, reward=reward, info=dict(state.info))
@@ -516,6 +544,7 @@ __all__ = [
     "DMCEnv",
     "ModelEdit",
     "MjxPhysics",
+    "PendingStep",
     "SOLVER_SETTINGS",
     "SolverSetting",
     "disable_energy_flag",

@@ -160,6 +160,10 @@ class MujocoPhysics:
         self.model = mjx.put_model(mj_model)
         self._template = mjx.make_data(self.model)
         self._threads = threads or default_threads()
+        self._jobs: dict[int, concurrent.futures.Future] = {}  # step_begin's running jobs, by ticket
+        self._jobs_lock = threading.Lock()
+        self._job_count = 0
+        self._dispatcher = None
         self._set_host_model(host_model if host_model is not None else _copy_model(mj_model))
         self._set_outputs(OUTPUT_FIELDS)
 
@@ -222,14 +226,53 @@ class MujocoPhysics:
         """dm_control `Physics.step(nstep)` (legacy_step) on the host."""
         return self._call(data, functools.partial(self._host, mode="step", nstep=int(nstep), actuation=True))
 
-    # -- the callback -----------------------------------------------------------------------
+    def step_begin(self, data: mjx.Data, nstep: int) -> jax.Array:
+        """Starts `step` on the host threads and returns at once with a ticket ([] int32 per env).
+
+        Device work ordered between this and `step_end` (`jax.lax.optimization_barrier` on the
+        ticket, as the trainer's `overlap` does) runs while the host steps. The pair returns
+        exactly what `step` returns."""
+        host_fn = functools.partial(self._host, mode="step", nstep=int(nstep), actuation=True)
+        ticket = jax.ShapeDtypeStruct((), jnp.int32)
+        return jax.pure_callback(functools.partial(self._start, host_fn), ticket, self._pack(data),
+                                 vmap_method="broadcast_all")
+
+    def step_end(self, data: mjx.Data, ticket: jax.Array) -> mjx.Data:
+        """Waits for the job of `ticket` and writes its outputs into `data` (as `step`)."""
+        spec = jax.ShapeDtypeStruct((self._out_layout.size,), jnp.float32)
+        return self._unpack(data, jax.pure_callback(self._finish, spec, ticket, vmap_method="broadcast_all"))
+
+    # -- the callbacks ----------------------------------------------------------------------
+
+    def _pack(self, data: mjx.Data) -> jax.Array:
+        return jnp.concatenate([jnp.ravel(_get(data, f)).astype(jnp.float32) for f in self._inputs])
 
     def _call(self, data: mjx.Data, host_fn) -> mjx.Data:
-        packed = jnp.concatenate(
-            [jnp.ravel(_get(data, f)).astype(jnp.float32) for f in self._inputs]
-        )
         spec = jax.ShapeDtypeStruct((self._out_layout.size,), jnp.float32)
-        flat = jax.pure_callback(host_fn, spec, packed, vmap_method="broadcast_all")
+        return self._unpack(data, jax.pure_callback(host_fn, spec, self._pack(data), vmap_method="broadcast_all"))
+
+    def _start(self, host_fn, packed):
+        """Host side of `step_begin`: copies the inputs (XLA may reuse their buffer once this
+        returns), queues the job on the dispatcher thread and returns its ticket for every env."""
+        packed = np.array(packed, copy=True)
+        with self._jobs_lock:
+            self._job_count += 1
+            ticket = self._job_count % (2**31 - 1)
+            if self._dispatcher is None:
+                self._dispatcher = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="boxd-host-dispatch")
+            self._jobs[ticket] = self._dispatcher.submit(host_fn, packed)
+        return np.full(packed.shape[:-1], ticket, np.int32)
+
+    def _finish(self, tickets):
+        tickets = np.asarray(tickets)
+        ticket = int(tickets.flat[0])
+        with self._jobs_lock:
+            job = self._jobs.pop(ticket, None)
+        if job is None or not np.all(tickets == ticket):
+            raise RuntimeError(f"host physics: no pending step for ticket {ticket} (step_end without step_begin?)")
+        return job.result()
+
+    def _unpack(self, data: mjx.Data, flat: jax.Array) -> mjx.Data:
         top, impl = {}, {}
         for f, (a, b) in zip(self._outputs, self._out_layout.bounds):
             t = _get(self._template, f)

@@ -9,7 +9,9 @@
   replay buffer stores the true next observation. The returned state has the new episode's
   pipeline state, obs and task variables, and the finished step's reward, done and truncation.
 
-Both work on a single env and on a batch (inner `VmapWrapper`; use `wrap(env, batched=True)`).
+Both work on a single env and on a batch (inner `Batched`, a `VmapWrapper`; use `wrap(env, batched=True)`).
+All three also pass through the env's two-phase step (`step_begin` / `step_end`, below), which lets
+the trainer overlap host physics with its update.
 On a batch, the reset runs under `lax.cond(any(done))`, so its cost (e.g. cheetah's 200 settling
 steps) is only paid on the steps where some episode ends — once every 1000 steps when the batch
 runs in lockstep. If the whole wrapped env is itself `vmap`ped from outside, JAX turns that cond
@@ -18,15 +20,76 @@ into a select and the reset is computed every step: fold outer batch axes into t
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State, Wrapper
 from brax.envs.wrappers.training import VmapWrapper
+from flax import struct
 
 from envs.base import DEFAULT_EPISODE_LENGTH
 
 
-class TimeLimit(Wrapper):
+@struct.dataclass
+class _Stepped:
+    """The pending step of an env without a two-phase step: it already ran."""
+
+    state: State
+
+
+def step_begin(env: Env, state: State, action: jax.Array) -> Any:
+    """The first half of `env.step`: `step_end(env, step_begin(env, s, a)) == env.step(s, a)`.
+
+    With the host physics backend the physics of the step runs on host threads between the two
+    halves, so the caller can order device work in between (`lax.optimization_barrier`) to overlap
+    it. An env with no `step_begin` of its own (every non-DMC env) steps here entirely.
+
+    The lookup is on the class: a Brax `Wrapper` forwards unknown attributes to the env it wraps,
+    which would skip the wrapper's own step logic."""
+    if _two_phase(env):
+        return env.step_begin(state, action)
+    return _Stepped(env.step(state, action))
+
+
+def step_end(env: Env, pending: Any) -> State:
+    """The second half of `env.step` (see `step_begin`)."""
+    if _two_phase(env):
+        return env.step_end(pending)
+    return pending.state
+
+
+def _two_phase(env: Env) -> bool:
+    return callable(getattr(type(env), "step_begin", None)) and callable(getattr(type(env), "step_end", None))
+
+
+class TwoPhase(Wrapper):
+    """A wrapper whose step is `_after(inner step)`, so its two halves pass through the inner env's."""
+
+    def step(self, state: State, action: jax.Array) -> State:
+        return self._after(self.env.step(state, action))
+
+    def step_begin(self, state: State, action: jax.Array) -> Any:
+        return step_begin(self.env, state, action)
+
+    def step_end(self, pending: Any) -> State:
+        return self._after(step_end(self.env, pending))
+
+    def _after(self, state: State) -> State:
+        raise NotImplementedError
+
+
+class Batched(VmapWrapper):
+    """Brax's VmapWrapper, with the two halves of the step vmapped as well."""
+
+    def step_begin(self, state: State, action: jax.Array) -> Any:
+        return jax.vmap(lambda s, a: step_begin(self.env, s, a))(state, action)
+
+    def step_end(self, pending: Any) -> State:
+        return jax.vmap(lambda p: step_end(self.env, p))(pending)
+
+
+class TimeLimit(TwoPhase):
     """Ends episodes after `episode_length` control steps as a truncation, never a termination."""
 
     def __init__(self, env: Env, episode_length: int = DEFAULT_EPISODE_LENGTH):
@@ -42,8 +105,7 @@ class TimeLimit(Wrapper):
         info["truncation"] = jnp.zeros(state.done.shape, jnp.float32)
         return state.replace(info=info)
 
-    def step(self, state: State, action: jax.Array) -> State:
-        state = self.env.step(state, action)
+    def _after(self, state: State) -> State:
         steps = state.info["steps"] + 1
         at_limit = steps >= self.episode_length
         # Brax's rule: a step that both terminates and hits the limit is a termination.
@@ -53,7 +115,7 @@ class TimeLimit(Wrapper):
         return state.replace(done=done, info=info)
 
 
-class AutoReset(Wrapper):
+class AutoReset(TwoPhase):
     """Resets done episodes to a freshly sampled initial state (see the module docstring)."""
 
     def reset(self, rng: jax.Array) -> State:
@@ -63,8 +125,7 @@ class AutoReset(Wrapper):
         info = dict(state.info, reset_key=pairs[..., 1, :], final_obs=state.obs)
         return state.replace(info=info)
 
-    def step(self, state: State, action: jax.Array) -> State:
-        state = self.env.step(state, action)
+    def _after(self, state: State) -> State:
         done = state.done > 0
 
         def reset_done(state: State) -> State:
@@ -96,7 +157,7 @@ def wrap(
     A batched env takes a batch of keys in `reset` (shape (B, 2)) and actions of shape (B, A).
     """
     if batched:
-        env = VmapWrapper(env)
+        env = Batched(env)
     return AutoReset(TimeLimit(env, episode_length))
 
 

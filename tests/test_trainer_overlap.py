@@ -1,0 +1,51 @@
+"""`overlap=True`: the update samples the buffer before the step's transition is added and sits
+between the two halves of the env step. On the host backend the split changes nothing but timing;
+the order change itself is real."""
+import jax
+import numpy as np
+from brax.envs.base import Wrapper
+
+import envs
+import trainer_fakes as fakes
+from boxd_mjx import trainer
+
+
+def _leaves_equal(a, b) -> bool:
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+class _OnePhase(Wrapper):
+    """The env with its two-phase step hidden: `envs.wrappers.step_begin` then steps it whole."""
+
+
+def _host_program(config, hide_two_phase: bool):
+    raw = envs.make("cartpole-balance", backend="mujoco")
+    inner = _OnePhase(raw) if hide_two_phase else raw
+    env = envs.wrappers.wrap(inner, episode_length=config.episode_length, batched=True)
+    return trainer.make_train(config, env=env, eval_env=raw, compiler_options=fakes.TEST_JIT_OPTIONS)
+
+
+def test_overlapped_host_step_equals_the_unsplit_step(tmp_path):
+    config = fakes.small_config(tmp_path, task="cartpole-balance", backend="mujoco", overlap=True, steps=80,
+                                episode_length=30, seeds="0-1")
+    results = []
+    for name, hide in (("split", False), ("whole", True)):
+        results.append(trainer.run(config.replace(name=name), build=lambda c, h=hide: _host_program(c, h), log=lambda _: None))
+    split, whole = results
+    assert _leaves_equal(jax.device_get(split.state), jax.device_get(whole.state))
+    assert open(tmp_path / "split" / "eval.csv").read() == open(tmp_path / "whole" / "eval.csv").read()
+
+
+def test_overlap_changes_only_what_the_update_samples(tmp_path):
+    build = fakes.make_program
+    base = fakes.small_config(tmp_path, buffer_size=200)  # holds every step: warm-up slots kept
+    plain = trainer.run(base.replace(name="plain"), build=build, log=lambda _: None)
+    over = trainer.run(base.replace(name="over", overlap=True), build=build, log=lambda _: None)
+    again = trainer.run(base.replace(name="again", overlap=True), build=build, log=lambda _: None)
+    assert _leaves_equal(jax.device_get(over.state), jax.device_get(again.state))  # deterministic
+    # The same transitions are stored (the env and the random warm-up actions do not depend on the
+    # order), but the learners differ once updates start.
+    warm = base.warmup
+    np.testing.assert_array_equal(np.asarray(over.state.seeds.buffer.obs)[:, :warm],
+                                  np.asarray(plain.state.seeds.buffer.obs)[:, :warm])
+    assert not _leaves_equal(jax.device_get(over.state.seeds.learner), jax.device_get(plain.state.seeds.learner))
