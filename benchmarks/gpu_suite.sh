@@ -10,7 +10,7 @@
 # From the project root, with .device/ filled (../shared/device/pack.sh), through the device tool:
 #   run(command="bash benchmarks/gpu_suite.sh", carry=[".device"], timeout_s=600)
 # Budget knobs (seconds): T_ENVS T_BENCH T_PIPE T_SHARD; ITERS (iterations per timed chunk);
-# BENCH_CASES, SEEDS (boxd_mjx.bench), ENV_TASKS, ENV_BATCHES (envs.bench).
+# BENCH_CASES, SEEDS, OVERLAP (off|on|both: boxd_mjx.bench), ENV_TASKS, ENV_BATCHES (envs.bench).
 # PARTS picks the pieces (default all four, which no longer fit one 10-minute call):
 #   PARTS="bench"  then  PARTS="envs pipeline sharding"
 set -u
@@ -45,6 +45,7 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
     echo "== boxd_mjx.bench $task (${backends})"
     timeout -k 5 "${limit:-$T_BENCH}" python3 -m boxd_mjx.bench --tasks "$task" --algo boxd-td3 \
       --backends ${backends//,/ } --seeds ${SEEDS:-10 100} --iters "$ITERS" --reps 3 --buffer-size 100000 \
+      --overlap "${OVERLAP:-off}" \
       --out "$OUT/bench_${task}_${backends//,/-}.json" || echo "boxd_mjx.bench $task rc=$?"
   done
 
