@@ -104,39 +104,50 @@ def faithful_host_model(env: base.DMCEnv) -> mujoco.MjModel:
 
 
 class _HostPool:
-    """One MjData per env (grown on demand) and a persistent thread pool over chunks of envs."""
+    """Scratch `MjData`s and a persistent thread pool over chunks of envs.
+
+    Every call sets each env's whole integration state before stepping, so an `MjData` holds no
+    state between calls: it is scratch. Calls may run at once (one per device when seeds are
+    sharded over several devices, each device's callback on its own thread), so each call takes a
+    set of datas of its own from a free list and gives it back after; a shared set would let two
+    devices step each other's envs."""
 
     def __init__(self, model: mujoco.MjModel, threads: int):
         self.model = model
         self.model_no_actuation = _copy_model(model)
         self.model_no_actuation.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
         self.threads = threads
-        self.datas: list[mujoco.MjData] = []
+        self._free: list[list[mujoco.MjData]] = []  # data sets not in use by any call
         self._lock = threading.Lock()
         self._executor = None
 
-    def ensure(self, n: int) -> None:
-        with self._lock:
-            while len(self.datas) < n:
-                self.datas.append(mujoco.MjData(self.model))
-
     def map(self, fn, n: int) -> None:
-        """fn(start, stop) over chunks covering range(n), in parallel when n > 1."""
-        self.ensure(n)
-        chunks = min(self.threads, n)
-        if chunks <= 1:
-            fn(0, n)
-            return
-        if self._executor is None:
-            self._executor = concurrent.futures.ThreadPoolExecutor(
-                max_workers=self.threads, thread_name_prefix="boxd-host-physics"
-            )
-        bounds = np.linspace(0, n, chunks + 1).astype(int)
-        futures = [
-            self._executor.submit(fn, int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a
-        ]
-        for f in futures:
-            f.result()
+        """fn(datas, start, stop) over chunks covering range(n), in parallel when n > 1; `datas`
+        is this call's own list of (at least) n MjData."""
+        with self._lock:
+            datas = self._free.pop() if self._free else []
+            if self._executor is None and min(self.threads, n) > 1:
+                self._executor = concurrent.futures.ThreadPoolExecutor(
+                    max_workers=self.threads, thread_name_prefix="boxd-host-physics"
+                )
+        try:
+            while len(datas) < n:
+                datas.append(mujoco.MjData(self.model))
+            chunks = min(self.threads, n)
+            if chunks <= 1:
+                fn(datas, 0, n)
+                return
+            bounds = np.linspace(0, n, chunks + 1).astype(int)
+            futures = [
+                self._executor.submit(fn, datas, int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a
+            ]
+            errors = [f.exception() for f in futures]  # waits for every chunk before `datas` is given back
+            for error in errors:
+                if error is not None:
+                    raise error
+        finally:
+            with self._lock:
+                self._free.append(datas)
 
 
 def _copy_model(model: mujoco.MjModel) -> mujoco.MjModel:
@@ -298,9 +309,9 @@ class MujocoPhysics:
         getters = [(f.split(".")[-1], a, b) for f, (a, b) in zip(self._outputs, self._out_layout.bounds)]
         rk4 = self._is_rk4
 
-        def run(start: int, stop: int) -> None:
+        def run(datas, start: int, stop: int) -> None:
             for i in range(start, stop):
-                d, row, dst = pool.datas[i], flat_in[i], out[i]
+                d, row, dst = datas[i], flat_in[i], out[i]
                 for f, a, b in setters:
                     if f == "time":
                         d.time = row[a]

@@ -6,8 +6,9 @@ a pytest worker has started it long before, with one device; so tests/test_shard
     XLA_FLAGS=--xla_force_host_platform_device_count=4 JAX_PLATFORMS=cpu python tests/sharding_worker.py JOBS.json
 
 where JOBS.json is a list of {"config": {TrainConfig overrides of trainer_fakes.small_config},
-"stop_at_step": int or null, "state": path or null, "hlo": path or null}. Each job is a `trainer.run`
-on the PointEnv probe (jobs that differ only in output paths share one compiled program); with
+"stop_at_step": int or null, "state": path or null, "hlo": path or null, "real_env": bool}. Each job is
+a `trainer.run` on the PointEnv probe (jobs that differ only in output paths share one compiled
+program), or with "real_env" on the task's own env; with
 "state", the final state of the real seeds is written there as an .npz of its leaves in tree order;
 with "hlo", the compiled training chunk's HLO text.
 """
@@ -40,7 +41,9 @@ def main(jobs_path: str) -> None:
         overrides = dict(job["config"])
         out = overrides.pop("out")
         config = fakes.small_config(out, **overrides)
-        result = trainer.run(config, build=fakes.shared_program, stop_at_step=job.get("stop_at_step"),
+        # "real_env": the task's own env (e.g. a host-physics one), not the PointEnv probe
+        build = trainer.make_train if job.get("real_env") else fakes.shared_program
+        result = trainer.run(config, build=build, stop_at_step=job.get("stop_at_step"),
                              log=lambda line: print(line, flush=True))
         if job.get("state"):
             save_leaves(job["state"], result.host_state())

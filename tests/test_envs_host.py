@@ -124,3 +124,33 @@ def test_jit_vmap_batch_and_scan(case):
     np.testing.assert_allclose(np.asarray(s_b.obs[1]), np.asarray(s1.obs), rtol=1e-6, atol=1e-6)
     # The three envs started from different keys, so they differ.
     assert not np.allclose(np.asarray(final.obs[0]), np.asarray(final.obs[2]))
+
+
+def test_concurrent_calls_get_their_own_scratch_data():
+    """Sharded over devices, several host callbacks run at once (one thread per device). Each call
+    must step MjData of its own: two calls held open together see disjoint data sets, and a
+    finished call's set is reused by the next."""
+    import threading
+
+    from envs import host
+
+    model = envs.make("cartpole-balance", backend="mujoco")._physics.host_model
+    pool = host._HostPool(model, threads=2)
+    both_inside = threading.Barrier(2, timeout=30)
+    seen = {}
+
+    def call(name):
+        def fn(datas, start, stop):
+            if start == 0:  # the first chunk of this call
+                seen[name] = [id(d) for d in datas[:3]]
+                both_inside.wait()
+        pool.map(fn, 3)
+
+    threads = [threading.Thread(target=call, args=(name,)) for name in ("a", "b")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    assert set(seen) == {"a", "b"} and not set(seen["a"]) & set(seen["b"])
+    pool.map(lambda datas, start, stop: seen.setdefault("c", [id(d) for d in datas[:3]]), 1)
+    assert seen["c"] in (seen["a"], seen["b"])  # no new data once the free list has sets

@@ -135,6 +135,31 @@ def test_four_devices_agree_with_one_and_checkpoints_move_between_them(tmp_path)
     assert not re.search(r"\b(all-reduce|all-gather|all-to-all|collective-permute|reduce-scatter)\b", hlo)
 
 
+@pytest.mark.slow
+def test_host_physics_on_four_devices_steps_each_devices_own_envs(tmp_path):
+    """With --backend mujoco each device's callback runs on its own thread, at the same time as the
+    others'. Before the fix they shared one set of MjData, so devices stepped each other's envs
+    (warm-up observations off by up to 6.4). Warm-up transitions (random actions) must be bitwise
+    those of one device, with the one-call step and with the two-phase step (--overlap)."""
+    warmup = 150
+    settings = dict(task="cartpole-balance", backend="mujoco", seeds="0-7", steps=warmup + 2, warmup=warmup,
+                    buffer_size=200, eval_every=warmup + 2, checkpoint_every=warmup + 2, episode_length=1000,
+                    eval_episodes=1, eval_horizon=3)
+    jobs = [{"config": {"out": str(tmp_path), "name": f"four_{overlap}", "overlap": overlap, **settings},
+             "state": str(tmp_path / f"four_{overlap}.npz"), "real_env": True} for overlap in (False, True)]
+    run_on_four_devices(tmp_path, jobs)
+    one = trainer.run(fakes.small_config(tmp_path, name="one", **settings), log=lambda _: None)
+    program = one.program
+    obs_index = [i for i, (path, _) in enumerate(jax.tree_util.tree_flatten_with_path(one.host_state())[0])
+                 if jax.tree_util.keystr(path).endswith(".buffer.obs")]
+    assert len(obs_index) == 1
+    reference = leaves(one.host_state())[obs_index[0]][:, :warmup]
+    assert reference.shape == (8, warmup, program.obs_size) and np.ptp(reference) > 0
+    for overlap in (False, True):
+        four = load(tmp_path / f"four_{overlap}.npz")[obs_index[0]][:, :warmup]
+        np.testing.assert_array_equal(four, reference, err_msg=f"overlap={overlap}")
+
+
 def test_bad_device_counts_fail_before_compiling(tmp_path):
     code = f"""
 import sys
