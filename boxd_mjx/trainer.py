@@ -827,19 +827,24 @@ def run(
         for length in chunk_plan(start_step, config.steps, config.eval_every):
             # TRAIN one chunk, in pieces of progress_every steps (the state is donated: only the
             # returned one is valid). The same executable runs every piece, so the results do not
-            # depend on the piece length; the stats are sums, added up on the host.
-            chunk_stats, elapsed = None, 0.0
+            # depend on the piece length; the stats are sums, added up on the host. All pieces are
+            # dispatched before the first is waited for, so the device always has the next piece
+            # queued and never waits on the host inside a chunk.
+            tick = time.perf_counter()
+            dispatched = []
             for piece in chunk_plan(step, step + length, min(config.progress_every, config.eval_every)):
-                tick = time.perf_counter()
                 state, stats = run_chunk(state, program.steps_array(piece))
-                stats = program.host_seeds(stats)  # the gather blocks until the piece is done
-                piece_s = time.perf_counter() - tick
-                pace.add(step, piece, piece_s)
-                elapsed += piece_s
-                step += piece
+                dispatched.append((piece, stats))
+            chunk_stats, last = None, tick
+            for piece, stats in dispatched:
+                stats = program.host_seeds(stats)  # the gather blocks until this piece is done
+                now = time.perf_counter()
+                pace.add(step, piece, now - last)
+                step, last = step + piece, now
                 chunk_stats = _add_stats(chunk_stats, stats)
                 if bar is not None:
                     show(step, evals_done=False)
+            elapsed = last - tick
             means = _chunk_means(chunk_stats)
             train_s += elapsed
             seed_steps_per_s = len(seeds) * length / elapsed
