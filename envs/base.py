@@ -431,19 +431,26 @@ class DMCEnv(brax_base.Env):
         )
 
     def step(self, state: brax_base.State, action: jax.Array) -> brax_base.State:
-        return self.step_end(self.step_begin(state, action))
+        state = self._with_ctrl(state, action)
+        return self._observed(state, self._physics.step(state.pipeline_state, self.n_substeps))
 
     def step_begin(self, state: brax_base.State, action: jax.Array) -> PendingStep:
         """`step` in two halves, `step_end(step_begin(s, a)) == step(s, a)`: with the host backend
         the physics runs on host threads between the two, so device work placed between them (the
-        trainer's update, `envs.wrappers.step_begin`) overlaps it. With MJX the step is all here."""
-        ctrl = jnp.clip(action, self._ctrl_lower, self._ctrl_upper).astype(jnp.float32)
-        state = state.replace(pipeline_state=state.pipeline_state.replace(ctrl=ctrl))
+        trainer's `overlap`, `envs.wrappers.step_begin`) overlaps it. With MJX the step is all here.
+        `step` itself stays one physics call (on the host: one callback, no dispatcher thread)."""
+        state = self._with_ctrl(state, action)
         return PendingStep(state=state, physics=self._physics.step_begin(state.pipeline_state, self.n_substeps))
 
     def step_end(self, pending: PendingStep) -> brax_base.State:
         state = pending.state
-        data = self._physics.step_end(state.pipeline_state, pending.physics)
+        return self._observed(state, self._physics.step_end(state.pipeline_state, pending.physics))
+
+    def _with_ctrl(self, state: brax_base.State, action: jax.Array) -> brax_base.State:
+        ctrl = jnp.clip(action, self._ctrl_lower, self._ctrl_upper).astype(jnp.float32)
+        return state.replace(pipeline_state=state.pipeline_state.replace(ctrl=ctrl))
+
+    def _observed(self, state: brax_base.State, data: mjx.Data) -> brax_base.State:
         obs, reward = self._observe(data, state.info)
         # A fresh dict: Brax's wrappers update info in place.
         return state.replace(pipeline_state=data, obs=obs, reward=reward, info=dict(state.info))

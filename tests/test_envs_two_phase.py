@@ -35,6 +35,7 @@ def _host_env(episode_length=5):
 
 
 def test_halves_equal_step_bitwise_through_resets():
+    """The one-callback `step` and the two-callback halves are different host paths: same bits."""
     raw, env = _host_env()
     state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(0), BATCH))
     actions = jax.random.uniform(jax.random.PRNGKey(1), (12, BATCH, raw.action_size), minval=-1, maxval=1)
@@ -44,12 +45,15 @@ def test_halves_equal_step_bitwise_through_resets():
     resets = 0
     fresh = lambda s: s.replace(done=jnp.zeros_like(s.done))  # the trainer consumes done likewise
     for action in actions:
+        jobs = raw._physics._job_count
         whole = step(fresh(whole), action)
+        assert raw._physics._job_count == jobs  # plain `step` is one callback, never the dispatcher
         halves, _ = split(fresh(halves), action, jnp.ones((8, 8)))
         resets += int(np.asarray(whole.done).any())
         for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(halves)):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert resets == 2  # 5-step episodes: steps 5 and 10 auto-reset inside step_end
+    assert raw._physics._job_count == len(actions)  # the halves did go through the dispatcher
 
 
 def test_host_physics_runs_while_the_middle_runs():
