@@ -248,9 +248,7 @@ def resolved_backend(config: TrainConfig) -> str:
         return config.backend
     import envs
 
-    from boxd_mjx.config import parse_seeds
-
-    return envs.auto_backend(len(parse_seeds(config.seeds)))
+    return envs.auto_backend(len(config.seed_list))
 
 
 def make_learner(config: TrainConfig) -> Learner:
