@@ -2,6 +2,7 @@
 between the two halves of the env step. On the host backend the split changes nothing but timing;
 the order change itself is real."""
 import jax
+import pytest
 import numpy as np
 from brax.envs.base import Wrapper
 
@@ -49,3 +50,21 @@ def test_overlap_changes_only_what_the_update_samples(tmp_path):
     np.testing.assert_array_equal(np.asarray(over.state.seeds.buffer.obs)[:, :warm],
                                   np.asarray(plain.state.seeds.buffer.obs)[:, :warm])
     assert not _leaves_equal(jax.device_get(over.state.seeds.learner), jax.device_get(plain.state.seeds.learner))
+
+
+def _buffer_copies(tmp_path, overlap: bool) -> int:
+    import re
+
+    config = fakes.small_config(tmp_path, buffer_size=4999, overlap=overlap)  # 4999: a shape nothing else has
+    hlo = fakes.make_program(config).compiled()[0].as_text()
+    return len([line for line in hlo.splitlines() if re.search(r"= f32\[3,4999(,2)?\]\{[^}]*\} copy\(", line)])
+
+
+def test_plain_loop_updates_the_buffer_in_place(tmp_path):
+    assert _buffer_copies(tmp_path, overlap=False) == 0
+
+
+@pytest.mark.xfail(strict=True, reason="known defect: with --overlap the update reads the buffer before the "
+                   "add writes it, and XLA copies each field the sampler reads, every step (docs/performance.md)")
+def test_overlap_updates_the_buffer_in_place(tmp_path):
+    assert _buffer_copies(tmp_path, overlap=True) == 0
