@@ -119,7 +119,7 @@ class TrainConfig:
     backend: str = "mjx"
     """Physics backend: mjx (JAX on the device), mujoco (MuJoCo C on host threads, dm_control's exact float64 physics), or auto (the faster one for this many seeds, envs.auto_backend)."""
     overlap: bool = False
-    """Update on the replay buffer as it stood before this step's transition, so a step's host physics (--backend mujoco) runs during the update; with mjx only that order changes (the paper updates after adding). Known defect: XLA then copies the replay buffer every step, so keep buffers small with it (docs/performance.md)."""
+    """Update on the replay buffer as it stood before this step's transition, so a step's host physics (--backend mujoco) runs during the update; with mjx only that order changes (the paper updates after adding)."""
     devices: Optional[int] = None
     """Devices to spread the seeds over (default: all); seeds are padded to a multiple of it with discarded copies."""
     progress: bool = True

@@ -135,6 +135,7 @@ class ChunkStats:
 class _LoopCarry:
     seed: SeedState
     stats: ChunkStats
+    batch: Any = None  # with `overlap`: this step's minibatch, gathered at the end of the step before
 
 
 @dataclasses.dataclass(frozen=True)
@@ -356,11 +357,26 @@ def make_train(
         return seed_schedule.choose_explore(key, step, total_steps)
 
     def update_learner(learner_state, replay, key):
-        sample_key, update_key = jax.random.split(key)
-        batch = buffer_lib.sample(replay, sample_key, batch_size)
-        new_state, metrics = learner.update(learner_state, batch, update_key)
+        return learn(learner_state, sample_for_update(replay, key), key)
+
+    def sample_for_update(replay, key):
+        """The minibatch of the update that `key` drives (its first split half)."""
+        return buffer_lib.sample(replay, jax.random.split(key)[0], batch_size)
+
+    def learn(learner_state, batch, key):
+        """The learner's update on `batch`, with the second split half of `key`."""
+        new_state, metrics = learner.update(learner_state, batch, jax.random.split(key)[1])
         metrics = {name: jnp.asarray(value, jnp.float32) for name, value in metrics.items()}
         return new_state, metrics
+
+    def step_keys(key):
+        """(next, choose, act, update) keys of one step, per seed."""
+        keys = per_seed(lambda k: jax.random.split(k, 4))(key)
+        return keys[:, 0], keys[:, 1], keys[:, 2], keys[:, 3]
+
+    def next_batch(seed_state):
+        """With `overlap`: the minibatch of the step `seed_state` is about to take."""
+        return per_seed(sample_for_update)(seed_state.buffer, step_keys(seed_state.key)[3])
 
     # The metrics' names come from the learner; their zeros are a skipped update's output.
     abstract_learner = jax.eval_shape(init_learner, jnp.zeros((), jnp.uint32))
@@ -380,8 +396,7 @@ def make_train(
     def train_step(step: jax.Array, warmup: jax.Array, total_steps: jax.Array, carry: _LoopCarry) -> _LoopCarry:
         seed, stats = carry.seed, carry.stats
         num_seeds = seed.key.shape[0]
-        keys = per_seed(lambda k: jax.random.split(k, 4))(seed.key)
-        next_key, choose_key, act_key, update_key = keys[:, 0], keys[:, 1], keys[:, 2], keys[:, 3]
+        next_key, choose_key, act_key, update_key = step_keys(seed.key)
         learning = step >= warmup  # unbatched: one branch runs (module docstring)
 
         # CHOOSE THE ACTING POLICY
@@ -429,12 +444,15 @@ def make_train(
             # host-physics step (--backend mujoco) runs on host threads meanwhile.
             from envs import wrappers as env_wrappers
 
+            # The minibatch was gathered at the end of the previous step, after its add (or at
+            # the chunk's start), and is carried: read inside this step, the buffer would be read
+            # before the add writes it, and XLA then copies it whole every step (a test checks).
             pending = env_wrappers.step_begin(env, env_in, action)
-            learner_in, replay, pending = jax.lax.optimization_barrier((seed.learner, seed.buffer, pending))
-            new_learner, metrics = update(learner_in, replay)
-            new_learner, metrics, replay, pending = jax.lax.optimization_barrier((new_learner, metrics, replay, pending))
+            learner_in, batch, pending = jax.lax.optimization_barrier((seed.learner, carry.batch, pending))
+            new_learner, metrics = jax.lax.cond(learning, per_seed(learn), skip, learner_in, batch, update_key)
+            new_learner, metrics, pending = jax.lax.optimization_barrier((new_learner, metrics, pending))
             env_state = env_wrappers.step_end(env, pending)
-            replay, done, next_obs = store(replay, env_state)
+            replay, done, next_obs = store(seed.buffer, env_state)
         else:
             env_state = env.step(env_in, action)
             replay, done, next_obs = store(seed.buffer, env_state)
@@ -477,7 +495,7 @@ def make_train(
             failed_step=jnp.where(first_failure, step, seed.failed_step).astype(jnp.int32),
             failed_reason=jnp.where(first_failure, reason, seed.failed_reason).astype(jnp.int32),
         )
-        return _LoopCarry(seed=seed, stats=stats)
+        return _LoopCarry(seed=seed, stats=stats, batch=next_batch(seed) if config.overlap else None)
 
     # --- the whole program --------------------------------------------------------------------
     def init_fn(seed_ints: jax.Array) -> TrainState:
@@ -512,7 +530,8 @@ def make_train(
         with jax.default_matmul_precision(precision):
             num_steps = jnp.asarray(num_steps, jnp.int32)
             start = state.step
-            carry = _LoopCarry(seed=state.seeds, stats=empty_stats(state.seeds.key.shape[0]))
+            carry = _LoopCarry(seed=state.seeds, stats=empty_stats(state.seeds.key.shape[0]),
+                               batch=next_batch(state.seeds) if config.overlap else None)
             body = lambda i, c: train_step(start + i, state.warmup, state.total_steps, c)
             carry = jax.lax.fori_loop(0, num_steps, body, carry)
             return state.replace(seeds=carry.seed, step=start + num_steps), carry.stats

@@ -64,7 +64,16 @@ def test_plain_loop_updates_the_buffer_in_place(tmp_path):
     assert _buffer_copies(tmp_path, overlap=False) == 0
 
 
-@pytest.mark.xfail(strict=True, reason="known defect: with --overlap the update reads the buffer before the "
-                   "add writes it, and XLA copies each field the sampler reads, every step (docs/performance.md)")
 def test_overlap_updates_the_buffer_in_place(tmp_path):
+    """The overlapped update's minibatch is gathered at the end of the step before (after its add)
+    and carried; gathered inside the step, before the add, XLA copied every sampled field each step."""
     assert _buffer_copies(tmp_path, overlap=True) == 0
+
+
+def test_overlap_results_do_not_depend_on_the_piece_length(tmp_path):
+    """The carried minibatch is re-gathered at each piece's start: 7-step pieces give the bits of
+    whole chunks."""
+    base = fakes.small_config(tmp_path, overlap=True)
+    whole = trainer.run(base.replace(name="whole"), build=fakes.make_program, log=lambda _: None)
+    pieces = trainer.run(base.replace(name="pieces", progress_every=7), build=fakes.make_program, log=lambda _: None)
+    assert _leaves_equal(jax.device_get(whole.state), jax.device_get(pieces.state))
