@@ -11,9 +11,16 @@ For each (task, backend, seed count) it builds the trainer's own program (`make_
 - `seed_steps_per_s`: seeds x iterations / time;
 - `env_ms`: a scan of act + batched env step (auto-reset included), no store, no update;
 - `update_ms`: a scan of sample + update of every seed on the (filled) buffer, no env;
-- `compile_s` of the full chunk, `peak_bytes` (device.memory_stats()['peak_bytes_in_use'] where
-  the device reports it), `update_flops` (XLA's cost analysis of one vmapped update of all seeds)
-  and `update_tflops` (those FLOPs over `update_ms`).
+- `compile_s` of the full chunk, `device_bytes` (XLA's memory analysis of the compiled chunk:
+  arguments + outputs + temporaries - donated aliases), `update_flops` (XLA's cost analysis of one
+  vmapped update of all seeds) and `update_tflops` (those FLOPs over `update_ms`).
+
+Task by task, all cases' programs are lowered first and compiled at once on a thread pool (`--compile-workers`;
+XLA compiles outside the GIL), then the cases are timed one after another, each alone on the
+device with its own freshly allocated state. `compile_s` is therefore measured under that
+concurrency (an upper bound on compiling the program alone); the JSON's `compile` block gives the
+wall time of the whole compilation and the sum of the programs' times. `--precision` takes
+several values (a row each).
 
 env_ms and update_ms are built from the same env and learner the program uses (program.env,
 program.learner), with the same vmaps as `boxd_mjx.trainer.train_step`.
@@ -23,7 +30,9 @@ Results print as a table and go to benchmarks/results/<date>_<device>_bench.json
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
+import functools
 import json
 import os
 import platform
@@ -40,6 +49,7 @@ import numpy as np
 
 from boxd_mjx import buffer as buffer_lib
 from boxd_mjx.config import TrainConfig
+from envs.bench import compile_all, default_workers
 
 
 def device_tag() -> str:
@@ -97,11 +107,44 @@ def _timed(fn, state, n: int, reps: int) -> tuple[list[float], Any]:
     return times, state
 
 
-def bench_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, reps: int,
-               solver: str, precision: str, buffer_size: int, episode_length: int,
-               compiler_options: dict | None = None, overlap: bool = False, components: bool = True) -> dict:
-    """One row. `overlap`: the trainer's `overlap` setting. `components=False` times only the full
-    iteration (env_ms / update_ms / FLOPs do not depend on `overlap`, so its second row skips them)."""
+def _memory_bytes(compiled) -> int | None:
+    """Device memory one executable needs: arguments + outputs + temporaries, less what donation
+    aliases (XLA's memory analysis of the compiled program; exact, and per program, unlike the
+    process-wide peak)."""
+    try:
+        m = compiled.memory_analysis()
+        return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+                   - m.alias_size_in_bytes)
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        return None
+
+
+def _on_one_device(tree):
+    """`tree` committed to the first device with a plain sharding: the component programs below
+    are plain jits, so their inputs and outputs then always carry the same sharding."""
+    return jax.device_put(tree, jax.devices()[0])
+
+
+def _abstract(tree):
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), tree)
+
+
+@dataclasses.dataclass
+class Case:
+    """One row's programs, lowered (nothing compiled or allocated yet), and what runs them."""
+
+    row: dict
+    program: Any  # the trainer's TrainProgram
+    lowered: dict  # name -> jax.stages.Lowered
+    components: bool
+
+
+def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, reps: int,
+                 solver: str, precision: str, buffer_size: int, episode_length: int,
+                 compiler_options: dict | None = None, overlap: bool = False, components: bool = True) -> Case:
+    """Build one row's programs and lower them from abstract shapes. `overlap`: the trainer's
+    `overlap` setting. `components=False` lowers only the full iteration (env_ms / update_ms /
+    FLOPs do not depend on `overlap`, so its second row skips them)."""
     from boxd_mjx import trainer
 
     config = TrainConfig(
@@ -110,27 +153,28 @@ def bench_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, r
         episode_length=episode_length, progress=False, overlap=overlap,
     )
     program = trainer.make_train(config, compiler_options=compiler_options)
-    n = jnp.asarray(iters, jnp.int32)
     row: dict[str, Any] = {"task": task, "algo": algo, "backend": backend, "seeds": num_seeds,
                            "iters": iters, "reps": reps, "solver": solver, "matmul_precision": precision,
                            "buffer_size": buffer_size, "episode_length": episode_length, "overlap": overlap}
+    abstract = program.abstract_state()
+    n = jax.ShapeDtypeStruct((), jnp.int32)
+    # The full iteration: the trainer's own chunk, with its shardings and donation.
+    lowered = {"chunk": program.run_chunk.lower(abstract, n), "init": program.init.lower(program.seed_array())}
+    if components:
+        lowered.update(_component_programs(program, config, _abstract(abstract.seeds), num_seeds, precision,
+                                           compiler_options))
+    return Case(row, program, lowered, components)
 
-    # --- the full iteration: the trainer's own chunk ----------------------------------------
-    state = program.init(program.seed_array())
-    tick = time.perf_counter()
-    chunk = program.run_chunk.lower(state, n).compile()
-    row["compile_s"] = time.perf_counter() - tick
-    times, state = _timed(lambda s, k: chunk(s, k)[0], state, n, reps)
-    row["iter_ms"] = 1e3 * statistics.median(times)
-    row["iter_ms_all"] = [1e3 * t for t in times]
-    row["seed_steps_per_s"] = num_seeds / statistics.median(times)
-    if not components:
-        row["peak_bytes"] = peak_bytes()
-        return row
 
+def _component_programs(program, config: TrainConfig, seeds_state, num_seeds: int, precision: str,
+                        compiler_options) -> dict:
+    """env / update / one-update (for FLOPs) programs, built from the same env and learner the
+    program uses (program.env, program.learner), with the same vmaps as
+    `boxd_mjx.trainer.train_step`, lowered for a plain one-device state."""
     learner, env = program.learner, program.env
-    seeds_state = state.seeds
     batch_size = config.batch_size
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    n = jax.ShapeDtypeStruct((), jnp.int32)
 
     # --- env only: act + batched env step ----------------------------------------------------
     # Arrays go in as arguments, never closed over: a closed-over buffer or parameter set would be
@@ -148,11 +192,6 @@ def bench_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, r
         with jax.default_matmul_precision(precision):
             return jax.lax.fori_loop(0, k, body, carry)
 
-    seeds_learner = seeds_state.learner
-    env_jit = jax.jit(env_chunk, compiler_options=compiler_options)
-    env_times, _ = _timed(lambda c, k: env_jit(c, seeds_learner, k), (seeds_state.env, jax.random.PRNGKey(1)), n, reps)
-    row["env_ms"] = 1e3 * statistics.median(env_times)
-
     # --- update only: sample + update of every seed -----------------------------------------
     def one_update(learner_state, replay, key):
         sample_key, update_key = jax.random.split(key)
@@ -168,27 +207,61 @@ def bench_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, r
         with jax.default_matmul_precision(precision):
             return jax.lax.fori_loop(0, k, body, carry)
 
-    replay = seeds_state.buffer
-    update_jit = jax.jit(update_chunk, compiler_options=compiler_options)
-    upd_times, _ = _timed(lambda c, k: update_jit(c, replay, k), (seeds_learner, jax.random.PRNGKey(2)), n, reps)
-    row["update_ms"] = 1e3 * statistics.median(upd_times)
-
     def single_update(learner_state, replay, keys):
         with jax.default_matmul_precision(precision):
             return jax.vmap(one_update)(learner_state, replay, keys)
 
-    compiled_update = jax.jit(single_update, compiler_options=compiler_options).lower(
-        seeds_learner, replay, jax.random.split(jax.random.PRNGKey(3), num_seeds)).compile()
-    flops = _flops(compiled_update)
+    jit = functools.partial(jax.jit, compiler_options=compiler_options)
+    keys = jax.ShapeDtypeStruct((num_seeds, 2), jnp.uint32)
+    return {
+        "env": jit(env_chunk).lower((seeds_state.env, key), seeds_state.learner, n),
+        "update": jit(update_chunk).lower((seeds_state.learner, key), seeds_state.buffer, n),
+        # Only cost-analysed (dot FLOPs do not change under XLA's optimisations), never compiled.
+        "one_update": jit(single_update).lower(seeds_state.learner, seeds_state.buffer, keys),
+    }
+
+
+def run_case(case: Case, compiled: dict, compile_s: dict) -> dict:
+    """Time a prepared case with its compiled programs; the state is allocated here and freed
+    when the row is done, so cases never share device memory."""
+    row, program, iters, reps = dict(case.row), case.program, case.row["iters"], case.row["reps"]
+    for name, c in compiled.items():
+        if isinstance(c, Exception):
+            raise RuntimeError(f"compiling {name}: {type(c).__name__}: {c}") from c
+    n = jnp.asarray(iters, jnp.int32)
+    chunk = compiled["chunk"]
+    row["compile_s"] = compile_s["chunk"]
+    row["device_bytes"] = _memory_bytes(chunk)
+    state = compiled["init"](program.seed_array())
+    times, state = _timed(lambda s, k: chunk(s, k)[0], state, n, reps)
+    row["iter_ms"] = 1e3 * statistics.median(times)
+    row["iter_ms_all"] = [1e3 * t for t in times]
+    row["seed_steps_per_s"] = row["seeds"] / statistics.median(times)
+    if not case.components:
+        return row
+
+    seeds_state = _on_one_device(state.seeds)
+    del state
+    seeds_learner = seeds_state.learner
+    env_run, update_run = compiled["env"], compiled["update"]
+    env_times, _ = _timed(lambda c, k: env_run(c, seeds_learner, k), (seeds_state.env, _key(1)), n, reps)
+    row["env_ms"] = 1e3 * statistics.median(env_times)
+    replay = seeds_state.buffer
+    upd_times, _ = _timed(lambda c, k: update_run(c, replay, k), (seeds_learner, _key(2)), n, reps)
+    row["update_ms"] = 1e3 * statistics.median(upd_times)
+    flops = _flops(case.lowered["one_update"])
     row["update_flops"] = flops
     row["update_tflops"] = (flops / (row["update_ms"] * 1e-3) / 1e12) if flops else None
-    row["peak_bytes"] = peak_bytes()
     return row
 
 
+def _key(seed: int) -> jax.Array:
+    return _on_one_device(jax.random.PRNGKey(seed))
+
+
 def format_table(rows: Sequence[dict]) -> str:
-    head = (f"{'task':<14} {'backend':<7} {'ovl':>3} {'seeds':>5} {'iter ms':>8} {'seed-st/s':>10} {'env ms':>7} "
-            f"{'upd ms':>7} {'compile s':>9} {'GFLOP/upd':>9} {'TFLOP/s':>7} {'peak MB':>8}")
+    head = (f"{'task':<14} {'backend':<7} {'prec':<7} {'ovl':>3} {'seeds':>5} {'iter ms':>8} {'seed-st/s':>10} {'env ms':>7} "
+            f"{'upd ms':>7} {'compile s':>9} {'GFLOP/upd':>9} {'TFLOP/s':>7} {'prog MB':>8}")
     lines = [head, "-" * len(head)]
     for r in rows:
         if "error" in r:
@@ -196,10 +269,11 @@ def format_table(rows: Sequence[dict]) -> str:
             continue
         gf = f"{r['update_flops'] / 1e9:.2f}" if r.get("update_flops") else "-"
         tf = f"{r['update_tflops']:.3f}" if r.get("update_tflops") else "-"
-        pk = f"{r['peak_bytes'] / 2**20:.0f}" if r.get("peak_bytes") else "-"
+        pk = f"{r['device_bytes'] / 2**20:.0f}" if r.get("device_bytes") else "-"
         ms = lambda key: f"{r[key]:.3f}" if r.get(key) is not None else "-"
         lines.append(
-            f"{r['task']:<14} {r['backend']:<7} {'on' if r.get('overlap') else 'off':>3} {r['seeds']:>5} "
+            f"{r['task']:<14} {r['backend']:<7} {r.get('matmul_precision', '?'):<7} "
+            f"{'on' if r.get('overlap') else 'off':>3} {r['seeds']:>5} "
             f"{r['iter_ms']:>8.3f} {r['seed_steps_per_s']:>10.0f} "
             f"{ms('env_ms'):>7} {ms('update_ms'):>7} {r['compile_s']:>9.1f} {gf:>9} {tf:>7} {pk:>8}")
     return "\n".join(lines)
@@ -214,7 +288,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--iters", type=int, default=200, help="iterations per timed chunk")
     p.add_argument("--reps", type=int, default=3, help="timed chunks (median) after two warm-up chunks")
     p.add_argument("--solver", default="fast")
-    p.add_argument("--precision", default="highest", help="matmul precision (the trainer's default)")
+    p.add_argument("--precision", nargs="+", default=["highest"],
+                   help="matmul precision(s), one row each (default: the trainer's default, highest)")
     p.add_argument("--buffer-size", type=int, default=100_000)
     p.add_argument("--episode-length", type=int, default=1000)
     p.add_argument("--overlap", choices=("off", "on", "both"), default="off",
@@ -222,12 +297,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--opt-level", type=int, default=None,
                    help="XLA backend optimisation level (0 compiles much faster on a loaded CPU; timings then "
                         "understate optimised code). Default: XLA's own")
+    p.add_argument("--compile-workers", type=int, default=None,
+                   help="programs compiled at once (default: half the CPUs)")
     p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/<date>_<device>_bench.json)")
     args = p.parse_args(argv)
 
     date = datetime.date.today().isoformat()
     out = args.out or os.path.join("benchmarks", "results", f"{date}_{device_tag()}_bench.json")
     rows: list[dict] = []
+    compile_info: dict = {}
     compiler_options = None if args.opt_level is None else {"xla_backend_optimization_level": args.opt_level}
 
     def write() -> dict:
@@ -240,6 +318,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
             "host_threads": int(os.environ.get("BOXD_HOST_THREADS", 0)) or None,
             "versions": versions(),
             "matmul_precision": args.precision,
+            "compile": compile_info,
+            "process_peak_bytes": peak_bytes(),
             "xla_backend_optimization_level": args.opt_level,
             "argv": list(sys.argv[1:] if argv is None else argv),
             "rows": rows,
@@ -249,21 +329,45 @@ def main(argv: Sequence[str] | None = None) -> dict:
             json.dump(result, f, indent=2)
         return result
 
+    # Task by task, every case's programs are lowered first, then all compile at once on a thread
+    # pool (compilation is most of a GPU run's time), then the cases are timed one at a time. A run
+    # cut short by a time limit keeps the finished tasks' rows.
+    variants = {"off": [(False, True)], "on": [(True, True)], "both": [(False, True), (True, False)]}
     for task in args.tasks:
+        cases: list[Case | dict] = []
         for backend in args.backends:
             for s in args.seeds:
-                variants = {"off": [(False, True)], "on": [(True, True)], "both": [(False, True), (True, False)]}
-                for overlap, components in variants[args.overlap]:
-                    try:
-                        row = bench_case(task, args.algo, backend, s, args.iters, args.reps, args.solver,
-                                         args.precision, args.buffer_size, args.episode_length, compiler_options,
-                                         overlap=overlap, components=components)
-                    except Exception as e:  # noqa: BLE001 - report and go on with the other cases
-                        row = {"task": task, "backend": backend, "seeds": s, "overlap": overlap,
-                               "error": f"{type(e).__name__}: {e}"}
-                    rows.append(row)
-                    write()
-                    print(format_table([row]).splitlines()[-1], flush=True)
+                for precision in args.precision:
+                    for overlap, components in variants["off" if args.overlap == "both" and backend != "mujoco"
+                                                        else args.overlap]:
+                        try:
+                            cases.append(prepare_case(task, args.algo, backend, s, args.iters, args.reps, args.solver,
+                                                      precision, args.buffer_size, args.episode_length,
+                                                      compiler_options, overlap=overlap, components=components))
+                        except Exception as e:  # noqa: BLE001 - report and go on with the other cases
+                            cases.append({"task": task, "backend": backend, "seeds": s, "overlap": overlap,
+                                          "matmul_precision": precision, "error": f"{type(e).__name__}: {e}"})
+        lowered = {(i, name): low for i, case in enumerate(cases) if isinstance(case, Case)
+                   for name, low in case.lowered.items() if name != "one_update"}
+        compiled, seconds, wall = compile_all(lowered, args.compile_workers)
+        compile_info[task] = dict(programs=len(lowered), wall_s=round(wall, 1), sum_s=round(sum(seconds.values()), 1),
+                                  workers=args.compile_workers or default_workers())
+        print(f"{task}: compiled {len(lowered)} programs in {wall:.1f} s (their compile times sum to "
+              f"{sum(seconds.values()):.1f} s)", flush=True)
+
+        for i, case in enumerate(cases):
+            if isinstance(case, Case):
+                mine = {name: c for (j, name), c in compiled.items() if j == i}
+                try:
+                    row = run_case(case, mine, {name: t for (j, name), t in seconds.items() if j == i})
+                except Exception as e:  # noqa: BLE001 - report and go on with the other cases
+                    row = {key: case.row[key] for key in ("task", "backend", "seeds", "overlap", "matmul_precision")}
+                    row["error"] = f"{type(e).__name__}: {e}"[:500]
+                cases[i] = case = row
+            rows.append(case)
+            write()
+            print(format_table([case]).splitlines()[-1], flush=True)
+        del compiled, cases
 
     result = write()
     print()
