@@ -21,3 +21,42 @@ def test_bench_writes_rows_for_plain_and_overlapped_iterations(tmp_path, capsys)
     assert written["platform"] == "cpu" and written["versions"]
     table = capsys.readouterr().out
     assert "cartpole-balance" in table and " on " in table and "off" in table
+
+
+def test_envs_bench_writes_a_row_per_physics_and_batch(tmp_path, capsys):
+    from envs import bench as envs_bench
+
+    report = envs_bench.main(["--tasks", "cartpole-balance", "--backends", "mjx", "mujoco", "--solvers", "fast",
+                              "--batches", "1", "3", "--steps", "3", "--dm-steps", "20", "--compile-workers", "2",
+                              "--out", str(tmp_path)])
+    (path,) = tmp_path.glob("envs_bench_cpu_*.json")
+    written = json.loads(path.read_text())
+    assert written == json.loads(json.dumps(report))
+    rows = {(r["backend"], r["solver"], r["batch"]): r for r in written["mjx"]}
+    assert set(rows) == {("mjx", "fast", 1), ("mjx", "fast", 3), ("mujoco", "host MuJoCo C", 1),
+                         ("mujoco", "host MuJoCo C", 3)}
+    for row in rows.values():
+        assert "error" not in row, row
+        assert row["steps_per_s"] > 0 and row["ms_per_iteration"] > 0 and row["compile_s"] > 0
+    # 2 resets (one per physics) + 4 runs, all compiled by one compile_all call
+    assert written["meta"]["compile"]["programs"] == 6 and written["meta"]["compile"]["workers"] == 2
+    assert written["dm_control"]["cartpole-balance"]["steps_per_s"] > 0
+    assert "host MuJoCo C" in capsys.readouterr().out
+
+
+def test_compile_all_hands_back_a_failed_compilation_in_its_place():
+    import jax
+    import jax.numpy as jnp
+
+    from envs.bench import compile_all
+
+    good = jax.jit(lambda x: x + 1).lower(jnp.zeros(3))
+
+    class Broken:
+        def compile(self):
+            raise ValueError("no such program")
+
+    compiled, seconds, wall = compile_all({"good": good, "broken": Broken()}, workers=2)
+    assert isinstance(compiled["broken"], ValueError)
+    assert (compiled["good"](jnp.ones(3)) == 2).all()
+    assert set(seconds) == {"good", "broken"} and wall >= max(seconds.values())
