@@ -6,7 +6,8 @@
 #   pipeline   benchmarks/paper_pipeline.py  dm_control on CPU + jitted update on GPU, 1 and 10 processes
 #   envs       python -m envs.bench       ENV_TASKS, MJX fast + faithful and host MuJoCo C, ENV_BATCHES
 #   sharding   python -m boxd_mjx.sharding  the sharded chunk against plain jit on one GPU
-# Every piece has its own `timeout`, so a slow one cannot eat the others; each tool rewrites its JSON
+# Parts run in the order bench, pipeline, envs, precision, sharding, each under its own `timeout`:
+# min(its T_*, what is left of DEADLINE), so a slow one cannot eat the others; each tool rewrites its JSON
 # after every row, so a piece cut short still returns what it measured. All JSON and the log go
 # under "$OUT"; a compact summary table is printed last.
 #
@@ -26,7 +27,11 @@ T_ENVS=${T_ENVS:-400}
 T_SHARD=${T_SHARD:-90}
 ITERS=${ITERS:-100}
 PARTS=${PARTS:-"bench pipeline"}
+DEADLINE=${DEADLINE:-570}  # seconds for the whole suite: each part gets min(its T_*, what is left)
+START=$(date +%s)
 has() { case " $PARTS " in *" $1 "*) return 0;; esac; return 1; }
+# lim T: the time limit for the next part, or 0 (skip it) when under 40 s are left
+lim() { local left=$(( DEADLINE - ($(date +%s) - START) )); (( left < 40 )) && { echo 0; return; }; echo $(( left < $1 ? left : $1 )); }
 
 if [ -d .device ] && ls .device/*.whl >/dev/null 2>&1; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .device/*.whl \
@@ -42,36 +47,36 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
   echo "== $(date -Is) $(nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null) / $(nproc) CPUs"
   python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)"
 
-  if has bench; then
-    echo "== boxd_mjx.bench"
-    timeout -k 5 "$T_BENCH" python3 -m boxd_mjx.bench --tasks ${BENCH_TASKS:-cheetah-run humanoid-run} --algo boxd-td3 \
+  if has bench && (( $(lim "$T_BENCH") > 0 )); then
+    echo "== boxd_mjx.bench (limit $(lim "$T_BENCH") s)"
+    timeout -k 5 "$(lim "$T_BENCH")" python3 -m boxd_mjx.bench --tasks ${BENCH_TASKS:-cheetah-run humanoid-run} --algo boxd-td3 \
       --backends ${BENCH_BACKENDS:-mujoco mjx} --seeds ${SEEDS:-10 100} --iters "$ITERS" --reps 3 --buffer-size 100000 \
       --overlap "${OVERLAP:-both}" --out "$OUT/bench.json" || echo "boxd_mjx.bench rc=$?"
   fi
 
-  if has precision; then
-    echo "== boxd_mjx.bench precision"
-    timeout -k 5 "$T_PREC" python3 -m boxd_mjx.bench --tasks cheetah-run --algo boxd-td3 --backends mujoco \
+  if has pipeline && (( $(lim "$T_PIPE") > 0 )); then
+    echo "== paper_pipeline (limit $(lim "$T_PIPE") s)"
+    timeout -k 5 "$(lim "$T_PIPE")" python3 benchmarks/paper_pipeline.py --tasks ${PIPE_TASKS:-cheetah-run humanoid-run} \
+      --procs 1 10 --warmup 50 --steps ${PIPE_STEPS:-300} --out "$OUT/paper_pipeline.json" || echo "paper_pipeline rc=$?"
+  fi
+
+  if has envs && (( $(lim "$T_ENVS") > 0 )); then
+    echo "== envs.bench (limit $(lim "$T_ENVS") s)"
+    timeout -k 5 "$(lim "$T_ENVS")" python3 -m envs.bench --tasks ${ENV_TASKS:-cheetah-run humanoid-run} --backends mjx mujoco \
+      --solvers fast faithful --batches ${ENV_BATCHES:-1 10 100 1000} --steps ${ENV_STEPS:-50} --dm-steps 300 --out "$OUT" \
+      || echo "envs.bench rc=$?"
+  fi
+
+  if has precision && (( $(lim "$T_PREC") > 0 )); then
+    echo "== boxd_mjx.bench precision (limit $(lim "$T_PREC") s)"
+    timeout -k 5 "$(lim "$T_PREC")" python3 -m boxd_mjx.bench --tasks cheetah-run --algo boxd-td3 --backends mujoco \
       --seeds ${SEEDS:-10 100} --iters "$ITERS" --reps 3 --buffer-size 100000 --precision ${PRECISIONS:-high default} \
       --out "$OUT/bench_precision.json" || echo "boxd_mjx.bench precision rc=$?"
   fi
 
-  if has pipeline; then
-    echo "== paper_pipeline"
-    timeout -k 5 "$T_PIPE" python3 benchmarks/paper_pipeline.py --tasks ${PIPE_TASKS:-cheetah-run humanoid-run} \
-      --procs 1 10 --warmup 50 --steps 300 --out "$OUT/paper_pipeline.json" || echo "paper_pipeline rc=$?"
-  fi
-
-  if has envs; then
-    echo "== envs.bench"
-    timeout -k 5 "$T_ENVS" python3 -m envs.bench --tasks ${ENV_TASKS:-cheetah-run humanoid-run} --backends mjx mujoco \
-      --solvers fast faithful --batches ${ENV_BATCHES:-1 10 100 1000} --steps 50 --dm-steps 300 --out "$OUT" \
-      || echo "envs.bench rc=$?"
-  fi
-
-  if has sharding; then  # the sharded chunk against plain jit(chunk_fn) on one GPU
-    echo "== boxd_mjx.sharding"
-    timeout -k 5 "$T_SHARD" python3 -m boxd_mjx.sharding --task cheetah-run --algo boxd-td3 --seeds 0-9 \
+  if has sharding && (( $(lim "$T_SHARD") > 0 )); then  # the sharded chunk against plain jit(chunk_fn) on one GPU
+    echo "== boxd_mjx.sharding (limit $(lim "$T_SHARD") s)"
+    timeout -k 5 "$(lim "$T_SHARD")" python3 -m boxd_mjx.sharding --task cheetah-run --algo boxd-td3 --seeds 0-9 \
       --iters 200 --reps 5 --buffer-size 100000 > "$OUT/sharding_1gpu.json" || echo "sharding rc=$?"
     cat "$OUT/sharding_1gpu.json"
   fi
