@@ -1,0 +1,113 @@
+"""Markdown tables from benchmark JSON, for docs/performance.md and envs/README.md.
+
+    python benchmarks/tables.py benchmarks/results/<files>.json ...
+
+Each file is recognised by its shape: `python -m boxd_mjx.bench` (rows with `iter_ms`),
+`benchmarks/paper_pipeline.py` (rows with `procs`) or `python -m envs.bench` (`mjx` rows). When
+both a trainer bench and a paper-pipeline file are given, a last table compares seed-steps/s: ours
+at each seed count (the fastest row of that task and seed count) over the pipeline's fastest
+process count, measured on the same card.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+from typing import Sequence
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(_HERE))
+
+
+def _ms(value) -> str:
+    return "-" if value is None else f"{value:.3f}"
+
+
+def trainer_table(data: dict) -> str:
+    lines = [f"{data.get('device_kind') or data.get('device')}, jax {data['versions'].get('jax')}, "
+             f"{data.get('cpu_count')} host CPUs, {data['date']}; compile: {data.get('compile')}", "",
+             "| task | backend | precision | overlap | seeds | iteration ms | seed-steps/s | env ms | update ms "
+             "| GFLOP/update | TFLOP/s | compile s | program MB |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        head = f"| {r['task']} | {r['backend']} | {r.get('matmul_precision', '')} | {'on' if r.get('overlap') else 'off'} | {r['seeds']} "
+        if "error" in r:
+            lines.append(head + f"| error: {r['error'][:80]} |" + " |" * 7)
+            continue
+        gflop = f"{r['update_flops'] / 1e9:.1f}" if r.get("update_flops") else "-"
+        tflops = f"{r['update_tflops']:.1f}" if r.get("update_tflops") else "-"
+        mb = f"{r['device_bytes'] / 2**20:,.0f}" if r.get("device_bytes") else "-"
+        lines.append(head + f"| {r['iter_ms']:.3f} | {r['seed_steps_per_s']:,.0f} | {_ms(r.get('env_ms'))} "
+                     f"| {_ms(r.get('update_ms'))} | {gflop} | {tflops} | {r['compile_s']:.0f} | {mb} |")
+    return "\n".join(lines)
+
+
+def pipeline_table(data: dict) -> str:
+    lines = [f"{data.get('device')}, {data.get('cpu_count')} host CPUs, {data['date']}", "",
+             "| task | processes | ms per step (median process) | seed-steps/s (sum) |", "|---|---|---|---|"]
+    for r in data["rows"]:
+        if "error" in r:
+            lines.append(f"| {r['task']} | {r['procs']} | error: {r['error'][:80]} | |")
+        else:
+            lines.append(f"| {r['task']} | {r['procs']} | {r['ms_per_step_median']:.2f} | {r['seed_steps_per_s']:,.0f} |")
+    return "\n".join(lines)
+
+
+def envs_table(data: dict) -> str:
+    from envs.bench import format_table
+
+    meta = data["meta"]
+    batches = sorted({r["batch"] for r in data["mjx"]})
+    dev = meta["device"]
+    return (f"{dev.get('device_kind')} ({dev.get('cpu_count')} host CPUs), {meta['date']}, "
+            f"compile: {meta.get('compile')}\n\n" + format_table(data["mjx"], data["dm_control"], batches))
+
+
+def speedup_table(trainer: Sequence[dict], pipelines: Sequence[dict]) -> str:
+    best_pipe: dict[str, dict] = {}
+    for data in pipelines:
+        for r in data["rows"]:
+            if "error" not in r and r["seed_steps_per_s"] > best_pipe.get(r["task"], {}).get("seed_steps_per_s", 0):
+                best_pipe[r["task"]] = r
+    best_ours: dict[tuple, dict] = {}
+    for data in trainer:
+        for r in data["rows"]:
+            key = (r["task"], r["seeds"])
+            if "error" not in r and r["seed_steps_per_s"] > best_ours.get(key, {}).get("seed_steps_per_s", 0):
+                best_ours[key] = r
+    lines = ["| task | seeds | ours: seed-steps/s (row) | paper pipeline: seed-steps/s (processes) | ours / paper |",
+             "|---|---|---|---|---|"]
+    for (task, seeds), r in sorted(best_ours.items()):
+        pipe = best_pipe.get(task)
+        if not pipe:
+            continue
+        row = f"{r['backend']}, {r.get('matmul_precision')}, overlap {'on' if r.get('overlap') else 'off'}"
+        lines.append(f"| {task} | {seeds} | {r['seed_steps_per_s']:,.0f} ({row}) | "
+                     f"{pipe['seed_steps_per_s']:,.0f} ({pipe['procs']}) | {r['seed_steps_per_s'] / pipe['seed_steps_per_s']:.1f}x |")
+    return "\n".join(lines)
+
+
+def main(paths: Sequence[str]) -> str:
+    out, trainer, pipelines = [], [], []
+    for path in paths:
+        with open(path) as f:
+            data = json.load(f)
+        out.append(f"### {os.path.basename(path)}\n")
+        if "mjx" in data:
+            out.append(envs_table(data))
+        elif data.get("rows") and "procs" in data["rows"][0]:
+            pipelines.append(data)
+            out.append(pipeline_table(data))
+        else:
+            trainer.append(data)
+            out.append(trainer_table(data))
+        out.append("")
+    if trainer and pipelines:
+        out += ["### ours against the paper pipeline\n", speedup_table(trainer, pipelines), ""]
+    text = "\n".join(out)
+    print(text)
+    return text
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
