@@ -216,7 +216,8 @@ def _component_programs(program, config: TrainConfig, seeds_state, num_seeds: in
     return {
         "env": jit(env_chunk).lower((seeds_state.env, key), seeds_state.learner, n),
         "update": jit(update_chunk).lower((seeds_state.learner, key), seeds_state.buffer, n),
-        # Only cost-analysed (dot FLOPs do not change under XLA's optimisations), never compiled.
+        # Cost-analysed for FLOPs, from the lowered module where the backend can (dot FLOPs do not
+        # change under XLA's optimisations), else compiled for it.
         "one_update": jit(single_update).lower(seeds_state.learner, seeds_state.buffer, keys),
     }
 
@@ -250,6 +251,8 @@ def run_case(case: Case, compiled: dict, compile_s: dict) -> dict:
     upd_times, _ = _timed(lambda c, k: update_run(c, replay, k), (seeds_learner, _key(2)), n, reps)
     row["update_ms"] = 1e3 * statistics.median(upd_times)
     flops = _flops(case.lowered["one_update"])
+    if flops is None and "one_update" in compiled:
+        flops = _flops(compiled["one_update"])
     row["update_flops"] = flops
     row["update_tflops"] = (flops / (row["update_ms"] * 1e-3) / 1e12) if flops else None
     return row
@@ -347,8 +350,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
                         except Exception as e:  # noqa: BLE001 - report and go on with the other cases
                             cases.append({"task": task, "backend": backend, "seeds": s, "overlap": overlap,
                                           "matmul_precision": precision, "error": f"{type(e).__name__}: {e}"})
+        # one_update is only cost-analysed; it is compiled only where the backend cannot analyse
+        # the lowered (unoptimised) module (the H100 run of 2026-12-15 gave no FLOPs that way).
         lowered = {(i, name): low for i, case in enumerate(cases) if isinstance(case, Case)
-                   for name, low in case.lowered.items() if name != "one_update"}
+                   for name, low in case.lowered.items() if name != "one_update" or _flops(low) is None}
         compiled, seconds, wall = compile_all(lowered, args.compile_workers)
         compile_info[task] = dict(programs=len(lowered), wall_s=round(wall, 1), sum_s=round(sum(seconds.values()), 1),
                                   workers=args.compile_workers or default_workers())

@@ -60,3 +60,18 @@ def test_compile_all_hands_back_a_failed_compilation_in_its_place():
     assert isinstance(compiled["broken"], ValueError)
     assert (compiled["good"](jnp.ones(3)) == 2).all()
     assert set(seconds) == {"good", "broken"} and wall >= max(seconds.values())
+
+
+def test_bench_counts_flops_from_the_compiled_update_where_the_lowered_one_gives_none(tmp_path, monkeypatch):
+    import jax
+
+    def no_analysis(self):
+        raise NotImplementedError("as on the H100 run of 2026-12-15: no FLOPs from the lowered module")
+
+    monkeypatch.setattr(jax.stages.Lowered, "cost_analysis", no_analysis)
+    result = bench.main(["--tasks", "cartpole-balance", "--backends", "mujoco", "--seeds", "2", "--iters", "2",
+                         "--reps", "1", "--buffer-size", "300", "--episode-length", "50", "--opt-level", "0",
+                         "--out", str(tmp_path / "b.json")])
+    (row,) = result["rows"]
+    assert "error" not in row, row
+    assert row["update_flops"] > 1e6 and row["update_tflops"] > 0
