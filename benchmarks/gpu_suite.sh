@@ -5,8 +5,9 @@
 #   precision  python -m boxd_mjx.bench   cheetah-run, mujoco, SEEDS, matmul precision PRECISIONS
 #   pipeline   benchmarks/paper_pipeline.py  dm_control on CPU + jitted update on GPU, 1 and 10 processes
 #   envs       python -m envs.bench       ENV_TASKS, MJX fast + faithful and host MuJoCo C, ENV_BATCHES
+#   threads    python -m envs.bench       host MuJoCo C only, per BOXD_HOST_THREADS in HOST_THREADS (1 2 4 16)
 #   sharding   python -m boxd_mjx.sharding  the sharded chunk against plain jit on one GPU
-# Parts run in the order bench, pipeline, envs, precision, sharding, each under its own `timeout`:
+# Parts run in the order bench, pipeline, envs, precision, threads, sharding, each under its own `timeout`:
 # min(its T_*, what is left of DEADLINE), so a slow one cannot eat the others; each tool rewrites its JSON
 # after every row, so a piece cut short still returns what it measured. All JSON and the log go
 # under "$OUT"; a compact summary table is printed last.
@@ -25,6 +26,7 @@ T_PREC=${T_PREC:-200}
 T_PIPE=${T_PIPE:-200}
 T_ENVS=${T_ENVS:-400}
 T_SHARD=${T_SHARD:-90}
+T_THREADS=${T_THREADS:-120}
 ITERS=${ITERS:-100}
 PARTS=${PARTS:-"bench pipeline"}
 DEADLINE=${DEADLINE:-570}  # seconds for the whole suite: each part gets min(its T_*, what is left)
@@ -74,6 +76,15 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
       --out "$OUT/bench_precision.json" || echo "boxd_mjx.bench precision rc=$?"
   fi
 
+  if has threads && (( $(lim "$T_THREADS") > 0 )); then  # the host step through its callback per thread count
+    for t in ${HOST_THREADS:-1 2 4 16}; do
+      echo "== envs.bench host physics, BOXD_HOST_THREADS=$t"
+      BOXD_HOST_THREADS=$t timeout -k 5 "$(lim 60)" python3 -m envs.bench --tasks ${ENV_TASKS:-cheetah-run humanoid-run} \
+        --backends mujoco --batches 10 100 1000 --steps 100 --no-dm-control --out "$OUT/threads_$t" \
+        || echo "envs.bench threads=$t rc=$?"
+    done
+  fi
+
   if has sharding && (( $(lim "$T_SHARD") > 0 )); then  # the sharded chunk against plain jit(chunk_fn) on one GPU
     echo "== boxd_mjx.sharding (limit $(lim "$T_SHARD") s)"
     timeout -k 5 "$(lim "$T_SHARD")" python3 -m boxd_mjx.sharding --task cheetah-run --algo boxd-td3 --seeds 0-9 \
@@ -87,7 +98,7 @@ echo "================ SUMMARY ($OUT) ================"
 python3 - "$OUT" <<'PY'
 import glob, json, os, sys
 out = sys.argv[1]
-for path in sorted(glob.glob(os.path.join(out, "*.json"))):
+for path in sorted(glob.glob(os.path.join(out, "*.json")) + glob.glob(os.path.join(out, "*", "*.json"))):
     try:
         data = json.load(open(path))
     except Exception as e:  # noqa: BLE001

@@ -216,6 +216,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 steps=args.steps,
                 dm_steps=args.dm_steps,
                 compile=compile_info,
+                host_threads=int(os.environ.get("BOXD_HOST_THREADS", 0)) or None,  # None: envs.host's default
             ),
             mjx=results,
             dm_control=dm_results,
