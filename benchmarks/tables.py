@@ -30,7 +30,8 @@ def trainer_table(data: dict) -> str:
              "| GFLOP/update | TFLOP/s | compile s | program MB |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in data["rows"]:
-        head = f"| {r['task']} | {r['backend']} | {r.get('matmul_precision', '')} | {'on' if r.get('overlap') else 'off'} | {r['seeds']} "
+        overlap = "on" if r.get("overlap") else "off"
+        head = f"| {r['task']} | {r['backend']} | {r.get('matmul_precision', '')} | {overlap} | {r['seeds']} "
         if "error" in r:
             lines.append(head + f"| error: {r['error'][:80]} |" + " |" * 7)
             continue
@@ -49,7 +50,8 @@ def pipeline_table(data: dict) -> str:
         if "error" in r:
             lines.append(f"| {r['task']} | {r['procs']} | error: {r['error'][:80]} | |")
         else:
-            lines.append(f"| {r['task']} | {r['procs']} | {r['ms_per_step_median']:.2f} | {r['seed_steps_per_s']:,.0f} |")
+            lines.append(f"| {r['task']} | {r['procs']} | {r['ms_per_step_median']:.2f} "
+                         f"| {r['seed_steps_per_s']:,.0f} |")
     return "\n".join(lines)
 
 
@@ -83,7 +85,8 @@ def speedup_table(trainer: Sequence[dict], pipelines: Sequence[dict]) -> str:
             continue
         row = f"{r['backend']}, {r.get('matmul_precision')}, overlap {'on' if r.get('overlap') else 'off'}"
         lines.append(f"| {task} | {seeds} | {r['seed_steps_per_s']:,.0f} ({row}) | "
-                     f"{pipe['seed_steps_per_s']:,.0f} ({pipe['procs']}) | {r['seed_steps_per_s'] / pipe['seed_steps_per_s']:.1f}x |")
+                     f"{pipe['seed_steps_per_s']:,.0f} ({pipe['procs']}) | "
+                     f"{r['seed_steps_per_s'] / pipe['seed_steps_per_s']:.1f}x |")
     return "\n".join(lines)
 
 

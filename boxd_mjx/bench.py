@@ -263,7 +263,8 @@ def _key(seed: int) -> jax.Array:
 
 
 def format_table(rows: Sequence[dict]) -> str:
-    head = (f"{'task':<14} {'backend':<7} {'prec':<7} {'ovl':>3} {'seeds':>5} {'iter ms':>8} {'seed-st/s':>10} {'env ms':>7} "
+    head = (f"{'task':<14} {'backend':<7} {'prec':<7} {'ovl':>3} {'seeds':>5} {'iter ms':>8} {'seed-st/s':>10} "
+            f"{'env ms':>7} "
             f"{'upd ms':>7} {'compile s':>9} {'GFLOP/upd':>9} {'TFLOP/s':>7} {'prog MB':>8}")
     lines = [head, "-" * len(head)]
     for r in rows:

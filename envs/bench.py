@@ -233,7 +233,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     lowered, cases = {}, []
     for task in args.tasks:
         for backend, solver in physics:
-            config = {"backend": backend} if solver is None else {"backend": backend, "solver": parity.parse_solver(solver)}
+            config = {"backend": backend}
+            if solver is not None:
+                config["solver"] = parity.parse_solver(solver)
             env = registry.make(task, **config)
             label = solver or "host MuJoCo C"
             lowered[(task, backend, label, "reset")] = lower_reset(env)
