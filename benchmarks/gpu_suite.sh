@@ -14,7 +14,7 @@
 #
 # From the project root, with .device/ filled (../shared/device/pack.sh), through the device tool:
 #   run(command="PARTS='bench pipeline' bash benchmarks/gpu_suite.sh", carry=[".device"], timeout_s=600)
-# Knobs: PARTS (default "bench pipeline"; then "envs precision"); T_BENCH T_PREC T_PIPE T_ENVS T_SHARD
+# Knobs: PARTS (default "bench pipeline"; then "envs precision threads"); T_BENCH T_PREC T_PIPE T_ENVS T_SHARD
 # (seconds); ITERS (iterations per timed chunk); BENCH_TASKS BENCH_BACKENDS SEEDS OVERLAP PRECISIONS;
 # PIPE_TASKS; ENV_TASKS ENV_BATCHES.
 set -u
