@@ -8,8 +8,8 @@ env (no time limit, random actions drawn on device) in a `lax.scan`; its wall ti
 call gives steps/s (batch x steps / seconds) and the time of one sequential iteration, which is
 what bounds a 3M-step training run at small batch. Physics: MJX with each `--solvers` setting and,
 with `--backends mjx mujoco`, MuJoCo C on host threads (the `backend="mujoco"` env, called from the
-same jitted scan), which gives the crossover batch size between the two. All programs are
-compiled at once on a thread pool, then timed one at a time. dm_control runs the same task in this process,
+same jitted scan), which gives the crossover batch size between the two. Task by task, all
+programs are compiled at once on a thread pool, then timed one at a time. dm_control runs the same task in this process,
 pinned to one CPU core. The table is printed and written as JSON to benchmarks/results/ with the
 device, library versions and date.
 """
@@ -226,12 +226,13 @@ def main(argv: Sequence[str] | None = None) -> dict:
         os.replace(path + ".tmp", path)
         return report
 
-    # Every program is lowered first, then all compile at once (compile_all), then each is timed
-    # alone, one after another: compilation is most of a GPU run's time.
+    # Task by task, every program is lowered first, then all compile at once (compile_all), then
+    # each is timed alone, one after another: compilation is most of a GPU run's time, and a run cut
+    # short by a time limit keeps the tasks it finished.
     physics = [("mujoco", None) if backend == "mujoco" else ("mjx", solver)
                for backend in args.backends for solver in (args.solvers if backend == "mjx" else [None])]
-    lowered, cases = {}, []
     for task in args.tasks:
+        lowered, cases = {}, []
         for backend, solver in physics:
             config = {"backend": backend}
             if solver is not None:
@@ -243,17 +244,17 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 case = (task, backend, label, batch)
                 lowered[case] = lower_run(env, batch, args.steps)
                 cases.append(case)
-    compiled, seconds, wall = compile_all(lowered, args.compile_workers)
-    compile_info.update(programs=len(lowered), wall_s=round(wall, 1), sum_s=round(sum(seconds.values()), 1),
-                        workers=args.compile_workers or default_workers())
-    print(f"compiled {len(lowered)} programs in {wall:.1f} s", flush=True)
+        compiled, seconds, wall = compile_all(lowered, args.compile_workers)
+        compile_info[task] = dict(programs=len(lowered), wall_s=round(wall, 1),
+                                  sum_s=round(sum(seconds.values()), 1),
+                                  workers=args.compile_workers or default_workers())
+        print(f"{task}: compiled {len(lowered)} programs in {wall:.1f} s", flush=True)
 
-    for task in args.tasks:
         if not args.no_dm_control:
             dm_results[task] = time_dm_control(task, args.dm_steps)
             print(f"{task} dm_control: {dm_results[task]['steps_per_s']:,.0f} steps/s", flush=True)
             write()
-        for case in (c for c in cases if c[0] == task):
+        for case in cases:
             _, backend, label, batch = case
             row = dict(task=task, backend=backend, solver=label, batch=batch, compile_s=round(seconds[case], 2))
             run, reset = compiled[case], compiled[(task, backend, label, "reset")]

@@ -39,7 +39,8 @@ def test_envs_bench_writes_a_row_per_physics_and_batch(tmp_path, capsys):
         assert "error" not in row, row
         assert row["steps_per_s"] > 0 and row["ms_per_iteration"] > 0 and row["compile_s"] > 0
     # 2 resets (one per physics) + 4 runs, all compiled by one compile_all call
-    assert written["meta"]["compile"]["programs"] == 6 and written["meta"]["compile"]["workers"] == 2
+    compiled = written["meta"]["compile"]["cartpole-balance"]
+    assert compiled["programs"] == 6 and compiled["workers"] == 2
     assert written["dm_control"]["cartpole-balance"]["steps_per_s"] > 0
     assert "host MuJoCo C" in capsys.readouterr().out
 
