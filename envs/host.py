@@ -201,6 +201,7 @@ class MujocoPhysics:
             f for f in INPUT_FIELDS if _get(self._template, f) is not None and hasattr(probe, f)
         )
         self._in_layout = _layout(self._template, self._inputs)
+        self._in_time = _start_of(self._inputs, self._in_layout, "time")
 
     def _set_outputs(self, fields: Sequence[str]) -> None:
         probe = mujoco.MjData(self.host_model)
@@ -210,6 +211,8 @@ class MujocoPhysics:
             and np.size(_get(self._template, f)) == np.size(getattr(probe, f.split(".")[-1]))
         )
         self._out_layout = _layout(self._template, self._outputs)
+        self._out_time = _start_of(self._outputs, self._out_layout, "time")
+        self._view_cache: dict[int, tuple] = {}  # id(MjData) -> (data, setters, getters), per layout
 
     @property
     def output_fields(self) -> tuple[str, ...]:
@@ -296,6 +299,22 @@ class MujocoPhysics:
             top["_impl"] = data._impl.replace(**impl)
         return data.replace(**top)
 
+    def _views(self, d: mujoco.MjData) -> tuple[list, list]:
+        """(setter, getter) lists of (flat numpy view into `d`, start, stop) for the packed input
+        and output layouts (`time`, a scalar, is set and read apart). Built once per MjData: the
+        views share its memory, and skipping `getattr` per field and env halves the Python
+        work around a light model's step."""
+        cached = self._view_cache.get(id(d))
+        if cached is None or cached[0] is not d:
+            def flat(f):
+                return getattr(d, f.split(".")[-1]).reshape(-1)
+            setters = [(flat(f), a, b) for f, (a, b) in zip(self._inputs, self._in_layout.bounds)
+                       if b > a and f != "time"]
+            getters = [(flat(f), a, b) for f, (a, b) in zip(self._outputs, self._out_layout.bounds)
+                       if b > a and f != "time"]
+            cached = self._view_cache[id(d)] = (d, setters, getters)
+        return cached[1], cached[2]
+
     def _host(self, packed, *, mode: str, nstep: int, actuation: bool):
         """Runs on the host: `packed` is [*batch, inputs] float32; returns [*batch, outputs]."""
         packed = np.asarray(packed)
@@ -305,18 +324,17 @@ class MujocoPhysics:
         out = np.empty((n, self._out_layout.size), np.float64)
         pool = self._pool
         m = pool.model if actuation else pool.model_no_actuation
-        setters = [(f, a, b) for f, (a, b) in zip(self._inputs, self._in_layout.bounds) if b > a]
-        getters = [(f.split(".")[-1], a, b) for f, (a, b) in zip(self._outputs, self._out_layout.bounds)]
         rk4 = self._is_rk4
+        views = self._views
 
         def run(datas, start: int, stop: int) -> None:
             for i in range(start, stop):
                 d, row, dst = datas[i], flat_in[i], out[i]
-                for f, a, b in setters:
-                    if f == "time":
-                        d.time = row[a]
-                    else:
-                        getattr(d, f).flat[:] = row[a:b]
+                setters, getters = views(d)
+                if self._in_time is not None:
+                    d.time = row[self._in_time]
+                for view, a, b in setters:
+                    view[:] = row[a:b]
                 if mode == "forward":
                     mujoco.mj_forward(m, d)
                 elif rk4:
@@ -329,14 +347,18 @@ class MujocoPhysics:
                     for _ in range(nstep - 1):
                         mujoco.mj_step(m, d)
                     mujoco.mj_step1(m, d)
-                for attr, a, b in getters:
-                    if attr == "time":
-                        dst[a] = d.time
-                    else:
-                        dst[a:b] = getattr(d, attr).flat
+                for view, a, b in getters:
+                    dst[a:b] = view
+                if self._out_time is not None:
+                    dst[self._out_time] = d.time
 
         pool.map(run, n)
         return out.astype(np.float32).reshape(batch_shape + (self._out_layout.size,))
+
+
+def _start_of(fields: Sequence[str], layout, name: str) -> int | None:
+    """Where scalar field `name` sits in a packed vector, or None if it is not packed."""
+    return layout.bounds[fields.index(name)][0] if name in fields else None
 
 
 class _Layout:
