@@ -16,7 +16,7 @@
 #   run(command="PARTS='bench pipeline' bash benchmarks/gpu_suite.sh", carry=[".device"], timeout_s=600)
 # Knobs: PARTS (default "bench pipeline"; then "envs precision threads"); T_BENCH T_PREC T_PIPE T_ENVS T_SHARD
 # (seconds); ITERS (iterations per timed chunk); BENCH_TASKS BENCH_BACKENDS SEEDS OVERLAP PRECISIONS;
-# PIPE_TASKS; ENV_TASKS ENV_BATCHES.
+# PIPE_TASKS PIPE_STEPS; ENV_TASKS ENV_BATCHES ENV_STEPS; T_THREADS HOST_THREADS.
 set -u
 : "${OUT:=/tmp/gpu_suite_out}"
 mkdir -p "$OUT"
@@ -78,11 +78,22 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
 
   if has threads && (( $(lim "$T_THREADS") > 0 )); then  # the host step through its callback per thread count
     for t in ${HOST_THREADS:-1 2 4 16}; do
+      (( $(lim 60) > 0 )) || break
       echo "== envs.bench host physics, BOXD_HOST_THREADS=$t"
       BOXD_HOST_THREADS=$t timeout -k 5 "$(lim 60)" python3 -m envs.bench --tasks ${ENV_TASKS:-cheetah-run humanoid-run} \
         --backends mujoco --batches 10 100 1000 --steps 100 --no-dm-control --out "$OUT/threads_$t" \
         || echo "envs.bench threads=$t rc=$?"
     done
+    # one file for all thread counts: at most 8 files come back from a device call
+    python3 - "$OUT" <<'PY'
+import glob, json, os, shutil, sys
+out = sys.argv[1]
+runs = [json.load(open(p)) for p in sorted(glob.glob(os.path.join(out, "threads_*", "*.json")))]
+if runs:
+    json.dump({"host_threads_runs": runs}, open(os.path.join(out, "envs_bench_host_threads.json"), "w"), indent=2)
+for d in glob.glob(os.path.join(out, "threads_*")):
+    shutil.rmtree(d)
+PY
   fi
 
   if has sharding && (( $(lim "$T_SHARD") > 0 )); then  # the sharded chunk against plain jit(chunk_fn) on one GPU
@@ -98,11 +109,17 @@ echo "================ SUMMARY ($OUT) ================"
 python3 - "$OUT" <<'PY'
 import glob, json, os, sys
 out = sys.argv[1]
-for path in sorted(glob.glob(os.path.join(out, "*.json")) + glob.glob(os.path.join(out, "*", "*.json"))):
+for path in sorted(glob.glob(os.path.join(out, "*.json"))):
     try:
         data = json.load(open(path))
     except Exception as e:  # noqa: BLE001
         print(os.path.basename(path), "unreadable:", e); continue
+    if "host_threads_runs" in data:
+        for run in data["host_threads_runs"]:
+            print(f"-- host threads {run['meta'].get('host_threads')}")
+            for r in run["mjx"]:
+                print(f"   {r['task']:<16} batch {r['batch']:>5}: {r.get('ms_per_iteration', float('nan')):.3f} ms")
+        continue
     rows = data.get("rows") or data.get("results") or data.get("mjx") or []
     meta = data.get("meta", {})
     print(f"-- {os.path.basename(path)}  [{data.get('device_kind') or meta.get('device', {}).get('device_kind', '?')}]"
