@@ -76,3 +76,21 @@ def test_bench_counts_flops_from_the_compiled_update_where_the_lowered_one_gives
     (row,) = result["rows"]
     assert "error" not in row, row
     assert row["update_flops"] > 1e6 and row["update_tflops"] > 0
+
+
+def test_tables_render_the_committed_h100_results_and_their_ratio():
+    import importlib.util
+    import pathlib
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("tables", root / "benchmarks" / "tables.py")
+    tables = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tables)
+    results = root / "benchmarks" / "results"
+    ours = results / "2026-12-15_h100_bench_cheetah-run_host-v2.json"
+    theirs = results / "2026-12-15_h100_paper_pipeline_cheetah-run.json"
+    text = tables.main([str(ours), str(theirs)])
+    best = max(r["seed_steps_per_s"] for r in json.loads(ours.read_text())["rows"])
+    pipe = max(r["seed_steps_per_s"] for r in json.loads(theirs.read_text())["rows"])
+    assert f"| {best / pipe:.1f}x |" in text and "NVIDIA H100" in text
+    assert "| cheetah-run | mujoco | highest | on | 10 | 4.943 |" in text
