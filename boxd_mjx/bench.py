@@ -135,8 +135,9 @@ class Case:
 
     row: dict
     program: Any  # the trainer's TrainProgram
-    lowered: dict  # name -> jax.stages.Lowered
+    lowered: dict  # name -> jax.stages.Lowered: what to compile
     components: bool
+    update_flops: float | None = None  # from the lowered one-update program, where the backend can tell
 
 
 def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, reps: int,
@@ -160,10 +161,16 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
     n = jax.ShapeDtypeStruct((), jnp.int32)
     # The full iteration: the trainer's own chunk, with its shardings and donation.
     lowered = {"chunk": program.run_chunk.lower(abstract, n), "init": program.init.lower(program.seed_array())}
+    flops = None
     if components:
         lowered.update(_component_programs(program, config, _abstract(abstract.seeds), num_seeds, precision,
                                            compiler_options))
-    return Case(row, program, lowered, components)
+        # The one-update program is only there for its FLOPs: compiled only where the backend cannot
+        # analyse the lowered module (the H100 run of 2026-12-15 gave no FLOPs that way).
+        flops = _flops(lowered["one_update"])
+        if flops is not None:
+            del lowered["one_update"]
+    return Case(row, program, lowered, components, flops)
 
 
 def _component_programs(program, config: TrainConfig, seeds_state, num_seeds: int, precision: str,
@@ -216,8 +223,7 @@ def _component_programs(program, config: TrainConfig, seeds_state, num_seeds: in
     return {
         "env": jit(env_chunk).lower((seeds_state.env, key), seeds_state.learner, n),
         "update": jit(update_chunk).lower((seeds_state.learner, key), seeds_state.buffer, n),
-        # Cost-analysed for FLOPs, from the lowered module where the backend can (dot FLOPs do not
-        # change under XLA's optimisations), else compiled for it.
+        # For FLOPs only (dot FLOPs do not change under XLA's optimisations).
         "one_update": jit(single_update).lower(seeds_state.learner, seeds_state.buffer, keys),
     }
 
@@ -227,7 +233,7 @@ def run_case(case: Case, compiled: dict, compile_s: dict) -> dict:
     when the row is done, so cases never share device memory."""
     row, program, iters, reps = dict(case.row), case.program, case.row["iters"], case.row["reps"]
     for name, c in compiled.items():
-        if isinstance(c, Exception):
+        if isinstance(c, Exception) and name != "one_update":  # without it, the row has no FLOPs
             raise RuntimeError(f"compiling {name}: {type(c).__name__}: {c}") from c
     n = jnp.asarray(iters, jnp.int32)
     chunk = compiled["chunk"]
@@ -250,8 +256,8 @@ def run_case(case: Case, compiled: dict, compile_s: dict) -> dict:
     replay = seeds_state.buffer
     upd_times, _ = _timed(lambda c, k: update_run(c, replay, k), (seeds_learner, _key(2)), n, reps)
     row["update_ms"] = 1e3 * statistics.median(upd_times)
-    flops = _flops(case.lowered["one_update"])
-    if flops is None and "one_update" in compiled:
+    flops = case.update_flops
+    if flops is None and not isinstance(compiled.get("one_update", Exception()), Exception):
         flops = _flops(compiled["one_update"])
     row["update_flops"] = flops
     row["update_tflops"] = (flops / (row["update_ms"] * 1e-3) / 1e12) if flops else None
@@ -351,10 +357,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                         except Exception as e:  # noqa: BLE001 - report and go on with the other cases
                             cases.append({"task": task, "backend": backend, "seeds": s, "overlap": overlap,
                                           "matmul_precision": precision, "error": f"{type(e).__name__}: {e}"})
-        # one_update is only cost-analysed; it is compiled only where the backend cannot analyse
-        # the lowered (unoptimised) module (the H100 run of 2026-12-15 gave no FLOPs that way).
         lowered = {(i, name): low for i, case in enumerate(cases) if isinstance(case, Case)
-                   for name, low in case.lowered.items() if name != "one_update" or _flops(low) is None}
+                   for name, low in case.lowered.items()}
         compiled, seconds, wall = compile_all(lowered, args.compile_workers)
         compile_info[task] = dict(programs=len(lowered), wall_s=round(wall, 1), sum_s=round(sum(seconds.values()), 1),
                                   workers=args.compile_workers or default_workers())

@@ -212,7 +212,7 @@ class MujocoPhysics:
         )
         self._out_layout = _layout(self._template, self._outputs)
         self._out_time = _start_of(self._outputs, self._out_layout, "time")
-        self._view_cache: dict[int, tuple] = {}  # id(MjData) -> (data, setters, getters), per layout
+        self._view_cache: dict = {}  # MjData -> (setters, getters) for this layout (`_views`)
 
     @property
     def output_fields(self) -> tuple[str, ...]:
@@ -301,19 +301,18 @@ class MujocoPhysics:
 
     def _views(self, d: mujoco.MjData) -> tuple[list, list]:
         """(setter, getter) lists of (flat numpy view into `d`, start, stop) for the packed input
-        and output layouts (`time`, a scalar, is set and read apart). Built once per MjData: the
-        views share its memory, and skipping `getattr` per field and env halves the Python
-        work around a light model's step."""
-        cached = self._view_cache.get(id(d))
-        if cached is None or cached[0] is not d:
+        and output layouts (`time`, a scalar, is set and read apart). Built once per MjData (the
+        views share its memory): no `getattr` per field, env and step, which was a fifth of the
+        host work of 10 cheetahs on the CPU."""
+        views = self._view_cache.get(d)
+        if views is None:
             def flat(f):
                 return getattr(d, f.split(".")[-1]).reshape(-1)
-            setters = [(flat(f), a, b) for f, (a, b) in zip(self._inputs, self._in_layout.bounds)
-                       if b > a and f != "time"]
-            getters = [(flat(f), a, b) for f, (a, b) in zip(self._outputs, self._out_layout.bounds)
-                       if b > a and f != "time"]
-            cached = self._view_cache[id(d)] = (d, setters, getters)
-        return cached[1], cached[2]
+            views = self._view_cache[d] = (
+                [(flat(f), a, b) for f, (a, b) in zip(self._inputs, self._in_layout.bounds) if b > a and f != "time"],
+                [(flat(f), a, b) for f, (a, b) in zip(self._outputs, self._out_layout.bounds) if b > a and f != "time"],
+            )
+        return views
 
     def _host(self, packed, *, mode: str, nstep: int, actuation: bool):
         """Runs on the host: `packed` is [*batch, inputs] float32; returns [*batch, outputs]."""
