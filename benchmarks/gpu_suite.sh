@@ -5,16 +5,17 @@
 #   precision  python -m boxd_mjx.bench   cheetah-run, mujoco, SEEDS, matmul precision PRECISIONS
 #   pipeline   benchmarks/paper_pipeline.py  dm_control on CPU + jitted update on GPU, 1 and 10 processes
 #   envs       python -m envs.bench       ENV_TASKS, MJX fast + faithful and host MuJoCo C, ENV_BATCHES
+#   column     benchmarks/env_column.py   the env column's layers (callback, physics, obs, act) and a profile
 #   threads    python -m envs.bench       host MuJoCo C only, per BOXD_HOST_THREADS in HOST_THREADS (1 2 4 16)
 #   sharding   python -m boxd_mjx.sharding  the sharded chunk against plain jit on one GPU
-# Parts run in the order bench, pipeline, envs, precision, threads, sharding, each under its own `timeout`:
+# Parts run in the order bench, pipeline, envs, column, precision, threads, sharding, each under its own `timeout`:
 # min(its T_*, what is left of DEADLINE), so a slow one cannot eat the others; each tool rewrites its JSON
 # after every row, so a piece cut short still returns what it measured. All JSON and the log go
 # under "$OUT"; a compact summary table is printed last.
 #
 # From the project root, with .device/ filled (../shared/device/pack.sh), through the device tool:
 #   run(command="PARTS='bench pipeline' bash benchmarks/gpu_suite.sh", carry=[".device"], timeout_s=600)
-# Knobs: PARTS (default "bench pipeline"; then "envs precision threads"); T_BENCH T_PREC T_PIPE T_ENVS T_SHARD
+# Knobs: PARTS (default "bench pipeline"; then "envs column precision threads"); COLUMN_CASES (task:batches); T_BENCH T_PREC T_PIPE T_ENVS T_SHARD
 # (seconds); ITERS (iterations per timed chunk); BENCH_TASKS BENCH_BACKENDS SEEDS OVERLAP PRECISIONS;
 # PIPE_TASKS PIPE_STEPS; ENV_TASKS ENV_BATCHES ENV_STEPS; T_THREADS HOST_THREADS.
 set -u
@@ -27,6 +28,7 @@ T_PIPE=${T_PIPE:-200}
 T_ENVS=${T_ENVS:-400}
 T_SHARD=${T_SHARD:-90}
 T_THREADS=${T_THREADS:-120}
+T_COLUMN=${T_COLUMN:-200}
 ITERS=${ITERS:-100}
 PARTS=${PARTS:-"bench pipeline"}
 DEADLINE=${DEADLINE:-570}  # seconds for the whole suite: each part gets min(its T_*, what is left)
@@ -67,6 +69,16 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
     timeout -k 5 "$(lim "$T_ENVS")" python3 -m envs.bench --tasks ${ENV_TASKS:-cheetah-run humanoid-run} --backends mjx mujoco \
       --solvers fast faithful --batches ${ENV_BATCHES:-1 10 100 1000} --steps ${ENV_STEPS:-50} --dm-steps 300 --out "$OUT" \
       || echo "envs.bench rc=$?"
+  fi
+
+  if has column && (( $(lim "$T_COLUMN") > 0 )); then  # leave-one-out of the host-backend env column
+    echo "== env_column (limit $(lim "$T_COLUMN") s)"
+    for spec in ${COLUMN_CASES:-"cheetah-run:10,100" "humanoid-run:10"}; do
+      (( $(lim 40) > 0 )) || break
+      batches=${spec#*:}
+      timeout -k 5 "$(lim "$T_COLUMN")" python3 benchmarks/env_column.py --task "${spec%%:*}" --batches ${batches//,/ } \
+        --threads ${HOST_THREADS:-1 2 4 16} --profile --out "$OUT/env_column_${spec%%:*}.json" || echo "env_column $spec rc=$?"
+    done
   fi
 
   if has precision && (( $(lim "$T_PREC") > 0 )); then
@@ -119,6 +131,14 @@ for path in sorted(glob.glob(os.path.join(out, "*.json"))):
             print(f"-- host threads {run['meta'].get('host_threads')}")
             for r in run["mjx"]:
                 print(f"   {r['task']:<16} batch {r['batch']:>5}: {r.get('ms_per_iteration', float('nan')):.3f} ms")
+        continue
+    if "host_fn" in data:  # env_column.py
+        print(f"-- {os.path.basename(path)}  [{data['meta']['device']}] {data['meta']['task']}")
+        for r in data["rows"]:
+            print("   batch", r["batch"], " ".join(f"{k[:-3]} {v:.3f}" for k, v in r.items() if k.endswith("_ms")))
+        for r in data["host_fn"]:
+            print(f"   batch {r['batch']} threads {r['threads']}: host fn {r['host_fn_ms']:.3f} ms,"
+                  f" rollout {r.get('rollout_ms', float('nan')):.3f} ms")
         continue
     rows = data.get("rows") or data.get("results") or data.get("mjx") or []
     meta = data.get("meta", {})

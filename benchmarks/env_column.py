@@ -1,0 +1,269 @@
+"""Where the trainer's env column goes: leave-one-out timings and a profile of the host-backend step.
+
+    python benchmarks/env_column.py --task cheetah-run --batches 10 100 --out benchmarks/results/x.json
+
+The trainer bench's `env_ms` (act + batched env step) is far above the sum of its known parts (a
+callback round trip, the host physics). This script times each layer on its own, for one task and
+the trainer's batch of seeds, each as a jitted `fori_loop` of `--iters` iterations (median of
+`--reps` calls after a warm-up):
+
+  noop_callback  a `pure_callback` with the host step's packed input and output sizes, whose host
+                 side returns a preallocated array: the round trip alone
+  physics        `physics.step` of the host backend, vmapped: pack + callback + MuJoCo C + unpack
+  raw_step       the raw env's step: physics + observation + reward (what `envs.bench` times)
+  wrapped_step   the trainer's env: time limit + auto-reset (its `lax.cond` never taken) around it
+  act            the learner's policy action for every seed, alone
+  act_env        act + wrapped_step: the trainer bench's env_ms
+
+and, outside JAX, the host function itself (`host_fn`: the Python that runs inside the callback)
+per `--threads` count, beside `mujoco.rollout` stepping the same envs from C++ threads. With
+`--profile`, a `jax.profiler` trace of `act_env` is summarised as the events that take the most
+time, per profiler plane (GPU streams, host threads). Prints a table and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import datetime
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from typing import Any, Callable, Sequence
+
+os.environ.setdefault("MUJOCO_GL", "disabled")
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from boxd_mjx import bench as trainer_bench  # noqa: E402
+from boxd_mjx.config import TrainConfig  # noqa: E402
+
+
+def _loop(body: Callable, iters: int) -> Callable:
+    """jit(carry -> fori_loop(iters, body)(carry))."""
+    return jax.jit(lambda carry: jax.lax.fori_loop(0, iters, lambda _, c: body(c), carry))
+
+
+def _time(fn, carry, iters: int, reps: int) -> float:
+    """Median ms per iteration of `reps` calls after a warm-up call."""
+    carry = jax.block_until_ready(fn(carry))
+    times = []
+    for _ in range(reps):
+        tick = time.perf_counter()
+        carry = jax.block_until_ready(fn(carry))
+        times.append((time.perf_counter() - tick) / iters)
+    return 1e3 * statistics.median(times)
+
+
+def _programs(task: str, algo: str, batch: int, precision: str) -> tuple[dict, Any, Any]:
+    """(name -> (loop body, initial carry), the batched env, the learner) for one batch of seeds."""
+    from boxd_mjx import trainer
+
+    config = TrainConfig(task=task, algo=algo, seeds=f"0-{batch - 1}", backend="mujoco",
+                         matmul_precision=precision, progress=False)
+    env, raw = trainer.make_envs(config)
+    learner = trainer.make_learner(config)
+    physics = raw._physics
+    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    state = jax.jit(env.reset)(keys)
+    learners = jax.jit(jax.vmap(lambda k: learner.init(k, raw.observation_size, raw.action_size,
+                                                       learner.config)))(keys)
+    n_in, n_out = physics._in_layout.size, physics._out_layout.size
+    zeros_out = np.zeros((batch, n_out), np.float32)
+
+    def noop_host(packed):
+        del packed
+        return zeros_out
+
+    def noop(c):
+        x, acc = c
+        y = jax.pure_callback(noop_host, jax.ShapeDtypeStruct((batch, n_out), jnp.float32), x)
+        return x + y[..., :1].sum() * 0.0, acc + y[..., 0]
+
+    def physics_only(data):
+        return jax.vmap(lambda d: physics.step(d, raw.n_substeps))(data)
+
+    def raw_step(c):
+        s, key = c
+        key, sub = jax.random.split(key)
+        action = jax.random.uniform(sub, (batch, raw.action_size), minval=-1.0, maxval=1.0)
+        return jax.vmap(raw.step)(s, action), key
+
+    def wrapped(c):
+        s, key = c
+        key, sub = jax.random.split(key)
+        action = jax.random.uniform(sub, (batch, raw.action_size), minval=-1.0, maxval=1.0)
+        return env.step(s.replace(done=jnp.zeros_like(s.done)), action), key
+
+    def act(c):
+        obs, key = c
+        key, sub = jax.random.split(key)
+        a = jax.vmap(lambda l, o, k: learner.act(l, o, k, False, explore=jnp.bool_(False)))(
+            learners, obs, jax.random.split(sub, batch))
+        return obs + 0.0 * a.sum(), key
+
+    def act_env(c):
+        s, key = c
+        key, sub = jax.random.split(key)
+        a = jax.vmap(lambda l, o, k: learner.act(l, o, k, False, explore=jnp.bool_(False)))(
+            learners, s.obs, jax.random.split(sub, batch))
+        return env.step(s.replace(done=jnp.zeros_like(s.done)), a), key
+
+    key = jax.random.PRNGKey(1)
+    raw_state = jax.tree.map(lambda x: x, state)  # the wrapped state is a superset of the raw one
+    raw_state = raw_state.replace(info={k: v for k, v in state.info.items()
+                                        if k not in ("steps", "truncation", "reset_key", "final_obs")})
+    progs = {
+        "noop_callback": (noop, (jnp.zeros((batch, n_in), jnp.float32), jnp.zeros((batch,), jnp.float32))),
+        "physics": (physics_only, state.pipeline_state),
+        "raw_step": (raw_step, (raw_state, key)),
+        "wrapped_step": (wrapped, (state, key)),
+        "act": (act, (state.obs, key)),
+        "act_env": (act_env, (state, key)),
+    }
+    return progs, raw, physics
+
+
+def _host_fn_times(raw, physics, batch: int, threads: Sequence[int], reps: int) -> list[dict]:
+    """ms per call of the host step's Python (what runs inside the callback) per thread count, and
+    of `mujoco.rollout` with as many C++ threads, on the same states."""
+    import mujoco
+    from envs import host
+
+    state = jax.jit(jax.vmap(raw.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
+    packed = np.asarray(jax.jit(jax.vmap(physics._pack))(state.pipeline_state))
+    rows = []
+    for t in threads:
+        physics._pool = host._HostPool(physics.host_model, t)
+        run = lambda: physics._host(packed, mode="step", nstep=raw.n_substeps, actuation=True)
+        run()
+        times = []
+        for _ in range(reps):
+            tick = time.perf_counter()
+            run()
+            times.append(time.perf_counter() - tick)
+        row = {"batch": batch, "threads": t, "host_fn_ms": 1e3 * statistics.median(times)}
+        try:  # MuJoCo's own threaded rollout of the same envs (one control step of n_substeps)
+            from mujoco import rollout
+
+            model = physics.host_model
+            datas = [mujoco.MjData(model) for _ in range(t)]
+            spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+            init = np.zeros((batch, mujoco.mj_stateSize(model, spec)))
+            scratch = mujoco.MjData(model)
+            for i in range(batch):
+                mujoco.mj_resetData(model, scratch)
+                mujoco.mj_getState(model, scratch, init[i], spec)
+            ctrl = np.zeros((batch, raw.n_substeps, model.nu))
+            with rollout.Rollout(nthread=t) as r:
+                r.rollout(model, datas, init, ctrl)
+                times = []
+                for _ in range(reps):
+                    tick = time.perf_counter()
+                    r.rollout(model, datas, init, ctrl)
+                    times.append(time.perf_counter() - tick)
+            row["rollout_ms"] = 1e3 * statistics.median(times)
+        except Exception as e:  # noqa: BLE001 - older mujoco: no persistent-pool Rollout
+            row["rollout_error"] = f"{type(e).__name__}: {e}"[:200]
+        rows.append(row)
+    return rows
+
+
+def _profile(fn, carry, iters: int, top: int) -> dict:
+    """The `top` events by total duration per profiler plane, from a trace of one call of fn."""
+    from jax._src.profiler import ProfileData
+
+    carry = jax.block_until_ready(fn(carry))
+    with tempfile.TemporaryDirectory() as d:
+        jax.profiler.start_trace(d)
+        jax.block_until_ready(fn(carry))
+        jax.profiler.stop_trace()
+        paths = [os.path.join(r, f) for r, _, fs in os.walk(d) for f in fs if f.endswith(".xplane.pb")]
+        data = ProfileData.from_file(paths[0])
+    planes = {}
+    for plane in data.planes:
+        totals: dict[str, list] = collections.defaultdict(lambda: [0.0, 0])
+        for line in plane.lines:
+            for event in line.events:
+                entry = totals[f"{line.name} | {event.name}"[:160]]
+                entry[0] += event.duration_ns
+                entry[1] += 1
+        if not totals:
+            continue
+        ranked = sorted(totals.items(), key=lambda kv: -kv[1][0])[:top]
+        planes[plane.name] = [{"event": k, "us_per_iter": v[0] / 1e3 / iters, "count_per_iter": v[1] / iters}
+                              for k, v in ranked]
+    return planes
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", default="cheetah-run")
+    parser.add_argument("--algo", default="boxd-td3")
+    parser.add_argument("--batches", type=int, nargs="+", default=[10])
+    parser.add_argument("--iters", type=int, default=200)
+    parser.add_argument("--reps", type=int, default=3)
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2, 4, 16])
+    parser.add_argument("--precision", default="highest")
+    parser.add_argument("--profile", action="store_true", help="trace act_env at the first batch size")
+    parser.add_argument("--top", type=int, default=25)
+    parser.add_argument("--out", default=None, help="JSON path (default benchmarks/results/<date>_<device>_env_column_<task>.json)")
+    args = parser.parse_args(argv)
+
+    result: dict[str, Any] = {
+        "meta": {"device": trainer_bench.device_tag(), "versions": trainer_bench.versions(),
+                 "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                 "task": args.task, "algo": args.algo, "iters": args.iters, "reps": args.reps,
+                 "precision": args.precision, "host_threads_default": __import__("envs.host").host.default_threads()},
+        "rows": [], "host_fn": [], "profile": {},
+    }
+    out = args.out or os.path.join(trainer_bench.RESULTS_DIR, f"{datetime.date.today()}_{trainer_bench.device_tag()}"
+                                                               f"_env_column_{args.task}.json")
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+
+    def write():
+        with open(out, "w") as f:
+            json.dump(result, f, indent=2)
+
+    for batch in args.batches:
+        progs, raw, physics = _programs(args.task, args.algo, batch, args.precision)
+        with jax.default_matmul_precision(args.precision):
+            row = {"batch": batch}
+            for name, (body, carry) in progs.items():
+                row[name + "_ms"] = _time(_loop(body, args.iters), carry, args.iters, args.reps)
+                print(f"batch {batch:>4}  {name:<14} {row[name + '_ms']:8.3f} ms", flush=True)
+            result["rows"].append(row)
+            write()
+            if args.profile and batch == args.batches[0]:
+                body, carry = progs["act_env"]
+                result["profile"] = _profile(_loop(body, 20), carry, 20, args.top)
+                write()
+        result["host_fn"] += _host_fn_times(raw, physics, batch, args.threads, max(5, args.reps * 5))
+        write()
+
+    print(f"\n{args.task}, {args.algo}, {result['meta']['device']} (ms per iteration)")
+    cols = ["noop_callback", "physics", "raw_step", "wrapped_step", "act", "act_env"]
+    print(f"{'batch':>5} " + " ".join(f"{c:>13}" for c in cols))
+    for r in result["rows"]:
+        print(f"{r['batch']:>5} " + " ".join(f"{r[c + '_ms']:>13.3f}" for c in cols))
+    print(f"\n{'batch':>5} {'threads':>7} {'host_fn ms':>10} {'rollout ms':>10}")
+    for r in result["host_fn"]:
+        print(f"{r['batch']:>5} {r['threads']:>7} {r['host_fn_ms']:>10.3f} {r.get('rollout_ms', float('nan')):>10.3f}")
+    for plane, events in result["profile"].items():
+        print(f"\n-- profile: {plane}")
+        for e in events[:args.top]:
+            print(f"   {e['us_per_iter']:9.1f} us/iter  x{e['count_per_iter']:<6.1f} {e['event'][:110]}")
+    write()
+    print(f"\nwrote {out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
