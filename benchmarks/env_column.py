@@ -16,7 +16,7 @@ the trainer's batch of seeds, each as a jitted `fori_loop` of `--iters` iteratio
   act_env        act + wrapped_step: the trainer bench's env_ms
 
 and, outside JAX, the host function itself (`host_fn`: the Python that runs inside the callback)
-per `--threads` count, beside `mujoco.rollout` stepping the same envs from C++ threads. With
+per `--threads` count (that many chunks), then as the pool chooses on all CPUs ("auto"), beside `mujoco.rollout` stepping the same envs from C++ threads. With
 `--profile`, a `jax.profiler` trace of `act_env` is summarised as the events that take the most
 time, per profiler plane (GPU streams, host threads). Prints a table and writes JSON.
 """
@@ -140,16 +140,20 @@ def _host_fn_times(raw, physics, batch: int, threads: Sequence[int], reps: int) 
     state = jax.jit(jax.vmap(raw.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
     packed = np.asarray(jax.jit(jax.vmap(physics._pack))(state.pipeline_state))
     rows = []
-    for t in threads:
-        physics._pool = host._HostPool(physics.host_model, t)
+    for t in [*threads, "auto"]:  # fixed chunk counts, then the pool's own choice on all CPUs
+        adaptive = t == "auto"
+        t = host.default_threads() if adaptive else t
+        physics._pool = host._HostPool(physics.host_model, t, adaptive=adaptive)
         run = lambda: physics._host(packed, mode="step", nstep=raw.n_substeps, actuation=True)
-        run()
+        for _ in range(3):  # warm-up (and the adaptive pool's measurement)
+            run()
         times = []
         for _ in range(reps):
             tick = time.perf_counter()
             run()
             times.append(time.perf_counter() - tick)
-        row = {"batch": batch, "threads": t, "host_fn_ms": 1e3 * statistics.median(times)}
+        row = {"batch": batch, "threads": t, "adaptive": adaptive, "host_fn_ms": 1e3 * statistics.median(times),
+               "chunks": physics._pool.chunks(batch, ("step", raw.n_substeps, True))}
         try:  # MuJoCo's own threaded rollout of the same envs (one control step of n_substeps)
             from mujoco import rollout
 
@@ -253,9 +257,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
     print(f"{'batch':>5} " + " ".join(f"{c:>13}" for c in cols))
     for r in result["rows"]:
         print(f"{r['batch']:>5} " + " ".join(f"{r[c + '_ms']:>13.3f}" for c in cols))
-    print(f"\n{'batch':>5} {'threads':>7} {'host_fn ms':>10} {'rollout ms':>10}")
+    print(f"\n{'batch':>5} {'threads':>7} {'chunks':>6} {'host_fn ms':>10} {'rollout ms':>10}")
     for r in result["host_fn"]:
-        print(f"{r['batch']:>5} {r['threads']:>7} {r['host_fn_ms']:>10.3f} {r.get('rollout_ms', float('nan')):>10.3f}")
+        print(f"{r['batch']:>5} {r['threads']:>7}{'a' if r['adaptive'] else ' '} {r['chunks']:>5} "
+              f"{r['host_fn_ms']:>10.3f} {r.get('rollout_ms', float('nan')):>10.3f}")
     for plane, events in result["profile"].items():
         print(f"\n-- profile: {plane}")
         for e in events[:args.top]:

@@ -48,6 +48,7 @@ import concurrent.futures
 import functools
 import os
 import threading
+import time
 from typing import Sequence
 
 import jax
@@ -77,6 +78,10 @@ OUTPUT_FIELDS: tuple[str, ...] = (
 
 # Always returned: what the next step's inputs and the time limit are made of.
 STATE_FIELDS: tuple[str, ...] = ("qpos", "qvel", "act", "qacc_warmstart", "time")
+
+# A chunk of envs is handed to another thread only if it holds at least this much host work (thread
+# CPU seconds): below it, the GIL hand-offs cost more than the parallel MuJoCo saves (_HostPool).
+MIN_CHUNK_SECONDS = 2e-3
 
 _SIZES = ("nq", "nv", "na", "nu", "nbody", "ngeom", "nsite", "nsensordata", "nmocap", "ncam")
 
@@ -110,10 +115,21 @@ class _HostPool:
     state between calls: it is scratch. Calls may run at once (one per device when seeds are
     sharded over several devices, each device's callback on its own thread), so each call takes a
     set of datas of its own from a free list and gives it back after; a shared set would let two
-    devices step each other's envs."""
+    devices step each other's envs.
 
-    def __init__(self, model: mujoco.MjModel, threads: int):
+    How many chunks. The per-env Python around each `mj_*` call holds the GIL, so a chunk handed to
+    another thread pays a GIL hand-off for every call it makes; with little work per chunk, threads
+    make a call slower (2-core CPU, 2026-12-15: 10 cheetahs 0.16 ms on one thread, 0.32 ms on two;
+    100 cheetahs 1.67 vs 2.23 ms; 100 humanoids 7.5 vs 6.2 ms). A call with a `cost_key` (the host
+    step passes its mode and substeps) therefore splits into as many chunks as give each at least
+    `MIN_CHUNK_SECONDS` of work, up to `threads`, from the per-env thread CPU time measured on its
+    earlier calls (a running mean per key; the first call runs as one chunk to measure it).
+    `adaptive=False`, or a call without a key, always uses `threads` chunks."""
+
+    def __init__(self, model: mujoco.MjModel, threads: int, adaptive: bool = True):
         self.model = model
+        self.adaptive = adaptive
+        self._env_seconds: dict = {}  # cost_key -> running mean of thread CPU seconds per env
         self.model_no_actuation = _copy_model(model)
         self.model_no_actuation.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
         self.threads = threads
@@ -121,33 +137,52 @@ class _HostPool:
         self._lock = threading.Lock()
         self._executor = None
 
-    def map(self, fn, n: int) -> None:
-        """fn(datas, start, stop) over chunks covering range(n), in parallel when n > 1; `datas`
-        is this call's own list of (at least) n MjData."""
+    def chunks(self, n: int, cost_key=None) -> int:
+        """How many chunks a call of n envs with this `cost_key` is split into (see the class)."""
+        if not self.adaptive or cost_key is None:
+            return max(1, min(self.threads, n))
+        per_env = self._env_seconds.get(cost_key)
+        if per_env is None:
+            return 1  # measure first
+        return max(1, min(self.threads, n, int(n * per_env / MIN_CHUNK_SECONDS)))
+
+    def map(self, fn, n: int, cost_key=None) -> None:
+        """fn(datas, start, stop) over chunks covering range(n) (`chunks` of them, in parallel when
+        more than one); `datas` is this call's own list of (at least) n MjData."""
+        chunks = self.chunks(n, cost_key)
         with self._lock:
             datas = self._free.pop() if self._free else []
-            if self._executor is None and min(self.threads, n) > 1:
+            if self._executor is None and chunks > 1:
                 self._executor = concurrent.futures.ThreadPoolExecutor(
                     max_workers=self.threads, thread_name_prefix="boxd-host-physics"
                 )
+        cpu = []  # thread CPU seconds per chunk
+
+        def timed(a: int, b: int) -> None:
+            tick = time.thread_time()
+            fn(datas, a, b)
+            cpu.append(time.thread_time() - tick)
+
         try:
             while len(datas) < n:
                 datas.append(mujoco.MjData(self.model))
-            chunks = min(self.threads, n)
             if chunks <= 1:
-                fn(datas, 0, n)
-                return
-            bounds = np.linspace(0, n, chunks + 1).astype(int)
-            futures = [
-                self._executor.submit(fn, datas, int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a
-            ]
-            errors = [f.exception() for f in futures]  # waits for every chunk before `datas` is given back
-            for error in errors:
-                if error is not None:
-                    raise error
+                timed(0, n)
+            else:
+                bounds = np.linspace(0, n, chunks + 1).astype(int)
+                futures = [self._executor.submit(timed, int(a), int(b))
+                           for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+                errors = [f.exception() for f in futures]  # waits for every chunk before `datas` is given back
+                for error in errors:
+                    if error is not None:
+                        raise error
         finally:
             with self._lock:
                 self._free.append(datas)
+        if cost_key is not None and n > 0:
+            per_env = sum(cpu) / n
+            old = self._env_seconds.get(cost_key)
+            self._env_seconds[cost_key] = per_env if old is None else 0.9 * old + 0.1 * per_env
 
 
 def _copy_model(model: mujoco.MjModel) -> mujoco.MjModel:
@@ -351,7 +386,7 @@ class MujocoPhysics:
                 if self._out_time is not None:
                     dst[self._out_time] = d.time
 
-        pool.map(run, n)
+        pool.map(run, n, cost_key=(mode, nstep, actuation))
         return out.astype(np.float32).reshape(batch_shape + (self._out_layout.size,))
 
 
