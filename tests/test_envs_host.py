@@ -154,3 +154,31 @@ def test_concurrent_calls_get_their_own_scratch_data():
     assert set(seen) == {"a", "b"} and not set(seen["a"]) & set(seen["b"])
     pool.map(lambda datas, start, stop: seen.setdefault("c", [id(d) for d in datas[:3]]), 1)
     assert seen["c"] in (seen["a"], seen["b"])  # no new data once the free list has sets
+
+
+def test_pool_splits_only_work_worth_a_thread():
+    """A call with a cost key runs as one chunk until its per-env cost is measured; then it splits
+    into as many chunks as hold MIN_CHUNK_SECONDS of thread CPU work each, up to `threads`.
+    Cheap envs stay on one thread; a call without a key, or a non-adaptive pool, uses all."""
+    import time
+
+    from envs import host
+
+    model = envs.make("cartpole-balance", backend="mujoco")._physics.host_model
+    pool = host._HostPool(model, threads=4)
+    per_env = 1.5 * host.MIN_CHUNK_SECONDS  # of CPU, busy-waited
+
+    def heavy(datas, start, stop):
+        for _ in range(start, stop):
+            end = time.thread_time() + per_env
+            while time.thread_time() < end:
+                pass
+
+    assert pool.chunks(8, "heavy") == 1  # not measured yet
+    pool.map(heavy, 8, cost_key="heavy")
+    assert pool.chunks(8, "heavy") == 4  # 8 x 1.5 / 1 -> 12 chunks' worth, capped at 4 threads
+    assert pool.chunks(1, "heavy") == 1
+    pool.map(lambda datas, start, stop: None, 8, cost_key="cheap")
+    assert pool.chunks(8, "cheap") == 1
+    assert pool.chunks(8) == 4
+    assert host._HostPool(model, threads=4, adaptive=False).chunks(8, "heavy") == 4
