@@ -18,7 +18,8 @@ the trainer's batch of seeds, each as a jitted `fori_loop` of `--iters` iteratio
 and, outside JAX, the host function itself (`host_fn`: the Python that runs inside the callback)
 per `--threads` count (that many chunks), then as the pool chooses on all CPUs ("auto"), beside `mujoco.rollout` stepping the same envs from C++ threads. With
 `--profile`, a `jax.profiler` trace of `act_env` is summarised as the events that take the most
-time, per profiler plane (GPU streams, host threads). Prints a table and writes JSON.
+time, per profiler plane (GPU streams, host threads); with `--profile-trainer`, so is the trainer's
+whole iteration (its own chunk program). Prints a table and writes JSON.
 """
 
 from __future__ import annotations
@@ -207,6 +208,19 @@ def _profile(fn, carry, iters: int, top: int) -> dict:
     return planes
 
 
+def _profile_trainer(task: str, algo: str, batch: int, precision: str, top: int, iters: int = 20) -> dict:
+    """`_profile` of the trainer's own chunk (boxd_mjx.bench's full iteration, learning from step 0)."""
+    from boxd_mjx import trainer
+
+    config = TrainConfig(task=task, algo=algo, seeds=f"0-{batch - 1}", steps=10**7, warmup=0, buffer_size=100_000,
+                         backend="mujoco", matmul_precision=precision, progress=False)
+    program = trainer.make_train(config)
+    chunk, _ = program.compiled()
+    state = program.init(program.seed_array())
+    n = program.steps_array(iters)
+    return _profile(lambda s: chunk(s, n)[0], state, iters, top)
+
+
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", default="cheetah-run")
@@ -217,6 +231,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2, 4, 16])
     parser.add_argument("--precision", default="highest")
     parser.add_argument("--profile", action="store_true", help="trace act_env at the first batch size")
+    parser.add_argument("--profile-trainer", action="store_true",
+                        help="also trace the trainer's whole iteration (its chunk program) at the first batch size")
     parser.add_argument("--top", type=int, default=25)
     parser.add_argument("--out", default=None, help="JSON path (default benchmarks/results/<date>_<device>_env_column_<task>.json)")
     args = parser.parse_args(argv)
@@ -249,6 +265,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 body, carry = progs["act_env"]
                 result["profile"] = _profile(_loop(body, 20), carry, 20, args.top)
                 write()
+        if args.profile_trainer and batch == args.batches[0]:
+            result["profile_trainer"] = _profile_trainer(args.task, args.algo, batch, args.precision, args.top)
+            write()
         result["host_fn"] += _host_fn_times(raw, physics, batch, args.threads, max(5, args.reps * 5))
         write()
 
@@ -261,7 +280,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     for r in result["host_fn"]:
         print(f"{r['batch']:>5} {r['threads']:>7}{'a' if r['adaptive'] else ' '} {r['chunks']:>5} "
               f"{r['host_fn_ms']:>10.3f} {r.get('rollout_ms', float('nan')):>10.3f}")
-    for plane, events in result["profile"].items():
+    for plane, events in [*result["profile"].items(),
+                          *[("trainer " + k, v) for k, v in result.get("profile_trainer", {}).items()]]:
         print(f"\n-- profile: {plane}")
         for e in events[:args.top]:
             print(f"   {e['us_per_iter']:9.1f} us/iter  x{e['count_per_iter']:<6.1f} {e['event'][:110]}")

@@ -73,11 +73,14 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
 
   if has column && (( $(lim "$T_COLUMN") > 0 )); then  # leave-one-out of the host-backend env column
     echo "== env_column (limit $(lim "$T_COLUMN") s)"
-    for spec in ${COLUMN_CASES:-"cheetah-run:10,100" "humanoid-run:10"}; do
+    trainer_profile=--profile-trainer  # the first case also traces the trainer's whole iteration
+    for spec in ${COLUMN_CASES:-"cheetah-run:10" "humanoid-run:10"}; do
       (( $(lim 40) > 0 )) || break
       batches=${spec#*:}
       timeout -k 5 "$(lim "$T_COLUMN")" python3 benchmarks/env_column.py --task "${spec%%:*}" --batches ${batches//,/ } \
-        --threads ${HOST_THREADS:-1 2 4 16} --profile --out "$OUT/env_column_${spec%%:*}.json" || echo "env_column $spec rc=$?"
+        --threads ${HOST_THREADS:-1 2 4 16} --profile $trainer_profile --out "$OUT/env_column_${spec%%:*}.json" \
+        || echo "env_column $spec rc=$?"
+      trainer_profile=
     done
   fi
 
