@@ -110,9 +110,12 @@ def make(name: str, **config) -> base.DMCEnv:
 # The physics backend that serves a batch of envs fastest, from the benchmarks (docs/performance.md):
 # "mujoco" (MuJoCo C on host threads) up to and including this many envs, "mjx" above it.
 # - cpu: MJX's XLA-CPU step is ~9 ms for 10 cheetahs on the 2-core box; the host step 0.3 ms.
-# - gpu: MuJoCo C beat MJX with dm_control's solver at every batch measured up to 1000 envs
-#   (../shared/DEVICE.md, H100); our callback adds ~0.1 ms per step (benchmarks/results).
-AUTO_MUJOCO_MAX_BATCH: dict[str, float] = {"cpu": float("inf"), "gpu": 1000, "cuda": 1000, "tpu": 0}
+# - gpu: `envs.bench --backends mjx mujoco` on the H100 (2026-12-15, control steps through each
+#   backend's jitted scan; benchmarks/results/2026-12-15_h100_envs_bench.json): the host is faster
+#   than MJX's `fast` solver at 1 and 10 envs on cheetah and humanoid, level on cheetah at 100
+#   (2.31 vs 2.17 ms) and 2.1x faster on humanoid at 100 (8.2 vs 17.6 ms); at 1000 MJX wins on both
+#   (cheetah 3.6 vs 56 ms, humanoid 36 vs 64 ms). At 100 the host also steps dm_control's exact physics.
+AUTO_MUJOCO_MAX_BATCH: dict[str, float] = {"cpu": float("inf"), "gpu": 100, "cuda": 100, "tpu": 0}
 
 
 def auto_backend(batch_size: int, platform: str | None = None) -> str:

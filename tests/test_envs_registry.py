@@ -92,3 +92,14 @@ def test_model_and_timing_match_dm_control(dmc_task):
     # dm_control's action spec is the actuator ctrlrange; ours clips to it.
     np.testing.assert_allclose(env._ctrl_lower, dm_env.action_spec().minimum, rtol=1e-6)
     np.testing.assert_allclose(env._ctrl_upper, dm_env.action_spec().maximum, rtol=1e-6)
+
+
+def test_auto_backend_follows_the_measured_crossover():
+    """`auto` picks MuJoCo C up to the measured crossover (H100: 100 envs), MJX above it; on the
+    CPU always MuJoCo C; an unknown platform gets MJX."""
+    assert envs.auto_backend(10, "gpu") == "mujoco"
+    assert envs.auto_backend(100, "cuda") == "mujoco"
+    assert envs.auto_backend(101, "gpu") == "mjx"
+    assert envs.auto_backend(10_000, "cpu") == "mujoco"
+    assert envs.auto_backend(1, "tpu") == "mjx"
+    assert envs.auto_backend(1, "some-accelerator") == "mjx"
