@@ -82,6 +82,12 @@ STATE_FIELDS: tuple[str, ...] = ("qpos", "qvel", "act", "qacc_warmstart", "time"
 # A chunk of envs is handed to another thread only if it holds at least this much host work (thread
 # CPU seconds): below it, the GIL hand-offs cost more than the parallel MuJoCo saves (_HostPool).
 MIN_CHUNK_SECONDS = 2e-3
+# ... and only if MuJoCo's own calls (which release the GIL) are at least this share of the work:
+# the rest is Python, which runs one thread at a time and makes the threads hand the GIL to each
+# other around every call. Measured shares, 10 envs after 50 steps, 2-core CPU: cheetah 0.70,
+# quadruped 0.91, walker 0.93, humanoid 0.95. On the H100 machine, 1000 cheetahs took 56 ms on 9
+# threads, about 3x their one-thread time; humanoids gained from threads (2026-12-15, envs/README.md).
+MIN_FREE_SHARE = 0.8
 
 _SIZES = ("nq", "nv", "na", "nu", "nbody", "ngeom", "nsite", "nsensordata", "nmocap", "ncam")
 
@@ -123,8 +129,10 @@ class _HostPool:
     100 cheetahs 1.67 vs 2.23 ms; 100 humanoids 7.5 vs 6.2 ms). A call with a `cost_key` (the host
     step passes its mode and substeps) therefore splits into as many chunks as give each at least
     `MIN_CHUNK_SECONDS` of work, up to `threads`, from the per-env thread CPU time measured on its
-    earlier calls (a running mean per key; the first call runs as one chunk to measure it).
-    `adaptive=False`, or a call without a key, always uses `threads` chunks."""
+    earlier calls (a running mean per key; the first call runs as one chunk to measure it), and only
+    if `fn` reports (by returning it) that at least `MIN_FREE_SHARE` of that time was spent inside
+    MuJoCo's GIL-releasing calls. `adaptive=False`, or a call without a key, always uses `threads`
+    chunks."""
 
     def __init__(self, model: mujoco.MjModel, threads: int, adaptive: bool = True):
         self.model = model
@@ -141,14 +149,18 @@ class _HostPool:
         """How many chunks a call of n envs with this `cost_key` is split into (see the class)."""
         if not self.adaptive or cost_key is None:
             return max(1, min(self.threads, n))
-        per_env = self._env_seconds.get(cost_key)
-        if per_env is None:
+        cost = self._env_seconds.get(cost_key)
+        if cost is None:
             return 1  # measure first
+        per_env, free_share = cost
+        if free_share < MIN_FREE_SHARE:
+            return 1
         return max(1, min(self.threads, n, int(n * per_env / MIN_CHUNK_SECONDS)))
 
     def map(self, fn, n: int, cost_key=None) -> None:
         """fn(datas, start, stop) over chunks covering range(n) (`chunks` of them, in parallel when
-        more than one); `datas` is this call's own list of (at least) n MjData."""
+        more than one); `datas` is this call's own list of (at least) n MjData. `fn` may return
+        the seconds its chunk spent in GIL-releasing calls (None: all of it)."""
         chunks = self.chunks(n, cost_key)
         with self._lock:
             datas = self._free.pop() if self._free else []
@@ -156,12 +168,13 @@ class _HostPool:
                 self._executor = concurrent.futures.ThreadPoolExecutor(
                     max_workers=self.threads, thread_name_prefix="boxd-host-physics"
                 )
-        cpu = []  # thread CPU seconds per chunk
+        cpu, free = [], []  # per chunk: thread CPU seconds, seconds in GIL-releasing calls
 
         def timed(a: int, b: int) -> None:
             tick = time.thread_time()
-            fn(datas, a, b)
+            released = fn(datas, a, b)
             cpu.append(time.thread_time() - tick)
+            free.append(cpu[-1] if released is None else released)
 
         try:
             while len(datas) < n:
@@ -180,9 +193,9 @@ class _HostPool:
             with self._lock:
                 self._free.append(datas)
         if cost_key is not None and n > 0:
-            per_env = sum(cpu) / n
+            new = np.array([sum(cpu) / n, min(1.0, sum(free) / max(sum(cpu), 1e-12))])
             old = self._env_seconds.get(cost_key)
-            self._env_seconds[cost_key] = per_env if old is None else 0.9 * old + 0.1 * per_env
+            self._env_seconds[cost_key] = new if old is None else 0.9 * old + 0.1 * new
 
 
 def _copy_model(model: mujoco.MjModel) -> mujoco.MjModel:
@@ -361,7 +374,8 @@ class MujocoPhysics:
         rk4 = self._is_rk4
         views = self._views
 
-        def run(datas, start: int, stop: int) -> None:
+        def run(datas, start: int, stop: int) -> float:
+            in_mujoco = 0.0  # seconds inside MuJoCo's calls, which release the GIL
             for i in range(start, stop):
                 d, row, dst = datas[i], flat_in[i], out[i]
                 setters, getters = views(d)
@@ -369,6 +383,7 @@ class MujocoPhysics:
                     d.time = row[self._in_time]
                 for view, a, b in setters:
                     view[:] = row[a:b]
+                tick = time.perf_counter()
                 if mode == "forward":
                     mujoco.mj_forward(m, d)
                 elif rk4:
@@ -381,10 +396,12 @@ class MujocoPhysics:
                     for _ in range(nstep - 1):
                         mujoco.mj_step(m, d)
                     mujoco.mj_step1(m, d)
+                in_mujoco += time.perf_counter() - tick
                 for view, a, b in getters:
                     dst[a:b] = view
                 if self._out_time is not None:
                     dst[self._out_time] = d.time
+            return in_mujoco
 
         pool.map(run, n, cost_key=(mode, nstep, actuation))
         return out.astype(np.float32).reshape(batch_shape + (self._out_layout.size,))

@@ -182,3 +182,22 @@ def test_pool_splits_only_work_worth_a_thread():
     assert pool.chunks(8, "cheap") == 1
     assert pool.chunks(8) == 4
     assert host._HostPool(model, threads=4, adaptive=False).chunks(8, "heavy") == 4
+
+    def heavy_python(datas, start, stop):  # as much work, none of it in GIL-releasing calls
+        heavy(datas, start, stop)
+        return 0.0
+
+    pool.map(heavy_python, 8, cost_key="python")
+    assert pool.chunks(8, "python") == 1
+
+
+def test_host_step_reports_its_gil_free_share():
+    """The host step tells the pool how much of its time MuJoCo's own calls took: a humanoid's
+    contact-rich step is mostly MuJoCo, so the pool may thread it; the share is a fraction."""
+    env = envs.make("humanoid-run", backend="mujoco")
+    physics = env._physics
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 4))
+    packed = np.asarray(jax.jit(jax.vmap(physics._pack))(state.pipeline_state))
+    physics._host(packed, mode="step", nstep=env.n_substeps, actuation=True)
+    per_env, share = physics._pool._env_seconds[("step", env.n_substeps, True)]
+    assert per_env > 0 and 0.5 < share <= 1.0
