@@ -15,8 +15,9 @@ the trainer's batch of seeds, each as a jitted `fori_loop` of `--iters` iteratio
   act            the learner's policy action for every seed, alone
   act_env        act + wrapped_step: the trainer bench's env_ms
 
-and, outside JAX, the host function itself (`host_fn`: the Python that runs inside the callback)
-per `--threads` count (that many chunks), then as the pool chooses on all CPUs ("auto"), beside `mujoco.rollout` stepping the same envs from C++ threads. With
+and, outside JAX, the host function itself (`host_fn`: what runs inside the callback) per
+`--threads` count and as each path chooses on all CPUs ("auto"): the Python loop over one MjData
+per env, and `mujoco.batch`'s C++ threads (the default where MuJoCo >= 4.0 has it). With
 `--profile`, a `jax.profiler` trace of `act_env` is summarised as the events that take the most
 time, per profiler plane (GPU streams, host threads); with `--profile-trainer`, so is the trainer's
 whole iteration (its own chunk program). Prints a table and writes JSON.
@@ -133,18 +134,32 @@ def _programs(task: str, algo: str, batch: int, precision: str) -> tuple[dict, A
 
 
 def _host_fn_times(raw, physics, batch: int, threads: Sequence[int], reps: int) -> list[dict]:
-    """ms per call of the host step's Python (what runs inside the callback) per thread count, and
-    of `mujoco.rollout` with as many C++ threads, on the same states."""
-    import mujoco
+    """ms per call of the host function (what runs inside the callback), on states 20 random steps
+    after a reset (contacts as in training): the Python loop over one MjData per env split into
+    each `threads` count of chunks, then as its pool chooses ("auto"); and the `mujoco.batch` path
+    (C++ threads, the default where MuJoCo has it) with each count of threads, then its default."""
     from envs import host
 
     state = jax.jit(jax.vmap(raw.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
+    step = jax.jit(jax.vmap(raw.step))
+    for t in range(20):
+        state = step(state, jax.random.uniform(jax.random.PRNGKey(t), (batch, raw.action_size), minval=-1, maxval=1))
     packed = np.asarray(jax.jit(jax.vmap(physics._pack))(state.pipeline_state))
+    pool, batches = physics._pool, physics._batches
     rows = []
-    for t in [*threads, "auto"]:  # fixed chunk counts, then the pool's own choice on all CPUs
-        adaptive = t == "auto"
-        t = host.default_threads() if adaptive else t
-        physics._pool = host._HostPool(physics.host_model, t, adaptive=adaptive)
+    paths = [("loop", t) for t in [*threads, "auto"]]
+    if host.mj_batch is not None:
+        paths += [("batch", t) for t in [*threads, "auto"]]
+    for path, t in paths:
+        auto = t == "auto"
+        t = host.default_threads() if auto else t
+        if path == "loop":
+            physics._pool = host._HostPool(physics.host_model, t, adaptive=auto)
+            physics._batches = None
+        else:
+            physics._batches = host._BatchPool(physics.host_model, pool.model_no_actuation, t)
+            if not auto:
+                physics._batches.nthread = lambda n, t=t: t
         run = lambda: physics._host(packed, mode="step", nstep=raw.n_substeps, actuation=True)
         for _ in range(3):  # warm-up (and the adaptive pool's measurement)
             run()
@@ -153,31 +168,11 @@ def _host_fn_times(raw, physics, batch: int, threads: Sequence[int], reps: int) 
             tick = time.perf_counter()
             run()
             times.append(time.perf_counter() - tick)
-        row = {"batch": batch, "threads": t, "adaptive": adaptive, "host_fn_ms": 1e3 * statistics.median(times),
-               "chunks": physics._pool.chunks(batch, ("step", raw.n_substeps, True))}
-        try:  # MuJoCo's own threaded rollout of the same envs (one control step of n_substeps)
-            from mujoco import rollout
-
-            model = physics.host_model
-            datas = [mujoco.MjData(model) for _ in range(t)]
-            spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-            init = np.zeros((batch, mujoco.mj_stateSize(model, spec)))
-            scratch = mujoco.MjData(model)
-            for i in range(batch):
-                mujoco.mj_resetData(model, scratch)
-                mujoco.mj_getState(model, scratch, init[i], spec)
-            ctrl = np.zeros((batch, raw.n_substeps, model.nu))
-            with rollout.Rollout(nthread=t) as r:
-                r.rollout(model, datas, init, ctrl)
-                times = []
-                for _ in range(reps):
-                    tick = time.perf_counter()
-                    r.rollout(model, datas, init, ctrl)
-                    times.append(time.perf_counter() - tick)
-            row["rollout_ms"] = 1e3 * statistics.median(times)
-        except Exception as e:  # noqa: BLE001 - older mujoco: no persistent-pool Rollout
-            row["rollout_error"] = f"{type(e).__name__}: {e}"[:200]
-        rows.append(row)
+        workers = (physics._pool.chunks(batch, ("step", raw.n_substeps, True)) if path == "loop"
+                   else physics._batches.nthread(batch))
+        rows.append({"batch": batch, "path": path, "threads": t, "auto": auto, "workers": workers,
+                     "host_fn_ms": 1e3 * statistics.median(times)})
+    physics._pool, physics._batches = pool, batches
     return rows
 
 
@@ -276,10 +271,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
     print(f"{'batch':>5} " + " ".join(f"{c:>13}" for c in cols))
     for r in result["rows"]:
         print(f"{r['batch']:>5} " + " ".join(f"{r[c + '_ms']:>13.3f}" for c in cols))
-    print(f"\n{'batch':>5} {'threads':>7} {'chunks':>6} {'host_fn ms':>10} {'rollout ms':>10}")
+    print(f"\n{'batch':>5} {'path':>5} {'threads':>7} {'used':>5} {'host_fn ms':>10}")
     for r in result["host_fn"]:
-        print(f"{r['batch']:>5} {r['threads']:>7}{'a' if r['adaptive'] else ' '} {r['chunks']:>5} "
-              f"{r['host_fn_ms']:>10.3f} {r.get('rollout_ms', float('nan')):>10.3f}")
+        print(f"{r['batch']:>5} {r['path']:>5} {r['threads']:>7}{'a' if r['auto'] else ' '} {r['workers']:>4} "
+              f"{r['host_fn_ms']:>10.3f}")
     for plane, events in [*result["profile"].items(),
                           *[("trainer " + k, v) for k, v in result.get("profile_trainer", {}).items()]]:
         print(f"\n-- profile: {plane}")

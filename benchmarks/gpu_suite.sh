@@ -140,8 +140,8 @@ for path in sorted(glob.glob(os.path.join(out, "*.json"))):
         for r in data["rows"]:
             print("   batch", r["batch"], " ".join(f"{k[:-3]} {v:.3f}" for k, v in r.items() if k.endswith("_ms")))
         for r in data["host_fn"]:
-            print(f"   batch {r['batch']} threads {r['threads']}: host fn {r['host_fn_ms']:.3f} ms,"
-                  f" rollout {r.get('rollout_ms', float('nan')):.3f} ms")
+            print(f"   batch {r['batch']} {r.get('path', 'loop')} threads {r['threads']}"
+                  f"{' (auto)' if r.get('auto', r.get('adaptive')) else ''}: host fn {r['host_fn_ms']:.3f} ms")
         continue
     rows = data.get("rows") or data.get("results") or data.get("mjx") or []
     meta = data.get("meta", {})

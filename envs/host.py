@@ -4,9 +4,13 @@
 plus `model`/`mj_model`), so every task file's observation and reward code runs unchanged on the
 `mjx.Data` fields it fills. `step` and `forward` are `jax.pure_callback`s with
 `vmap_method="broadcast_all"`: under `vmap` (the trainer's batch of seeds, the evaluator's
-seeds x episodes) one callback receives the whole batch, which a persistent thread pool steps in
-chunks of environments, one `MjData` per environment. MuJoCo's bindings release the GIL inside
-`mj_step`, `mj_step1`, `mj_step2` and `mj_forward`, so the chunks run in parallel.
+seeds x episodes) one callback receives the whole batch. With MuJoCo >= 4.0 a `mujoco.batch.Batch`
+steps it: the inputs of all envs go into its state rows in one numpy write per field, one call
+steps every env on C++ threads (no Python, no GIL per env), and the outputs come back one numpy
+read per field (`_BatchPool`). Otherwise, or with $BOXD_HOST_BATCH=0, a Python loop over one
+`MjData` per env runs on a thread pool (`_HostPool`); MuJoCo's bindings release the GIL inside
+`mj_step`, `mj_step1`, `mj_step2` and `mj_forward`, so its chunks overlap only there. The two paths
+give the same bits (tests/test_envs_host.py).
 
 Model. The host steps dm_control's *unedited* model with dm_control's own solver options (the
 "faithful" setting, e.g. finger's 200 iterations): `ModelEdit`s exist only because MJX lacks some
@@ -56,6 +60,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
+
+try:  # MuJoCo >= 4.0: many simulations of one model stepped on C++ threads, outside the GIL
+    from mujoco import batch as mj_batch
+except ImportError:  # pragma: no cover - older MuJoCo: the Python loop of _HostPool
+    mj_batch = None
 
 from envs import base
 
@@ -198,6 +207,45 @@ class _HostPool:
             self._env_seconds[cost_key] = new if old is None else 0.9 * old + 0.1 * new
 
 
+def use_batch() -> bool:
+    """Step through `mujoco.batch` (C++ threads) unless $BOXD_HOST_BATCH=0 or MuJoCo lacks it."""
+    return mj_batch is not None and os.environ.get("BOXD_HOST_BATCH", "1") != "0"
+
+
+class _BatchPool:
+    """`mujoco.batch.Batch`es of the host model, per (number of envs, actuation), lent to one call at
+    a time (a Batch must not be used from two threads at once; calls of several devices may run
+    together). A Batch steps its simulations on C++ threads, with no Python and no GIL per env;
+    each simulation is a state row (mjSTATE_INTEGRATION) loaded into a per-thread MjData, so the
+    results are bit-identical to stepping one MjData per env (MuJoCo's own guarantee, and our
+    parity tests). The model without actuation serves dm_control's reset-time forward."""
+
+    def __init__(self, model: mujoco.MjModel, model_no_actuation: mujoco.MjModel, threads: int):
+        self.models = {True: model, False: model_no_actuation}
+        self.threads = threads
+        self._free: dict[tuple[int, bool], list] = {}
+        self._lock = threading.Lock()
+
+    def nthread(self, n: int) -> int:
+        """C++ threads for a call of n envs: about two envs per thread, at most `threads`.
+
+        On the H100 machine's 16 CPUs, `mujoco.rollout` of 10 envs (2026-12-15,
+        benchmarks/results/2026-12-15_h100_env_column_*.json) was fastest on 4 threads (cheetah
+        0.068 ms, humanoid 0.248 ms) and slower on 16 (0.155 / 0.375 ms)."""
+        return max(1, min(self.threads, n // 2))
+
+    def acquire(self, n: int, actuation: bool):
+        with self._lock:
+            free = self._free.setdefault((n, actuation), [])
+            if free:
+                return free.pop()
+        return mj_batch.Batch(self.models[actuation], n, self.nthread(n))
+
+    def release(self, n: int, actuation: bool, b) -> None:
+        with self._lock:
+            self._free[(n, actuation)].append(b)
+
+
 def _copy_model(model: mujoco.MjModel) -> mujoco.MjModel:
     import copy
 
@@ -244,6 +292,8 @@ class MujocoPhysics:
         self.host_model = host_model
         self._is_rk4 = host_model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
         self._pool = _HostPool(host_model, self._threads)
+        self._batches = (_BatchPool(host_model, self._pool.model_no_actuation, self._threads)
+                         if use_batch() else None)
         probe = mujoco.MjData(host_model)
         self._inputs = tuple(
             f for f in INPUT_FIELDS if _get(self._template, f) is not None and hasattr(probe, f)
@@ -369,6 +419,9 @@ class MujocoPhysics:
         n = int(np.prod(batch_shape, dtype=np.int64))
         flat_in = packed.reshape(n, -1).astype(np.float64)
         out = np.empty((n, self._out_layout.size), np.float64)
+        if self._batches is not None:
+            self._host_batch(flat_in, out, mode=mode, nstep=nstep, actuation=actuation)
+            return out.astype(np.float32).reshape(batch_shape + (self._out_layout.size,))
         pool = self._pool
         m = pool.model if actuation else pool.model_no_actuation
         rk4 = self._is_rk4
@@ -405,6 +458,33 @@ class MujocoPhysics:
 
         pool.map(run, n, cost_key=(mode, nstep, actuation))
         return out.astype(np.float32).reshape(batch_shape + (self._out_layout.size,))
+
+
+    def _host_batch(self, flat_in: np.ndarray, out: np.ndarray, *, mode: str, nstep: int, actuation: bool) -> None:
+        """`_host` through a `mujoco.batch.Batch`: the inputs go into its state rows for all envs at
+        once, one call steps them all on C++ threads, and the outputs come back field by field.
+
+        `Batch.step(nstep, stage=mjSTAGE_VEL)` is dm_control's legacy step: `nstep` x `mj_step`
+        (for a non-RK4 model the same as `mj_step2`, `nstep - 1` x `mj_step`, from data whose
+        step1 stage is current), then the position and velocity stages at the new state, as
+        `mj_step1` computes them."""
+        n = flat_in.shape[0]
+        pool = self._batches
+        b = pool.acquire(n, actuation)
+        try:
+            for f, (lo, hi) in zip(self._inputs, self._in_layout.bounds):
+                field = b.bind(f.split(".")[-1])
+                field[...] = flat_in[:, lo:hi].reshape(field.shape)
+            # Bound before the call: a Batch copies out only the derived fields bound when it runs.
+            outputs = [(b.bind(f.split(".")[-1]), lo, hi) for f, (lo, hi) in zip(self._outputs, self._out_layout.bounds)]
+            if mode == "forward":
+                b.forward()
+            else:
+                b.step(nstep=nstep, stage=mujoco.mjtStage.mjSTAGE_VEL)
+            for field, lo, hi in outputs:
+                out[:, lo:hi] = field.reshape(n, -1)
+        finally:
+            pool.release(n, actuation, b)
 
 
 def _start_of(fields: Sequence[str], layout, name: str) -> int | None:

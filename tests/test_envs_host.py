@@ -191,13 +191,64 @@ def test_pool_splits_only_work_worth_a_thread():
     assert pool.chunks(8, "python") == 1
 
 
-def test_host_step_reports_its_gil_free_share():
-    """The host step tells the pool how much of its time MuJoCo's own calls took: a humanoid's
-    contact-rich step is mostly MuJoCo, so the pool may thread it; the share is a fraction."""
+def test_host_step_reports_its_gil_free_share(monkeypatch):
+    """The Python-loop host step tells the pool how much of its time MuJoCo's own calls took: a
+    humanoid's contact-rich step is mostly MuJoCo, so the pool may thread it; the share is a fraction."""
+    monkeypatch.setenv("BOXD_HOST_BATCH", "0")
     env = envs.make("humanoid-run", backend="mujoco")
+    assert env._physics._batches is None
     physics = env._physics
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 4))
     packed = np.asarray(jax.jit(jax.vmap(physics._pack))(state.pipeline_state))
     physics._host(packed, mode="step", nstep=env.n_substeps, actuation=True)
     per_env, share = physics._pool._env_seconds[("step", env.n_substeps, True)]
     assert per_env > 0 and 0.5 < share <= 1.0
+
+
+@pytest.mark.skipif(__import__("envs.host").host.mj_batch is None, reason="mujoco.batch needs MuJoCo >= 4.0")
+@pytest.mark.parametrize("name", ["cheetah-run", "humanoid-run", "finger-turn_hard"])
+def test_batch_stepping_equals_the_python_loop_bitwise(name, monkeypatch):
+    """The host step through `mujoco.batch` (C++ threads) and through the Python loop over one
+    MjData per env give the same bits: resets (cheetah's 200 settling steps, the reset-time
+    forward without actuation), then random-action steps, on 4 envs split over 2 threads."""
+    monkeypatch.setenv("BOXD_HOST_THREADS", "2")
+    monkeypatch.setenv("BOXD_HOST_BATCH", "0")
+    loop = envs.make(name, backend="mujoco")
+    monkeypatch.setenv("BOXD_HOST_BATCH", "1")
+    batched = envs.make(name, backend="mujoco")
+    assert loop._physics._batches is None and batched._physics._batches is not None
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    states = [jax.jit(jax.vmap(env.reset))(keys) for env in (loop, batched)]
+    steps = [jax.jit(jax.vmap(env.step)) for env in (loop, batched)]
+    actions = jax.random.uniform(jax.random.PRNGKey(4), (8, 4, loop.action_size), minval=-1.0, maxval=1.0)
+    for t in range(9):
+        a, b = states
+        for field in ("obs", "reward"):
+            np.testing.assert_array_equal(np.asarray(getattr(a, field)), np.asarray(getattr(b, field)), f"{field} at {t}")
+        for field in loop._physics.output_fields:
+            x, y = (host_get(s.pipeline_state, field) for s in states)
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y), f"{field} at {t}")
+        if t < 8:
+            states = [step(s, actions[t]) for step, s in zip(steps, states)]
+
+
+def host_get(data, field):
+    from envs import host
+
+    return host._get(data, field)
+
+
+@pytest.mark.skipif(__import__("envs.host").host.mj_batch is None, reason="mujoco.batch needs MuJoCo >= 4.0")
+def test_batch_pool_lends_each_batch_to_one_call():
+    """Calls held open together (one per device when seeds are sharded) get different Batches of
+    their size; a returned Batch is lent again; sizes and actuation settings do not mix."""
+    from envs import host
+
+    physics = envs.make("cartpole-balance", backend="mujoco")._physics
+    pool = host._BatchPool(physics.host_model, physics._pool.model_no_actuation, threads=4)
+    a, b = pool.acquire(3, True), pool.acquire(3, True)
+    assert a is not b and a.nsim == b.nsim == 3
+    assert pool.nthread(3) == 1 and pool.nthread(10) == 4 and pool.nthread(1) == 1
+    pool.release(3, True, a)
+    assert pool.acquire(3, True) is a
+    assert pool.acquire(3, False) is not a and pool.acquire(5, True).nsim == 5
