@@ -119,9 +119,9 @@ def _programs(task: str, algo: str, batch: int, precision: str) -> tuple[dict, A
         return env.step(s.replace(done=jnp.zeros_like(s.done)), a), key
 
     key = jax.random.PRNGKey(1)
-    raw_state = jax.tree.map(lambda x: x, state)  # the wrapped state is a superset of the raw one
-    raw_state = raw_state.replace(info={k: v for k, v in state.info.items()
-                                        if k not in ("steps", "truncation", "reset_key", "final_obs")})
+    # the wrapped state less the wrappers' info entries is the raw env's
+    raw_state = state.replace(info={k: v for k, v in state.info.items()
+                                    if k not in ("steps", "truncation", "reset_key", "final_obs")})
     progs = {
         "noop_callback": (noop, (jnp.zeros((batch, n_in), jnp.float32), jnp.zeros((batch,), jnp.float32))),
         "physics": (physics_only, state.pipeline_state),
@@ -145,7 +145,7 @@ def _host_fn_times(raw, physics, batch: int, threads: Sequence[int], reps: int) 
     for t in range(20):
         state = step(state, jax.random.uniform(jax.random.PRNGKey(t), (batch, raw.action_size), minval=-1, maxval=1))
     packed = np.asarray(jax.jit(jax.vmap(physics._pack))(state.pipeline_state))
-    pool, batches = physics._pool, physics._batches
+    saved = physics._pool
     rows = []
     paths = [("loop", t) for t in [*threads, "auto"]]
     if host.mj_batch is not None:
@@ -153,13 +153,8 @@ def _host_fn_times(raw, physics, batch: int, threads: Sequence[int], reps: int) 
     for path, t in paths:
         auto = t == "auto"
         t = host.default_threads() if auto else t
-        if path == "loop":
-            physics._pool = host._HostPool(physics.host_model, t, adaptive=auto)
-            physics._batches = None
-        else:
-            physics._batches = host._BatchPool(physics.host_model, pool.model_no_actuation, t)
-            if not auto:
-                physics._batches.nthread = lambda n, t=t: t
+        physics._pool = (host._HostPool(saved.models, t, adaptive=auto) if path == "loop"
+                         else host._BatchPool(saved.models, t, fixed=not auto))
         run = lambda: physics._host(packed, mode="step", nstep=raw.n_substeps, actuation=True)
         for _ in range(3):  # warm-up (and the adaptive pool's measurement)
             run()
@@ -169,10 +164,10 @@ def _host_fn_times(raw, physics, batch: int, threads: Sequence[int], reps: int) 
             run()
             times.append(time.perf_counter() - tick)
         workers = (physics._pool.chunks(batch, ("step", raw.n_substeps, True)) if path == "loop"
-                   else physics._batches.nthread(batch))
+                   else physics._pool.nthread(batch))
         rows.append({"batch": batch, "path": path, "threads": t, "auto": auto, "workers": workers,
                      "host_fn_ms": 1e3 * statistics.median(times)})
-    physics._pool, physics._batches = pool, batches
+    physics._pool = saved
     return rows
 
 

@@ -143,12 +143,10 @@ class _HostPool:
     MuJoCo's GIL-releasing calls. `adaptive=False`, or a call without a key, always uses `threads`
     chunks."""
 
-    def __init__(self, model: mujoco.MjModel, threads: int, adaptive: bool = True):
-        self.model = model
+    def __init__(self, models: dict[bool, mujoco.MjModel], threads: int, adaptive: bool = True):
+        self.models = models  # by actuation (`_by_actuation`)
         self.adaptive = adaptive
-        self._env_seconds: dict = {}  # cost_key -> running mean of thread CPU seconds per env
-        self.model_no_actuation = _copy_model(model)
-        self.model_no_actuation.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
+        self._env_seconds: dict = {}  # cost_key -> running mean of (thread CPU s per env, GIL-free share)
         self.threads = threads
         self._free: list[list[mujoco.MjData]] = []  # data sets not in use by any call
         self._lock = threading.Lock()
@@ -187,7 +185,7 @@ class _HostPool:
 
         try:
             while len(datas) < n:
-                datas.append(mujoco.MjData(self.model))
+                datas.append(mujoco.MjData(self.models[True]))
             if chunks <= 1:
                 timed(0, n)
             else:
@@ -220,9 +218,10 @@ class _BatchPool:
     results are bit-identical to stepping one MjData per env (MuJoCo's own guarantee, and our
     parity tests). The model without actuation serves dm_control's reset-time forward."""
 
-    def __init__(self, model: mujoco.MjModel, model_no_actuation: mujoco.MjModel, threads: int):
-        self.models = {True: model, False: model_no_actuation}
+    def __init__(self, models: dict[bool, mujoco.MjModel], threads: int, fixed: bool = False):
+        self.models = models  # by actuation (`_by_actuation`)
         self.threads = threads
+        self.fixed = fixed  # every call on exactly `threads` threads (benchmarks)
         self._free: dict[tuple[int, bool], list] = {}
         self._lock = threading.Lock()
 
@@ -232,7 +231,7 @@ class _BatchPool:
         On the H100 machine's 16 CPUs, `mujoco.rollout` of 10 envs (2026-12-15,
         benchmarks/results/2026-12-15_h100_env_column_*.json) was fastest on 4 threads (cheetah
         0.068 ms, humanoid 0.248 ms) and slower on 16 (0.155 / 0.375 ms)."""
-        return max(1, min(self.threads, n // 2))
+        return self.threads if self.fixed else max(1, min(self.threads, n // 2))
 
     def acquire(self, n: int, actuation: bool):
         with self._lock:
@@ -244,6 +243,13 @@ class _BatchPool:
     def release(self, n: int, actuation: bool, b) -> None:
         with self._lock:
             self._free[(n, actuation)].append(b)
+
+
+def _by_actuation(model: mujoco.MjModel) -> dict[bool, mujoco.MjModel]:
+    """{True: model, False: a copy with actuation disabled} (dm_control's reset-time forward)."""
+    off = _copy_model(model)
+    off.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
+    return {True: model, False: off}
 
 
 def _copy_model(model: mujoco.MjModel) -> mujoco.MjModel:
@@ -291,9 +297,8 @@ class MujocoPhysics:
                 )
         self.host_model = host_model
         self._is_rk4 = host_model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
-        self._pool = _HostPool(host_model, self._threads)
-        self._batches = (_BatchPool(host_model, self._pool.model_no_actuation, self._threads)
-                         if use_batch() else None)
+        models = _by_actuation(host_model)
+        self._pool = _BatchPool(models, self._threads) if use_batch() else _HostPool(models, self._threads)
         probe = mujoco.MjData(host_model)
         self._inputs = tuple(
             f for f in INPUT_FIELDS if _get(self._template, f) is not None and hasattr(probe, f)
@@ -419,11 +424,11 @@ class MujocoPhysics:
         n = int(np.prod(batch_shape, dtype=np.int64))
         flat_in = packed.reshape(n, -1).astype(np.float64)
         out = np.empty((n, self._out_layout.size), np.float64)
-        if self._batches is not None:
-            self._host_batch(flat_in, out, mode=mode, nstep=nstep, actuation=actuation)
-            return out.astype(np.float32).reshape(batch_shape + (self._out_layout.size,))
         pool = self._pool
-        m = pool.model if actuation else pool.model_no_actuation
+        if isinstance(pool, _BatchPool):
+            self._host_batch(pool, flat_in, out, mode=mode, nstep=nstep, actuation=actuation)
+            return out.astype(np.float32).reshape(batch_shape + (self._out_layout.size,))
+        m = pool.models[actuation]
         rk4 = self._is_rk4
         views = self._views
 
@@ -459,8 +464,8 @@ class MujocoPhysics:
         pool.map(run, n, cost_key=(mode, nstep, actuation))
         return out.astype(np.float32).reshape(batch_shape + (self._out_layout.size,))
 
-
-    def _host_batch(self, flat_in: np.ndarray, out: np.ndarray, *, mode: str, nstep: int, actuation: bool) -> None:
+    def _host_batch(self, pool: "_BatchPool", flat_in: np.ndarray, out: np.ndarray, *, mode: str, nstep: int,
+                    actuation: bool) -> None:
         """`_host` through a `mujoco.batch.Batch`: the inputs go into its state rows for all envs at
         once, one call steps them all on C++ threads, and the outputs come back field by field.
 
@@ -469,7 +474,6 @@ class MujocoPhysics:
         step1 stage is current), then the position and velocity stages at the new state, as
         `mj_step1` computes them."""
         n = flat_in.shape[0]
-        pool = self._batches
         b = pool.acquire(n, actuation)
         try:
             for f, (lo, hi) in zip(self._inputs, self._in_layout.bounds):

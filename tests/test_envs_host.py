@@ -135,7 +135,7 @@ def test_concurrent_calls_get_their_own_scratch_data():
     from envs import host
 
     model = envs.make("cartpole-balance", backend="mujoco")._physics.host_model
-    pool = host._HostPool(model, threads=2)
+    pool = host._HostPool(host._by_actuation(model), threads=2)
     both_inside = threading.Barrier(2, timeout=30)
     seen = {}
 
@@ -165,7 +165,7 @@ def test_pool_splits_only_work_worth_a_thread():
     from envs import host
 
     model = envs.make("cartpole-balance", backend="mujoco")._physics.host_model
-    pool = host._HostPool(model, threads=4)
+    pool = host._HostPool(host._by_actuation(model), threads=4)
     per_env = 1.5 * host.MIN_CHUNK_SECONDS  # of CPU, busy-waited
 
     def heavy(datas, start, stop):
@@ -181,7 +181,7 @@ def test_pool_splits_only_work_worth_a_thread():
     pool.map(lambda datas, start, stop: None, 8, cost_key="cheap")
     assert pool.chunks(8, "cheap") == 1
     assert pool.chunks(8) == 4
-    assert host._HostPool(model, threads=4, adaptive=False).chunks(8, "heavy") == 4
+    assert host._HostPool(host._by_actuation(model), threads=4, adaptive=False).chunks(8, "heavy") == 4
 
     def heavy_python(datas, start, stop):  # as much work, none of it in GIL-releasing calls
         heavy(datas, start, stop)
@@ -196,7 +196,7 @@ def test_host_step_reports_its_gil_free_share(monkeypatch):
     humanoid's contact-rich step is mostly MuJoCo, so the pool may thread it; the share is a fraction."""
     monkeypatch.setenv("BOXD_HOST_BATCH", "0")
     env = envs.make("humanoid-run", backend="mujoco")
-    assert env._physics._batches is None
+    assert isinstance(env._physics._pool, __import__("envs.host").host._HostPool)
     physics = env._physics
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 4))
     packed = np.asarray(jax.jit(jax.vmap(physics._pack))(state.pipeline_state))
@@ -206,17 +206,20 @@ def test_host_step_reports_its_gil_free_share(monkeypatch):
 
 
 @pytest.mark.skipif(__import__("envs.host").host.mj_batch is None, reason="mujoco.batch needs MuJoCo >= 4.0")
-@pytest.mark.parametrize("name", ["cheetah-run", "humanoid-run", "finger-turn_hard"])
+@pytest.mark.parametrize("name", ["cheetah-run", "humanoid-run", "finger-turn_hard", "cartpole-balance"])
 def test_batch_stepping_equals_the_python_loop_bitwise(name, monkeypatch):
     """The host step through `mujoco.batch` (C++ threads) and through the Python loop over one
     MjData per env give the same bits: resets (cheetah's 200 settling steps, the reset-time
-    forward without actuation), then random-action steps, on 4 envs split over 2 threads."""
+    forward without actuation), then random-action steps, on 4 envs split over 2 threads;
+    cartpole is the RK4 model, whose legacy step the loop runs differently."""
     monkeypatch.setenv("BOXD_HOST_THREADS", "2")
     monkeypatch.setenv("BOXD_HOST_BATCH", "0")
     loop = envs.make(name, backend="mujoco")
     monkeypatch.setenv("BOXD_HOST_BATCH", "1")
     batched = envs.make(name, backend="mujoco")
-    assert loop._physics._batches is None and batched._physics._batches is not None
+    from envs import host
+
+    assert isinstance(loop._physics._pool, host._HostPool) and isinstance(batched._physics._pool, host._BatchPool)
     keys = jax.random.split(jax.random.PRNGKey(3), 4)
     states = [jax.jit(jax.vmap(env.reset))(keys) for env in (loop, batched)]
     steps = [jax.jit(jax.vmap(env.step)) for env in (loop, batched)]
@@ -226,16 +229,10 @@ def test_batch_stepping_equals_the_python_loop_bitwise(name, monkeypatch):
         for field in ("obs", "reward"):
             np.testing.assert_array_equal(np.asarray(getattr(a, field)), np.asarray(getattr(b, field)), f"{field} at {t}")
         for field in loop._physics.output_fields:
-            x, y = (host_get(s.pipeline_state, field) for s in states)
+            x, y = (host._get(s.pipeline_state, field) for s in states)
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y), f"{field} at {t}")
         if t < 8:
             states = [step(s, actions[t]) for step, s in zip(steps, states)]
-
-
-def host_get(data, field):
-    from envs import host
-
-    return host._get(data, field)
 
 
 @pytest.mark.skipif(__import__("envs.host").host.mj_batch is None, reason="mujoco.batch needs MuJoCo >= 4.0")
@@ -245,10 +242,11 @@ def test_batch_pool_lends_each_batch_to_one_call():
     from envs import host
 
     physics = envs.make("cartpole-balance", backend="mujoco")._physics
-    pool = host._BatchPool(physics.host_model, physics._pool.model_no_actuation, threads=4)
+    pool = host._BatchPool(host._by_actuation(physics.host_model), threads=4)
     a, b = pool.acquire(3, True), pool.acquire(3, True)
     assert a is not b and a.nsim == b.nsim == 3
     assert pool.nthread(3) == 1 and pool.nthread(10) == 4 and pool.nthread(1) == 1
     pool.release(3, True, a)
     assert pool.acquire(3, True) is a
     assert pool.acquire(3, False) is not a and pool.acquire(5, True).nsim == 5
+    assert host._BatchPool(pool.models, threads=3, fixed=True).nthread(100) == 3
