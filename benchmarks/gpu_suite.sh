@@ -16,7 +16,7 @@
 # From the project root, with .device/ filled (../shared/device/pack.sh), through the device tool:
 #   run(command="PARTS='bench pipeline' bash benchmarks/gpu_suite.sh", carry=[".device"], timeout_s=600)
 # Knobs: PARTS (default "bench pipeline"; then "envs column precision threads"); COLUMN_CASES (task:batches); T_BENCH T_PREC T_PIPE T_ENVS T_SHARD
-# (seconds); ITERS (iterations per timed chunk); BENCH_TASKS BENCH_BACKENDS SEEDS OVERLAP GATING COMPILE_WORKERS PRECISIONS;
+# (seconds); ITERS (iterations per timed chunk); BENCH_TASKS BENCH_BACKENDS SEEDS OVERLAP GATING FUSE COMPILE_WORKERS PRECISIONS;
 # PIPE_TASKS PIPE_STEPS; ENV_TASKS ENV_BATCHES ENV_STEPS; T_THREADS HOST_THREADS.
 set -u
 : "${OUT:=/tmp/gpu_suite_out}"
@@ -55,7 +55,7 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
     echo "== boxd_mjx.bench (limit $(lim "$T_BENCH") s)"
     timeout -k 5 "$(lim "$T_BENCH")" python3 -m boxd_mjx.bench --tasks ${BENCH_TASKS:-cheetah-run humanoid-run} --algo boxd-td3 \
       --backends ${BENCH_BACKENDS:-mujoco mjx} --seeds ${SEEDS:-10 100} --iters "$ITERS" --reps 3 --buffer-size 100000 \
-      --overlap "${OVERLAP:-both}" --gating ${GATING:-cond} ${COMPILE_WORKERS:+--compile-workers $COMPILE_WORKERS} --out "$OUT/bench.json" || echo "boxd_mjx.bench rc=$?"
+      --overlap "${OVERLAP:-both}" --gating ${GATING:-cond} --fuse ${FUSE:-off} ${COMPILE_WORKERS:+--compile-workers $COMPILE_WORKERS} --out "$OUT/bench.json" || echo "boxd_mjx.bench rc=$?"
   fi
 
   if has pipeline && (( $(lim "$T_PIPE") > 0 )); then
@@ -155,7 +155,7 @@ for path in sorted(glob.glob(os.path.join(out, "*.json"))):
         elif "iter_ms" in r:
             tf = r.get("update_tflops")
             print(f"   {r['task']:<13} {r['backend']:<6} {r.get('matmul_precision', ''):<7} "
-                  f"ovl {'on ' if r.get('overlap') else 'off'} {r.get('gating', 'cond'):<6} seeds {r['seeds']:>4}: iter {r['iter_ms']:.3f} ms, "
+                  f"ovl {'on ' if r.get('overlap') else 'off'} {r.get('gating', 'cond'):<6} fuse {'on ' if r.get('fuse') else 'off'} seeds {r['seeds']:>4}: iter {r['iter_ms']:.3f} ms, "
                   f"{r['seed_steps_per_s']:,.0f} seed-steps/s, env {r.get('env_ms') or 0:.3f} ms, "
                   f"upd {r.get('update_ms') or 0:.3f} ms, "
                   f"compile {r['compile_s']:.0f} s, " + (f"{tf:.2f} TFLOP/s" if tf else "-"))

@@ -26,15 +26,15 @@ def _ms(value) -> str:
 def trainer_table(data: dict) -> str:
     lines = [f"{data.get('device_kind') or data.get('device')}, jax {data['versions'].get('jax')}, "
              f"{data.get('cpu_count')} host CPUs, {data['date']}; compile: {data.get('compile')}", "",
-             "| task | backend | precision | overlap | gating | seeds | iteration ms | seed-steps/s | env ms | update ms "
+             "| task | backend | precision | overlap | gating | fused | seeds | iteration ms | seed-steps/s | env ms | update ms "
              "| GFLOP/update | TFLOP/s | compile s | program MB |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in data["rows"]:
         overlap = "on" if r.get("overlap") else "off"
         head = (f"| {r['task']} | {r['backend']} | {r.get('matmul_precision', '')} | {overlap} "
-                f"| {r.get('gating', 'cond')} | {r['seeds']} ")
+                f"| {r.get('gating', 'cond')} | {'on' if r.get('fuse') else 'off'} | {r['seeds']} ")
         if "error" in r:
-            lines.append(head + f"| error: {r['error'][:80]} |" + " |" * 7)
+            lines.append(head + f"| error: {r['error'][:80]} |" + " |" * 7)  # 8 value columns after seeds
             continue
         gflop = f"{r['update_flops'] / 1e9:.1f}" if r.get("update_flops") else "-"
         tflops = f"{r['update_tflops']:.1f}" if r.get("update_tflops") else "-"
@@ -85,7 +85,7 @@ def speedup_table(trainer: Sequence[dict], pipelines: Sequence[dict]) -> str:
         if not pipe:
             continue
         row = (f"{r['backend']}, {r.get('matmul_precision')}, overlap {'on' if r.get('overlap') else 'off'}, "
-               f"gating {r.get('gating', 'cond')}")
+               f"gating {r.get('gating', 'cond')}, fused {'on' if r.get('fuse') else 'off'}")
         lines.append(f"| {task} | {seeds} | {r['seed_steps_per_s']:,.0f} ({row}) | "
                      f"{pipe['seed_steps_per_s']:,.0f} ({pipe['procs']}) | "
                      f"{r['seed_steps_per_s'] / pipe['seed_steps_per_s']:.1f}x |")

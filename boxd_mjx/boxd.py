@@ -14,12 +14,23 @@
 Nothing of the base is re-implemented: the explore learner *is* a base-learner state whose static config
 has a different ensemble size, `target_samples = k` and `target_reduction = target_max_of_means`,
 the hook every base exposes. `update` runs both base updates in one call (one jitted program, two
-independent dataflow graphs XLA may overlap); `act` runs both actors and picks per seed with
-`jnp.where`, since the choice is a traced boolean drawn by the annealing schedule. TD3's delay applies
-to both learners, each on its own step counter (they advance together).
+independent dataflow graphs); `act` runs both actors and picks per seed with `jnp.where`, since the
+choice is a traced boolean drawn by the annealing schedule. TD3's delay applies to both learners, each
+on its own step counter (they advance together).
+
+Fused (`fuse=True`): where the two learners have the same shapes (n equals the base's critic count,
+as for TD3 and SAC with n = 2), both are one base state stacked on a leading axis of 2 and `base.update`
+and `base.act` run once under `jax.vmap` over it, so every matmul, optimiser step and reduction is one
+kernel for both learners instead of two. The static config of that vmapped base is shared, so what
+differs between the learners becomes a choice by `lax.axis_index(LEARNER_AXIS)` inside the hooks
+(`PerLearnerTarget`, `PerLearnerActor`): each computes both reductions and keeps its learner's. The
+target's dropout masks are drawn for max(k, 1) samples by both learners and the task learner reads the
+first: same distribution as unfused, but the task learner's masks are other draws, so fused and
+unfused runs agree in distribution and, with dropout 0, to float rounding.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 from types import ModuleType
 from typing import Any, Callable
@@ -33,12 +44,44 @@ from boxd_mjx.types import Batch, Learner, Metrics
 
 EXPLORE_ACTOR_REDUCTIONS = ("base", "mean", "max")
 _ACTOR_REDUCTION = {"mean": nets.actor_mean, "max": nets.actor_max}
+LEARNER_AXIS = "boxd_learner"  # the vmap axis of a fused update: index 0 the task learner, 1 explore
 
 
 def target_max_of_means(q_next: jax.Array, key: jax.Array) -> jax.Array:
     """Eq. 7: max over critics j of the mean over k dropout samples of Qbar_j(s', a'); [E, K, B] -> [B]."""
     del key  # deterministic given the masks, which were drawn upstream
     return jnp.max(jnp.mean(q_next, axis=1), axis=0)
+
+
+def _is_explore() -> jax.Array:
+    return jax.lax.axis_index(LEARNER_AXIS) == 1
+
+
+@dataclasses.dataclass(frozen=True)
+class PerLearnerTarget:
+    """A target reduction for the fused update: the task learner's on the first `task_samples`
+    dropout samples, the explore learner's on the first `explore_samples`, chosen by the learner axis."""
+
+    task: Callable[[jax.Array, jax.Array], jax.Array]
+    explore: Callable[[jax.Array, jax.Array], jax.Array]
+    task_samples: int
+    explore_samples: int
+
+    def __call__(self, q_next: jax.Array, key: jax.Array) -> jax.Array:
+        task = self.task(q_next[:, : self.task_samples], key)
+        explore = self.explore(q_next[:, : self.explore_samples], key)
+        return jnp.where(_is_explore(), explore, task)
+
+
+@dataclasses.dataclass(frozen=True)
+class PerLearnerActor:
+    """An actor reduction for the fused update: the task learner's or the explore learner's."""
+
+    task: Callable[[jax.Array], jax.Array]
+    explore: Callable[[jax.Array], jax.Array]
+
+    def __call__(self, q: jax.Array) -> jax.Array:
+        return jnp.where(_is_explore(), self.explore(q), self.task(q))
 
 
 @struct.dataclass
@@ -69,6 +112,23 @@ def boxd_config(base_config: Any, n: int, k: int, dropout: float, explore_actor_
     return BoxdConfig(task=task, explore=explore)
 
 
+def fused_configs(task: Any, explore: Any) -> tuple[Any, Any] | None:
+    """The task and explore base configs with one static part, so both states stack and one vmapped
+    base update serves them; None where their shapes differ (n != the base's critic count)."""
+    shared = {
+        "target_samples": max(task.target_samples, explore.target_samples),
+        "target_reduction": PerLearnerTarget(
+            task.target_reduction, explore.target_reduction, task.target_samples, explore.target_samples
+        ),
+    }
+    if task.actor_reduction != explore.actor_reduction:
+        shared["actor_reduction"] = PerLearnerActor(task.actor_reduction, explore.actor_reduction)
+    task, explore = task.replace(**shared), explore.replace(**shared)
+    shapes = lambda c: jax.tree.map(jnp.shape, c)
+    same = jax.tree_util.tree_structure(task) == jax.tree_util.tree_structure(explore)
+    return (task, explore) if same and shapes(task) == shapes(explore) else None
+
+
 def make_boxd(
     base: ModuleType,
     n: int = 2,
@@ -76,15 +136,24 @@ def make_boxd(
     dropout: float = 0.001,
     explore_actor_reduction: str = "base",
     base_config: Any = None,
+    fuse: bool = False,
 ) -> Learner:
     """BOXD over `base` (a module with `init`, `update`, `act`, `default_config`), on the Learner contract.
 
     `base_config` defaults to `base.default_config()`; settings are validated by `learners.make_learner`.
+    `fuse`: one vmapped base update and act for both learners (module docstring); it needs n to equal
+    the base's critic count.
     """
     config = boxd_config(
         base.default_config() if base_config is None else base_config, n, k, dropout, explore_actor_reduction
     )
-    init, update, act = _dual_functions(base)
+    if fuse and fused_configs(config.task, config.explore) is None:
+        raise ValueError(
+            f"fuse=True needs both BOXD learners to have the same shapes: the explore learner's n={n} critics "
+            f"and the task learner's num_critics={config.task.num_critics} differ; set n={config.task.num_critics} "
+            "or fuse=False"
+        )
+    init, update, act = _dual_functions(base, fuse)
     return Learner(
         name=f"boxd-{base.__name__.rsplit('.', 1)[-1]}",
         config=config,
@@ -95,11 +164,36 @@ def make_boxd(
     )
 
 
+def _stack(task: Any, explore: Any) -> Any:
+    """Two base states (of equal treedefs) as one with a leading learner axis of 2."""
+    return jax.tree.map(lambda a, b: jnp.stack([a, b]), task, explore)
+
+
+def _fused_pair(state: BoxdState) -> Any:
+    task_config, explore_config = fused_configs(state.task.config, state.explore.config)
+    return _stack(state.task.replace(config=task_config), state.explore.replace(config=explore_config))
+
+
+def _metrics(task_metrics: Metrics, explore_metrics: Metrics) -> dict[str, jax.Array]:
+    metrics = dict(task_metrics)
+    metrics.update({f"explore/{name}": value for name, value in explore_metrics.items()})
+    metrics["boxd/task_q_mean"] = task_metrics["critic/q_mean"]
+    metrics["boxd/explore_q_mean"] = explore_metrics["critic/q_mean"]
+    # How much more optimistic the explore target is than the task target on the same batch.
+    metrics["boxd/target_gap"] = explore_metrics["critic/target_mean"] - task_metrics["critic/target_mean"]
+    return metrics
+
+
+def _choose(explore: bool | jax.Array, explore_action: jax.Array, task_action: jax.Array) -> jax.Array:
+    # A trailing axis so a scalar or per-row choice broadcasts against [..., action_size].
+    return jnp.where(jnp.expand_dims(jnp.asarray(explore), -1), explore_action, task_action)
+
+
 @functools.cache
-def _dual_functions(base: ModuleType) -> tuple[Callable, Callable, Callable]:
-    """BOXD's init, update and act over `base`. Built once per base module, so every BOXD learner of
-    that base shares the same function objects and jit reuses compiled programs across them (n, k and
-    the reductions live in the state's static config, dropout in its leaves)."""
+def _dual_functions(base: ModuleType, fuse: bool = False) -> tuple[Callable, Callable, Callable]:
+    """BOXD's init, update and act over `base`. Built once per base module (and `fuse`), so every BOXD
+    learner of that base shares the same function objects and jit reuses compiled programs across them
+    (n, k and the reductions live in the state's static config, dropout in its leaves)."""
 
     def init(key: jax.Array, obs_size: int, action_size: int, config: BoxdConfig) -> BoxdState:
         task_key, explore_key = jax.random.split(key)
@@ -112,13 +206,16 @@ def _dual_functions(base: ModuleType) -> tuple[Callable, Callable, Callable]:
         task_key, explore_key = jax.random.split(key)
         task, task_metrics = base.update(state.task, batch, task_key)
         explore, explore_metrics = base.update(state.explore, batch, explore_key)
-        metrics = dict(task_metrics)
-        metrics.update({f"explore/{name}": value for name, value in explore_metrics.items()})
-        metrics["boxd/task_q_mean"] = task_metrics["critic/q_mean"]
-        metrics["boxd/explore_q_mean"] = explore_metrics["critic/q_mean"]
-        # How much more optimistic the explore target is than the task target on the same batch.
-        metrics["boxd/target_gap"] = explore_metrics["critic/target_mean"] - task_metrics["critic/target_mean"]
-        return BoxdState(task=task, explore=explore), metrics
+        return BoxdState(task=task, explore=explore), _metrics(task_metrics, explore_metrics)
+
+    def fused_update(state: BoxdState, batch: Batch, key: jax.Array) -> tuple[BoxdState, Metrics]:
+        """`update` as one base update vmapped over both learners, with the same keys."""
+        run = jax.vmap(lambda s, k: base.update(s, batch, k), axis_name=LEARNER_AXIS)
+        pair, metrics = run(_fused_pair(state), jax.random.split(key))
+        task, explore = (jax.tree.map(lambda x: x[i], pair) for i in (0, 1))
+        new_state = BoxdState(task=task.replace(config=state.task.config),
+                              explore=explore.replace(config=state.explore.config))
+        return new_state, _metrics(*({n: v[i] for n, v in metrics.items()} for i in (0, 1)))
 
     def act(
         state: BoxdState,
@@ -131,7 +228,18 @@ def _dual_functions(base: ModuleType) -> tuple[Callable, Callable, Callable]:
         task_key, explore_key = jax.random.split(key)
         task_action = base.act(state.task, obs, task_key, deterministic)
         explore_action = base.act(state.explore, obs, explore_key, deterministic)
-        # A trailing axis so a scalar or per-row choice broadcasts against [..., action_size].
-        return jnp.where(jnp.expand_dims(jnp.asarray(explore), -1), explore_action, task_action)
+        return _choose(explore, explore_action, task_action)
 
-    return init, update, act
+    def fused_act(
+        state: BoxdState,
+        obs: jax.Array,
+        key: jax.Array,
+        deterministic: bool | jax.Array,
+        explore: bool | jax.Array = False,
+    ) -> jax.Array:
+        """`act` as one base act vmapped over both actors, with the same keys."""
+        run = jax.vmap(lambda s, k: base.act(s, obs, k, deterministic), axis_name=LEARNER_AXIS)
+        actions = run(_fused_pair(state), jax.random.split(key))
+        return _choose(explore, actions[1], actions[0])
+
+    return (init, fused_update, fused_act) if fuse else (init, update, act)

@@ -87,6 +87,8 @@ class TrainConfig:
     """BOXD: annealing of the acting policy: step (Eq. 9), linear, or fixed:<s> (fixed:0 = always explore)."""
     explore_actor_reduction: str = "base"
     """BOXD: how the explore actor reduces its n critics: base (TD3 first, SAC min, REDQ mean), mean or max."""
+    boxd_fuse: bool = False
+    """BOXD: run both learners' updates (and actors) as one base update vmapped over the pair, so each matmul is one kernel for both; needs boxd_n equal to the base's critic count (TD3/SAC: 2). The task learner's target masks are other draws than unfused (same distribution)."""
 
     # --- evaluation ---------------------------------------------------------------------------
     eval_every: int = 10_000
@@ -323,7 +325,7 @@ def validate(config: TrainConfig, registries: Registries | None = None, check_le
         fail("resume", "must be a run directory")
 
     # numerics and hardware
-    for flag in ("overlap", "progress"):
+    for flag in ("overlap", "progress", "boxd_fuse"):
         if not isinstance(getattr(config, flag), bool):
             fail(flag, "must be True or False")
     choice("matmul_precision", MATMUL_PRECISIONS)

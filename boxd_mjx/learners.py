@@ -13,7 +13,8 @@ Settings (defaults in `DEFAULTS`, from SPEC §2 and the reference implementation
     td3      exploration_noise 0.1, target_noise 0.2, target_noise_clip 0.5, policy_delay 2
     sac/redq temperature_lr (None: lr), init_temperature 1.0, target_entropy_per_action_dim -0.5
     redq     target_subset 2 (M)
-    boxd-*   n 2, k 2, dropout 0.001, explore_actor_reduction "base" ("base" | "mean" | "max")
+    boxd-*   n 2, k 2, dropout 0.001, explore_actor_reduction "base" ("base" | "mean" | "max"),
+             fuse False (True: both learners' updates as one vmapped base update; needs n == num_critics)
 
 A per-run number (a learning rate, gamma, tau, a noise scale, the temperature settings, dropout) may be
 given as a 1-D sequence of values instead of a number: that makes a sweep of S runs, and then *every*
@@ -53,7 +54,7 @@ _COMMON = {
 _TD3 = {"exploration_noise": 0.1, "target_noise": 0.2, "target_noise_clip": 0.5, "policy_delay": 2}
 _SAC = {"temperature_lr": None, "init_temperature": 1.0, "target_entropy_per_action_dim": -0.5}
 _REDQ = {**_SAC, "num_critics": redq.NUM_CRITICS, "target_subset": redq.SUBSET_SIZE}
-_BOXD = {"n": 2, "k": 2, "dropout": 0.001, "explore_actor_reduction": "base"}
+_BOXD = {"n": 2, "k": 2, "dropout": 0.001, "explore_actor_reduction": "base", "fuse": False}
 
 DEFAULTS: dict[str, dict[str, Any]] = {
     "td3": {**_COMMON, **_TD3},
@@ -94,9 +95,13 @@ def make_learner(name: str, **settings: Any) -> Learner:
     base = _BASES[base_name]
     config = _base_config(base_name, base, values)
     if name.startswith("boxd-"):
-        learner = boxd.make_boxd(
-            base, values["n"], values["k"], values["dropout"], values["explore_actor_reduction"], base_config=config
-        )
+        try:
+            learner = boxd.make_boxd(
+                base, values["n"], values["k"], values["dropout"], values["explore_actor_reduction"],
+                base_config=config, fuse=values["fuse"],
+            )
+        except ValueError as error:
+            raise ValueError(f"{name}: {error}") from None
     else:
         learner = Learner(name=name, config=config, init=base.init, update=base.update, act=base.act)
     if sweep_length:
@@ -211,6 +216,8 @@ def _validate(name: str, values: dict[str, Any]) -> int:
     if "n" in values:
         _check_int(name, "n", values["n"], 1)
         _check_int(name, "k", values["k"], 1)
+        if not isinstance(values["fuse"], (bool, np.bool_)):
+            _fail(name, "fuse", values["fuse"], "True or False")
         if values["explore_actor_reduction"] not in boxd.EXPLORE_ACTOR_REDUCTIONS:
             _fail(name, "explore_actor_reduction", values["explore_actor_reduction"],
                   f"one of {', '.join(boxd.EXPLORE_ACTOR_REDUCTIONS)}")

@@ -281,6 +281,7 @@ def learner_settings(config: TrainConfig) -> dict[str, Any]:
         "k": config.boxd_k,
         "dropout": config.dropout,
         "explore_actor_reduction": config.explore_actor_reduction,
+        "fuse": config.boxd_fuse,
     }
     # Each algorithm takes only its own settings (TD3's noises mean nothing to SAC).
     accepted = learners.default_settings(config.algo)

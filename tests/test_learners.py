@@ -204,6 +204,60 @@ def test_boxd_explore_target_end_to_end(name):
     np.testing.assert_allclose(values, np.max(np.mean(q, axis=1), axis=0), rtol=1e-5, atol=1e-6)
 
 
+def test_per_learner_hooks_pick_each_learners_reduction_by_the_learner_axis():
+    # [critics=2, samples=2, batch=2]; the task reads sample 0 only (its target has one mask).
+    q_next = jnp.array([[[1.0, 5.0], [3.0, -1.0]], [[2.0, 0.0], [-4.0, 8.0]]])
+    hook = boxd.PerLearnerTarget(nets.target_min, boxd.target_max_of_means, task_samples=1, explore_samples=2)
+    pair = jax.vmap(lambda q: hook(q, jax.random.PRNGKey(0)), axis_name=boxd.LEARNER_AXIS)(jnp.stack([q_next] * 2))
+    np.testing.assert_allclose(pair[0], [1.0, 0.0])  # min over critics of sample 0
+    np.testing.assert_allclose(pair[1], [2.0, 4.0])  # max over critics of the mean over 2 samples: (2, 2), (-1, 4)
+    actor = boxd.PerLearnerActor(nets.actor_first, nets.actor_max)
+    q = jnp.array([[1.0, 7.0], [3.0, -2.0]])
+    pair = jax.vmap(actor, axis_name=boxd.LEARNER_AXIS)(jnp.stack([q, q]))
+    np.testing.assert_allclose(pair, [[1.0, 7.0], [3.0, 7.0]])
+
+
+@pytest.mark.parametrize("name, settings", [
+    ("boxd-td3", {}), ("boxd-sac", {}), ("boxd-td3", {"explore_actor_reduction": "max"}),
+])
+def test_fused_update_and_act_equal_unfused(name, settings):
+    """One vmapped base update for both learners: with dropout 0 every leaf equals the two separate
+    updates' (to float rounding); with dropout the explore learner still does (same masks), and the task
+    learner does not (its one target mask is drawn among max(k, 1))."""
+    batch = make_batch(jax.random.PRNGKey(1))
+    explore_rows = jnp.arange(BATCH) % 2 == 0
+
+    def run(fuse, dropout):
+        learner, state = init_state(name, dropout=dropout, fuse=fuse, **settings)
+        for step in range(3):  # TD3: off- and on-steps of the policy delay
+            state, metrics = jit(learner.update)(state, batch, jax.random.PRNGKey(10 + step))
+        action = jit(learner.act)(state, batch.obs, jax.random.PRNGKey(9), False, explore_rows)
+        return state, metrics, action
+
+    close = lambda a, b: np.testing.assert_allclose(flat(a), flat(b), rtol=1e-5, atol=1e-6)
+    for dropout in (0.0, 0.1):
+        (state, metrics, action), (fused, fused_metrics, fused_action) = run(False, dropout), run(True, dropout)
+        assert jax.tree.structure(state) == jax.tree.structure(fused)  # same layout, checkpoints and all
+        close(state.explore, fused.explore)
+        close({k: v for k, v in metrics.items() if k.startswith("explore/")},
+              {k: v for k, v in fused_metrics.items() if k.startswith("explore/")})
+        if dropout == 0.0:
+            close(state, fused)
+            close(metrics, fused_metrics)
+            close(action, fused_action)
+        else:
+            assert not np.allclose(flat(state.task.critic.params), flat(fused.task.critic.params))
+            assert set(metrics) == set(fused_metrics)
+
+
+def test_fuse_needs_equal_shapes_and_a_bool():
+    with pytest.raises(ValueError, match=r"boxd-redq: fuse=True .* n=2 .* num_critics=10"):
+        make_learner("boxd-redq", fuse=True)
+    make_learner("boxd-redq", fuse=True, n=10)  # equal shapes: allowed
+    with pytest.raises(ValueError, match="fuse='yes'.*True or False"):
+        make_learner("boxd-td3", fuse="yes")
+
+
 def test_dropout_zero_gives_identical_samples_and_positive_rate_does_not():
     critic = nets.Critic(hidden_sizes=HIDDEN, droq=True)
     params = nets.init_critic_ensemble(critic, jax.random.PRNGKey(0), 2, OBS, ACT)

@@ -83,6 +83,22 @@ def test_select_gating_runs_exactly_as_cond_gating(tmp_path, algo, buffer_size):
     assert not tree_equal(results["cond"][1].seeds.learner, results["cond"][3].seeds.learner)  # it did learn
 
 
+def test_fused_boxd_trains_as_unfused_with_dropout_zero(tmp_path):
+    """--boxd-fuse through the trainer: with dropout 0 (so the target masks cannot differ) the same run
+    as the two separate updates, to float rounding, across the end of warm-up."""
+    results = {}
+    for fuse in (False, True):
+        config = fakes.small_config(tmp_path, algo="boxd-td3", dropout=0.0, boxd_fuse=fuse)
+        program = fakes.shared_program(config)
+        state = program.init(program.seed_array())
+        run_chunk, _ = program.compiled()
+        state, stats = run_chunk(state, jnp.int32(config.warmup + 6))
+        results[fuse] = jax.device_get((state, stats))
+    np.testing.assert_array_equal(results[True][1].updates, [6, 6, 6])
+    for x, y in zip(jax.tree_util.tree_leaves(results[False]), jax.tree_util.tree_leaves(results[True])):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+
+
 def test_one_compiled_program_for_every_chunk_length(tmp_path):
     config = fakes.small_config(tmp_path)
     program = fakes.shared_program(config)
