@@ -19,9 +19,9 @@ choice is a traced boolean drawn by the annealing schedule. TD3's delay applies 
 on its own step counter (they advance together).
 
 Fused (`fuse=True`): where the two learners have the same shapes (n equals the base's critic count,
-as for TD3 and SAC with n = 2), both are one base state stacked on a leading axis of 2 and `base.update`
-and `base.act` run once under `jax.vmap` over it, so every matmul, optimiser step and reduction is one
-kernel for both learners instead of two. The static config of that vmapped base is shared, so what
+as for TD3 and SAC with n = 2), both live as one base state stacked on a leading axis of 2
+(`FusedBoxdState`, stacked once at init) and `base.update` and `base.act` run once under `jax.vmap` over
+it, so every matmul, optimiser step and reduction is one op for both learners instead of two. The static config of that vmapped base is shared, so what
 differs between the learners becomes a choice by `lax.axis_index(LEARNER_AXIS)` inside the hooks
 (`PerLearnerTarget`, `PerLearnerActor`): each computes both reductions and keeps its learner's. The
 target's dropout masks are drawn for max(k, 1) samples by both learners and the task learner reads the
@@ -96,6 +96,24 @@ class BoxdState:
     explore: Any  # a base-learner state
 
 
+@struct.dataclass
+class FusedBoxdState:
+    """BOXD's state under `fuse=True`: both learners as one base state whose leaves carry a leading
+    learner axis (0 task, 1 explore) and whose static config is the shared one of `fused_configs`.
+    `task` and `explore` read one learner out, with its own config, as `BoxdState` holds it; they index
+    the leading axis, so on a state batched over seeds read them under `jax.vmap`."""
+
+    pair: Any
+
+    @property
+    def task(self) -> Any:
+        return _member(self.pair, 0)
+
+    @property
+    def explore(self) -> Any:
+        return _member(self.pair, 1)
+
+
 def boxd_config(base_config: Any, n: int, k: int, dropout: float, explore_actor_reduction: str) -> BoxdConfig:
     """The two base configs BOXD runs; `dropout` becomes both learners' `dropout_rate` leaf."""
     if explore_actor_reduction not in EXPLORE_ACTOR_REDUCTIONS:
@@ -164,14 +182,24 @@ def make_boxd(
     )
 
 
-def _stack(task: Any, explore: Any) -> Any:
-    """Two base states (of equal treedefs) as one with a leading learner axis of 2."""
-    return jax.tree.map(lambda a, b: jnp.stack([a, b]), task, explore)
+def _fuse(task: Any, explore: Any) -> FusedBoxdState:
+    """The two learners' base states as one, stacked on a leading learner axis."""
+    task_config, explore_config = fused_configs(task.config, explore.config)
+    task, explore = task.replace(config=task_config), explore.replace(config=explore_config)
+    return FusedBoxdState(pair=jax.tree.map(lambda a, b: jnp.stack([a, b]), task, explore))
 
 
-def _fused_pair(state: BoxdState) -> Any:
-    task_config, explore_config = fused_configs(state.task.config, state.explore.config)
-    return _stack(state.task.replace(config=task_config), state.explore.replace(config=explore_config))
+def _member(pair: Any, index: int) -> Any:
+    """Learner `index` of a fused pair, its config's hooks back to that learner's own (the inverse of `_fuse`)."""
+    member = jax.tree.map(lambda x: x[index], pair)
+    config, target = member.config, member.config.target_reduction
+    changes = {
+        "target_samples": (target.task_samples, target.explore_samples)[index],
+        "target_reduction": (target.task, target.explore)[index],
+    }
+    if isinstance(config.actor_reduction, PerLearnerActor):
+        changes["actor_reduction"] = (config.actor_reduction.task, config.actor_reduction.explore)[index]
+    return member.replace(config=config.replace(**changes))
 
 
 def _metrics(task_metrics: Metrics, explore_metrics: Metrics) -> dict[str, jax.Array]:
@@ -208,14 +236,16 @@ def _dual_functions(base: ModuleType, fuse: bool = False) -> tuple[Callable, Cal
         explore, explore_metrics = base.update(state.explore, batch, explore_key)
         return BoxdState(task=task, explore=explore), _metrics(task_metrics, explore_metrics)
 
-    def fused_update(state: BoxdState, batch: Batch, key: jax.Array) -> tuple[BoxdState, Metrics]:
+    def fused_init(key: jax.Array, obs_size: int, action_size: int, config: BoxdConfig) -> FusedBoxdState:
+        """`init`'s two states (same keys, same values), fused."""
+        state = init(key, obs_size, action_size, config)
+        return _fuse(state.task, state.explore)
+
+    def fused_update(state: FusedBoxdState, batch: Batch, key: jax.Array) -> tuple[FusedBoxdState, Metrics]:
         """`update` as one base update vmapped over both learners, with the same keys."""
         run = jax.vmap(lambda s, k: base.update(s, batch, k), axis_name=LEARNER_AXIS)
-        pair, metrics = run(_fused_pair(state), jax.random.split(key))
-        task, explore = (jax.tree.map(lambda x: x[i], pair) for i in (0, 1))
-        new_state = BoxdState(task=task.replace(config=state.task.config),
-                              explore=explore.replace(config=state.explore.config))
-        return new_state, _metrics(*({n: v[i] for n, v in metrics.items()} for i in (0, 1)))
+        pair, metrics = run(state.pair, jax.random.split(key))
+        return FusedBoxdState(pair=pair), _metrics(*({n: v[i] for n, v in metrics.items()} for i in (0, 1)))
 
     def act(
         state: BoxdState,
@@ -231,7 +261,7 @@ def _dual_functions(base: ModuleType, fuse: bool = False) -> tuple[Callable, Cal
         return _choose(explore, explore_action, task_action)
 
     def fused_act(
-        state: BoxdState,
+        state: FusedBoxdState,
         obs: jax.Array,
         key: jax.Array,
         deterministic: bool | jax.Array,
@@ -239,7 +269,7 @@ def _dual_functions(base: ModuleType, fuse: bool = False) -> tuple[Callable, Cal
     ) -> jax.Array:
         """`act` as one base act vmapped over both actors, with the same keys."""
         run = jax.vmap(lambda s, k: base.act(s, obs, k, deterministic), axis_name=LEARNER_AXIS)
-        actions = run(_fused_pair(state), jax.random.split(key))
+        actions = run(state.pair, jax.random.split(key))
         return _choose(explore, actions[1], actions[0])
 
-    return (init, fused_update, fused_act) if fuse else (init, update, act)
+    return (fused_init, fused_update, fused_act) if fuse else (init, update, act)

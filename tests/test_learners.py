@@ -221,9 +221,9 @@ def test_per_learner_hooks_pick_each_learners_reduction_by_the_learner_axis():
     ("boxd-td3", {}), ("boxd-sac", {}), ("boxd-td3", {"explore_actor_reduction": "max"}),
 ])
 def test_fused_update_and_act_equal_unfused(name, settings):
-    """One vmapped base update for both learners: with dropout 0 every leaf equals the two separate
-    updates' (to float rounding); with dropout the explore learner still does (same masks), and the task
-    learner does not (its one target mask is drawn among max(k, 1))."""
+    """One vmapped base update for both learners on their stacked state: with dropout 0 every leaf of
+    each learner equals the two separate updates' (to float rounding); with dropout the explore learner
+    still does (same masks), and the task learner does not (its one target mask is drawn among max(k, 1))."""
     batch = make_batch(jax.random.PRNGKey(1))
     explore_rows = jnp.arange(BATCH) % 2 == 0
 
@@ -237,12 +237,15 @@ def test_fused_update_and_act_equal_unfused(name, settings):
     close = lambda a, b: np.testing.assert_allclose(flat(a), flat(b), rtol=1e-5, atol=1e-6)
     for dropout in (0.0, 0.1):
         (state, metrics, action), (fused, fused_metrics, fused_action) = run(False, dropout), run(True, dropout)
-        assert jax.tree.structure(state) == jax.tree.structure(fused)  # same layout, checkpoints and all
+        assert isinstance(fused, boxd.FusedBoxdState)
+        assert jax.tree.leaves(fused.pair)[0].shape[0] == 2  # stacked once, at init
+        for member in ("task", "explore"):  # each learner read out with its own config
+            assert jax.tree.structure(getattr(state, member)) == jax.tree.structure(getattr(fused, member))
         close(state.explore, fused.explore)
         close({k: v for k, v in metrics.items() if k.startswith("explore/")},
               {k: v for k, v in fused_metrics.items() if k.startswith("explore/")})
         if dropout == 0.0:
-            close(state, fused)
+            close(state.task, fused.task)
             close(metrics, fused_metrics)
             close(action, fused_action)
         else:

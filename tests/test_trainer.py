@@ -93,7 +93,10 @@ def test_fused_boxd_trains_as_unfused_with_dropout_zero(tmp_path):
         state = program.init(program.seed_array())
         run_chunk, _ = program.compiled()
         state, stats = run_chunk(state, jnp.int32(config.warmup + 6))
-        results[fuse] = jax.device_get((state, stats))
+        learner = state.seeds.learner  # leaves [seeds, ...]; fused: [seeds, 2, ...]
+        both = jax.vmap(lambda s: (s.task, s.explore))(learner)  # the properties read one seed's pair
+        rest = state.replace(seeds=state.seeds.replace(learner=None))
+        results[fuse] = jax.device_get((rest, stats, both))
     np.testing.assert_array_equal(results[True][1].updates, [6, 6, 6])
     for x, y in zip(jax.tree_util.tree_leaves(results[False]), jax.tree_util.tree_leaves(results[True])):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
