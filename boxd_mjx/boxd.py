@@ -21,9 +21,10 @@ on its own step counter (they advance together).
 Fused (`fuse=True`): where the two learners have the same shapes (n equals the base's critic count,
 as for TD3 and SAC with n = 2), both live as one base state stacked on a leading axis of 2
 (`FusedBoxdState`, stacked once at init) and `base.update` and `base.act` run once under `jax.vmap` over
-it, so every matmul, optimiser step and reduction is one op for both learners instead of two. The static config of that vmapped base is shared, so what
-differs between the learners becomes a choice by `lax.axis_index(LEARNER_AXIS)` inside the hooks
-(`PerLearnerTarget`, `PerLearnerActor`): each computes both reductions and keeps its learner's. The
+it, so every matmul, optimiser step and reduction is one op for both learners instead of two. The
+static config of that vmapped base is shared, so what differs between the learners becomes a choice
+by `lax.axis_index(LEARNER_AXIS)` inside the hooks (`PerLearnerTarget`, `PerLearnerActor`): each
+computes both reductions and keeps its learner's. The
 target's dropout masks are drawn for max(k, 1) samples by both learners and the task learner reads the
 first: same distribution as unfused, but the task learner's masks are other draws, so fused and
 unfused runs agree in distribution and, with dropout 0, to float rounding.
