@@ -228,9 +228,11 @@ def test_same_config_twice_gives_identical_results(tmp_path):
     assert open(tmp_path / "a" / "eval.csv").read() == open(tmp_path / "b" / "eval.csv").read()
 
 
-@pytest.mark.parametrize("checkpoint_every", [40, 80])
-def test_resume_after_interruption_is_bitwise_exact(tmp_path, checkpoint_every):
-    config = fakes.small_config(tmp_path, steps=160, checkpoint_every=checkpoint_every)
+@pytest.mark.parametrize("checkpoint_every, learner", [
+    (40, {}), (80, {}), (40, {"algo": "boxd-td3", "boxd_fuse": True}),  # the fused pair checkpoints too
+])
+def test_resume_after_interruption_is_bitwise_exact(tmp_path, checkpoint_every, learner):
+    config = fakes.small_config(tmp_path, steps=160, checkpoint_every=checkpoint_every, **learner)
     reference = run(config.replace(name="whole"))
 
     interrupted = config.replace(name="parts")
