@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import itertools
 import json
 import multiprocessing as mp
 import os
@@ -31,7 +32,7 @@ _ROOT = os.path.dirname(_HERE)
 
 
 def _worker(task: str, algo: str, seed: int, warmup: int, steps: int, batch_size: int,
-            barrier, queue) -> None:
+            barrier, queue, xla_options: str = "default") -> None:
     # Several processes share one accelerator: no preallocation of 75 % of its memory each.
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     os.environ.setdefault("MUJOCO_GL", "disabled")
@@ -42,7 +43,7 @@ def _worker(task: str, algo: str, seed: int, warmup: int, steps: int, batch_size
         import numpy as np
         from dm_control import suite
 
-        from boxd_mjx import learners
+        from boxd_mjx import learners, trainer
         from boxd_mjx.types import Batch
 
         domain, name = task.split("-", 1)
@@ -57,9 +58,11 @@ def _worker(task: str, algo: str, seed: int, warmup: int, steps: int, batch_size
         key = jax.random.PRNGKey(seed)
         key, init_key = jax.random.split(key)
         state = learner.init(init_key, obs_size, action_size, learner.config)
-        act = jax.jit(lambda s, o, k: learner.act(s, o, k, False, explore=False))
+        # "default": jit as the paper's code does; "ours": with the trainer's platform options.
+        options = dict(trainer.platform_compiler_options(jax.devices()[0].platform)) if xla_options == "ours" else {}
+        act = jax.jit(lambda s, o, k: learner.act(s, o, k, False, explore=False), compiler_options=options or None)
         # No donation: a fresh learner state shares buffers between leaves (targets = params).
-        update = jax.jit(lambda s, b, k: learner.update(s, b, k)[0])
+        update = jax.jit(lambda s, b, k: learner.update(s, b, k)[0], compiler_options=options or None)
 
         capacity = warmup + steps + 1
         buf_obs = np.zeros((capacity, obs_size), np.float32)
@@ -105,10 +108,12 @@ def _worker(task: str, algo: str, seed: int, warmup: int, steps: int, batch_size
         queue.put({"seed": seed, "error": f"{type(e).__name__}: {e}"})
 
 
-def run_case(task: str, algo: str, procs: int, warmup: int, steps: int, batch_size: int) -> dict:
+def run_case(task: str, algo: str, procs: int, warmup: int, steps: int, batch_size: int,
+             xla_options: str = "default") -> dict:
     ctx = mp.get_context("spawn")
     barrier, queue = ctx.Barrier(procs), ctx.Queue()
-    workers = [ctx.Process(target=_worker, args=(task, algo, seed, warmup, steps, batch_size, barrier, queue))
+    workers = [ctx.Process(target=_worker,
+                           args=(task, algo, seed, warmup, steps, batch_size, barrier, queue, xla_options))
                for seed in range(procs)]
     tick = time.perf_counter()
     for w in workers:
@@ -119,7 +124,7 @@ def run_case(task: str, algo: str, procs: int, warmup: int, steps: int, batch_si
     wall = time.perf_counter() - tick
     ok = [r for r in results if "error" not in r]
     row = {"task": task, "algo": algo, "procs": procs, "warmup": warmup, "steps": steps,
-           "batch_size": batch_size, "wall_s_total": wall, "per_process": results}
+           "batch_size": batch_size, "xla_options": xla_options, "wall_s_total": wall, "per_process": results}
     if len(ok) == procs:
         per = [r["steps_per_s"] for r in ok]
         row.update(
@@ -141,6 +146,8 @@ def main(argv=None) -> dict:
     p.add_argument("--warmup", type=int, default=50)
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--xla-options", nargs="+", choices=("default", "ours"), default=["default"],
+                   help="jit as the paper's code does, or with boxd-mjx's platform compiler options; one row each")
     p.add_argument("--device-tag", default=None, help="file name tag (default: from the first worker's device)")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
@@ -169,14 +176,14 @@ def main(argv=None) -> dict:
         result["path"] = out
         return result
 
-    for task in args.tasks:
+    for task, xla_options in itertools.product(args.tasks, args.xla_options):
         for procs in args.procs:
-            row = run_case(task, args.algo, procs, args.warmup, args.steps, args.batch_size)
+            row = run_case(task, args.algo, procs, args.warmup, args.steps, args.batch_size, xla_options)
             rows.append(row)
             if "error" in row:
                 print(f"{task:<14} procs {procs:>3}  ERROR {row['error'][:200]}", flush=True)
             else:
-                print(f"{task:<14} procs {procs:>3}  {row['ms_per_step_median']:7.2f} ms/step/process  "
+                print(f"{task:<14} procs {procs:>3} xla {xla_options:<7}  {row['ms_per_step_median']:7.2f} ms/step/process  "
                       f"{row['seed_steps_per_s']:9.0f} seed-steps/s  ({row['device']})", flush=True)
             result = write()
     print(f"wrote {result['path']}")

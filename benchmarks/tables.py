@@ -26,13 +26,14 @@ def _ms(value) -> str:
 def trainer_table(data: dict) -> str:
     lines = [f"{data.get('device_kind') or data.get('device')}, jax {data['versions'].get('jax')}, "
              f"{data.get('cpu_count')} host CPUs, {data['date']}; compile: {data.get('compile')}", "",
-             "| task | backend | precision | overlap | gating | fused | seeds | iteration ms | seed-steps/s | env ms | update ms "
+             "| task | backend | precision | overlap | gating | fused | XLA options | seeds | iteration ms | seed-steps/s | env ms | update ms "
              "| GFLOP/update | TFLOP/s | compile s | program MB |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in data["rows"]:
         overlap = "on" if r.get("overlap") else "off"
         head = (f"| {r['task']} | {r['backend']} | {r.get('matmul_precision', '')} | {overlap} "
-                f"| {r.get('gating', 'cond')} | {'on' if r.get('fuse') else 'off'} | {r['seeds']} ")
+                f"| {r.get('gating', 'cond')} | {'on' if r.get('fuse') else 'off'} "
+                f"| {_options(r.get('compiler_options'))} | {r['seeds']} ")
         if "error" in r:
             lines.append(head + f"| error: {r['error'][:80]} |" + " |" * 7)  # 8 value columns after seeds
             continue
@@ -42,6 +43,10 @@ def trainer_table(data: dict) -> str:
         lines.append(head + f"| {r['iter_ms']:.3f} | {r['seed_steps_per_s']:,.0f} | {_ms(r.get('env_ms'))} "
                      f"| {_ms(r.get('update_ms'))} | {gflop} | {tflops} | {r['compile_s']:.0f} | {mb} |")
     return "\n".join(lines)
+
+
+def _options(options: dict | None) -> str:
+    return ", ".join(f"`{k}={v}`" for k, v in options.items()) if options else "-"
 
 
 def pipeline_table(data: dict) -> str:

@@ -144,7 +144,7 @@ class Case:
 def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, reps: int,
                  solver: str, precision: str, buffer_size: int, episode_length: int,
                  compiler_options: dict | None = None, overlap: bool = False, components: bool = True,
-                 gating: str = "cond", fuse: bool = False) -> Case:
+                 gating: str = "cond", fuse: bool = False, platform_options: bool = True) -> Case:
     """Build one row's programs and lower them from abstract shapes. `overlap`: the trainer's
     `overlap` setting. `components=False` lowers only the full iteration (env_ms / update_ms /
     FLOPs do not depend on `overlap`, so its second row skips them)."""
@@ -156,11 +156,12 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
         episode_length=episode_length, progress=False, overlap=overlap, gating=gating,
         **({"boxd_fuse": fuse} if fuse else {}),
     )
-    program = trainer.make_train(config, compiler_options=compiler_options)
+    program = trainer.make_train(config, compiler_options=compiler_options, platform_options=platform_options)
     row: dict[str, Any] = {"task": task, "algo": algo, "backend": backend, "seeds": num_seeds,
                            "iters": iters, "reps": reps, "solver": solver, "matmul_precision": precision,
                            "buffer_size": buffer_size, "episode_length": episode_length, "overlap": overlap,
-                           "gating": gating, "fuse": fuse}
+                           "gating": gating, "fuse": fuse, "platform_options": platform_options,
+                           "compiler_options": program.compiler_options}
     abstract = program.abstract_state()
     n = jax.ShapeDtypeStruct((), jnp.int32)
     # The full iteration: the trainer's own chunk, with its shardings and donation.
@@ -168,7 +169,7 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
     flops = None
     if components:
         lowered.update(_component_programs(program, config, _abstract(abstract.seeds), num_seeds, precision,
-                                           compiler_options))
+                                           program.compiler_options))
         # The one-update program is only there for its FLOPs: compiled only where the backend cannot
         # analyse the lowered module (the H100 run of 2026-12-15 gave no FLOPs that way).
         flops = _flops(lowered["one_update"])
@@ -273,7 +274,7 @@ def _key(seed: int) -> jax.Array:
 
 
 def format_table(rows: Sequence[dict]) -> str:
-    head = (f"{'task':<14} {'backend':<7} {'prec':<7} {'ovl':>3} {'gate':<6} {'fuse':>4} {'seeds':>5} {'iter ms':>8} {'seed-st/s':>10} "
+    head = (f"{'task':<14} {'backend':<7} {'prec':<7} {'ovl':>3} {'gate':<6} {'fuse':>4} {'plat':>4} {'seeds':>5} {'iter ms':>8} {'seed-st/s':>10} "
             f"{'env ms':>7} "
             f"{'upd ms':>7} {'compile s':>9} {'GFLOP/upd':>9} {'TFLOP/s':>7} {'prog MB':>8}")
     lines = [head, "-" * len(head)]
@@ -288,7 +289,8 @@ def format_table(rows: Sequence[dict]) -> str:
         lines.append(
             f"{r['task']:<14} {r['backend']:<7} {r.get('matmul_precision', '?'):<7} "
             f"{'on' if r.get('overlap') else 'off':>3} {r.get('gating', 'cond'):<6} "
-            f"{'on' if r.get('fuse') else 'off':>4} {r['seeds']:>5} "
+            f"{'on' if r.get('fuse') else 'off':>4} {'off' if r.get('platform_options') is False else 'on':>4} "
+            f"{r['seeds']:>5} "
             f"{r['iter_ms']:>8.3f} {r['seed_steps_per_s']:>10.0f} "
             f"{ms('env_ms'):>7} {ms('update_ms'):>7} {r['compile_s']:>9.1f} {gf:>9} {tf:>7} {pk:>8}")
     return "\n".join(lines)
@@ -313,6 +315,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
                    help="the trainer's --gating, one row each; rows after the first time the full iteration only")
     p.add_argument("--fuse", nargs="+", choices=("off", "on"), default=["off"],
                    help="BOXD's fused update (--boxd-fuse), one row each")
+    p.add_argument("--platform-options", nargs="+", choices=("on", "off"), default=["on"],
+                   help="the trainer's own compiler options for the platform (CPU: no YNNPACK reduce fusions), "
+                        "one row each")
     p.add_argument("--opt-level", type=int, default=None,
                    help="XLA backend optimisation level (0 compiles much faster on a loaded CPU; timings then "
                         "understate optimised code). Default: XLA's own")
@@ -357,15 +362,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
         for backend in args.backends:
             for s in args.seeds:
                 for precision in args.precision:
-                    for (overlap, components), fuse, gating in itertools.product(
+                    for (overlap, components), fuse, gating, platform_options in itertools.product(
                             variants["off" if args.overlap == "both" and backend != "mujoco" else args.overlap],
-                            [f == "on" for f in args.fuse], args.gating):
+                            [f == "on" for f in args.fuse], args.gating, [o == "on" for o in args.platform_options]):
                         components = components and gating == args.gating[0]  # env / update: gating-free
                         try:
                             cases.append(prepare_case(task, args.algo, backend, s, args.iters, args.reps, args.solver,
                                                       precision, args.buffer_size, args.episode_length,
                                                       compiler_options, overlap=overlap, components=components,
-                                                      gating=gating, fuse=fuse))
+                                                      gating=gating, fuse=fuse, platform_options=platform_options))
                         except Exception as e:  # noqa: BLE001 - report and go on with the other cases
                             cases.append({"task": task, "backend": backend, "seeds": s, "overlap": overlap,
                                           "gating": gating, "fuse": fuse,

@@ -49,6 +49,9 @@ Design choices:
   untouched, and the frozen seed keeps being evaluated with its last finite policy (so IQM is not
   biased by dropping it). The host reports it with seed and step; with `nonfinite="stop"` it ends
   the run without writing a checkpoint for that chunk, so the last good checkpoint remains.
+- **XLA:CPU options.** On the CPU every program is compiled without XLA's YNNPACK fusions
+  (`CPU_COMPILER_OPTIONS`, where this jaxlib has the option): on the 2-core CPU they made the
+  10-seed BOXD-TD3 update about 20 % slower (docs/performance.md).
 - **Precision.** Each program body runs under `jax.default_matmul_precision(config.matmul_precision)`,
   which is baked into the traced matmuls whoever calls it.
 - **Keys.** Seed s's streams all come from PRNGKey(s) (fold_in of a stream id), so a seed's run does
@@ -60,6 +63,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
 import json
 import os
 import platform
@@ -167,6 +171,7 @@ class TrainProgram:
     init: Callable[[jax.Array], TrainState]
     run_chunk: Callable[[TrainState, jax.Array], tuple[TrainState, ChunkStats]]
     evaluate: Callable[[TrainState], jax.Array]
+    compiler_options: Optional[dict] = None  # what every program above was compiled with
     _compiled: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
     def seed_array(self) -> jax.Array:
@@ -310,6 +315,25 @@ def _is_finite_tree(tree: Any) -> jax.Array:
 # ---------------------------------------------------------------------------------------------
 
 
+# No YNNPACK fusions on XLA:CPU (an empty list of fusion types): its fused dots and reductions
+# (LayerNorm's sums among them) made the update slower than XLA's own dots and loop fusions
+# (measured on the 2-core CPU, docs/performance.md).
+CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+@functools.cache
+def platform_compiler_options(platform: str) -> tuple[tuple[str, str], ...]:
+    """The compiler options the trainer adds on `platform`: `CPU_COMPILER_OPTIONS` on the CPU where
+    this jaxlib knows them (a trial compile), else none."""
+    if platform != "cpu":
+        return ()
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=CPU_COMPILER_OPTIONS).lower(jnp.zeros((), jnp.float32)).compile()
+    except Exception:  # noqa: BLE001 - an XLA without the option: compile as it would
+        return ()
+    return tuple(CPU_COMPILER_OPTIONS.items())
+
+
 def make_train(
     config: TrainConfig,
     env: Any = None,
@@ -317,13 +341,15 @@ def make_train(
     learner: Optional[Learner] = None,
     schedule: Any = None,
     compiler_options: Optional[dict] = None,
+    platform_options: bool = True,
 ) -> TrainProgram:
     """Builds the training program for `config`.
 
     `env` must take a batch of seeds (reset: keys [S, 2]; step: actions [S, A]) with a time limit
     and auto-reset; `eval_env` is a single, unwrapped env. They, `learner` and `schedule` default to
     what the config names; tests and benchmarks inject their own. `compiler_options` go to every
-    `jax.jit` (tests lower XLA's optimisation level to compile faster)."""
+    `jax.jit` (tests lower XLA's optimisation level to compile faster), over the platform's own
+    (`platform_compiler_options`) unless `platform_options` is False."""
     if env is None or eval_env is None:
         made_env, made_eval_env = make_envs(config)
         env = made_env if env is None else env
@@ -586,7 +612,8 @@ def make_train(
             )
             return evaluate_seeds(state.seeds.learner, keys)
 
-    jit_options = {"compiler_options": compiler_options}
+    platform_defaults = dict(platform_compiler_options(layout.mesh.devices.ravel()[0].platform)) if platform_options else {}
+    jit_options = {"compiler_options": {**platform_defaults, **(compiler_options or {})} or None}
     return TrainProgram(
         config=config,
         seeds=layout.seeds,
@@ -604,6 +631,7 @@ def make_train(
         run_chunk=layout.compile_fn(chunk_fn, (STATE_SPECS, REPLICATED), (STATE_SPECS, SEEDS), donate_argnums=0,
                                     **jit_options),
         evaluate=layout.compile_fn(evaluate_fn, (STATE_SPECS,), SEEDS, **jit_options),
+        compiler_options=jit_options["compiler_options"],
     )
 
 

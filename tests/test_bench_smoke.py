@@ -93,7 +93,7 @@ def test_tables_render_the_committed_h100_results_and_their_ratio():
     best = max(r["seed_steps_per_s"] for r in json.loads(ours.read_text())["rows"])
     pipe = max(r["seed_steps_per_s"] for r in json.loads(theirs.read_text())["rows"])
     assert f"| {best / pipe:.1f}x |" in text and "NVIDIA H100" in text
-    assert "| cheetah-run | mujoco | highest | on | cond | off | 10 | 4.943 |" in text
+    assert "| cheetah-run | mujoco | highest | on | cond | off | - | 10 | 4.943 |" in text
 
 
 def test_hlo_copies_counts_bytes_per_computation_and_names_cond_branches():

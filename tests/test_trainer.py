@@ -394,3 +394,27 @@ def test_memory_check_fails_before_compiling(tmp_path):
     with pytest.raises(MemoryError, match="buffer_size to at most"):
         trainer.run(config, program=program, log=lambda _: None)
     assert program.run_chunk._cache_size() == 0 and not program._compiled
+
+
+def test_cpu_programs_compile_without_ynnpack_fusions(tmp_path):
+    """On the CPU the trainer compiles every program with CPU_COMPILER_OPTIONS (no YNNPACK fusions):
+    a dot that XLA gives to YNNPACK by default is XLA's own in the trainer's programs."""
+    options = dict(trainer.platform_compiler_options("cpu"))
+    if not options:
+        pytest.skip("this jaxlib has no YNNPACK fusion option")
+    assert options == trainer.CPU_COMPILER_OPTIONS
+    assert trainer.platform_compiler_options("gpu") == ()
+    x = jnp.ones((64, 64))
+    dense = lambda x: jnp.tanh(x @ x) @ x
+    ynn_ops = lambda compiled: compiled.as_text().count("ynn_fusion")  # the fusions' names
+    if not ynn_ops(jax.jit(dense).lower(x).compile()):
+        pytest.skip("XLA gives no dot to YNNPACK here; nothing to remove")
+    assert ynn_ops(jax.jit(dense, compiler_options=options).lower(x).compile()) == 0
+
+    program = fakes.shared_program(fakes.small_config(tmp_path))
+    assert set(options.items()) <= set(program.compiler_options.items())  # over the tests' own options
+    run_chunk, _ = program.compiled()
+    assert ynn_ops(run_chunk) == 0
+    plain = trainer.make_train(fakes.small_config(tmp_path), env=program.env, eval_env=program.eval_env,
+                               platform_options=False)
+    assert plain.compiler_options is None
