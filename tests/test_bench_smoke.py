@@ -123,3 +123,22 @@ def test_hlo_copies_counts_bytes_per_computation_and_names_cond_branches():
     top = {t["computation"]: t for t in row["top"]}
     assert top["keep"] == {"computation": "keep", "bytes": 24, "copies": 1, "cond_branch": "true"}
     assert top["main"]["copies"] == 2 and top["main"]["cond_branch"] is None
+
+
+def test_update_profile_writes_a_row_per_case_and_the_fused_update_has_fewer_ops(tmp_path, capsys):
+    import importlib.util
+    import pathlib
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("update_profile", root / "benchmarks" / "update_profile.py")
+    update_profile = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(update_profile)
+    out = tmp_path / "profile.json"
+    result = update_profile.main(["--seeds", "2", "--fuse", "off", "on", "--options", "trainer", "--reps", "2",
+                                  "--hidden", "8", "--batch-size", "4", "--profile", "--out", str(out)])
+    rows = json.load(open(out))["rows"]
+    assert [(r["seeds"], r["fuse"]) for r in rows] == [(2, False), (2, True)] and rows == result["rows"]
+    assert all(r["update_ms"] > 0 and r["profile_ms_by_op_kind"] for r in rows)
+    unfused, fused = (r["top_level_ops"] for r in rows)
+    assert fused["fusion"] < 0.7 * unfused["fusion"]  # one op for both learners, not two
+    assert "update ms" in capsys.readouterr().out
