@@ -198,7 +198,8 @@ def compare_with_unsharded(config, iters: int = 200, reps: int = 5) -> dict:
     program = trainer.make_train(config)
     steps = program.steps_array(iters)
     sharded, _ = program.compiled()
-    plain = jax.jit(program.chunk_fn, donate_argnums=0).lower(program.abstract_state(), steps).compile()
+    plain = jax.jit(program.chunk_fn, donate_argnums=0, compiler_options=program.compiler_options)
+    plain = plain.lower(program.abstract_state(), steps).compile()
     chunks = {"sharded": sharded, "plain": plain}
     states = {name: program.init(program.seed_array()) for name in chunks}
     for name, chunk in chunks.items():

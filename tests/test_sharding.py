@@ -189,7 +189,7 @@ def test_on_one_device_the_sharded_program_is_the_plain_one(tmp_path):
     program = fakes.shared_program(fakes.small_config(tmp_path))
     assert program.layout.num_devices == 1
     sharded = program.compiled()[0].as_text()
-    plain = jax.jit(program.chunk_fn, donate_argnums=0, compiler_options=fakes.TEST_JIT_OPTIONS).lower(
+    plain = jax.jit(program.chunk_fn, donate_argnums=0, compiler_options=program.compiler_options).lower(
         program.abstract_state(), program.steps_array(1)).compile().as_text()
     assert sharding.hlo_instructions(sharded) == sharding.hlo_instructions(plain)
     assert sum(sharding.hlo_instructions(plain).values()) > 1000
