@@ -58,8 +58,11 @@ def _worker(task: str, algo: str, seed: int, warmup: int, steps: int, batch_size
         key = jax.random.PRNGKey(seed)
         key, init_key = jax.random.split(key)
         state = learner.init(init_key, obs_size, action_size, learner.config)
-        # "default": jit as the paper's code does; "ours": with the trainer's platform options.
+        # "default": jit as the paper's code does; "ours": with the trainer's platform options and its
+        # threefry layout (trainer.numerics).
         options = dict(trainer.platform_compiler_options(jax.devices()[0].platform)) if xla_options == "ours" else {}
+        if xla_options == "ours":
+            jax.config.update("jax_threefry_partitionable", False)
         act = jax.jit(lambda s, o, k: learner.act(s, o, k, False, explore=False), compiler_options=options or None)
         # No donation: a fresh learner state shares buffers between leaves (targets = params).
         update = jax.jit(lambda s, b, k: learner.update(s, b, k)[0], compiler_options=options or None)

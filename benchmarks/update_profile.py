@@ -74,7 +74,7 @@ def profile(compiled, args, calls: int = 3) -> dict:
 
 
 def run_case(task: str, algo: str, seeds: int, fuse: bool, option_set: str, reps: int, batch: int,
-             hidden: int, with_profile: bool) -> dict:
+             hidden: int, with_profile: bool, partitionable: bool = False) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -88,7 +88,7 @@ def run_case(task: str, algo: str, seeds: int, fuse: bool, option_set: str, reps
         settings["fuse"] = True
     learner = learners.make_learner(algo, **settings)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
-    with jax.default_matmul_precision("highest"):
+    with jax.default_matmul_precision("highest"), jax.threefry_partitionable(partitionable):
         init = jax.jit(jax.vmap(learner.init, in_axes=(0, None, None, None)), static_argnums=(1, 2))
         state = init(keys, obs_size, action_size, learner.config)
         rng = np.random.default_rng(0)
@@ -116,7 +116,7 @@ def run_case(task: str, algo: str, seeds: int, fuse: bool, option_set: str, reps
         jax.block_until_ready(state)
         times.append(time.perf_counter() - tick)
     row = {"task": task, "algo": algo, "seeds": seeds, "fuse": fuse, "options": option_set,
-           "compiler_options": options, "batch_size": batch, "hidden": hidden, "reps": reps,
+           "compiler_options": options, "threefry_partitionable": partitionable, "batch_size": batch, "hidden": hidden, "reps": reps,
            "update_ms": 1e3 * statistics.median(times), "update_ms_all": [1e3 * t for t in times],
            "compile_s": compile_s, "top_level_ops": ops}
     if with_profile:
@@ -142,6 +142,8 @@ def main(argv=None) -> dict:
     p.add_argument("--seeds", nargs="+", type=int, default=[10])
     p.add_argument("--fuse", nargs="+", choices=("off", "on"), default=["off"])
     p.add_argument("--options", nargs="+", choices=OPTION_SETS, default=["default", "trainer"])
+    p.add_argument("--threefry-partitionable", choices=("off", "on"), default="off",
+                   help="JAX's threefry layout: off is the trainer's (boxd_mjx.trainer.numerics), on jax's default")
     p.add_argument("--reps", type=int, default=5)
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--hidden", type=int, default=256)
@@ -160,7 +162,8 @@ def main(argv=None) -> dict:
         for fuse in args.fuse:
             for option_set in args.options:
                 rows.append(run_case(args.task, args.algo, seeds, fuse == "on", option_set, args.reps,
-                                     args.batch_size, args.hidden, args.profile))
+                                     args.batch_size, args.hidden, args.profile,
+                                     args.threefry_partitionable == "on"))
                 print(format_table(rows[-1:]).splitlines()[-1 - ("profile_ms_by_op_kind" in rows[-1])], flush=True)
                 result = {"date": date, "device": str(jax.devices()[0]), "cpu_count": os.cpu_count(),
                           "versions": versions(), "argv": list(sys.argv[1:] if argv is None else argv), "rows": rows}

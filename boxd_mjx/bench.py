@@ -183,6 +183,8 @@ def _component_programs(program, config: TrainConfig, seeds_state, num_seeds: in
     """env / update / one-update (for FLOPs) programs, built from the same env and learner the
     program uses (program.env, program.learner), with the same vmaps as
     `boxd_mjx.trainer.train_step`, lowered for a plain one-device state."""
+    from boxd_mjx import trainer
+
     learner, env = program.learner, program.env
     batch_size = config.batch_size
     key = jax.ShapeDtypeStruct((2,), jnp.uint32)
@@ -201,7 +203,7 @@ def _component_programs(program, config: TrainConfig, seeds_state, num_seeds: in
                 seeds_learner, env_state.obs, keys, explore)
             env_state = env.step(env_state.replace(done=jnp.zeros_like(env_state.done)), action)
             return env_state, key
-        with jax.default_matmul_precision(precision):
+        with trainer.numerics(precision):
             return jax.lax.fori_loop(0, k, body, carry)
 
     # --- update only: sample + update of every seed -----------------------------------------
@@ -216,11 +218,11 @@ def _component_programs(program, config: TrainConfig, seeds_state, num_seeds: in
             key, sub = jax.random.split(key)
             learner_state = jax.vmap(one_update)(learner_state, replay, jax.random.split(sub, num_seeds))
             return learner_state, key
-        with jax.default_matmul_precision(precision):
+        with trainer.numerics(precision):
             return jax.lax.fori_loop(0, k, body, carry)
 
     def single_update(learner_state, replay, keys):
-        with jax.default_matmul_precision(precision):
+        with trainer.numerics(precision):
             return jax.vmap(one_update)(learner_state, replay, keys)
 
     jit = functools.partial(jax.jit, compiler_options=compiler_options)

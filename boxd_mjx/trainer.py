@@ -52,8 +52,9 @@ Design choices:
 - **XLA:CPU options.** On the CPU every program is compiled without XLA's YNNPACK fusions
   (`CPU_COMPILER_OPTIONS`, where this jaxlib has the option): on the 2-core CPU they made the
   10-seed BOXD-TD3 update about 20 % slower (docs/performance.md).
-- **Precision.** Each program body runs under `jax.default_matmul_precision(config.matmul_precision)`,
-  which is baked into the traced matmuls whoever calls it.
+- **Precision and random bits.** Each program body runs under `numerics(config.matmul_precision)`:
+  `jax.default_matmul_precision` and `jax.threefry_partitionable(False)`, both baked into the traced
+  program whoever calls it.
 - **Keys.** Seed s's streams all come from PRNGKey(s) (fold_in of a stream id), so a seed's run does
   not depend on which other seeds share the program, nor on which device runs it; evaluation keys
   depend on (seed, step) only, so evaluating never perturbs training. The seed's integer travels in
@@ -61,6 +62,7 @@ Design choices:
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
 import functools
@@ -315,6 +317,16 @@ def _is_finite_tree(tree: Any) -> jax.Array:
 # ---------------------------------------------------------------------------------------------
 
 
+@contextlib.contextmanager
+def numerics(precision: str):
+    """What every traced program body of the trainer runs under: the run's matmul precision, and
+    JAX's non-partitionable threefry layout (the default of the JAX versions the paper's code ran on;
+    the same distribution, other bits than jax >= 0.5's default, and on the 2-core CPU a 10-seed
+    BOXD-TD3 update 305 -> 211 ms, docs/performance.md)."""
+    with jax.default_matmul_precision(precision), jax.threefry_partitionable(False):
+        yield
+
+
 # No YNNPACK fusions on XLA:CPU (an empty list of fusion types): its fused dots and reductions
 # (LayerNorm's sums among them) made the update slower than XLA's own dots and loop fusions
 # (measured on the 2-core CPU, docs/performance.md).
@@ -566,7 +578,7 @@ def make_train(
     # --- the whole program --------------------------------------------------------------------
     def init_fn(seed_ints: jax.Array) -> TrainState:
         """Every seed's initial state; seed i's part depends on the integer seed_ints[i] alone."""
-        with jax.default_matmul_precision(precision):
+        with numerics(precision):
             num_seeds = seed_ints.shape[0]
             seed_state = SeedState(
                 # lax.map, not vmap: one seed's init is then the same program whatever the seed
@@ -593,7 +605,7 @@ def make_train(
 
     def chunk_fn(state: TrainState, num_steps: jax.Array) -> tuple[TrainState, ChunkStats]:
         """`num_steps` (traced: any value, one compiled program) iterations of every seed."""
-        with jax.default_matmul_precision(precision):
+        with numerics(precision):
             num_steps = jnp.asarray(num_steps, jnp.int32)
             start = state.step
             carry = _LoopCarry(seed=state.seeds, stats=empty_stats(state.seeds.key.shape[0]),
@@ -606,7 +618,7 @@ def make_train(
 
     def evaluate_fn(state: TrainState) -> jax.Array:
         """Returns [seeds, episodes]; episode keys depend only on (seed, step), not on training."""
-        with jax.default_matmul_precision(precision):
+        with numerics(precision):
             keys = per_seed(lambda s: jax.random.fold_in(jax.random.fold_in(seed_key(s), EVAL_STREAM), state.step))(
                 state.seeds.seed
             )

@@ -418,3 +418,19 @@ def test_cpu_programs_compile_without_ynnpack_fusions(tmp_path):
     plain = trainer.make_train(fakes.small_config(tmp_path), env=program.env, eval_env=program.eval_env,
                                platform_options=False)
     assert plain.compiler_options is None
+
+
+def test_trainer_numerics_fix_precision_and_the_threefry_layout():
+    """Every trainer program is traced under `numerics`: the run's matmul precision, and the
+    non-partitionable threefry layout whatever JAX's default, so a run's random bits do not depend
+    on the JAX version's default (and the CPU draws them faster)."""
+    key = jax.random.PRNGKey(0)
+    draw = lambda: jax.jit(lambda k: jax.random.uniform(k, (4,)))(key)
+    with jax.threefry_partitionable(False):
+        expected = draw()
+    with jax.threefry_partitionable(True):
+        other = draw()
+        with trainer.numerics("highest"):
+            assert jax.config.jax_default_matmul_precision == "highest"
+            np.testing.assert_array_equal(draw(), expected)
+    assert not np.array_equal(expected, other)  # the setting matters for these bits
