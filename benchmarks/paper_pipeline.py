@@ -54,6 +54,8 @@ def _worker(task: str, algo: str, seed: int, warmup: int, steps: int, batch_size
         obs = flat(time_step.observation)
         obs_size, action_size = obs.shape[0], spec.shape[0]
 
+        if xla_options == "ours":  # the trainer's threefry layout (trainer.numerics), from the first draw on
+            jax.config.update("jax_threefry_partitionable", False)
         learner = learners.make_learner(algo, hidden_sizes=(256, 256))
         key = jax.random.PRNGKey(seed)
         key, init_key = jax.random.split(key)
@@ -61,8 +63,6 @@ def _worker(task: str, algo: str, seed: int, warmup: int, steps: int, batch_size
         # "default": jit as the paper's code does; "ours": with the trainer's platform options and its
         # threefry layout (trainer.numerics).
         options = dict(trainer.platform_compiler_options(jax.devices()[0].platform)) if xla_options == "ours" else {}
-        if xla_options == "ours":
-            jax.config.update("jax_threefry_partitionable", False)
         act = jax.jit(lambda s, o, k: learner.act(s, o, k, False, explore=False), compiler_options=options or None)
         # No donation: a fresh learner state shares buffers between leaves (targets = params).
         update = jax.jit(lambda s, b, k: learner.update(s, b, k)[0], compiler_options=options or None)

@@ -340,7 +340,8 @@ def platform_compiler_options(platform: str) -> tuple[tuple[str, str], ...]:
     if platform != "cpu":
         return ()
     try:
-        jax.jit(lambda x: x + 1, compiler_options=CPU_COMPILER_OPTIONS).lower(jnp.zeros((), jnp.float32)).compile()
+        probe = jax.device_put(jnp.zeros((), jnp.float32), jax.devices(platform)[0])
+        jax.jit(lambda x: x + 1, compiler_options=CPU_COMPILER_OPTIONS).lower(probe).compile()
     except Exception:  # noqa: BLE001 - an XLA without the option: compile as it would
         return ()
     return tuple(CPU_COMPILER_OPTIONS.items())
@@ -545,9 +546,7 @@ def make_train(
         first_failure = healthy & (reason != 0)
         kept = keep & learning  # the seeds whose update of this step is applied
 
-        def keep_kept(new, old):
-            per_leaf = lambda n, o: jnp.where(jnp.reshape(kept, kept.shape + (1,) * (n.ndim - 1)), n, o)
-            return jax.tree_util.tree_map(per_leaf, new, old)
+        keep_kept = functools.partial(buffer_lib.select_rows, kept)
 
         if select:  # a select over every parameter, every step
             new_learner = keep_kept(new_learner, seed.learner)
@@ -624,7 +623,8 @@ def make_train(
             )
             return evaluate_seeds(state.seeds.learner, keys)
 
-    platform_defaults = dict(platform_compiler_options(layout.mesh.devices.ravel()[0].platform)) if platform_options else {}
+    device_platform = layout.mesh.devices.ravel()[0].platform
+    platform_defaults = dict(platform_compiler_options(device_platform)) if platform_options else {}
     jit_options = {"compiler_options": {**platform_defaults, **(compiler_options or {})} or None}
     return TrainProgram(
         config=config,
