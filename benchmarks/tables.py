@@ -5,8 +5,8 @@
 Each file is recognised by its shape: `python -m boxd_mjx.bench` (rows with `iter_ms`),
 `benchmarks/paper_pipeline.py` (rows with `procs`) or `python -m envs.bench` (`mjx` rows). When
 both a trainer bench and a paper-pipeline file are given, a last table compares seed-steps/s: ours
-at each seed count (the fastest row of that task and seed count) over the pipeline's fastest
-process count, measured on the same card.
+at each seed count and matmul precision (the fastest such row) over the pipeline's fastest row
+of at most that many processes, measured on the same card.
 """
 from __future__ import annotations
 
@@ -72,26 +72,33 @@ def envs_table(data: dict) -> str:
 
 
 def speedup_table(trainer: Sequence[dict], pipelines: Sequence[dict]) -> str:
-    best_pipe: dict[str, dict] = {}
+    """Ours over the paper pipeline, per task, seed count and our matmul precision.
+
+    Ours is the fastest row of its (task, seeds, precision). The pipeline runs one seed per process, so
+    it is matched with its fastest row of at most that many processes (10 processes serve 100 seeds
+    too: the card's host has 16 CPUs, and the pipeline's own best is what it is compared with).
+    """
+    pipes: dict[str, list[dict]] = {}
     for data in pipelines:
         for r in data["rows"]:
-            if "error" not in r and r["seed_steps_per_s"] > best_pipe.get(r["task"], {}).get("seed_steps_per_s", 0):
-                best_pipe[r["task"]] = r
+            if "error" not in r:
+                pipes.setdefault(r["task"], []).append(r)
     best_ours: dict[tuple, dict] = {}
     for data in trainer:
         for r in data["rows"]:
-            key = (r["task"], r["seeds"])
+            key = (r["task"], r["seeds"], r.get("matmul_precision", ""))
             if "error" not in r and r["seed_steps_per_s"] > best_ours.get(key, {}).get("seed_steps_per_s", 0):
                 best_ours[key] = r
-    lines = ["| task | seeds | ours: seed-steps/s (row) | paper pipeline: seed-steps/s (processes) | ours / paper |",
-             "|---|---|---|---|---|"]
-    for (task, seeds), r in sorted(best_ours.items()):
-        pipe = best_pipe.get(task)
-        if not pipe:
+    lines = ["| task | seeds | precision | ours: seed-steps/s (row) | paper pipeline: seed-steps/s (processes) "
+             "| ours / paper |", "|---|---|---|---|---|---|"]
+    for (task, seeds, precision), r in sorted(best_ours.items()):
+        fitting = [p for p in pipes.get(task, []) if p["procs"] <= seeds]
+        if not fitting:
             continue
-        row = (f"{r['backend']}, {r.get('matmul_precision')}, overlap {'on' if r.get('overlap') else 'off'}, "
+        pipe = max(fitting, key=lambda p: p["seed_steps_per_s"])
+        row = (f"{r['backend']}, overlap {'on' if r.get('overlap') else 'off'}, "
                f"gating {r.get('gating', 'cond')}, fused {'on' if r.get('fuse') else 'off'}")
-        lines.append(f"| {task} | {seeds} | {r['seed_steps_per_s']:,.0f} ({row}) | "
+        lines.append(f"| {task} | {seeds} | {precision} | {r['seed_steps_per_s']:,.0f} ({row}) | "
                      f"{pipe['seed_steps_per_s']:,.0f} ({pipe['procs']}) | "
                      f"{r['seed_steps_per_s'] / pipe['seed_steps_per_s']:.1f}x |")
     return "\n".join(lines)

@@ -95,6 +95,14 @@ def test_tables_render_the_committed_h100_results_and_their_ratio():
     assert f"| {best / pipe:.1f}x |" in text and "NVIDIA H100" in text
     assert "| cheetah-run | mujoco | highest | on | cond | off | - | 10 | 4.943 |" in text
 
+    # Session 8's files: ours is paired per precision, and with the pipeline's best row of at most as
+    # many processes as seeds (1 seed against 1 process, not against 10).
+    session8 = sorted(results.glob("2026-12-15_h100_s8_*.json"))
+    text = tables.main([str(p) for p in session8])
+    assert "| cheetah-run | 1 | highest | 883 (mujoco, overlap on, gating select, fused on) | 159 (1) | 5.5x |" in text
+    assert "| cheetah-run | 100 | highest | 11,852 " in text and "| 1,149 (10) | 10.3x |" in text
+    assert "| cheetah-run | 100 | high | 15,478 " in text
+
 
 def test_hlo_copies_counts_bytes_per_computation_and_names_cond_branches():
     import importlib.util
