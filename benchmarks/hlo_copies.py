@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from boxd_mjx import trainer
-from boxd_mjx.config import GATINGS, TrainConfig
+from boxd_mjx.config import TrainConfig
 
 _BYTES = {"f32": 4, "s32": 4, "u32": 4, "pred": 1, "f64": 8, "s64": 8, "u8": 1, "bf16": 2}
 _HEADER = re.compile(r"^(?:ENTRY )?%?([\w.\-]+) .*\{\s*$")
@@ -59,7 +59,7 @@ def main(argv=None) -> dict:
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     result = {"device": str(jax.devices()[0]), "jax": jax.__version__, "args": vars(args), "gating": {}}
-    for gating in GATINGS:
+    for gating in ("cond", "select"):
         config = TrainConfig(task=args.task, algo=args.algo, seeds=args.seeds, steps=10**7, warmup=0,
                              buffer_size=args.buffer_size, backend=args.backend, progress=False, gating=gating)
         program = trainer.make_train(config)

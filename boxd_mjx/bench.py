@@ -108,18 +108,6 @@ def _timed(fn, state, n: int, reps: int) -> tuple[list[float], Any]:
     return times, state
 
 
-def _memory_bytes(compiled) -> int | None:
-    """Device memory one executable needs: arguments + outputs + temporaries, less what donation
-    aliases (XLA's memory analysis of the compiled program; exact, and per program, unlike the
-    process-wide peak)."""
-    try:
-        m = compiled.memory_analysis()
-        return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
-                   - m.alias_size_in_bytes)
-    except Exception:  # noqa: BLE001 - not every backend reports it
-        return None
-
-
 def _on_one_device(tree):
     """`tree` committed to the first device with a plain sharding: the component programs below
     are plain jits, so their inputs and outputs then always carry the same sharding."""
@@ -154,7 +142,7 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
         task=task, algo=algo, seeds=f"0-{num_seeds - 1}", steps=10**7, warmup=0,
         buffer_size=buffer_size, solver=solver, backend=backend, matmul_precision=precision,
         episode_length=episode_length, progress=False, overlap=overlap, gating=gating,
-        **({"boxd_fuse": fuse} if fuse else {}),
+        boxd_fuse="on" if fuse else "off",
     )
     program = trainer.make_train(config, compiler_options=compiler_options, platform_options=platform_options)
     row: dict[str, Any] = {"task": task, "algo": algo, "backend": backend, "seeds": num_seeds,
@@ -245,7 +233,7 @@ def run_case(case: Case, compiled: dict, compile_s: dict) -> dict:
     n = jnp.asarray(iters, jnp.int32)
     chunk = compiled["chunk"]
     row["compile_s"] = compile_s["chunk"]
-    row["device_bytes"] = _memory_bytes(chunk)
+    row["device_bytes"] = buffer_lib.program_bytes(chunk)  # exact, and per program, unlike the process peak
     state = compiled["init"](program.seed_array())
     times, state = _timed(lambda s, k: chunk(s, k)[0], state, n, reps)
     row["iter_ms"] = 1e3 * statistics.median(times)

@@ -173,6 +173,38 @@ def format_bytes(n: float) -> str:
     raise AssertionError
 
 
+def program_bytes(compiled: Any) -> int | None:
+    """Device memory one compiled executable needs: arguments + outputs + temporaries, less what
+    donation aliases (XLA's memory analysis of the program, per device; None where the backend does
+    not report it)."""
+    try:
+        m = compiled.memory_analysis()
+        return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+                   - m.alias_size_in_bytes)
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        return None
+
+
+def check_program_fits(compiled: Any, available: int | None = None) -> str | None:
+    """Raises MemoryError if the compiled training chunk needs more than the free memory of a device.
+
+    The buffers' own check (`check_fits`) runs before compiling; this one, after compiling and before
+    the first chunk, also counts the chunk's temporaries and every other leaf of its state (at 1000
+    humanoid seeds on the H100 the buffers fit and the chunk did not). Returns a report, or None where
+    the need or the free memory is unknown."""
+    need = program_bytes(compiled)
+    where = "given"
+    if available is None:
+        available, where = available_memory()
+    if need is None or available is None:
+        return None
+    report = f"training chunk: {format_bytes(need)} per device (XLA's memory analysis) of {format_bytes(available)} free ({where})"
+    if need > available:
+        raise MemoryError(f"{report}: does not fit. Lower --buffer-size, run fewer seeds at once, or spread them "
+                          "over more devices (--devices).")
+    return report
+
+
 def check_fits(
     num_seeds: int,
     capacity: int,

@@ -119,7 +119,9 @@ class Checkpointer:
                 f"checkpoint {self.directory}/{step} has format {meta.get('format_version')}, "
                 f"this code reads format {FORMAT_VERSION}"
             )
-        mismatches = config_mismatches(meta.get("identity", {}), self.identity)
+        from boxd_mjx import config as config_lib
+
+        mismatches = config_mismatches(config_lib.upgrade(meta.get("identity", {})), self.identity)
         if mismatches:
             raise CheckpointError(
                 f"checkpoint {self.directory}/{step} was written by a different config:\n  "

@@ -18,7 +18,11 @@ import re
 from typing import Any, Optional
 
 MATMUL_PRECISIONS = ("default", "high", "highest")
-GATINGS = ("cond", "select")
+GATINGS = ("auto", "cond", "select")
+FUSES = ("auto", "on", "off")
+# Fields whose "auto" the trainer resolves once, when a run starts, from the platform and the seed count
+# (`trainer.resolve`); the run's config.json records what they became.
+AUTO_FIELDS = ("backend", "gating", "boxd_fuse")
 NONFINITE_POLICIES = ("freeze", "stop")
 
 # Fields that only say where outputs go or how the run is driven: they may differ on resume.
@@ -87,8 +91,8 @@ class TrainConfig:
     """BOXD: annealing of the acting policy: step (Eq. 9), linear, or fixed:<s> (fixed:0 = always explore)."""
     explore_actor_reduction: str = "base"
     """BOXD: how the explore actor reduces its n critics: base (TD3 first, SAC min, REDQ mean), mean or max."""
-    boxd_fuse: bool = False
-    """BOXD: run both learners' updates (and actors) as one base update vmapped over the pair, so each matmul is one kernel for both; needs boxd_n equal to the base's critic count (TD3/SAC: 2). The task learner's target masks are other draws than unfused (same distribution)."""
+    boxd_fuse: str = "auto"
+    """BOXD: on runs both learners' updates (and actors) as one base update vmapped over the pair, so each matmul is one kernel for both; it needs boxd_n equal to the base's critic count (TD3/SAC: 2), and the task learner's target masks are then other draws than unfused (same distribution). auto: on on a GPU where the shapes allow it (10 seeds on the H100: -12 to -16 % per iteration), off on the CPU (+3 to +20 %)."""
 
     # --- evaluation ---------------------------------------------------------------------------
     eval_every: int = 10_000
@@ -119,10 +123,10 @@ class TrainConfig:
     """On a non-finite loss or parameter in a seed: freeze (keep that seed's last finite learner and go on) or stop (end the run, keep the last good checkpoint)."""
     solver: str = "fast"
     """Physics solver: fast (8 solver / 16 line-search iterations) or faithful (dm_control's own, Newton 100/50)."""
-    backend: str = "mjx"
-    """Physics backend: mjx (JAX on the device), mujoco (MuJoCo C on host threads, dm_control's exact float64 physics), or auto (the faster one for this many seeds, envs.auto_backend)."""
-    gating: str = "cond"
-    """How warm-up and the non-finite freeze gate each step's act and update: cond (branches on an unbatched predicate: skips the update during warm-up, but each branch is a device-to-host sync on a GPU) or select (always computes both, keeps one with a select; no branch). Results agree to float rounding (XLA fuses the two programs differently)."""
+    backend: str = "auto"
+    """Physics backend: mjx (JAX on the device), mujoco (MuJoCo C on host threads, dm_control's exact float64 physics), or auto (the faster one for this many seeds on this platform, envs.auto_backend: mujoco on the CPU, and on a GPU up to 1000 seeds)."""
+    gating: str = "auto"
+    """How warm-up and the non-finite freeze gate each step's act and update: auto (select, except cond for a single seed on the CPU: the faster one measured), cond (branches on an unbatched predicate: skips the update during warm-up, but each branch is a device-to-host sync on a GPU) or select (always computes both, keeps one with a select; no branch). Results agree to float rounding (XLA fuses the two programs differently)."""
     overlap: bool = False
     """Update on the replay buffer as it stood before this step's transition, so a step's host physics (--backend mujoco) runs during the update; with mjx only that order changes (the paper updates after adding)."""
     devices: Optional[int] = None
@@ -155,13 +159,22 @@ class TrainConfig:
         unknown = sorted(set(data) - names)
         if unknown:
             raise ConfigError(f"config has unknown fields {unknown}; known: {sorted(names)}")
-        values = dict(data)
+        values = upgrade(data)
         if "hidden_sizes" in values:
             values["hidden_sizes"] = tuple(values["hidden_sizes"])
         return cls(**values)
 
     def replace(self, **changes: Any) -> "TrainConfig":
         return dataclasses.replace(self, **changes)
+
+
+def upgrade(data: dict[str, Any]) -> dict[str, Any]:
+    """A config dict (or checkpoint identity) as this version writes it: boxd_fuse was a bool before
+    it took auto (True -> "on", False -> "off")."""
+    values = dict(data)
+    if isinstance(values.get("boxd_fuse"), bool):
+        values["boxd_fuse"] = "on" if values["boxd_fuse"] else "off"
+    return values
 
 
 # ---------------------------------------------------------------------------------------------
@@ -325,11 +338,12 @@ def validate(config: TrainConfig, registries: Registries | None = None, check_le
         fail("resume", "must be a run directory")
 
     # numerics and hardware
-    for flag in ("overlap", "progress", "boxd_fuse"):
+    for flag in ("overlap", "progress"):
         if not isinstance(getattr(config, flag), bool):
             fail(flag, "must be True or False")
     choice("matmul_precision", MATMUL_PRECISIONS)
     choice("gating", GATINGS)
+    choice("boxd_fuse", FUSES)
     choice("nonfinite", NONFINITE_POLICIES)
     choice("solver", registries.get("solvers"))
     choice("backend", registries.get("backends"))

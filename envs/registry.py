@@ -110,12 +110,14 @@ def make(name: str, **config) -> base.DMCEnv:
 # The physics backend that serves a batch of envs fastest, from the benchmarks (docs/performance.md):
 # "mujoco" (MuJoCo C on host threads) up to and including this many envs, "mjx" above it.
 # - cpu: MJX's XLA-CPU step is ~9 ms for 10 cheetahs on the 2-core box; the host step 0.3 ms.
-# - gpu: `envs.bench --backends mjx mujoco` on the H100 (2026-12-15, control steps through each
-#   backend's jitted scan; benchmarks/results/2026-12-15_h100_envs_bench.json): the host is faster
-#   than MJX's `fast` solver at 1 and 10 envs on cheetah and humanoid, level on cheetah at 100
-#   (2.31 vs 2.17 ms) and 2.1x faster on humanoid at 100 (8.2 vs 17.6 ms); at 1000 MJX wins on both
-#   (cheetah 3.6 vs 56 ms, humanoid 36 vs 64 ms). At 100 the host also steps dm_control's exact physics.
-AUTO_MUJOCO_MAX_BATCH: dict[str, float] = {"cpu": float("inf"), "gpu": 100, "cuda": 100, "tpu": 0}
+# - gpu: on the H100 (session 8, with the host step on `mujoco.batch`'s C++ threads;
+#   benchmarks/results/2026-12-15_h100_s8_*), the host is faster in the trainer's own iteration for
+#   cheetah-run at 10, 100 and 1000 seeds (1.83 / 8.51 / 71.8 ms against MJX fast's 3.19 / 10.2 /
+#   74.3 ms), and in physics alone at 10 to 4096 envs (1000: 1.88 against 3.58 ms; 4096: 6.67
+#   against 7.78 ms). humanoid's physics was last compared before `mujoco.batch` (session 5: the
+#   Python loop lost to MJX at 1000, 64 against 36 ms; DEVICE.md's C++-threaded rollout takes
+#   15.8 ms for 1000 humanoids). Up to 1000 the host also steps dm_control's exact physics.
+AUTO_MUJOCO_MAX_BATCH: dict[str, float] = {"cpu": float("inf"), "gpu": 1000, "cuda": 1000, "tpu": 0}
 
 
 def auto_backend(batch_size: int, platform: str | None = None) -> str:

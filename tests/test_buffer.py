@@ -126,6 +126,24 @@ def test_memory_estimate_and_check():
         B.check_fits(10, 1_000_000, 17, 6, available=10**9)
 
 
+def test_compiled_program_check_counts_its_donated_state_and_temporaries():
+    """XLA's memory analysis of a real compiled program: a donated 4 MB argument counts once, and a
+    program needing more than the free memory is refused with what to change."""
+    big = jnp.zeros((1024, 1024), jnp.float32)  # 4 MiB
+    compiled = jax.jit(lambda x: x * 2.0 + 1.0, donate_argnums=0).lower(big).compile()
+    need = B.program_bytes(compiled)
+    assert need is not None and 4 * 2**20 <= need < 3 * 4 * 2**20
+    assert "4.0 MiB per device" in B.check_program_fits(compiled, available=2**30)
+    with pytest.raises(MemoryError, match="does not fit. Lower --buffer-size"):
+        B.check_program_fits(compiled, available=2**20)
+
+    class Silent:  # a backend without memory analysis: nothing to check
+        def memory_analysis(self):
+            raise NotImplementedError
+
+    assert B.program_bytes(Silent()) is None and B.check_program_fits(Silent(), available=1) is None
+
+
 def test_memory_check_measures_this_machine():
     free, where = B.available_memory()
     assert free is None or free > 0

@@ -95,11 +95,11 @@ def test_model_and_timing_match_dm_control(dmc_task):
 
 
 def test_auto_backend_follows_the_measured_crossover():
-    """`auto` picks MuJoCo C up to the measured crossover (H100: 100 envs), MJX above it; on the
+    """`auto` picks MuJoCo C up to the measured crossover (H100: 1000 envs), MJX above it; on the
     CPU always MuJoCo C; an unknown platform gets MJX."""
     assert envs.auto_backend(10, "gpu") == "mujoco"
-    assert envs.auto_backend(100, "cuda") == "mujoco"
-    assert envs.auto_backend(101, "gpu") == "mjx"
+    assert envs.auto_backend(1000, "cuda") == "mujoco"
+    assert envs.auto_backend(1001, "gpu") == "mjx"
     assert envs.auto_backend(10_000, "cpu") == "mujoco"
     assert envs.auto_backend(1, "tpu") == "mjx"
     assert envs.auto_backend(1, "some-accelerator") == "mjx"

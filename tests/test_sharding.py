@@ -113,7 +113,8 @@ def test_four_devices_agree_with_one_and_checkpoints_move_between_them(tmp_path)
     assert_close(leaves(four_then_one.host_state()), reference, "written on 4, resumed on 1")
     assert_close(load(tmp_path / "one_then_four.npz"), reference, "written on 1, resumed on 4")
     program = fakes.shared_program(config)
-    restored, step, _ = checkpoint.Checkpointer(str(tmp_path / "four_part"), config.identity(), create=False).restore(
+    identity = trainer.resolve(config).identity()  # the config the run wrote: "auto" resolved
+    restored, step, _ = checkpoint.Checkpointer(str(tmp_path / "four_part"), identity, create=False).restore(
         program.saved_abstract_state(), step=80)
     assert step == 80
     at_80 = load(tmp_path / "four_at_80.npz")

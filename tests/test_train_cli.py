@@ -86,7 +86,7 @@ def test_help_lists_tasks_and_algorithms():
     (["--matmul-precision", "tf32"], "--matmul-precision", "default, high, highest"),
     (["--nonfinite", "ignore"], "--nonfinite", "freeze, stop"),
     (["--gating", "where"], "--gating", "cond, select"),
-    (["--algo", "boxd-redq", "--boxd-fuse"], "--algo", "fuse=True needs both BOXD learners to have the same shapes"),
+    (["--algo", "boxd-redq", "--boxd-fuse", "on"], "--algo", "fuse=True needs both BOXD learners to have the same shapes"),
     (["--solver", "exact"], "--solver", "fast"),
     (["--backend", "warp"], "--backend", "mjx"),
     (["--devices", "0"], "--devices", "use a number from 1 to 1"),  # this CPU has one device

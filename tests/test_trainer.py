@@ -88,7 +88,7 @@ def test_fused_boxd_trains_as_unfused_with_dropout_zero(tmp_path):
     as the two separate updates, to float rounding, across the end of warm-up."""
     results = {}
     for fuse in (False, True):
-        config = fakes.small_config(tmp_path, algo="boxd-td3", dropout=0.0, boxd_fuse=fuse)
+        config = fakes.small_config(tmp_path, algo="boxd-td3", dropout=0.0, boxd_fuse="on" if fuse else "off")
         program = fakes.shared_program(config)
         state = program.init(program.seed_array())
         run_chunk, _ = program.compiled()
@@ -229,7 +229,7 @@ def test_same_config_twice_gives_identical_results(tmp_path):
 
 
 @pytest.mark.parametrize("checkpoint_every, learner", [
-    (40, {}), (80, {}), (40, {"algo": "boxd-td3", "boxd_fuse": True}),  # the fused pair checkpoints too
+    (40, {}), (80, {}), (40, {"algo": "boxd-td3", "boxd_fuse": "on"}),  # the fused pair checkpoints too
 ])
 def test_resume_after_interruption_is_bitwise_exact(tmp_path, checkpoint_every, learner):
     config = fakes.small_config(tmp_path, steps=160, checkpoint_every=checkpoint_every, **learner)
@@ -285,6 +285,64 @@ def test_pace_keeps_warmup_and_updating_rates_apart():
     fresh = trainer.Pace(warmup=100, total=1000, eval_every=250)
     fresh.add(50, 100, 25.0)  # straddles warm-up's end with no warm-up rate to split it: ignored
     assert fresh.rate("warmup") is None and fresh.rate("update") is None
+
+
+def test_auto_settings_resolve_per_platform_and_seed_count():
+    """backend, gating and boxd_fuse "auto" become the measured fastest choice for the platform and
+    seed count (docs/performance.md); explicit values stay."""
+    from boxd_mjx.config import TrainConfig
+
+    ten = TrainConfig(algo="boxd-td3", seeds="0-9")
+    assert (ten.backend, ten.gating, ten.boxd_fuse) == ("auto", "auto", "auto")  # the defaults
+
+    def chosen(config, platform):
+        resolved = trainer.resolve(config, platform)
+        return resolved.backend, resolved.gating, resolved.boxd_fuse
+
+    assert chosen(ten, "gpu") == ("mujoco", "select", "on")
+    assert chosen(ten, "cpu") == ("mujoco", "select", "off")
+    assert chosen(ten.replace(seeds="0"), "cpu") == ("mujoco", "cond", "off")
+    assert chosen(ten.replace(seeds="0"), "gpu") == ("mujoco", "select", "on")
+    assert chosen(ten.replace(seeds="0-1000"), "gpu")[0] == "mjx"  # 1001 envs: above the crossover
+    assert chosen(ten.replace(seeds="0-1000"), "cpu")[0] == "mujoco"
+    assert chosen(ten.replace(algo="boxd-redq"), "gpu")[2] == "off"  # n = 2 against 10 critics: cannot fuse
+    assert chosen(ten.replace(algo="boxd-redq", boxd_n=10), "gpu")[2] == "on"
+    assert chosen(ten.replace(algo="boxd-sac", boxd_n=3), "gpu")[2] == "off"
+    assert chosen(ten.replace(algo="td3"), "gpu")[2] == "off"  # no pair
+    explicit = ten.replace(backend="mjx", gating="cond", boxd_fuse="off")
+    assert chosen(explicit, "gpu") == ("mjx", "cond", "off")
+    assert trainer.learner_settings(explicit.replace(boxd_fuse="on"))["fuse"] is True
+
+
+def test_a_run_records_what_auto_became_and_a_resume_keeps_it(tmp_path):
+    """config.json holds the resolved values; resuming with "auto" takes the run's own choice (here a
+    run started on a GPU, fused, resumed on this CPU, where auto alone would not fuse); an explicit
+    other value is refused before anything is built."""
+    from boxd_mjx.config import TrainConfig
+
+    config = TrainConfig(algo="boxd-td3", seeds="0-2", out=str(tmp_path), name="cpu_run")
+    run_dir, started, resuming = trainer.prepare_run_dir(config)
+    written = json.load(open(os.path.join(run_dir, "config.json")))
+    assert not resuming and (started.gating, started.boxd_fuse) == ("select", "off")
+    assert (written["backend"], written["gating"], written["boxd_fuse"]) == ("mujoco", "select", "off")
+
+    gpu_dir = tmp_path / "gpu_run"
+    os.makedirs(gpu_dir)
+    on_gpu = trainer.resolve(config.replace(name="gpu_run"), "gpu")
+    json.dump(on_gpu.to_dict(), open(gpu_dir / "config.json", "w"))
+    _, resumed, resuming = trainer.prepare_run_dir(config.replace(resume=str(gpu_dir)))
+    assert resuming and (resumed.backend, resumed.gating, resumed.boxd_fuse) == ("mujoco", "select", "on")
+    assert trainer.learner_settings(resumed)["fuse"] is True
+    with pytest.raises(ConfigError, match="boxd_fuse: 'on' \\(checkpoint\\) vs 'off' \\(now\\)"):
+        trainer.prepare_run_dir(config.replace(resume=str(gpu_dir), boxd_fuse="off"))
+
+
+def test_configs_written_before_fuse_took_auto_still_load():
+    from boxd_mjx import config as config_lib
+
+    old = config_lib.TrainConfig().to_dict() | {"boxd_fuse": False}
+    assert config_lib.TrainConfig.from_dict(old).boxd_fuse == "off"
+    assert config_lib.upgrade({"boxd_fuse": True, "steps": 5}) == {"boxd_fuse": "on", "steps": 5}
 
 
 def test_checkpoints_keep_the_last_few(tmp_path):

@@ -29,8 +29,8 @@ def fast_compile(monkeypatch):
 
 
 def test_train_py_writes_every_output(tmp_path, fast_compile, capsys):
-    flags = SHAPE_FLAGS + ["--steps", "600", "--warmup", "200", "--eval-every", "250", "--checkpoint-every", "250",
-                           "--keep-checkpoints", "2", "--out", str(tmp_path), "--name", "e2e"]
+    flags = SHAPE_FLAGS + ["--backend", "mjx", "--steps", "600", "--warmup", "200", "--eval-every", "250",
+                           "--checkpoint-every", "250", "--keep-checkpoints", "2", "--out", str(tmp_path), "--name", "e2e"]
     assert train.main(flags) == 0
     out = capsys.readouterr().out
     run_dir = tmp_path / "e2e"
@@ -71,12 +71,15 @@ def test_train_py_writes_every_output(tmp_path, fast_compile, capsys):
 
 
 def test_train_py_auto_backend_trains_on_host_physics(tmp_path, fast_compile, capsys):
-    # --backend auto on the CPU resolves to MuJoCo C on host threads (envs.auto_backend); the same
-    # scan, buffer and learners train on it.
-    flags = SHAPE_FLAGS + ["--backend", "auto", "--steps", "300", "--warmup", "100", "--eval-every", "300",
+    # The defaults --backend auto, --gating auto and --boxd-fuse auto resolve on the CPU to MuJoCo C on
+    # host threads (envs.auto_backend), select gating (2 seeds) and the unfused pair; the same scan,
+    # buffer and learners train on it, and config.json records what auto became.
+    flags = SHAPE_FLAGS + ["--steps", "300", "--warmup", "100", "--eval-every", "300",
                            "--checkpoint-every", "300", "--out", str(tmp_path), "--name", "host"]
     assert train.main(flags) == 0
     assert "(mujoco physics)" in capsys.readouterr().out
+    config = json.load(open(tmp_path / "host" / "config.json"))
+    assert (config["backend"], config["gating"], config["boxd_fuse"]) == ("mujoco", "select", "off")
     summary = json.load(open(tmp_path / "host" / "summary.json"))
     assert summary["physics_backend"] == "mujoco" and summary["status"] == "finished"
     assert summary["failed_seeds"] == {} and np.isfinite(summary["final"]["iqm"])

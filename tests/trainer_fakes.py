@@ -68,6 +68,7 @@ def small_config(tmp_path, **overrides) -> TrainConfig:
         out=str(tmp_path),
         name="run",
         progress=False,
+        gating="cond",  # the trainer tests' baseline; "auto" is select here (3 seeds), tested on its own
     )
     values.update(overrides)
     return TrainConfig(**values)
