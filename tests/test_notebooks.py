@@ -1,0 +1,50 @@
+"""The notebooks run: every code cell of each, in order, in one namespace, on its QUICK settings
+(the notebook's own tiny config, chosen by BOXD_NOTEBOOK_QUICK=1), as Colab would run them."""
+import functools
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+from boxd_mjx import trainer
+
+NOTEBOOKS = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
+
+
+def code_cells(path):
+    notebook = json.loads(path.read_text())
+    assert notebook["nbformat"] == 4 and notebook["cells"], path
+    for cell in notebook["cells"]:
+        assert cell["cell_type"] in ("markdown", "code") and "source" in cell and "id" in cell
+        if cell["cell_type"] == "code":
+            assert cell["outputs"] == [] and cell["execution_count"] is None, "commit notebooks without outputs"
+            yield "".join(cell["source"])
+
+
+def test_every_notebook_is_tested():
+    assert sorted(p.name for p in NOTEBOOKS.glob("*.ipynb")) == ["quickstart.ipynb"]
+
+
+def test_quickstart_runs_end_to_end(tmp_path, monkeypatch):
+    monkeypatch.setenv("BOXD_NOTEBOOK_QUICK", "1")
+    monkeypatch.setenv("BOXD_NOTEBOOK_OUT", str(tmp_path))
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    # As the e2e tests do: compile without LLVM optimisation (the programs are the same).
+    monkeypatch.setattr(trainer, "make_train", functools.partial(trainer.make_train,
+                                                                 compiler_options={"xla_backend_optimization_level": 0}))
+    namespace: dict = {}
+    for source in code_cells(NOTEBOOKS / "quickstart.ipynb"):
+        exec(compile(source, "quickstart.ipynb", "exec"), namespace)  # noqa: S102 - our own notebook
+
+    assert set(namespace["curves"]) == {"boxd-td3", "td3"}
+    for steps, mean, std in namespace["curves"].values():
+        assert list(steps) == [200, 400] and np.all(np.isfinite(mean)) and np.all(std >= 0)
+    for algo, result in namespace["results"].items():
+        config = json.loads((pathlib.Path(result.run_dir) / "config.json").read_text())
+        assert config["algo"] == algo and config["backend"] == "mujoco"  # auto on the CPU
+    assert (tmp_path / "iqm.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert np.all((namespace["share"] >= 0) & (namespace["share"] <= 1))
+    (row,) = namespace["timing"]["rows"]
+    assert "error" not in row and row["iter_ms"] > 0
+    assert json.loads((tmp_path / "bench.json").read_text())["rows"][0]["seeds"] == 2
