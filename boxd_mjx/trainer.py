@@ -864,7 +864,13 @@ def run(
     there right after its checkpoint (tests use it). `program` injects a prebuilt `make_train`
     result, `build` a function making one from the (validated) config."""
     config_lib.validate(config)
+    requested = config
     run_dir, config, resuming = prepare_run_dir(config)
+    autos = [f"--{name.replace('_', '-')} {getattr(config, name)}" for name in config_lib.AUTO_FIELDS
+             if getattr(requested, name) == "auto"]
+    if autos:
+        where = "of this run" if resuming else f"for {len(config.seed_list)} seeds on {jax.default_backend()}"
+        log(f"auto settings {where}: " + ", ".join(autos))
     if program is None:
         program = (build or make_train)(config)
     seeds = list(program.seeds)

@@ -77,7 +77,9 @@ def test_train_py_auto_backend_trains_on_host_physics(tmp_path, fast_compile, ca
     flags = SHAPE_FLAGS + ["--steps", "300", "--warmup", "100", "--eval-every", "300",
                            "--checkpoint-every", "300", "--out", str(tmp_path), "--name", "host"]
     assert train.main(flags) == 0
-    assert "(mujoco physics)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "(mujoco physics)" in out
+    assert "auto settings for 2 seeds on cpu: --backend mujoco, --gating select, --boxd-fuse off" in out
     config = json.load(open(tmp_path / "host" / "config.json"))
     assert (config["backend"], config["gating"], config["boxd_fuse"]) == ("mujoco", "select", "off")
     summary = json.load(open(tmp_path / "host" / "summary.json"))
