@@ -6,7 +6,8 @@
 
 Modules: `types` (the learner contract), `networks`, `td3`/`sac`/`redq`, `boxd`, `schedule`,
 `learners` (the registry), `buffer` (on-device replay), `trainer` (the program and the host loop),
-`evaluation` (protocol, IQM), `metrics` (the run directory's files), `checkpoint`, `config`.
+`evaluation` (protocol, IQM), `metrics` (the run directory's files), `checkpoint`, `config`,
+`bench` (throughput), `toy` (the paper's Section 3 toy experiment).
 The names below are imported on first use, so `import boxd_mjx.types` stays cheap.
 """
 from __future__ import annotations

@@ -37,11 +37,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-from typing import NamedTuple, Sequence
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 RULES = ("sarsa", "ucb", "annealed")
 NUM_STATES, NUM_ACTIONS = 5, 2
@@ -58,7 +59,10 @@ NUM_RUNS = 20
 INIT_RANGE = 1.0
 
 
-class Carry(NamedTuple):
+@struct.dataclass
+class Carry:
+    """One run's loop state."""
+
     q: jax.Array      # [2, 5, 2]: the two Q-tables (rows of terminal states stay 0)
     theta: jax.Array  # [5, 2]: the policy's logits
     state: jax.Array  # []: the current state
