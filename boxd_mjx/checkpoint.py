@@ -18,7 +18,7 @@ the carry to the next chunk, so the arrays must be on disk before that chunk sta
 from __future__ import annotations
 
 import os
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import jax
 import numpy as np
@@ -47,12 +47,16 @@ class Checkpointer:
     """Saves and restores the training carry under `run_dir/checkpoints/<step>/`.
 
     `identity` is the JSON-able record of everything that defines the computation (the config
-    minus output paths); restore refuses a checkpoint whose identity differs.
+    minus output paths); restore refuses a checkpoint whose identity differs. `upgrade` rewrites a
+    stored identity as the current code writes it before the comparison (the config's own
+    `upgrade`: older versions spelled some values otherwise).
     """
 
-    def __init__(self, run_dir: str, identity: Mapping[str, Any], keep: int = 3, create: bool = True):
+    def __init__(self, run_dir: str, identity: Mapping[str, Any], keep: int = 3, create: bool = True,
+                 upgrade: Callable[[dict], dict] = dict):
         self.directory = os.path.abspath(os.path.join(run_dir, CHECKPOINT_DIR))
         self.identity = dict(identity)
+        self._upgrade = upgrade
         options = ocp.CheckpointManagerOptions(
             max_to_keep=keep,
             create=create,
@@ -119,9 +123,7 @@ class Checkpointer:
                 f"checkpoint {self.directory}/{step} has format {meta.get('format_version')}, "
                 f"this code reads format {FORMAT_VERSION}"
             )
-        from boxd_mjx import config as config_lib
-
-        mismatches = config_mismatches(config_lib.upgrade(meta.get("identity", {})), self.identity)
+        mismatches = config_mismatches(self._upgrade(meta.get("identity", {})), self.identity)
         if mismatches:
             raise CheckpointError(
                 f"checkpoint {self.directory}/{step} was written by a different config:\n  "

@@ -885,7 +885,8 @@ def run(
     log(report if layout.num_devices == 1 else f"per device: {report}")
 
     logger = metrics_lib.RunLogger(run_dir, f"{config.task} / {config.algo} ({len(seeds)} seeds)")
-    checkpointer = checkpoint_lib.Checkpointer(run_dir, config.identity(), keep=config.keep_checkpoints)
+    checkpointer = checkpoint_lib.Checkpointer(run_dir, config.identity(), keep=config.keep_checkpoints,
+                                               upgrade=config_lib.upgrade)
     saved_abstract = program.saved_abstract_state()  # the real seeds only, whatever the device count
     if resuming:
         checkpointer.check(saved_abstract)  # a missing, partial or mismatched checkpoint fails before compiling

@@ -95,3 +95,19 @@ def test_clear_errors(tmp_path):
 def test_config_mismatches_lists_every_field():
     lines = checkpoint.config_mismatches({"a": 1, "b": 2}, {"a": 1, "b": 3, "c": 4})
     assert lines == ["b: 2 (checkpoint) vs 3 (now)", "c: '<absent>' (checkpoint) vs 4 (now)"]
+
+
+def test_an_identity_written_by_an_older_version_is_upgraded_before_the_comparison(tmp_path):
+    from boxd_mjx import config
+
+    state = toy()
+    checkpoint.Checkpointer(str(tmp_path), {"boxd_fuse": False, "steps": 5}).save(10, state)  # before "auto"
+    now = {"boxd_fuse": "off", "steps": 5}
+    with pytest.raises(checkpoint.CheckpointError, match="boxd_fuse: False \\(checkpoint\\) vs 'off' \\(now\\)"):
+        checkpoint.Checkpointer(str(tmp_path), now, create=False).check(abstract(state))
+    restored, step, _ = checkpoint.Checkpointer(str(tmp_path), now, create=False, upgrade=config.upgrade).restore(
+        abstract(state))
+    assert step == 10 and leaves_equal(restored, state)
+    with pytest.raises(checkpoint.CheckpointError, match="boxd_fuse: 'off' \\(checkpoint\\) vs 'on' \\(now\\)"):
+        checkpoint.Checkpointer(str(tmp_path), {**now, "boxd_fuse": "on"}, create=False,
+                                upgrade=config.upgrade).check(abstract(state))
