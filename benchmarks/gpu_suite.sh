@@ -7,7 +7,7 @@
 #   envs       python -m envs.bench       ENV_TASKS, MJX fast + faithful and host MuJoCo C, ENV_BATCHES
 #   column     benchmarks/env_column.py   the env column's layers (callback, physics, obs, act) and a profile
 #   threads    python -m envs.bench       host MuJoCo C only, per BOXD_HOST_THREADS in HOST_THREADS (1 2 4 16)
-#   sharding   python -m boxd_mjx.sharding  the sharded chunk against plain jit on one GPU
+#   sharding   benchmarks/sharding_cost.py  the sharded chunk against plain jit on one GPU
 # Parts run in the order bench, pipeline, envs, column, precision, threads, sharding, each under its own `timeout`:
 # min(its T_*, what is left of DEADLINE), so a slow one cannot eat the others; each tool rewrites its JSON
 # after every row, so a piece cut short still returns what it measured. All JSON and the log go
@@ -112,8 +112,8 @@ PY
   fi
 
   if has sharding && (( $(lim "$T_SHARD") > 0 )); then  # the sharded chunk against plain jit(chunk_fn) on one GPU
-    echo "== boxd_mjx.sharding (limit $(lim "$T_SHARD") s)"
-    timeout -k 5 "$(lim "$T_SHARD")" python3 -m boxd_mjx.sharding --task cheetah-run --algo boxd-td3 --seeds 0-9 \
+    echo "== sharding_cost (limit $(lim "$T_SHARD") s)"
+    timeout -k 5 "$(lim "$T_SHARD")" python3 benchmarks/sharding_cost.py --task cheetah-run --algo boxd-td3 --seeds 0-9 \
       --iters 200 --reps 5 --buffer-size 100000 > "$OUT/sharding_1gpu.json" || echo "sharding rc=$?"
     cat "$OUT/sharding_1gpu.json"
   fi

@@ -21,7 +21,7 @@ MATMUL_PRECISIONS = ("default", "high", "highest")
 GATINGS = ("auto", "cond", "select")
 FUSES = ("auto", "on", "off")
 # Fields whose "auto" the trainer resolves once, when a run starts, from the platform and the seed count
-# (`trainer.resolve`); the run's config.json records what they became.
+# (`resolve`); the run's config.json records what they became.
 AUTO_FIELDS = ("backend", "gating", "boxd_fuse")
 NONFINITE_POLICIES = ("freeze", "stop")
 
@@ -175,6 +175,95 @@ def upgrade(data: dict[str, Any]) -> dict[str, Any]:
     if isinstance(values.get("boxd_fuse"), bool):
         values["boxd_fuse"] = "on" if values["boxd_fuse"] else "off"
     return values
+
+
+# ---------------------------------------------------------------------------------------------
+# "auto" resolved for a platform, and the learner's settings
+# ---------------------------------------------------------------------------------------------
+
+
+def _default_platform() -> str:
+    import jax  # only here: importing this module starts no JAX backend
+
+    return jax.default_backend()
+
+
+def resolved_backend(config: TrainConfig, platform: Optional[str] = None) -> str:
+    """config.backend, with "auto" resolved for this run's batch (its seeds, all stepped at once)."""
+    if config.backend != "auto":
+        return config.backend
+    import envs
+
+    return envs.auto_backend(len(config.seed_list), platform)
+
+
+def resolved_gating(config: TrainConfig, platform: Optional[str] = None) -> str:
+    """config.gating, with "auto" resolved: select, except cond for one seed on the CPU. Measured
+    (docs/performance.md): on the H100 select is faster at every seed count (cheetah-run, 10 seeds:
+    3.19 -> 2.18 ms unfused, 2.11 -> 1.83 ms fused; 100 seeds: 8.88 -> 8.44 ms); on the 2-core CPU
+    it is 10 % faster at 10 seeds and 7 % slower at 1 (the update it computes during warm-up too
+    costs more there than the branch)."""
+    if config.gating != "auto":
+        return config.gating
+    platform = platform or _default_platform()
+    return "cond" if platform == "cpu" and len(config.seed_list) == 1 else "select"
+
+
+def fusable(config: TrainConfig) -> bool:
+    """Whether BOXD's two learners have the same shapes, so `boxd_fuse` can stack them: the explore
+    learner's n critics equal the base's critic count."""
+    return config.algo.startswith("boxd-") and config.boxd_n == base_critics(config)
+
+
+def base_critics(config: TrainConfig) -> int:
+    """The base learner's critic count: REDQ's ensemble, or TD3's and SAC's pair."""
+    return config.redq_critics if config.algo.endswith("redq") else 2
+
+
+def resolved_fuse(config: TrainConfig, platform: Optional[str] = None) -> str:
+    """config.boxd_fuse, with "auto" resolved: on on a GPU where `fusable`, else off. Measured
+    (docs/performance.md): on the H100 the fused pair is faster at 10 seeds (cheetah-run 2.18 ->
+    1.83 ms, humanoid-run 2.30 -> 2.03 ms) and level at 100 (+0.8 %, -1.1 %); on the 2-core CPU it
+    is slower (+3 % at 1 seed, +20 % at 10)."""
+    if config.boxd_fuse != "auto":
+        return config.boxd_fuse
+    platform = platform or _default_platform()
+    return "on" if platform != "cpu" and fusable(config) else "off"
+
+
+def resolve(config: TrainConfig, platform: Optional[str] = None) -> TrainConfig:
+    """`config` with every "auto" of `AUTO_FIELDS` replaced by what it means for this
+    platform (default: JAX's default backend) and seed count. A run resolves its config once, when it
+    starts, and writes the result to its config.json, so a resume steps the same physics and state."""
+    return config.replace(backend=resolved_backend(config, platform), gating=resolved_gating(config, platform),
+                          boxd_fuse=resolved_fuse(config, platform))
+
+
+def learner_settings(config: TrainConfig) -> dict[str, Any]:
+    """The TrainConfig fields the learner registry takes, by its names."""
+    from boxd_mjx import learners
+
+    wanted = {
+        "hidden_sizes": tuple(config.hidden_sizes),
+        "lr": config.lr,
+        "gamma": config.gamma,
+        "tau": config.tau,
+        "exploration_noise": config.exploration_noise,
+        "target_noise": config.target_noise,
+        "target_noise_clip": config.target_noise_clip,
+        "policy_delay": config.policy_delay,
+        "init_temperature": config.init_temperature,
+        "num_critics": base_critics(config),
+        "target_subset": config.redq_subset,
+        "n": config.boxd_n,
+        "k": config.boxd_k,
+        "dropout": config.dropout,
+        "explore_actor_reduction": config.explore_actor_reduction,
+        "fuse": resolved_fuse(config) == "on",
+    }
+    # Each algorithm takes only its own settings (TD3's noises mean nothing to SAC).
+    accepted = learners.default_settings(config.algo)
+    return {name: value for name, value in wanted.items() if name in accepted}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -356,12 +445,10 @@ def validate(config: TrainConfig, registries: Registries | None = None, check_le
             raise ConfigError(str(error)) from None
 
     if check_learner:
-        from boxd_mjx import trainer
-
         try:
             from boxd_mjx import learners
 
-            learners.make_learner(config.algo, **trainer.learner_settings(config))
+            learners.make_learner(config.algo, **learner_settings(config))
         except ValueError as error:
             raise ConfigError(f"--algo {config.algo!r}: {error}") from error
     return config

@@ -250,89 +250,13 @@ def make_envs(config: TrainConfig) -> tuple[Any, Any]:
 
 
 def env_settings(config: TrainConfig) -> dict[str, Any]:
-    return {"solver": config.solver, "backend": resolved_backend(config)}
-
-
-def resolved_backend(config: TrainConfig, platform: Optional[str] = None) -> str:
-    """config.backend, with "auto" resolved for this run's batch (its seeds, all stepped at once)."""
-    if config.backend != "auto":
-        return config.backend
-    import envs
-
-    return envs.auto_backend(len(config.seed_list), platform)
-
-
-def resolved_gating(config: TrainConfig, platform: Optional[str] = None) -> str:
-    """config.gating, with "auto" resolved: select, except cond for one seed on the CPU. Measured
-    (docs/performance.md): on the H100 select is faster at every seed count (cheetah-run, 10 seeds:
-    3.19 -> 2.18 ms unfused, 2.11 -> 1.83 ms fused; 100 seeds: 8.88 -> 8.44 ms); on the 2-core CPU
-    it is 10 % faster at 10 seeds and 7 % slower at 1 (the update it computes during warm-up too
-    costs more there than the branch)."""
-    if config.gating != "auto":
-        return config.gating
-    platform = platform or jax.default_backend()
-    return "cond" if platform == "cpu" and len(config.seed_list) == 1 else "select"
-
-
-def fusable(config: TrainConfig) -> bool:
-    """Whether BOXD's two learners have the same shapes, so `boxd_fuse` can stack them: the explore
-    learner's n critics equal the base's critic count."""
-    if not config.algo.startswith("boxd-"):
-        return False
-    base_critics = config.redq_critics if config.algo.endswith("redq") else 2
-    return config.boxd_n == base_critics
-
-
-def resolved_fuse(config: TrainConfig, platform: Optional[str] = None) -> str:
-    """config.boxd_fuse, with "auto" resolved: on on a GPU where `fusable`, else off. Measured
-    (docs/performance.md): on the H100 the fused pair is faster at 10 seeds (cheetah-run 2.18 ->
-    1.83 ms, humanoid-run 2.30 -> 2.03 ms) and level at 100 (+0.8 %, -1.1 %); on the 2-core CPU it
-    is slower (+3 % at 1 seed, +20 % at 10)."""
-    if config.boxd_fuse != "auto":
-        return config.boxd_fuse
-    platform = platform or jax.default_backend()
-    return "on" if platform != "cpu" and fusable(config) else "off"
-
-
-def resolve(config: TrainConfig, platform: Optional[str] = None) -> TrainConfig:
-    """`config` with every "auto" of `config_lib.AUTO_FIELDS` replaced by what it means for this
-    platform (default: JAX's default backend) and seed count. A run resolves its config once, when it
-    starts, and writes the result to its config.json, so a resume steps the same physics and state."""
-    return config.replace(backend=resolved_backend(config, platform), gating=resolved_gating(config, platform),
-                          boxd_fuse=resolved_fuse(config, platform))
+    return {"solver": config.solver, "backend": config_lib.resolved_backend(config)}
 
 
 def make_learner(config: TrainConfig) -> Learner:
     from boxd_mjx import learners
 
-    return learners.make_learner(config.algo, **learner_settings(config))
-
-
-def learner_settings(config: TrainConfig) -> dict[str, Any]:
-    """The TrainConfig fields the learner registry takes, by its names."""
-    from boxd_mjx import learners
-
-    wanted = {
-        "hidden_sizes": tuple(config.hidden_sizes),
-        "lr": config.lr,
-        "gamma": config.gamma,
-        "tau": config.tau,
-        "exploration_noise": config.exploration_noise,
-        "target_noise": config.target_noise,
-        "target_noise_clip": config.target_noise_clip,
-        "policy_delay": config.policy_delay,
-        "init_temperature": config.init_temperature,
-        "num_critics": config.redq_critics if config.algo.endswith("redq") else 2,
-        "target_subset": config.redq_subset,
-        "n": config.boxd_n,
-        "k": config.boxd_k,
-        "dropout": config.dropout,
-        "explore_actor_reduction": config.explore_actor_reduction,
-        "fuse": resolved_fuse(config) == "on",
-    }
-    # Each algorithm takes only its own settings (TD3's noises mean nothing to SAC).
-    accepted = learners.default_settings(config.algo)
-    return {name: value for name, value in wanted.items() if name in accepted}
+    return learners.make_learner(config.algo, **config_lib.learner_settings(config))
 
 
 def make_schedule(config: TrainConfig) -> Any:
@@ -403,7 +327,7 @@ def make_train(
     what the config names; tests and benchmarks inject their own. `compiler_options` go to every
     `jax.jit` (tests lower XLA's optimisation level to compile faster), over the platform's own
     (`platform_compiler_options`) unless `platform_options` is False."""
-    config = resolve(config)
+    config = config_lib.resolve(config)
     if env is None or eval_env is None:
         made_env, made_eval_env = make_envs(config)
         env = made_env if env is None else env
@@ -791,9 +715,9 @@ def prepare_run_dir(config: TrainConfig) -> tuple[str, TrainConfig, bool]:
         if not os.path.exists(config_path):
             raise checkpoint_lib.CheckpointError(f"--resume {run_dir!r}: no {metrics_lib.CONFIG_FILE} there, not a run directory")
         with open(config_path) as f:
-            saved = resolve(TrainConfig.from_dict(json.load(f)))  # resolved already, unless written before auto
+            saved = config_lib.resolve(TrainConfig.from_dict(json.load(f)))  # resolved already, unless written before auto
         # "auto" on resume means what the run chose when it started, on whichever machine that was.
-        config = resolve(config.replace(**{name: getattr(saved, name) for name in config_lib.AUTO_FIELDS
+        config = config_lib.resolve(config.replace(**{name: getattr(saved, name) for name in config_lib.AUTO_FIELDS
                                            if getattr(config, name) == "auto"}))
         mismatches = checkpoint_lib.config_mismatches(saved.identity(), config.identity())
         if mismatches:
@@ -802,7 +726,7 @@ def prepare_run_dir(config: TrainConfig) -> tuple[str, TrainConfig, bool]:
                 "(drop these flags to resume as it was):\n  " + "\n  ".join(mismatches)
             )
         return run_dir, config, True
-    config = resolve(config)
+    config = config_lib.resolve(config)
     run_dir = os.path.join(config.out, config.name or _auto_run_name(config))
     if config.name is None:
         base, suffix = run_dir, 1

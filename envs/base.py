@@ -561,8 +561,3 @@ __all__ = [
     "resolve_solver",
     "uniform",
 ]
-
-# The host MuJoCo C backend (issue 6), registered here so `backend="mujoco"` works everywhere.
-from envs.host import MujocoPhysics as _MujocoPhysics  # noqa: E402
-
-BACKENDS["mujoco"] = _MujocoPhysics

@@ -16,7 +16,11 @@ from typing import Any
 
 import brax.envs
 
-from envs import base
+from envs import base, host
+
+# The host MuJoCo C backend (issue 6). Registered here, where the package's import registers it for
+# every task file, and not in base.py, which host.py builds on.
+base.BACKENDS["mujoco"] = host.MujocoPhysics
 
 # The paper's 11 DeepMind Control tasks (Section 5), in the paper's order.
 TASKS: tuple[str, ...] = (

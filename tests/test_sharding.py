@@ -28,6 +28,7 @@ import pytest
 
 import trainer_fakes as fakes
 from boxd_mjx import checkpoint, sharding, trainer
+from boxd_mjx import config as config_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WORKER = os.path.join(ROOT, "tests", "sharding_worker.py")
@@ -113,7 +114,7 @@ def test_four_devices_agree_with_one_and_checkpoints_move_between_them(tmp_path)
     assert_close(leaves(four_then_one.host_state()), reference, "written on 4, resumed on 1")
     assert_close(load(tmp_path / "one_then_four.npz"), reference, "written on 1, resumed on 4")
     program = fakes.shared_program(config)
-    identity = trainer.resolve(config).identity()  # the config the run wrote: "auto" resolved
+    identity = config_lib.resolve(config).identity()  # the config the run wrote: "auto" resolved
     restored, step, _ = checkpoint.Checkpointer(str(tmp_path / "four_part"), identity, create=False).restore(
         program.saved_abstract_state(), step=80)
     assert step == 80

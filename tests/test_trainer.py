@@ -12,6 +12,7 @@ import pytest
 
 import trainer_fakes as fakes
 from boxd_mjx import checkpoint, trainer
+from boxd_mjx import config as config_lib
 from boxd_mjx.config import ConfigError
 
 
@@ -296,7 +297,7 @@ def test_auto_settings_resolve_per_platform_and_seed_count():
     assert (ten.backend, ten.gating, ten.boxd_fuse) == ("auto", "auto", "auto")  # the defaults
 
     def chosen(config, platform):
-        resolved = trainer.resolve(config, platform)
+        resolved = config_lib.resolve(config, platform)
         return resolved.backend, resolved.gating, resolved.boxd_fuse
 
     assert chosen(ten, "gpu") == ("mujoco", "select", "on")
@@ -311,7 +312,7 @@ def test_auto_settings_resolve_per_platform_and_seed_count():
     assert chosen(ten.replace(algo="td3"), "gpu")[2] == "off"  # no pair
     explicit = ten.replace(backend="mjx", gating="cond", boxd_fuse="off")
     assert chosen(explicit, "gpu") == ("mjx", "cond", "off")
-    assert trainer.learner_settings(explicit.replace(boxd_fuse="on"))["fuse"] is True
+    assert config_lib.learner_settings(explicit.replace(boxd_fuse="on"))["fuse"] is True
 
 
 def test_a_run_records_what_auto_became_and_a_resume_keeps_it(tmp_path):
@@ -328,11 +329,11 @@ def test_a_run_records_what_auto_became_and_a_resume_keeps_it(tmp_path):
 
     gpu_dir = tmp_path / "gpu_run"
     os.makedirs(gpu_dir)
-    on_gpu = trainer.resolve(config.replace(name="gpu_run"), "gpu")
+    on_gpu = config_lib.resolve(config.replace(name="gpu_run"), "gpu")
     json.dump(on_gpu.to_dict(), open(gpu_dir / "config.json", "w"))
     _, resumed, resuming = trainer.prepare_run_dir(config.replace(resume=str(gpu_dir)))
     assert resuming and (resumed.backend, resumed.gating, resumed.boxd_fuse) == ("mujoco", "select", "on")
-    assert trainer.learner_settings(resumed)["fuse"] is True
+    assert config_lib.learner_settings(resumed)["fuse"] is True
     with pytest.raises(ConfigError, match="boxd_fuse: 'on' \\(checkpoint\\) vs 'off' \\(now\\)"):
         trainer.prepare_run_dir(config.replace(resume=str(gpu_dir), boxd_fuse="off"))
 

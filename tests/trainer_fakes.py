@@ -13,6 +13,7 @@ from flax import struct
 
 import envs
 from boxd_mjx import learners
+from boxd_mjx import config as config_lib
 from boxd_mjx.config import TrainConfig
 from boxd_mjx.types import Learner
 
@@ -132,6 +133,4 @@ def poisoned(learner: Learner, poison_after: int) -> Learner:
 
 
 def real_learner(config: TrainConfig) -> Learner:
-    from boxd_mjx import trainer
-
-    return learners.make_learner(config.algo, **trainer.learner_settings(config))
+    return learners.make_learner(config.algo, **config_lib.learner_settings(config))
