@@ -55,7 +55,7 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
     echo "== boxd_mjx.bench (limit $(lim "$T_BENCH") s)"
     timeout -k 5 "$(lim "$T_BENCH")" python3 -m boxd_mjx.bench --tasks ${BENCH_TASKS:-cheetah-run humanoid-run} --algo boxd-td3 \
       --backends ${BENCH_BACKENDS:-mujoco mjx} --seeds ${SEEDS:-10 100} --iters "$ITERS" --reps 3 --buffer-size 100000 \
-      --overlap "${OVERLAP:-both}" --gating ${GATING:-cond} --fuse ${FUSE:-off} ${COMPILE_WORKERS:+--compile-workers $COMPILE_WORKERS} --out "$OUT/bench.json" || echo "boxd_mjx.bench rc=$?"
+      --overlap "${OVERLAP:-both}" --gating ${GATING:-auto} --fuse ${FUSE:-auto} ${COMPILE_WORKERS:+--compile-workers $COMPILE_WORKERS} --out "$OUT/bench.json" || echo "boxd_mjx.bench rc=$?"
   fi
 
   if has pipeline && (( $(lim "$T_PIPE") > 0 )); then

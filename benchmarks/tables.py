@@ -18,6 +18,8 @@ from typing import Sequence
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(_HERE))
 
+from boxd_mjx.bench import on_off  # noqa: E402  (after the path: run as a script from a checkout)
+
 
 def _ms(value) -> str:
     return "-" if value is None else f"{value:.3f}"
@@ -32,7 +34,7 @@ def trainer_table(data: dict) -> str:
     for r in data["rows"]:
         overlap = "on" if r.get("overlap") else "off"
         head = (f"| {r['task']} | {r['backend']} | {r.get('matmul_precision', '')} | {overlap} "
-                f"| {r.get('gating', 'cond')} | {'on' if r.get('fuse') else 'off'} "
+                f"| {r.get('gating', 'cond')} | {on_off(r.get('fuse'))} "
                 f"| {_options(r.get('compiler_options'))} | {r['seeds']} ")
         if "error" in r:
             lines.append(head + f"| error: {r['error'][:80]} |" + " |" * 7)  # 8 value columns after seeds
@@ -97,7 +99,7 @@ def speedup_table(trainer: Sequence[dict], pipelines: Sequence[dict]) -> str:
             continue
         pipe = max(fitting, key=lambda p: p["seed_steps_per_s"])
         row = (f"{r['backend']}, overlap {'on' if r.get('overlap') else 'off'}, "
-               f"gating {r.get('gating', 'cond')}, fused {'on' if r.get('fuse') else 'off'}")
+               f"gating {r.get('gating', 'cond')}, fused {on_off(r.get('fuse'))}")
         lines.append(f"| {task} | {seeds} | {precision} | {r['seed_steps_per_s']:,.0f} ({row}) | "
                      f"{pipe['seed_steps_per_s']:,.0f} ({pipe['procs']}) | "
                      f"{r['seed_steps_per_s'] / pipe['seed_steps_per_s']:.1f}x |")

@@ -49,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from boxd_mjx import buffer as buffer_lib
+from boxd_mjx import config as config_lib
 from boxd_mjx.config import TrainConfig
 from envs.bench import compile_all, default_workers
 
@@ -132,7 +133,7 @@ class Case:
 def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, reps: int,
                  solver: str, precision: str, buffer_size: int, episode_length: int,
                  compiler_options: dict | None = None, overlap: bool = False, components: bool = True,
-                 gating: str = "cond", fuse: bool = False, platform_options: bool = True) -> Case:
+                 gating: str = "cond", fuse: str = "off", platform_options: bool = True) -> Case:
     """Build one row's programs and lower them from abstract shapes. `overlap`: the trainer's
     `overlap` setting. `components=False` lowers only the full iteration (env_ms / update_ms /
     FLOPs do not depend on `overlap`, so its second row skips them)."""
@@ -141,9 +142,10 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
     config = TrainConfig(
         task=task, algo=algo, seeds=f"0-{num_seeds - 1}", steps=10**7, warmup=0,
         buffer_size=buffer_size, solver=solver, backend=backend, matmul_precision=precision,
-        episode_length=episode_length, progress=False, overlap=overlap, gating=gating,
-        boxd_fuse="on" if fuse else "off",
+        episode_length=episode_length, progress=False, overlap=overlap, gating=gating, boxd_fuse=fuse,
     )
+    config = config_lib.resolve(config)  # an "auto" row is timed, and recorded, as what it resolves to here
+    backend, gating, fuse = config.backend, config.gating, config.boxd_fuse == "on"
     program = trainer.make_train(config, compiler_options=compiler_options, platform_options=platform_options)
     row: dict[str, Any] = {"task": task, "algo": algo, "backend": backend, "seeds": num_seeds,
                            "iters": iters, "reps": reps, "solver": solver, "matmul_precision": precision,
@@ -279,11 +281,16 @@ def format_table(rows: Sequence[dict]) -> str:
         lines.append(
             f"{r['task']:<14} {r['backend']:<7} {r.get('matmul_precision', '?'):<7} "
             f"{'on' if r.get('overlap') else 'off':>3} {r.get('gating', 'cond'):<6} "
-            f"{'on' if r.get('fuse') else 'off':>4} {'off' if r.get('platform_options') is False else 'on':>4} "
+            f"{on_off(r.get('fuse')):>4} {'off' if r.get('platform_options') is False else 'on':>4} "
             f"{r['seeds']:>5} "
             f"{r['iter_ms']:>8.3f} {r['seed_steps_per_s']:>10.0f} "
             f"{ms('env_ms'):>7} {ms('update_ms'):>7} {r['compile_s']:>9.1f} {gf:>9} {tf:>7} {pk:>8}")
     return "\n".join(lines)
+
+
+def on_off(flag) -> str:
+    """A row's bool flag as on/off; an error row keeps what was asked ("auto")."""
+    return flag if isinstance(flag, str) else ("on" if flag else "off")
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
@@ -301,10 +308,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--episode-length", type=int, default=1000)
     p.add_argument("--overlap", choices=("off", "on", "both"), default="off",
                    help="the trainer's --overlap; 'both' adds an overlapped row (full iteration only) after each case")
-    p.add_argument("--gating", nargs="+", choices=("cond", "select"), default=["cond"],
-                   help="the trainer's --gating, one row each; rows after the first time the full iteration only")
-    p.add_argument("--fuse", nargs="+", choices=("off", "on"), default=["off"],
-                   help="BOXD's fused update (--boxd-fuse), one row each")
+    p.add_argument("--gating", nargs="+", choices=("auto", "cond", "select"), default=["auto"],
+                   help="the trainer's --gating, one row each; rows after the first time the full iteration only "
+                        "(default: auto, the trainer's default, recorded as what it resolves to)")
+    p.add_argument("--fuse", nargs="+", choices=("auto", "off", "on"), default=["auto"],
+                   help="BOXD's fused update (--boxd-fuse), one row each (default: auto, as the trainer)")
     p.add_argument("--platform-options", nargs="+", choices=("on", "off"), default=["on"],
                    help="the trainer's own compiler options for the platform (CPU: no YNNPACK reduce fusions), "
                         "one row each")
@@ -354,7 +362,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 for precision in args.precision:
                     for (overlap, components), fuse, gating, platform_options in itertools.product(
                             variants["off" if args.overlap == "both" and backend != "mujoco" else args.overlap],
-                            [f == "on" for f in args.fuse], args.gating, [o == "on" for o in args.platform_options]):
+                            args.fuse, args.gating, [o == "on" for o in args.platform_options]):
                         components = components and gating == args.gating[0]  # env / update: gating-free
                         try:
                             cases.append(prepare_case(task, args.algo, backend, s, args.iters, args.reps, args.solver,
@@ -363,7 +371,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                                                       gating=gating, fuse=fuse, platform_options=platform_options))
                         except Exception as e:  # noqa: BLE001 - report and go on with the other cases
                             cases.append({"task": task, "backend": backend, "seeds": s, "overlap": overlap,
-                                          "gating": gating, "fuse": fuse,
+                                          "gating": gating, "fuse": {"on": True, "off": False}.get(fuse, fuse),
                                           "matmul_precision": precision, "error": f"{type(e).__name__}: {e}"})
         lowered = {(i, name): low for i, case in enumerate(cases) if isinstance(case, Case)
                    for name, low in case.lowered.items()}

@@ -15,6 +15,8 @@ def test_bench_writes_rows_for_plain_and_overlapped_iterations(tmp_path, capsys)
     plain, overlapped = written["rows"]
     assert "error" not in plain and "error" not in overlapped, written["rows"]
     assert (plain["overlap"], overlapped["overlap"]) == (False, True)
+    # --gating and --fuse default to the trainer's auto, recorded as what it became (2 seeds, CPU)
+    assert (plain["gating"], plain["fuse"]) == ("select", False)
     for key in ("iter_ms", "seed_steps_per_s", "env_ms", "update_ms", "compile_s", "update_flops"):
         assert plain[key] is not None and plain[key] > 0, key
     assert overlapped["iter_ms"] > 0 and "env_ms" not in overlapped  # full iteration only
