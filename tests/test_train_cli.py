@@ -21,6 +21,7 @@ def test_defaults_are_the_documented_run():
     assert (cfg.lr, cfg.gamma, cfg.tau, cfg.eval_every, cfg.eval_episodes) == (3e-4, 0.99, 0.005, 10_000, 20)
     assert (cfg.boxd_n, cfg.boxd_k, cfg.dropout, cfg.schedule) == (2, 2, 0.001, "step")
     assert cfg.matmul_precision == "highest"
+    assert (cfg.backend, cfg.gating, cfg.boxd_fuse, cfg.overlap) == ("auto", "auto", "auto", False)
     C.validate(cfg)
 
 
