@@ -8,6 +8,8 @@
 
   where the k means are over independent dropout masks and the base extras are the base's own: TD3's
   target-policy smoothing of a', SAC/REDQ's -alpha log pi(a'|s') with the explore learner's alpha.
+  `explore_target_reduction="mean"` takes mean_j instead of max_j: the paper's ablation of the max
+  (Appendix D, Figure 13; the UCB's c = 0).
   Its actor climbs `explore_actor_reduction` of its critics: "base" (TD3: first critic, SAC: min,
   REDQ: mean), "mean" or "max".
 
@@ -52,6 +54,17 @@ def target_max_of_means(q_next: jax.Array, key: jax.Array) -> jax.Array:
     """Eq. 7: max over critics j of the mean over k dropout samples of Qbar_j(s', a'); [E, K, B] -> [B]."""
     del key  # deterministic given the masks, which were drawn upstream
     return jnp.max(jnp.mean(q_next, axis=1), axis=0)
+
+
+def target_mean_of_means(q_next: jax.Array, key: jax.Array) -> jax.Array:
+    """The max's ablation (App. D, Fig. 13): the mean over critics j of the mean over k dropout samples
+    of Qbar_j(s', a'), i.e. no optimism (c = 0); [E, K, B] -> [B]."""
+    del key
+    return jnp.mean(q_next, axis=(0, 1))
+
+
+EXPLORE_TARGET_REDUCTIONS = ("max", "mean")
+_TARGET_REDUCTION = {"max": target_max_of_means, "mean": target_mean_of_means}
 
 
 def _is_explore() -> jax.Array:
@@ -115,17 +128,22 @@ class FusedBoxdState:
         return _member(self.pair, 1)
 
 
-def boxd_config(base_config: Any, n: int, k: int, dropout: float, explore_actor_reduction: str) -> BoxdConfig:
+def boxd_config(base_config: Any, n: int, k: int, dropout: float, explore_actor_reduction: str,
+                explore_target_reduction: str = "max") -> BoxdConfig:
     """The two base configs BOXD runs; `dropout` becomes both learners' `dropout_rate` leaf."""
     if explore_actor_reduction not in EXPLORE_ACTOR_REDUCTIONS:
         raise ValueError(
             f"explore_actor_reduction={explore_actor_reduction!r} is not one of {EXPLORE_ACTOR_REDUCTIONS}"
         )
+    if explore_target_reduction not in EXPLORE_TARGET_REDUCTIONS:
+        raise ValueError(
+            f"explore_target_reduction={explore_target_reduction!r} is not one of {EXPLORE_TARGET_REDUCTIONS}"
+        )
     task = base_config.replace(droq=True, hparams=base_config.hparams.replace(dropout_rate=dropout))
     explore = task.replace(
         num_critics=n,
         target_samples=k,
-        target_reduction=target_max_of_means,
+        target_reduction=_TARGET_REDUCTION[explore_target_reduction],
         actor_reduction=_ACTOR_REDUCTION.get(explore_actor_reduction, base_config.actor_reduction),
     )
     return BoxdConfig(task=task, explore=explore)
@@ -156,6 +174,7 @@ def make_boxd(
     explore_actor_reduction: str = "base",
     base_config: Any = None,
     fuse: bool = False,
+    explore_target_reduction: str = "max",
 ) -> Learner:
     """BOXD over `base` (a module with `init`, `update`, `act`, `default_config`), on the Learner contract.
 
@@ -164,7 +183,8 @@ def make_boxd(
     the base's critic count.
     """
     config = boxd_config(
-        base.default_config() if base_config is None else base_config, n, k, dropout, explore_actor_reduction
+        base.default_config() if base_config is None else base_config, n, k, dropout, explore_actor_reduction,
+        explore_target_reduction,
     )
     if fuse and fused_configs(config.task, config.explore) is None:
         raise ValueError(

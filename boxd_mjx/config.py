@@ -91,6 +91,8 @@ class TrainConfig:
     """BOXD: annealing of the acting policy: step (Eq. 9), linear, or fixed:<s> (fixed:0 = always explore)."""
     explore_actor_reduction: str = "base"
     """BOXD: how the explore actor reduces its n critics: base (TD3 first, SAC min, REDQ mean), mean or max."""
+    explore_target_reduction: str = "max"
+    """BOXD: the explore critics' target over their n critics (each averaged over k dropout samples): max (Eq. 7, the UCB) or mean (the paper's ablation of the max, Fig. 13: no optimism, c = 0)."""
     boxd_fuse: str = "auto"
     """BOXD: on runs both learners' updates (and actors) as one base update vmapped over the pair, so each matmul is one kernel for both; it needs boxd_n equal to the base's critic count (TD3/SAC: 2), and the task learner's target masks are then other draws than unfused (same distribution). auto: on on a GPU where the shapes allow it (10 seeds on the H100: -12 to -16 % per iteration), off on the CPU (+3 to +20 %)."""
 
@@ -259,6 +261,7 @@ def learner_settings(config: TrainConfig) -> dict[str, Any]:
         "k": config.boxd_k,
         "dropout": config.dropout,
         "explore_actor_reduction": config.explore_actor_reduction,
+        "explore_target_reduction": config.explore_target_reduction,
         "fuse": resolved_fuse(config) == "on",
     }
     # Each algorithm takes only its own settings (TD3's noises mean nothing to SAC).
@@ -303,9 +306,10 @@ class Registries:
     """The valid names the config is checked against, read from envs and boxd_mjx (or given)."""
 
     def __init__(self, tasks=None, ported_tasks=None, algos=None, solvers=None, backends=None,
-                 schedules=None, explore_reductions=None):
+                 schedules=None, explore_reductions=None, explore_target_reductions=None):
         self._given = dict(tasks=tasks, ported_tasks=ported_tasks, algos=algos, solvers=solvers,
-                           backends=backends, schedules=schedules, explore_reductions=explore_reductions)
+                           backends=backends, schedules=schedules, explore_reductions=explore_reductions,
+                           explore_target_reductions=explore_target_reductions)
 
     def get(self, name: str) -> tuple[str, ...]:
         given = self._given[name]
@@ -324,10 +328,10 @@ class Registries:
             from boxd_mjx import learners
 
             return tuple(learners.LEARNERS)
-        if name == "explore_reductions":
+        if name in ("explore_reductions", "explore_target_reductions"):
             from boxd_mjx import boxd
 
-            return tuple(boxd.EXPLORE_ACTOR_REDUCTIONS)
+            return tuple(boxd.EXPLORE_ACTOR_REDUCTIONS if name == "explore_reductions" else boxd.EXPLORE_TARGET_REDUCTIONS)
         if name == "schedules":
             from boxd_mjx import schedule
 
@@ -408,6 +412,7 @@ def validate(config: TrainConfig, registries: Registries | None = None, check_le
     real("dropout", 0.0, 1.0, high_open=True)
     _check_schedule(config.schedule, registries.get("schedules"))
     choice("explore_actor_reduction", registries.get("explore_reductions"))
+    choice("explore_target_reduction", registries.get("explore_target_reductions"))
 
     # evaluation
     integer("eval_every", 1)

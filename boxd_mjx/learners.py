@@ -14,6 +14,7 @@ Settings (defaults in `DEFAULTS`, from SPEC §2 and the reference implementation
     sac/redq temperature_lr (None: lr), init_temperature 1.0, target_entropy_per_action_dim -0.5
     redq     target_subset 2 (M)
     boxd-*   n 2, k 2, dropout 0.001, explore_actor_reduction "base" ("base" | "mean" | "max"),
+             explore_target_reduction "max" ("max": Eq. 7 | "mean": the ablation, c = 0),
              fuse False (True: both learners' updates as one vmapped base update; needs n == num_critics)
 
 A per-run number (a learning rate, gamma, tau, a noise scale, the temperature settings, dropout) may be
@@ -54,7 +55,8 @@ _COMMON = {
 _TD3 = {"exploration_noise": 0.1, "target_noise": 0.2, "target_noise_clip": 0.5, "policy_delay": 2}
 _SAC = {"temperature_lr": None, "init_temperature": 1.0, "target_entropy_per_action_dim": -0.5}
 _REDQ = {**_SAC, "num_critics": redq.NUM_CRITICS, "target_subset": redq.SUBSET_SIZE}
-_BOXD = {"n": 2, "k": 2, "dropout": 0.001, "explore_actor_reduction": "base", "fuse": False}
+_BOXD = {"n": 2, "k": 2, "dropout": 0.001, "explore_actor_reduction": "base", "explore_target_reduction": "max",
+         "fuse": False}
 
 DEFAULTS: dict[str, dict[str, Any]] = {
     "td3": {**_COMMON, **_TD3},
@@ -98,7 +100,7 @@ def make_learner(name: str, **settings: Any) -> Learner:
         try:
             learner = boxd.make_boxd(
                 base, values["n"], values["k"], values["dropout"], values["explore_actor_reduction"],
-                base_config=config, fuse=values["fuse"],
+                base_config=config, fuse=values["fuse"], explore_target_reduction=values["explore_target_reduction"],
             )
         except ValueError as error:
             raise ValueError(f"{name}: {error}") from None
@@ -221,6 +223,9 @@ def _validate(name: str, values: dict[str, Any]) -> int:
         if values["explore_actor_reduction"] not in boxd.EXPLORE_ACTOR_REDUCTIONS:
             _fail(name, "explore_actor_reduction", values["explore_actor_reduction"],
                   f"one of {', '.join(boxd.EXPLORE_ACTOR_REDUCTIONS)}")
+        if values["explore_target_reduction"] not in boxd.EXPLORE_TARGET_REDUCTIONS:
+            _fail(name, "explore_target_reduction", values["explore_target_reduction"],
+                  f"one of {', '.join(boxd.EXPLORE_TARGET_REDUCTIONS)}")
 
     lengths = {}
     for key, (low, high, low_open, high_open, text) in _RANGES.items():

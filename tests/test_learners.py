@@ -167,6 +167,8 @@ def test_boxd_target_is_max_over_critics_of_mean_over_samples():
     np.testing.assert_allclose(boxd.target_max_of_means(q_next, jax.random.PRNGKey(0)), [2.0, 4.0])
     # Neither the max over all samples (4.0) nor the mean over samples of the max over critics (3.5).
     assert float(jnp.max(q_next[:, :, 0])) == 4.0 and float(jnp.mean(jnp.max(q_next[:, :, 0], axis=0))) == 3.5
+    # The ablation of the max (App. D, Fig. 13): the mean over critics of those means.
+    np.testing.assert_allclose(boxd.target_mean_of_means(q_next, jax.random.PRNGKey(0)), [1.5, 1.0])
 
 
 def _sac_value_without_entropy(state, next_obs, next_action, key):
@@ -219,6 +221,7 @@ def test_per_learner_hooks_pick_each_learners_reduction_by_the_learner_axis():
 
 @pytest.mark.parametrize("name, settings", [
     ("boxd-td3", {}), ("boxd-sac", {}), ("boxd-td3", {"explore_actor_reduction": "max"}),
+    ("boxd-td3", {"explore_target_reduction": "mean"}),
 ])
 def test_fused_update_and_act_equal_unfused(name, settings):
     """One vmapped base update for both learners on their stacked state: with dropout 0 every leaf of

@@ -38,6 +38,8 @@ def test_boxd_configs_follow_the_spec():
     assert make_learner("boxd-td3").config.explore.actor_reduction is nets.actor_first
     assert make_learner("boxd-sac").config.explore.actor_reduction is nets.actor_min
     assert make_learner("boxd-sac", explore_actor_reduction="max").config.explore.actor_reduction is nets.actor_max
+    mean = make_learner("boxd-td3", explore_target_reduction="mean").config
+    assert mean.explore.target_reduction is boxd.target_mean_of_means and mean.task.target_reduction is nets.target_min
     custom = make_learner("boxd-td3", n=10, k=4, dropout=0.01).config
     assert (custom.explore.num_critics, custom.explore.target_samples) == (10, 4)
     assert custom.task.num_critics == 2
@@ -89,6 +91,7 @@ def test_a_sweep_gives_every_leaf_the_same_leading_axis():
         ("sac", {"n": 2}, ["unknown setting 'n'"]),
         ("td3", {"learning_rate": 1e-3}, ["unknown setting 'learning_rate'"]),
         ("boxd-td3", {"explore_actor_reduction": "min"}, ["explore_actor_reduction='min'", "base", "max"]),
+        ("boxd-td3", {"explore_target_reduction": "min"}, ["explore_target_reduction='min'", "max, mean"]),
         ("td3", {"gamma": "0.99"}, ["gamma='0.99'"]),
         ("td3", {"policy_delay": [1, 2]}, ["policy_delay=[1, 2]"]),
         ("td3", {"lr": [[1e-3]]}, ["lr=[[0.001]]"]),

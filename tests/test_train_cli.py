@@ -87,6 +87,7 @@ def test_help_lists_tasks_and_algorithms():
     (["--matmul-precision", "tf32"], "--matmul-precision", "default, high, highest"),
     (["--nonfinite", "ignore"], "--nonfinite", "freeze, stop"),
     (["--gating", "where"], "--gating", "cond, select"),
+    (["--explore-target-reduction", "min"], "--explore-target-reduction", "max, mean"),
     (["--algo", "boxd-redq", "--boxd-fuse", "on"], "--algo", "fuse=True needs both BOXD learners to have the same shapes"),
     (["--solver", "exact"], "--solver", "fast"),
     (["--backend", "warp"], "--backend", "mjx"),

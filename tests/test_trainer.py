@@ -103,6 +103,21 @@ def test_fused_boxd_trains_as_unfused_with_dropout_zero(tmp_path):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
 
 
+def test_explore_target_reduction_reaches_the_explore_critics_only(tmp_path):
+    """--explore-target-reduction mean (the ablation of the max) changes the explore critics' first
+    update and leaves the task learner's equal (same seeds, same batch: only the explore target differs)."""
+    learners = {}
+    for reduction in ("max", "mean"):
+        config = fakes.small_config(tmp_path, algo="boxd-td3", explore_target_reduction=reduction)
+        program = fakes.shared_program(config)
+        run_chunk, _ = program.compiled()
+        state, _ = run_chunk(program.init(program.seed_array()), jnp.int32(config.warmup + 1))
+        learners[reduction] = jax.device_get(state.seeds.learner)
+    same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    assert same(learners["max"].task.critic, learners["mean"].task.critic)
+    assert not same(learners["max"].explore.critic, learners["mean"].explore.critic)
+
+
 def test_one_compiled_program_for_every_chunk_length(tmp_path):
     config = fakes.small_config(tmp_path)
     program = fakes.shared_program(config)
