@@ -185,21 +185,23 @@ def program_bytes(compiled: Any) -> int | None:
         return None
 
 
-def check_program_fits(compiled: Any, available: int | None = None) -> str | None:
+def check_program_fits(compiled: Any, available: int | None = None, copies: int = 1) -> str | None:
     """Raises MemoryError if the compiled training chunk needs more than the free memory of a device.
 
     The buffers' own check (`check_fits`) runs before compiling; this one, after compiling and before
     the first chunk, also counts the chunk's temporaries and every other leaf of its state (at 1000
-    humanoid seeds on the H100 the buffers fit and the chunk did not). Returns a report, or None where
-    the need or the free memory is unknown."""
+    humanoid seeds on the H100 the buffers fit and the chunk did not). `copies`: how many devices share
+    that memory (virtual CPU devices all live in the host's RAM). Returns a report, or None where the
+    need or the free memory is unknown."""
     need = program_bytes(compiled)
     where = "given"
     if available is None:
         available, where = available_memory()
     if need is None or available is None:
         return None
-    report = f"training chunk: {format_bytes(need)} per device (XLA's memory analysis) of {format_bytes(available)} free ({where})"
-    if need > available:
+    report = (f"training chunk: {format_bytes(need)} per device (XLA's memory analysis)"
+              + (f" x {copies} devices" if copies > 1 else "") + f" of {format_bytes(available)} free ({where})")
+    if need * copies > available:
         raise MemoryError(f"{report}: does not fit. Lower --buffer-size, run fewer seeds at once, or spread them "
                           "over more devices (--devices).")
     return report

@@ -822,7 +822,9 @@ def run(
     run_chunk, evaluate = program.compiled()
     compile_s = time.perf_counter() - compile_start
     log(f"compiled the training chunk and the evaluation in {compile_s:.1f} s")
-    fits = buffer_lib.check_program_fits(run_chunk)  # before any state is placed: a clear error, not an OOM
+    # Before any state is placed: a clear error, not an OOM. Virtual CPU devices share the host's RAM.
+    shared = layout.num_devices if jax.default_backend() == "cpu" else 1
+    fits = buffer_lib.check_program_fits(run_chunk, copies=shared)
     if fits:
         log(fits)
 

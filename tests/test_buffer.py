@@ -136,6 +136,8 @@ def test_compiled_program_check_counts_its_donated_state_and_temporaries():
     assert "4.0 MiB per device" in B.check_program_fits(compiled, available=2**30)
     with pytest.raises(MemoryError, match="does not fit. Lower --buffer-size"):
         B.check_program_fits(compiled, available=2**20)
+    with pytest.raises(MemoryError, match="x 4 devices of 10.0 MiB free"):  # 4 virtual CPU devices, one RAM
+        B.check_program_fits(compiled, available=10 * 2**20, copies=4)
 
     class Silent:  # a backend without memory analysis: nothing to check
         def memory_analysis(self):
