@@ -49,7 +49,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from boxd_mjx import buffer as buffer_lib
-from boxd_mjx import config as config_lib
 from boxd_mjx.config import TrainConfig
 from envs.bench import compile_all, default_workers
 
@@ -144,9 +143,9 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
         buffer_size=buffer_size, solver=solver, backend=backend, matmul_precision=precision,
         episode_length=episode_length, progress=False, overlap=overlap, gating=gating, boxd_fuse=fuse,
     )
-    config = config_lib.resolve(config)  # an "auto" row is timed, and recorded, as what it resolves to here
-    backend, gating, fuse = config.backend, config.gating, config.boxd_fuse == "on"
     program = trainer.make_train(config, compiler_options=compiler_options, platform_options=platform_options)
+    config = program.config  # "auto" resolved: a row is timed, and recorded, as what it became here
+    backend, gating, fuse = config.backend, config.gating, config.boxd_fuse == "on"
     row: dict[str, Any] = {"task": task, "algo": algo, "backend": backend, "seeds": num_seeds,
                            "iters": iters, "reps": reps, "solver": solver, "matmul_precision": precision,
                            "buffer_size": buffer_size, "episode_length": episode_length, "overlap": overlap,

@@ -717,8 +717,8 @@ def prepare_run_dir(config: TrainConfig) -> tuple[str, TrainConfig, bool]:
         with open(config_path) as f:
             saved = config_lib.resolve(TrainConfig.from_dict(json.load(f)))  # resolved already, unless written before auto
         # "auto" on resume means what the run chose when it started, on whichever machine that was.
-        config = config_lib.resolve(config.replace(**{name: getattr(saved, name) for name in config_lib.AUTO_FIELDS
-                                           if getattr(config, name) == "auto"}))
+        config = config.replace(**{name: getattr(saved, name) for name in config_lib.AUTO_FIELDS
+                                   if getattr(config, name) == "auto"})
         mismatches = checkpoint_lib.config_mismatches(saved.identity(), config.identity())
         if mismatches:
             raise config_lib.ConfigError(
