@@ -25,6 +25,19 @@ FUSES = ("auto", "on", "off")
 AUTO_FIELDS = ("backend", "gating", "boxd_fuse")
 NONFINITE_POLICIES = ("freeze", "stop")
 
+# BOXD's (n, k) per preset. "paper" is the paper's Table 2 (Appendix C), by task and base algorithm;
+# a task or base it does not list takes the default, n = k = 2 (the paper's Fig. 8 setting).
+PRESETS = ("default", "paper")
+DEFAULT_BOXD_NK = (2, 2)
+PAPER_BOXD_NK = {
+    ("hopper-hop", "td3"): (10, 2), ("hopper-hop", "sac"): (10, 2),
+    ("humanoid-run", "sac"): (2, 3),
+    ("humanoid-stand", "td3"): (2, 4), ("humanoid-stand", "sac"): (2, 3),
+    ("humanoid-walk", "sac"): (2, 4),
+    ("quadruped-run", "td3"): (2, 10), ("quadruped-run", "sac"): (2, 3),
+    ("quadruped-walk", "sac"): (2, 3),
+}
+
 # Fields that only say where outputs go or how the run is driven: they may differ on resume.
 # Everything else defines the computation, and a checkpoint written under other values is refused.
 NON_IDENTITY_FIELDS = ("out", "name", "resume", "devices", "progress", "progress_every")
@@ -81,14 +94,18 @@ class TrainConfig:
     """REDQ: critics M drawn for the target minimum."""
 
     # --- BOXD ---------------------------------------------------------------------------------
-    boxd_n: int = 2
-    """BOXD: critics n of the explore learner."""
-    boxd_k: int = 2
-    """BOXD: dropout samples k per critic in the explore target."""
+    preset: str = "default"
+    """BOXD: where --boxd-n and --boxd-k come from when not given: default (n = k = 2, the paper's Fig. 8) or paper (its Table 2, per task and base)."""
+    boxd_n: Optional[int] = None
+    """BOXD: critics n of the explore learner (default: from --preset)."""
+    boxd_k: Optional[int] = None
+    """BOXD: dropout samples k per critic in the explore target (default: from --preset)."""
     dropout: float = 0.001
     """BOXD: DroQ dropout rate p of the critics."""
     schedule: str = "step"
     """BOXD: annealing of the acting policy: step (Eq. 9), linear, or fixed:<s> (fixed:0 = always explore)."""
+    schedule_steps: Optional[int] = None
+    """BOXD: the horizon T of the annealing schedule (default: --steps); with --schedule-steps 3000000, a shorter run is a prefix of the paper's."""
     explore_actor_reduction: str = "base"
     """BOXD: how the explore actor reduces its n critics: base (TD3 first, SAC min, REDQ mean), mean or max."""
     explore_target_reduction: str = "max"
@@ -144,6 +161,11 @@ class TrainConfig:
         return parse_seeds(self.seeds)
 
     @property
+    def schedule_horizon(self) -> int:
+        """T of the annealing schedule (Eq. 9): schedule_steps, or steps when it is not given."""
+        return self.steps if self.schedule_steps is None else self.schedule_steps
+
+    @property
     def horizon(self) -> int:
         return self.episode_length if self.eval_horizon is None else self.eval_horizon
 
@@ -172,8 +194,11 @@ class TrainConfig:
 
 def upgrade(data: dict[str, Any]) -> dict[str, Any]:
     """A config dict (or checkpoint identity) as this version writes it: boxd_fuse was a bool before
-    it took auto (True -> "on", False -> "off")."""
+    it took auto (True -> "on", False -> "off"), and schedule_steps was absent before it existed (T was
+    steps, which None means); so was preset (n and k were always explicit)."""
     values = dict(data)
+    values.setdefault("schedule_steps", None)
+    values.setdefault("preset", "default")  # before presets, n and k were always given
     if isinstance(values.get("boxd_fuse"), bool):
         values["boxd_fuse"] = "on" if values["boxd_fuse"] else "off"
     return values
@@ -214,7 +239,20 @@ def resolved_gating(config: TrainConfig, platform: Optional[str] = None) -> str:
 def fusable(config: TrainConfig) -> bool:
     """Whether BOXD's two learners have the same shapes, so `boxd_fuse` can stack them: the explore
     learner's n critics equal the base's critic count."""
-    return config.algo.startswith("boxd-") and config.boxd_n == base_critics(config)
+    return config.algo.startswith("boxd-") and boxd_nk(config)[0] == base_critics(config)
+
+
+def preset_nk(config: TrainConfig) -> tuple[int, int]:
+    """BOXD's (n, k) under config.preset for this task and base algorithm."""
+    if config.preset == "paper":
+        return PAPER_BOXD_NK.get((config.task, config.algo.removeprefix("boxd-")), DEFAULT_BOXD_NK)
+    return DEFAULT_BOXD_NK
+
+
+def boxd_nk(config: TrainConfig) -> tuple[int, int]:
+    """BOXD's (n, k): --boxd-n / --boxd-k where given, else the preset's."""
+    n, k = preset_nk(config)
+    return (n if config.boxd_n is None else config.boxd_n, k if config.boxd_k is None else config.boxd_k)
 
 
 def base_critics(config: TrainConfig) -> int:
@@ -237,8 +275,9 @@ def resolve(config: TrainConfig, platform: Optional[str] = None) -> TrainConfig:
     """`config` with every "auto" of `AUTO_FIELDS` replaced by what it means for this
     platform (default: JAX's default backend) and seed count. A run resolves its config once, when it
     starts, and writes the result to its config.json, so a resume steps the same physics and state."""
+    n, k = boxd_nk(config)
     return config.replace(backend=resolved_backend(config, platform), gating=resolved_gating(config, platform),
-                          boxd_fuse=resolved_fuse(config, platform))
+                          boxd_fuse=resolved_fuse(config, platform), boxd_n=n, boxd_k=k)
 
 
 def learner_settings(config: TrainConfig) -> dict[str, Any]:
@@ -257,8 +296,8 @@ def learner_settings(config: TrainConfig) -> dict[str, Any]:
         "init_temperature": config.init_temperature,
         "num_critics": base_critics(config),
         "target_subset": config.redq_subset,
-        "n": config.boxd_n,
-        "k": config.boxd_k,
+        "n": boxd_nk(config)[0],
+        "k": boxd_nk(config)[1],
         "dropout": config.dropout,
         "explore_actor_reduction": config.explore_actor_reduction,
         "explore_target_reduction": config.explore_target_reduction,
@@ -407,10 +446,14 @@ def validate(config: TrainConfig, registries: Registries | None = None, check_le
         fail("redq_subset", f"must be at most --redq-critics ({config.redq_critics})")
 
     # BOXD
-    integer("boxd_n", 1)
-    integer("boxd_k", 1)
+    choice("preset", PRESETS)
+    integer("boxd_n", 1, allow_none=True)
+    integer("boxd_k", 1, allow_none=True)
     real("dropout", 0.0, 1.0, high_open=True)
     _check_schedule(config.schedule, registries.get("schedules"))
+    integer("schedule_steps", 1, allow_none=True)
+    if config.schedule_steps is not None and config.schedule_steps > MAX_BUFFER:
+        fail("schedule_steps", f"must be at most {MAX_BUFFER:,} (an int32 step count)")
     choice("explore_actor_reduction", registries.get("explore_reductions"))
     choice("explore_target_reduction", registries.get("explore_target_reductions"))
 

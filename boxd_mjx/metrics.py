@@ -22,6 +22,7 @@ import csv
 import json
 import math
 import os
+import tempfile
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
@@ -36,13 +37,25 @@ CURVE_FILE = "curve.png"
 EVAL_COLUMNS = ("step", "seed", "return")
 
 
+def write_bytes(path: str, data: bytes) -> None:
+    """Writes `data` atomically: to a fresh temporary file beside `path`, then renamed over it."""
+    handle, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp",
+                                   dir=os.path.dirname(path) or ".")
+    try:
+        os.fchmod(handle, 0o644)  # mkstemp's 0600 would hide the run's files from other users
+        with os.fdopen(handle, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
 def write_json(path: str, data: Any) -> None:
     """Writes JSON atomically."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=2, sort_keys=True, default=_json_default)
-        f.write("\n")
-    os.replace(tmp, path)
+    text = json.dumps(data, indent=2, sort_keys=True, default=_json_default) + "\n"
+    write_bytes(path, text.encode())
 
 
 def _json_default(value):

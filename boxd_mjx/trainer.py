@@ -84,6 +84,7 @@ from boxd_mjx import checkpoint as checkpoint_lib
 from boxd_mjx import config as config_lib
 from boxd_mjx import evaluation
 from boxd_mjx import metrics as metrics_lib
+from boxd_mjx import policy as policy_lib
 from boxd_mjx import sharding as sharding_lib
 from boxd_mjx.config import TrainConfig
 from boxd_mjx.sharding import REPLICATED, SEEDS
@@ -564,7 +565,7 @@ def make_train(
                 seeds=seed_state,
                 step=jnp.zeros((), jnp.int32),
                 warmup=jnp.asarray(config.warmup, jnp.int32),
-                total_steps=jnp.asarray(config.steps, jnp.int32),
+                total_steps=jnp.asarray(config.schedule_horizon, jnp.int32),
             )
 
     def chunk_fn(state: TrainState, num_steps: jax.Array) -> tuple[TrainState, ChunkStats]:
@@ -719,6 +720,9 @@ def prepare_run_dir(config: TrainConfig) -> tuple[str, TrainConfig, bool]:
         # "auto" on resume means what the run chose when it started, on whichever machine that was.
         config = config.replace(**{name: getattr(saved, name) for name in config_lib.AUTO_FIELDS
                                    if getattr(config, name) == "auto"})
+        # Likewise an (n, k) left to the preset is the one the run's preset gave.
+        config = config.replace(**{name: getattr(saved, name) for name in ("boxd_n", "boxd_k")
+                                   if getattr(config, name) is None})
         mismatches = checkpoint_lib.config_mismatches(saved.identity(), config.identity())
         if mismatches:
             raise config_lib.ConfigError(
@@ -795,6 +799,11 @@ def run(
     if autos:
         where = "of this run" if resuming else f"for {len(config.seed_list)} seeds on {jax.default_backend()}"
         log(f"auto settings {where}: " + ", ".join(autos))
+    if config.algo.startswith("boxd-") and not resuming and None in (requested.boxd_n, requested.boxd_k):
+        log(f"BOXD n = {config.boxd_n}, k = {config.boxd_k} (--preset {config.preset}, given flags kept)")
+        if requested.boxd_fuse == "auto" and jax.default_backend() != "cpu" and not config_lib.fusable(config):
+            log(f"BOXD unfused: n = {config.boxd_n} differs from the base's {config_lib.base_critics(config)} "
+                "critics, so the two learners cannot be stacked")
     if program is None:
         program = (build or make_train)(config)
     seeds = list(program.seeds)
@@ -837,7 +846,8 @@ def run(
     else:
         state, start_step = program.init(program.seed_array()), 0
         # A program may serve configs that differ only in these two leaves (see TrainState).
-        state = state.replace(warmup=program.steps_array(config.warmup), total_steps=program.steps_array(config.steps))
+        state = state.replace(warmup=program.steps_array(config.warmup),
+                              total_steps=program.steps_array(config.schedule_horizon))
     failed: dict[str, dict] = dict(previous.get("failed", {}))
     train_s = float(previous.get("train_s", 0.0))
     last_checkpoint = start_step
@@ -942,6 +952,10 @@ def run(
             returns = program.host_seeds(evaluate(state)).mean(axis=1)
             pace.eval_s = time.perf_counter() - tick
             aggregate = logger.log_eval(step, seeds, returns)
+            actors = program.host_seeds(policy_lib.actors_of(state.seeds.learner, program.learner.dual))
+            policy_lib.export(run_dir, actors, task=config.task, algo=config.algo, seeds=seeds, step=step,
+                              obs_size=program.obs_size, action_size=program.action_size,
+                              hidden_sizes=config.hidden_sizes)
             last_iqm = aggregate["iqm"]
             means["failed_step"] = failed_step
             logger.log_train(step, seeds, means, {"charts/seed_steps_per_s": seed_steps_per_s})

@@ -19,7 +19,8 @@ def test_defaults_are_the_documented_run():
     assert cfg.seed_list == list(range(10))
     assert (cfg.warmup, cfg.buffer_size, cfg.batch_size, cfg.hidden_sizes) == (10_000, 1_000_000, 256, (256, 256))
     assert (cfg.lr, cfg.gamma, cfg.tau, cfg.eval_every, cfg.eval_episodes) == (3e-4, 0.99, 0.005, 10_000, 20)
-    assert (cfg.boxd_n, cfg.boxd_k, cfg.dropout, cfg.schedule) == (2, 2, 0.001, "step")
+    assert (cfg.preset, cfg.boxd_n, cfg.boxd_k, cfg.dropout, cfg.schedule) == ("default", None, None, 0.001, "step")
+    assert C.boxd_nk(cfg) == (2, 2) and cfg.schedule_horizon == cfg.steps
     assert cfg.matmul_precision == "highest"
     assert (cfg.backend, cfg.gating, cfg.boxd_fuse, cfg.overlap) == ("auto", "auto", "auto", False)
     C.validate(cfg)
@@ -158,3 +159,26 @@ def test_library_imports_without_tyro():
     code = "import sys; sys.modules['tyro'] = None; import boxd_mjx.trainer, boxd_mjx.config; print('ok')"
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr
+
+
+def test_paper_preset_sets_table_2_and_given_flags_win():
+    """The paper's Table 2 (Appendix C): (n, k) per task and base; n = k = 2 elsewhere."""
+    paper = lambda *args: C.resolve(train.parse_args(["--preset", "paper", *args]), platform="gpu")
+    table = {
+        ("hopper-hop", "boxd-td3"): (10, 2), ("hopper-hop", "boxd-sac"): (10, 2), ("hopper-hop", "boxd-redq"): (2, 2),
+        ("quadruped-run", "boxd-td3"): (2, 10), ("quadruped-run", "boxd-sac"): (2, 3),
+        ("humanoid-run", "boxd-td3"): (2, 2), ("humanoid-run", "boxd-sac"): (2, 3),
+        ("humanoid-stand", "boxd-td3"): (2, 4), ("humanoid-walk", "boxd-sac"): (2, 4),
+        ("quadruped-walk", "boxd-sac"): (2, 3), ("cheetah-run", "boxd-td3"): (2, 2), ("walker-run", "boxd-sac"): (2, 2),
+    }
+    for (task, algo), nk in table.items():
+        cfg = paper("--task", task, "--algo", algo)
+        assert (cfg.boxd_n, cfg.boxd_k) == nk, (task, algo)
+    # n = 10 cannot stack with TD3's 2 critics: auto falls back to unfused on a GPU
+    assert paper("--task", "hopper-hop", "--algo", "boxd-td3").boxd_fuse == "off"
+    assert paper("--task", "cheetah-run", "--algo", "boxd-td3").boxd_fuse == "on"
+    given = paper("--task", "hopper-hop", "--algo", "boxd-td3", "--boxd-n", "3")
+    assert (given.boxd_n, given.boxd_k) == (3, 2)
+    assert C.resolve(train.parse_args(["--task", "hopper-hop"])).boxd_n == 2  # the default preset
+    with pytest.raises(C.ConfigError, match="--preset 'tuned': not one of: default, paper"):
+        C.validate(train.parse_args(["--preset", "tuned"]))

@@ -358,7 +358,7 @@ def test_configs_written_before_fuse_took_auto_still_load():
 
     old = config_lib.TrainConfig().to_dict() | {"boxd_fuse": False}
     assert config_lib.TrainConfig.from_dict(old).boxd_fuse == "off"
-    assert config_lib.upgrade({"boxd_fuse": True, "steps": 5}) == {"boxd_fuse": "on", "steps": 5}
+    assert config_lib.upgrade({"boxd_fuse": True, "steps": 5}) == {"boxd_fuse": "on", "steps": 5, "schedule_steps": None, "preset": "default"}
 
 
 def test_checkpoints_keep_the_last_few(tmp_path):

@@ -96,7 +96,7 @@ def shared_program(config: TrainConfig, poison_after: int | None = None):
     import json
 
     identity = config.identity()
-    for name in ("steps", "warmup", "checkpoint_every", "keep_checkpoints", "nonfinite"):  # leaves or host-side
+    for name in ("steps", "schedule_steps", "warmup", "checkpoint_every", "keep_checkpoints", "nonfinite"):  # leaves or host-side
         identity.pop(name)
     key = (json.dumps(identity, sort_keys=True), config.devices, poison_after)  # devices: not identity, but the mesh
     if key not in _PROGRAMS:

@@ -1,0 +1,80 @@
+#!/usr/bin/env bash
+# Learning runs on the GPU machine that outlive one device call: start them, poll them, collect them.
+#   bash benchmarks/gpu_curves.sh start     # launch RUNS (task:algo ...) one by one, STAGGER s apart, in new sessions
+#   bash benchmarks/gpu_curves.sh poll      # a short table of each run's step and last eval IQM, copied to $OUT
+#   bash benchmarks/gpu_curves.sh collect   # one tar.gz a run of its small files (no checkpoints) into $OUT
+#   bash benchmarks/gpu_curves.sh stop      # SIGINT every run (each keeps the files of its last evaluation)
+# Each run is `train.py --seeds SEEDS --steps STEPS --schedule-steps SCHEDULE --preset paper` under runs/gpu/<task>_<algo>.
+# A poller appends "unix_time run step" to runs/gpu/timeline.txt every 2 s (the step of each run's last
+# train.csv row), so the seed-steps/s of each run can be read against how many ran beside it.
+# From the project root, with .device/ filled by pack.sh (brax and tyro added), through the device tool:
+#   run(command="bash benchmarks/gpu_curves.sh start", carry=[".device"])
+set -u
+: "${OUT:=/tmp/gpu_curves_out}"
+ROOT=runs/gpu
+RUNS=${RUNS:-"cheetah-run:boxd-td3 cheetah-run:td3 hopper-hop:boxd-td3 hopper-hop:td3"}
+SEEDS=${SEEDS:-0-9}
+STEPS=${STEPS:-3000000}
+SCHEDULE=${SCHEDULE:-3000000}
+STAGGER=${STAGGER:-75}
+EXTRA=${EXTRA:-}
+mkdir -p "$OUT" "$ROOT"
+
+setup() {
+  if [ ! -d /tmp/site ]; then
+    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .device/*.whl \
+      || { echo "wheel install failed"; exit 1; }
+  fi
+  export PYTHONPATH=$PWD:/tmp/site MUJOCO_GL=disabled JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
+  export XLA_PYTHON_CLIENT_PREALLOCATE=false BOXD_HOST_THREADS=${BOXD_HOST_THREADS:-4} PYTHONUNBUFFERED=1
+}
+
+case "${1:-poll}" in
+  start)
+    setup
+    { nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; nproc; python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__)"; } > "$ROOT/machine.txt" 2>&1
+    cat "$ROOT/machine.txt"
+    setsid bash -c "while true; do for d in $ROOT/*/; do n=\$(basename \$d); s=\$(tail -n 1 \$d/train.csv 2>/dev/null | cut -d, -f1); echo \"\$(date +%s.%N) \$n \${s:-0}\"; done >> $ROOT/timeline.txt; sleep 2; done" >/dev/null 2>&1 < /dev/null &
+    setsid bash -c "
+      first=1
+      for spec in $RUNS; do
+        task=\${spec%%:*}; algo=\${spec##*:}; name=\${task}_\${algo}
+        [ \$first = 1 ] || sleep $STAGGER; first=0
+        echo \"\$(date +%s.%N) start \$name\" >> $ROOT/starts.txt
+        python3 train.py --task \$task --algo \$algo --seeds $SEEDS --steps $STEPS --schedule-steps $SCHEDULE --preset paper \
+          --checkpoint-every $STEPS --no-progress --out $ROOT --name \$name $EXTRA > $ROOT/\$name.log 2>&1 &
+      done
+      wait" >/dev/null 2>&1 < /dev/null &
+    sleep 5; cat "$ROOT"/*.log 2>/dev/null | tail -5
+    ;;
+  poll)
+    for d in "$ROOT"/*/; do
+      n=$(basename "$d")
+      python3 - "$d" "$n" <<'PY'
+import csv, sys, statistics
+d, n = sys.argv[1:3]
+try:
+    rows = list(csv.DictReader(open(d + "eval.csv")))
+except OSError:
+    print(f"{n:28s} no eval yet"); sys.exit()
+steps = sorted({int(r["step"]) for r in rows})
+last = [float(r["return"]) for r in rows if int(r["step"]) == steps[-1]] if steps else []
+q = sorted(last); k = len(q) // 4
+iqm = statistics.mean(q[k:len(q) - k]) if q else float("nan")
+print(f"{n:28s} step {steps[-1] if steps else 0:>8,} IQM {iqm:7.1f} evals {len(steps)}")
+PY
+    done | tee "$OUT/poll.txt"
+    tail -n 3 "$ROOT"/*.log > "$OUT/logs_tail.txt" 2>&1
+    ;;
+  collect)
+    for d in "$ROOT"/*/; do
+      n=$(basename "$d")
+      tar -czf "$OUT/$n.tar.gz" -C "$ROOT" --exclude checkpoints "$n" "$n.log"
+    done
+    tar -czf "$OUT/timeline.tar.gz" -C "$ROOT" timeline.txt starts.txt machine.txt
+    ls -la "$OUT"
+    ;;
+  stop)
+    pkill -INT -f "python3 train.py" ; sleep 20; pkill -f "date +%s.%N" ; pkill -9 -f "python3 train.py"; true
+    ;;
+esac

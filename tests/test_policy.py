@@ -1,0 +1,102 @@
+"""Policy export and load: the run's policy/ holds each seed's task (and explore) actor, and
+`policy.load(...).act` gives the very action the learner's deterministic act gives; and the
+schedule's horizon T (--schedule-steps) sets the explore share, not --steps."""
+import csv
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+import trainer_fakes as fakes
+from boxd_mjx import policy, trainer
+
+
+def _run(config):
+    return trainer.run(config, build=fakes.shared_program, log=lambda _: None)
+
+
+@pytest.mark.parametrize("overrides", [
+    {"algo": "td3"},
+    {"algo": "boxd-td3", "boxd_fuse": "off"},
+    {"algo": "boxd-td3", "boxd_fuse": "on", "dropout": 0.0},
+    {"algo": "sac"},
+])
+def test_exported_policy_acts_like_the_learner(tmp_path, overrides):
+    config = fakes.small_config(tmp_path, **overrides)
+    result = _run(config)
+    loaded = policy.load(result.run_dir)  # a run directory; its policy/ works as well
+    assert policy.load(os.path.join(result.run_dir, "policy")).seeds == loaded.seeds
+    assert (loaded.task, loaded.algo, loaded.seeds, loaded.step) == (config.task, config.algo, (0, 1, 2), config.steps)
+    assert loaded.has_explore == config.algo.startswith("boxd-")
+    host = result.host_state()
+    learner = result.program.learner
+    obs = np.random.default_rng(0).uniform(-1, 1, size=(5, loaded.obs_size)).astype(np.float32)
+    for i, seed in enumerate(loaded.seeds):
+        state = jax.tree_util.tree_map(lambda x: x[i], host.seeds.learner)
+        for explore in ([False, True] if loaded.has_explore else [False]):
+            expected = np.asarray(learner.act(state, obs, jax.random.PRNGKey(0), True, explore=explore))
+            got = loaded.act(obs, seed, explore=explore)
+            if config.boxd_fuse == "on":  # the fused act runs both actors as one vmapped matmul: rounding differs
+                np.testing.assert_allclose(got, expected, rtol=0, atol=1e-6)
+            else:
+                np.testing.assert_array_equal(got, expected)
+            assert np.all(np.abs(got) <= 1.0)
+        np.testing.assert_array_equal(loaded.act(obs[0], seed), loaded.act(obs[:1], seed)[0])
+    seeds_differ = not np.array_equal(loaded.act(obs, 0), loaded.act(obs, 1))
+    assert seeds_differ
+    size = sum(os.path.getsize(os.path.join(result.run_dir, "policy", f)) for f in os.listdir(os.path.join(result.run_dir, "policy")))
+    assert size < 100_000  # actors only: no critics, optimiser moments or replay buffer
+
+
+def test_policy_errors_are_clear(tmp_path):
+    config = fakes.small_config(tmp_path, steps=80)
+    result = _run(config)
+    loaded = policy.load(result.run_dir)
+    with pytest.raises(KeyError, match="seed 7 is not in this policy"):
+        loaded.act(np.zeros(loaded.obs_size), 7)
+    with pytest.raises(KeyError, match="no 'explore' actor"):
+        loaded.act(np.zeros(loaded.obs_size), 0, explore=True)
+    with pytest.raises(ValueError, match="obs of shape"):
+        loaded.act(np.zeros(loaded.obs_size + 1), 0)
+    with pytest.raises(policy.PolicyError, match="holds no policy"):
+        policy.load(str(tmp_path))
+    meta_path = os.path.join(result.run_dir, "policy", policy.META_FILE)
+    meta = json.load(open(meta_path))
+    json.dump(meta | {"seeds": [0, 1]}, open(meta_path, "w"))
+    with pytest.raises(policy.PolicyError, match="seed axes"):
+        policy.load(result.run_dir)
+
+
+def test_policy_follows_each_evaluation(tmp_path):
+    result = _run(fakes.small_config(tmp_path, steps=120))
+    assert policy.latest_step(result.run_dir) == 120
+    stopped = trainer.run(fakes.small_config(tmp_path, name="stopped", steps=120), build=fakes.shared_program,
+                          log=lambda _: None, stop_at_step=80)
+    assert policy.latest_step(stopped.run_dir) == 80  # the policy of the last evaluation, as a kill there leaves it
+
+
+def _explore_shares(run_dir):
+    by_step = {}
+    with open(os.path.join(run_dir, "train.csv")) as f:
+        for row in csv.DictReader(f):
+            by_step.setdefault(int(row["step"]), []).append(float(row["charts/explore_share"]))
+    # the warm-up chunk acts uniformly at random: its share is NaN
+    return {step: float(np.mean(v)) for step, v in sorted(by_step.items()) if not np.isnan(np.mean(v))}
+
+
+def test_explore_share_follows_the_schedule_horizon_not_the_run_length(tmp_path):
+    """Eq. 9 with T: P(explore at t) = 1 - floor(10 t / T) / 10. Steps 40-79 and 80-119 of a
+    120-step run are deciles 1 and 2 of T = 400 (P = 0.9, 0.8), decile 0 of T = 1200 (P = 1), and
+    deciles 3-6 and 6-9 of T = steps = 120."""
+    shares = {}
+    for name, schedule_steps in (("t400", 400), ("t1200", 1200), ("t120", None)):
+        config = fakes.small_config(tmp_path, algo="boxd-td3", steps=120, name=name, schedule_steps=schedule_steps)
+        shares[name] = _explore_shares(_run(config).run_dir)
+        assert json.load(open(os.path.join(tmp_path, name, "config.json")))["schedule_steps"] == schedule_steps
+    assert shares["t1200"] == {80: 1.0, 120: 1.0}
+    assert abs(shares["t400"][80] - 0.9) < 0.1 and abs(shares["t400"][120] - 0.8) < 0.1, shares["t400"]
+    for end, expected in ((80, np.mean([1 - np.floor(10 * t / 120) / 10 for t in range(40, 80)])),
+                          (120, np.mean([1 - np.floor(10 * t / 120) / 10 for t in range(80, 120)]))):
+        assert abs(shares["t120"][end] - expected) < 0.12, (shares["t120"], expected)
