@@ -81,6 +81,76 @@ def optimal_q() -> np.ndarray:
     return q
 
 
+def expected_fixed_point(random_action: float = RANDOM_ACTION, tol: float = 1e-13) -> dict:
+    """Where the learner's expected updates vanish: the long-run plateau of every rule.
+
+    The learner acts with the behaviour policy b(.|s) = (1 - eps) pi(.|s) + eps / 2, where eps is
+    `random_action`. Its expected updates, given that it is in s, are:
+    - critic: Q(s, a) moves by alpha * b(a|s) * (r + gamma * E_{a'~pi} Q(s', a') - Q(s, a)). This is
+      zero when Q = Q^pi, the value of the softmax policy pi (not of b). b only decides how often
+      each (s, a) is updated.
+    - actor (Eq. 11): theta(s, a1) moves by alpha * [b(a1|s) pi(a0|s) Q(s, a1) - b(a0|s) pi(a1|s) Q(s, a0)],
+      and theta(s, a0) by the negative of that.
+    With p = pi(a0|s), the actor's bracket is -(eps / 2) Q(s, a0) at p = 0 and +(eps / 2) Q(s, a1) at
+    p = 1. Every Q^pi of this MDP is positive while pi gives both actions some probability, and the
+    bracket is quadratic in p, so for a given Q each state has exactly one root p in (0, 1). We
+    alternate: Q = Q^pi by a linear solve, then each state's root by bisection, until pi stops
+    changing. At that point both tables hold Q^pi, so their spread is 0 and UCB equals their mean.
+    The point is therefore the same for `sarsa`, `ucb` and `annealed` (whose w ends at 0).
+
+    It differs from Q* for two reasons:
+    1. The policy does not become greedy. Eq. 11 has no baseline, so every update pushes up the
+       logit of the action taken, by alpha * (1 - pi(a|s)) * Q(s, a) > 0. Under pi alone, these
+       pushes average to pi(a0|s) pi(a1|s) (Q(s, a1) - Q(s, a0)), which favours the better action,
+       so pi would go greedy. But the random actions take the worse action at least eps / 2 of the
+       time, whatever pi is. Their pushes are not reweighted by pi / b, so the worse action's logit
+       keeps being pushed up until the two balance. With eps = 0.1 the balance is at
+       pi(a0|s1) = 0.150, pi(a0|s2) = 0.137 and pi(a0|s0) = 0.008. A baseline (using
+       Q(s, a) - V(s) in Eq. 11) or an importance weight pi / b would each remove the interior
+       root, and so would eps = 0.
+    2. The critic's target is an expectation over pi, not a max. So Q is Q^pi of that non-greedy
+       policy: Q(s0, a1) = 7.569 rather than 8.1, and Q(s0, a0) = 1.
+
+    Returns {"pi": [3, 2] pi(.|s) for s0, s1, s2; "behaviour": [3, 2] b(.|s); "q": [5, 2] Q^pi
+    (terminal rows 0)}.
+    """
+    next_state = np.asarray(NEXT_STATE)
+    reward = np.asarray(REWARD_ON_REACHING)
+    n = len(NEXT_STATE)
+    keep, share = 1.0 - random_action, random_action / NUM_ACTIONS
+
+    def q_of(pi):
+        # V = r_pi + gamma * P_pi V over the non-terminal states; terminal values are 0.
+        a_mat, r_pi = np.eye(n), np.zeros(n)
+        for s in range(n):
+            for a in range(NUM_ACTIONS):
+                s_next = next_state[s, a]
+                r_pi[s] += pi[s, a] * reward[s_next]
+                if s_next < n:
+                    a_mat[s, s_next] -= GAMMA * pi[s, a]
+        v = np.zeros(NUM_STATES)
+        v[:n] = np.linalg.solve(a_mat, r_pi)
+        return reward[next_state] + GAMMA * v[next_state]  # [3, 2]
+
+    p = np.full(n, 0.5)  # pi(a0 | s)
+    for _ in range(1_000):
+        q = q_of(np.stack([p, 1.0 - p], axis=1))
+        lo, hi = np.zeros(n), np.ones(n)
+        for _ in range(100):  # bisection on the actor's bracket, which rises from < 0 to > 0 in p
+            mid = (lo + hi) / 2
+            bracket = (keep * (1 - mid) + share) * mid * q[:, 1] - (keep * mid + share) * (1 - mid) * q[:, 0]
+            hi, lo = np.where(bracket > 0, mid, hi), np.where(bracket > 0, lo, mid)
+        new_p = (lo + hi) / 2
+        done = np.max(np.abs(new_p - p)) < tol
+        p = new_p
+        if done:
+            break
+    pi = np.stack([p, 1.0 - p], axis=1)
+    q = np.zeros((NUM_STATES, NUM_ACTIONS))
+    q[:n] = q_of(pi)
+    return {"pi": pi, "behaviour": keep * pi + share, "q": q}
+
+
 def ucb(q: jax.Array, coef: float = UCB_COEF) -> jax.Array:
     """Mean plus `coef` times the standard deviation of the tables (axis 0)."""
     return q.mean(axis=0) + coef * q.std(axis=0)

@@ -1,5 +1,6 @@
 """The toy experiment (boxd_mjx/toy.py, SPEC §4): its MDP, one update of each rule on hand-computed
-values, and the paper's qualitative finding on 20 runs."""
+values, the paper's qualitative finding on 20 runs, and the long-run plateau as the fixed point of
+the expected updates."""
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -75,3 +76,70 @@ def test_cli_writes_json_and_figure(tmp_path):
 
     result = json.loads((tmp_path / "toy.json").read_text())
     assert result["steps"] == [500, 1000, 1500, 2000] and set(result["rules"]) == set(toy.RULES)
+
+
+def test_the_expected_fixed_point_is_not_greedy_and_is_not_q_star():
+    """The stationary point of the expected updates (toy.expected_fixed_point): pi keeps a0 at 15 %
+    in s1 and 14 % in s2, and Q(s0, a1) = 7.569 instead of 8.1. Without the random actions it is Q*."""
+    fp = toy.expected_fixed_point()
+    pi, b, q = fp["pi"], fp["behaviour"], fp["q"]
+    np.testing.assert_allclose(pi[:, 0], [0.00794, 0.15009, 0.13678], atol=1e-5)  # pi(a0 | s0, s1, s2)
+    np.testing.assert_allclose(q[0], [1.0, 7.56925], atol=1e-5)
+    np.testing.assert_allclose(b, 0.9 * pi + 0.05)
+    # The critic's fixed point: Q = r + gamma * E_pi Q(s', .), with 0 beyond a terminal.
+    v = np.r_[(pi * q[:3]).sum(axis=1), 0.0, 0.0]
+    next_state, reward = np.asarray(toy.NEXT_STATE), np.asarray(toy.REWARD_ON_REACHING)
+    np.testing.assert_allclose(q[:3], reward[next_state] + toy.GAMMA * v[next_state], atol=1e-10)
+    # The actor's: sum_a b(a|s) (onehot(a) - pi(.|s)) Q(s, a) = 0 in every state.
+    drift = np.einsum("sa,sac->sc", b * q[:3], np.eye(2)[None] - pi[:, None])
+    np.testing.assert_allclose(drift, 0.0, atol=1e-10)
+    # The uncorrected random actions are what keeps a0 alive: with none, the point is greedy and Q = Q*.
+    greedy = toy.expected_fixed_point(random_action=0.0)
+    np.testing.assert_allclose(greedy["q"], toy.optimal_q(), atol=1e-9)
+    np.testing.assert_allclose(greedy["pi"][:, 1], 1.0, atol=1e-9)
+
+
+def test_the_code_s_expected_update_vanishes_at_the_fixed_point():
+    """toy.update itself, averaged over the behaviour policy's actions, leaves the fixed point where
+    it is, for every rule (identical tables make UCB their mean). At a greedier policy in s1 it pushes
+    pi(a0|s1) back up: Eq. 11 without a baseline feeds the random a0's positive Q into its logit."""
+    fp = toy.expected_fixed_point()
+    b = jnp.asarray(fp["behaviour"], jnp.float32)
+    q = jnp.broadcast_to(jnp.asarray(fp["q"], jnp.float32), (2, 5, 2))
+    theta = jnp.zeros((5, 2)).at[:3].set(jnp.log(jnp.asarray(fp["pi"], jnp.float32)))
+
+    def expected_step(rule, theta, s):
+        dq, dtheta = jnp.zeros_like(q), jnp.zeros_like(theta)
+        for a in range(2):
+            new_q, new_theta = toy.update(rule, q, theta, s, a, toy.NEXT_STATE[s][a], w=0.5, step_size=1.0)
+            dq, dtheta = dq + b[s, a] * (new_q - q), dtheta + b[s, a] * (new_theta - theta)
+        return dq, dtheta
+
+    for rule in toy.RULES:
+        for s in range(3):
+            dq, dtheta = expected_step(rule, theta, s)
+            np.testing.assert_allclose(dq, 0.0, atol=2e-5)
+            np.testing.assert_allclose(dtheta, 0.0, atol=2e-5)
+    greedier = theta.at[1].set(jnp.log(jnp.array([0.02, 0.98])))  # pi(a0|s1) = 2 %, as near 100k steps
+    _, dtheta = expected_step("sarsa", greedier, 1)
+    assert dtheta[1, 0] > 0.05 and dtheta[1, 1] < -0.05
+
+
+def test_the_fixed_point_is_the_recorded_plateau():
+    """docs/toy/toy.json (20 runs of 300k steps, every rule) ends at the fixed point's Q(s0, a1) and
+    pi(a1|s0), after a peak near 100k steps.
+    Tolerances: for Q(s0, a1), 0.015. At 300k the runs' std is 0.021, so the 20-run mean has a
+    standard error of 0.005, and the expected dynamics, integrated from zero tables, are still 0.002
+    above the fixed point; the recorded gap is 0.004. For pi(a1|s0), 0.003. The runs' std is 0.0004
+    and the expected dynamics are 0.0006 short; the recorded gap is 0.0007."""
+    import json
+    import pathlib
+
+    recorded = json.loads((pathlib.Path(__file__).parents[1] / "docs" / "toy" / "toy.json").read_text())
+    assert recorded["steps"][-1] == 300_000 and recorded["runs"] == 20
+    fp = toy.expected_fixed_point()
+    for rule in toy.RULES:
+        curves = recorded["rules"][rule]
+        assert curves["q_s0"]["mean"][-1][1] == pytest.approx(fp["q"][0, 1], abs=0.015)
+        assert curves["pi_s0_a1"]["mean"][-1] == pytest.approx(fp["pi"][0, 1], abs=0.003)
+        assert max(q1 for _, q1 in curves["q_s0"]["mean"]) > fp["q"][0, 1] + 0.2  # the peak near 100k
