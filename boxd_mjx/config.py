@@ -12,6 +12,7 @@ the library works without the CLI; the task and algorithm lists are read from `e
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import re
@@ -317,11 +318,12 @@ MAX_SEED = 2**31 - 1
 MAX_BUFFER = 2**31 - 1
 
 
-def parse_seeds(text: str) -> list[int]:
-    """'0-9' -> [0..9]; '0,3,7' -> [0, 3, 7]; '0-2,5' -> [0, 1, 2, 5]. Raises ConfigError."""
-    if not isinstance(text, str) or not text.strip():
-        raise ConfigError(f"--seeds {text!r}: empty; give a range like '0-9' or a list like '0,3,7'")
-    seeds: list[int] = []
+MAX_SEEDS = 100_000  # more seeds than any one program can hold; the memory checks refuse far fewer
+
+
+@functools.lru_cache(maxsize=64)
+def _parse_seeds(text: str) -> tuple[int, ...]:
+    parts = []
     for part in text.split(","):
         match = _SEED_PART.match(part)
         if not match:
@@ -332,13 +334,28 @@ def parse_seeds(text: str) -> list[int]:
         last = int(match.group(2)) if match.group(2) is not None else first
         if last < first:
             raise ConfigError(f"--seeds {text!r}: range {part.strip()!r} runs backwards; write {last}-{first}")
-        seeds.extend(range(first, last + 1))
-    duplicates = sorted({s for s in seeds if seeds.count(s) > 1})
-    if duplicates:
-        raise ConfigError(f"--seeds {text!r}: seeds {duplicates} appear more than once")
-    if max(seeds) > MAX_SEED:
-        raise ConfigError(f"--seeds {text!r}: seeds must be at most {MAX_SEED}")
-    return seeds
+        if last > MAX_SEED:
+            raise ConfigError(f"--seeds {text!r}: seeds must be at most {MAX_SEED}")
+        parts.append((first, last))
+    count = sum(last - first + 1 for first, last in parts)  # before any list is built
+    if count > MAX_SEEDS:
+        raise ConfigError(f"--seeds {text!r}: {count:,} seeds; at most {MAX_SEEDS:,} can train in one run")
+    seeds = [s for first, last in parts for s in range(first, last + 1)]
+    if len(set(seeds)) != len(seeds):
+        seen, duplicates = set(), set()
+        for s in seeds:
+            (duplicates if s in seen else seen).add(s)
+        raise ConfigError(f"--seeds {text!r}: seeds {sorted(duplicates)} appear more than once")
+    return tuple(seeds)
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'0-9' -> [0..9]; '0,3,7' -> [0, 3, 7]; '0-2,5' -> [0, 1, 2, 5]. Raises ConfigError.
+
+    Linear in the seed count, and bounded: the count is checked before the list is built."""
+    if not isinstance(text, str) or not text.strip():
+        raise ConfigError(f"--seeds {text!r}: empty; give a range like '0-9' or a list like '0,3,7'")
+    return list(_parse_seeds(text))
 
 
 class Registries:

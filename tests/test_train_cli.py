@@ -182,3 +182,17 @@ def test_paper_preset_sets_table_2_and_given_flags_win():
     assert C.resolve(train.parse_args(["--task", "hopper-hop"])).boxd_n == 2  # the default preset
     with pytest.raises(C.ConfigError, match="--preset 'tuned': not one of: default, paper"):
         C.validate(train.parse_args(["--preset", "tuned"]))
+
+
+def test_seed_parsing_is_linear_and_bounded():
+    import time
+
+    start = time.perf_counter()
+    assert C.parse_seeds("0-99999") == list(range(100_000))
+    assert time.perf_counter() - start < 2.0  # was quadratic: 0-100000 hung
+    with pytest.raises(C.ConfigError, match="100,001 seeds; at most 100,000"):
+        C.parse_seeds("0-100000")
+    with pytest.raises(C.ConfigError, match="at most 2147483647"):
+        C.parse_seeds("0-2147483648")  # refused before billions of integers are built
+    with pytest.raises(C.ConfigError, match=r"seeds \[2, 3\] appear more than once"):
+        C.parse_seeds("0-3,2-3")
