@@ -1,0 +1,188 @@
+"""Renders one dm_control episode of an exported policy to a video (MP4, or GIF as a fallback).
+
+    python -m boxd_mjx.render RUN_DIR_OR_POLICY --seed S [--out video.mp4] [--episode-seed R]
+        [--steps 1000] [--width 480 --height 360] [--camera 0] [--fps 30] [--frame-every N] [--gif] [--explore]
+
+    from boxd_mjx.render import render_episode
+    info = render_episode("runs/cheetah-run_td3_.../", seed=0, out="cheetah.mp4")
+    info["paths"], info["return"], info["frames"]
+
+Seed S's deterministic task actor (`--explore`: BOXD's explore actor) plays the dm_control env that
+`boxd_mjx.evaluate` plays; by default its episode 0 (`--episode-seed` = S * 1000), so the printed
+return is that episode's return there. Frames come from dm_control's `physics.render`: one of the
+initial state, then one every `--frame-every` control steps, i.e. 1 + steps // frame_every frames.
+The default frame_every is round(1 / (fps * control timestep)), about real time: 3 at 30 fps for
+cheetah-run (0.01 s steps, so 1000 steps = 10 s of sim time make an 11 s video at 0.9x speed).
+
+An MP4 needs `imageio` and `imageio-ffmpeg`; without them (or for an --out ending in .gif, or with
+--gif as well) a GIF is written with Pillow. The GL backend is MuJoCo's `MUJOCO_GL`: a value of
+egl, osmesa or glfw is used as given; unset (or "disabled", the default other boxd_mjx modules set
+in processes that never render) means the first of egl, osmesa whose library loads. dm_control fixes
+the backend when first imported, so the choice is made before that; a backend that loads but cannot
+render fails at the first frame. Either failure is a RenderError naming what was tried (CLI: exit 2).
+"""
+from __future__ import annotations
+
+import argparse
+import ctypes
+import os
+import sys
+from typing import Optional
+
+import numpy as np
+
+from boxd_mjx import policy as policy_lib
+
+BACKENDS = {  # MUJOCO_GL value -> (shared libraries it loads, what to install when they are missing)
+    "egl": (("libEGL.so.1", "libEGL.so"), "apt-get install libegl1 (plus the NVIDIA driver, or Mesa's libegl-mesa0 on a CPU)"),
+    "osmesa": (("libOSMesa.so.8", "libOSMesa.so.6", "libOSMesa.so"), "apt-get install libosmesa6"),
+}
+AUTO = (None, "", "off", "disable", "disabled", "false", "0")  # MUJOCO_GL values that let us choose
+
+
+class RenderError(RuntimeError):
+    """No GL backend works, or the arguments cannot be rendered."""
+
+
+def _loadable(names: tuple[str, ...]) -> bool:
+    for name in names:
+        try:
+            ctypes.CDLL(name)
+            return True
+        except OSError:
+            pass
+    return False
+
+
+def choose_backend() -> str:
+    """Sets MUJOCO_GL to a backend that can work (see the module docstring) and returns it."""
+    hint = "; ".join(f"{b}: {install}" for b, (_, install) in BACKENDS.items())
+    loaded = sys.modules.get("dm_control._render")
+    if loaded is not None:  # dm_control already chose; it cannot be changed in this process
+        if loaded.BACKEND in AUTO:
+            raise RenderError(f"dm_control was imported in this process with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
+                              "(no rendering); render in a fresh process, e.g. python -m boxd_mjx.render")
+        return loaded.BACKEND
+    wanted = os.environ.get("MUJOCO_GL")
+    if wanted not in AUTO:
+        return wanted  # the user's choice; a failure shows at the first frame
+    for backend, (libraries, _) in BACKENDS.items():
+        if _loadable(libraries):
+            os.environ["MUJOCO_GL"] = backend
+            return backend
+    raise RenderError(f"no GL backend for MuJoCo: tried MUJOCO_GL={' and '.join(BACKENDS)}, whose libraries are "
+                      f"missing. Install one ({hint}) or set MUJOCO_GL yourself")
+
+
+def write_video(frames: list, out: str, fps: int, gif: bool = False) -> list[str]:
+    """Writes `out` as MP4 (imageio-ffmpeg) or GIF; GIF as well with `gif`, or instead when no MP4
+    writer is installed. Returns the paths written."""
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    stem, ext = os.path.splitext(out)
+    paths = []
+    if ext.lower() != ".gif":
+        try:
+            import imageio.v2 as imageio
+            import imageio_ffmpeg  # noqa: F401  (imageio's ffmpeg plugin)
+        except ImportError:
+            print("imageio/imageio-ffmpeg not installed: writing a GIF instead of the MP4", file=sys.stderr)
+            gif = True
+        else:
+            imageio.mimwrite(out, frames, format="FFMPEG", fps=fps, macro_block_size=2)  # yuv420p: even sizes
+            paths.append(out)
+    if ext.lower() == ".gif" or gif:
+        from PIL import Image
+
+        images = [Image.fromarray(frame) for frame in frames]
+        path = stem + ".gif"
+        images[0].save(path, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
+        paths.append(path)
+    return paths
+
+
+def render_episode(path: str, seed: int, out: Optional[str] = None, episode_seed: Optional[int] = None,
+                   steps: int = 1000, width: int = 480, height: int = 360, camera: int | str = 0, fps: int = 30,
+                   frame_every: Optional[int] = None, explore: bool = False, gif: bool = False) -> dict:
+    """Plays and renders one episode (see the module docstring); `out` defaults to
+    RUN_DIR/render_seed{seed}.mp4. Returns the paths written, the return, the frame count and more."""
+    policy = policy_lib.load(path)
+    if seed not in policy.seeds:
+        raise RenderError(f"seed {seed} is not in this policy; its seeds are {list(policy.seeds)}")
+    if explore and not policy.has_explore:
+        raise RenderError(f"this {policy.algo} policy has no explore actor (only BOXD policies do)")
+    if steps < 0 or fps < 1 or (frame_every is not None and frame_every < 1):
+        raise RenderError("steps must be >= 0, fps and frame_every >= 1")
+    run_dir = os.path.dirname(os.path.abspath(policy_lib.policy_dir(path)))
+    out = out or os.path.join(run_dir, f"render_seed{seed}.mp4")
+    camera = int(camera) if str(camera).lstrip("-").isdigit() else camera
+    backend = choose_backend()  # before dm_control is imported, here or below
+    from boxd_mjx.evaluate import dm_control_random
+    from envs.parity import flat_dm_observation, load_dm_control
+
+    episode_seed = dm_control_random(seed, 0) if episode_seed is None else episode_seed
+    try:  # dm_control opens the backend at import (EGL: its display) and the context at the first frame
+        from dm_control import suite  # noqa: F401
+
+        env = load_dm_control(policy.task, episode_seed)
+        ts = env.reset()
+        buffer = env.physics.model.vis.global_  # dm_control renders into the model's offscreen buffer
+        if width > buffer.offwidth or height > buffer.offheight:
+            raise RenderError(f"{width}x{height} exceeds {policy.task}'s offscreen buffer, "
+                              f"{buffer.offwidth}x{buffer.offheight}")
+        if isinstance(camera, int) and not -1 <= camera < env.physics.model.ncam:
+            raise RenderError(f"camera {camera}: {policy.task} has cameras -1 (free) to {env.physics.model.ncam - 1}")
+        frames = [env.physics.render(height, width, camera_id=camera)]
+    except RenderError:
+        raise
+    except Exception as error:
+        raise RenderError(f"rendering with MUJOCO_GL={backend} failed: {type(error).__name__}: {str(error).rstrip('.')}. "
+                          f"Set MUJOCO_GL to another backend (egl, osmesa) or install one: "
+                          + "; ".join(install for _, install in BACKENDS.values())) from error
+    frame_every = frame_every or max(1, round(1 / (fps * env.control_timestep())))
+    spec = env.action_spec()
+    low, high = np.asarray(spec.minimum, np.float64), np.asarray(spec.maximum, np.float64)
+    total, played = 0.0, 0
+    while played < steps and not ts.last():
+        action = policy.act(flat_dm_observation(ts.observation), seed, explore=explore)
+        ts = env.step(low + (action + 1.0) * 0.5 * (high - low))  # [-1, 1] -> the spec, as evaluate does
+        total, played = total + (ts.reward or 0.0), played + 1
+        if played % frame_every == 0:
+            frames.append(env.physics.render(height, width, camera_id=camera))
+    paths = write_video(frames, out, fps, gif=gif)
+    return {"paths": [os.path.abspath(p) for p in paths], "return": float(total), "frames": len(frames),
+            "steps": played, "task": policy.task, "seed": seed, "episode_seed": episode_seed,
+            "frame_every": frame_every, "fps": fps, "backend": backend,
+            "speed": frame_every * env.control_timestep() * fps}  # sim seconds per video second
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m boxd_mjx.render", description=__doc__.split("\n\n")[0])
+    parser.add_argument("path", help="a run directory or its policy/ directory")
+    parser.add_argument("--seed", type=int, required=True, help="the policy seed to play")
+    parser.add_argument("--out", default=None, help="video path, .mp4 or .gif (default RUN_DIR/render_seed{S}.mp4)")
+    parser.add_argument("--episode-seed", type=int, default=None, help="dm_control random (default S * 1000)")
+    parser.add_argument("--steps", type=int, default=1000, help="control steps at most (default 1000)")
+    parser.add_argument("--width", type=int, default=480)
+    parser.add_argument("--height", type=int, default=360)
+    parser.add_argument("--camera", default="0", help="camera id or name (default 0)")
+    parser.add_argument("--fps", type=int, default=30)
+    parser.add_argument("--frame-every", type=int, default=None, help="control steps per frame (default: about real time)")
+    parser.add_argument("--gif", action="store_true", help="write a GIF next to the MP4 as well")
+    parser.add_argument("--explore", action="store_true", help="play BOXD's explore actor instead of the task actor")
+    args = parser.parse_args(argv)
+    try:
+        info = render_episode(args.path, args.seed, args.out, args.episode_seed, args.steps, args.width, args.height,
+                              args.camera, args.fps, args.frame_every, args.explore, args.gif)
+    except (policy_lib.PolicyError, RenderError, OSError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    for p in info["paths"]:
+        print(f"wrote {p}")
+    print(f"{info['task']} seed {info['seed']} (episode seed {info['episode_seed']}): return {info['return']:.1f} "
+          f"over {info['steps']} steps, {info['frames']} frames at {info['fps']} fps "
+          f"({info['speed']:.2f}x real time, MUJOCO_GL={info['backend']})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

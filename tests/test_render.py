@@ -1,0 +1,125 @@
+"""`boxd_mjx.render`: a policy's dm_control episode rendered to MP4/GIF, or a clear error without GL.
+
+The policy is exported straight from freshly initialised actors (no training). Rendering runs in a
+subprocess: the test session has set MUJOCO_GL=disabled (conftest.py), and dm_control fixes its
+backend at import. Which branch the CLI test checks comes from probing egl and osmesa with plain
+dm_control in subprocesses: frames and files where one renders, the exit-2 error where none does.
+"""
+import importlib.util
+import json
+import os
+import re
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from boxd_mjx import networks, policy, render
+
+TASK, OBS_SIZE, ACTION_SIZE = "cartpole-balance", 5, 1  # dm_control's position (3) + velocity (2); slider force
+HIDDEN = (16, 16)
+STEPS = 5
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+PROBE = """
+from dm_control import suite
+env = suite.load("cartpole", "balance", task_kwargs={"random": 0})
+env.reset()
+assert env.physics.render(24, 32, camera_id=0).shape == (24, 32, 3)
+"""
+
+
+def _env(**extra):
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    return {**env, "PYTHONPATH": REPO, **extra}
+
+
+@pytest.fixture(scope="module")
+def gl_backend():
+    """The first of egl, osmesa that renders here with plain dm_control, or None."""
+    for backend in render.BACKENDS:
+        probe = subprocess.run([sys.executable, "-c", PROBE], env=_env(MUJOCO_GL=backend),
+                               capture_output=True, timeout=120)
+        if probe.returncode == 0:
+            return backend
+    return None
+
+
+@pytest.fixture(scope="module")
+def policy_path(tmp_path_factory):
+    actor = networks.DeterministicActor(action_size=ACTION_SIZE, hidden_sizes=HIDDEN)
+    params = [actor.init(jax.random.PRNGKey(seed), jnp.zeros((1, OBS_SIZE))) for seed in (0, 1)]
+    stacked = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *params)
+    run_dir = str(tmp_path_factory.mktemp("run"))
+    policy.export(run_dir, {"task": stacked}, task=TASK, algo="td3", seeds=[0, 1], step=0,
+                  obs_size=OBS_SIZE, action_size=ACTION_SIZE, hidden_sizes=HIDDEN)
+    return run_dir
+
+
+def test_cli_renders_an_episode_or_explains_the_missing_backend(gl_backend, policy_path, tmp_path):
+    out = str(tmp_path / "video.mp4")
+    argv = [policy_path, "--seed", "1", "--steps", str(STEPS), "--frame-every", "1", "--gif",
+            "--width", "64", "--height", "48", "--fps", "10", "--out", out]
+    api = dict(path=policy_path, seed=1, out=str(tmp_path / "api.gif"), steps=STEPS, width=64, height=48,
+               frame_every=2)  # frames of steps 0, 2 and 4
+    # The CLI, then (if it rendered) the API in the same fresh process.
+    script = ("import json, sys; from boxd_mjx import render\n"
+              f"rc = render.main({argv!r})\n"
+              f"if rc == 0: print('INFO', json.dumps(render.render_episode(**{api!r})))\n"
+              "sys.exit(rc)\n")
+    done = subprocess.run([sys.executable, "-c", script], env=_env(), capture_output=True, text=True, timeout=300)
+    if gl_backend is None:
+        assert done.returncode == 2, done.stderr
+        assert "egl" in done.stderr and "osmesa" in done.stderr and "apt-get install" in done.stderr
+        return
+    assert done.returncode == 0, done.stderr
+    assert f"over {STEPS} steps, {STEPS + 1} frames" in done.stdout, done.stdout  # the initial state + every step
+    written = re.findall(r"^wrote (.+)$", done.stdout, re.M)
+    assert str(tmp_path / "video.gif") in written
+    mp4_writer = all(importlib.util.find_spec(name) for name in ("imageio", "imageio_ffmpeg"))
+    assert (out in written) == mp4_writer  # else the GIF is the fallback
+    for path in written:
+        assert os.path.getsize(path) > 0
+    from PIL import Image
+
+    with Image.open(tmp_path / "video.gif") as gif:
+        assert gif.size == (64, 48) and 1 <= gif.n_frames <= STEPS + 1  # Pillow merges identical frames
+    info = json.loads(done.stdout.split("INFO ", 1)[1])
+    assert info["frames"] == 3 and info["steps"] == STEPS and info["episode_seed"] == 1000
+    assert info["paths"] == [str(tmp_path / "api.gif")] and np.isfinite(info["return"]) and 0 <= info["return"] <= STEPS
+    printed = float(re.search(r"return (\S+) over", done.stdout).group(1))
+    assert printed == pytest.approx(info["return"], abs=0.05)  # the same episode, printed to 0.1
+
+
+def test_no_backend_is_a_clear_error(policy_path, monkeypatch, capsys):
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    monkeypatch.delitem(sys.modules, "dm_control._render", raising=False)  # as if dm_control were not imported yet
+    missing = {backend: (("libnothing-such.so",), hint) for backend, (_, hint) in render.BACKENDS.items()}
+    monkeypatch.setattr(render, "BACKENDS", missing)
+    with pytest.raises(render.RenderError, match="tried MUJOCO_GL=egl and osmesa"):
+        render.choose_backend()
+    assert render.main([policy_path, "--seed", "0"]) == 2
+    error = capsys.readouterr().err
+    assert "libosmesa6" in error and "libegl1" in error
+    assert "MUJOCO_GL" not in os.environ  # nothing was chosen
+
+
+def test_bad_arguments_exit_2_before_any_rendering(policy_path, tmp_path, capsys):
+    assert render.main([policy_path, "--seed", "7"]) == 2
+    assert "seeds are [0, 1]" in capsys.readouterr().err
+    assert render.main([policy_path, "--seed", "0", "--explore"]) == 2
+    assert "no explore actor" in capsys.readouterr().err
+    assert render.main([str(tmp_path / "nothing"), "--seed", "0"]) == 2
+
+
+def test_gif_fallback_keeps_every_frame(tmp_path):
+    frames = [np.full((8, 12, 3), 20 * i, np.uint8) for i in range(4)]  # distinct, so Pillow merges none
+    paths = render.write_video(frames, str(tmp_path / "clip.gif"), fps=10)
+    assert paths == [str(tmp_path / "clip.gif")]
+    from PIL import Image
+
+    with Image.open(paths[0]) as gif:
+        assert gif.n_frames == 4 and gif.size == (12, 8)
