@@ -69,6 +69,8 @@ def parse_args(argv: Optional[Sequence[str]] = None):
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    # Training renders nothing: without this, dm_control tries GLFW and warns that no display exists.
+    os.environ.setdefault("MUJOCO_GL", "disabled")
     from boxd_mjx import checkpoint, config, trainer
 
     cfg = parse_args(argv)

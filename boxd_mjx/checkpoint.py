@@ -68,7 +68,8 @@ class Checkpointer:
     # -- queries ---------------------------------------------------------------------------
     def steps(self) -> list[int]:
         """Completed checkpoints, oldest first (temporary, unfinished ones are never listed)."""
-        return sorted(self._manager.all_steps(read=True))
+        self._manager.reload()  # read from disk: another process (or a resume) may have written more
+        return sorted(self._manager.all_steps())
 
     def latest_step(self) -> int | None:
         steps = self.steps()

@@ -8,6 +8,14 @@
 See envs/README.md for model edits, solver settings and measured parity.
 """
 
+import contextlib as _contextlib
+import io as _io
+
+# mujoco-mjx prints "Failed to import warp" when its optional Warp backend is absent (we run MJX's
+# JAX backend): imported here first, so that line stays out of every command's output.
+with _contextlib.redirect_stdout(_io.StringIO()):
+    import mujoco.mjx  # noqa: F401
+
 from envs import base, rewards, wrappers
 from envs.base import DEFAULT_SOLVER, SOLVER_SETTINGS, DMCEnv, SolverSetting
 from envs.registry import (

@@ -38,9 +38,12 @@ def test_flags_parse_into_the_config():
 
 
 def test_help_lists_tasks_and_algorithms():
+    quiet_env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}  # as a user's shell has it
     out = subprocess.run([sys.executable, "train.py", "--help"], cwd=ROOT, capture_output=True, text=True,
-                         env={**os.environ, "COLUMNS": "200"}, timeout=300)
+                         env={**quiet_env, "COLUMNS": "200"}, timeout=300)
     assert out.returncode == 0, out.stderr
+    for noise in ("Failed to import warp", "GLFWError", "DISPLAY"):  # third-party import noise is silenced
+        assert noise not in out.stdout + out.stderr, noise
     text = " ".join(out.stdout.split())
     import envs
     from boxd_mjx import learners
