@@ -68,6 +68,12 @@ def parse_args(argv: Optional[Sequence[str]] = None):
     return tyro.cli(TrainConfig, args=argv, default=default, description=description)
 
 
+def every_seed_frozen(summary: dict) -> bool:
+    """True when every seed of a finished run went non-finite: nothing learned, so exit 3."""
+    failed = summary.get("failed_seeds") or {}
+    return bool(failed) and {str(s) for s in summary["seeds"]} <= set(failed)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     # Training renders nothing: without this, dm_control tries GLFW and warns that no display exists.
     os.environ.setdefault("MUJOCO_GL", "disabled")
@@ -89,6 +95,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except KeyboardInterrupt:
         print("\ninterrupted: resume from the last checkpoint with --resume RUN_DIR (printed above)", file=sys.stderr)
         return 130
+    if every_seed_frozen(result.summary):
+        print(f"error: every seed went non-finite and was frozen ({result.summary['failed_seeds']}); the run's "
+              f"outputs are in {os.path.abspath(result.run_dir)}", file=sys.stderr)
+        return 3
     final = result.summary["final"]
     iqm = "n/a" if final["iqm"] is None else f"{final['iqm']:.1f} +- {final['iqm_std']:.1f}"
     print(f"final eval IQM over {len(result.summary['seeds'])} seeds at step {final['step']:,}: {iqm}")

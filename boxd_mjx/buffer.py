@@ -234,8 +234,10 @@ def check_fits(
         per_slot = need / (num_seeds * capacity)
         max_capacity = int(fraction * available / (num_seeds * per_slot))
         max_seeds = int(fraction * available / (capacity * per_slot))
+        seeds_hint = (f" or run at most {max_seeds} seeds at once" if max_seeds >= 1
+                      else "; even one seed's buffer of this size does not fit")
         raise MemoryError(
             f"{report}: does not fit (limit {fraction:.0%} of free memory). "
-            f"Lower buffer_size to at most {max_capacity:,} or run at most {max_seeds} seeds at once."
+            f"Lower buffer_size to at most {max_capacity:,}{seeds_hint}."
         )
     return report

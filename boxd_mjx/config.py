@@ -445,6 +445,8 @@ def validate(config: TrainConfig, registries: Registries | None = None, check_le
     if config.buffer_size > MAX_BUFFER:
         fail("buffer_size", f"must be at most {MAX_BUFFER:,} (int32 slot indices)")
     integer("batch_size", 1)
+    if config.batch_size > config.buffer_size:
+        fail("batch_size", f"must be at most --buffer-size ({config.buffer_size:,}): a batch is drawn from the buffer")
     if not isinstance(config.hidden_sizes, tuple) or not config.hidden_sizes or not all(
         isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in config.hidden_sizes
     ):

@@ -741,7 +741,12 @@ def prepare_run_dir(config: TrainConfig) -> tuple[str, TrainConfig, bool]:
             f"--name {config.name!r}: {run_dir} already holds a run; use --resume {run_dir} to continue it, "
             "or choose another --name"
         )
-    os.makedirs(run_dir, exist_ok=True)
+    try:
+        os.makedirs(run_dir, exist_ok=True)
+        if not os.access(run_dir, os.W_OK):
+            raise PermissionError(f"{run_dir} is not writable")
+    except OSError as error:
+        raise config_lib.ConfigError(f"--out {config.out!r}: cannot create the run directory {run_dir} ({error})") from None
     metrics_lib.write_json(os.path.join(run_dir, metrics_lib.CONFIG_FILE), config.replace(resume=None).to_dict())
     return run_dir, config, False
 
@@ -967,7 +972,8 @@ def run(
                 raise NonFiniteError(
                     f"seeds {[seeds[i] for i in newly_failed]} went non-finite "
                     f"({', '.join(f'seed {seeds[i]} at step {int(failed_step[i]):,}' for i in newly_failed)}); "
-                    f"the last good checkpoint is step {checkpointer.latest_step()} in {checkpointer.directory}"
+                    + (f"the last good checkpoint is step {checkpointer.latest_step():,} in {checkpointer.directory}"
+                       if checkpointer.latest_step() is not None else "no checkpoint was written before it")
                 )
 
             # CHECKPOINT at the first chunk end past each multiple of checkpoint_every, and at the end

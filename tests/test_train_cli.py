@@ -199,3 +199,21 @@ def test_seed_parsing_is_linear_and_bounded():
         C.parse_seeds("0-2147483648")  # refused before billions of integers are built
     with pytest.raises(C.ConfigError, match=r"seeds \[2, 3\] appear more than once"):
         C.parse_seeds("0-3,2-3")
+
+
+def test_bad_out_and_batch_are_clear_errors(tmp_path, capsys):
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    small = ["--task", "cartpole-balance", "--algo", "td3", "--steps", "200", "--warmup", "100",
+             "--buffer-size", "1000", "--no-progress"]
+    assert train.main([*small, "--out", str(a_file)]) == 2
+    assert "--out" in capsys.readouterr().err
+    assert train.main([*small, "--batch-size", "2000"]) == 2
+    assert "--batch-size 2000: must be at most --buffer-size (1,000)" in capsys.readouterr().err
+
+
+def test_every_seed_frozen_is_exit_3():
+    summary = {"seeds": [0, 1], "failed_seeds": {"0": {"step": 5}, "1": {"step": 9}}}
+    assert train.every_seed_frozen(summary)
+    assert not train.every_seed_frozen({**summary, "failed_seeds": {"0": {"step": 5}}})
+    assert not train.every_seed_frozen({**summary, "failed_seeds": {}})
