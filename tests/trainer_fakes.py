@@ -110,6 +110,10 @@ class PoisonState:
     inner: object
     poison: jax.Array  # [] bool: this seed's updates turn non-finite once inner.step >= poison_after
 
+    @property
+    def actor(self):  # what the policy export reads
+        return self.inner.actor
+
 
 def poisoned(learner: Learner, poison_after: int) -> Learner:
     """`learner`, except that seeds whose state has `poison` set produce a NaN loss and NaN critic
