@@ -77,13 +77,13 @@ def every_seed_frozen(summary: dict) -> bool:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     # Training renders nothing: without this, dm_control tries GLFW and warns that no display exists.
     os.environ.setdefault("MUJOCO_GL", "disabled")
-    from boxd_mjx import checkpoint, config, trainer
+    from boxd_mjx import checkpoint, config, rundir, trainer
 
     cfg = parse_args(argv)
     try:
         config.validate(cfg)
         result = trainer.run(cfg)
-    except (config.ConfigError, checkpoint.CheckpointError) as error:
+    except (config.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     except MemoryError as error:

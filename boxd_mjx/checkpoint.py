@@ -17,12 +17,16 @@ the carry to the next chunk, so the arrays must be on disk before that chunk sta
 """
 from __future__ import annotations
 
+import hashlib
 import os
+import time
 from typing import Any, Callable, Mapping
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+
+from boxd_mjx import rundir
 
 # 2: host arrays, real seeds only, and SeedState.seed (1: device arrays, no seed integers).
 FORMAT_VERSION = 2
@@ -31,6 +35,18 @@ CHECKPOINT_DIR = "checkpoints"
 
 class CheckpointError(RuntimeError):
     """A checkpoint is missing, incomplete, or was written by a different config."""
+
+
+class CheckpointCorrupt(CheckpointError):
+    """A checkpoint's files are unreadable, or an array differs from the hash recorded at save."""
+
+
+def array_hash(x: Any) -> str:
+    """A content hash of an array's bytes (BLAKE2b, 16 bytes, hex), with its dtype and shape."""
+    x = np.ascontiguousarray(x)
+    digest = hashlib.blake2b(f"{x.dtype.str}{x.shape}".encode(), digest_size=16)
+    digest.update(memoryview(x).cast("B"))
+    return digest.hexdigest()
 
 
 def config_mismatches(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
@@ -55,6 +71,11 @@ class Checkpointer:
     def __init__(self, run_dir: str, identity: Mapping[str, Any], keep: int = 3, create: bool = True,
                  upgrade: Callable[[dict], dict] = dict):
         self.directory = os.path.abspath(os.path.join(run_dir, CHECKPOINT_DIR))
+        # Orbax prunes and cleans up inside this directory: no link may lead it elsewhere.
+        rundir.refuse_symlink(self.directory)
+        if os.path.isdir(self.directory):
+            for name in os.listdir(self.directory):
+                rundir.refuse_symlink(os.path.join(self.directory, name))
         self.identity = dict(identity)
         self._upgrade = upgrade
         options = ocp.CheckpointManagerOptions(
@@ -80,17 +101,19 @@ class Checkpointer:
         """Writes `state` (a pytree of host or fully addressable device arrays) at `step` as host
         arrays, atomically; prunes to the last `keep`."""
         state = jax.tree_util.tree_map(np.asarray, state)
+        stored = _storable(state)
         meta = {
             "format_version": FORMAT_VERSION,
             "step": int(step),
             "identity": self.identity,
             "leaves": leaf_signature(state),
+            "hashes": {name: array_hash(x) for name, x in stored.items()},  # checked before a resume uses it
             "extra": dict(extra or {}),
         }
         self._manager.save(
             int(step),
             args=ocp.args.Composite(
-                state=ocp.args.StandardSave(_storable(state)), meta=ocp.args.JsonSave(meta)
+                state=ocp.args.StandardSave(stored), meta=ocp.args.JsonSave(meta)
             ),
             force=True,
         )
@@ -100,7 +123,7 @@ class Checkpointer:
         try:
             restored = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
         except Exception as error:  # orbax raises several types for missing/corrupt files
-            raise CheckpointError(
+            raise CheckpointCorrupt(
                 f"checkpoint {self.directory}/{step} is incomplete or unreadable "
                 f"({type(error).__name__}: {error}). Delete that directory to resume from an "
                 f"earlier one ({self.steps()[:-1] or 'none'})."
@@ -152,11 +175,55 @@ class Checkpointer:
                 step, args=ocp.args.Composite(state=ocp.args.StandardRestore(_storable(_host_targets(abstract_state))))
             )
         except Exception as error:
-            raise CheckpointError(
+            raise CheckpointCorrupt(
                 f"checkpoint {self.directory}/{step} is incomplete or unreadable "
                 f"({type(error).__name__}: {error})"
             ) from error
+        hashes = meta.get("hashes")
+        if hashes is not None:  # checkpoints written before hashes were recorded restore unverified
+            for name, x in restored["state"].items():
+                if array_hash(x) != hashes.get(name):
+                    path = next((p for i, (p, *_rest) in enumerate(meta["leaves"]) if f"{i:05d}" == name), name)
+                    raise CheckpointCorrupt(f"checkpoint {self.directory}/{step}: array {path} does not match "
+                                            "the hash recorded when it was saved (the file changed on disk)")
         return _unstorable(restored["state"], abstract_state), step, dict(meta.get("extra", {}))
+
+    def restore_verified(self, abstract_state: Any, strict: bool = False,
+                         log: Callable[[str], None] = print) -> tuple[Any, int, dict]:
+        """`restore` of the newest checkpoint whose arrays read back and match their hashes. A corrupt
+        one is reported (which checkpoint, which array) and the next older one is tried, unless
+        `strict`, which refuses instead. A config or shape mismatch is never skipped over."""
+        steps = self.steps()
+        if not steps:
+            raise CheckpointError(f"no completed checkpoint in {self.directory}: nothing to resume")
+        errors = []
+        for step in reversed(steps):
+            try:
+                result = self.restore(abstract_state, step)
+            except CheckpointCorrupt as error:
+                errors.append(str(error))
+                if strict:
+                    raise CheckpointCorrupt(f"{error}; refusing to resume (--resume-strict)") from None
+                older = [s for s in steps if s < step]
+                log(f"WARNING: {error}; " + (f"trying the checkpoint of step {older[-1]:,}" if older else
+                                             "no older checkpoint is left"))
+                continue
+            if step != steps[-1]:
+                log(f"resuming from the checkpoint of step {step:,}, the newest that verifies")
+                self._set_aside([s for s in steps if s > step], log)
+            return result
+        raise CheckpointCorrupt(f"no checkpoint in {self.directory} verifies, nothing to resume:\n  " + "\n  ".join(errors))
+
+    def _set_aside(self, steps: list[int], log: Callable[[str], None]) -> None:
+        """Moves corrupt checkpoints out of checkpoints/ (into corrupt_checkpoints/), so the resumed
+        run can write those steps again; nothing is deleted."""
+        aside = os.path.join(os.path.dirname(self.directory), "corrupt_checkpoints")
+        os.makedirs(rundir.refuse_symlink(aside), exist_ok=True)
+        for step in steps:
+            target = os.path.join(aside, f"{step}-{time.strftime('%Y%m%d-%H%M%S')}")
+            os.rename(os.path.join(self.directory, str(step)), target)
+            log(f"moved the corrupt checkpoint of step {step:,} to {target}")
+        self._manager.reload()
 
     def close(self) -> None:
         self._manager.close()

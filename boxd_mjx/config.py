@@ -41,7 +41,7 @@ PAPER_BOXD_NK = {
 
 # Fields that only say where outputs go or how the run is driven: they may differ on resume.
 # Everything else defines the computation, and a checkpoint written under other values is refused.
-NON_IDENTITY_FIELDS = ("out", "name", "resume", "devices", "progress", "progress_every")
+NON_IDENTITY_FIELDS = ("out", "name", "resume", "resume_strict", "devices", "progress", "progress_every")
 
 
 class ConfigError(ValueError):
@@ -131,6 +131,8 @@ class TrainConfig:
     """Run directory name under --out (default: <task>_<algo>_<date>-<time>)."""
     resume: Optional[str] = None
     """Continue the run in this directory from its latest checkpoint (its config.json is the config)."""
+    resume_strict: bool = False
+    """With --resume: refuse a checkpoint that fails its integrity check instead of falling back to an older one."""
     checkpoint_every: int = 50_000
     """Checkpoint at the first evaluation at or after every multiple of this many steps, and at the end."""
     keep_checkpoints: int = 3
@@ -494,7 +496,7 @@ def validate(config: TrainConfig, registries: Registries | None = None, check_le
         fail("resume", "must be a run directory")
 
     # numerics and hardware
-    for flag in ("overlap", "progress"):
+    for flag in ("overlap", "progress", "resume_strict"):
         if not isinstance(getattr(config, flag), bool):
             fail(flag, "must be True or False")
     choice("matmul_precision", MATMUL_PRECISIONS)

@@ -19,6 +19,7 @@ dropped so the logs match the restored state.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
@@ -27,7 +28,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from boxd_mjx import evaluation
+from boxd_mjx import evaluation, rundir
 
 CONFIG_FILE = "config.json"
 EVAL_FILE = "eval.csv"
@@ -38,7 +39,9 @@ EVAL_COLUMNS = ("step", "seed", "return")
 
 
 def write_bytes(path: str, data: bytes) -> None:
-    """Writes `data` atomically: to a fresh temporary file beside `path`, then renamed over it."""
+    """Writes `data` atomically: to a fresh temporary file beside `path`, then renamed over it.
+    A `path` that is a symbolic link is refused, so nothing is written outside the run directory."""
+    rundir.refuse_symlink(path)
     handle, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp",
                                    dir=os.path.dirname(path) or ".")
     try:
@@ -85,12 +88,11 @@ def truncate_csv(path: str, max_step: int) -> None:
         reader = csv.DictReader(f)
         columns = reader.fieldnames or []
         rows = [row for row in reader if int(row["step"]) <= max_step]
-    tmp = f"{path}.tmp"
-    with open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=columns)
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=columns)
+    writer.writeheader()
+    writer.writerows(rows)
+    write_bytes(path, text.getvalue().encode())
 
 
 def _format(value) -> str:
@@ -121,7 +123,7 @@ class RunLogger:
         self.eval_history = {s: r for s, r in self.eval_history.items() if s <= max_step}
 
     def _append(self, name: str, columns: Sequence[str], rows: Iterable[Mapping[str, Any]]) -> None:
-        path = self.path(name)
+        path = rundir.refuse_symlink(self.path(name))
         new = not os.path.exists(path) or os.path.getsize(path) == 0
         if not new:
             with open(path, newline="") as f:
@@ -184,10 +186,10 @@ class RunLogger:
         ax.legend(loc="lower right")
         fig.tight_layout()
         path = self.path(CURVE_FILE)
-        tmp = f"{path}.tmp.png"
-        fig.savefig(tmp, format="png")
+        image = io.BytesIO()
+        fig.savefig(image, format="png")
         plt.close(fig)
-        os.replace(tmp, path)
+        write_bytes(path, image.getvalue())
         return path
 
     def write_summary(self, summary: Mapping[str, Any]) -> None:

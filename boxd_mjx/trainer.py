@@ -85,6 +85,7 @@ from boxd_mjx import config as config_lib
 from boxd_mjx import evaluation
 from boxd_mjx import metrics as metrics_lib
 from boxd_mjx import policy as policy_lib
+from boxd_mjx import rundir as rundir_lib
 from boxd_mjx import sharding as sharding_lib
 from boxd_mjx.config import TrainConfig
 from boxd_mjx.sharding import REPLICATED, SEEDS
@@ -737,6 +738,10 @@ def prepare_run_dir(config: TrainConfig) -> tuple[str, TrainConfig, bool]:
         while os.path.exists(run_dir):
             run_dir, suffix = f"{base}-{suffix}", suffix + 1
     elif os.path.exists(run_dir) and os.listdir(run_dir):
+        holder = rundir_lib.holder_of(run_dir)
+        if holder is not None:
+            raise rundir_lib.RunLockedError(
+                f"--name {config.name!r}: {run_dir} is in use by process {holder['pid']} on {holder['host']}")
         raise config_lib.ConfigError(
             f"--name {config.name!r}: {run_dir} already holds a run; use --resume {run_dir} to continue it, "
             "or choose another --name"
@@ -799,6 +804,38 @@ def run(
     config_lib.validate(config)
     requested = config
     run_dir, config, resuming = prepare_run_dir(config)
+    lock = rundir_lib.RunLock(run_dir)  # one process per run directory, from here to the exit
+    if lock.describe_previous():
+        log(lock.describe_previous())
+    try:
+        return _train(requested, config, run_dir, resuming, stop_at_step=stop_at_step, program=program,
+                      build=build, log=log, keep_state=keep_state)
+    except BaseException:
+        # A fresh run that failed before its first evaluation leaves no half-made directory behind.
+        if not resuming and not os.path.exists(os.path.join(run_dir, metrics_lib.EVAL_FILE)):
+            _remove_run_dir(run_dir)
+        raise
+    finally:
+        lock.release()
+
+
+def _remove_run_dir(run_dir: str) -> None:
+    """Deletes what a failed start wrote (config.json, the lock, an empty checkpoints/), no links."""
+    for root, dirs, files in os.walk(run_dir, topdown=False):
+        for name in files + dirs:
+            path = os.path.join(root, name)
+            if os.path.islink(path) or os.path.isfile(path):
+                os.unlink(path)
+            else:
+                os.rmdir(path)
+    os.rmdir(run_dir)
+
+
+def _train(requested: TrainConfig, config: TrainConfig, run_dir: str, resuming: bool, *,
+           stop_at_step: Optional[int], program: Optional[TrainProgram],
+           build: Optional[Callable[[TrainConfig], TrainProgram]], log: Callable[[str], None],
+           keep_state: bool) -> RunResult:
+    """The body of `run`, inside the run directory's lock."""
     autos = [f"--{name.replace('_', '-')} {getattr(config, name)}" for name in config_lib.AUTO_FIELDS
              if getattr(requested, name) == "auto"]
     if autos:
@@ -826,8 +863,11 @@ def run(
     checkpointer = checkpoint_lib.Checkpointer(run_dir, config.identity(), keep=config.keep_checkpoints,
                                                upgrade=config_lib.upgrade)
     saved_abstract = program.saved_abstract_state()  # the real seeds only, whatever the device count
+    previous = {"train_s": 0.0, "failed": {}}
     if resuming:
-        checkpointer.check(saved_abstract)  # a missing, partial or mismatched checkpoint fails before compiling
+        # Read and verify (hashes) before compiling: a corrupt newest checkpoint falls back to an older one.
+        host_state, start_step, previous = checkpointer.restore_verified(
+            saved_abstract, strict=config.resume_strict, log=log)
     elif checkpointer.steps():
         raise checkpoint_lib.CheckpointError(f"{checkpointer.directory} already holds checkpoints")
 
@@ -842,10 +882,9 @@ def run(
     if fits:
         log(fits)
 
-    previous = {"train_s": 0.0, "failed": {}}
     if resuming:
-        host_state, start_step, previous = checkpointer.restore(saved_abstract)
         state = program.place_state(host_state)  # onto this run's devices, whichever wrote it
+        del host_state
         logger.truncate(start_step)
         log(f"resumed {run_dir} at step {start_step:,}")
     else:

@@ -1,0 +1,156 @@
+"""Nothing lost, nothing wrong in silence: corrupt checkpoints are caught before compiling and
+skipped for the newest one that verifies; one process per run directory; no writes through links;
+a failed start leaves no half-made run directory."""
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+import trainer_fakes as fakes
+from boxd_mjx import checkpoint, rundir, trainer
+from boxd_mjx.config import ConfigError
+
+
+def tree_equal(a, b) -> bool:
+    la, ta = jax.tree_util.tree_flatten(jax.device_get(a))
+    lb, tb = jax.tree_util.tree_flatten(jax.device_get(b))
+    return ta == tb and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+
+
+def _run(config, logs=None, **kwargs):
+    return trainer.run(config, build=fakes.shared_program, log=(logs.append if logs is not None else lambda _: None),
+                       **kwargs)
+
+
+def _largest_array_file(run_dir, step):
+    """The largest data file that a restore reads (orbax's finalised OCDBT store, state/d/)."""
+    root = os.path.join(run_dir, "checkpoints", str(step), "state", "d")
+    return max((os.path.join(root, f) for f in os.listdir(root)), key=os.path.getsize)
+
+
+def _flip_bit(path):
+    data = bytearray(open(path, "rb").read())
+    data[len(data) // 2] ^= 0x10
+    open(path, "wb").write(bytes(data))
+
+
+def _truncate(path):
+    os.truncate(path, os.path.getsize(path) // 2)
+
+
+def _garbage(path):
+    open(path, "wb").write(np.random.default_rng(0).bytes(os.path.getsize(path)))
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    config = fakes.small_config(tmp_path_factory.mktemp("whole"), steps=120, checkpoint_every=40)
+    return _run(config).host_state()
+
+
+@pytest.mark.parametrize("damage", [_flip_bit, _truncate, _garbage], ids=["bit-flip", "truncated", "garbage"])
+def test_a_corrupt_checkpoint_is_caught_before_compiling_and_the_older_one_resumes_exactly(
+        tmp_path, damage, uninterrupted):
+    config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40)
+    _run(config, stop_at_step=80)  # checkpoints at 40 and 80
+    damage(_largest_array_file(str(tmp_path / "run"), 80))
+    logs = []
+    resumed = _run(config.replace(resume=str(tmp_path / "run")), logs)
+    warning = next(i for i, line in enumerate(logs) if line.startswith("WARNING: checkpoint"))
+    compiled = next(i for i, line in enumerate(logs) if line.startswith("compiled"))
+    assert warning < compiled, logs  # found before anything was compiled
+    assert "/80" in logs[warning] and "step 40" in logs[warning]
+    assert any("resuming from the checkpoint of step 40" in line for line in logs)
+    assert tree_equal(resumed.host_state(), uninterrupted)
+
+
+def test_an_array_that_differs_from_its_recorded_hash_is_caught(tmp_path):
+    """A change that still decodes (here: the recorded hash of one array altered) is caught by the hash."""
+    import json
+
+    state = {"a": np.arange(6.0, dtype=np.float32), "b": np.ones((2, 3), np.int32)}
+    saver = checkpoint.Checkpointer(str(tmp_path), {"x": 1})
+    saver.save(10, state)
+    saver.close()
+    meta_file = tmp_path / "checkpoints" / "10" / "meta" / "metadata"
+    meta = json.loads(meta_file.read_text())
+    meta["hashes"]["00001"] = "0" * 32
+    meta_file.write_text(json.dumps(meta))
+    abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state)
+    with pytest.raises(checkpoint.CheckpointCorrupt, match=r"array \['b'\] does not match the hash"):
+        checkpoint.Checkpointer(str(tmp_path), {"x": 1}, create=False).restore(abstract)
+    assert checkpoint.array_hash(state["a"]) != checkpoint.array_hash(state["a"].astype(np.float64))
+
+
+def test_resume_strict_refuses_a_corrupt_checkpoint(tmp_path):
+    config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40)
+    _run(config, stop_at_step=80)
+    _flip_bit(_largest_array_file(str(tmp_path / "run"), 80))
+    with pytest.raises(checkpoint.CheckpointCorrupt, match="checkpoints/80.*--resume-strict"):
+        _run(config.replace(resume=str(tmp_path / "run"), resume_strict=True))
+
+
+def test_a_second_process_on_a_run_directory_is_refused_with_the_holders_pid(tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time; sys.path.insert(0, sys.argv[1]); from boxd_mjx import rundir; "
+        "lock = rundir.RunLock(sys.argv[2]); print('held', flush=True); time.sleep(60)"),
+        os.path.dirname(os.path.dirname(os.path.abspath(__file__))), str(run_dir)],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(rundir.RunLockedError, match=f"in use by process {holder.pid}"):
+            rundir.RunLock(str(run_dir))
+        assert rundir.holder_of(str(run_dir))["pid"] == str(holder.pid)
+        (run_dir / "config.json").write_text("{}")
+        config = fakes.small_config(tmp_path, name="run")
+        with pytest.raises(rundir.RunLockedError, match=f"in use by process {holder.pid}"):
+            trainer.prepare_run_dir(config)  # the same --name while it trains
+    finally:
+        holder.kill()
+        holder.wait()
+    # The OS released the dead holder's flock: the next process takes it over and says whose it was.
+    lock = rundir.RunLock(str(run_dir))
+    assert f"from process {holder.pid}" in lock.describe_previous() and "no longer running" in lock.describe_previous()
+    lock.release()
+    assert rundir.holder_of(str(run_dir)) is None
+
+
+def test_no_write_goes_through_a_symlink(tmp_path):
+    from boxd_mjx import metrics
+
+    outside = tmp_path / "outside.json"
+    outside.write_text("keep")
+    os.symlink(outside, tmp_path / "summary.json")
+    with pytest.raises(rundir.UnsafePathError, match="symbolic link"):
+        metrics.write_json(str(tmp_path / "summary.json"), {"a": 1})
+    assert outside.read_text() == "keep"
+    # Temporary files have fresh names: a link planted at the old fixed name is never followed.
+    os.symlink(outside, tmp_path / "eval.json.tmp")
+    metrics.write_json(str(tmp_path / "eval.json"), {"a": 1})
+    assert outside.read_text() == "keep" and os.path.islink(tmp_path / "eval.json.tmp")
+
+
+def test_a_symlinked_checkpoint_step_is_refused_before_anything_is_deleted(tmp_path):
+    config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40)
+    _run(config, stop_at_step=40)
+    elsewhere = tmp_path / "elsewhere"
+    os.rename(tmp_path / "run" / "checkpoints" / "40", elsewhere)
+    os.symlink(elsewhere, tmp_path / "run" / "checkpoints" / "40")
+    with pytest.raises(rundir.UnsafePathError, match="symbolic link"):
+        _run(config.replace(resume=str(tmp_path / "run")))
+    assert elsewhere.is_dir() and any(elsewhere.iterdir())
+
+
+def test_a_failed_start_leaves_no_run_directory(tmp_path):
+    config = fakes.small_config(tmp_path, name="fails", buffer_size=2 * 10**9)  # the memory check refuses it
+    with pytest.raises(MemoryError):
+        trainer.run(config, program=fakes.make_program(config), log=lambda _: None)
+    assert not (tmp_path / "fails").exists()
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(ConfigError, match="cannot create the run directory"):
+        trainer.prepare_run_dir(fakes.small_config(tmp_path, out=str(tmp_path / "a_file")))
