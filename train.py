@@ -92,8 +92,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except trainer.NonFiniteError as error:
         print(f"error: {error}", file=sys.stderr)
         return 3
+    except trainer.Interrupted as stopped:
+        print(f"\n{stopped}", file=sys.stderr)
+        return stopped.exit_code
     except KeyboardInterrupt:
-        print("\ninterrupted: resume from the last checkpoint with --resume RUN_DIR (printed above)", file=sys.stderr)
+        print("\ninterrupted at once: resume from the last checkpoint with --resume RUN_DIR (printed above)",
+              file=sys.stderr)
         return 130
     if every_seed_frozen(result.summary):
         print(f"error: every seed went non-finite and was frozen ({result.summary['failed_seeds']}); the run's "

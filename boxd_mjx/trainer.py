@@ -62,6 +62,7 @@ Design choices:
 """
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import datetime
@@ -69,7 +70,9 @@ import functools
 import json
 import os
 import platform
+import signal
 import sys
+import threading
 import time
 from typing import Any, Callable, Optional
 
@@ -619,6 +622,66 @@ def make_train(
 # ---------------------------------------------------------------------------------------------
 
 
+class Interrupted(Exception):
+    """SIGINT or SIGTERM stopped the run after writing a checkpoint of `step`."""
+
+    def __init__(self, signum: int, step: int, run_dir: str):
+        super().__init__(f"interrupted by {signal.Signals(signum).name} at step {step:,}: a checkpoint of that step "
+                         f"is in {run_dir}; continue with: python train.py --resume {run_dir}")
+        self.signum, self.step, self.run_dir = signum, step, run_dir
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum  # 130 for SIGINT, 143 for SIGTERM
+
+
+class StopSignals:
+    """SIGINT and SIGTERM ask the host loop to stop at the end of the running piece (it then writes a
+    checkpoint of that step). A second signal stops at once, as Python's default does. Handlers are
+    installed only in the main thread (elsewhere signals cannot be caught) and restored after."""
+
+    def __init__(self):
+        self.signum: Optional[int] = None
+        self._previous = {}
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self._previous[signum] = signal.signal(signum, self._handle)
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum).name if self.signum else ""
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is not None:  # the second one: stop now
+            self.restore()
+            raise KeyboardInterrupt
+        self.signum = signum
+        print(f"\n{signal.Signals(signum).name}: stopping after the running piece and writing a checkpoint "
+              "(again to stop at once)", file=sys.stderr, flush=True)
+
+    def restore(self) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous = {}
+
+
+# Seconds of training per piece: the progress bar's refresh, and how soon a stop signal is acted on.
+PIECE_SECONDS = 2.0
+FIRST_PIECE_STEPS = 10  # before any rate is measured
+
+
+def piece_length(pace: "Pace", start: int, end: int, max_steps: int) -> int:
+    """Steps of the next piece from `start`: about PIECE_SECONDS at the measured rate of its phase,
+    at most `max_steps` and never past `end`. Results do not depend on it."""
+    rate = pace.rate("warmup" if start < pace.warmup else "update")
+    steps = FIRST_PIECE_STEPS if rate is None else int(PIECE_SECONDS / max(rate, 1e-9))
+    return max(1, min(steps, max_steps, end - start))
+
+
 class NonFiniteError(RuntimeError):
     """With nonfinite="stop": a seed went non-finite; the run ended with its last good checkpoint kept."""
 
@@ -812,7 +875,9 @@ def run(
                       build=build, log=log, keep_state=keep_state)
     except BaseException:
         # A fresh run that failed before its first evaluation leaves no half-made directory behind.
-        if not resuming and not os.path.exists(os.path.join(run_dir, metrics_lib.EVAL_FILE)):
+        checkpoints = os.path.join(run_dir, checkpoint_lib.CHECKPOINT_DIR)
+        if (not resuming and not os.path.exists(os.path.join(run_dir, metrics_lib.EVAL_FILE))
+                and not (os.path.isdir(checkpoints) and os.listdir(checkpoints))):
             _remove_run_dir(run_dir)
         raise
     finally:
@@ -955,20 +1020,27 @@ def _train(requested: TrainConfig, config: TrainConfig, run_dir: str, resuming: 
         )
         bar.update(step - bar.n)
 
+    stop = StopSignals()
+    log(f"training from step {start_step:,}; Ctrl-C (or SIGTERM) stops after the running piece, with a checkpoint")
     try:
         for length in chunk_plan(start_step, config.steps, config.eval_every):
-            # TRAIN one chunk, in pieces of progress_every steps (the state is donated: only the
-            # returned one is valid). The same executable runs every piece, so the results do not
-            # depend on the piece length; the stats are sums, added up on the host. All pieces are
-            # dispatched before the first is waited for, so the device always has the next piece
-            # queued and never waits on the host inside a chunk.
+            # TRAIN one chunk, in pieces of about PIECE_SECONDS each (at most progress_every steps;
+            # the state is donated: only the returned one is valid). The same executable runs every
+            # piece, so the results do not depend on the piece lengths; the stats are sums, added up
+            # on the host. One piece stays queued behind the one running, so the device never waits
+            # on the host, and a stop signal is acted on within about two pieces.
             tick = time.perf_counter()
-            dispatched = []
-            for piece in chunk_plan(step, step + length, min(config.progress_every, config.eval_every)):
-                state, stats = run_chunk(state, program.steps_array(piece))
-                dispatched.append((piece, stats))
-            chunk_stats, last = None, tick
-            for piece, stats in dispatched:
+            chunk_stats, last, end, queued = None, tick, step + length, collections.deque()
+            dispatched_to = step
+            while dispatched_to < end or queued:
+                while dispatched_to < end and len(queued) < 2 and not stop.requested:
+                    piece = piece_length(pace, dispatched_to, end, config.progress_every)
+                    state, stats = run_chunk(state, program.steps_array(piece))
+                    queued.append((piece, stats))
+                    dispatched_to += piece
+                if not queued:
+                    break
+                piece, stats = queued.popleft()
                 stats = program.host_seeds(stats)  # the gather blocks until this piece is done
                 now = time.perf_counter()
                 pace.add(step, piece, now - last)
@@ -976,6 +1048,13 @@ def _train(requested: TrainConfig, config: TrainConfig, run_dir: str, resuming: 
                 chunk_stats = _add_stats(chunk_stats, stats)
                 if bar is not None:
                     show(step, evals_done=False)
+            if stop.requested:  # SIGINT / SIGTERM: a checkpoint of this exact step, then exit
+                train_s += last - tick
+                if checkpointer.latest_step() != step:
+                    checkpointer.save(step, program.host_state(state), {"train_s": train_s, "failed": failed})
+                status = f"interrupted ({stop.name})"
+                logger.write_summary(summarise(step, seed_steps_per_s))
+                raise Interrupted(stop.signum, step, run_dir)
             elapsed = last - tick
             means = _chunk_means(chunk_stats)
             train_s += elapsed
@@ -1027,6 +1106,7 @@ def _train(requested: TrainConfig, config: TrainConfig, run_dir: str, resuming: 
             if stop_at_step is not None and step >= stop_at_step:
                 break
     finally:
+        stop.restore()
         if bar is not None:
             bar.close()
         checkpointer.close()

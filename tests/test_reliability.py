@@ -154,3 +154,96 @@ def test_a_failed_start_leaves_no_run_directory(tmp_path):
     (tmp_path / "a_file").write_text("x")
     with pytest.raises(ConfigError, match="cannot create the run directory"):
         trainer.prepare_run_dir(fakes.small_config(tmp_path, out=str(tmp_path / "a_file")))
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = ["--task", "cartpole-balance", "--algo", "td3", "--seeds", "0-1", "--steps", "3000", "--warmup", "500",
+        "--eval-every", "1500", "--eval-episodes", "1", "--episode-length", "100", "--buffer-size", "5000",
+        "--hidden-sizes", "32", "32", "--batch-size", "32", "--checkpoint-every", "1500", "--no-progress"]
+
+
+def _final_hashes(run_dir):
+    import json
+
+    steps = sorted(int(s) for s in os.listdir(os.path.join(run_dir, "checkpoints")) if s.isdigit())
+    meta = json.load(open(os.path.join(run_dir, "checkpoints", str(steps[-1]), "meta", "metadata")))
+    return steps[-1], meta["hashes"]
+
+
+@pytest.mark.slow  # three processes each compile the host-physics program (~45 s each); the fast case is below
+def test_sigint_checkpoints_the_exact_step_and_the_resume_is_bitwise_equal(tmp_path):
+    import json
+    import signal
+    import time
+
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": os.path.expanduser("~/.cache/boxd-mjx/jax"),
+           "PYTHONUNBUFFERED": "1"}
+    train = [sys.executable, os.path.join(ROOT, "train.py"), *TINY, "--out", str(tmp_path)]
+    whole = subprocess.run([*train, "--name", "whole"], env=env, capture_output=True, text=True, timeout=600)
+    assert whole.returncode == 0, whole.stderr[-2000:]
+
+    stopped = subprocess.Popen([*train, "--name", "stopped"], env=env, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    for line in stopped.stdout:  # wait until it trains (the handler is installed from then on)
+        if line.startswith("training from step"):
+            break
+    time.sleep(2.0)
+    sent = time.perf_counter()
+    stopped.send_signal(signal.SIGINT)
+    out = stopped.communicate(timeout=120)[0]
+    assert time.perf_counter() - sent < 15, "the signal was not acted on within about 10 s"
+    assert stopped.returncode == 130, out[-2000:]
+    assert "--resume" in out and "interrupted by SIGINT at step" in out
+    summary = json.load(open(tmp_path / "stopped" / "summary.json"))
+    step, _ = _final_hashes(str(tmp_path / "stopped"))
+    assert summary["status"] == "interrupted (SIGINT)" and summary["step"] == step
+    assert 0 < step < 3000
+
+    resumed = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--resume", str(tmp_path / "stopped"),
+                              "--no-progress"], env=env, capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert _final_hashes(str(tmp_path / "stopped")) == _final_hashes(str(tmp_path / "whole"))
+    evals = lambda name: open(tmp_path / name / "eval.csv").read()
+    assert evals("stopped") == evals("whole")
+
+
+class _SignalOnPiece:
+    """A program whose n-th dispatched piece is preceded by a signal to this process."""
+
+    def __init__(self, program, n, signum):
+        self._program, self._n, self._signum, self.calls = program, n, signum, 0
+
+    def __getattr__(self, name):
+        return getattr(self._program, name)
+
+    def compiled(self):
+        import signal
+
+        run_chunk, evaluate = self._program.compiled()
+
+        def counted(state, steps):
+            self.calls += 1
+            if self.calls == self._n:
+                signal.raise_signal(self._signum)
+            return run_chunk(state, steps)
+
+        return counted, evaluate
+
+
+@pytest.mark.parametrize("signum", ["SIGINT", "SIGTERM"])
+def test_a_stop_signal_checkpoints_mid_chunk_and_the_resume_is_bitwise_equal(tmp_path, signum, uninterrupted):
+    import json
+    import signal
+
+    config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40, progress_every=10)
+    program = _SignalOnPiece(fakes.shared_program(config), n=5, signum=getattr(signal, signum))
+    with pytest.raises(trainer.Interrupted) as stopped:
+        trainer.run(config, program=program, log=lambda _: None)
+    assert stopped.value.exit_code == 128 + getattr(signal, signum) and stopped.value.step == 50  # 5 pieces of 10
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+    run_dir = str(tmp_path / "run")
+    assert checkpoint.Checkpointer(run_dir, {}, create=False).steps() == [40, 50]
+    summary = json.load(open(os.path.join(run_dir, "summary.json")))
+    assert summary["status"] == f"interrupted ({signum})" and summary["step"] == 50
+    resumed = _run(config.replace(resume=run_dir))
+    assert tree_equal(resumed.host_state(), uninterrupted)
