@@ -3,7 +3,7 @@
 #   bash benchmarks/gpu_curves.sh start     # launch RUNS (task:algo ...) one by one, STAGGER s apart, in new sessions
 #   bash benchmarks/gpu_curves.sh poll      # a short table of each run's step and last eval IQM, copied to $OUT
 #   bash benchmarks/gpu_curves.sh collect   # one tar.gz a run of its small files (no checkpoints) into $OUT
-#   bash benchmarks/gpu_curves.sh stop      # SIGINT every run (each keeps the files of its last evaluation)
+#   bash benchmarks/gpu_curves.sh stop      # kill every run (each keeps the files of its last evaluation)
 # Each run is `train.py --seeds SEEDS --steps STEPS --schedule-steps SCHEDULE --preset paper` under runs/gpu/<task>_<algo>.
 # A poller appends "unix_time run step" to runs/gpu/timeline.txt every 2 s (the step of each run's last
 # train.csv row), so the seed-steps/s of each run can be read against how many ran beside it.
@@ -75,6 +75,8 @@ PY
     ls -la "$OUT"
     ;;
   stop)
-    pkill -INT -f "python3 train.py" ; sleep 20; pkill -f "date +%s.%N" ; pkill -9 -f "python3 train.py"; true
+    # A hard stop: the runs' files stay as their last evaluation wrote them. (SIGINT would first write
+    # a checkpoint with the replay buffer, gigabytes that never leave the machine.)
+    pkill -9 -f "python3 train.py"; pkill -f "date +%s.%N"; true
     ;;
 esac
