@@ -247,3 +247,53 @@ def test_a_stop_signal_checkpoints_mid_chunk_and_the_resume_is_bitwise_equal(tmp
     assert summary["status"] == f"interrupted ({signum})" and summary["step"] == 50
     resumed = _run(config.replace(resume=run_dir))
     assert tree_equal(resumed.host_state(), uninterrupted)
+
+
+def _kill_and_resume(tmp_path, name, delay_s):
+    """Starts the worker process, SIGKILLs it `delay_s` after its training starts, then resumes the run
+    to its end in this process (or runs it afresh, when it died before its first checkpoint).
+    Returns the final checkpoint's hashes."""
+    import shutil
+    import time
+
+    import fault_worker
+
+    worker = [sys.executable, os.path.join(ROOT, "tests", "fault_worker.py"), str(tmp_path), name]
+    process = subprocess.Popen(worker, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    for line in process.stdout:
+        if line.startswith("training from step"):
+            break
+    time.sleep(delay_s)
+    process.kill()
+    process.communicate()
+    run_dir = tmp_path / name
+    has_checkpoint = (run_dir / "checkpoints").is_dir() and any(
+        p.name.isdigit() for p in (run_dir / "checkpoints").iterdir())
+    if not has_checkpoint:  # killed before any checkpoint: nothing to resume, start over
+        shutil.rmtree(run_dir)
+    _run(fault_worker.config(str(tmp_path), name, resume=has_checkpoint))
+    return _final_hashes(str(run_dir))
+
+
+def _fault_moments(count):
+    return [float(x) for x in np.random.default_rng(20261217).uniform(0.0, 3.0, size=count)]
+
+
+@pytest.fixture(scope="module")
+def fault_reference(tmp_path_factory):
+    import fault_worker
+
+    out = tmp_path_factory.mktemp("fault_reference")
+    _run(fault_worker.config(str(out), "whole"))
+    return _final_hashes(str(out / "whole"))
+
+
+@pytest.mark.parametrize("delay_s", _fault_moments(3), ids=lambda d: f"{d:.2f}s")
+def test_killed_at_a_random_moment_the_resumed_run_is_bitwise_equal(tmp_path, delay_s, fault_reference):
+    assert _kill_and_resume(tmp_path, "killed", delay_s) == fault_reference
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("delay_s", _fault_moments(20), ids=lambda d: f"{d:.2f}s")
+def test_killed_at_twenty_random_moments_every_resume_is_bitwise_equal(tmp_path, delay_s, fault_reference):
+    assert _kill_and_resume(tmp_path, "killed", delay_s) == fault_reference
