@@ -68,6 +68,19 @@ def parse_args(argv: Optional[Sequence[str]] = None):
     return tyro.cli(TrainConfig, args=argv, default=default, description=description)
 
 
+COMPILE_CACHE_DIR = os.path.expanduser("~/.cache/boxd-mjx/jax")
+
+
+def enable_compile_cache(directory: str = COMPILE_CACHE_DIR) -> None:
+    """JAX's persistent compilation cache in `directory` (programs that call back to host physics
+    are compiled every time: JAX does not cache them)."""
+    import jax
+
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):  # a cache the user chose wins
+        jax.config.update("jax_compilation_cache_dir", directory)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def every_seed_frozen(summary: dict) -> bool:
     """True when every seed of a finished run went non-finite: nothing learned, so exit 3."""
     failed = summary.get("failed_seeds") or {}
@@ -80,6 +93,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from boxd_mjx import checkpoint, config, rundir, trainer
 
     cfg = parse_args(argv)
+    if cfg.compile_cache:
+        enable_compile_cache()
     try:
         config.validate(cfg)
         result = trainer.run(cfg)

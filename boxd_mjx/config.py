@@ -41,7 +41,8 @@ PAPER_BOXD_NK = {
 
 # Fields that only say where outputs go or how the run is driven: they may differ on resume.
 # Everything else defines the computation, and a checkpoint written under other values is refused.
-NON_IDENTITY_FIELDS = ("out", "name", "resume", "resume_strict", "devices", "progress", "progress_every")
+NON_IDENTITY_FIELDS = ("out", "name", "resume", "resume_strict", "devices", "compile_cache", "progress",
+                       "progress_every")
 
 
 class ConfigError(ValueError):
@@ -153,6 +154,8 @@ class TrainConfig:
     """Update on the replay buffer as it stood before this step's transition, so a step's host physics (--backend mujoco) runs during the update; with mjx only that order changes (the paper updates after adding)."""
     devices: Optional[int] = None
     """Devices to spread the seeds over (default: all); seeds are padded to a multiple of it with discarded copies."""
+    compile_cache: bool = True
+    """Keep compiled programs in ~/.cache/boxd-mjx/jax (JAX's persistent cache), so a second run of a config compiles less."""
     progress: bool = True
     """Show a progress bar."""
     progress_every: int = 1_000
@@ -496,7 +499,7 @@ def validate(config: TrainConfig, registries: Registries | None = None, check_le
         fail("resume", "must be a run directory")
 
     # numerics and hardware
-    for flag in ("overlap", "progress", "resume_strict"):
+    for flag in ("overlap", "progress", "resume_strict", "compile_cache"):
         if not isinstance(getattr(config, flag), bool):
             fail(flag, "must be True or False")
     choice("matmul_precision", MATMUL_PRECISIONS)
