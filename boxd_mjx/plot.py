@@ -39,6 +39,7 @@ import math
 import os
 import re
 import sys
+import textwrap
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -236,30 +237,40 @@ def algo_styles(algos) -> dict[str, dict]:
 
 
 def _draw_tasks(curves, styles, reference, source, path):
+    """One panel per task. References are drawn only up to the panel's last evaluated step (plus the
+    next reference step), so a short run is compared at the steps it reached; the panel lists them
+    beside it and the figure names their source once, at the bottom."""
     tasks = sorted(curves)
     cols = min(4, len(tasks))
     rows = math.ceil(len(tasks) / cols)
-    fig = Figure(figsize=(4.2 * cols, 3.3 * rows + 0.6), layout="constrained")
+    width = 6.2 if reference else 4.2
+    fig = Figure(figsize=(width * cols, 3.6 * rows + (1.0 if reference else 0.6)), layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False).ravel()
     for ax, task in zip(axes, tasks):
+        last = max(max(c["steps"]) for c in curves[task].values() if c["steps"])
         for algo in (a for a in styles if a in curves[task]):
             c = curves[task][algo]
             x, y, s = np.array(c["steps"]), np.array(c["iqm"]), np.array(c["iqm_std"])
             ax.plot(x, y, label=algo, **styles[algo])
             ax.fill_between(x, y - s, y + s, color=styles[algo]["color"], alpha=0.15, lw=0)
+        marks = []
         for i, (label, by_step) in enumerate(sorted(reference.get(task, {}).items())):
             steps = sorted(by_step)
-            ax.plot(steps, [by_step[s] for s in steps], ls="none", marker="*^sDvo"[i % 6],
-                    ms=9, color="black", label=f"{label} ({source})")
-        marks = [h for h in ax.get_lines() if h.get_label() not in curves[task]]
-        if marks:  # the algorithms are in the figure legend; the panel names its references
-            ax.legend(handles=marks, fontsize=7, loc="lower right")
+            later = [x for x in steps if x > last]
+            shown = [x for x in steps if x <= last] + later[:1]
+            marks += ax.plot(shown, [by_step[x] for x in shown], ls="none", marker="*^sDvo<>"[i % 8], ms=7,
+                             color=f"C{(i + 3) % 10}", alpha=0.8, label=label)
+        if marks:  # the algorithms are in the figure legend; each panel lists its references
+            ax.legend(handles=marks, fontsize=6.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
         ax.set(title=task, xlabel="env steps", ylabel="eval return (IQM ± IQM-std)")
         ax.grid(alpha=0.3)
     for ax in axes[len(tasks):]:
         ax.set_visible(False)
     handles = [Line2D([], [], **styles[a]) for a in styles]
     fig.legend(handles, list(styles), loc="outside upper center", ncols=min(6, len(styles)))
+    if reference and source:
+        fig.text(0.01, 0.005, "References: " + textwrap.shorten(source, 260), fontsize=6, wrap=True,
+                 va="bottom")
     fig.savefig(path, dpi=110)
 
 
