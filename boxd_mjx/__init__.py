@@ -6,8 +6,10 @@
 
 Modules: `types` (the learner contract), `networks`, `td3`/`sac`/`redq`, `boxd`, `schedule`,
 `learners` (the registry), `buffer` (on-device replay), `trainer` (the program and the host loop),
-`evaluation` (protocol, IQM), `metrics` (the run directory's files), `checkpoint`, `config`,
-`bench` (throughput), `toy` (the paper's Section 3 toy experiment).
+`evaluation` (protocol, IQM), `metrics` (the run directory's files), `checkpoint`, `rundir`
+(lock, no symlinks), `config`, `policy` (exported actors), `evaluate` (dm_control scores), `render`,
+`experiment` (task x algo runner), `plot` (the paper's figures), `bench` (throughput), `toy` (the
+paper's Section 3 toy experiment).
 The names below are imported on first use, so `import boxd_mjx.types` stays cheap.
 """
 from __future__ import annotations
