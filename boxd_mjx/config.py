@@ -69,7 +69,7 @@ class TrainConfig:
     buffer_size: int = 1_000_000
     """Replay buffer capacity per seed (transitions)."""
     batch_size: int = 256
-    """Minibatch size of each update."""
+    """Minibatch size of each update, drawn uniformly with replacement from the filled buffer (so it may exceed --warmup)."""
     hidden_sizes: tuple[int, ...] = (256, 256)
     """Hidden layer widths of every actor and critic."""
     lr: float = 3e-4
