@@ -10,6 +10,7 @@
                                                     (one row per seed per chunk)
       summary.json    final and best IQM, per-seed returns, failed seeds, timings, versions
       curve.png       IQM +- IQM-std of the evaluation returns against env steps
+      tb/             TensorBoard event files of the same numbers (boxd_mjx.tensorboard)
       checkpoints/    orbax checkpoints (boxd_mjx.checkpoint)
 
 Every file is rewritten atomically (temporary file + os.replace) or appended a whole row at a time,
@@ -29,6 +30,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from boxd_mjx import evaluation, rundir
+from boxd_mjx import tensorboard as tensorboard_lib
 
 CONFIG_FILE = "config.json"
 EVAL_FILE = "eval.csv"
@@ -104,10 +106,11 @@ def _format(value) -> str:
 class RunLogger:
     """Appends to eval.csv / train.csv and redraws summary.json and curve.png after each eval."""
 
-    def __init__(self, run_dir: str, title: str):
+    def __init__(self, run_dir: str, title: str, tensorboard: bool = False):
         self.run_dir = run_dir
         self.title = title
         os.makedirs(run_dir, exist_ok=True)
+        self.tb = tensorboard_lib.TensorBoardLog(run_dir) if tensorboard else None
         # step -> per-seed returns, rebuilt from eval.csv so a resumed run redraws the whole curve.
         self.eval_history: dict[int, dict[int, float]] = {}
         for row in read_csv(self.path(EVAL_FILE)):
@@ -121,6 +124,8 @@ class RunLogger:
         for name in (EVAL_FILE, TRAIN_FILE):
             truncate_csv(self.path(name), max_step)
         self.eval_history = {s: r for s, r in self.eval_history.items() if s <= max_step}
+        if self.tb is not None:
+            self.tb.purge_after(max_step)
 
     def _append(self, name: str, columns: Sequence[str], rows: Iterable[Mapping[str, Any]]) -> None:
         path = rundir.refuse_symlink(self.path(name))
@@ -145,7 +150,10 @@ class RunLogger:
             {"step": step, "seed": seed, "return": ret} for seed, ret in zip(seeds, returns)
         ))
         self.eval_history[int(step)] = dict(zip(map(int, seeds), returns))
-        return {"iqm": evaluation.iqm(returns), "iqm_std": evaluation.iqm_std(returns)}
+        aggregate = {"iqm": evaluation.iqm(returns), "iqm_std": evaluation.iqm_std(returns)}
+        if self.tb is not None:
+            self.tb.eval(step, seeds, returns, aggregate["iqm"], aggregate["iqm_std"])
+        return aggregate
 
     def log_train(self, step: int, seeds: Sequence[int], per_seed: Mapping[str, np.ndarray],
                   shared: Mapping[str, float]) -> None:
@@ -157,6 +165,8 @@ class RunLogger:
             row.update({name: _scalar(values[i]) for name, values in per_seed.items()})
             rows.append(row)
         self._append(TRAIN_FILE, columns, rows)
+        if self.tb is not None:
+            self.tb.train(step, per_seed, shared)
 
     def curve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Steps, IQM and IQM-std of the evaluations so far."""
@@ -194,6 +204,10 @@ class RunLogger:
 
     def write_summary(self, summary: Mapping[str, Any]) -> None:
         write_json(self.path(SUMMARY_FILE), dict(summary))
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
 
 
 def _scalar(value):
