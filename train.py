@@ -9,6 +9,8 @@
 
 All the work is in `boxd_mjx.trainer.run`; this file only turns the command line into a
 `boxd_mjx.config.TrainConfig` (with tyro) and reports where the outputs went.
+Exit codes: 0 done, 2 a bad setting or an unusable run directory, 3 non-finite (every seed frozen,
+or --nonfinite stop), 130 / 143 stopped by SIGINT / SIGTERM with a checkpoint.
 """
 from __future__ import annotations
 
@@ -22,15 +24,25 @@ PAPER_COMMAND = "python train.py --task TASK --algo ALGO --seeds 0-9 --steps 300
 
 def _description() -> str:
     import envs
-    from boxd_mjx import learners
+    from boxd_mjx import build, learners
     from boxd_mjx.config import TrainConfig
 
     ported = envs.available_tasks()
     tasks = ", ".join(t if t in ported else f"{t} (not ported yet)" for t in envs.ALL_TASKS)
+    defaults = {}  # a learner setting left out takes the algorithm's own default
+    for algo in learners.LEARNERS:
+        for field, setting in build.LEARNER_SETTINGS.items():
+            value = learners.default_settings(algo).get(setting)
+            if value is not None and build.applies(field, algo) and field not in ("boxd_n", "boxd_k"):
+                defaults.setdefault(field, {}).setdefault(value, []).append(algo)
+    listed = "; ".join(f"--{field.replace('_', '-')} " + ", ".join(
+        str(value) if len(by) == len(learners.LEARNERS) else f"{value} ({' '.join(by)})" for value, by in values.items())
+        for field, values in defaults.items())
     return (
         f"{TrainConfig.__doc__}\n\n"
         f"Tasks: {tasks}.\n"
         f"Algorithms: {', '.join(learners.LEARNERS)}.\n"
+        f"Learner settings left unset (None) take the algorithm's own default: {listed}.\n"
         f"The paper's protocol: {PAPER_COMMAND} (10,000 random steps, eval every 10,000 steps, "
         "20 episodes, IQM over seeds). Outputs go to --out/<task>_<algo>_<time>/: config.json, "
         "eval.csv, train.csv, summary.json, curve.png, checkpoints/."
@@ -92,11 +104,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "disabled")
     from boxd_mjx import checkpoint, config, rundir, trainer
 
+    argv = list(sys.argv[1:] if argv is None else argv)
+    removed = config.removed_flag(argv)
+    if removed:
+        print(f"error: {removed}", file=sys.stderr)
+        return 2
     cfg = parse_args(argv)
     if cfg.compile_cache:
         enable_compile_cache()
     try:
-        config.validate(cfg)
         result = trainer.run(cfg)
     except (config.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError) as error:
         print(f"error: {error}", file=sys.stderr)

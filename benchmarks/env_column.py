@@ -10,7 +10,7 @@ the trainer's batch of seeds, each as a jitted `fori_loop` of `--iters` iteratio
   noop_callback  a `pure_callback` with the host step's packed input and output sizes, whose host
                  side returns a preallocated array: the round trip alone
   physics        `physics.step` of the host backend, vmapped: pack + callback + MuJoCo C + unpack
-  raw_step       the raw env's step: physics + observation + reward (what `envs.bench` times)
+  raw_step       the raw env's step: physics + observation + reward (what `benchmarks.envs_bench` times)
   wrapped_step   the trainer's env: time limit + auto-reset (its `lax.cond` never taken) around it
   act            the learner's policy action for every seed, alone
   act_env        act + wrapped_step: the trainer bench's env_ms
@@ -44,7 +44,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from boxd_mjx import bench as trainer_bench  # noqa: E402
+from benchmarks import bench as trainer_bench  # noqa: E402
 from boxd_mjx.config import TrainConfig  # noqa: E402
 
 
@@ -66,12 +66,12 @@ def _time(fn, carry, iters: int, reps: int) -> float:
 
 def _programs(task: str, algo: str, batch: int, precision: str) -> tuple[dict, Any, Any]:
     """(name -> (loop body, initial carry), the batched env, the learner) for one batch of seeds."""
-    from boxd_mjx import trainer
+    from boxd_mjx import build
 
     config = TrainConfig(task=task, algo=algo, seeds=f"0-{batch - 1}", backend="mujoco",
                          matmul_precision=precision, progress=False)
-    env, raw = trainer.make_envs(config)
-    learner = trainer.make_learner(config)
+    parts = build.build(config)
+    env, raw, learner = parts.env, parts.eval_env, parts.learner
     physics = raw._physics
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
     state = jax.jit(env.reset)(keys)
@@ -199,12 +199,12 @@ def _profile(fn, carry, iters: int, top: int) -> dict:
 
 
 def _profile_trainer(task: str, algo: str, batch: int, precision: str, top: int, iters: int = 20) -> dict:
-    """`_profile` of the trainer's own chunk (boxd_mjx.bench's full iteration, learning from step 0)."""
-    from boxd_mjx import trainer
+    """`_profile` of the trainer's own chunk (benchmarks.bench's full iteration, learning from step 0)."""
+    from boxd_mjx import program as program_lib
 
     config = TrainConfig(task=task, algo=algo, seeds=f"0-{batch - 1}", steps=10**7, warmup=0, buffer_size=100_000,
                          backend="mujoco", matmul_precision=precision, progress=False)
-    program = trainer.make_train(config)
+    program = program_lib.make_train(config)
     chunk, _ = program.compiled()
     state = program.init(program.seed_array())
     n = program.steps_array(iters)

@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # Issues 2 and 6's measurements on the GPU machine. Each tool lowers all its programs, compiles them
 # at once on a thread pool (compilation is most of a GPU run's time), then times them one by one.
-#   bench      python -m boxd_mjx.bench   BENCH_TASKS x BENCH_BACKENDS x SEEDS, boxd-td3, OVERLAP (both)
-#   precision  python -m boxd_mjx.bench   cheetah-run, mujoco, SEEDS, matmul precision PRECISIONS
+#   bench      python -m benchmarks.bench   BENCH_TASKS x BENCH_BACKENDS x SEEDS, boxd-td3, OVERLAP (both)
+#   precision  python -m benchmarks.bench   cheetah-run, mujoco, SEEDS, matmul precision PRECISIONS
 #   pipeline   benchmarks/paper_pipeline.py  dm_control on CPU + jitted update on GPU, 1 and 10 processes
-#   envs       python -m envs.bench       ENV_TASKS, MJX fast + faithful and host MuJoCo C, ENV_BATCHES
+#   envs       python -m benchmarks.envs_bench       ENV_TASKS, MJX fast + faithful and host MuJoCo C, ENV_BATCHES
 #   column     benchmarks/env_column.py   the env column's layers (callback, physics, obs, act) and a profile
-#   threads    python -m envs.bench       host MuJoCo C only, per BOXD_HOST_THREADS in HOST_THREADS (1 2 4 16)
+#   threads    python -m benchmarks.envs_bench       host MuJoCo C only, per BOXD_HOST_THREADS in HOST_THREADS (1 2 4 16)
 #   sharding   benchmarks/sharding_cost.py  the sharded chunk against plain jit on one GPU
 # Parts run in the order bench, pipeline, envs, column, precision, threads, sharding, each under its own `timeout`:
 # min(its T_*, what is left of DEADLINE), so a slow one cannot eat the others; each tool rewrites its JSON
@@ -16,7 +16,7 @@
 # From the project root, with .device/ filled (../shared/device/pack.sh), through the device tool:
 #   run(command="PARTS='bench pipeline' bash benchmarks/gpu_suite.sh", carry=[".device"], timeout_s=600)
 # Knobs: PARTS (default "bench pipeline"; then "envs column precision threads"); COLUMN_CASES (task:batches); T_BENCH T_PREC T_PIPE T_ENVS T_SHARD
-# (seconds); ITERS (iterations per timed chunk); BENCH_TASKS BENCH_BACKENDS SEEDS OVERLAP GATING FUSE COMPILE_WORKERS PRECISIONS;
+# (seconds); ITERS (iterations per timed chunk); BENCH_TASKS BENCH_BACKENDS SEEDS OVERLAP FUSE COMPILE_WORKERS PRECISIONS;
 # PIPE_TASKS PIPE_STEPS; ENV_TASKS ENV_BATCHES ENV_STEPS; T_THREADS HOST_THREADS.
 set -u
 : "${OUT:=/tmp/gpu_suite_out}"
@@ -53,9 +53,9 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
 
   if has bench && (( $(lim "$T_BENCH") > 0 )); then
     echo "== boxd_mjx.bench (limit $(lim "$T_BENCH") s)"
-    timeout -k 5 "$(lim "$T_BENCH")" python3 -m boxd_mjx.bench --tasks ${BENCH_TASKS:-cheetah-run humanoid-run} --algo boxd-td3 \
+    timeout -k 5 "$(lim "$T_BENCH")" python -m benchmarks.bench --tasks ${BENCH_TASKS:-cheetah-run humanoid-run} --algo boxd-td3 \
       --backends ${BENCH_BACKENDS:-mujoco mjx} --seeds ${SEEDS:-10 100} --iters "$ITERS" --reps 3 --buffer-size 100000 \
-      --overlap "${OVERLAP:-both}" --gating ${GATING:-auto} --fuse ${FUSE:-auto} ${COMPILE_WORKERS:+--compile-workers $COMPILE_WORKERS} --out "$OUT/bench.json" || echo "boxd_mjx.bench rc=$?"
+      --overlap "${OVERLAP:-both}" --fuse ${FUSE:-auto} ${COMPILE_WORKERS:+--compile-workers $COMPILE_WORKERS} --out "$OUT/bench.json" || echo "boxd_mjx.bench rc=$?"
   fi
 
   if has pipeline && (( $(lim "$T_PIPE") > 0 )); then
@@ -66,7 +66,7 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
 
   if has envs && (( $(lim "$T_ENVS") > 0 )); then
     echo "== envs.bench (limit $(lim "$T_ENVS") s)"
-    timeout -k 5 "$(lim "$T_ENVS")" python3 -m envs.bench --tasks ${ENV_TASKS:-cheetah-run humanoid-run} --backends mjx mujoco \
+    timeout -k 5 "$(lim "$T_ENVS")" python3 -m benchmarks.envs_bench --tasks ${ENV_TASKS:-cheetah-run humanoid-run} --backends mjx mujoco \
       --solvers fast faithful --batches ${ENV_BATCHES:-1 10 100 1000} --steps ${ENV_STEPS:-50} --dm-steps 300 --out "$OUT" \
       || echo "envs.bench rc=$?"
   fi
@@ -86,7 +86,7 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
 
   if has precision && (( $(lim "$T_PREC") > 0 )); then
     echo "== boxd_mjx.bench precision (limit $(lim "$T_PREC") s)"
-    timeout -k 5 "$(lim "$T_PREC")" python3 -m boxd_mjx.bench --tasks cheetah-run --algo boxd-td3 --backends mujoco \
+    timeout -k 5 "$(lim "$T_PREC")" python -m benchmarks.bench --tasks cheetah-run --algo boxd-td3 --backends mujoco \
       --seeds ${SEEDS:-10 100} --iters "$ITERS" --reps 3 --buffer-size 100000 --precision ${PRECISIONS:-high default} \
       --out "$OUT/bench_precision.json" || echo "boxd_mjx.bench precision rc=$?"
   fi
@@ -95,7 +95,7 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
     for t in ${HOST_THREADS:-1 2 4 16}; do
       (( $(lim 60) > 0 )) || break
       echo "== envs.bench host physics, BOXD_HOST_THREADS=$t"
-      BOXD_HOST_THREADS=$t timeout -k 5 "$(lim 60)" python3 -m envs.bench --tasks ${ENV_TASKS:-cheetah-run humanoid-run} \
+      BOXD_HOST_THREADS=$t timeout -k 5 "$(lim 60)" python3 -m benchmarks.envs_bench --tasks ${ENV_TASKS:-cheetah-run humanoid-run} \
         --backends mujoco --batches 10 100 1000 --steps 100 --no-dm-control --out "$OUT/threads_$t" \
         || echo "envs.bench threads=$t rc=$?"
     done
@@ -155,7 +155,7 @@ for path in sorted(glob.glob(os.path.join(out, "*.json"))):
         elif "iter_ms" in r:
             tf = r.get("update_tflops")
             print(f"   {r['task']:<13} {r['backend']:<6} {r.get('matmul_precision', ''):<7} "
-                  f"ovl {'on ' if r.get('overlap') else 'off'} {r.get('gating', 'cond'):<6} fuse {'on ' if r.get('fuse') else 'off'} seeds {r['seeds']:>4}: iter {r['iter_ms']:.3f} ms, "
+                  f"ovl {'on ' if r.get('overlap') else 'off'} fuse {'on ' if r.get('fuse') else 'off'} seeds {r['seeds']:>4}: iter {r['iter_ms']:.3f} ms, "
                   f"{r['seed_steps_per_s']:,.0f} seed-steps/s, env {r.get('env_ms') or 0:.3f} ms, "
                   f"upd {r.get('update_ms') or 0:.3f} ms, "
                   f"compile {r['compile_s']:.0f} s, " + (f"{tf:.2f} TFLOP/s" if tf else "-"))

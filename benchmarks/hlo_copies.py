@@ -1,9 +1,9 @@
-"""Copies in the trainer's compiled chunk, per gating: how many `copy` ops, how many bytes, and which
-computations hold the most (a conditional's branches are named true/false).
+"""Copies in the trainer's compiled chunk, with and without overlap: how many `copy` ops, how many
+bytes, and which computations hold the most (a conditional's branches are named true/false).
 
-A copy in the loop body runs every step. On the GPU each is a device copy: the profile of session 5
-showed ~127 small device copies per iteration. This compiles for the local backend (the CPU here), so
-its HLO is a proxy for the GPU's: fusion differs, conditionals and their copies do not.
+A copy in the loop body runs every step; on the GPU each is a device copy. This compiles for the
+local backend, so on the CPU its HLO is a proxy for the GPU's: fusion differs, conditionals and
+their copies do not.
 
     python benchmarks/hlo_copies.py --task cheetah-run --seeds 0-9 --out benchmarks/results/<file>.json
 """
@@ -17,7 +17,7 @@ import re
 import jax
 import jax.numpy as jnp
 
-from boxd_mjx import trainer
+from boxd_mjx import program as program_lib
 from boxd_mjx.config import TrainConfig
 
 _BYTES = {"f32": 4, "s32": 4, "u32": 4, "pred": 1, "f64": 8, "s64": 8, "u8": 1, "bf16": 2}
@@ -58,14 +58,14 @@ def main(argv=None) -> dict:
     p.add_argument("--buffer-size", type=int, default=100_000)
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
-    result = {"device": str(jax.devices()[0]), "jax": jax.__version__, "args": vars(args), "gating": {}}
-    for gating in ("cond", "select"):
+    result = {"device": str(jax.devices()[0]), "jax": jax.__version__, "args": vars(args), "overlap": {}}
+    for overlap in (False, True):
         config = TrainConfig(task=args.task, algo=args.algo, seeds=args.seeds, steps=10**7, warmup=0,
-                             buffer_size=args.buffer_size, backend=args.backend, progress=False, gating=gating)
-        program = trainer.make_train(config)
+                             buffer_size=args.buffer_size, backend=args.backend, progress=False, overlap=overlap)
+        program = program_lib.make_train(config)
         hlo = program.run_chunk.lower(program.abstract_state(), jax.ShapeDtypeStruct((), jnp.int32)).compile().as_text()
-        result["gating"][gating] = row = copies(hlo)
-        print(f"{gating:<7} conditionals {row['conditionals']}, copies {row['copies']}, "
+        result["overlap"][str(overlap).lower()] = row = copies(hlo)
+        print(f"overlap {'on ' if overlap else 'off'} conditionals {row['conditionals']}, copies {row['copies']}, "
               f"{row['copy_bytes'] / 2**20:.1f} MiB; largest: " +
               "; ".join(f"{t['computation']} ({t['cond_branch'] or 'body'}) {t['bytes'] / 2**20:.1f} MiB in {t['copies']}"
                         for t in row["top"][:3]), flush=True)

@@ -11,7 +11,7 @@ default, batch 256, 2x256) on a minibatch sampled with numpy and copied to the a
 For each (task, procs) case, `procs` processes run at once (one seed each); each reports its
 steps/s over the `--steps` timed steps after `--warmup` untimed ones (compilation happens there).
 `seed_steps_per_s` is the sum over processes (all run concurrently), the paper-pipeline number to
-compare with `boxd_mjx.bench`'s seed-steps/s at the same seed count. JSON goes to
+compare with `benchmarks.bench`'s seed-steps/s at the same seed count. JSON goes to
 benchmarks/results/<date>_<device>_paper_pipeline.json (or --out).
 """
 
@@ -43,7 +43,7 @@ def _worker(task: str, algo: str, seed: int, warmup: int, steps: int, batch_size
         import numpy as np
         from dm_control import suite
 
-        from boxd_mjx import learners, trainer
+        from boxd_mjx import learners, program
         from boxd_mjx.types import Batch
 
         domain, name = task.split("-", 1)
@@ -54,15 +54,15 @@ def _worker(task: str, algo: str, seed: int, warmup: int, steps: int, batch_size
         obs = flat(time_step.observation)
         obs_size, action_size = obs.shape[0], spec.shape[0]
 
-        if xla_options == "ours":  # the trainer's threefry layout (trainer.numerics), from the first draw on
+        if xla_options == "ours":  # the trainer's threefry layout (program.numerics), from the first draw on
             jax.config.update("jax_threefry_partitionable", False)
         learner = learners.make_learner(algo, hidden_sizes=(256, 256))
         key = jax.random.PRNGKey(seed)
         key, init_key = jax.random.split(key)
         state = learner.init(init_key, obs_size, action_size, learner.config)
         # "default": jit as the paper's code does; "ours": with the trainer's platform options and its
-        # threefry layout (trainer.numerics).
-        options = dict(trainer.platform_compiler_options(jax.devices()[0].platform)) if xla_options == "ours" else {}
+        # threefry layout (program.numerics).
+        options = dict(program.platform_compiler_options(jax.devices()[0].platform)) if xla_options == "ours" else {}
         act = jax.jit(lambda s, o, k: learner.act(s, o, k, False, explore=False), compiler_options=options or None)
         # No donation: a fresh learner state shares buffers between leaves (targets = params).
         update = jax.jit(lambda s, b, k: learner.update(s, b, k)[0], compiler_options=options or None)

@@ -1,6 +1,6 @@
 """Does the seed mesh cost anything on one device? The trainer's sharded chunk against the plain
 `jax.jit(chunk_fn)` on the same state: the same instructions (`boxd_mjx.sharding.hlo_instructions`)?
-the same speed? (issue 5's one-GPU check)
+the same speed? ('s one-GPU check)
 
     python benchmarks/sharding_cost.py --task cheetah-run --seeds 0-9 > sharding_1gpu.json
 """
@@ -14,8 +14,8 @@ from typing import Optional, Sequence
 
 import jax
 
-from boxd_mjx import sharding, trainer
-from boxd_mjx.config import TrainConfig, validate
+from boxd_mjx import build, program as program_lib, sharding
+from boxd_mjx.config import TrainConfig
 
 
 def compare_with_unsharded(config, iters: int = 200, reps: int = 5) -> dict:
@@ -23,7 +23,7 @@ def compare_with_unsharded(config, iters: int = 200, reps: int = 5) -> dict:
     one-device program, on the same initial state: whether they compile to the same instructions,
     and ms per iteration of each (median of `reps` chunks of `iters` steps, interleaved, after one
     warm-up chunk each). On one device they should be the same program at the same speed."""
-    program = trainer.make_train(config)
+    program = program_lib.make_train(config)
     steps = program.steps_array(iters)
     sharded, _ = program.compiled()
     plain = jax.jit(program.chunk_fn, donate_argnums=0, compiler_options=program.compiler_options)
@@ -61,7 +61,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--buffer-size", type=int, default=1_000_000)
     args = parser.parse_args(argv)
-    config = validate(TrainConfig(task=args.task, algo=args.algo, seeds=args.seeds, devices=args.devices,
+    config = build.resolve(TrainConfig(task=args.task, algo=args.algo, seeds=args.seeds, devices=args.devices,
                                   steps=10**7, warmup=0, buffer_size=args.buffer_size, progress=False))
     print(json.dumps(compare_with_unsharded(config, args.iters, args.reps), indent=1))
 

@@ -2,8 +2,8 @@
 
     python benchmarks/tables.py benchmarks/results/<files>.json ...
 
-Each file is recognised by its shape: `python -m boxd_mjx.bench` (rows with `iter_ms`),
-`benchmarks/paper_pipeline.py` (rows with `procs`) or `python -m envs.bench` (`mjx` rows). When
+Each file is recognised by its shape: `python -m benchmarks.bench` (rows with `iter_ms`),
+`benchmarks/paper_pipeline.py` (rows with `procs`) or `python -m benchmarks.envs_bench` (`mjx` rows). When
 both a trainer bench and a paper-pipeline file are given, a last table compares seed-steps/s: ours
 at each seed count and matmul precision (the fastest such row) over the pipeline's fastest row
 of at most that many processes, measured on the same card.
@@ -18,7 +18,7 @@ from typing import Sequence
 _HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(_HERE))
 
-from boxd_mjx.bench import on_off  # noqa: E402  (after the path: run as a script from a checkout)
+from benchmarks.bench import on_off  # noqa: E402  (after the path: run as a script from a checkout)
 
 
 def _ms(value) -> str:
@@ -64,7 +64,7 @@ def pipeline_table(data: dict) -> str:
 
 
 def envs_table(data: dict) -> str:
-    from envs.bench import format_table
+    from benchmarks.envs_bench import format_table
 
     meta = data["meta"]
     batches = sorted({r["batch"] for r in data["mjx"]})

@@ -11,7 +11,7 @@ counts (fusions, dots, copies: on a GPU each top-level op is about one kernel) a
 `--profile`, the per-op times of one traced call grouped by op kind (on the CPU: XLA's thunks).
 
 Option sets: `default` (XLA's own) and `trainer` (what the trainer compiles with on this platform:
-`boxd_mjx.trainer.platform_compiler_options`; on the CPU, no YNNPACK fusions).
+`boxd_mjx.program.platform_compiler_options`; on the CPU, no YNNPACK fusions).
 Prints a table and writes JSON (device, versions, date) to benchmarks/results/.
 """
 from __future__ import annotations
@@ -37,10 +37,10 @@ SIZES = {"cheetah-run": (17, 6), "humanoid-run": (67, 21)}  # (obs, action): dm_
 
 
 def options_for(name: str, platform: str) -> dict:
-    from boxd_mjx import trainer
+    from boxd_mjx import program
 
     if name == "trainer":
-        return dict(trainer.platform_compiler_options(platform))
+        return dict(program.platform_compiler_options(platform))
     return {}
 
 
@@ -143,7 +143,7 @@ def main(argv=None) -> dict:
     p.add_argument("--fuse", nargs="+", choices=("off", "on"), default=["off"])
     p.add_argument("--options", nargs="+", choices=OPTION_SETS, default=["default", "trainer"])
     p.add_argument("--threefry-partitionable", choices=("off", "on"), default="off",
-                   help="JAX's threefry layout: off is the trainer's (boxd_mjx.trainer.numerics), on jax's default")
+                   help="JAX's threefry layout: off is the trainer's (boxd_mjx.program.numerics), on jax's default")
     p.add_argument("--reps", type=int, default=5)
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--hidden", type=int, default=256)
@@ -153,7 +153,7 @@ def main(argv=None) -> dict:
 
     import jax
 
-    from boxd_mjx.bench import device_tag, versions
+    from benchmarks.bench import device_tag, versions
 
     date = datetime.date.today().isoformat()
     out = args.out or os.path.join(_ROOT, "benchmarks", "results", f"{date}_{device_tag()}_update_profile.json")

@@ -5,11 +5,13 @@
     print(result.run_dir, result.summary["final"]["iqm"])
 
 Modules: `types` (the learner contract), `networks`, `td3`/`sac`/`redq`, `boxd`, `schedule`,
-`learners` (the registry), `buffer` (on-device replay), `trainer` (the program and the host loop),
-`evaluation` (protocol, IQM), `metrics` (the run directory's files), `checkpoint`, `rundir`
-(lock, no symlinks), `config`, `policy` (exported actors), `evaluate` (dm_control scores), `render`,
-`experiment` (task x algo runner), `plot` (the paper's figures), `bench` (throughput), `toy` (the
-paper's Section 3 toy experiment).
+`learners` (the registry), `buffer` (on-device replay); the trainer: `config` (TrainConfig),
+`build` (config -> checked, resolved parts), `state` (the carried dataclasses), `step` (one step
+as named functions), `program` (make_train: the compiled program), `trainer` (the host loop: run),
+`pacing` (chunks, pieces, stop signals); `evaluation` (protocol, IQM), `metrics` (the run
+directory's files), `checkpoint`, `rundir` (lock, no symlinks), `sharding` (seeds over devices),
+`policy` (exported actors), `evaluate` (dm_control scores), `render`, `experiment` (task x algo
+runner), `plot` (the paper's figures). docs/architecture.md walks through them.
 The names below are imported on first use, so `import boxd_mjx.types` stays cheap.
 """
 from __future__ import annotations
@@ -22,15 +24,17 @@ __version__ = "0.1.0"
 _EXPORTS = {
     "TrainConfig": "boxd_mjx.config",
     "ConfigError": "boxd_mjx.config",
-    "validate": "boxd_mjx.config",
     "parse_seeds": "boxd_mjx.config",
-    "make_train": "boxd_mjx.trainer",
+    "resolve": "boxd_mjx.build",
+    "Parts": "boxd_mjx.build",
+    "make_train": "boxd_mjx.program",
+    "TrainProgram": "boxd_mjx.program",
+    "TrainState": "boxd_mjx.state",
+    "SeedState": "boxd_mjx.state",
     "run": "boxd_mjx.trainer",
-    "TrainState": "boxd_mjx.trainer",
-    "SeedState": "boxd_mjx.trainer",
-    "TrainProgram": "boxd_mjx.trainer",
     "NonFiniteError": "boxd_mjx.trainer",
     "CheckpointError": "boxd_mjx.checkpoint",
+    "make_learner": "boxd_mjx.learners",
     "ReplayBuffer": "boxd_mjx.buffer",
     "iqm": "boxd_mjx.evaluation",
     "iqm_std": "boxd_mjx.evaluation",

@@ -99,7 +99,7 @@ def sample_before_add(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> 
     that the gather never reads the buffer in the step that writes it.)"""
     after = buffer.replace(size=jnp.minimum(buffer.size + 1, buffer.capacity))
     idx = sample_indices(after, key, batch_size)
-    return idx, _rows(buffer, idx)
+    return idx, rows(buffer, idx)
 
 
 def complete_sample(idx: jax.Array, rows: Batch, position: jax.Array, transition: Transition) -> Batch:
@@ -122,7 +122,8 @@ def select_rows(mask: jax.Array, on_true: Any, on_false: Any) -> Any:
     return jax.tree_util.tree_map(lambda a, b: jnp.where(expand(b), a, b), on_true, on_false)
 
 
-def _rows(buffer: ReplayBuffer, idx: jax.Array) -> Batch:
+def rows(buffer: ReplayBuffer, idx: jax.Array) -> Batch:
+    """The transitions at slots `idx`, as the learner's `Batch`."""
     return Batch(
         obs=buffer.obs[idx],
         action=buffer.action[idx],
@@ -134,7 +135,7 @@ def _rows(buffer: ReplayBuffer, idx: jax.Array) -> Batch:
 
 def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> Batch:
     """A uniform minibatch (with replacement) from the filled part, as the learner's `Batch`."""
-    return _rows(buffer, sample_indices(buffer, key, batch_size))
+    return rows(buffer, sample_indices(buffer, key, batch_size))
 
 
 # ---------------------------------------------------------------------------------------------

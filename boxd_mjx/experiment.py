@@ -58,13 +58,17 @@ def check_pairs(args: argparse.Namespace, extra: Sequence[str]) -> None:
     """Every pair's config is parsed and validated before any run starts (train.py's own checks)."""
     sys.path.insert(0, ROOT)
     import train
+    from boxd_mjx import build
     from boxd_mjx import config as config_lib
 
     for task in args.tasks:
         for algo in args.algos:
             command = pair_command(task, algo, args, extra, resume=False)[2:]
             try:
-                config_lib.validate(train.parse_args(command), check_learner=True)
+                removed = config_lib.removed_flag(command)
+                if removed:
+                    raise config_lib.ConfigError(removed)
+                build.resolve(train.parse_args(command))
             except SystemExit as error:  # tyro's own parse error, already printed
                 raise config_lib.ConfigError(f"{task} / {algo}: the flags {list(extra)} do not parse") from error
             except config_lib.ConfigError as error:

@@ -150,13 +150,21 @@ def _broadcast_leaves(config: Any, length: int) -> Any:
 # --- validation ------------------------------------------------------------------------------------
 
 
+class SettingError(ValueError):
+    """A learner setting is invalid; `setting` is its name."""
+
+    def __init__(self, message: str, setting: str):
+        super().__init__(message)
+        self.setting = setting
+
+
 def _check_name(name: str) -> None:
     if name not in LEARNERS:
         raise ValueError(f"unknown learner {name!r}; choose one of {', '.join(LEARNERS)}")
 
 
 def _fail(name: str, key: str, value: Any, expected: str) -> None:
-    raise ValueError(f"{name}: setting {key}={value!r} is invalid; expected {expected}")
+    raise SettingError(f"{name}: setting {key}={value!r} is invalid; expected {expected}", key)
 
 
 def _check_int(name: str, key: str, value: Any, minimum: int, maximum: int | None = None) -> None:

@@ -5,6 +5,7 @@ A learner is a bundle of three pure functions (no hidden state, keys are argumen
     init(key, obs_size, action_size, config) -> state
     update(state, batch, key) -> (state, metrics)
     act(state, obs, key, deterministic, explore=False) -> action
+    observe(state, outcome) -> state          optional (None: not called)
 
 `state` is a `flax.struct.dataclass`: per-run numbers (learning rates, noise scales, tau, dropout
 rate) are pytree leaves so one program can vmap over seeds and over hyperparameters; shape constants
@@ -14,7 +15,7 @@ seed), so dual learners select between both actors' outputs with `jnp.where`.
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Mapping, NamedTuple
+from typing import Any, Callable, Mapping, NamedTuple, Optional
 
 import jax
 from flax import struct
@@ -43,3 +44,4 @@ class Learner(NamedTuple):
     update: Callable[..., tuple[Any, Metrics]]  # (state, batch, key) -> (state, metrics)
     act: Callable[..., jax.Array]  # (state, obs, key, deterministic, explore=False) -> action
     dual: bool = False  # True for BOXD: two policies, chosen per step by the annealing schedule
+    observe: Optional[Callable[..., Any]] = None  # (state, StepOutcome) -> state, once per env step

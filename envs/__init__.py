@@ -21,6 +21,7 @@ from envs.base import DEFAULT_SOLVER, SOLVER_SETTINGS, DMCEnv, SolverSetting
 from envs.registry import (
     ALL_TASKS,
     AUTO_MUJOCO_MAX_BATCH,
+    BACKENDS,
     TASKS,
     TEST_TASKS,
     auto_backend,
@@ -33,6 +34,7 @@ from envs.registry import (
 __all__ = [
     "ALL_TASKS",
     "AUTO_MUJOCO_MAX_BATCH",
+    "BACKENDS",
     "DEFAULT_SOLVER",
     "DMCEnv",
     "SOLVER_SETTINGS",

@@ -20,7 +20,7 @@ fields with dm_control's meaning.
 
 Backends. All physics goes through a small backend object (`MjxPhysics`, name "mjx"). Obs and reward
 code only reads `mjx.Data` fields, so a host MuJoCo C backend that fills the same fields can reuse
-every task file unchanged: add a class with the same methods to `BACKENDS`.
+every task file unchanged: a class with the same methods, named in `envs.registry.BACKENDS`.
 """
 
 from __future__ import annotations
@@ -325,9 +325,6 @@ def _repeat(fn: Callable[[Any], Any], n: int, x: Any) -> Any:
     return jax.lax.fori_loop(0, n, lambda _, y: fn(y), x)
 
 
-BACKENDS: Mapping[str, type] = {"mjx": MjxPhysics}
-
-
 # ---------------------------------------------------------------------------------------------
 # The env base class
 # ---------------------------------------------------------------------------------------------
@@ -357,14 +354,11 @@ class DMCEnv(brax_base.Env):
     TIME_LIMIT: float = 10.0  # seconds (dm_control's _DEFAULT_TIME_LIMIT)
     CONTROL_TIMESTEP: float | None = None  # seconds; None: one physics step per control step
 
-    def __init__(self, solver: str | SolverSetting = DEFAULT_SOLVER, backend: str = "mjx"):
-        if backend not in BACKENDS:
-            raise ValueError(
-                f"config 'backend'={backend!r} is not valid; choose one of {sorted(BACKENDS)}"
-            )
+    def __init__(self, solver: str | SolverSetting = DEFAULT_SOLVER, physics: type = MjxPhysics):
+        """`physics`: the backend class (`envs.registry.BACKENDS` names them; `envs.make` picks one)."""
         self.solver = resolve_solver(solver)
         self.mj_model = load_model(*self._xml_and_assets(), self.MODEL_EDITS, self.solver)
-        self._physics = BACKENDS[backend](self.mj_model)
+        self._physics = physics(self.mj_model)
         self.model = self._physics.model
 
         physics_dt = float(self.mj_model.opt.timestep)
@@ -545,7 +539,6 @@ def uniform(key: jax.Array, lower, upper, shape=()) -> jax.Array:
 
 
 __all__ = [
-    "BACKENDS",
     "DEFAULT_EPISODE_LENGTH",
     "DEFAULT_SOLVER",
     "DMCEnv",

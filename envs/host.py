@@ -93,9 +93,7 @@ STATE_FIELDS: tuple[str, ...] = ("qpos", "qvel", "act", "qacc_warmstart", "time"
 MIN_CHUNK_SECONDS = 2e-3
 # ... and only if MuJoCo's own calls (which release the GIL) are at least this share of the work:
 # the rest is Python, which runs one thread at a time and makes the threads hand the GIL to each
-# other around every call. Measured shares, 10 envs after 50 steps, 2-core CPU: cheetah 0.70,
-# quadruped 0.91, walker 0.93, humanoid 0.95. On the H100 machine, 1000 cheetahs took 56 ms on 9
-# threads, about 3x their one-thread time; humanoids gained from threads (2026-12-15, envs/README.md).
+# other around every call (the measured shares per task: docs/performance.md, "the pool").
 MIN_FREE_SHARE = 0.8
 
 _SIZES = ("nq", "nv", "na", "nu", "nbody", "ngeom", "nsite", "nsensordata", "nmocap", "ncam")
@@ -134,8 +132,7 @@ class _HostPool:
 
     How many chunks. The per-env Python around each `mj_*` call holds the GIL, so a chunk handed to
     another thread pays a GIL hand-off for every call it makes; with little work per chunk, threads
-    make a call slower (2-core CPU, 2026-12-15: 10 cheetahs 0.16 ms on one thread, 0.32 ms on two;
-    100 cheetahs 1.67 vs 2.23 ms; 100 humanoids 7.5 vs 6.2 ms). A call with a `cost_key` (the host
+    make a call slower (measured: docs/performance.md). A call with a `cost_key` (the host
     step passes its mode and substeps) therefore splits into as many chunks as give each at least
     `MIN_CHUNK_SECONDS` of work, up to `threads`, from the per-env thread CPU time measured on its
     earlier calls (a running mean per key; the first call runs as one chunk to measure it), and only
@@ -226,11 +223,8 @@ class _BatchPool:
         self._lock = threading.Lock()
 
     def nthread(self, n: int) -> int:
-        """C++ threads for a call of n envs: about two envs per thread, at most `threads`.
-
-        On the H100 machine's 16 CPUs, `mujoco.rollout` of 10 envs (2026-12-15,
-        benchmarks/results/2026-12-15_h100_env_column_*.json) was fastest on 4 threads (cheetah
-        0.068 ms, humanoid 0.248 ms) and slower on 16 (0.155 / 0.375 ms)."""
+        """C++ threads for a call of n envs: about two envs per thread, at most `threads` (a batch
+        of 10 was fastest on 4 of 16 threads, slower on all 16: docs/performance.md)."""
         return self.threads if self.fixed else max(1, min(self.threads, n // 2))
 
     def acquire(self, n: int, actuation: bool):

@@ -18,9 +18,8 @@ import brax.envs
 
 from envs import base, host
 
-# The host MuJoCo C backend (issue 6). Registered here, where the package's import registers it for
-# every task file, and not in base.py, which host.py builds on.
-base.BACKENDS["mujoco"] = host.MujocoPhysics
+# The physics backends by name: MJX on the device, or MuJoCo C on host threads (envs/host.py).
+BACKENDS: dict[str, type] = {"mjx": base.MjxPhysics, "mujoco": host.MujocoPhysics}
 
 # The paper's 11 DeepMind Control tasks (Section 5), in the paper's order.
 TASKS: tuple[str, ...] = (
@@ -62,7 +61,7 @@ _TASK_CLASSES: dict[str, str] = {
 # Config accepted by every task: key -> (default, description for errors and docs).
 CONFIG_KEYS: dict[str, tuple[Any, str]] = {
     "solver": (base.DEFAULT_SOLVER, f"one of {sorted(base.SOLVER_SETTINGS)} or a SolverSetting"),
-    "backend": ("mjx", f"one of {sorted(base.BACKENDS)}"),
+    "backend": ("mjx", f"one of {sorted(BACKENDS)}"),
 }
 
 
@@ -106,21 +105,13 @@ def make(name: str, **config) -> base.DMCEnv:
         raise ValueError(f"config 'solver' must be a str or SolverSetting, got {type(solver).__name__}")
     base.resolve_solver(solver)
     backend = config.get("backend", CONFIG_KEYS["backend"][0])
-    if backend not in base.BACKENDS:
-        raise ValueError(f"config 'backend'={backend!r} is not valid; choose one of {sorted(base.BACKENDS)}")
-    return cls(**config)
+    if backend not in BACKENDS:
+        raise ValueError(f"config 'backend'={backend!r} is not valid; choose one of {sorted(BACKENDS)}")
+    return cls(solver=solver, physics=BACKENDS[backend])
 
 
-# The physics backend that serves a batch of envs fastest, from the benchmarks (docs/performance.md):
+# The physics backend that serves a batch of envs fastest (measured: docs/performance.md):
 # "mujoco" (MuJoCo C on host threads) up to and including this many envs, "mjx" above it.
-# - cpu: MJX's XLA-CPU step is ~9 ms for 10 cheetahs on the 2-core box; the host step 0.3 ms.
-# - gpu: on the H100 (session 8, with the host step on `mujoco.batch`'s C++ threads;
-#   benchmarks/results/2026-12-15_h100_s8_*), the host is faster in the trainer's own iteration for
-#   cheetah-run at 10, 100 and 1000 seeds (1.83 / 8.51 / 71.8 ms against MJX fast's 3.19 / 10.2 /
-#   74.3 ms), and in physics alone at 10 to 4096 envs (1000: 1.88 against 3.58 ms; 4096: 6.67
-#   against 7.78 ms). humanoid's physics was last compared before `mujoco.batch` (session 5: the
-#   Python loop lost to MJX at 1000, 64 against 36 ms; DEVICE.md's C++-threaded rollout takes
-#   15.8 ms for 1000 humanoids). Up to 1000 the host also steps dm_control's exact physics.
 AUTO_MUJOCO_MAX_BATCH: dict[str, float] = {"cpu": float("inf"), "gpu": 1000, "cuda": 1000, "tpu": 0}
 
 

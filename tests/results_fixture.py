@@ -1,8 +1,10 @@
 """The bitwise results fixture: four short CPU runs whose final state and eval.csv must never change.
 
-`python tests/results_fixture.py` (re)records tests/fixtures/results.json; `test_results_fixture.py`
-replays the runs and compares. Each run is the real `train.py` path (`trainer.run`, default compiler
-options, the real cartpole-balance env on its CPU backend), 2 seeds, a few hundred steps.
+`python tests/results_fixture.py [--fast]` (re)records tests/fixtures/results.json;
+`test_results_fixture.py` replays the runs and compares. Each run is the real `train.py` path
+(`trainer.run`, the real cartpole-balance env on its CPU backend), 2 seeds, 160 steps. The recording
+was made before the trainer's redesign, with the step gated by select (the `--gating` value kept when
+the flag was removed); the conditional gating gave the same eval.csv but other final parameters.
 """
 from __future__ import annotations
 
@@ -41,15 +43,15 @@ def leaf_hashes(tree) -> dict[str, str]:
 FAST_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
 
 
-def run_case(name: str, out: str, fast: bool, **extra) -> dict:
+def run_case(name: str, out: str, fast: bool) -> dict:
     """One case trained in `out`: hashes of every learner and buffer leaf, the step, and eval.csv."""
     import functools
 
-    from boxd_mjx import trainer
+    from boxd_mjx import program, trainer
     from boxd_mjx.config import TrainConfig
 
-    config = TrainConfig(**COMMON, **CASES[name], out=out, name=name, **extra)
-    build = functools.partial(trainer.make_train, compiler_options=FAST_COMPILER_OPTIONS) if fast else None
+    config = TrainConfig(**COMMON, **CASES[name], out=out, name=name)
+    build = functools.partial(program.make_train, compiler_options=FAST_COMPILER_OPTIONS) if fast else None
     result = trainer.run(config, log=lambda _: None, build=build)
     state = result.host_state()
     with open(os.path.join(result.run_dir, "eval.csv")) as f:
@@ -59,11 +61,10 @@ def run_case(name: str, out: str, fast: bool, **extra) -> dict:
 
 
 def main(argv: list[str]) -> None:
-    extra = {"gating": "select"} if "--gating" not in argv else {"gating": argv[argv.index("--gating") + 1]}
     fast = "--fast" in argv
     section = "fast" if fast else "train_py"
     with tempfile.TemporaryDirectory() as out:
-        results = {name: run_case(name, out, fast, **extra) for name in CASES}
+        results = {name: run_case(name, out, fast) for name in CASES}
     recording = {}
     if os.path.exists(FIXTURE):
         with open(FIXTURE) as f:

@@ -1,94 +1,92 @@
-"""`python -m boxd_mjx.bench` end to end on a tiny case: it runs, prints its table and writes JSON
-with every column. Nothing here is timed or compared against a speed (benchmarks are not tests)."""
+"""The measurement tools in benchmarks/ run end to end on tiny cases: they print their tables and write
+JSON with every column. Nothing here is timed or compared against a speed (benchmarks are not tests)."""
+import importlib.util
 import json
+import pathlib
 
-from boxd_mjx import bench
+import jax
+import jax.numpy as jnp
+import pytest
+
+from benchmarks import bench, envs_bench
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+TINY = ["--tasks", "cartpole-balance", "--backends", "mujoco", "--seeds", "2", "--iters", "2", "--reps", "1",
+        "--buffer-size", "300", "--episode-length", "50", "--opt-level", "0"]
 
 
-def test_bench_writes_rows_for_plain_and_overlapped_iterations(tmp_path, capsys):
+def load_script(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bench_times_the_step_functions_and_writes_every_column(tmp_path, capsys, monkeypatch):
+    """One plain and one overlapped row. The lowered module's FLOP count is withheld (as on a GPU),
+    so the row's FLOPs come from the compiled one-update program of the step's own functions."""
+    def no_analysis(self):
+        raise NotImplementedError("no FLOPs from the lowered module")
+
+    monkeypatch.setattr(jax.stages.Lowered, "cost_analysis", no_analysis)
     out = tmp_path / "bench.json"
-    result = bench.main(["--tasks", "cartpole-balance", "--backends", "mujoco", "--seeds", "2", "--iters", "2",
-                         "--reps", "1", "--buffer-size", "300", "--episode-length", "50", "--opt-level", "0",
-                         "--overlap", "both", "--out", str(out)])
+    result = bench.main(TINY + ["--overlap", "both", "--out", str(out)])
     written = json.loads(out.read_text())
     assert written["rows"] == json.loads(json.dumps(result["rows"]))
     plain, overlapped = written["rows"]
     assert "error" not in plain and "error" not in overlapped, written["rows"]
     assert (plain["overlap"], overlapped["overlap"]) == (False, True)
-    # --gating and --fuse default to the trainer's auto, recorded as what it became (2 seeds, CPU)
-    assert (plain["gating"], plain["fuse"]) == ("select", False)
-    for key in ("iter_ms", "seed_steps_per_s", "env_ms", "update_ms", "compile_s", "update_flops"):
+    assert plain["fuse"] is False and "gating" not in plain  # --fuse auto, recorded as what it became
+    for key in ("iter_ms", "seed_steps_per_s", "env_ms", "update_ms", "compile_s", "update_flops", "update_tflops"):
         assert plain[key] is not None and plain[key] > 0, key
+    assert plain["update_flops"] > 1e6
     assert overlapped["iter_ms"] > 0 and "env_ms" not in overlapped  # full iteration only
     assert written["platform"] == "cpu" and written["versions"]
     table = capsys.readouterr().out
     assert "cartpole-balance" in table and " on " in table and "off" in table
 
 
-def test_envs_bench_writes_a_row_per_physics_and_batch(tmp_path, capsys):
-    from envs import bench as envs_bench
-
-    report = envs_bench.main(["--tasks", "cartpole-balance", "--backends", "mjx", "mujoco", "--solvers", "fast",
+@pytest.mark.parametrize("backends", [
+    ["mujoco"], pytest.param(["mjx", "mujoco"], marks=pytest.mark.slow),  # an MJX step compiles for minutes here
+])
+def test_envs_bench_writes_a_row_per_physics_and_batch(tmp_path, capsys, backends):
+    report = envs_bench.main(["--tasks", "cartpole-balance", "--backends", *backends, "--solvers", "fast",
                               "--batches", "1", "3", "--steps", "3", "--dm-steps", "20", "--compile-workers", "2",
                               "--out", str(tmp_path)])
     (path,) = tmp_path.glob("envs_bench_cpu_*.json")
     written = json.loads(path.read_text())
     assert written == json.loads(json.dumps(report))
     rows = {(r["backend"], r["solver"], r["batch"]): r for r in written["mjx"]}
-    assert set(rows) == {("mjx", "fast", 1), ("mjx", "fast", 3), ("mujoco", "host MuJoCo C", 1),
-                         ("mujoco", "host MuJoCo C", 3)}
+    expected = {("mujoco", "host MuJoCo C", 1), ("mujoco", "host MuJoCo C", 3)}
+    if "mjx" in backends:
+        expected |= {("mjx", "fast", 1), ("mjx", "fast", 3)}
+    assert set(rows) == expected
     for row in rows.values():
         assert "error" not in row, row
         assert row["steps_per_s"] > 0 and row["ms_per_iteration"] > 0 and row["compile_s"] > 0
-    # 2 resets (one per physics) + 4 runs, all compiled by one compile_all call
+    # a reset per physics and a run per (physics, batch), all compiled by one compile_all call
     compiled = written["meta"]["compile"]["cartpole-balance"]
-    assert compiled["programs"] == 6 and compiled["workers"] == 2
+    assert compiled["programs"] == 3 * len(backends) and compiled["workers"] == 2
     assert written["dm_control"]["cartpole-balance"]["steps_per_s"] > 0
     assert "host MuJoCo C" in capsys.readouterr().out
 
 
 def test_compile_all_hands_back_a_failed_compilation_in_its_place():
-    import jax
-    import jax.numpy as jnp
-
-    from envs.bench import compile_all
-
     good = jax.jit(lambda x: x + 1).lower(jnp.zeros(3))
 
     class Broken:
         def compile(self):
             raise ValueError("no such program")
 
-    compiled, seconds, wall = compile_all({"good": good, "broken": Broken()}, workers=2)
+    compiled, seconds, wall = envs_bench.compile_all({"good": good, "broken": Broken()}, workers=2)
     assert isinstance(compiled["broken"], ValueError)
     assert (compiled["good"](jnp.ones(3)) == 2).all()
     assert set(seconds) == {"good", "broken"} and wall >= max(seconds.values())
 
 
-def test_bench_counts_flops_from_the_compiled_update_where_the_lowered_one_gives_none(tmp_path, monkeypatch):
-    import jax
-
-    def no_analysis(self):
-        raise NotImplementedError("as on the H100 run of 2026-12-15: no FLOPs from the lowered module")
-
-    monkeypatch.setattr(jax.stages.Lowered, "cost_analysis", no_analysis)
-    result = bench.main(["--tasks", "cartpole-balance", "--backends", "mujoco", "--seeds", "2", "--iters", "2",
-                         "--reps", "1", "--buffer-size", "300", "--episode-length", "50", "--opt-level", "0",
-                         "--out", str(tmp_path / "b.json")])
-    (row,) = result["rows"]
-    assert "error" not in row, row
-    assert row["update_flops"] > 1e6 and row["update_tflops"] > 0
-
-
 def test_tables_render_the_committed_h100_results_and_their_ratio():
-    import importlib.util
-    import pathlib
-
-    root = pathlib.Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("tables", root / "benchmarks" / "tables.py")
-    tables = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tables)
-    results = root / "benchmarks" / "results"
+    tables = load_script("tables")
+    results = ROOT / "benchmarks" / "results"
     ours = results / "2026-12-15_h100_bench_cheetah-run_host-v2.json"
     theirs = results / "2026-12-15_h100_paper_pipeline_cheetah-run.json"
     text = tables.main([str(ours), str(theirs)])
@@ -97,23 +95,15 @@ def test_tables_render_the_committed_h100_results_and_their_ratio():
     assert f"| {best / pipe:.1f}x |" in text and "NVIDIA H100" in text
     assert "| cheetah-run | mujoco | highest | on | cond | off | - | 10 | 4.943 |" in text
 
-    # Session 8's files: ours is paired per precision, and with the pipeline's best row of at most as
-    # many processes as seeds (1 seed against 1 process, not against 10).
-    session8 = sorted(results.glob("2026-12-15_h100_s8_*.json"))
-    text = tables.main([str(p) for p in session8])
+    # Per precision, and against the pipeline's best row of at most as many processes as seeds.
+    text = tables.main([str(p) for p in sorted(results.glob("2026-12-15_h100_s8_*.json"))])
     assert "| cheetah-run | 1 | highest | 883 (mujoco, overlap on, gating select, fused on) | 159 (1) | 5.5x |" in text
     assert "| cheetah-run | 100 | highest | 11,852 " in text and "| 1,149 (10) | 10.3x |" in text
     assert "| cheetah-run | 100 | high | 15,478 " in text
 
 
 def test_hlo_copies_counts_bytes_per_computation_and_names_cond_branches():
-    import importlib.util
-    import pathlib
-
-    root = pathlib.Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("hlo_copies", root / "benchmarks" / "hlo_copies.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = load_script("hlo_copies")
     hlo = "\n".join([
         "%keep (p: (f32[2,3])) -> f32[2,3] {",
         "  %a = f32[2,3]{1,0} get-tuple-element(%p), index=0",
@@ -136,13 +126,7 @@ def test_hlo_copies_counts_bytes_per_computation_and_names_cond_branches():
 
 
 def test_update_profile_writes_a_row_per_case_and_the_fused_update_has_fewer_ops(tmp_path, capsys):
-    import importlib.util
-    import pathlib
-
-    root = pathlib.Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("update_profile", root / "benchmarks" / "update_profile.py")
-    update_profile = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(update_profile)
+    update_profile = load_script("update_profile")
     out = tmp_path / "profile.json"
     result = update_profile.main(["--seeds", "2", "--fuse", "off", "on", "--options", "trainer", "--reps", "2",
                                   "--hidden", "8", "--batch-size", "4", "--profile", "--out", str(out)])

@@ -111,3 +111,28 @@ def test_an_identity_written_by_an_older_version_is_upgraded_before_the_comparis
     with pytest.raises(checkpoint.CheckpointError, match="boxd_fuse: 'off' \\(checkpoint\\) vs 'on' \\(now\\)"):
         checkpoint.Checkpointer(str(tmp_path), {**now, "boxd_fuse": "on"}, create=False,
                                 upgrade=config.upgrade).check(abstract(state))
+
+
+FIXTURES = os.path.join(os.path.dirname(__file__), "fixtures")
+
+
+def test_a_run_written_before_the_trainer_redesign_resumes_and_ends_as_it_would_have(tmp_path):
+    """tests/fixtures/old_run was written by the trainer before its redesign (its config.json and
+    checkpoint identity still have the removed gating field) and stopped at step 80 of 120. Resumed
+    now, it ends bitwise as the old code's uninterrupted run ended (old_run_expected.json)."""
+    import json
+    import shutil
+
+    import trainer_fakes as fakes
+    from boxd_mjx import trainer
+
+    run_dir = tmp_path / "old_run"
+    shutil.copytree(os.path.join(FIXTURES, "old_run"), run_dir)
+    assert json.load(open(run_dir / "config.json"))["gating"] == "select"
+    expected = json.load(open(os.path.join(FIXTURES, "old_run_expected.json")))
+    config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40, resume=str(run_dir))
+    result = trainer.run(config, build=fakes.shared_program, log=lambda _: None)
+    flat, _ = jax.tree_util.tree_flatten_with_path(result.host_state())
+    got = {jax.tree_util.keystr(path): checkpoint.array_hash(np.asarray(x)) for path, x in flat}
+    assert got == expected["state"]
+    assert open(run_dir / "eval.csv").read() == expected["eval_csv"]

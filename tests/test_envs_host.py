@@ -44,7 +44,7 @@ def _round_state_to_float32(physics) -> None:
 
 
 def test_registered():
-    assert "mujoco" in envs.base.BACKENDS
+    assert "mujoco" in envs.BACKENDS
     env = envs.make("cheetah-run", backend="mujoco")
     assert env.backend == "mujoco"
     # dm_control's own solver options on the host, whatever MJX solver the env uses.

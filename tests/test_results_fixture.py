@@ -2,8 +2,9 @@
 
 tests/fixtures/results.json holds, for boxd-td3 (fused and unfused), sac and redq on
 cartpole-balance (2 seeds), a hash of every leaf of the final learner state and replay buffer, and
-eval.csv. The fast suite replays them compiled without LLVM optimisation; `-m slow` replays them
-exactly as train.py compiles them. Re-record only for an intended change of results:
+eval.csv. The fast suite replays one dual-policy case (BOXD-TD3, unfused: the schedule and both
+learners) and one single-policy case (SAC), compiled without LLVM optimisation; `-m slow` replays
+the other two as well, and all four exactly as train.py compiles them. Re-record only for an intended change of results:
 `python tests/results_fixture.py [--fast]`.
 """
 import json
@@ -28,7 +29,10 @@ def check(name, fast, tmp_path):
         assert set(got[part]) == set(want[part]) and not differ, f"{part} leaves changed: {differ[:8]}"
 
 
-@pytest.mark.parametrize("name", sorted(fixture.CASES))
+FAST = ("boxd-td3-unfused", "sac")
+
+
+@pytest.mark.parametrize("name", [n if n in FAST else pytest.param(n, marks=pytest.mark.slow) for n in sorted(fixture.CASES)])
 def test_results_are_unchanged(name, tmp_path):
     check(name, True, tmp_path)
 

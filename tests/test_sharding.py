@@ -28,7 +28,7 @@ import pytest
 
 import trainer_fakes as fakes
 from boxd_mjx import checkpoint, sharding, trainer
-from boxd_mjx import config as config_lib
+from boxd_mjx import build
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WORKER = os.path.join(ROOT, "tests", "sharding_worker.py")
@@ -92,7 +92,6 @@ def test_four_devices_agree_with_one_and_checkpoints_move_between_them(tmp_path)
         dict(job("four"), state=str(tmp_path / "four.npz"), hlo=str(tmp_path / "four.hlo")),
         dict(job("four_part"), stop_at_step=80, state=str(tmp_path / "four_at_80.npz")),
         dict(job("one_part", resume=str(tmp_path / "one_part")), state=str(tmp_path / "one_then_four.npz")),
-        dict(job("four_select", gating="select"), state=str(tmp_path / "four_select.npz")),
     ])
     assert "5 seeds on 4 cpu devices, 2 per device (3 padding copies of seed 4" in log, log
 
@@ -102,7 +101,6 @@ def test_four_devices_agree_with_one_and_checkpoints_move_between_them(tmp_path)
 
     # (a) The same seeds give the same results on 4 devices as on 1 (see the docstring for how exactly).
     assert_close(load(tmp_path / "four.npz"), reference, "4 devices vs 1")
-    assert_close(load(tmp_path / "four_select.npz"), reference, "4 devices with gating=select vs 1 with cond")
     four_evals, one_evals = eval_rows(tmp_path / "four"), eval_rows(tmp_path / "one")
     assert [r[:2] for r in four_evals] == [r[:2] for r in one_evals]
     np.testing.assert_allclose([r[2] for r in four_evals], [r[2] for r in one_evals], rtol=RTOL)
@@ -114,7 +112,7 @@ def test_four_devices_agree_with_one_and_checkpoints_move_between_them(tmp_path)
     assert_close(leaves(four_then_one.host_state()), reference, "written on 4, resumed on 1")
     assert_close(load(tmp_path / "one_then_four.npz"), reference, "written on 1, resumed on 4")
     program = fakes.shared_program(config)
-    identity = config_lib.resolve(config).identity()  # the config the run wrote: "auto" resolved
+    identity = build.resolve(config).identity()  # the config the run wrote: "auto" resolved
     restored, step, _ = checkpoint.Checkpointer(str(tmp_path / "four_part"), identity, create=False).restore(
         program.saved_abstract_state(), step=80)
     assert step == 80

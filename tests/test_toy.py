@@ -1,11 +1,11 @@
-"""The toy experiment (boxd_mjx/toy.py, SPEC §4): its MDP, one update of each rule on hand-computed
+"""The toy experiment (toy.py, SPEC §4): its MDP, one update of each rule on hand-computed
 values, the paper's qualitative finding on 20 runs, and the long-run plateau as the fixed point of
 the expected updates."""
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from boxd_mjx import toy
+import toy
 
 
 def test_the_mdp_and_its_optimal_values():

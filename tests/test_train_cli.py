@@ -7,23 +7,27 @@ import sys
 import pytest
 
 import train
+from boxd_mjx import build, trainer
 from boxd_mjx import config as C
-from boxd_mjx import trainer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def test_defaults_are_the_documented_run():
+    """The paper's protocol (SPEC §2); the learner's settings come from the learner registry."""
     cfg = train.parse_args([])
     assert (cfg.task, cfg.algo, cfg.seeds) == ("cheetah-run", "boxd-td3", "0-9")
-    assert cfg.seed_list == list(range(10))
-    assert (cfg.warmup, cfg.buffer_size, cfg.batch_size, cfg.hidden_sizes) == (10_000, 1_000_000, 256, (256, 256))
-    assert (cfg.lr, cfg.gamma, cfg.tau, cfg.eval_every, cfg.eval_episodes) == (3e-4, 0.99, 0.005, 10_000, 20)
-    assert (cfg.preset, cfg.boxd_n, cfg.boxd_k, cfg.dropout, cfg.schedule) == ("default", None, None, 0.001, "step")
-    assert C.boxd_nk(cfg) == (2, 2) and cfg.schedule_horizon == cfg.steps
-    assert cfg.matmul_precision == "highest"
-    assert (cfg.backend, cfg.gating, cfg.boxd_fuse, cfg.overlap) == ("auto", "auto", "auto", False)
-    C.validate(cfg)
+    assert cfg.seed_list == tuple(range(10))
+    assert (cfg.warmup, cfg.buffer_size, cfg.batch_size, cfg.eval_every, cfg.eval_episodes) == (
+        10_000, 1_000_000, 256, 10_000, 20)
+    assert (cfg.lr, cfg.hidden_sizes, cfg.boxd_n, cfg.dropout) == (None, None, None, None)  # left to the learner
+    assert (cfg.preset, cfg.schedule, cfg.matmul_precision) == ("default", "step", "highest")
+    assert (cfg.backend, cfg.boxd_fuse, cfg.overlap) == ("auto", "auto", False)
+    resolved = build.resolve(cfg)
+    assert (resolved.hidden_sizes, resolved.lr, resolved.gamma, resolved.tau) == ((256, 256), 3e-4, 0.99, 0.005)
+    assert (resolved.boxd_n, resolved.boxd_k, resolved.dropout, resolved.policy_delay) == (2, 2, 0.001, 2)
+    assert (resolved.exploration_noise, resolved.target_noise, resolved.target_noise_clip) == (0.1, 0.2, 0.5)
+    assert resolved.schedule_horizon == cfg.steps
 
 
 def test_flags_parse_into_the_config():
@@ -32,9 +36,9 @@ def test_flags_parse_into_the_config():
         "--hidden-sizes", "32", "32", "--batch-size", "32", "--eval-horizon", "50", "--no-progress",
         "--schedule", "fixed:0.1", "--boxd-n", "3",
     ])
-    assert cfg.seed_list == [0, 3, 7] and cfg.hidden_sizes == (32, 32) and cfg.eval_horizon == 50
+    assert cfg.seed_list == (0, 3, 7) and cfg.hidden_sizes == (32, 32) and cfg.eval_horizon == 50
     assert not cfg.progress and cfg.schedule == "fixed:0.1" and cfg.boxd_n == 3
-    assert C.validate(cfg) is cfg
+    assert build.resolve(cfg).init_temperature == 1.0  # SAC's own default
 
 
 def test_help_lists_tasks_and_algorithms():
@@ -52,6 +56,7 @@ def test_help_lists_tasks_and_algorithms():
         assert name in text, name
     for flag in ("--seeds", "--steps", "--resume", "--boxd-n", "--boxd-k", "--dropout", "--schedule", "--out"):
         assert flag in text
+    assert "take the algorithm's own default: --hidden-sizes (256, 256); --lr 0.0003;" in text and "--gating" not in text
 
 
 @pytest.mark.parametrize("flags, field, words", [
@@ -66,20 +71,21 @@ def test_help_lists_tasks_and_algorithms():
     (["--buffer-size", "0"], "--buffer-size", "at least 1"),
     (["--buffer-size", "3000000000"], "--buffer-size", "at most"),
     (["--batch-size", "0"], "--batch-size", "at least 1"),
+    # the learner's settings, checked by the learner registry (their one source of ranges)
     (["--hidden-sizes", "0"], "--hidden-sizes", "positive integers"),
-    (["--lr", "0"], "--lr", "(0.0, 1.0]"),
-    (["--gamma", "1.5"], "--gamma", "[0.0, 1.0)"),
-    (["--tau", "nan"], "--tau", "finite"),
-    (["--exploration-noise", "-0.1"], "--exploration-noise", "[0.0"),
-    (["--policy-delay", "0"], "--policy-delay", "at least 1"),
-    (["--init-temperature", "0"], "--init-temperature", "(0.0"),
-    (["--redq-subset", "11"], "--redq-subset", "at most --redq-critics"),
-    (["--boxd-n", "0"], "--boxd-n", "at least 1"),
-    (["--boxd-k", "0"], "--boxd-k", "at least 1"),
-    (["--dropout", "1.0"], "--dropout", "[0.0, 1.0)"),
+    (["--lr", "-1"], "--lr", "expected a finite number >= 0"),
+    (["--gamma", "1.5"], "--gamma", "a number in (0, 1]"),
+    (["--tau", "nan"], "--tau", "a number in (0, 1]"),
+    (["--exploration-noise", "-0.1"], "--exploration-noise", "a finite number >= 0"),
+    (["--policy-delay", "0"], "--policy-delay", "an integer >= 1"),
+    (["--algo", "sac", "--init-temperature", "0"], "--init-temperature", "a finite number > 0"),
+    (["--algo", "redq", "--redq-subset", "11"], "--redq-subset", "an integer in [1, 10]"),
+    (["--boxd-n", "0"], "--boxd-n", "an integer >= 1"),
+    (["--boxd-k", "0"], "--boxd-k", "an integer >= 1"),
+    (["--dropout", "1.0"], "--dropout", "a number in [0, 1)"),
     (["--schedule", "cosine"], "--schedule", "step, linear"),
     (["--schedule", "fixed:1.5"], "--schedule", "[0, 1]"),
-    (["--explore-actor-reduction", "median"], "--explore-actor-reduction", "base, mean, max"),
+    (["--explore-actor-reduction", "median"], "--explore-actor-reduction", "one of base, mean, max"),
     (["--eval-every", "0"], "--eval-every", "at least 1"),
     (["--eval-episodes", "0"], "--eval-episodes", "at least 1"),
     (["--episode-length", "0"], "--episode-length", "at least 1"),
@@ -90,11 +96,11 @@ def test_help_lists_tasks_and_algorithms():
     (["--name", "a/b"], "--name", "plain directory name"),
     (["--matmul-precision", "tf32"], "--matmul-precision", "default, high, highest"),
     (["--nonfinite", "ignore"], "--nonfinite", "freeze, stop"),
-    (["--gating", "where"], "--gating", "cond, select"),
-    (["--explore-target-reduction", "min"], "--explore-target-reduction", "max, mean"),
+    (["--gating", "cond"], "--gating", "always gated by a select"),  # removed: says what replaced it
+    (["--explore-target-reduction", "min"], "--explore-target-reduction", "one of max, mean"),
     (["--algo", "boxd-redq", "--boxd-fuse", "on"], "--algo", "fuse=True needs both BOXD learners to have the same shapes"),
     (["--solver", "exact"], "--solver", "fast"),
-    (["--backend", "warp"], "--backend", "mjx"),
+    (["--backend", "warp"], "--backend", "mjx, mujoco"),  # the env registry's names
     (["--devices", "0"], "--devices", "use a number from 1 to 1"),  # this CPU has one device
     (["--devices", "4"], "--devices", "has 1 cpu device; use a number from 1 to 1"),
 ])
@@ -141,10 +147,10 @@ def test_resume_does_not_inherit_the_device_count(tmp_path):
 
 
 def test_parse_seeds():
-    assert C.parse_seeds("0-9") == list(range(10))
-    assert C.parse_seeds("0,3,7") == [0, 3, 7]
-    assert C.parse_seeds(" 0-2, 5 ") == [0, 1, 2, 5]
-    assert C.parse_seeds("42") == [42]
+    assert C.parse_seeds("0-9") == tuple(range(10))
+    assert C.parse_seeds("0,3,7") == (0, 3, 7)
+    assert C.parse_seeds(" 0-2, 5 ") == (0, 1, 2, 5)
+    assert C.parse_seeds("42") == (42,)
     for bad in ("", "-1", "1-", "0-9,5", "x"):
         with pytest.raises(C.ConfigError, match="--seeds"):
             C.parse_seeds(bad)
@@ -158,15 +164,18 @@ def test_config_round_trips_through_json():
     assert "out" not in cfg.identity() and "resume" not in cfg.identity() and "steps" in cfg.identity()
 
 
-def test_library_imports_without_tyro():
-    code = "import sys; sys.modules['tyro'] = None; import boxd_mjx.trainer, boxd_mjx.config; print('ok')"
+def test_library_imports_without_tyro_and_the_config_imports_nothing_of_ours():
+    code = ("import sys; sys.modules['tyro'] = None; import boxd_mjx.config; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('boxd_mjx', 'envs', 'jax'))); "
+            "import boxd_mjx.trainer; print('ok')")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr
+    assert out.stdout.splitlines()[0] == "['boxd_mjx', 'boxd_mjx.config']"
 
 
 def test_paper_preset_sets_table_2_and_given_flags_win():
     """The paper's Table 2 (Appendix C): (n, k) per task and base; n = k = 2 elsewhere."""
-    paper = lambda *args: C.resolve(train.parse_args(["--preset", "paper", *args]), platform="gpu")
+    paper = lambda *args: build.resolve(train.parse_args(["--preset", "paper", *args]), platform="gpu")
     table = {
         ("hopper-hop", "boxd-td3"): (10, 2), ("hopper-hop", "boxd-sac"): (10, 2), ("hopper-hop", "boxd-redq"): (2, 2),
         ("quadruped-run", "boxd-td3"): (2, 10), ("quadruped-run", "boxd-sac"): (2, 3),
@@ -182,16 +191,16 @@ def test_paper_preset_sets_table_2_and_given_flags_win():
     assert paper("--task", "cheetah-run", "--algo", "boxd-td3").boxd_fuse == "on"
     given = paper("--task", "hopper-hop", "--algo", "boxd-td3", "--boxd-n", "3")
     assert (given.boxd_n, given.boxd_k) == (3, 2)
-    assert C.resolve(train.parse_args(["--task", "hopper-hop"])).boxd_n == 2  # the default preset
+    assert build.resolve(train.parse_args(["--task", "hopper-hop"])).boxd_n == 2  # the default preset
     with pytest.raises(C.ConfigError, match="--preset 'tuned': not one of: default, paper"):
-        C.validate(train.parse_args(["--preset", "tuned"]))
+        build.resolve(train.parse_args(["--preset", "tuned"]))
 
 
 def test_seed_parsing_is_linear_and_bounded():
     import time
 
     start = time.perf_counter()
-    assert C.parse_seeds("0-99999") == list(range(100_000))
+    assert C.parse_seeds("0-99999") == tuple(range(100_000))
     assert time.perf_counter() - start < 2.0  # was quadratic: 0-100000 hung
     with pytest.raises(C.ConfigError, match="100,001 seeds; at most 100,000"):
         C.parse_seeds("0-100000")

@@ -1,6 +1,6 @@
 """The training program's mechanics on a tiny jnp env with the real wrappers and learners:
-update gating, compile-once chunks, determinism, exact resume, seed independence, the non-finite
-policy, the stored transitions and the precision setting."""
+warm-up gating, compile-once chunks, determinism, exact resume, seed independence, the non-finite
+policy, the learner's observe hook, the stored transitions and the precision setting."""
 import csv
 import json
 import os
@@ -9,9 +9,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import struct
 
 import trainer_fakes as fakes
-from boxd_mjx import checkpoint, trainer
+from boxd_mjx import build, checkpoint, pacing, program as program_lib, state as state_lib, trainer
 from boxd_mjx import config as config_lib
 from boxd_mjx.config import ConfigError
 
@@ -33,55 +34,25 @@ def params_of(state):
 # --- the program -------------------------------------------------------------------------------
 
 
-def test_update_gating_is_a_real_branch_and_respects_warmup(tmp_path):
+def test_warmup_is_gated_by_select_and_no_update_counts_before_it(tmp_path):
+    """The policy's action and the update run at every step and a select keeps what applies: during
+    warm-up the learner does not change and no update is counted; the only branch left in the step
+    is the auto-reset's."""
     config = fakes.small_config(tmp_path)
     program = fakes.shared_program(config)
     state = program.init(program.seed_array())
-
-    # The update and the act stay conditionals under vmap (an unbatched predicate): no select of
-    # the learner state, and the update's matmuls live only inside a cond branch.
-    jaxpr = jax.make_jaxpr(program.chunk_fn)(state, jnp.int32(5))
-    text = str(jaxpr)
-    assert text.count("cond[") >= 2, "expected lax.cond for act and update"
+    assert str(jax.make_jaxpr(program.chunk_fn)(state, jnp.int32(5))).count("cond[") == 1
 
     initial = params_of(state)
     run_chunk, _ = program.compiled()
     state, stats = run_chunk(state, jnp.int32(config.warmup))  # exactly the warm-up
-    assert tree_equal(params_of(state), initial), "an update ran during warm-up"
+    assert tree_equal(params_of(state), initial), "an update was kept during warm-up"
     assert np.all(np.asarray(stats.updates) == 0) and np.all(np.asarray(stats.policy_steps) == 0)
+    assert all(np.all(np.asarray(total) == 0) for total in stats.metric_sums.values())
     state, stats = run_chunk(state, jnp.int32(7))
     np.testing.assert_array_equal(stats.updates, [7, 7, 7])
     assert int(state.step) == config.warmup + 7
     assert not tree_equal(params_of(state), initial)
-
-
-@pytest.mark.parametrize("algo,buffer_size", [("td3", 64), ("boxd-td3", 64), ("td3", 16)])
-def test_select_gating_runs_exactly_as_cond_gating(tmp_path, algo, buffer_size):
-    """gating=select computes the act's policy and the update during warm-up too and keeps the
-    gated one by a select: the same run across the end of warm-up (to float rounding: XLA fuses
-    the two programs differently; counts, steps and failures exactly), with no branch left in the
-    step but the auto-reset's."""
-    results = {}
-    for gating in ("cond", "select"):
-        config = fakes.small_config(tmp_path, algo=algo, gating=gating, buffer_size=buffer_size)  # 16: wraps
-        program = fakes.shared_program(config)
-        state = program.init(program.seed_array())
-        text = str(jax.make_jaxpr(program.chunk_fn)(state, jnp.int32(5)))
-        results[gating] = [text.count("cond[")]
-        run_chunk, _ = program.compiled()
-        for n in (config.warmup - 3, 9):  # 3 warm-up steps, then 6 updates, in one chunk
-            state, stats = run_chunk(state, jnp.int32(n))
-            results[gating] += [jax.device_get(state), jax.device_get(stats)]
-    assert results["select"][0] == 1 and results["cond"][0] >= 4, "select keeps only the auto-reset's cond"
-    np.testing.assert_array_equal(results["select"][-1].updates, [6, 6, 6])
-    for a, b in zip(results["cond"][1:], results["select"][1:]):
-        assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
-        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-            if np.issubdtype(np.asarray(x).dtype, np.floating):
-                np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
-            else:
-                np.testing.assert_array_equal(x, y)
-    assert not tree_equal(results["cond"][1].seeds.learner, results["cond"][3].seeds.learner)  # it did learn
 
 
 def test_fused_boxd_trains_as_unfused_with_dropout_zero(tmp_path):
@@ -128,10 +99,10 @@ def test_one_compiled_program_for_every_chunk_length(tmp_path):
     run_chunk, _ = program.compiled()  # and the ahead-of-time executable takes any length
     state, _ = run_chunk(state, jnp.int32(3))
     assert int(state.step) == 97
-    assert trainer.chunk_plan(0, 120, 40) == [40, 40, 40]
-    assert trainer.chunk_plan(0, 100, 40) == [40, 40, 20]
-    assert trainer.chunk_plan(80, 100, 40) == [20]
-    assert trainer.chunk_plan(35, 100, 40) == [5, 40, 20]
+    assert pacing.chunk_plan(0, 120, 40) == [40, 40, 40]
+    assert pacing.chunk_plan(0, 100, 40) == [40, 40, 20]
+    assert pacing.chunk_plan(80, 100, 40) == [20]
+    assert pacing.chunk_plan(35, 100, 40) == [5, 40, 20]
 
 
 def test_state_is_donated(tmp_path):
@@ -203,9 +174,9 @@ def test_explore_share_follows_the_schedule(tmp_path):
 def test_seed_keys_derive_from_the_integer_and_seeds_differ(tmp_path):
     program = fakes.shared_program(fakes.small_config(tmp_path))
     state = program.init(program.seed_array())
-    assert tree_equal(trainer.seed_key(2), jax.random.PRNGKey(2))
+    assert tree_equal(state_lib.seed_key(2), jax.random.PRNGKey(2))
     np.testing.assert_array_equal(
-        state.seeds.key[2], jax.random.fold_in(jax.random.PRNGKey(2), trainer.RUN_STREAM)
+        state.seeds.key[2], jax.random.fold_in(jax.random.PRNGKey(2), state_lib.RUN_STREAM)
     )
     learners = params_of(state)
     for i in range(3):
@@ -286,7 +257,7 @@ def test_progress_pieces_do_not_change_results(tmp_path):
 
 
 def test_pace_keeps_warmup_and_updating_rates_apart():
-    pace = trainer.Pace(warmup=100, total=1000, eval_every=250)
+    pace = pacing.Pace(warmup=100, total=1000, eval_every=250)
     assert pace.eta(0) is None
     pace.add(0, 50, 5.0)  # warm-up: 0.1 s/step
     assert pace.rate("warmup") == pytest.approx(0.1) and pace.eta(50) is None  # updating unmeasured
@@ -298,36 +269,43 @@ def test_pace_keeps_warmup_and_updating_rates_apart():
     # at 250 with its evaluation still to run: 750 x 0.4 + (3 + 1) x 3
     assert pace.eta(250, evals_done_at_step=False) == pytest.approx(750 * 0.4 + 4 * 3.0)
     assert pace.seed_steps_per_s(10) == {"warmup": pytest.approx(100.0), "update": pytest.approx(25.0)}
-    fresh = trainer.Pace(warmup=100, total=1000, eval_every=250)
+    fresh = pacing.Pace(warmup=100, total=1000, eval_every=250)
     fresh.add(50, 100, 25.0)  # straddles warm-up's end with no warm-up rate to split it: ignored
     assert fresh.rate("warmup") is None and fresh.rate("update") is None
 
 
 def test_auto_settings_resolve_per_platform_and_seed_count():
-    """backend, gating and boxd_fuse "auto" become the measured fastest choice for the platform and
-    seed count (docs/performance.md); explicit values stay."""
+    """backend and boxd_fuse "auto" become the measured fastest choice for the platform and seed
+    count (docs/performance.md); explicit values stay; learner settings left out become the learner's."""
     from boxd_mjx.config import TrainConfig
 
     ten = TrainConfig(algo="boxd-td3", seeds="0-9")
-    assert (ten.backend, ten.gating, ten.boxd_fuse) == ("auto", "auto", "auto")  # the defaults
+    assert (ten.backend, ten.boxd_fuse, ten.lr) == ("auto", "auto", None)  # the defaults
 
     def chosen(config, platform):
-        resolved = config_lib.resolve(config, platform)
-        return resolved.backend, resolved.gating, resolved.boxd_fuse
+        resolved = build.resolve(config, platform)
+        return resolved.backend, resolved.boxd_fuse
 
-    assert chosen(ten, "gpu") == ("mujoco", "select", "on")
-    assert chosen(ten, "cpu") == ("mujoco", "select", "off")
-    assert chosen(ten.replace(seeds="0"), "cpu") == ("mujoco", "cond", "off")
-    assert chosen(ten.replace(seeds="0"), "gpu") == ("mujoco", "select", "on")
+    assert chosen(ten, "gpu") == ("mujoco", "on")
+    assert chosen(ten, "cpu") == ("mujoco", "off")
+    assert chosen(ten.replace(seeds="0"), "gpu") == ("mujoco", "on")
     assert chosen(ten.replace(seeds="0-1000"), "gpu")[0] == "mjx"  # 1001 envs: above the crossover
     assert chosen(ten.replace(seeds="0-1000"), "cpu")[0] == "mujoco"
-    assert chosen(ten.replace(algo="boxd-redq"), "gpu")[2] == "off"  # n = 2 against 10 critics: cannot fuse
-    assert chosen(ten.replace(algo="boxd-redq", boxd_n=10), "gpu")[2] == "on"
-    assert chosen(ten.replace(algo="boxd-sac", boxd_n=3), "gpu")[2] == "off"
-    assert chosen(ten.replace(algo="td3"), "gpu")[2] == "off"  # no pair
-    explicit = ten.replace(backend="mjx", gating="cond", boxd_fuse="off")
-    assert chosen(explicit, "gpu") == ("mjx", "cond", "off")
-    assert config_lib.learner_settings(explicit.replace(boxd_fuse="on"))["fuse"] is True
+    assert chosen(ten.replace(algo="boxd-redq"), "gpu")[1] == "off"  # n = 2 against 10 critics: cannot fuse
+    assert chosen(ten.replace(algo="boxd-redq", boxd_n=10), "gpu")[1] == "on"
+    assert chosen(ten.replace(algo="boxd-sac", boxd_n=3), "gpu")[1] == "off"
+    assert chosen(ten.replace(algo="td3"), "gpu")[1] == "off"  # no pair
+    explicit = ten.replace(backend="mjx", boxd_fuse="off")
+    assert chosen(explicit, "gpu") == ("mjx", "off")
+    assert build.learner_settings(explicit.replace(boxd_fuse="on"))["fuse"] is True
+    from boxd_mjx import learners
+
+    resolved = build.resolve(ten, "cpu")
+    defaults = learners.default_settings("boxd-td3")
+    assert (resolved.lr, resolved.gamma, resolved.tau, resolved.hidden_sizes) == (
+        defaults["lr"], defaults["gamma"], defaults["tau"], tuple(defaults["hidden_sizes"]))
+    assert (resolved.boxd_n, resolved.boxd_k, resolved.redq_critics) == (2, 2, None)  # REDQ's N: not TD3's
+    assert build.resolve(resolved, "cpu") == resolved  # resolving twice changes nothing
 
 
 def test_a_run_records_what_auto_became_and_a_resume_keeps_it(tmp_path):
@@ -337,28 +315,35 @@ def test_a_run_records_what_auto_became_and_a_resume_keeps_it(tmp_path):
     from boxd_mjx.config import TrainConfig
 
     config = TrainConfig(algo="boxd-td3", seeds="0-2", out=str(tmp_path), name="cpu_run")
-    run_dir, started, resuming = trainer.prepare_run_dir(config)
+    started = build.resolve(config)
+    run_dir = trainer.prepare_run_dir(started)
     written = json.load(open(os.path.join(run_dir, "config.json")))
-    assert not resuming and (started.gating, started.boxd_fuse) == ("select", "off")
-    assert (written["backend"], written["gating"], written["boxd_fuse"]) == ("mujoco", "select", "off")
+    assert (written["backend"], written["boxd_fuse"], written["lr"]) == ("mujoco", "off", 3e-4)
+    assert "gating" not in written
 
     gpu_dir = tmp_path / "gpu_run"
     os.makedirs(gpu_dir)
-    on_gpu = config_lib.resolve(config.replace(name="gpu_run"), "gpu")
+    on_gpu = build.resolve(config.replace(name="gpu_run"), "gpu")
     json.dump(on_gpu.to_dict(), open(gpu_dir / "config.json", "w"))
-    _, resumed, resuming = trainer.prepare_run_dir(config.replace(resume=str(gpu_dir)))
-    assert resuming and (resumed.backend, resumed.gating, resumed.boxd_fuse) == ("mujoco", "select", "on")
-    assert config_lib.learner_settings(resumed)["fuse"] is True
+    resumed = trainer.inherit(config.replace(resume=str(gpu_dir)), trainer.load_run_config(str(gpu_dir)))
+    assert (resumed.backend, resumed.boxd_fuse) == ("mujoco", "on")
+    assert build.learner_settings(resumed)["fuse"] is True
+
+    def no_build(_):
+        raise AssertionError("built a program for a config the run refuses")
+
     with pytest.raises(ConfigError, match="boxd_fuse: 'on' \\(checkpoint\\) vs 'off' \\(now\\)"):
-        trainer.prepare_run_dir(config.replace(resume=str(gpu_dir), boxd_fuse="off"))
+        trainer.run(config.replace(resume=str(gpu_dir), boxd_fuse="off"), build=no_build, log=lambda _: None)
 
 
-def test_configs_written_before_fuse_took_auto_still_load():
-    from boxd_mjx import config as config_lib
-
-    old = config_lib.TrainConfig().to_dict() | {"boxd_fuse": False}
-    assert config_lib.TrainConfig.from_dict(old).boxd_fuse == "off"
-    assert config_lib.upgrade({"boxd_fuse": True, "steps": 5}) == {"boxd_fuse": "on", "steps": 5, "schedule_steps": None, "preset": "default"}
+def test_configs_written_before_the_redesign_still_load():
+    """Older config.json files: boxd_fuse as a bool, no schedule_steps or preset, a gating field."""
+    old = config_lib.TrainConfig().to_dict() | {"boxd_fuse": False, "gating": "cond"}
+    del old["preset"]
+    loaded = config_lib.TrainConfig.from_dict(old)
+    assert loaded.boxd_fuse == "off" and loaded.preset == "default"
+    assert config_lib.upgrade({"boxd_fuse": True, "steps": 5, "gating": "select"}) == {
+        "boxd_fuse": "on", "steps": 5, "schedule_steps": None, "preset": "default"}
 
 
 def test_checkpoints_keep_the_last_few(tmp_path):
@@ -410,8 +395,8 @@ def test_resume_errors_are_clear(tmp_path):
 # --- non-finite values -------------------------------------------------------------------------
 
 
-def poisoned_run(tmp_path, name, nonfinite="freeze", poison_seed=1, poison_after=10, gating="cond"):
-    config = fakes.small_config(tmp_path, name=name, nonfinite=nonfinite, gating=gating)
+def poisoned_run(tmp_path, name, nonfinite="freeze", poison_seed=1, poison_after=10):
+    config = fakes.small_config(tmp_path, name=name, nonfinite=nonfinite)
     program = fakes.shared_program(config, poison_after=poison_after)
     logs = []
     original_init = program.init_fn
@@ -428,10 +413,9 @@ def poisoned_run(tmp_path, name, nonfinite="freeze", poison_seed=1, poison_after
     return result, logs
 
 
-@pytest.mark.parametrize("gating", ["cond", "select"])
-def test_nonfinite_seed_is_frozen_and_reported_others_untouched(tmp_path, gating):
-    clean, _ = poisoned_run(tmp_path, "clean", poison_seed=None, gating=gating)
-    bad, logs = poisoned_run(tmp_path, "bad", gating=gating)
+def test_nonfinite_seed_is_frozen_and_reported_others_untouched(tmp_path):
+    clean, _ = poisoned_run(tmp_path, "clean", poison_seed=None)
+    bad, logs = poisoned_run(tmp_path, "bad")
     warmup, poison_after = 40, 10
     failure_step = warmup + poison_after  # its update number 10 happens at env step 50
     assert bad.summary["failed_seeds"] == {"1": {"step": failure_step, "reason": "loss, parameters"}}
@@ -473,11 +457,11 @@ def test_memory_check_fails_before_compiling(tmp_path):
 def test_cpu_programs_compile_without_ynnpack_fusions(tmp_path):
     """On the CPU the trainer compiles every program with CPU_COMPILER_OPTIONS (no YNNPACK fusions):
     a dot that XLA gives to YNNPACK by default is XLA's own in the trainer's programs."""
-    options = dict(trainer.platform_compiler_options("cpu"))
+    options = dict(program_lib.platform_compiler_options("cpu"))
     if not options:
         pytest.skip("this jaxlib has no YNNPACK fusion option")
-    assert options == trainer.CPU_COMPILER_OPTIONS
-    assert trainer.platform_compiler_options("gpu") == ()
+    assert options == program_lib.CPU_COMPILER_OPTIONS
+    assert program_lib.platform_compiler_options("gpu") == ()
     x = jnp.ones((64, 64))
     dense = lambda x: jnp.tanh(x @ x) @ x
     ynn_ops = lambda compiled: compiled.as_text().count("ynn_fusion")  # the fusions' names
@@ -489,8 +473,7 @@ def test_cpu_programs_compile_without_ynnpack_fusions(tmp_path):
     assert set(options.items()) <= set(program.compiler_options.items())  # over the tests' own options
     run_chunk, _ = program.compiled()
     assert ynn_ops(run_chunk) == 0
-    plain = trainer.make_train(fakes.small_config(tmp_path), env=program.env, eval_env=program.eval_env,
-                               platform_options=False)
+    plain = program_lib.make_train(program.parts, platform_options=False)
     assert plain.compiler_options is None
 
 
@@ -504,7 +487,55 @@ def test_trainer_numerics_fix_precision_and_the_threefry_layout():
         expected = draw()
     with jax.threefry_partitionable(True):
         other = draw()
-        with trainer.numerics("highest"):
+        with program_lib.numerics("highest"):
             assert jax.config.jax_default_matmul_precision == "highest"
             np.testing.assert_array_equal(draw(), expected)
     assert not np.array_equal(expected, other)  # the setting matters for these bits
+
+
+# --- the learner's observe hook ----------------------------------------------------------------
+
+
+@struct.dataclass
+class CountingState:
+    inner: object
+    episodes: jax.Array  # [] int32, finished episodes this learner has seen
+    return_sum: jax.Array  # [] float32, their returns
+    last_step: jax.Array  # [] int32
+
+    @property
+    def actor(self):  # what the policy export reads
+        return self.inner.actor
+
+
+def test_a_learners_observe_hook_sees_every_step_and_finished_episode(tmp_path):
+    """`Learner.observe` runs once per env step inside the compiled loop: a learner that counts the
+    episodes it is shown and sums their returns agrees with the chunk's own tallies."""
+    config = fakes.small_config(tmp_path, steps=80)
+    base = fakes.real_learner(config)
+
+    def init(key, obs_size, action_size, learner_config):
+        zero = jnp.zeros((), jnp.int32)
+        return CountingState(base.init(key, obs_size, action_size, learner_config), zero, jnp.zeros(()), zero - 1)
+
+    def update(state, batch, key):
+        inner, metrics = base.update(state.inner, batch, key)
+        return state.replace(inner=inner), metrics
+
+    def act(state, obs, key, deterministic, explore=False):
+        return base.act(state.inner, obs, key, deterministic, explore=explore)
+
+    def observe(state, outcome):
+        done = outcome.episode_done
+        return state.replace(episodes=state.episodes + done.astype(jnp.int32), last_step=outcome.step,
+                             return_sum=state.return_sum + jnp.where(done, outcome.episode_return, 0.0))
+
+    learner = base._replace(init=init, update=update, act=act, observe=observe)
+    program = program_lib.make_train(fakes.make_parts(config, learner), compiler_options=fakes.TEST_JIT_OPTIONS)
+    state, stats = program.compiled()[0](program.init(program.seed_array()), jnp.int32(60))
+    seen = jax.device_get(state.seeds.learner)
+    np.testing.assert_array_equal(seen.episodes, [2, 2, 2])  # episodes of 25 steps
+    np.testing.assert_array_equal(seen.episodes, stats.episodes)
+    np.testing.assert_allclose(seen.return_sum, stats.return_sum, rtol=1e-6)
+    np.testing.assert_array_equal(seen.last_step, [59, 59, 59])
+    assert seen.inner.step[0] == 60 - config.warmup  # the updates still ran, and were kept

@@ -1,7 +1,7 @@
-"""End to end on a real MJX task: `python train.py ...` writes every output of the run directory.
+"""End to end on a real task: `python train.py ...` writes every output of the run directory.
 
-An MJX training program takes minutes to compile on this CPU, so this test compiles without LLVM
-optimisation (as conftest's env tests do); the persistent compile cache makes second runs fast.
+The fast test trains on the default CPU physics (MuJoCo C on host threads); the MJX one (`-m slow`)
+compiles an MJX step, minutes on this CPU. Both compile without LLVM optimisation.
 """
 import csv
 import functools
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import train
-from boxd_mjx import trainer
+from boxd_mjx import program
 
 TEST_JIT_OPTIONS = {"xla_backend_optimization_level": 0}
 
@@ -25,19 +25,25 @@ SHAPE_FLAGS = [
 
 @pytest.fixture
 def fast_compile(monkeypatch):
-    monkeypatch.setattr(trainer, "make_train", functools.partial(trainer.make_train, compiler_options=TEST_JIT_OPTIONS))
+    from boxd_mjx import trainer
+
+    monkeypatch.setattr(trainer, "make_train", functools.partial(program.make_train, compiler_options=TEST_JIT_OPTIONS))
 
 
 def test_train_py_writes_every_output(tmp_path, fast_compile, capsys):
-    flags = SHAPE_FLAGS + ["--backend", "mjx", "--steps", "600", "--warmup", "200", "--eval-every", "250",
+    # The defaults --backend auto and --boxd-fuse auto resolve on the CPU to MuJoCo C on host threads
+    # (envs.auto_backend) and the unfused pair; config.json records what auto became.
+    flags = SHAPE_FLAGS + ["--steps", "600", "--warmup", "200", "--eval-every", "250",
                            "--checkpoint-every", "250", "--keep-checkpoints", "2", "--out", str(tmp_path), "--name", "e2e"]
     assert train.main(flags) == 0
     out = capsys.readouterr().out
     run_dir = tmp_path / "e2e"
     assert str(run_dir) in out and "replay buffers: 2 seeds x 5,000 transitions" in out
+    assert "(mujoco physics)" in out and "auto settings for 2 seeds on cpu: --backend mujoco, --boxd-fuse off" in out
 
     config = json.load(open(run_dir / "config.json"))
     assert config["task"] == "cartpole-balance" and config["steps"] == 600 and config["hidden_sizes"] == [32, 32]
+    assert (config["backend"], config["boxd_fuse"], config["lr"], config["dropout"]) == ("mujoco", "off", 3e-4, 0.001)
 
     rows = list(csv.DictReader(open(run_dir / "eval.csv")))
     assert [(int(r["step"]), int(r["seed"])) for r in rows] == [(s, i) for s in (250, 500, 600) for i in (0, 1)]
@@ -70,20 +76,14 @@ def test_train_py_writes_every_output(tmp_path, fast_compile, capsys):
     assert checkpoint.Checkpointer(str(run_dir), {}, create=False).steps() == [500, 600]
 
 
-def test_train_py_auto_backend_trains_on_host_physics(tmp_path, fast_compile, capsys):
-    # The defaults --backend auto, --gating auto and --boxd-fuse auto resolve on the CPU to MuJoCo C on
-    # host threads (envs.auto_backend), select gating (2 seeds) and the unfused pair; the same scan,
-    # buffer and learners train on it, and config.json records what auto became.
-    flags = SHAPE_FLAGS + ["--steps", "300", "--warmup", "100", "--eval-every", "300",
-                           "--checkpoint-every", "300", "--out", str(tmp_path), "--name", "host"]
+@pytest.mark.slow  # an MJX cartpole step compiles for minutes on this CPU
+def test_train_py_trains_on_mjx_physics(tmp_path, fast_compile, capsys):
+    flags = SHAPE_FLAGS + ["--backend", "mjx", "--steps", "300", "--warmup", "100", "--eval-every", "300",
+                           "--checkpoint-every", "300", "--out", str(tmp_path), "--name", "mjx"]
     assert train.main(flags) == 0
-    out = capsys.readouterr().out
-    assert "(mujoco physics)" in out
-    assert "auto settings for 2 seeds on cpu: --backend mujoco, --gating select, --boxd-fuse off" in out
-    config = json.load(open(tmp_path / "host" / "config.json"))
-    assert (config["backend"], config["gating"], config["boxd_fuse"]) == ("mujoco", "select", "off")
-    summary = json.load(open(tmp_path / "host" / "summary.json"))
-    assert summary["physics_backend"] == "mujoco" and summary["status"] == "finished"
+    assert "(mjx physics)" in capsys.readouterr().out
+    summary = json.load(open(tmp_path / "mjx" / "summary.json"))
+    assert summary["physics_backend"] == "mjx" and summary["status"] == "finished"
     assert summary["failed_seeds"] == {} and np.isfinite(summary["final"]["iqm"])
-    rows = list(csv.DictReader(open(tmp_path / "host" / "train.csv")))
+    rows = list(csv.DictReader(open(tmp_path / "mjx" / "train.csv")))
     assert np.isfinite(float(rows[-1]["critic/loss"])) and int(rows[-1]["charts/updates"]) == 200

@@ -1,4 +1,4 @@
-"""Learning tests: the whole trainer (buffer, gating, schedule, updates, evaluation) must learn.
+"""Learning tests: the whole trainer (buffer, warm-up, schedule, updates, evaluation) must learn.
 
 - Light (every CI run): TD3 on a tiny point-steering task with the real wrappers and learners
   (tests/trainer_fakes.PointEnv): the deterministic policy's return over 25 steps goes from -10 to
@@ -9,7 +9,7 @@
   64-unit networks, batch 64, 1,000 warm-up steps, a 50,000-transition buffer, otherwise the
   paper's hyperparameters. The mean final return of the two seeds must exceed 600 for TD3 and 500
   for BOXD-TD3 (an untrained policy scores 130-330 of 1000), and 1.5x its first evaluation. Measured
-  on the 2-core CPU (2026-12-14, MJX, final evaluation): TD3 [994, 992]; after session 7's threefry
+  on the 2-core CPU (2026-12-14, MJX, final evaluation): TD3 [994, 992]; after the threefry
   layout (other random bits) TD3 [840, 463] on MJX and [718, 837] on the host (bar comment below);
   BOXD-TD3 [778, 701], whose DroQ (LayerNorm,
   dropout) critics climb more slowly at UTD 1 (its curve: 290, 352, 423, 688, 740 at 10k-50k).
@@ -44,8 +44,8 @@ def test_td3_learns_point_steering_light(tmp_path):
 
 # The bars, against what a policy gets without learning on cartpole-balance (dm_control, 1000 steps):
 # uniformly random actions 313-361 (5 episodes), zero action 762. Measured at 50k steps, TD3's 6 seeds
-# 0-5 ended at [718, 837, 697, 999, 996, 360] (2026-12-15, after the threefry layout change of session
-# 7; the bar was 800 from one earlier stream's [994, 992]); BOXD-TD3's seeds 0-1 at [778, 701] before it.
+# 0-5 ended at [718, 837, 697, 999, 996, 360] (2026-12-15, after the threefry layout change;
+# the bar was 800 from one earlier stream's [994, 992]); BOXD-TD3's seeds 0-1 at [778, 701] before it.
 @pytest.mark.slow
 @pytest.mark.parametrize("algo, bar", [("td3", 600.0), ("boxd-td3", 500.0)])
 def test_learns_cartpole_balance(tmp_path, algo, bar):

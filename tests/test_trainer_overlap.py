@@ -8,7 +8,7 @@ from brax.envs.base import Wrapper
 
 import envs
 import trainer_fakes as fakes
-from boxd_mjx import trainer
+from boxd_mjx import build, program as program_lib, trainer
 
 
 def _leaves_equal(a, b) -> bool:
@@ -23,7 +23,7 @@ def _host_program(config, hide_two_phase: bool):
     raw = envs.make("cartpole-balance", backend="mujoco")
     inner = _OnePhase(raw) if hide_two_phase else raw
     env = envs.wrappers.wrap(inner, episode_length=config.episode_length, batched=True)
-    return trainer.make_train(config, env=env, eval_env=raw, compiler_options=fakes.TEST_JIT_OPTIONS)
+    return program_lib.make_train(build.build(config, env=env, eval_env=raw), compiler_options=fakes.TEST_JIT_OPTIONS)
 
 
 def test_overlapped_host_step_equals_the_unsplit_step(tmp_path):
@@ -38,12 +38,9 @@ def test_overlapped_host_step_equals_the_unsplit_step(tmp_path):
 
 
 def test_overlap_changes_only_what_the_update_samples(tmp_path):
-    build = fakes.make_program
     base = fakes.small_config(tmp_path, buffer_size=200)  # holds every step: warm-up slots kept
-    plain = trainer.run(base.replace(name="plain"), build=build, log=lambda _: None)
-    over = trainer.run(base.replace(name="over", overlap=True), build=build, log=lambda _: None)
-    again = trainer.run(base.replace(name="again", overlap=True), build=build, log=lambda _: None)
-    assert _leaves_equal(jax.device_get(over.state), jax.device_get(again.state))  # deterministic
+    plain = trainer.run(base.replace(name="plain"), build=fakes.shared_program, log=lambda _: None)
+    over = trainer.run(base.replace(name="over", overlap=True), build=fakes.shared_program, log=lambda _: None)
     # The same transitions are stored (the env and the random warm-up actions do not depend on the
     # order), but the learners differ once updates start.
     warm = base.warmup
@@ -52,38 +49,27 @@ def test_overlap_changes_only_what_the_update_samples(tmp_path):
     assert not _leaves_equal(jax.device_get(over.state.seeds.learner), jax.device_get(plain.state.seeds.learner))
 
 
-def _buffer_copies(tmp_path, overlap: bool, gating: str = "cond", seeds: str = "0-2") -> int:
+def _buffer_copies(tmp_path, overlap: bool, seeds: str = "0-2") -> int:
     import re
 
-    config = fakes.small_config(tmp_path, buffer_size=4999, overlap=overlap,  # 4999: a shape nothing else has
-                                gating=gating, seeds=seeds)
+    config = fakes.small_config(tmp_path, buffer_size=4999, overlap=overlap, seeds=seeds)  # 4999: a unique shape
     hlo = fakes.make_program(config).compiled()[0].as_text()
     return len([line for line in hlo.splitlines() if re.search(r"= f32\[\d+,4999(,2)?\]\{[^}]*\} copy\(", line)])
 
 
-@pytest.mark.parametrize("gating,seeds", [("cond", "0-2"), ("cond", "0"), ("select", "0-2"), ("select", "0")])
-def test_plain_loop_updates_the_buffer_in_place(tmp_path, gating, seeds):
-    """With gating=select the sample is not inside a cond branch. Gathered in the step after its
-    add, XLA fused a copy of the add into the gather at one seed, and the loop copied each sampled
-    field every step; the sample is now drawn at the end of the step before and completed with the
-    step's transition (buffer.sample_before_add)."""
-    assert _buffer_copies(tmp_path, overlap=False, gating=gating, seeds=seeds) == 0
-
-
-def test_select_gated_overlap_updates_the_buffer_in_place(tmp_path):
-    assert _buffer_copies(tmp_path, overlap=True, gating="select") == 0
-
-
-def test_overlap_updates_the_buffer_in_place(tmp_path):
-    """The overlapped update's minibatch is gathered at the end of the step before (after its add)
-    and carried; gathered inside the step, before the add, XLA copied every sampled field each step."""
-    assert _buffer_copies(tmp_path, overlap=True) == 0
+@pytest.mark.parametrize("overlap,seeds", [(False, "0-2"), (False, "0"), (True, "0-2")])
+def test_the_loop_updates_the_buffer_in_place(tmp_path, overlap, seeds):
+    """A step's minibatch is gathered at the end of the step before (`step.prefetch`): gathered in
+    the step that adds to the buffer, XLA fused a copy of the add into the gather (at one seed) and
+    the loop copied each sampled field every step. Without overlap the prefetched sample is
+    completed with the step's own transition; with it, it is the buffer before the add."""
+    assert _buffer_copies(tmp_path, overlap=overlap, seeds=seeds) == 0
 
 
 def test_overlap_results_do_not_depend_on_the_piece_length(tmp_path):
     """The carried minibatch is re-gathered at each piece's start: 7-step pieces give the bits of
     whole chunks."""
-    base = fakes.small_config(tmp_path, overlap=True)
-    whole = trainer.run(base.replace(name="whole"), build=fakes.make_program, log=lambda _: None)
-    pieces = trainer.run(base.replace(name="pieces", progress_every=7), build=fakes.make_program, log=lambda _: None)
+    base = fakes.small_config(tmp_path, overlap=True, buffer_size=200)  # the program of the test above
+    whole = trainer.run(base.replace(name="whole"), build=fakes.shared_program, log=lambda _: None)
+    pieces = trainer.run(base.replace(name="pieces", progress_every=7), build=fakes.shared_program, log=lambda _: None)
     assert _leaves_equal(jax.device_get(whole.state), jax.device_get(pieces.state))

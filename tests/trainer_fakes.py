@@ -12,8 +12,7 @@ from brax.envs.base import Env, State
 from flax import struct
 
 import envs
-from boxd_mjx import learners
-from boxd_mjx import config as config_lib
+from boxd_mjx import build, program
 from boxd_mjx.config import TrainConfig
 from boxd_mjx.types import Learner
 
@@ -69,19 +68,21 @@ def small_config(tmp_path, **overrides) -> TrainConfig:
         out=str(tmp_path),
         name="run",
         progress=False,
-        gating="cond",  # the trainer tests' baseline; "auto" is select here (3 seeds), tested on its own
     )
     values.update(overrides)
     return TrainConfig(**values)
 
 
-def make_program(config: TrainConfig, learner: Learner | None = None):
-    """A fresh TrainProgram for `config` on PointEnv (compiled lazily)."""
-    from boxd_mjx import trainer
-
+def make_parts(config: TrainConfig, learner: Learner | None = None) -> build.Parts:
+    """The parts of `config` with PointEnv for the env (the learner is the registry's unless given)."""
     raw = PointEnv()
     env = envs.wrappers.wrap(raw, episode_length=config.episode_length, batched=True)
-    return trainer.make_train(config, env=env, eval_env=raw, learner=learner, compiler_options=TEST_JIT_OPTIONS)
+    return build.build(config, env=env, eval_env=raw, learner=learner)
+
+
+def make_program(config: TrainConfig, learner: Learner | None = None):
+    """A fresh TrainProgram for `config` on PointEnv (compiled lazily)."""
+    return program.make_train(make_parts(config, learner), compiler_options=TEST_JIT_OPTIONS)
 
 
 _PROGRAMS: dict = {}
@@ -95,7 +96,7 @@ def shared_program(config: TrainConfig, poison_after: int | None = None):
     per-seed `poison` leaves themselves."""
     import json
 
-    identity = config.identity()
+    identity = build.resolve(config).identity()
     for name in ("steps", "schedule_steps", "warmup", "checkpoint_every", "keep_checkpoints", "nonfinite"):  # leaves or host-side
         identity.pop(name)
     key = (json.dumps(identity, sort_keys=True), config.devices, poison_after)  # devices: not identity, but the mesh
@@ -137,4 +138,4 @@ def poisoned(learner: Learner, poison_after: int) -> Learner:
 
 
 def real_learner(config: TrainConfig) -> Learner:
-    return learners.make_learner(config.algo, **config_lib.learner_settings(config))
+    return build.make_learner(build.resolve(config))

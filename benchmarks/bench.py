@@ -1,16 +1,16 @@
-"""Throughput of the real training program: `python -m boxd_mjx.bench`.
+"""Throughput of the real training program: `python -m benchmarks.bench` (from the repository root).
 
-    python -m boxd_mjx.bench --tasks cheetah-run humanoid-run --algo boxd-td3 \
+    python -m benchmarks.bench --tasks cheetah-run humanoid-run --algo boxd-td3 \
         --backends mjx mujoco --seeds 10 100 --iters 200
 
-For each (task, backend, seed count) it builds the trainer's own program (`make_train` with a
-`TrainConfig`, warm-up 0 so every iteration acts, steps, stores and updates) and reports:
+For each (task, backend, seed count) it builds the trainer's own program (`build` and `make_train`
+of a `TrainConfig`, warm-up 0 so every iteration acts, steps, stores and updates) and reports:
 
 - `iter_ms`: one full iteration of all seeds: the median over `--reps` timed chunks of `--iters`
   iterations, after two warm-up chunks; the clock is read after `block_until_ready`;
 - `seed_steps_per_s`: seeds x iterations / time;
-- `env_ms`: a scan of act + batched env step (auto-reset included), no store, no update;
-- `update_ms`: a scan of sample + update of every seed on the (filled) buffer, no env;
+- `env_ms`: a loop of the step's own `choose_policy`, `act` and `env_step` (auto-reset included);
+- `update_ms`: a loop of the step's own `prefetch` (a minibatch of the filled buffer) and `update`;
 - `compile_s` of the full chunk, `device_bytes` (XLA's memory analysis of the compiled chunk:
   arguments + outputs + temporaries - donated aliases), `update_flops` (XLA's cost analysis of one
   vmapped update of all seeds) and `update_tflops` (those FLOPs over `update_ms`).
@@ -22,9 +22,9 @@ concurrency (an upper bound on compiling the program alone); the JSON's `compile
 wall time of the whole compilation and the sum of the programs' times. `--precision` takes
 several values (a row each).
 
-env_ms and update_ms are built from the same env and learner the program uses (program.env,
-program.learner), with the same vmaps as `boxd_mjx.trainer.train_step`.
-Results print as a table and go to benchmarks/results/<date>_<device>_bench.json (or --out).
+env_ms and update_ms run the functions of `boxd_mjx.step` on the program's own parts, so they time
+exactly what the training step runs. Results print as a table and go to
+benchmarks/results/<date>_<device>_bench.json (or --out).
 """
 
 from __future__ import annotations
@@ -46,11 +46,11 @@ os.environ.setdefault("MUJOCO_GL", "disabled")
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
+from benchmarks.envs_bench import compile_all, default_workers
 from boxd_mjx import buffer as buffer_lib
+from boxd_mjx import build, program as program_lib, step
 from boxd_mjx.config import TrainConfig
-from envs.bench import compile_all, default_workers
 
 
 def device_tag() -> str:
@@ -132,24 +132,23 @@ class Case:
 def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, reps: int,
                  solver: str, precision: str, buffer_size: int, episode_length: int,
                  compiler_options: dict | None = None, overlap: bool = False, components: bool = True,
-                 gating: str = "cond", fuse: str = "off", platform_options: bool = True) -> Case:
+                 fuse: str = "off", platform_options: bool = True) -> Case:
     """Build one row's programs and lower them from abstract shapes. `overlap`: the trainer's
     `overlap` setting. `components=False` lowers only the full iteration (env_ms / update_ms /
     FLOPs do not depend on `overlap`, so its second row skips them)."""
-    from boxd_mjx import trainer
-
     config = TrainConfig(
         task=task, algo=algo, seeds=f"0-{num_seeds - 1}", steps=10**7, warmup=0,
         buffer_size=buffer_size, solver=solver, backend=backend, matmul_precision=precision,
-        episode_length=episode_length, progress=False, overlap=overlap, gating=gating, boxd_fuse=fuse,
+        episode_length=episode_length, progress=False, overlap=overlap, boxd_fuse=fuse,
     )
-    program = trainer.make_train(config, compiler_options=compiler_options, platform_options=platform_options)
+    program = program_lib.make_train(build.build(config), compiler_options=compiler_options,
+                                     platform_options=platform_options)
     config = program.config  # "auto" resolved: a row is timed, and recorded, as what it became here
-    backend, gating, fuse = config.backend, config.gating, config.boxd_fuse == "on"
+    backend, fuse = config.backend, config.boxd_fuse == "on"
     row: dict[str, Any] = {"task": task, "algo": algo, "backend": backend, "seeds": num_seeds,
                            "iters": iters, "reps": reps, "solver": solver, "matmul_precision": precision,
                            "buffer_size": buffer_size, "episode_length": episode_length, "overlap": overlap,
-                           "gating": gating, "fuse": fuse, "platform_options": platform_options,
+                           "fuse": fuse, "platform_options": platform_options,
                            "compiler_options": program.compiler_options}
     abstract = program.abstract_state()
     n = jax.ShapeDtypeStruct((), jnp.int32)
@@ -157,70 +156,53 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
     lowered = {"chunk": program.run_chunk.lower(abstract, n), "init": program.init.lower(program.seed_array())}
     flops = None
     if components:
-        lowered.update(_component_programs(program, config, _abstract(abstract.seeds), num_seeds, precision,
-                                           program.compiler_options))
+        lowered.update(_component_programs(program, _abstract(abstract.seeds), num_seeds))
         # The one-update program is only there for its FLOPs: compiled only where the backend cannot
-        # analyse the lowered module (the H100 run of 2026-12-15 gave no FLOPs that way).
+        # analyse the lowered module (as on the H100).
         flops = _flops(lowered["one_update"])
         if flops is not None:
             del lowered["one_update"]
     return Case(row, program, lowered, components, flops)
 
 
-def _component_programs(program, config: TrainConfig, seeds_state, num_seeds: int, precision: str,
-                        compiler_options) -> dict:
-    """env / update / one-update (for FLOPs) programs, built from the same env and learner the
-    program uses (program.env, program.learner), with the same vmaps as
-    `boxd_mjx.trainer.train_step`, lowered for a plain one-device state."""
-    from boxd_mjx import trainer
-
-    learner, env = program.learner, program.env
-    batch_size = config.batch_size
-    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+def _component_programs(program, seeds_state, num_seeds: int) -> dict:
+    """env / update / one-update (for FLOPs) programs of the step's own functions on the program's
+    parts, lowered for a plain one-device state. Arrays go in as arguments, never closed over: a
+    closed-over buffer or parameter set would be baked into the executable as a constant."""
+    parts, config = program.parts, program.config
+    key = jax.ShapeDtypeStruct((num_seeds, 2), jnp.uint32)
     n = jax.ShapeDtypeStruct((), jnp.int32)
+    learning = jnp.asarray(True)
 
-    # --- env only: act + batched env step ----------------------------------------------------
-    # Arrays go in as arguments, never closed over: a closed-over buffer or parameter set would be
-    # baked into the executable as a constant (gigabytes at 100 seeds; minutes of compilation).
-    def env_chunk(carry, seeds_learner, k):
+    def env_chunk(carry, seeds, k):  # choose, act and step the env: no store, no update
         def body(_, c):
             env_state, key = c
-            key, act_key = jax.random.split(key)
-            keys = jax.random.split(act_key, num_seeds)
-            explore = jnp.zeros((num_seeds,), bool)
-            action = jax.vmap(lambda l, o, kk, e: learner.act(l, o, kk, False, explore=e))(
-                seeds_learner, env_state.obs, keys, explore)
-            env_state = env.step(env_state.replace(done=jnp.zeros_like(env_state.done)), action)
-            return env_state, key
-        with trainer.numerics(precision):
+            keys, now = step.step_keys(key), seeds.replace(env=env_state)
+            explore = step.choose_policy(parts.schedule, now, keys.choose, jnp.int32(0), jnp.int32(1))
+            action = step.act(parts.learner, now, keys.act, explore, learning)
+            return step.env_step(parts.env, env_state, action)[0], keys.next
+        with program_lib.numerics(config.matmul_precision):
             return jax.lax.fori_loop(0, k, body, carry)
 
-    # --- update only: sample + update of every seed -----------------------------------------
-    def one_update(learner_state, replay, key):
-        sample_key, update_key = jax.random.split(key)
-        batch = buffer_lib.sample(replay, sample_key, batch_size)
-        return learner.update(learner_state, batch, update_key)[0]
+    def one_update(learner_state, replay, key):  # a minibatch of the filled buffer, and the update
+        keys = step.step_keys(key)
+        batch = step.prefetch(replay, keys, config.batch_size, overlap=True).rows
+        return step.update(parts.learner, learner_state, batch, keys.update, learning)[0], keys.next
 
     def update_chunk(carry, replay, k):
-        def body(_, c):
-            learner_state, key = c
-            key, sub = jax.random.split(key)
-            learner_state = jax.vmap(one_update)(learner_state, replay, jax.random.split(sub, num_seeds))
-            return learner_state, key
-        with trainer.numerics(precision):
-            return jax.lax.fori_loop(0, k, body, carry)
+        with program_lib.numerics(config.matmul_precision):
+            return jax.lax.fori_loop(0, k, lambda _, c: one_update(c[0], replay, c[1]), carry)
 
-    def single_update(learner_state, replay, keys):
-        with trainer.numerics(precision):
-            return jax.vmap(one_update)(learner_state, replay, keys)
+    def single_update(learner_state, replay, key):
+        with program_lib.numerics(config.matmul_precision):
+            return one_update(learner_state, replay, key)[0]
 
-    jit = functools.partial(jax.jit, compiler_options=compiler_options)
-    keys = jax.ShapeDtypeStruct((num_seeds, 2), jnp.uint32)
+    jit = functools.partial(jax.jit, compiler_options=program.compiler_options)
     return {
-        "env": jit(env_chunk).lower((seeds_state.env, key), seeds_state.learner, n),
+        "env": jit(env_chunk).lower((seeds_state.env, key), seeds_state, n),
         "update": jit(update_chunk).lower((seeds_state.learner, key), seeds_state.buffer, n),
         # For FLOPs only (dot FLOPs do not change under XLA's optimisations).
-        "one_update": jit(single_update).lower(seeds_state.learner, seeds_state.buffer, keys),
+        "one_update": jit(single_update).lower(seeds_state.learner, seeds_state.buffer, key),
     }
 
 
@@ -245,12 +227,12 @@ def run_case(case: Case, compiled: dict, compile_s: dict) -> dict:
 
     seeds_state = _on_one_device(state.seeds)
     del state
-    seeds_learner = seeds_state.learner
     env_run, update_run = compiled["env"], compiled["update"]
-    env_times, _ = _timed(lambda c, k: env_run(c, seeds_learner, k), (seeds_state.env, _key(1)), n, reps)
+    env_times, _ = _timed(lambda c, k: env_run(c, seeds_state, k), (seeds_state.env, _keys(1, row["seeds"])), n, reps)
     row["env_ms"] = 1e3 * statistics.median(env_times)
     replay = seeds_state.buffer
-    upd_times, _ = _timed(lambda c, k: update_run(c, replay, k), (seeds_learner, _key(2)), n, reps)
+    upd_times, _ = _timed(lambda c, k: update_run(c, replay, k), (seeds_state.learner, _keys(2, row["seeds"])), n,
+                          reps)
     row["update_ms"] = 1e3 * statistics.median(upd_times)
     flops = case.update_flops
     if flops is None and not isinstance(compiled.get("one_update", Exception()), Exception):
@@ -260,12 +242,12 @@ def run_case(case: Case, compiled: dict, compile_s: dict) -> dict:
     return row
 
 
-def _key(seed: int) -> jax.Array:
-    return _on_one_device(jax.random.PRNGKey(seed))
+def _keys(seed: int, num_seeds: int) -> jax.Array:
+    return _on_one_device(jax.random.split(jax.random.PRNGKey(seed), num_seeds))
 
 
 def format_table(rows: Sequence[dict]) -> str:
-    head = (f"{'task':<14} {'backend':<7} {'prec':<7} {'ovl':>3} {'gate':<6} {'fuse':>4} {'plat':>4} {'seeds':>5} {'iter ms':>8} {'seed-st/s':>10} "
+    head = (f"{'task':<14} {'backend':<7} {'prec':<7} {'ovl':>3} {'fuse':>4} {'plat':>4} {'seeds':>5} {'iter ms':>8} {'seed-st/s':>10} "
             f"{'env ms':>7} "
             f"{'upd ms':>7} {'compile s':>9} {'GFLOP/upd':>9} {'TFLOP/s':>7} {'prog MB':>8}")
     lines = [head, "-" * len(head)]
@@ -279,7 +261,7 @@ def format_table(rows: Sequence[dict]) -> str:
         ms = lambda key: f"{r[key]:.3f}" if r.get(key) is not None else "-"
         lines.append(
             f"{r['task']:<14} {r['backend']:<7} {r.get('matmul_precision', '?'):<7} "
-            f"{'on' if r.get('overlap') else 'off':>3} {r.get('gating', 'cond'):<6} "
+            f"{'on' if r.get('overlap') else 'off':>3} "
             f"{on_off(r.get('fuse')):>4} {'off' if r.get('platform_options') is False else 'on':>4} "
             f"{r['seeds']:>5} "
             f"{r['iter_ms']:>8.3f} {r['seed_steps_per_s']:>10.0f} "
@@ -307,17 +289,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--episode-length", type=int, default=1000)
     p.add_argument("--overlap", choices=("off", "on", "both"), default="off",
                    help="the trainer's --overlap; 'both' adds an overlapped row (full iteration only) after each case")
-    p.add_argument("--gating", nargs="+", choices=("auto", "cond", "select"), default=["auto"],
-                   help="the trainer's --gating, one row each; rows after the first time the full iteration only "
-                        "(default: auto, the trainer's default, recorded as what it resolves to)")
     p.add_argument("--fuse", nargs="+", choices=("auto", "off", "on"), default=["auto"],
                    help="BOXD's fused update (--boxd-fuse), one row each (default: auto, as the trainer)")
     p.add_argument("--platform-options", nargs="+", choices=("on", "off"), default=["on"],
-                   help="the trainer's own compiler options for the platform (CPU: no YNNPACK reduce fusions), "
-                        "one row each")
+                   help="the trainer's own compiler options for the platform, one row each")
     p.add_argument("--opt-level", type=int, default=None,
-                   help="XLA backend optimisation level (0 compiles much faster on a loaded CPU; timings then "
-                        "understate optimised code). Default: XLA's own")
+                   help="XLA backend optimisation level (0 compiles faster; timings then understate optimised code)")
     p.add_argument("--compile-workers", type=int, default=None,
                    help="programs compiled at once (default: half the CPUs)")
     p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/<date>_<device>_bench.json)")
@@ -359,18 +336,17 @@ def main(argv: Sequence[str] | None = None) -> dict:
         for backend in args.backends:
             for s in args.seeds:
                 for precision in args.precision:
-                    for (overlap, components), fuse, gating, platform_options in itertools.product(
+                    for (overlap, components), fuse, platform_options in itertools.product(
                             variants["off" if args.overlap == "both" and backend != "mujoco" else args.overlap],
-                            args.fuse, args.gating, [o == "on" for o in args.platform_options]):
-                        components = components and gating == args.gating[0]  # env / update: gating-free
+                            args.fuse, [o == "on" for o in args.platform_options]):
                         try:
                             cases.append(prepare_case(task, args.algo, backend, s, args.iters, args.reps, args.solver,
                                                       precision, args.buffer_size, args.episode_length,
                                                       compiler_options, overlap=overlap, components=components,
-                                                      gating=gating, fuse=fuse, platform_options=platform_options))
+                                                      fuse=fuse, platform_options=platform_options))
                         except Exception as e:  # noqa: BLE001 - report and go on with the other cases
                             cases.append({"task": task, "backend": backend, "seeds": s, "overlap": overlap,
-                                          "gating": gating, "fuse": {"on": True, "off": False}.get(fuse, fuse),
+                                          "fuse": {"on": True, "off": False}.get(fuse, fuse),
                                           "matmul_precision": precision, "error": f"{type(e).__name__}: {e}"})
         lowered = {(i, name): low for i, case in enumerate(cases) if isinstance(case, Case)
                    for name, low in case.lowered.items()}
@@ -386,8 +362,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 try:
                     row = run_case(case, mine, {name: t for (j, name), t in seconds.items() if j == i})
                 except Exception as e:  # noqa: BLE001 - report and go on with the other cases
-                    row = {key: case.row[key] for key in ("task", "backend", "seeds", "overlap", "gating",
-                                                          "fuse", "matmul_precision")}
+                    row = {key: case.row[key] for key in ("task", "backend", "seeds", "overlap", "fuse",
+                                                          "matmul_precision")}
                     row["error"] = f"{type(e).__name__}: {e}"[:500]
                 cases[i] = case = row
             rows.append(case)

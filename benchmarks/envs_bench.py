@@ -1,7 +1,7 @@
 """Control steps per second of the ports, per task, batch size and solver setting, beside dm_control.
 
-    python -m envs.bench                                   # every task, batches 1 10 100 1000
-    python -m envs.bench --tasks cheetah-run --batches 1 10 --steps 50
+    python -m benchmarks.envs_bench                                   # every task, batches 1 10 100 1000
+    python -m benchmarks.envs_bench --tasks cheetah-run --batches 1 10 --steps 50
 
 For each (task, physics, batch) one jitted program runs `--steps` control steps of the vmapped raw
 env (no time limit, random actions drawn on device) in a `lax.scan`; its wall time after a warm-up

@@ -2,7 +2,7 @@
 5-state MDP, with the critic's target built three ways: SARSA, UCB over two Q-tables, and an
 annealed mix of the two.
 
-    python -m boxd_mjx.toy --out runs/toy      # 20 runs per update rule; writes toy.json and toy.png
+    python toy.py --out runs/toy      # 20 runs per update rule; writes toy.json and toy.png
 
 The MDP. The paper's figure of it is lost, so this one is ours (SPEC §4: "choose one, state it").
 A small reward sits next to the start and hides a larger one three steps away:

@@ -1,0 +1,141 @@
+"""How the host loop paces a run: chunks between evaluations, pieces within them, stop signals.
+
+A chunk runs from one evaluation to the next (`chunk_plan`); it is dispatched in pieces of about
+`PIECE_SECONDS` each (`piece_length`, from the rates `Pace` measures), which refresh the progress bar
+and bound how long a stop signal waits. The same compiled program runs every piece, so neither
+plan changes results. `StopSignals` turns SIGINT / SIGTERM into a request the loop acts on.
+"""
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from typing import Optional
+
+
+class Interrupted(Exception):
+    """SIGINT or SIGTERM stopped the run after writing a checkpoint of `step`."""
+
+    def __init__(self, signum: int, step: int, run_dir: str):
+        super().__init__(f"interrupted by {signal.Signals(signum).name} at step {step:,}: a checkpoint of that step "
+                         f"is in {run_dir}; continue with: python train.py --resume {run_dir}")
+        self.signum, self.step, self.run_dir = signum, step, run_dir
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum  # 130 for SIGINT, 143 for SIGTERM
+
+
+class StopSignals:
+    """SIGINT and SIGTERM ask the host loop to stop at the end of the running piece (it then writes a
+    checkpoint of that step). A second signal stops at once, as Python's default does. Handlers are
+    installed only in the main thread (elsewhere signals cannot be caught) and restored after."""
+
+    def __init__(self):
+        self.signum: Optional[int] = None
+        self._previous = {}
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self._previous[signum] = signal.signal(signum, self._handle)
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum).name if self.signum else ""
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is not None:  # the second one: stop now
+            self.restore()
+            raise KeyboardInterrupt
+        self.signum = signum
+        print(f"\n{signal.Signals(signum).name}: stopping after the running piece and writing a checkpoint "
+              "(again to stop at once)", file=sys.stderr, flush=True)
+
+    def restore(self) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous = {}
+
+
+# Seconds of training per piece: the progress bar's refresh, and how soon a stop signal is acted on.
+PIECE_SECONDS = 2.0
+FIRST_PIECE_STEPS = 10  # before any rate is measured
+
+
+def piece_length(pace: "Pace", start: int, end: int, max_steps: int) -> int:
+    """Steps of the next piece from `start`: about PIECE_SECONDS at the measured rate of its phase,
+    at most `max_steps` and never past `end`. Results do not depend on it."""
+    rate = pace.rate("warmup" if start < pace.warmup else "update")
+    steps = FIRST_PIECE_STEPS if rate is None else int(PIECE_SECONDS / max(rate, 1e-9))
+    return max(1, min(steps, max_steps, end - start))
+
+
+def chunk_plan(start: int, total: int, every: int) -> list[int]:
+    """Chunk lengths from `start` to `total`, each ending on a multiple of `every` or at `total`.
+
+    Resuming from any checkpoint (always at a chunk end) replays the very same chunk boundaries."""
+    lengths, step = [], start
+    while step < total:
+        end = min((step // every + 1) * every, total)
+        lengths.append(end - step)
+        step = end
+    return lengths
+
+
+class Pace:
+    """Seconds per step of warm-up and of updating, measured apart, and the ETA they give.
+
+    An updating step costs many times a warm-up step (on the CPU, ~20x for boxd-td3), so one average
+    rate over both would promise a run ends hours before it does. A piece of training that straddles
+    the end of warm-up is split with the warm-up rate already measured."""
+
+    def __init__(self, warmup: int, total: int, eval_every: int):
+        self.warmup, self.total, self.eval_every = warmup, total, eval_every
+        self.seconds = {"warmup": 0.0, "update": 0.0}
+        self.steps = {"warmup": 0, "update": 0}
+        self.eval_s: Optional[float] = None  # the last evaluation's duration
+
+    def _split(self, start: int, length: int) -> tuple[int, int]:
+        warm = int(min(max(self.warmup - start, 0), length))
+        return warm, length - warm
+
+    def rate(self, phase: str) -> Optional[float]:
+        """Seconds per step of `phase` ('warmup' or 'update'), None before it was measured."""
+        return self.seconds[phase] / self.steps[phase] if self.steps[phase] else None
+
+    def add(self, start: int, length: int, seconds: float) -> None:
+        warm, update = self._split(start, length)
+        if not update:
+            phase_s = {"warmup": seconds}
+        elif not warm:
+            phase_s = {"update": seconds}
+        elif self.rate("warmup") is not None:
+            warm_s = min(warm * self.rate("warmup"), seconds)
+            phase_s = {"warmup": warm_s, "update": seconds - warm_s}
+        else:
+            return  # a straddling first piece: no rate to split it with, so it teaches nothing
+        for phase, t in phase_s.items():
+            self.seconds[phase] += t
+            self.steps[phase] += warm if phase == "warmup" else update
+
+    def eta(self, step: int, evals_done_at_step: bool = True) -> Optional[float]:
+        """Seconds left from `step`: the remaining warm-up and updating steps at their own measured
+        rates, plus one evaluation per remaining chunk end. None while a needed rate is unmeasured."""
+        warm, update = self._split(step, self.total - step)
+        seconds = 0.0
+        for phase, n in (("warmup", warm), ("update", update)):
+            if n:
+                rate = self.rate(phase)
+                if rate is None:
+                    return None
+                seconds += n * rate
+        evals = len(chunk_plan(step, self.total, self.eval_every)) + (0 if evals_done_at_step else 1)
+        return seconds + evals * (self.eval_s or 0.0)
+
+    def seed_steps_per_s(self, num_seeds: int) -> dict[str, Optional[float]]:
+        """{'warmup': ..., 'update': ...} seed-steps/s, None where unmeasured."""
+        rates = {phase: self.rate(phase) for phase in ("warmup", "update")}
+        return {phase: num_seeds / rate if rate else None for phase, rate in rates.items()}

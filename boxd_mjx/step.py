@@ -1,0 +1,216 @@
+"""One training step of every seed, as named functions; `train_step` composes them.
+
+    choose_policy  dual learners: explore or task policy per seed, by the annealing schedule (Eq. 9)
+    act            uniform random during warm-up, else the learner's own acting rule
+    env_step       one batched env step of all seeds (auto-reset included)
+    store          the transition, with the true next observation, into each seed's buffer
+    update         one learner update per env step on the minibatch prefetched for this step
+    freeze         a seed's first non-finite value freezes its learner at its last finite state
+    observe        the learner's own per-step hook, if it has one (types.Learner.observe)
+    tally          per-seed sums for train.csv
+
+The per-seed pieces are written for one seed and `jax.vmap`ped; the env alone is stepped as one
+batch of all seeds, so its auto-reset stays a real branch, taken once per episode. The step
+counter is unbatched and shared by all seeds, so `learning` (warm-up is over) is one scalar.
+
+Gating is by select: the policy's action and the update are computed at every step, warm-up
+included, and a select keeps what applies. A conditional would skip that work during warm-up, but
+on a GPU each conditional waits for its predicate on the host (docs/performance.md).
+
+The minibatch of step t is gathered at the end of step t-1 (`prefetch`), so that no step's gather
+reads the buffer its own add writes (XLA would then copy the buffer every step). Without
+`overlap` it is drawn as if after step t's add (the paper's order), and `complete` puts step t's
+transition into it; with `overlap` it is the buffer before that add, so the update need not wait
+for the env and runs while host physics (`--backend mujoco`) steps.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from boxd_mjx import buffer as buffer_lib
+from boxd_mjx.state import (NONFINITE_ENV, NONFINITE_LOSS, NONFINITE_PARAMS, ChunkStats, Prefetch, SeedState,
+                            StepCarry, StepOutcome)
+from boxd_mjx.types import Learner
+from envs import wrappers as env_wrappers
+
+
+class StepKeys(NamedTuple):
+    next: jax.Array  # the seed's key for the next step
+    choose: jax.Array
+    act: jax.Array
+    update: jax.Array
+
+
+def step_keys(key: jax.Array) -> StepKeys:
+    """The keys of one step, per seed, from each seed's carried key [S, 2]."""
+    keys = jax.vmap(lambda k: jax.random.split(k, 4))(key)
+    return StepKeys(keys[:, 0], keys[:, 1], keys[:, 2], keys[:, 3])
+
+
+def choose_policy(schedule: Any, seeds: SeedState, key: jax.Array, step: jax.Array, total_steps: jax.Array) -> jax.Array:
+    """[S] bool: which seeds act by their explore policy (always False for single-policy learners)."""
+    if schedule is None:
+        return jnp.zeros(seeds.key.shape[:1], bool)
+    choose = lambda s, k: s.choose_explore(k, step, total_steps)
+    return jax.vmap(choose)(seeds.schedule, key)
+
+
+def act(learner: Learner, seeds: SeedState, key: jax.Array, explore: jax.Array, learning: jax.Array) -> jax.Array:
+    """[S, A] actions: the learner's exploring action after warm-up, uniform in [-1, 1] before."""
+    policy = jax.vmap(lambda state, obs, k, e: learner.act(state, obs, k, False, explore=e))(
+        seeds.learner, seeds.env.obs, key, explore)
+    uniform = jax.vmap(lambda k: jax.random.uniform(k, policy.shape[1:], jnp.float32, -1.0, 1.0))(key)
+    return jnp.where(learning, policy, uniform)
+
+
+def env_step(env: Any, env_state: Any, action: jax.Array, alongside: Optional[Callable] = None,
+             inputs: Any = ()) -> tuple[Any, Any]:
+    """(the env state after one step of every seed, `alongside(*inputs)` or None).
+
+    The previous step's `done` is consumed here: zeroing it keeps an env that carries `done` through
+    `step` from resetting again. `alongside` runs between the two halves of the physics step (the
+    barriers order it there), so a host-physics step runs on host threads meanwhile."""
+    env_in = env_state.replace(done=jnp.zeros_like(env_state.done))
+    if alongside is None:
+        return env.step(env_in, action), None
+    pending = env_wrappers.step_begin(env, env_in, action)
+    inputs, pending = jax.lax.optimization_barrier((inputs, pending))
+    result = alongside(*inputs)
+    result, pending = jax.lax.optimization_barrier((result, pending))
+    return env_wrappers.step_end(env, pending), result
+
+
+def store(seeds: SeedState, action: jax.Array, env_state: Any) -> tuple[buffer_lib.ReplayBuffer, buffer_lib.Transition]:
+    """Each seed's buffer with this step's transition added. A finished episode's next observation
+    is the pre-reset one (`final_obs`); a time limit is a truncation, never a termination."""
+    done = env_state.done.astype(jnp.float32)
+    truncated = env_state.info["truncation"].astype(jnp.float32)
+    next_obs = jnp.where(done[:, None] > 0, env_state.info["final_obs"], env_state.obs)
+    transition = buffer_lib.Transition(obs=seeds.env.obs, action=action, reward=env_state.reward, next_obs=next_obs,
+                                       terminated=done * (1.0 - truncated), truncated=truncated)
+    return jax.vmap(buffer_lib.add)(seeds.buffer, transition), transition
+
+
+def sample_key(update_key: jax.Array) -> jax.Array:
+    """The key that draws the minibatch of the update `update_key` drives: its first split half."""
+    return jax.random.split(update_key)[0]
+
+
+def prefetch(buffer: buffer_lib.ReplayBuffer, keys: StepKeys, batch_size: int, overlap: bool) -> Prefetch:
+    """The minibatch of the step that `keys` belong to, gathered from `buffer` before that step: as
+    if after its add (completed by `complete`), or with `overlap` from the buffer as it is."""
+    def one(seed_buffer, key):
+        if overlap:
+            idx = buffer_lib.sample_indices(seed_buffer, sample_key(key), batch_size)
+            return Prefetch(idx=idx, rows=buffer_lib.rows(seed_buffer, idx))
+        idx, rows = buffer_lib.sample_before_add(seed_buffer, sample_key(key), batch_size)
+        return Prefetch(idx=idx, rows=rows)
+
+    return jax.vmap(one)(buffer, keys.update)
+
+
+def complete(fetched: Prefetch, buffer: buffer_lib.ReplayBuffer, transition: buffer_lib.Transition) -> Any:
+    """The prefetched rows with this step's transition where an index is the slot it was written to."""
+    return jax.vmap(buffer_lib.complete_sample)(fetched.idx, fetched.rows, buffer.position, transition)
+
+
+def update(learner: Learner, learner_state: Any, batch: Any, key: jax.Array, learning: jax.Array) -> tuple[Any, dict]:
+    """Every seed's learner updated on its batch; metrics are zero during warm-up (the state is
+    dropped then by `freeze`)."""
+    def one(state, seed_batch, k):
+        new_state, metrics = learner.update(state, seed_batch, jax.random.split(k)[1])
+        return new_state, {name: jnp.asarray(value, jnp.float32) for name, value in metrics.items()}
+
+    new_state, metrics = jax.vmap(one)(learner_state, batch, key)
+    return new_state, {name: jnp.where(learning, value, 0.0) for name, value in metrics.items()}
+
+
+def nonfinite_reason(metrics: dict, learner_state: Any, transition: buffer_lib.Transition,
+                     learning: jax.Array) -> jax.Array:
+    """[S] int32 NONFINITE_* bitmask of this step: loss, new parameters (after warm-up), env."""
+    env_finite = jnp.all(jnp.isfinite(transition.next_obs), axis=-1) & jnp.isfinite(transition.reward)
+    return (
+        jnp.where(jax.vmap(is_finite_tree)(metrics), 0, NONFINITE_LOSS)
+        | jnp.where(jax.vmap(is_finite_tree)(learner_state) | ~learning, 0, NONFINITE_PARAMS)
+        | jnp.where(env_finite, 0, NONFINITE_ENV)
+    ).astype(jnp.int32)
+
+
+def freeze(seeds: SeedState, new_learner: Any, reason: jax.Array, learning: jax.Array,
+           step: jax.Array) -> tuple[Any, jax.Array, SeedState]:
+    """(learner, kept, seeds with failures recorded): the update is kept where the seed is healthy,
+    this step is finite and warm-up is over; a seed's first failure records its step and reason."""
+    healthy = seeds.failed_step < 0
+    first_failure = healthy & (reason != 0)
+    kept = healthy & (reason == 0) & learning
+    seeds = seeds.replace(failed_step=jnp.where(first_failure, step, seeds.failed_step).astype(jnp.int32),
+                          failed_reason=jnp.where(first_failure, reason, seeds.failed_reason).astype(jnp.int32))
+    return buffer_lib.select_rows(kept, new_learner, seeds.learner), kept, seeds
+
+
+def observe(learner: Learner, seeds: SeedState, learner_state: Any, transition: buffer_lib.Transition,
+            done: jax.Array, episode_return: jax.Array, step: jax.Array, learning: jax.Array) -> Any:
+    """The learner's per-step hook (`types.Learner.observe`) for the seeds still healthy; the
+    learner state unchanged if it has none."""
+    if learner.observe is None:
+        return learner_state
+    shared = lambda x: jnp.broadcast_to(x, done.shape)
+    outcome = StepOutcome(transition=transition, episode_done=done > 0, episode_return=episode_return,
+                          step=shared(step), learning=shared(learning))
+    observed = jax.vmap(learner.observe)(learner_state, outcome)
+    return buffer_lib.select_rows(seeds.failed_step < 0, observed, learner_state)
+
+
+def tally(stats: ChunkStats, metrics: dict, kept: jax.Array, learning: jax.Array, explore: jax.Array,
+          done: jax.Array, episode_return: jax.Array) -> ChunkStats:
+    """This step added to the chunk's per-seed sums."""
+    return ChunkStats(
+        metric_sums={name: total + jnp.where(kept, metrics[name], 0.0) for name, total in stats.metric_sums.items()},
+        updates=stats.updates + kept.astype(jnp.int32),
+        policy_steps=stats.policy_steps + learning.astype(jnp.int32),
+        explore_steps=stats.explore_steps + (learning & explore).astype(jnp.int32),
+        episodes=stats.episodes + done.astype(jnp.int32),
+        return_sum=stats.return_sum + done * episode_return,
+    )
+
+
+def train_step(parts: Any, step: jax.Array, warmup: jax.Array, total_steps: jax.Array, carry: StepCarry) -> StepCarry:
+    """Step `step` of every seed: `parts` (a build.Parts) gives the env, learner and schedule."""
+    seeds, learner = carry.seeds, parts.learner
+    keys = step_keys(seeds.key)
+    learning = step >= warmup  # unbatched: one value for all seeds
+
+    explore = choose_policy(parts.schedule, seeds, keys.choose, step, total_steps)
+    action = act(learner, seeds, keys.act, explore, learning)
+    if parts.config.overlap:  # the update of the prefetched batch runs during the physics step
+        env_state, (new_learner, metrics) = env_step(
+            parts.env, seeds.env, action, alongside=lambda state, batch: update(learner, state, batch, keys.update, learning),
+            inputs=(seeds.learner, carry.prefetch.rows))
+        buffer, transition = store(seeds, action, env_state)
+    else:
+        env_state, _ = env_step(parts.env, seeds.env, action)
+        buffer, transition = store(seeds, action, env_state)
+        batch = complete(carry.prefetch, seeds.buffer, transition)
+        new_learner, metrics = update(learner, seeds.learner, batch, keys.update, learning)
+
+    reason = nonfinite_reason(metrics, new_learner, transition, learning)
+    new_learner, kept, seeds = freeze(seeds, new_learner, reason, learning, step)
+    done = env_state.done.astype(jnp.float32)
+    episode_return = seeds.episode_return + env_state.reward
+    new_learner = observe(learner, seeds, new_learner, transition, done, episode_return, step, learning)
+    stats = tally(carry.stats, metrics, kept, learning, explore, done, episode_return)
+
+    seeds = seeds.replace(learner=new_learner, env=env_state, buffer=buffer, key=keys.next,
+                          episode_return=jnp.where(done > 0, 0.0, episode_return))
+    return StepCarry(seeds=seeds, stats=stats,
+                     prefetch=prefetch(buffer, step_keys(keys.next), parts.config.batch_size, parts.config.overlap))
+
+
+def is_finite_tree(tree: Any) -> jax.Array:
+    """[] bool: every inexact leaf of `tree` is finite."""
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
+              if jnp.issubdtype(jnp.asarray(x).dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
