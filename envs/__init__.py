@@ -21,6 +21,7 @@ from envs.base import DEFAULT_SOLVER, SOLVER_SETTINGS, DMCEnv, SolverSetting
 from envs.registry import (
     ALL_TASKS,
     AUTO_MUJOCO_MAX_BATCH,
+    HARD_TASKS,
     TASKS,
     TEST_TASKS,
     auto_backend,
@@ -35,6 +36,7 @@ __all__ = [
     "AUTO_MUJOCO_MAX_BATCH",
     "DEFAULT_SOLVER",
     "DMCEnv",
+    "HARD_TASKS",
     "SOLVER_SETTINGS",
     "SolverSetting",
     "TASKS",

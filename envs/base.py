@@ -152,8 +152,12 @@ def load_model(
     edits: tuple[ModelEdit, ...] = (),
     solver: SolverSetting = SOLVER_SETTINGS["faithful"],
 ) -> mujoco.MjModel:
-    """Parses dm_control's XML into an `MjSpec`, applies the edits, compiles, sets the solver."""
-    spec = mujoco.MjSpec.from_string(xml, dict(assets))
+    """Parses dm_control's XML into an `MjSpec`, applies the edits, compiles, sets the solver.
+
+    `assets` serve both as XML includes (the suite's common/*.xml) and as mesh and texture files
+    (dog's STL meshes): MjSpec looks the two kinds up in separate tables.
+    """
+    spec = mujoco.MjSpec.from_string(xml, dict(assets), assets=dict(assets))
     for edit in edits:
         edit.apply(spec)
     with warnings.catch_warnings():

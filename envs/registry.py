@@ -40,12 +40,19 @@ TASKS: tuple[str, ...] = (
 # Two cheap tasks that learn fast, for our own end-to-end learning tests.
 TEST_TASKS: tuple[str, ...] = ("cartpole-balance", "point_mass-easy")
 
-ALL_TASKS: tuple[str, ...] = TASKS + TEST_TASKS
+# The paper's hard tasks (Figure 5): DeepMind Control's dog, our largest model.
+HARD_TASKS: tuple[str, ...] = ("dog-run", "dog-stand", "dog-trot", "dog-walk")
+
+ALL_TASKS: tuple[str, ...] = TASKS + HARD_TASKS + TEST_TASKS
 
 # name -> "module:Class" inside the envs package. One line per task.
 _TASK_CLASSES: dict[str, str] = {
     "cartpole-balance": "cartpole:Balance",
     "cheetah-run": "cheetah:Run",
+    "dog-run": "dog:Run",
+    "dog-stand": "dog:Stand",
+    "dog-trot": "dog:Trot",
+    "dog-walk": "dog:Walk",
     "finger-turn_hard": "finger:TurnHard",
     "fish-swim": "fish:Swim",
     "hopper-hop": "hopper:Hop",
