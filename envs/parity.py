@@ -12,7 +12,8 @@ that envs/README.md quotes, e.g.
 
     python -m envs.parity --tasks cheetah-run --solvers fast faithful --seeds 0 1 2 --steps 200
 
-and, with `--distributions`, the initial-state test's outcome per task.
+with `--distributions`, the initial-state test's outcome per task, and with `--edit-cost`, what
+each task's MJX model edits cost in one control step of MuJoCo C (float64) against dm_control.
 """
 
 from __future__ import annotations
@@ -100,6 +101,80 @@ def rollout_parity(
             state = registry.from_dm_control(env, physics, dm_env.task)
             errors.obs.append(scaled_error(state.obs, ref_obs))
             errors.reward.append(abs(float(state.reward) - time_step.reward))
+    return errors
+
+
+# ---------------------------------------------------------------------------------------------
+# What the MJX model edits cost, measured in MuJoCo C
+# ---------------------------------------------------------------------------------------------
+
+
+def mujoco_step(model, source, action, nstep: int, scratch=None) -> np.ndarray:
+    """dm_control's legacy `Physics.step(nstep)` in MuJoCo C on `model`, from the integration state
+    of the `MjData` `source` (left untouched); returns the new (qpos, qvel).
+
+    `model` may differ from `source`'s model by edits that keep its sizes (nq, nv, na, nu)."""
+    import mujoco
+
+    data = scratch if scratch is not None else mujoco.MjData(model)
+    for field in ("qpos", "qvel", "act", "qacc_warmstart"):
+        getattr(data, field)[:] = getattr(source, field)
+    data.time = source.time
+    data.ctrl[:] = action
+    mujoco.mj_step1(model, data)  # dm_control's data holds this stage already
+    mujoco.mj_step2(model, data)
+    for _ in range(nstep - 1):
+        mujoco.mj_step(model, data)
+    mujoco.mj_step1(model, data)
+    return np.concatenate([data.qpos, data.qvel])
+
+
+def edit_cost_rollout(env, name: str, seeds: Sequence[int], n_steps: int, step_fn=None) -> dict:
+    """One-step cost of the env's `MODEL_EDITS` in MuJoCo C (float64), from dm_control states.
+
+    At each state of random-action dm_control rollouts, one control step of dm_control's model
+    with each edit alone, and with all of them, against dm_control's own step (same solver, so
+    only the edit shows). With `step_fn` (our jitted step), also our step against MuJoCo C on
+    `env.mj_model` itself (the edits and the env's solver setting): what the backend adds on top.
+    Returns {label: per-state errors}, labels "all edits", each edit's name, "ours vs edited C"."""
+    import mujoco
+
+    from envs import base
+
+    xml, assets = env.unwrapped._xml_and_assets()
+    edits = env.unwrapped.MODEL_EDITS
+    models = {edit.name: base.load_model(xml, assets, (edit,)) for edit in edits}
+    models["all edits"] = base.load_model(xml, assets, edits)
+    scratch = {label: mujoco.MjData(m) for label, m in models.items()}
+    own = env.unwrapped.mj_model
+    own_scratch = mujoco.MjData(own)
+    nstep = env.unwrapped.n_substeps
+    errors = {label: [] for label in models}
+    if step_fn is not None:
+        errors["ours vs edited C"] = []
+    for seed in seeds:
+        dm_env = load_dm_control(name, seed)
+        physics = dm_env.physics
+        spec = dm_env.action_spec()
+        rng = np.random.RandomState(seed)
+        dm_env.reset()
+        for _ in range(n_steps):
+            action = rng.uniform(spec.minimum, spec.maximum).astype(np.float32)
+            source = mujoco.MjData(physics.model.ptr)
+            mujoco.mj_copyData(source, physics.model.ptr, physics.data.ptr)
+            ours = None
+            if step_fn is not None:
+                stepped = step_fn(registry.from_dm_control(env, physics, dm_env.task), jnp.asarray(action))
+                ours = np.concatenate([stepped.pipeline_state.qpos, stepped.pipeline_state.qvel])
+            dm_env.step(action)
+            ref = np.concatenate([physics.data.qpos, physics.data.qvel])
+            for label, model in models.items():
+                errors[label].append(
+                    scaled_error(mujoco_step(model, source, action, nstep, scratch[label]), ref)
+                )
+            if ours is not None:
+                edited = mujoco_step(own, source, action, nstep, own_scratch)
+                errors["ours vs edited C"].append(scaled_error(ours, edited))
     return errors
 
 
@@ -301,6 +376,37 @@ def _format_distribution_row(row: dict) -> str:
     )
 
 
+def edit_cost_table(tasks: Sequence[str], seeds: Sequence[int], n_steps: int, backend: str | None) -> list[dict]:
+    """`edit_cost_rollout` per task (tasks with `MODEL_EDITS` only), one row per label."""
+    rows = []
+    for name in tasks:
+        env = registry.make(name, backend=backend or "mjx")
+        if not env.MODEL_EDITS:
+            continue
+        start = time.time()
+        step_fn = jax.jit(env.step) if backend else None
+        for label, errors in edit_cost_rollout(env, name, seeds, n_steps, step_fn).items():
+            e = np.asarray(errors)
+            rows.append(dict(task=name, compared=label, states=len(e), median=float(np.median(e)),
+                             max=float(e.max()), share_above_1e3=float(np.mean(e > 1e-3))))
+            print(_format_edit_row(rows[-1]), flush=True)
+        rows[-1]["seconds"] = time.time() - start
+    return rows
+
+
+_EDIT_HEADER = (
+    "| task | one control step | states | err median | err max | states with err > 1e-3 |"
+    "\n|---|---|---|---|---|---|"
+)
+
+
+def _format_edit_row(row: dict) -> str:
+    what = ("ours vs MuJoCo C on the edited model" if row["compared"] == "ours vs edited C"
+            else f"MuJoCo C with {row['compared']} vs dm_control")
+    return (f"| {row['task']} | {what} | {row['states']} | {row['median']:.1e} | {row['max']:.1e} "
+            f"| {100 * row['share_above_1e3']:.1f} % |")
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", nargs="+", default=list(registry.available_tasks()))
@@ -316,9 +422,24 @@ def main(argv: Sequence[str] | None = None) -> None:
         help=f"instead, the initial-state test per task ({DISTRIBUTION_SAMPLES} resets a side, "
         f"seed {DISTRIBUTION_SEED}, as in tests/test_envs_distribution.py)",
     )
+    parser.add_argument(
+        "--edit-cost",
+        action="store_true",
+        help="instead, what each task's MODEL_EDITS cost in one control step, in MuJoCo C",
+    )
+    parser.add_argument(
+        "--edit-cost-backend",
+        choices=("mjx", "mujoco"),
+        default=None,
+        help="with --edit-cost, also compare this backend's step with MuJoCo C on the edited model",
+    )
     args = parser.parse_args(argv)
     meta = dict(date=datetime.datetime.now().isoformat(), device=str(jax.devices()[0]))
-    if args.distributions:
+    if args.edit_cost:
+        print(_EDIT_HEADER)
+        rows = edit_cost_table(args.tasks, args.seeds, args.steps, args.edit_cost_backend)
+        report = dict(meta=meta, seeds=args.seeds, steps=args.steps, rows=rows)
+    elif args.distributions:
         print(_DISTRIBUTION_HEADER)
         rows = distribution_table(args.tasks, DISTRIBUTION_SAMPLES, DISTRIBUTION_SEED)
         report = dict(meta=meta, samples=DISTRIBUTION_SAMPLES, seed=DISTRIBUTION_SEED, rows=rows)

@@ -43,13 +43,14 @@ def pytest_configure(config):
 
 
 def dmc_tasks_under_test() -> tuple[str, ...]:
-    """Every ported task, or the comma-separated subset in $BOXD_ENV_TASKS (e.g. while porting)."""
+    """Every ported task but the dog (`envs.HARD_TASKS`, which tests/test_envs_dog.py covers at
+    sizes its minutes-long MJX compiles allow), or the comma-separated subset in $BOXD_ENV_TASKS."""
     import envs
 
     available = envs.available_tasks()
     selected = os.environ.get("BOXD_ENV_TASKS")
     if not selected:
-        return available
+        return tuple(name for name in available if name not in envs.HARD_TASKS)
     wanted = tuple(name.strip() for name in selected.split(",") if name.strip())
     unknown = [name for name in wanted if name not in available]
     if unknown:

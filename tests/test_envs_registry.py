@@ -28,7 +28,8 @@ OPTION_FIELDS = ("timestep", "integrator", "cone", "jacobian", "solver", "tolera
 def test_task_lists():
     assert envs.TASKS == PAPER_TASKS
     assert envs.TEST_TASKS == ("cartpole-balance", "point_mass-easy")
-    assert envs.ALL_TASKS == envs.TASKS + envs.TEST_TASKS
+    assert envs.HARD_TASKS == ("dog-run", "dog-stand", "dog-trot", "dog-walk")
+    assert envs.ALL_TASKS == envs.TASKS + envs.HARD_TASKS + envs.TEST_TASKS
     assert set(AVAILABLE) >= {"cartpole-balance", "point_mass-easy", "cheetah-run"}
 
 
