@@ -2,6 +2,7 @@
 
     python -m envs.bench                                   # every task, batches 1 10 100 1000
     python -m envs.bench --tasks cheetah-run --batches 1 10 --steps 50
+    python -m envs.bench --tasks dog-run --backends mujoco mjx --solvers fast --batches 10 --steps 5
 
 For each (task, physics, batch) one jitted program runs `--steps` control steps of the vmapped raw
 env (no time limit, random actions drawn on device) in a `lax.scan`; its wall time after a warm-up
@@ -10,7 +11,8 @@ what bounds a 3M-step training run at small batch. Physics: MJX with each `--sol
 with `--backends mjx mujoco`, MuJoCo C on host threads (the `backend="mujoco"` env, called from the
 same jitted scan), which gives the crossover batch size between the two. Task by task, all
 programs are compiled at once on a thread pool, then timed one at a time. dm_control runs the same task in this process,
-pinned to one CPU core. The table is printed and written as JSON to benchmarks/results/ with the
+pinned to one CPU core. dog (`envs.HARD_TASKS`) is the largest model: its MJX step takes minutes to
+compile and seconds to run on a CPU, so time it with few steps there. The table is printed and written as JSON to benchmarks/results/ with the
 device, library versions and date.
 """
 

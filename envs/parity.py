@@ -136,7 +136,8 @@ def edit_cost_rollout(env, name: str, seeds: Sequence[int], n_steps: int, step_f
     with each edit alone, and with all of them, against dm_control's own step (same solver, so
     only the edit shows). With `step_fn` (our jitted step), also our step against MuJoCo C on
     `env.mj_model` itself (the edits and the env's solver setting): what the backend adds on top.
-    Returns {label: per-state errors}, labels "all edits", each edit's name, "ours vs edited C"."""
+    Returns {label: per-state errors}, labels "all edits", each edit's name and, with `step_fn`,
+    "ours vs edited C" and "ours vs dm_control"."""
     import mujoco
 
     from envs import base
@@ -152,6 +153,7 @@ def edit_cost_rollout(env, name: str, seeds: Sequence[int], n_steps: int, step_f
     errors = {label: [] for label in models}
     if step_fn is not None:
         errors["ours vs edited C"] = []
+        errors["ours vs dm_control"] = []
     for seed in seeds:
         dm_env = load_dm_control(name, seed)
         physics = dm_env.physics
@@ -175,6 +177,7 @@ def edit_cost_rollout(env, name: str, seeds: Sequence[int], n_steps: int, step_f
             if ours is not None:
                 edited = mujoco_step(own, source, action, nstep, own_scratch)
                 errors["ours vs edited C"].append(scaled_error(ours, edited))
+                errors["ours vs dm_control"].append(scaled_error(ours, ref))
     return errors
 
 
@@ -401,8 +404,9 @@ _EDIT_HEADER = (
 
 
 def _format_edit_row(row: dict) -> str:
-    what = ("ours vs MuJoCo C on the edited model" if row["compared"] == "ours vs edited C"
-            else f"MuJoCo C with {row['compared']} vs dm_control")
+    what = {"ours vs edited C": "ours vs MuJoCo C on the edited model",
+            "ours vs dm_control": "ours vs dm_control"}.get(
+        row["compared"], f"MuJoCo C with {row['compared']} vs dm_control")
     return (f"| {row['task']} | {what} | {row['states']} | {row['median']:.1e} | {row['max']:.1e} "
             f"| {100 * row['share_above_1e3']:.1f} % |")
 

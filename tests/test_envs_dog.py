@@ -32,9 +32,9 @@ from conftest import test_jit
 
 OBS_TOLERANCE = 1e-4
 REWARD_TOLERANCE = 1e-4
-# One host step from a dm_control state: the state crosses into the env as float32, and noslip and
-# the dog's stiff contacts can amplify that rounding (envs/README.md, dog table).
-HOST_STEP_TOLERANCE = 1e-3
+# One host step from a dm_control state: only the float32 rounding of the state separates the two
+# (measured max 2.4e-6 over 45 states, envs/README.md).
+HOST_STEP_TOLERANCE = 1e-4
 # One MJX step (float32) against MuJoCo C (float64) on the same edited model.
 MJX_STEP_TOLERANCE = 1e-3
 
