@@ -39,6 +39,7 @@ from brax.envs import base as brax_base
 from flax import struct
 from mujoco import mjx
 from mujoco.mjx._src import constraint as mjx_constraint
+from mujoco.mjx._src import math as mjx_math
 
 # dm_control's Environment checks that the control timestep is an integer multiple of the physics
 # timestep with this tolerance (dm_control.rl.control.compute_n_steps).
@@ -186,10 +187,12 @@ class MjxPhysics:
         self._is_rk4 = mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
         self._template = mjx.make_data(self.model)
         # (plane, capsule) geom pairs that can touch: their contact frames are MuJoCo C's (below).
-        self._plane_capsule = _plane_capsule_pairs(mj_model)
-        if self._plane_capsule and self._is_rk4:
-            # mjx.step runs MJX's own fwd_position, which would skip the frame correction.
-            raise NotImplementedError("RK4 with plane-capsule contacts is not supported")
+        self._plane_capsule = _geom_type_pairs(mj_model, mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_CAPSULE)
+        # (sphere, box) geom pairs that can touch: their distances are MuJoCo C's (below).
+        self._sphere_box = _geom_type_pairs(mj_model, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_BOX)
+        if (self._plane_capsule or self._sphere_box) and self._is_rk4:
+            # mjx.step runs MJX's own fwd_position, which would skip the contact corrections.
+            raise NotImplementedError("RK4 with plane-capsule or sphere-box contacts is not supported")
 
     # -- data construction ------------------------------------------------------------------
 
@@ -213,8 +216,14 @@ class MjxPhysics:
     def _position_velocity(self, m: mjx.Model, d: mjx.Data) -> mjx.Data:
         """mj_step1: position and velocity stages, including their sensors."""
         d = mjx.fwd_position(m, d)
-        if self._plane_capsule:
-            d = _with_c_plane_capsule_frames(m, d, self.mj_model.geom_type)
+        if self._plane_capsule or self._sphere_box:
+            geom_type = self.mj_model.geom_type
+            if self._plane_capsule:
+                d = _c_plane_capsule_frames(d, geom_type)
+            if self._sphere_box:
+                d = _c_sphere_box_contacts(m, d, geom_type)
+            # The first build's constraint rows are unused, so XLA can drop them.
+            d = mjx_constraint.make_constraint(m, d)
         d = mjx.sensor_pos(m, d)
         d = mjx.fwd_velocity(m, d)
         return mjx.sensor_vel(m, d)
@@ -246,6 +255,10 @@ class MjxPhysics:
         m = self.model if actuation else self._model_no_actuation
         return self._acceleration(m, self._position_velocity(m, data))
 
+    def refresh(self, data: mjx.Data) -> mjx.Data:
+        """mj_step1 after qpos or qvel were edited: `step` expects that stage to be current."""
+        return self._position_velocity(self.model, data)
+
     def step_begin(self, data: mjx.Data, nstep: int) -> mjx.Data:
         """The first half of a split `step` (see `DMCEnv.step_begin`): here, the whole step."""
         return self.step(data, nstep)
@@ -267,28 +280,26 @@ class MjxPhysics:
         return _repeat(substep, nstep, data)
 
 
-def _plane_capsule_pairs(mj_model: mujoco.MjModel) -> tuple[tuple[int, int], ...]:
-    """(plane, capsule) geom id pairs that pass MuJoCo's contype/conaffinity filter.
+def _geom_type_pairs(mj_model: mujoco.MjModel, type1: int, type2: int) -> tuple[tuple[int, int], ...]:
+    """(geom of type1, geom of type2) id pairs that pass MuJoCo's contype/conaffinity filter.
 
-    Only says whether the frame correction is needed (no suite model has explicit `<pair>`s).
+    Only says whether a contact correction is needed (no model we load has explicit `<pair>`s).
     """
     no_contacts = mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
     if mj_model.opt.disableflags & int(no_contacts):
         return ()
     types = mj_model.geom_type
-    planes = np.flatnonzero(types == mujoco.mjtGeom.mjGEOM_PLANE)
-    capsules = np.flatnonzero(types == mujoco.mjtGeom.mjGEOM_CAPSULE)
-    contype, conaffinity = mj_model.geom_contype, mj_model.geom_conaffinity
+    contype, conaffinity, body = mj_model.geom_contype, mj_model.geom_conaffinity, mj_model.geom_bodyid
     return tuple(
-        (int(p), int(c))
-        for p in planes
-        for c in capsules
-        if (contype[p] & conaffinity[c]) or (contype[c] & conaffinity[p])
+        (int(a), int(b))
+        for a in np.flatnonzero(types == type1)
+        for b in np.flatnonzero(types == type2)
+        if body[a] != body[b] and ((contype[a] & conaffinity[b]) or (contype[b] & conaffinity[a]))
     )
 
 
-def _with_c_plane_capsule_frames(m: mjx.Model, d: mjx.Data, geom_type: np.ndarray) -> mjx.Data:
-    """Gives plane-capsule contacts MuJoCo C's tangent frame, then rebuilds the constraints.
+def _c_plane_capsule_frames(d: mjx.Data, geom_type: np.ndarray) -> mjx.Data:
+    """Gives plane-capsule contacts MuJoCo C's tangent frame (the caller rebuilds the constraints).
 
     C (mjc_PlaneCapsule + mju_makeFrame) takes the first tangent as the capsule axis made
     orthogonal to the plane normal. MJX (collision_primitive.plane_capsule) does the same only while
@@ -296,8 +307,6 @@ def _with_c_plane_capsule_frames(m: mjx.Model, d: mjx.Data, geom_type: np.ndarra
     steeper capsule gets the fixed axis (0, 1, 0). The pyramidal friction cone (dm_control's
     default) is not rotation invariant, so such a contact (a humanoid foot or a quadruped leg
     pointing down) pushes differently: one-step velocity errors up to 0.7 (envs/README.md).
-    `make_constraint` runs again on the corrected frames; the first build's rows are unused, so
-    XLA can drop them.
     """
     contact = d._impl.contact
     geom = contact.geom
@@ -314,8 +323,58 @@ def _with_c_plane_capsule_frames(m: mjx.Model, d: mjx.Data, geom_type: np.ndarra
     use = is_pair[:, None] & (norm > 1e-6)
     tangent = jnp.where(use, tangent / jnp.where(use, norm, 1.0), contact.frame[:, 1])
     frame = jnp.stack([normal, tangent, jnp.cross(normal, tangent)], axis=1)
-    d = d.tree_replace({"_impl.contact.frame": frame})
-    return mjx_constraint.make_constraint(m, d)
+    return d.tree_replace({"_impl.contact.frame": frame})
+
+
+# MuJoCo's mjMINVAL: a sphere centre closer than this to the box is inside it.
+_MJMINVAL = 1e-15
+
+
+def _c_sphere_box_contacts(m: mjx.Model, d: mjx.Data, geom_type: np.ndarray) -> mjx.Data:
+    """Gives sphere-box contacts MuJoCo C's distance, position and normal (mjraw_SphereBox).
+
+    MJX (collision_convex.sphere_convex) reports no contact (distance 1) whenever the sphere does
+    not penetrate the box, so it ignores the contact margin: a sphere resting within the margin
+    of a wall feels no force in MJX and is stopped in C (PointMaze: a ball pushed into a wall moved
+    on at 0.16 m/s in MJX). C takes the closest point of the box to the sphere centre: distance
+    |closest - centre| - radius, normal from the centre to that point, position midway between
+    it and the sphere's deepest point; a centre inside the box is pushed out of its nearest face.
+    """
+    contact = d._impl.contact
+    geom = contact.geom
+    geom_type = jnp.asarray(geom_type)
+    # MJX and C order a pair's geoms by type, so the sphere is geom 0 of the contact.
+    is_pair = (geom_type[geom[:, 0]] == int(mujoco.mjtGeom.mjGEOM_SPHERE)) & (
+        geom_type[geom[:, 1]] == int(mujoco.mjtGeom.mjGEOM_BOX)
+    )
+    radius = m.geom_size[geom[:, 0], 0]
+    box_pos, box_mat, size = d.geom_xpos[geom[:, 1]], d.geom_xmat[geom[:, 1]], m.geom_size[geom[:, 1]]
+    to_local = lambda v: jnp.einsum("nji,nj->ni", box_mat, v)  # box_mat^T v
+    to_world = lambda v: jnp.einsum("nij,nj->ni", box_mat, v)
+    centre = to_local(d.geom_xpos[geom[:, 0]] - box_pos)
+    clamped = jnp.clip(centre, -size, size)
+    offset = clamped - centre
+    norm = jnp.linalg.norm(offset, axis=-1, keepdims=True)
+    inside = norm[:, 0] <= _MJMINVAL
+    # Outside the box: towards the closest point.
+    normal_out = offset / jnp.where(inside[:, None], 1.0, norm)
+    pos_out = 0.5 * clamped + 0.5 * (centre + normal_out * radius[:, None])
+    # Inside: the nearest of the faces -x, +x, -y, +y, -z, +z (C's order; the first of equals).
+    face_gap = jnp.stack([size + centre, size - centre], axis=-1).reshape(-1, 6)
+    k = jnp.argmin(face_gap, axis=-1)
+    closest = jnp.take_along_axis(face_gap, k[:, None], axis=-1)[:, 0]
+    normal_in = jax.nn.one_hot(k // 2, 3, dtype=centre.dtype) * jnp.where(k % 2 == 0, 1.0, -1.0)[:, None]
+    pos_in = centre + normal_in * ((radius - closest) / 2)[:, None]
+    normal = to_world(jnp.where(inside[:, None], normal_in, normal_out))
+    pos = to_world(jnp.where(inside[:, None], pos_in, pos_out)) + box_pos
+    dist = jnp.where(inside, -closest, norm[:, 0]) - radius
+    frame = jax.vmap(mjx_math.make_frame)(normal)
+    use = is_pair[:, None]
+    return d.tree_replace({
+        "_impl.contact.dist": jnp.where(is_pair, dist, contact.dist),
+        "_impl.contact.pos": jnp.where(use, pos, contact.pos),
+        "_impl.contact.frame": jnp.where(use[:, :, None], frame, contact.frame),
+    })
 
 
 def _repeat(fn: Callable[[Any], Any], n: int, x: Any) -> Any:

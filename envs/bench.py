@@ -180,7 +180,7 @@ def format_table(results: list[dict], dm_results: dict, batches: Sequence[int]) 
 
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--tasks", nargs="+", default=list(registry.available_tasks()))
+    parser.add_argument("--tasks", nargs="+", default=list(registry.dm_control_tasks()))
     parser.add_argument(
         "--solvers", nargs="+", default=["fast", "faithful"], help='names or "ITER/LS_ITER"'
     )

@@ -339,6 +339,11 @@ class MujocoPhysics:
         """mj_forward on the host; `actuation=False` mirrors dm_control's reset/after_reset."""
         return self._call(data, functools.partial(self._host, mode="forward", nstep=0, actuation=actuation))
 
+    def refresh(self, data: mjx.Data) -> mjx.Data:
+        """As `MjxPhysics.refresh`; nothing to do here: every host step recomputes mj_step1 from the
+        state it is given (step 2 of the module docstring)."""
+        return data
+
     def step(self, data: mjx.Data, nstep: int) -> mjx.Data:
         """dm_control `Physics.step(nstep)` (legacy_step) on the host."""
         return self._call(data, functools.partial(self._host, mode="step", nstep=int(nstep), actuation=True))

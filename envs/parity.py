@@ -303,7 +303,7 @@ def _format_distribution_row(row: dict) -> str:
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--tasks", nargs="+", default=list(registry.available_tasks()))
+    parser.add_argument("--tasks", nargs="+", default=list(registry.dm_control_tasks()))
     parser.add_argument(
         "--solvers", nargs="+", default=["fast", "faithful"], help='names or "ITER/LS_ITER"'
     )

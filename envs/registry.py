@@ -40,7 +40,11 @@ TASKS: tuple[str, ...] = (
 # Two cheap tasks that learn fast, for our own end-to-end learning tests.
 TEST_TASKS: tuple[str, ...] = ("cartpole-balance", "point_mass-easy")
 
-ALL_TASKS: tuple[str, ...] = TASKS + TEST_TASKS
+# Sparse-reward goal-reaching tasks of gymnasium-robotics, scored by success rate. The paper names
+# PointMaze-Large; the medium maze is our reading of its second sparse task (envs/README.md).
+SPARSE_TASKS: tuple[str, ...] = ("pointmaze-large", "pointmaze-medium")
+
+ALL_TASKS: tuple[str, ...] = TASKS + SPARSE_TASKS + TEST_TASKS
 
 # name -> "module:Class" inside the envs package. One line per task.
 _TASK_CLASSES: dict[str, str] = {
@@ -54,6 +58,8 @@ _TASK_CLASSES: dict[str, str] = {
     "humanoid-stand": "humanoid:Stand",
     "humanoid-walk": "humanoid:Walk",
     "point_mass-easy": "point_mass:Easy",
+    "pointmaze-large": "pointmaze:Large",
+    "pointmaze-medium": "pointmaze:Medium",
     "quadruped-run": "quadruped:Run",
     "quadruped-walk": "quadruped:Walk",
     "walker-run": "walker:Run",
@@ -74,6 +80,11 @@ def _is_ported(name: str) -> bool:
 def available_tasks() -> tuple[str, ...]:
     """The task names whose domain file exists, in `ALL_TASKS` order."""
     return tuple(name for name in ALL_TASKS if _is_ported(name))
+
+
+def dm_control_tasks() -> tuple[str, ...]:
+    """The available tasks whose reference is dm_control (all but `SPARSE_TASKS`)."""
+    return tuple(name for name in available_tasks() if name not in SPARSE_TASKS)
 
 
 def task_class(name: str) -> type[base.DMCEnv]:
@@ -143,6 +154,15 @@ def from_dm_control(env, physics, task=None):
     computed exactly as `step` computes them after a step; `done` is 0.
     """
     return env.unwrapped.from_dm_control(physics, task)
+
+
+def from_gymnasium(env, gym_env):
+    """The port's `State` for the state of a gymnasium-robotics env of the same task (PointMaze).
+
+    `env` and `gym_env` may be wrapped. The goal is read from `gym_env`; `obs`, `reward` and
+    `info["success"]` are computed exactly as `step` computes them; `done` is 0.
+    """
+    return env.unwrapped.from_gymnasium(gym_env)
 
 
 def _register_with_brax() -> None:

@@ -7,7 +7,8 @@
   `info["reset_key"]` (split on every reset), unlike Brax's AutoResetWrapper, which replays the
   first state it cached. The observation before the reset is kept in `info["final_obs"]`, so a
   replay buffer stores the true next observation. The returned state has the new episode's
-  pipeline state, obs and task variables, and the finished step's reward, done and truncation.
+  pipeline state, obs and task variables, and the finished step's reward, done and the flags in
+  `STEP_FLAGS` (`truncation`, and a goal task's `success`).
 
 Both work on a single env and on a batch (inner `Batched`, a `VmapWrapper`; use `wrap(env, batched=True)`).
 All three also pass through the env's two-phase step (`step_begin` / `step_end`, below), which lets
@@ -29,6 +30,10 @@ from brax.envs.wrappers.training import VmapWrapper
 from flax import struct
 
 from envs.base import DEFAULT_EPISODE_LENGTH
+
+# Per-step flags in `info` that describe the finished step: after an auto-reset they keep that
+# step's value, not the fresh episode's.
+STEP_FLAGS: tuple[str, ...] = ("truncation", "success")
 
 
 @struct.dataclass
@@ -133,7 +138,7 @@ class AutoReset(TwoPhase):
             fresh = self.env.reset(pairs[..., 0, :])
             info = dict(state.info)
             for key, value in fresh.info.items():
-                if key != "truncation":  # the finished step's flag stays visible to the learner
+                if key not in STEP_FLAGS:  # the finished step's flags stay visible to the learner
                     info[key] = _select(done, value, info[key])
             info["reset_key"] = _select(done, pairs[..., 1, :], state.info["reset_key"])
             return state.replace(
@@ -149,13 +154,15 @@ class AutoReset(TwoPhase):
         return state.replace(info=dict(state.info, final_obs=final_obs))
 
 
-def wrap(
-    env: Env, episode_length: int = DEFAULT_EPISODE_LENGTH, batched: bool = False
-) -> Env:
+def wrap(env: Env, episode_length: int | None = None, batched: bool = False) -> Env:
     """`AutoReset(TimeLimit(env))`, with an inner `VmapWrapper` if `batched`.
 
+    `episode_length` defaults to the task's own (`env.episode_length`: 1000 for every DMC task,
+    800 for pointmaze-large), or 1000 for an env without one.
     A batched env takes a batch of keys in `reset` (shape (B, 2)) and actions of shape (B, A).
     """
+    if episode_length is None:
+        episode_length = getattr(env.unwrapped, "episode_length", DEFAULT_EPISODE_LENGTH)
     if batched:
         env = Batched(env)
     return AutoReset(TimeLimit(env, episode_length))

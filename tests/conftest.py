@@ -43,10 +43,11 @@ def pytest_configure(config):
 
 
 def dmc_tasks_under_test() -> tuple[str, ...]:
-    """Every ported task, or the comma-separated subset in $BOXD_ENV_TASKS (e.g. while porting)."""
+    """Every ported dm_control task, or the comma-separated subset in $BOXD_ENV_TASKS (e.g. while
+    porting). The gymnasium-robotics tasks have their own tests (tests/test_envs_maze.py)."""
     import envs
 
-    available = envs.available_tasks()
+    available = envs.dm_control_tasks()
     selected = os.environ.get("BOXD_ENV_TASKS")
     if not selected:
         return available

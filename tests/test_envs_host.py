@@ -22,7 +22,7 @@ from envs import parity
 # Two tasks in CI; every other task's one-step host parity runs with -m slow (its obs and reward read
 # other fields, which only the traced field selection returns).
 TASKS = ["cheetah-run", "hopper-stand"] + [
-    pytest.param(t, marks=pytest.mark.slow) for t in envs.ALL_TASKS if t not in ("cheetah-run", "hopper-stand")
+    pytest.param(t, marks=pytest.mark.slow) for t in envs.dm_control_tasks() if t not in ("cheetah-run", "hopper-stand")
 ]
 
 

@@ -28,7 +28,9 @@ OPTION_FIELDS = ("timestep", "integrator", "cone", "jacobian", "solver", "tolera
 def test_task_lists():
     assert envs.TASKS == PAPER_TASKS
     assert envs.TEST_TASKS == ("cartpole-balance", "point_mass-easy")
-    assert envs.ALL_TASKS == envs.TASKS + envs.TEST_TASKS
+    assert envs.SPARSE_TASKS == ("pointmaze-large", "pointmaze-medium")
+    assert envs.ALL_TASKS == envs.TASKS + envs.SPARSE_TASKS + envs.TEST_TASKS
+    assert set(envs.dm_control_tasks()).isdisjoint(envs.SPARSE_TASKS)
     assert set(AVAILABLE) >= {"cartpole-balance", "point_mass-easy", "cheetah-run"}
 
 
