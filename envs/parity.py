@@ -12,7 +12,8 @@ that envs/README.md quotes, e.g.
 
     python -m envs.parity --tasks cheetah-run --solvers fast faithful --seeds 0 1 2 --steps 200
 
-and, with `--distributions`, the initial-state test's outcome per task.
+and, with `--distributions`, the initial-state test's outcome per task; with `--gymnasium`, the
+PointMazes' rollout parity against gymnasium-robotics (`gymnasium_rollout_parity`).
 """
 
 from __future__ import annotations
@@ -213,6 +214,148 @@ def distribution_check(
 
 
 # ---------------------------------------------------------------------------------------------
+# gymnasium-robotics (the PointMazes)
+# ---------------------------------------------------------------------------------------------
+
+
+# Our task name -> the gymnasium-robotics id it ports (the sparse-reward registration).
+GYMNASIUM_IDS = {"pointmaze-large": "PointMaze_Large-v3", "pointmaze-medium": "PointMaze_Medium-v3"}
+
+
+def load_gymnasium(name: str, **kwargs):
+    """gymnasium-robotics' own env for one of our `SPARSE_TASKS` (kwargs go to `gymnasium.make`)."""
+    import gymnasium
+    import gymnasium_robotics
+
+    gymnasium.register_envs(gymnasium_robotics)
+    return gymnasium.make(GYMNASIUM_IDS[name], **kwargs)
+
+
+def flat_goal_observation(obs) -> np.ndarray:
+    """gymnasium-robotics' dict observation as our flat [observation, achieved_goal, desired_goal]."""
+    return np.concatenate([np.ravel(obs[k]) for k in ("observation", "achieved_goal", "desired_goal")])
+
+
+@dataclasses.dataclass
+class GoalRolloutErrors:
+    """Per-step results of `gymnasium_rollout_parity` (one entry per gymnasium step)."""
+
+    obs: list[float] = dataclasses.field(default_factory=list)  # from_gymnasium vs gymnasium's obs
+    reward: list[float] = dataclasses.field(default_factory=list)
+    success: list[bool] = dataclasses.field(default_factory=list)  # hook's success == gymnasium's
+    step_obs: list[float] = dataclasses.field(default_factory=list)  # our step vs gymnasium's step
+    step_reward: list[float] = dataclasses.field(default_factory=list)
+    step_flags: list[bool] = dataclasses.field(default_factory=list)  # success, terminated, truncated equal
+    rewarded: int = 0  # gymnasium steps with reward 1 (so the goal was reached)
+    terminated: int = 0
+    truncated: int = 0
+
+
+def goal_seeking_action(obs, rng, gain: float = 4.0, damping: float = 1.0, noise: float = 0.3):
+    """A noisy proportional controller towards the goal: reaches it from an adjacent cell."""
+    position, velocity, goal = obs["observation"][:2], obs["observation"][2:], obs["desired_goal"]
+    return np.clip(gain * (goal - position) - damping * velocity + rng.normal(0, noise, 2), -1, 1)
+
+
+def gymnasium_rollout_parity(env, name: str, seeds: Sequence[int], n_steps: int, step_fn: Callable | None = None,
+                             seek_goal: bool = False, gym_kwargs: dict | None = None) -> GoalRolloutErrors:
+    """gymnasium-robotics rollouts; at every step compares `from_gymnasium` (obs, reward, success)
+    with gymnasium's step, and, given `step_fn` (the step of `wrappers.TimeLimit(env)`), our step
+    from the same state with the same action (obs, reward, success, terminated, truncated).
+
+    Actions: random in [-1.2, 1.2] (out of range on purpose: both sides clip), each held for 1-20
+    steps so the ball reaches the speed limit and the walls; with `seek_goal`, each seed's episode
+    starts one cell from its goal (reset options) and a noisy controller drives it there.
+    An episode that ends is reset, so `n_steps` may cross the step limit.
+    """
+    errors = GoalRolloutErrors()
+    for seed in seeds:
+        gym_env = load_gymnasium(name, **(gym_kwargs or {}))
+        rng = np.random.RandomState(seed)
+        options = _adjacent_cells(gym_env, rng) if seek_goal else None
+        obs, _ = gym_env.reset(seed=seed, options=options)
+        action, hold = np.zeros(2), 0
+        for _ in range(n_steps):
+            if seek_goal:
+                action = goal_seeking_action(obs, rng)
+            elif hold == 0:
+                action, hold = rng.uniform(-1.2, 1.2, 2), rng.randint(1, 21)
+            hold = max(hold - 1, 0)
+            action = action.astype(np.float32)
+            state = registry.from_gymnasium(env, gym_env)
+            elapsed = gym_env._elapsed_steps  # gymnasium's TimeLimit counter
+            obs, reward, terminated, truncated, info = gym_env.step(action)
+            errors.rewarded += int(reward > 0)
+            errors.terminated += int(terminated)
+            errors.truncated += int(truncated)
+            if step_fn is not None:
+                state = state.replace(info=dict(state.info, steps=jnp.asarray(elapsed, jnp.int32),
+                                                truncation=jnp.zeros((), jnp.float32)))
+                stepped = step_fn(state, jnp.asarray(action))
+                errors.step_obs.append(scaled_error(stepped.obs, flat_goal_observation(obs)))
+                errors.step_reward.append(abs(float(stepped.reward) - reward))
+                truncation = bool(stepped.info["truncation"])
+                errors.step_flags.append(bool(stepped.info["success"]) == info["success"]
+                                         and (bool(stepped.done) and not truncation) == terminated
+                                         and truncation == (truncated and not terminated))
+            hooked = registry.from_gymnasium(env, gym_env)
+            if not gym_env.unwrapped.reset_target:  # a redrawn goal is in gym_env, not yet in obs
+                errors.obs.append(scaled_error(hooked.obs, flat_goal_observation(obs)))
+                errors.reward.append(abs(float(hooked.reward) - reward))
+                errors.success.append(bool(hooked.info["success"]) == info["success"])
+            if terminated or truncated:
+                obs, _ = gym_env.reset(options=_adjacent_cells(gym_env, rng) if seek_goal else None)
+    return errors
+
+
+def _adjacent_cells(gym_env, rng) -> dict:
+    """Reset options placing the goal and the start in two open, horizontally adjacent cells."""
+    maze_map = gym_env.unwrapped.maze.maze_map
+    pairs = [(i, j) for i, row in enumerate(maze_map) for j in range(len(row) - 1)
+             if row[j] != 1 and row[j + 1] != 1]
+    i, j = pairs[rng.randint(len(pairs))]
+    start, goal = ((i, j), (i, j + 1)) if rng.rand() < 0.5 else ((i, j + 1), (i, j))
+    return {"goal_cell": np.array(goal), "reset_cell": np.array(start)}
+
+
+def gymnasium_table(tasks: Sequence[str], backends: Sequence[str], seeds: Sequence[int], n_steps: int) -> list[dict]:
+    """Per task and backend: the rollout parity of random and goal-seeking rollouts."""
+    rows = []
+    for name in tasks:
+        for backend in backends:
+            env = registry.make(name, backend=backend)
+            step_fn = jax.jit(wrappers.TimeLimit(env, env.episode_length).step)
+            start = time.time()
+            for seek_goal in (False, True):
+                e = gymnasium_rollout_parity(env, name, seeds, n_steps, step_fn, seek_goal=seek_goal)
+                rows.append(dict(
+                    task=name, backend=backend, actions="goal-seeking" if seek_goal else "random",
+                    steps=len(e.step_obs), rewarded=e.rewarded, truncated=e.truncated,
+                    step_obs_median=float(np.median(e.step_obs)), step_obs_max=float(np.max(e.step_obs)),
+                    step_reward_max=float(np.max(e.step_reward)), step_flag_mismatches=int(np.sum(~np.array(e.step_flags))),
+                    hook_obs_max=float(np.max(e.obs)), hook_reward_max=float(np.max(e.reward)),
+                    hook_success_mismatches=int(np.sum(~np.array(e.success))), seconds=time.time() - start,
+                ))
+                print(_format_gymnasium_row(rows[-1]), flush=True)
+    return rows
+
+
+_GYMNASIUM_HEADER = (
+    "| task | backend | actions | steps | rewarded | truncated | step obs err median | step obs err max "
+    "| step reward err max | flag mismatches | hook obs err max |\n|---|---|---|---|---|---|---|---|---|---|---|"
+)
+
+
+def _format_gymnasium_row(row: dict) -> str:
+    return (
+        f"| {row['task']} | {row['backend']} | {row['actions']} | {row['steps']} | {row['rewarded']} "
+        f"| {row['truncated']} | {row['step_obs_median']:.1e} | {row['step_obs_max']:.1e} "
+        f"| {row['step_reward_max']:.0e} | {row['step_flag_mismatches'] + row['hook_success_mismatches']} "
+        f"| {row['hook_obs_max']:.1e} |"
+    )
+
+
+# ---------------------------------------------------------------------------------------------
 # CLI: the one-step parity table
 # ---------------------------------------------------------------------------------------------
 
@@ -316,9 +459,20 @@ def main(argv: Sequence[str] | None = None) -> None:
         help=f"instead, the initial-state test per task ({DISTRIBUTION_SAMPLES} resets a side, "
         f"seed {DISTRIBUTION_SEED}, as in tests/test_envs_distribution.py)",
     )
+    parser.add_argument(
+        "--gymnasium",
+        action="store_true",
+        help="instead, the PointMaze parity against gymnasium-robotics (--tasks default: the mazes)",
+    )
+    parser.add_argument("--backends", nargs="+", default=["mjx", "mujoco"], help="with --gymnasium")
     args = parser.parse_args(argv)
     meta = dict(date=datetime.datetime.now().isoformat(), device=str(jax.devices()[0]))
-    if args.distributions:
+    if args.gymnasium:
+        tasks = [t for t in args.tasks if t in GYMNASIUM_IDS] or list(registry.SPARSE_TASKS)
+        print(_GYMNASIUM_HEADER)
+        rows = gymnasium_table(tasks, args.backends, args.seeds, args.steps)
+        report = dict(meta=meta, seeds=args.seeds, steps=args.steps, rows=rows)
+    elif args.distributions:
         print(_DISTRIBUTION_HEADER)
         rows = distribution_table(args.tasks, DISTRIBUTION_SAMPLES, DISTRIBUTION_SEED)
         report = dict(meta=meta, samples=DISTRIBUTION_SAMPLES, seed=DISTRIBUTION_SEED, rows=rows)

@@ -20,6 +20,7 @@ goal, `info["success"]` is 1.0 on a step that ends within the goal radius (gymna
 
 from __future__ import annotations
 
+import functools
 import xml.etree.ElementTree as ET
 
 import jax
@@ -237,16 +238,34 @@ class PointMaze(base.DMCEnv):
     # -- parity hook --------------------------------------------------------------------------
 
     def from_gymnasium(self, gym_env):
-        """This port's State for the state of a gymnasium-robotics PointMaze env (wrapped or not)."""
+        """This port's State for the state of a gymnasium-robotics PointMaze env (wrapped or not).
+
+        The integration state (qpos, qvel, ctrl, warm start, time) is copied, and the derived
+        fields recomputed from it (`refresh`): what `step` reads is exactly gymnasium's state, at
+        a fraction of the cost of `mjx.put_data` (which the parity sweeps would call every step).
+        """
         maze_env = gym_env.unwrapped
-        data = self._physics.put(maze_env.point_env.data)
-        goal = jnp.asarray(maze_env.goal, jnp.float32)
-        info = {"goal": goal, "success": self._reached(jnp.asarray(data.qpos), goal)}
-        if self.RESET_TARGET:
-            info["goal_key"] = _key_data(jax.random.PRNGKey(0))  # gymnasium's own stream is numpy's
-        obs, reward = self._observe_jit(data, info)
-        zero = jnp.zeros((), jnp.float32)
-        return base.brax_base.State(pipeline_state=data, obs=obs, reward=reward, done=zero, metrics={}, info=info)
+        mj_data = maze_env.point_env.data
+        fields = {f: np.asarray(getattr(mj_data, f), np.float32) for f in _HOOK_FIELDS}
+        return self._from_state(fields, np.asarray(maze_env.goal, np.float32))
+
+    @functools.cached_property
+    def _from_state(self):
+        def from_state(fields, goal):
+            data = self._physics.make_data()
+            data = self._physics.refresh(data.replace(**{f: v.astype(getattr(data, f).dtype) for f, v in fields.items()}))
+            info = {"goal": goal, "success": self._reached(data.qpos, goal)}
+            if self.RESET_TARGET:  # gymnasium's own stream is numpy's; any key serves
+                info["goal_key"] = _key_data(jax.random.PRNGKey(0))
+            obs, reward = self._observe(data, info)
+            zero = jnp.zeros((), jnp.float32)
+            return base.brax_base.State(pipeline_state=data, obs=obs, reward=reward, done=zero, metrics={}, info=info)
+
+        return jax.jit(from_state)
+
+
+# The state `from_gymnasium` copies from gymnasium's MjData.
+_HOOK_FIELDS = ("qpos", "qvel", "ctrl", "qacc_warmstart", "time")
 
 
 def _key_data(key: jax.Array) -> jax.Array:
