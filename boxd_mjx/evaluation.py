@@ -10,10 +10,16 @@ return. Seeds are aggregated with the interquartile mean as rliable defines it
               `trim_mean(scores, 0.25)` keeps.
 
 For n < 4 nothing is dropped, so IQM is the mean and IQM-std the plain std.
+
+Goal tasks (the PointMazes, whose env sets `info["success"]`) are scored by success rate, the
+paper's metric for them: an episode succeeds if its last step ends within the goal radius (the
+`info["success"]` of the step at the time limit, or of the step that terminated it), and a seed's
+success rate is the share of its episodes that succeed. `make_evaluate_episodes` returns both the
+returns and these per-episode flags; `success_rate` reduces them per seed.
 """
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -40,38 +46,70 @@ def iqm_std(scores) -> float:
     return float(np.std(interquartile_samples(scores)))
 
 
-def make_evaluate(
+class EpisodeScores(NamedTuple):
+    """What one evaluation gives per seed and episode ([seeds, episodes] each)."""
+
+    returns: jax.Array
+    success: jax.Array | None  # 1.0 if the episode ended in success; None for tasks without success
+
+
+def success_rate(success) -> np.ndarray:
+    """Per-seed success rate (share of successful episodes) from [seeds, episodes] flags."""
+    success = np.asarray(success, np.float64)
+    if success.ndim != 2:
+        raise ValueError(f"success must be [seeds, episodes], got shape {success.shape}")
+    return success.mean(axis=1)
+
+
+def make_evaluate_episodes(
     env: Any,
     act: Callable[..., jax.Array],
     episodes: int,
     horizon: int,
-) -> Callable[[Any, jax.Array], jax.Array]:
-    """A jitted `evaluate(learner_states, keys) -> returns[seeds, episodes]`.
+) -> Callable[[Any, jax.Array], EpisodeScores]:
+    """A jitted `evaluate(learner_states, keys) -> EpisodeScores` ([seeds, episodes] each).
 
     `env` is a Brax-API env without auto-reset; each episode starts from `env.reset` and runs
     `horizon` steps (rewards after an early `done` are masked, though DMC never terminates early).
     `act` is the learner's `act(state, obs, key, deterministic, explore=False)`; it is called with
     `deterministic=True` and the task policy. `learner_states` and `keys` carry a leading seed axis.
+    If the env's state carries `info["success"]`, `success` holds each episode's last live step's
+    flag (module docstring); otherwise it is None.
     """
 
     def evaluate_seed(learner_state, key):
         reset_keys = jax.random.split(key, episodes)
         env_state = jax.vmap(env.reset)(reset_keys)
+        with_success = "success" in env_state.info  # known when traced: no cost for other tasks
         act_key = jax.random.fold_in(key, 1)  # deterministic: the key is unused, passed for the contract
 
         def policy(obs):
             return act(learner_state, obs, act_key, True, explore=False)
 
         def step(carry, _):
-            env_state, total, alive = carry
+            env_state, total, alive, success = carry
             action = jax.vmap(policy)(env_state.obs)
             env_state = jax.vmap(env.step)(env_state, action)
             total = total + alive * env_state.reward
+            if with_success:  # the flag of the episode's latest live step
+                success = jnp.where(alive > 0, env_state.info["success"].astype(jnp.float32), success)
             alive = alive * (1.0 - env_state.done.astype(jnp.float32))
-            return (env_state, total, alive), None
+            return (env_state, total, alive, success), None
 
         zeros = jnp.zeros((episodes,), jnp.float32)
-        (_, total, _), _ = jax.lax.scan(step, (env_state, zeros, zeros + 1.0), None, length=horizon)
-        return total
+        (_, total, _, success), _ = jax.lax.scan(step, (env_state, zeros, zeros + 1.0, zeros), None, length=horizon)
+        return EpisodeScores(returns=total, success=success if with_success else None)
 
     return jax.jit(jax.vmap(evaluate_seed))
+
+
+def make_evaluate(
+    env: Any,
+    act: Callable[..., jax.Array],
+    episodes: int,
+    horizon: int,
+) -> Callable[[Any, jax.Array], jax.Array]:
+    """A jitted `evaluate(learner_states, keys) -> returns[seeds, episodes]`: the returns of
+    `make_evaluate_episodes` (see there)."""
+    evaluate = make_evaluate_episodes(env, act, episodes, horizon)
+    return jax.jit(lambda learner_states, keys: evaluate(learner_states, keys).returns)
