@@ -34,7 +34,10 @@ def _jit(fn):
 
 
 OBS_TOLERANCE = 1e-4  # max |Δ| / (1 + |ref|), the DMC ports' criterion
-STEP_TOLERANCE = 1e-4  # one step of ours against gymnasium's, same error measure
+# One step of ours against gymnasium's, same error measure. MJX: float32 arithmetic in the contact
+# solve of a ball sliding along a wall gives up to 2.7e-4 (envs/README.md); in float64 the same
+# steps agree with MuJoCo C to 1e-17. The host steps MuJoCo C in float64 from the float32 state.
+STEP_TOLERANCE = {"mjx": 1e-3, "mujoco": 1e-4}
 ALPHA = 1e-3  # per distribution test (a handful of tests, each must pass on its own)
 RESETS = 2000
 
@@ -106,11 +109,11 @@ def test_registry():
 # ---------------------------------------------------------------------------------------------
 
 
-def _check(errors, step_tolerance=STEP_TOLERANCE):
+def _check(errors, backend):
     assert max(errors.obs) <= OBS_TOLERANCE, f"hook obs error {max(errors.obs):.1e}"
     assert max(errors.reward) == 0.0 and all(errors.success)
     worst = max(errors.step_obs)
-    assert worst <= step_tolerance, f"one-step obs error median {np.median(errors.step_obs):.1e}, max {worst:.1e}"
+    assert worst <= STEP_TOLERANCE[backend], f"one-step obs error median {np.median(errors.step_obs):.1e}, max {worst:.1e}"
     assert max(errors.step_reward) == 0.0
     assert all(errors.step_flags), f"{np.sum(~np.array(errors.step_flags))} steps differ in success/termination/truncation"
 
@@ -119,7 +122,7 @@ def test_random_rollout_parity_through_the_step_limit(large_mjx):
     """One random-action episode past gymnasium's 800-step truncation, on MJX."""
     env, step = large_mjx
     errors = parity.gymnasium_rollout_parity(env, "pointmaze-large", [0], env.episode_length + 10, step)
-    _check(errors)
+    _check(errors, "mjx")
     assert errors.truncated == 1 and errors.terminated == 0
 
 
@@ -127,7 +130,7 @@ def test_goal_reaching_rollout_parity(large_mjx):
     """Starts one cell from the goal and drives there: reward 1 and success while inside."""
     env, step = large_mjx
     errors = parity.gymnasium_rollout_parity(env, "pointmaze-large", [1], 150, step, seek_goal=True)
-    _check(errors)
+    _check(errors, "mjx")
     assert errors.rewarded > 50 and errors.terminated == 0  # continuing: reaching ends nothing
 
 
@@ -141,7 +144,7 @@ def test_episodic_variant_terminates_at_the_goal_host():
     step = jax.jit(wrappers.TimeLimit(env, env.episode_length).step)
     errors = parity.gymnasium_rollout_parity(env, "pointmaze-large", [2], 120, step, seek_goal=True,
                                              gym_kwargs={"continuing_task": False})
-    _check(errors)
+    _check(errors, "mujoco")
     assert errors.terminated >= 1
 
 
@@ -285,10 +288,10 @@ def test_parity_sweep(name, backend):
     env = envs.make(name, backend=backend)
     step = _jit(wrappers.TimeLimit(env, env.episode_length).step)
     random = parity.gymnasium_rollout_parity(env, name, [0, 1, 2], env.episode_length + 50, step)
-    _check(random)
+    _check(random, backend)
     assert random.truncated == 3
     seeking = parity.gymnasium_rollout_parity(env, name, [3, 4, 5], 200, step, seek_goal=True)
-    _check(seeking)
+    _check(seeking, backend)
     assert seeking.rewarded > 300
 
 
@@ -298,7 +301,7 @@ def test_episodic_variant_mjx():
     step = _jit(wrappers.TimeLimit(env, env.episode_length).step)
     errors = parity.gymnasium_rollout_parity(env, "pointmaze-large", [0, 1, 2], 200, step, seek_goal=True,
                                              gym_kwargs={"continuing_task": False})
-    _check(errors)
+    _check(errors, "mjx")
     assert errors.terminated >= 3
 
 
