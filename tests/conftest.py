@@ -43,11 +43,12 @@ def pytest_configure(config):
 
 
 def dmc_tasks_under_test() -> tuple[str, ...]:
-    """Every ported task but the dog (`envs.HARD_TASKS`, which tests/test_envs_dog.py covers at
-    sizes its minutes-long MJX compiles allow), or the comma-separated subset in $BOXD_ENV_TASKS."""
+    """Every ported dm_control task but the dog (`envs.HARD_TASKS`, which tests/test_envs_dog.py covers at
+    sizes its minutes-long MJX compiles allow), or the comma-separated subset in $BOXD_ENV_TASKS. The
+    gymnasium-robotics tasks have their own tests (tests/test_envs_maze.py)."""
     import envs
 
-    available = envs.available_tasks()
+    available = envs.dm_control_tasks()
     selected = os.environ.get("BOXD_ENV_TASKS")
     if not selected:
         return tuple(name for name in available if name not in envs.HARD_TASKS)

@@ -29,7 +29,9 @@ def test_task_lists():
     assert envs.TASKS == PAPER_TASKS
     assert envs.TEST_TASKS == ("cartpole-balance", "point_mass-easy")
     assert envs.HARD_TASKS == ("dog-run", "dog-stand", "dog-trot", "dog-walk")
-    assert envs.ALL_TASKS == envs.TASKS + envs.HARD_TASKS + envs.TEST_TASKS
+    assert envs.SPARSE_TASKS == ("pointmaze-large", "pointmaze-medium")
+    assert envs.ALL_TASKS == envs.TASKS + envs.HARD_TASKS + envs.SPARSE_TASKS + envs.TEST_TASKS
+    assert set(envs.dm_control_tasks()).isdisjoint(envs.SPARSE_TASKS)
     assert set(AVAILABLE) >= {"cartpole-balance", "point_mass-easy", "cheetah-run"}
 
 
