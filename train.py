@@ -5,6 +5,7 @@
     python train.py --task hopper-hop --algo boxd-sac --seeds 0-9 --steps 3000000   # the paper
     python train.py --resume runs/cheetah-run_boxd-td3_20261214-101500              # continue a run
     python train.py --seeds 0-39 --devices 4         # seeds split over 4 GPUs (default: all of them)
+    python train.py --config run.json --seeds 0-4    # settings from a file (JSON or YAML), flags override
     python train.py --help                           # every setting, the tasks and the algorithms
 
 All the work is in `boxd_mjx.trainer.run`; this file only turns the command line into a
@@ -45,18 +46,57 @@ def _description() -> str:
         f"Learner settings left unset (None) take the algorithm's own default: {listed}.\n"
         f"The paper's protocol: {PAPER_COMMAND} (10,000 random steps, eval every 10,000 steps, "
         "20 episodes, IQM over seeds). Outputs go to --out/<task>_<algo>_<time>/: config.json, "
-        "eval.csv, train.csv, summary.json, curve.png, checkpoints/."
+        "eval.csv, train.csv, summary.json, curve.png, tb/, checkpoints/, policy/. "
+        "--config FILE.json|yaml takes settings from a file (any run's config.json is one); flags override it."
     )
 
 
-def _resume_dir(argv: Sequence[str]) -> Optional[str]:
-    """The value of --resume in argv, if any (read before tyro, to take the run's config as defaults)."""
+def _flag_value(argv: Sequence[str], flag: str) -> Optional[str]:
+    """The value of `flag` in argv, if any (read before tyro, to take a config's values as defaults)."""
     for i, arg in enumerate(argv):
-        if arg == "--resume" and i + 1 < len(argv):
+        if arg == flag and i + 1 < len(argv):
             return argv[i + 1]
-        if arg.startswith("--resume="):
+        if arg.startswith(flag + "="):
             return arg.split("=", 1)[1]
     return None
+
+
+def _without_flag(argv: Sequence[str], flag: str) -> list[str]:
+    out, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == flag:
+            skip = True
+        elif not arg.startswith(flag + "="):
+            out.append(arg)
+    return out
+
+
+def load_config_file(path: str):
+    """A TrainConfig from a JSON or YAML file of TrainConfig fields (any run's config.json is one).
+    Fields it leaves out keep their defaults; `resume` is dropped (a config file starts a new run)."""
+    from boxd_mjx.config import ConfigError, TrainConfig
+
+    try:
+        with open(path) as f:
+            text = f.read()
+    except OSError as error:
+        raise ConfigError(f"--config {path!r}: cannot read it ({error.strerror})") from None
+    try:
+        if path.endswith((".yaml", ".yml")):
+            import yaml
+
+            data = yaml.safe_load(text)
+        else:
+            data = json.loads(text)
+    except Exception as error:  # the parsers' own error types differ
+        raise ConfigError(f"--config {path!r}: not valid {'YAML' if path.endswith(('.yaml', '.yml')) else 'JSON'} "
+                          f"({error})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"--config {path!r}: must hold a mapping of settings, e.g. {{\"task\": \"hopper-hop\"}}")
+    data.pop("resume", None)
+    return TrainConfig.from_dict(data)
 
 
 def parse_args(argv: Optional[Sequence[str]] = None):
@@ -68,7 +108,11 @@ def parse_args(argv: Optional[Sequence[str]] = None):
 
     argv = list(sys.argv[1:] if argv is None else argv)
     default = TrainConfig()
-    resume = _resume_dir(argv)
+    config_file = _flag_value(argv, "--config")
+    if config_file is not None:  # the file's values become the defaults; flags still override them
+        default = load_config_file(config_file)
+        argv = _without_flag(argv, "--config")
+    resume = _flag_value(argv, "--resume")
     if resume is not None:
         config_path = os.path.join(resume, "config.json")
         if os.path.exists(config_path):
@@ -109,7 +153,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if removed:
         print(f"error: {removed}", file=sys.stderr)
         return 2
-    cfg = parse_args(argv)
+    try:
+        cfg = parse_args(argv)
+    except config.ConfigError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     if cfg.compile_cache:
         enable_compile_cache()
     try:
@@ -138,7 +186,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     iqm = "n/a" if final["iqm"] is None else f"{final['iqm']:.1f} +- {final['iqm_std']:.1f}"
     print(f"final eval IQM over {len(result.summary['seeds'])} seeds at step {final['step']:,}: {iqm}")
     print(f"outputs: {os.path.abspath(result.run_dir)}")
-    for name in ("config.json", "eval.csv", "train.csv", "summary.json", "curve.png", "checkpoints/"):
+    for name in ("config.json", "eval.csv", "train.csv", "summary.json", "curve.png", "policy/", "checkpoints/",
+                 *(["tb/"] if cfg.tensorboard else [])):
         print(f"  {name}")
     print(f"resume with: python train.py --resume {result.run_dir}")
     return 0

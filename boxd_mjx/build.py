@@ -211,7 +211,10 @@ def check(config: TrainConfig) -> TrainConfig:
         fail("name", "must be a plain directory name (no '/')")
     if config.resume is not None and (not isinstance(config.resume, str) or not config.resume):
         fail("resume", "must be a run directory")
-    for field in ("overlap", "progress", "resume_strict", "compile_cache"):
+    if config.checkpoint_minutes is not None and (isinstance(config.checkpoint_minutes, bool) or not isinstance(
+            config.checkpoint_minutes, (int, float)) or not config.checkpoint_minutes > 0):
+        fail("checkpoint_minutes", "must be a positive number of minutes")
+    for field in ("overlap", "progress", "resume_strict", "compile_cache", "tensorboard"):
         if not isinstance(getattr(config, field), bool):
             fail(field, "must be True or False")
     choice("matmul_precision", MATMUL_PRECISIONS)

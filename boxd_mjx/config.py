@@ -19,7 +19,7 @@ AUTO_FIELDS = ("backend", "boxd_fuse")
 # Fields that only say where outputs go or how the run is driven: they may differ on resume.
 # Everything else defines the computation, and a checkpoint written under other values is refused.
 NON_IDENTITY_FIELDS = ("out", "name", "resume", "resume_strict", "devices", "compile_cache", "progress",
-                       "progress_every")
+                       "progress_every", "tensorboard", "checkpoint_minutes")
 
 # Settings that no longer exist, and what replaced them (a config.json that has one still loads).
 REMOVED_FIELDS = {
@@ -132,8 +132,12 @@ class TrainConfig:
     """With --resume: refuse a checkpoint that fails its integrity check instead of using an older one."""
     checkpoint_every: int = 50_000
     """Checkpoint at the first evaluation at or after every multiple of this many steps, and at the end."""
+    checkpoint_minutes: Optional[float] = None
+    """Also checkpoint whenever this many minutes passed since the last checkpoint (mid-chunk; e.g. 15 on a CPU)."""
     keep_checkpoints: int = 3
     """Checkpoints kept; older ones are deleted."""
+    tensorboard: bool = True
+    """Write TensorBoard event files to RUN_DIR/tb (view with: tensorboard --logdir OUT)."""
 
     # --- numerics and hardware ----------------------------------------------------------------
     matmul_precision: str = "highest"

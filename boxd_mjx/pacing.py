@@ -88,9 +88,10 @@ def chunk_plan(start: int, total: int, every: int) -> list[int]:
 class Pace:
     """Seconds per step of warm-up and of updating, measured apart, and the ETA they give.
 
-    An updating step costs many times a warm-up step (on the CPU, ~20x for boxd-td3), so one average
-    rate over both would promise a run ends hours before it does. A piece of training that straddles
-    the end of warm-up is split with the warm-up rate already measured."""
+    The two phases can cost differently (warm-up acts uniformly at random), so each is timed on its
+    own; a piece that straddles the end of warm-up is split with the warm-up rate already measured.
+    Until a phase is measured, the other's rate stands in: the update runs during warm-up too (its
+    result is selected away), so the first piece already gives an ETA."""
 
     def __init__(self, warmup: int, total: int, eval_every: int):
         self.warmup, self.total, self.eval_every = warmup, total, eval_every
@@ -123,12 +124,12 @@ class Pace:
 
     def eta(self, step: int, evals_done_at_step: bool = True) -> Optional[float]:
         """Seconds left from `step`: the remaining warm-up and updating steps at their own measured
-        rates, plus one evaluation per remaining chunk end. None while a needed rate is unmeasured."""
+        rates, plus one evaluation per remaining chunk end. None before any rate is measured."""
         warm, update = self._split(step, self.total - step)
         seconds = 0.0
-        for phase, n in (("warmup", warm), ("update", update)):
+        for phase, other, n in (("warmup", "update", warm), ("update", "warmup", update)):
             if n:
-                rate = self.rate(phase)
+                rate = self.rate(phase) if self.rate(phase) is not None else self.rate(other)
                 if rate is None:
                     return None
                 seconds += n * rate
@@ -139,3 +140,15 @@ class Pace:
         """{'warmup': ..., 'update': ...} seed-steps/s, None where unmeasured."""
         rates = {phase: self.rate(phase) for phase in ("warmup", "update")}
         return {phase: num_seeds / rate if rate else None for phase, rate in rates.items()}
+
+
+def format_duration(seconds: float) -> str:
+    """'5 h 20 min', '12 min', '40 s': a duration as a person would say it."""
+    seconds = max(0.0, float(seconds))
+    if seconds < 60:
+        return f"{seconds:.0f} s"
+    minutes = round(seconds / 60)
+    if minutes < 60:
+        return f"{minutes} min"
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours} h {minutes} min" if minutes else f"{hours} h"

@@ -36,7 +36,7 @@ from boxd_mjx import metrics as metrics_lib
 from boxd_mjx import policy as policy_lib
 from boxd_mjx import rundir as rundir_lib
 from boxd_mjx.config import TrainConfig
-from boxd_mjx.pacing import Interrupted, Pace, StopSignals, chunk_plan, piece_length
+from boxd_mjx.pacing import Interrupted, Pace, StopSignals, chunk_plan, format_duration, piece_length
 from boxd_mjx.program import TrainProgram, make_train
 from boxd_mjx.state import NONFINITE_REASONS, ChunkStats, TrainState
 
@@ -129,7 +129,8 @@ def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: b
     report = buffer_lib.check_fits(layout.seeds_per_device, config.buffer_size, program.obs_size, program.action_size)
     log(report if layout.num_devices == 1 else f"per device: {report}")
 
-    logger = metrics_lib.RunLogger(run_dir, f"{config.task} / {config.algo} ({len(seeds)} seeds)")
+    logger = metrics_lib.RunLogger(run_dir, f"{config.task} / {config.algo} ({len(seeds)} seeds)",
+                                   tensorboard=config.tensorboard)
     checkpointer = checkpoint_lib.Checkpointer(run_dir, config.identity(), keep=config.keep_checkpoints,
                                                upgrade=config_lib.upgrade)
     previous = {"train_s": 0.0, "failed": {}}
@@ -185,8 +186,26 @@ def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: b
                             refresh=False)
         bar.update(step - bar.n)
 
+    last_save = time.perf_counter()
+
     def save() -> None:
+        nonlocal last_save
         checkpointer.save(step, program.host_state(state), {"train_s": train_s, "failed": failed})
+        last_save = time.perf_counter()
+
+    def checkpoint_due() -> bool:  # --checkpoint-minutes: a checkpoint between evaluations too
+        return (config.checkpoint_minutes is not None
+                and time.perf_counter() - last_save >= 60 * config.checkpoint_minutes)
+
+    def log_estimate() -> None:
+        eta = pace.eta(start_step)  # the whole of this process's run, at the first piece's rate
+        if eta is not None:
+            evals = len(chunk_plan(start_step, config.steps, config.eval_every))
+            device = jax.devices()[0]
+            where = "CPU" if device.platform == "cpu" else device.device_kind
+            log(f"estimate: about {format_duration(eta)} on this {where} for {len(seeds)} seeds x "
+                f"{config.steps - start_step:,} steps, timed on the first {step - start_step:,}, plus {evals} "
+                "evaluations (timed from the first one on)")
 
     stop = StopSignals()
     log(f"training from step {start_step:,}; Ctrl-C (or SIGTERM) stops after the running piece, with a checkpoint")
@@ -196,8 +215,10 @@ def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: b
             # piece stays queued behind the running one, so the device never waits on the host.
             tick = time.perf_counter()
             chunk_stats, last, end, queued, dispatched_to = None, tick, step + length, collections.deque(), step
+            paused = 0.0  # seconds spent on mid-chunk checkpoints
             while dispatched_to < end or queued:
-                while dispatched_to < end and len(queued) < 2 and not stop.requested:
+                pause = stop.requested or (bool(queued) and checkpoint_due())  # drain to a step to save at
+                while dispatched_to < end and len(queued) < 2 and not pause:
                     piece = piece_length(pace, dispatched_to, end, config.progress_every)
                     state, stats = run_chunk(state, program.steps_array(piece))
                     queued.append((piece, stats))
@@ -210,16 +231,22 @@ def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: b
                 pace.add(step, piece, now - last)
                 step, last = step + piece, now
                 chunk_stats = add_stats(chunk_stats, stats)
+                if step - piece == start_step:
+                    log_estimate()
+                if not queued and not stop.requested and checkpoint_due() and step < end:
+                    save()  # mid-chunk: a resume replays this chunk's rest (train.csv's row: from here)
+                    paused += time.perf_counter() - last
+                    last = time.perf_counter()
                 if bar is not None:
                     show(evals_done=False)
-            train_s += last - tick
+            train_s += last - tick - paused
             if stop.requested:  # SIGINT / SIGTERM: a checkpoint of this exact step, then exit
                 if checkpointer.latest_step() != step:
                     save()
                 status = f"interrupted ({stop.name})"
                 logger.write_summary(summarise())
                 raise Interrupted(stop.signum, step, run_dir)
-            seed_steps_per_s = len(seeds) * length / (last - tick)
+            seed_steps_per_s = len(seeds) * length / (last - tick - paused)
 
             # NON-FINITE seeds, reported once with their seed and step
             failed_step, failed_reason = program.host_seeds((state.seeds.failed_step, state.seeds.failed_reason))
@@ -270,6 +297,7 @@ def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: b
         if bar is not None:
             bar.close()
         checkpointer.close()
+        logger.close()
     if step == config.steps:
         status = "finished"
     summary = summarise()

@@ -1,0 +1,114 @@
+"""Everyday use: config files, TensorBoard event files of a run, the time estimate, and checkpoints
+by the clock (mid-chunk) that resume bitwise."""
+import csv
+import json
+import os
+import shutil
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+import trainer_fakes as fakes
+from boxd_mjx import checkpoint, evaluation, pacing, tensorboard, trainer
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import train  # noqa: E402
+
+
+def tree_equal(a, b) -> bool:
+    la, ta = jax.tree_util.tree_flatten(jax.device_get(a))
+    lb, tb = jax.tree_util.tree_flatten(jax.device_get(b))
+    return ta == tb and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+
+
+def _run(config, logs=None, **kwargs):
+    return trainer.run(config, build=fakes.shared_program, log=(logs.append if logs is not None else lambda _: None),
+                       **kwargs)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    config = fakes.small_config(tmp_path_factory.mktemp("whole"), steps=120, checkpoint_every=40, progress_every=10)
+    logs = []
+    result = _run(config, logs)
+    return result, logs
+
+
+def _eval_iqms(run_dir):
+    rows = list(csv.DictReader(open(os.path.join(run_dir, "eval.csv"))))
+    steps = sorted({int(r["step"]) for r in rows})
+    return [(s, evaluation.iqm([float(r["return"]) for r in rows if int(r["step"]) == s])) for s in steps]
+
+
+def test_a_run_writes_tensorboard_events_equal_to_its_csvs(uninterrupted):
+    result, _ = uninterrupted
+    scalars = tensorboard.read_scalars(os.path.join(result.run_dir, "tb"))
+    assert [(s, pytest.approx(v)) for s, v in _eval_iqms(result.run_dir)] == scalars["eval/iqm"]
+    assert [s for s, _ in scalars["charts/seed_steps_per_s"]] == [40, 80, 120]
+    assert {f"eval/return/seed_{s}" for s in result.summary["seeds"]} <= set(scalars)
+
+
+def test_the_first_piece_gives_an_estimate_of_the_whole_run(uninterrupted):
+    _, logs = uninterrupted
+    (line,) = [line for line in logs if line.startswith("estimate: about")]
+    assert "3 seeds x 120 steps" in line and "3 evaluations" in line
+
+
+def test_the_eta_is_known_from_the_first_warmup_piece():
+    pace = pacing.Pace(warmup=100, total=1000, eval_every=250)
+    pace.add(0, 10, 1.0)  # warm-up only: its rate stands in for updating, which runs the same step
+    assert pace.eta(10) == pytest.approx(990 * 0.1)
+    assert [pacing.format_duration(s) for s in (40, 720, 19_200, 7_200)] == ["40 s", "12 min", "5 h 20 min", "2 h"]
+
+
+def test_checkpoints_by_the_clock_land_mid_chunk_and_resume_bitwise(tmp_path, uninterrupted):
+    whole, _ = uninterrupted
+    config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40, progress_every=10,
+                                checkpoint_minutes=1e-9, keep_checkpoints=100)
+    timed = _run(config)
+    assert tree_equal(timed.host_state(), whole.host_state())  # saving mid-chunk changes nothing
+    run_dir = str(tmp_path / "run")
+    steps = checkpoint.Checkpointer(run_dir, {}, create=False).steps()
+    middle = [s for s in steps if s % 40]
+    assert middle, steps  # checkpoints between the evaluations
+
+    # Throw away everything after a mid-chunk checkpoint, as a crash there would, and resume from it.
+    resume_at = middle[len(middle) // 2]
+    for step in steps:
+        if step > resume_at:
+            shutil.rmtree(os.path.join(run_dir, "checkpoints", str(step)))
+    resumed = _run(config.replace(resume=run_dir))
+    assert tree_equal(resumed.host_state(), whole.host_state())
+    # TensorBoard shows each evaluation once: the first writer's later events are purged.
+    scalars = tensorboard.read_scalars(os.path.join(run_dir, "tb"))
+    assert [s for s, _ in scalars["eval/iqm"]] == [40, 80, 120]
+
+
+def test_a_config_file_gives_the_defaults_and_flags_override_it(tmp_path):
+    saved = fakes.small_config(tmp_path, algo="sac", seeds="3-4", steps=300).replace(resume="elsewhere")
+    path = tmp_path / "run.json"
+    path.write_text(json.dumps(saved.to_dict()))
+    cfg = train.parse_args(["--config", str(path), "--steps", "500"])
+    assert (cfg.algo, cfg.seeds, cfg.steps, cfg.warmup, cfg.resume) == ("sac", "3-4", 500, 40, None)
+
+    yaml_path = tmp_path / "run.yaml"
+    yaml_path.write_text("task: hopper-hop\nalgo: boxd-sac\nboxd_n: 10\n")
+    cfg = train.parse_args([f"--config={yaml_path}"])
+    assert (cfg.task, cfg.algo, cfg.boxd_n, cfg.steps) == ("hopper-hop", "boxd-sac", 10, 100_000)
+
+
+@pytest.mark.parametrize("content, message", [
+    (None, "cannot read it"),
+    ("{not json", "not valid JSON"),
+    ('{"stepz": 5}', "unknown fields ['stepz']"),
+    ("[1, 2]", "must hold a mapping"),
+])
+def test_a_bad_config_file_is_a_clear_error_before_anything_runs(tmp_path, capsys, content, message):
+    path = tmp_path / "bad.json"
+    if content is not None:
+        path.write_text(content)
+    assert train.main(["--config", str(path)]) == 2
+    assert message in capsys.readouterr().err
