@@ -21,12 +21,10 @@ import jax
 
 import envs
 from boxd_mjx import learners, schedule as schedule_lib, sharding
-from boxd_mjx.config import DEFAULT_BOXD_NK, PAPER_BOXD_NK, PRESETS, ConfigError, TrainConfig
+from boxd_mjx.config import (DEFAULT_BOXD_NK, FUSES, MATMUL_PRECISIONS, NONFINITE_POLICIES, PAPER_BOXD_NK, PRESETS,
+                             ConfigError, TrainConfig)
 from boxd_mjx.types import Learner
 
-MATMUL_PRECISIONS = ("default", "high", "highest")
-FUSES = ("auto", "on", "off")
-NONFINITE_POLICIES = ("freeze", "stop")
 MAX_INT32 = 2**31 - 1  # buffer slots and step counts are int32
 
 # TrainConfig field -> the learner registry's name for it.

@@ -11,7 +11,7 @@ import dataclasses
 import functools
 import json
 import re
-from typing import Any, Optional
+from typing import Any, Literal, Optional, get_args
 
 # Fields whose "auto" is resolved when a run starts, from the platform and the seed count.
 AUTO_FIELDS = ("backend", "boxd_fuse")
@@ -29,7 +29,13 @@ REMOVED_FIELDS = {
 
 # BOXD's (n, k) per preset. "paper" is the paper's Table 2 (Appendix C), by task and base algorithm;
 # a task or base it does not list takes the default, n = k = 2 (the paper's Fig. 8 setting).
-PRESETS = ("default", "paper")
+# The choices of the trainer's own settings (`--help` lists them; build.check enforces them).
+Preset = Literal["default", "paper"]
+Fuse = Literal["auto", "on", "off"]
+MatmulPrecision = Literal["default", "high", "highest"]
+NonFinitePolicy = Literal["freeze", "stop"]
+PRESETS, FUSES = get_args(Preset), get_args(Fuse)
+MATMUL_PRECISIONS, NONFINITE_POLICIES = get_args(MatmulPrecision), get_args(NonFinitePolicy)
 DEFAULT_BOXD_NK = (2, 2)
 PAPER_BOXD_NK = {
     ("hopper-hop", "td3"): (10, 2), ("hopper-hop", "sac"): (10, 2),
@@ -92,23 +98,23 @@ class TrainConfig:
     """REDQ: critics M drawn for the target minimum."""
 
     # --- BOXD ---------------------------------------------------------------------------------
-    preset: str = "default"
+    preset: Preset = "default"
     """BOXD: where --boxd-n and --boxd-k come from when not given: default (n = k = 2) or paper (its Table 2)."""
     boxd_n: Optional[int] = None
-    """BOXD: critics n of the explore learner (default: from --preset)."""
+    """BOXD: critics n of the explore learner; None: from --preset."""
     boxd_k: Optional[int] = None
-    """BOXD: dropout samples k per critic in the explore target (default: from --preset)."""
+    """BOXD: dropout samples k per critic in the explore target; None: from --preset."""
     dropout: Optional[float] = None
     """BOXD: DroQ dropout rate p of the critics."""
     schedule: str = "step"
     """BOXD: annealing of the acting policy: step (Eq. 9), linear, or fixed:<s> (fixed:0 = always explore)."""
     schedule_steps: Optional[int] = None
-    """BOXD: the horizon T of the annealing schedule (default: --steps)."""
+    """BOXD: the horizon T of the annealing schedule; None: --steps."""
     explore_actor_reduction: Optional[str] = None
     """BOXD: how the explore actor reduces its n critics: base (TD3 first, SAC min, REDQ mean), mean or max."""
     explore_target_reduction: Optional[str] = None
     """BOXD: the explore critics' target over their n critics: max (Eq. 7, the UCB) or mean (no optimism)."""
-    boxd_fuse: str = "auto"
+    boxd_fuse: Fuse = "auto"
     """BOXD: run both learners' updates as one vmapped update (on, off, or auto: on for a GPU where n fits)."""
 
     # --- evaluation ---------------------------------------------------------------------------
@@ -119,13 +125,13 @@ class TrainConfig:
     episode_length: int = 1000
     """Control steps per episode (time limit; DMC uses 1000)."""
     eval_horizon: Optional[int] = None
-    """Steps per evaluation episode (default: --episode-length)."""
+    """Steps per evaluation episode; None: --episode-length."""
 
     # --- outputs and resume -------------------------------------------------------------------
     out: str = "runs"
     """Directory under which the run directory is created."""
     name: Optional[str] = None
-    """Run directory name under --out (default: <task>_<algo>_<date>-<time>)."""
+    """Run directory name under --out; None: <task>_<algo>_<date>-<time>."""
     resume: Optional[str] = None
     """Continue the run in this directory from its latest checkpoint (its config.json is the config)."""
     resume_strict: bool = False
@@ -140,9 +146,9 @@ class TrainConfig:
     """Write TensorBoard event files to RUN_DIR/tb (view with: tensorboard --logdir OUT)."""
 
     # --- numerics and hardware ----------------------------------------------------------------
-    matmul_precision: str = "highest"
+    matmul_precision: MatmulPrecision = "highest"
     """Matmul precision of every learner and env computation: default, high or highest."""
-    nonfinite: str = "freeze"
+    nonfinite: NonFinitePolicy = "freeze"
     """On a non-finite value in a seed: freeze (keep its last finite learner, go on) or stop (end the run)."""
     solver: str = "fast"
     """Physics solver: fast (fewer iterations) or faithful (dm_control's own settings)."""
@@ -151,7 +157,7 @@ class TrainConfig:
     overlap: bool = False
     """Update on the buffer as it stood before this step's transition, so host physics runs during the update."""
     devices: Optional[int] = None
-    """Devices to spread the seeds over (default: all); seeds are padded to a multiple of it."""
+    """Devices to spread the seeds over (None: all); seeds are padded to a multiple of it."""
     compile_cache: bool = True
     """Keep compiled programs in ~/.cache/boxd-mjx/jax, so a second run of a config compiles less."""
     progress: bool = True

@@ -94,8 +94,6 @@ def test_help_lists_tasks_and_algorithms():
     (["--keep-checkpoints", "0"], "--keep-checkpoints", "at least 1"),
     (["--progress-every", "0"], "--progress-every", "at least 1"),
     (["--name", "a/b"], "--name", "plain directory name"),
-    (["--matmul-precision", "tf32"], "--matmul-precision", "default, high, highest"),
-    (["--nonfinite", "ignore"], "--nonfinite", "freeze, stop"),
     (["--gating", "cond"], "--gating", "always gated by a select"),  # removed: says what replaced it
     (["--explore-target-reduction", "min"], "--explore-target-reduction", "one of max, mean"),
     (["--algo", "boxd-redq", "--boxd-fuse", "on"], "--algo", "fuse=True needs both BOXD learners to have the same shapes"),
@@ -114,6 +112,24 @@ def test_bad_value_is_rejected_before_compiling(flags, field, words, monkeypatch
     assert code == 2
     assert f"error: {field} " in err and words in err, err
     assert not os.listdir(tmp_path), "a run directory was created for a bad config"
+
+
+@pytest.mark.parametrize("flag, bad, choices", [
+    ("--matmul-precision", "tf32", "('default', 'high', 'highest')"),
+    ("--nonfinite", "ignore", "('freeze', 'stop')"),
+    ("--preset", "tuned", "('default', 'paper')"),
+    ("--boxd-fuse", "yes", "('auto', 'on', 'off')"),
+])
+def test_a_setting_with_fixed_choices_lists_them_and_refuses_others(flag, bad, choices, monkeypatch, capsys, tmp_path):
+    monkeypatch.setenv("COLUMNS", "200")  # the parser's box would wrap the message
+    with pytest.raises(SystemExit) as exited:
+        train.main([flag, bad, "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert exited.value.code == 2 and f"invalid choice '{bad}' for argument '{flag}'" in err and choices in err, err
+    assert not os.listdir(tmp_path)
+    field = flag.removeprefix("--").replace("-", "_")
+    with pytest.raises(C.ConfigError, match=f"{flag} '{bad}': not one of"):  # the same check without the CLI
+        build.resolve(C.TrainConfig(**{field: bad}))
 
 
 def test_resume_of_a_missing_run_is_a_clear_error(capsys, tmp_path):
@@ -192,8 +208,6 @@ def test_paper_preset_sets_table_2_and_given_flags_win():
     given = paper("--task", "hopper-hop", "--algo", "boxd-td3", "--boxd-n", "3")
     assert (given.boxd_n, given.boxd_k) == (3, 2)
     assert build.resolve(train.parse_args(["--task", "hopper-hop"])).boxd_n == 2  # the default preset
-    with pytest.raises(C.ConfigError, match="--preset 'tuned': not one of: default, paper"):
-        build.resolve(train.parse_args(["--preset", "tuned"]))
 
 
 def test_seed_parsing_is_linear_and_bounded():
