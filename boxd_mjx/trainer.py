@@ -204,9 +204,9 @@ def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: b
             device = jax.devices()[0]
             where = "CPU" if device.platform == "cpu" else device.device_kind
             log(f"estimate: about {format_duration(eta)} on this {where} for {len(seeds)} seeds x "
-                f"{config.steps - start_step:,} steps, timed on the first {step - start_step:,}, plus {evals} "
-                "evaluations (timed from the first one on)")
+                f"{config.steps - start_step:,} steps, plus {evals} evaluations (timed from the first one on)")
 
+    estimated = False
     stop = StopSignals()
     log(f"training from step {start_step:,}; Ctrl-C (or SIGTERM) stops after the running piece, with a checkpoint")
     try:
@@ -228,11 +228,13 @@ def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: b
                 piece, stats = queued.popleft()
                 stats = program.host_seeds(stats)  # the gather blocks until this piece is done
                 now = time.perf_counter()
-                pace.add(step, piece, now - last)
+                if step != start_step:  # the program's first run carries one-off costs: not a rate
+                    pace.add(step, piece, now - last)
                 step, last = step + piece, now
                 chunk_stats = add_stats(chunk_stats, stats)
-                if step - piece == start_step:
+                if not estimated and pace.eta(start_step) is not None:
                     log_estimate()
+                    estimated = True
                 if not queued and not stop.requested and checkpoint_due() and step < end:
                     save()  # mid-chunk: a resume replays this chunk's rest (train.csv's row: from here)
                     paused += time.perf_counter() - last
