@@ -78,8 +78,8 @@ def test_explore_target_reduction_reaches_the_explore_critics_only(tmp_path):
     """--explore-target-reduction mean (the ablation of the max) changes the explore critics' first
     update and leaves the task learner's equal (same seeds, same batch: only the explore target differs)."""
     learners = {}
-    for reduction in ("max", "mean"):
-        config = fakes.small_config(tmp_path, algo="boxd-td3", explore_target_reduction=reduction)
+    for reduction in ("max", "mean"):  # dropout 0: "max" is the unfused program of the test above
+        config = fakes.small_config(tmp_path, algo="boxd-td3", dropout=0.0, explore_target_reduction=reduction)
         program = fakes.shared_program(config)
         run_chunk, _ = program.compiled()
         state, _ = run_chunk(program.init(program.seed_array()), jnp.int32(config.warmup + 1))
@@ -216,7 +216,7 @@ def test_same_config_twice_gives_identical_results(tmp_path):
 
 
 @pytest.mark.parametrize("checkpoint_every, learner", [
-    (40, {}), (80, {}), (40, {"algo": "boxd-td3", "boxd_fuse": "on"}),  # the fused pair checkpoints too
+    (40, {}), (80, {}), (40, {"algo": "boxd-td3", "boxd_fuse": "on", "dropout": 0.0}),  # the fused pair too
 ])
 def test_resume_after_interruption_is_bitwise_exact(tmp_path, checkpoint_every, learner):
     config = fakes.small_config(tmp_path, steps=160, checkpoint_every=checkpoint_every, **learner)
