@@ -260,7 +260,8 @@ def test_pace_keeps_warmup_and_updating_rates_apart():
     pace = pacing.Pace(warmup=100, total=1000, eval_every=250)
     assert pace.eta(0) is None
     pace.add(0, 50, 5.0)  # warm-up: 0.1 s/step
-    assert pace.rate("warmup") == pytest.approx(0.1) and pace.eta(50) is None  # updating unmeasured
+    # updating unmeasured: the warm-up rate stands in (the update runs during warm-up too)
+    assert pace.rate("warmup") == pytest.approx(0.1) and pace.eta(50) == pytest.approx(950 * 0.1)
     pace.add(50, 100, 25.0)  # 50 warm-up steps (5 s at 0.1) + 50 updating steps (20 s): 0.4 s/step
     assert pace.rate("warmup") == pytest.approx(0.1) and pace.rate("update") == pytest.approx(0.4)
     pace.eval_s = 3.0
