@@ -1,8 +1,8 @@
 """Test-session set-up: a persistent JAX compilation cache, headless dm_control, shared env handles.
 
 CPU compilation of an MJX step takes tens of seconds, so everything compiled is cached on disk at
-~/.cache/boxd-mjx/jax (second runs skip XLA), and the env tests share one set of jitted functions
-per (task, solver) through the `env_handle` fixture.
+~/.cache/boxd-mjx/jax or $JAX_COMPILATION_CACHE_DIR (second runs skip XLA), and the env tests share
+one set of jitted functions per (task, solver) through the `env_handle` fixture.
 """
 
 from __future__ import annotations
@@ -18,7 +18,9 @@ os.environ.setdefault("MUJOCO_GL", "disabled")
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-JAX_CACHE_DIR = os.path.expanduser("~/.cache/boxd-mjx/jax")
+# $JAX_COMPILATION_CACHE_DIR, when set, names another cache (e.g. an empty one, to time a cold run).
+JAX_CACHE_DIR = os.environ.get(
+    "JAX_COMPILATION_CACHE_DIR", os.path.expanduser("~/.cache/boxd-mjx/jax"))
 jax.config.update("jax_compilation_cache_dir", JAX_CACHE_DIR)
 # Cache every executable, however quick to compile or small.
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
