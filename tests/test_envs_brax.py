@@ -11,7 +11,14 @@ import envs  # noqa: F401  (registers the tasks with Brax)
 NUM_TIMESTEPS = 320  # env steps: 4 PPO iterations of 4 envs x 2 minibatches x 10 unroll steps
 
 
-def test_brax_ppo_trains_on_cartpole(monkeypatch):
+@pytest.mark.parametrize("backend", [
+    "mujoco",
+    # Slow: Brax's PPO compiles the MJX step into several programs of its own (minutes on 2 CPU
+    # cores). The same Env API and registry run fast here on host physics; MJX under jit/vmap is
+    # covered by test_envs_smoke (wrapped batched rollout) and test_trainer_e2e (--backend mjx).
+    pytest.param("mjx", marks=pytest.mark.slow),
+])
+def test_brax_ppo_trains_on_cartpole(monkeypatch, backend):
     # brax 0.14.2's trainers call jax.device_put_replicated, which jax 0.10 removed from the public
     # namespace (the implementation is still in jax._src.api). Put it back for this test only.
     if not hasattr(jax, "device_put_replicated"):
@@ -21,7 +28,8 @@ def test_brax_ppo_trains_on_cartpole(monkeypatch):
         if replicate is None:
             pytest.skip("this jax has no device_put_replicated, which brax 0.14.2's PPO calls")
         monkeypatch.setattr(jax, "device_put_replicated", replicate, raising=False)
-    env = brax.envs.get_environment("cartpole-balance")
+    env = brax.envs.get_environment("cartpole-balance", backend=backend)  # kwargs reach envs.make
+    assert env.backend == backend
     progress = []
     _, params, metrics = ppo.train(
         environment=env,

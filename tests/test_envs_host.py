@@ -198,15 +198,28 @@ def test_host_step_reports_its_gil_free_share(monkeypatch):
     env = envs.make("humanoid-run", backend="mujoco")
     assert isinstance(env._physics._pool, __import__("envs.host").host._HostPool)
     physics = env._physics
-    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 4))
-    packed = np.asarray(jax.jit(jax.vmap(physics._pack))(state.pipeline_state))
+    # Four dm_control resets as the states (test_envs_distribution checks ours are drawn alike): this
+    # skips compiling humanoid's reset (~30 s on 2 CPU cores, never cached: it holds host callbacks).
+    dm_env = parity.load_dm_control("humanoid-run", seed=0)
+    packed = []
+    for _ in range(4):
+        dm_env.reset()
+        packed.append(np.asarray(physics._pack(physics.put(dm_env.physics.data.ptr))))
+    packed = np.stack(packed)
     physics._host(packed, mode="step", nstep=env.n_substeps, actuation=True)
     per_env, share = physics._pool._env_seconds[("step", env.n_substeps, True)]
     assert per_env > 0 and 0.5 < share <= 1.0
 
 
 @pytest.mark.skipif(__import__("envs.host").host.mj_batch is None, reason="mujoco.batch needs MuJoCo >= 4.0")
-@pytest.mark.parametrize("name", ["cheetah-run", "humanoid-run", "finger-turn_hard", "cartpole-balance"])
+@pytest.mark.parametrize("name", [
+    "cheetah-run",
+    # Slow: humanoid's and finger's batch-vs-loop equality runs the same code as cheetah's (Euler
+    # integrator, contacts, settling reset), which stays in CI; cartpole covers the RK4 path.
+    pytest.param("humanoid-run", marks=pytest.mark.slow),
+    pytest.param("finger-turn_hard", marks=pytest.mark.slow),
+    "cartpole-balance",
+])
 def test_batch_stepping_equals_the_python_loop_bitwise(name, monkeypatch):
     """The host step through `mujoco.batch` (C++ threads) and through the Python loop over one
     MjData per env give the same bits: resets (cheetah's 200 settling steps, the reset-time

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import envs
+from conftest import CI_TASKS, dmc_tasks_under_test
 from envs import parity
 
 OBS_TOLERANCE = 1e-4
@@ -41,14 +42,26 @@ def test_obs_and_reward_parity(dmc_task, env_handle):
     assert max(errors.reward) <= REWARD_TOLERANCE, f"reward error {max(errors.reward):.2e}"
 
 
-@pytest.mark.parametrize("solver", sorted(envs.SOLVER_SETTINGS))
-def test_one_step_dynamics_parity(dmc_task, solver, env_handle):
-    handle = env_handle(dmc_task, solver)
-    errors = parity.rollout_parity(handle.env, dmc_task, SEEDS, DYNAMICS_STEPS, handle.step)
-    tolerance = DYNAMICS_TOLERANCE.get((dmc_task, solver), DEFAULT_DYNAMICS_TOLERANCE)
+# Every (task, solver) pair; CI (-m "not slow") runs the default solver on each CI task and the
+# other solvers on FAITHFUL_CI_TASK only (the solver settings are numbers fed to the same MJX code,
+# and cheetah's contacts are where they matter), since each pair compiles a step of its own.
+FAITHFUL_CI_TASK = "cheetah-run"
+DYNAMICS_CASES = [
+    pytest.param(task, solver, marks=() if task in CI_TASKS and (
+        solver == envs.DEFAULT_SOLVER or task == FAITHFUL_CI_TASK) else pytest.mark.slow)
+    for task in dmc_tasks_under_test()
+    for solver in sorted(envs.SOLVER_SETTINGS)
+]
+
+
+@pytest.mark.parametrize("task,solver", DYNAMICS_CASES)
+def test_one_step_dynamics_parity(task, solver, env_handle):
+    handle = env_handle(task, solver)
+    errors = parity.rollout_parity(handle.env, task, SEEDS, DYNAMICS_STEPS, handle.step)
+    tolerance = DYNAMICS_TOLERANCE.get((task, solver), DEFAULT_DYNAMICS_TOLERANCE)
     worst = max(errors.step_state)
     assert worst <= tolerance, (
-        f"{dmc_task}/{solver}: one-step error median {np.median(errors.step_state):.1e}, "
+        f"{task}/{solver}: one-step error median {np.median(errors.step_state):.1e}, "
         f"max {worst:.1e} > {tolerance:.0e}"
     )
     assert max(errors.step_reward) <= 10 * tolerance

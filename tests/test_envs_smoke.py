@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import envs
+from envs import parity
 
 AVAILABLE = envs.available_tasks()  # the full-episode check needs point_mass ported
 ROLLOUT_STEPS = 20  # random-action steps in the smoke rollout
@@ -96,7 +97,11 @@ def test_raw_env_actions_are_clipped(dmc_task, env_handle):
     """Out-of-range actions act like the clipped ones (MuJoCo clamps ctrl the same way)."""
     handle = env_handle(dmc_task)
     env = handle.env
-    state = jax.jit(env.reset)(jax.random.PRNGKey(3))
+    # A dm_control reset as the state (any state shows the clamp): no reset program of its own to
+    # compile, and the step is the one test_envs_parity compiles for the same structure of state.
+    dm_env = parity.load_dm_control(dmc_task, seed=3)
+    dm_env.reset()
+    state = envs.from_dm_control(env, dm_env.physics, dm_env.task)
     action = jnp.linspace(-3.0, 3.0, env.action_size)
     # The ctrlrange, not [-1, 1]: quadruped's lift actuators go to 1.1, its yaw ones to 0.8.
     limited = env.mj_model.actuator_ctrllimited.astype(bool)

@@ -427,7 +427,12 @@ def test_temperature_moves_toward_the_entropy_target(entropy_target, direction):
 # --- seeds and vmapping ---------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", LEARNERS)
+@pytest.mark.parametrize("name", [
+    # Slow: boxd-td3 and boxd-redq vmap the same dual-learner code as boxd-sac (kept, the cheapest
+    # BOXD), over bases whose own vmapped updates run here as td3 and redq.
+    pytest.param(name, marks=pytest.mark.slow) if name in ("boxd-td3", "boxd-redq") else name
+    for name in LEARNERS
+])
 def test_jit_vmap_over_seeds_and_learning_rate(name):
     """10 seeds (plus seed 0 again) x 2 learning rates in one jitted program; 3 updates each."""
     learning_rates = [1e-4, 1e-2]

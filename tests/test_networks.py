@@ -34,7 +34,10 @@ def test_vmapped_boxd_init_has_no_lapack_call_and_returns():
     # Two seeds of BOXD-TD3: two learners' critic ensembles, vmapped. With jax's QR initializer this
     # lowered to concurrent LAPACK kernels that deadlocked XLA's 2-thread CPU pool.
     learner = learners.make_learner("boxd-td3", hidden_sizes=(32, 32))
-    init = jax.jit(jax.vmap(lambda k: learner.init(k, 5, 2, learner.config)))
+    # No LLVM optimisation (as conftest's test_jit): it halves the compile, and neither the lowered
+    # text checked below nor the threading of the kernels that deadlocked depends on it.
+    init = jax.jit(jax.vmap(lambda k: learner.init(k, 5, 2, learner.config)),
+                   compiler_options={"xla_backend_optimization_level": 0})
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     assert "lapack" not in init.lower(keys).as_text().lower()
     state = jax.block_until_ready(init(keys))
