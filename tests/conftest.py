@@ -64,11 +64,13 @@ def pytest_generate_tests(metafunc):
     # as their file exists.
     # Tasks outside CI_TASKS are marked slow: CI (-m "not slow") checks the cheap tasks and the
     # mechanism, `-m slow` checks every other domain (minutes of MJX compiles each on a 2-core CPU).
+    # A test module may keep fewer tasks fast by naming them in FAST_DMC_TASKS.
     if "dmc_task" in metafunc.fixturenames:
+        fast = getattr(metafunc.module, "FAST_DMC_TASKS", CI_TASKS)
         metafunc.parametrize(
             "dmc_task",
             [
-                pytest.param(name, marks=() if name in CI_TASKS else pytest.mark.slow)
+                pytest.param(name, marks=() if name in fast else pytest.mark.slow)
                 for name in dmc_tasks_under_test()
             ],
         )

@@ -22,7 +22,8 @@ import jax
 import numpy as np
 
 # The same persistent compile cache as the test session (conftest.py).
-jax.config.update("jax_compilation_cache_dir", os.path.expanduser("~/.cache/boxd-mjx/jax"))
+jax.config.update("jax_compilation_cache_dir", os.environ.get(
+    "JAX_COMPILATION_CACHE_DIR", os.path.expanduser("~/.cache/boxd-mjx/jax")))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 

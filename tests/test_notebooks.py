@@ -1,5 +1,10 @@
 """The notebooks run: every code cell of each, in order, in one namespace, on its QUICK settings
-(the notebook's own tiny config, chosen by BOXD_NOTEBOOK_QUICK=1), as Colab would run them."""
+(the notebook's own tiny config, chosen by BOXD_NOTEBOOK_QUICK=1), as Colab would run them.
+
+The full run trains twice and benchmarks once (three programs, minutes of compiling on 2 CPU
+cores), so it is slow; CI checks that every cell parses and that both of the notebook's configs are
+valid, and runs `boxd_mjx.run` and `boxd_mjx.bench` themselves in test_trainer_e2e and
+test_bench_smoke."""
 import functools
 import json
 import pathlib
@@ -7,6 +12,7 @@ import pathlib
 import numpy as np
 import pytest
 
+from boxd_mjx import config as config_lib
 from boxd_mjx import trainer
 
 NOTEBOOKS = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
@@ -26,6 +32,23 @@ def test_every_notebook_is_tested():
     assert sorted(p.name for p in NOTEBOOKS.glob("*.ipynb")) == ["quickstart.ipynb"]
 
 
+@pytest.mark.parametrize("quick", ["1", "0"], ids=["quick", "full"])
+def test_quickstart_cells_parse_and_its_configs_are_valid(tmp_path, monkeypatch, quick):
+    monkeypatch.setenv("BOXD_NOTEBOOK_QUICK", quick)
+    monkeypatch.setenv("BOXD_NOTEBOOK_OUT", str(tmp_path))
+    sources = list(code_cells(NOTEBOOKS / "quickstart.ipynb"))
+    for source in sources:
+        compile(source, "quickstart.ipynb", "exec")
+    namespace: dict = {}
+    for source in sources[:2]:  # the set-up and the config, which compile nothing
+        exec(compile(source, "quickstart.ipynb", "exec"), namespace)  # noqa: S102 - our own notebook
+    assert namespace["QUICK"] == (quick == "1")
+    assert namespace["ALGOS"] == ("boxd-td3", "td3")
+    for algo in namespace["ALGOS"]:
+        config_lib.validate(namespace["base"].replace(algo=algo))
+
+
+@pytest.mark.slow
 def test_quickstart_runs_end_to_end(tmp_path, monkeypatch):
     monkeypatch.setenv("BOXD_NOTEBOOK_QUICK", "1")
     monkeypatch.setenv("BOXD_NOTEBOOK_OUT", str(tmp_path))
