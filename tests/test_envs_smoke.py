@@ -15,6 +15,10 @@ from envs import parity
 AVAILABLE = envs.available_tasks()  # the full-episode check needs point_mass ported
 ROLLOUT_STEPS = 20  # random-action steps in the smoke rollout
 CHEAPEST_TASK = "point_mass-easy"  # the one task run for a real full 1000-step episode
+# CI runs the wrappers on the cheapest task and on cheetah (contacts, the settling reset inside
+# auto-reset); cartpole's batched wrapped step compiles in test_trainer_e2e's MJX training run, and
+# its RK4 step is checked against dm_control in test_envs_parity.
+FAST_DMC_TASKS = (CHEAPEST_TASK, "cheetah-run")
 
 
 def _random_actions(key, batch, action_size):
