@@ -1,8 +1,8 @@
 """Test-session set-up: a persistent JAX compilation cache, headless dm_control, shared env handles.
 
 CPU compilation of an MJX step takes tens of seconds, so everything compiled is cached on disk at
-~/.cache/boxd-mjx/jax (second runs skip XLA), and the env tests share one set of jitted functions
-per (task, solver) through the `env_handle` fixture.
+~/.cache/boxd-mjx/jax or $JAX_COMPILATION_CACHE_DIR (second runs skip XLA), and the env tests share
+one set of jitted functions per (task, solver) through the `env_handle` fixture.
 """
 
 from __future__ import annotations
@@ -18,7 +18,9 @@ os.environ.setdefault("MUJOCO_GL", "disabled")
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-JAX_CACHE_DIR = os.path.expanduser("~/.cache/boxd-mjx/jax")
+# $JAX_COMPILATION_CACHE_DIR, when set, names another cache (e.g. an empty one, to time a cold run).
+JAX_CACHE_DIR = os.environ.get(
+    "JAX_COMPILATION_CACHE_DIR", os.path.expanduser("~/.cache/boxd-mjx/jax"))
 jax.config.update("jax_compilation_cache_dir", JAX_CACHE_DIR)
 # Cache every executable, however quick to compile or small.
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
@@ -64,11 +66,13 @@ def pytest_generate_tests(metafunc):
     # as their file exists.
     # Tasks outside CI_TASKS are marked slow: CI (-m "not slow") checks the cheap tasks and the
     # mechanism, `-m slow` checks every other domain (minutes of MJX compiles each on a 2-core CPU).
+    # A test module may keep fewer tasks fast by naming them in FAST_DMC_TASKS.
     if "dmc_task" in metafunc.fixturenames:
+        fast = getattr(metafunc.module, "FAST_DMC_TASKS", CI_TASKS)
         metafunc.parametrize(
             "dmc_task",
             [
-                pytest.param(name, marks=() if name in CI_TASKS else pytest.mark.slow)
+                pytest.param(name, marks=() if name in fast else pytest.mark.slow)
                 for name in dmc_tasks_under_test()
             ],
         )
