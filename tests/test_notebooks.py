@@ -3,7 +3,7 @@
 
 The full run trains twice and benchmarks once (three programs, minutes of compiling on 2 CPU
 cores), so it is slow; CI checks that every cell parses and that both of the notebook's configs are
-valid, and runs `boxd_mjx.run` and `boxd_mjx.bench` themselves in test_trainer_e2e and
+valid, and runs `boxd_mjx.run` and `benchmarks.bench` themselves in test_trainer_e2e and
 test_bench_smoke."""
 import functools
 import json
@@ -12,7 +12,7 @@ import pathlib
 import numpy as np
 import pytest
 
-from boxd_mjx import config as config_lib
+from boxd_mjx import build
 from boxd_mjx import trainer
 
 NOTEBOOKS = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
@@ -45,7 +45,7 @@ def test_quickstart_cells_parse_and_its_configs_are_valid(tmp_path, monkeypatch,
     assert namespace["QUICK"] == (quick == "1")
     assert namespace["ALGOS"] == ("boxd-td3", "td3")
     for algo in namespace["ALGOS"]:
-        config_lib.validate(namespace["base"].replace(algo=algo))
+        build.resolve(namespace["base"].replace(algo=algo))  # every check, nothing compiled
 
 
 @pytest.mark.slow
