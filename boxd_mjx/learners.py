@@ -35,7 +35,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from boxd_mjx import boxd, networks as nets, redq, sac, td3
+from boxd_mjx import boxd, networks as nets, oac, redq, sac, td3
 from boxd_mjx.types import Learner
 
 LEARNERS = ("td3", "sac", "redq", "boxd-td3", "boxd-sac", "boxd-redq")
@@ -74,6 +74,38 @@ SWEEPABLE = frozenset({
 })
 
 
+# --- the paper's comparison algorithms (App. C, E), on the same contract ------------------------------
+#
+#     oac        SAC's training; acting shifted along grad Q_UB within a KL ball:
+#                beta_ub 4.66 (the ablation: 3, 6), delta 23.53; needs num_critics 2
+#
+# Their trainer hooks (`Learner.end_episode`, `Learner.scheduled_reset`) are described in `types.py`.
+# They are not in `LEARNERS` (the trainer's --algo choices) until the trainer calls those hooks.
+
+COMPARISONS = ("oac",)
+ALL_LEARNERS = LEARNERS + COMPARISONS
+
+_OAC = {"beta_ub": oac.BETA_UB, "delta": oac.DELTA}
+
+DEFAULTS.update({
+    "oac": {**_COMMON, **_SAC, **_OAC},
+})
+SWEEPABLE = SWEEPABLE | {"beta_ub", "delta"}
+
+
+def _make_comparison(name: str, values: dict[str, Any]) -> Learner:
+    if name == "oac":
+        config = oac.default_config(_base_config("sac", sac, values))
+        config = config.replace(hparams=oac.OACHparams(beta_ub=values["beta_ub"], delta=values["delta"]))
+        return Learner(name=name, config=config, init=oac.init, update=oac.update, act=oac.act)
+    raise AssertionError(name)  # _check_name admits only registered names
+
+
+def _validate_comparison(name: str, values: dict[str, Any]) -> None:
+    if name == "oac" and values["num_critics"] != 2:
+        _fail(name, "num_critics", values["num_critics"], "2 (Q_UB is built from two critics)")
+
+
 def default_settings(name: str) -> dict[str, Any]:
     """A copy of `name`'s default settings."""
     _check_name(name)
@@ -93,6 +125,9 @@ def make_learner(name: str, **settings: Any) -> Learner:
     # Swept values become arrays now, so a list is one leaf and not a pytree of leaves.
     values = {k: np.asarray(v, np.float32) if k in SWEEPABLE and np.ndim(v) == 1 else v for k, v in values.items()}
 
+    if name in COMPARISONS:
+        learner = _make_comparison(name, values)
+        return learner._replace(config=_broadcast_leaves(learner.config, sweep_length)) if sweep_length else learner
     base_name = name.removeprefix("boxd-")
     base = _BASES[base_name]
     config = _base_config(base_name, base, values)
@@ -151,8 +186,8 @@ def _broadcast_leaves(config: Any, length: int) -> Any:
 
 
 def _check_name(name: str) -> None:
-    if name not in LEARNERS:
-        raise ValueError(f"unknown learner {name!r}; choose one of {', '.join(LEARNERS)}")
+    if name not in ALL_LEARNERS:
+        raise ValueError(f"unknown learner {name!r}; choose one of {', '.join(ALL_LEARNERS)}")
 
 
 def _fail(name: str, key: str, value: Any, expected: str) -> None:
@@ -188,6 +223,9 @@ _RANGES = {
     "init_temperature": (0.0, math.inf, True, True, "a finite number > 0"),
     "target_entropy_per_action_dim": (-math.inf, math.inf, True, True, "a finite number"),
     "dropout": (0.0, 1.0, False, True, "a number in [0, 1)"),
+    # the comparison algorithms'
+    "beta_ub": (0.0, math.inf, False, True, "a finite number >= 0 (the paper: 4.66; its ablation 3 and 6)"),
+    "delta": (0.0, math.inf, True, True, "a finite number > 0 (the paper: 23.53)"),
 }
 
 
@@ -226,6 +264,9 @@ def _validate(name: str, values: dict[str, Any]) -> int:
         if values["explore_target_reduction"] not in boxd.EXPLORE_TARGET_REDUCTIONS:
             _fail(name, "explore_target_reduction", values["explore_target_reduction"],
                   f"one of {', '.join(boxd.EXPLORE_TARGET_REDUCTIONS)}")
+
+    if name in COMPARISONS:
+        _validate_comparison(name, values)
 
     lengths = {}
     for key, (low, high, low_open, high_open, text) in _RANGES.items():
