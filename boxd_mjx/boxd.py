@@ -200,7 +200,20 @@ def make_boxd(
         update=update,
         act=act,
         dual=True,
+        scheduled_reset=_dual_reset(base) if hasattr(base, "scheduled_reset") and not fuse else None,
     )
+
+
+@functools.cache
+def _dual_reset(base: ModuleType) -> Callable:
+    """The base's `scheduled_reset` hook (types.py) applied to both learners, each with its own key."""
+
+    def scheduled_reset(state: BoxdState, env_step: jax.Array, key: jax.Array) -> BoxdState:
+        task_key, explore_key = jax.random.split(key)
+        return BoxdState(task=base.scheduled_reset(state.task, env_step, task_key),
+                         explore=base.scheduled_reset(state.explore, env_step, explore_key))
+
+    return scheduled_reset
 
 
 def _fuse(task: Any, explore: Any) -> FusedBoxdState:

@@ -35,7 +35,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from boxd_mjx import boxd, networks as nets, oac, redq, sac, td3
+from boxd_mjx import bandit, boxd, bro, networks as nets, oac, redq, sac, td3
 from boxd_mjx.types import Learner
 
 LEARNERS = ("td3", "sac", "redq", "boxd-td3", "boxd-sac", "boxd-redq")
@@ -78,19 +78,46 @@ SWEEPABLE = frozenset({
 #
 #     oac        SAC's training; acting shifted along grad Q_UB within a KL ball:
 #                beta_ub 4.66 (the ablation: 3, 6), delta 23.53; needs num_critics 2
+#     bro        BroNet quantile critics (critic_width 512, critic_blocks 2; actor_width 256, actor_blocks 1),
+#                num_quantiles 100, dual actor (kl_target 0.05, std_multiplier 0.75, init_optimism 1.0,
+#                init_regularizer 0.25, adjustment_lr 3e-5), pessimism 0.0, AdamW (weight_decay 1e-4),
+#                resets True (at bro.RESET_STEPS)
+#     bro-boxd   BOXD's combinator over bro: bro's settings and BOXD's n, k, dropout, explore_*_reduction
+#     top        bro with plain MLPs (hidden_sizes (256, 256)) and beta per episode from TOP's bandit over
+#                {-1, 0}: bandit_lr 0.1, bandit_decay 0.9, bandit_window 5
 #
 # Their trainer hooks (`Learner.end_episode`, `Learner.scheduled_reset`) are described in `types.py`.
 # They are not in `LEARNERS` (the trainer's --algo choices) until the trainer calls those hooks.
 
-COMPARISONS = ("oac",)
+COMPARISONS = ("oac", "top", "bro", "bro-boxd")
 ALL_LEARNERS = LEARNERS + COMPARISONS
 
+# Trainer settings an algorithm's source fixes differently from SPEC §2: BRO's default batch is 128
+# (the paper: "all default hyperparameters"); the paper runs TOP-like at 256 "instead of 128".
+TRAINER_DEFAULTS: dict[str, dict[str, Any]] = {"bro": {"batch_size": 128}, "bro-boxd": {"batch_size": 128},
+                                               "top": {"batch_size": 256}}
+
 _OAC = {"beta_ub": oac.BETA_UB, "delta": oac.DELTA}
+_BRO_HP = bro.BROHparams()
+_BRO_LEAVES = {key: getattr(_BRO_HP, key) for key in (
+    "adjustment_lr", "init_optimism", "init_regularizer", "kl_target", "std_multiplier", "weight_decay")}
+_BRO_SHARED = {**{k: v for k, v in _COMMON.items() if not k.endswith("hidden_sizes")},
+               "temperature_lr": None, "init_temperature": _BRO_HP.init_temperature,
+               "target_entropy_per_action_dim": _BRO_HP.target_entropy_per_action_dim,
+               "num_quantiles": bro.NUM_QUANTILES, "resets": True, **_BRO_LEAVES}
+_BRO = {**_BRO_SHARED, "critic_width": bro.CRITIC_WIDTH, "critic_blocks": bro.CRITIC_BLOCKS,
+        "actor_width": bro.ACTOR_WIDTH, "actor_blocks": bro.ACTOR_BLOCKS, "pessimism": _BRO_HP.pessimism}
+_TOP = {**_BRO_SHARED, **{k: _COMMON[k] for k in ("hidden_sizes", "actor_hidden_sizes", "critic_hidden_sizes")},
+        "bandit_lr": bandit.LR, "bandit_decay": bandit.DECAY, "bandit_window": bandit.WINDOW}
+_BOXD_OVER_BRO = {k: v for k, v in _BOXD.items() if k != "fuse"}
 
 DEFAULTS.update({
     "oac": {**_COMMON, **_SAC, **_OAC},
+    "top": _TOP,
+    "bro": _BRO,
+    "bro-boxd": {**_BRO, **_BOXD_OVER_BRO},
 })
-SWEEPABLE = SWEEPABLE | {"beta_ub", "delta"}
+SWEEPABLE = SWEEPABLE | {"beta_ub", "delta", "pessimism", "bandit_lr", "bandit_decay", *_BRO_LEAVES}
 
 
 def _make_comparison(name: str, values: dict[str, Any]) -> Learner:
@@ -98,12 +125,53 @@ def _make_comparison(name: str, values: dict[str, Any]) -> Learner:
         config = oac.default_config(_base_config("sac", sac, values))
         config = config.replace(hparams=oac.OACHparams(beta_ub=values["beta_ub"], delta=values["delta"]))
         return Learner(name=name, config=config, init=oac.init, update=oac.update, act=oac.act)
+    if name in ("bro", "top"):
+        config = _bro_config(name, values)
+        return Learner(name=name, config=config, init=bro.init, update=bro.update, act=bro.act,
+                       end_episode=bro.end_episode if config.bandit_arms else None,
+                       scheduled_reset=bro.scheduled_reset if config.reset_steps else None)
+    if name == "bro-boxd":
+        learner = boxd.make_boxd(
+            bro, values["n"], values["k"], values["dropout"], values["explore_actor_reduction"],
+            base_config=_bro_config(name, values), explore_target_reduction=values["explore_target_reduction"],
+        )
+        return learner._replace(name=name, scheduled_reset=learner.scheduled_reset if values["resets"] else None)
     raise AssertionError(name)  # _check_name admits only registered names
+
+
+def _bro_config(name: str, values: dict[str, Any]) -> bro.BROConfig:
+    lr = values["lr"]
+    inherit = lambda key, fallback: fallback if values.get(key) is None else values[key]
+    if name == "top":
+        hidden = tuple(values["hidden_sizes"])
+        config = bro.top_config().replace(
+            actor_hidden_sizes=tuple(inherit("actor_hidden_sizes", hidden)),
+            critic_hidden_sizes=tuple(inherit("critic_hidden_sizes", hidden)),
+            bandit_window=int(values["bandit_window"]),
+        )
+    else:
+        config = bro.default_config().replace(
+            actor_hidden_sizes=bro.bronet_sizes(int(values["actor_width"]), int(values["actor_blocks"])),
+            critic_hidden_sizes=bro.bronet_sizes(int(values["critic_width"]), int(values["critic_blocks"])),
+        )
+    config = config.replace(num_quantiles=int(values["num_quantiles"]), num_critics=int(values["num_critics"]),
+                            reset_steps=bro.RESET_STEPS if values["resets"] else ())
+    leaves = {key: values[key] for key in (*_BRO_LEAVES, "gamma", "tau", "init_temperature",
+                                           "target_entropy_per_action_dim", "pessimism", "bandit_lr", "bandit_decay")
+              if key in values}
+    return config.replace(hparams=config.hparams.replace(
+        actor_lr=inherit("actor_lr", lr), critic_lr=inherit("critic_lr", lr),
+        temperature_lr=inherit("temperature_lr", lr), **leaves))
 
 
 def _validate_comparison(name: str, values: dict[str, Any]) -> None:
     if name == "oac" and values["num_critics"] != 2:
         _fail(name, "num_critics", values["num_critics"], "2 (Q_UB is built from two critics)")
+    for key in ("critic_width", "critic_blocks", "actor_width", "actor_blocks", "num_quantiles", "bandit_window"):
+        if key in values:
+            _check_int(name, key, values[key], 1)
+    if "resets" in values and not isinstance(values["resets"], (bool, np.bool_)):
+        _fail(name, "resets", values["resets"], "True or False")
 
 
 def default_settings(name: str) -> dict[str, Any]:
@@ -209,6 +277,11 @@ def _check_sizes(name: str, key: str, value: Any) -> None:
         _fail(name, key, value, "a non-empty sequence of positive integers, e.g. (256, 256)")
 
 
+# BRO's Adjustment holds its value in (e^-10, e^7.5).
+_ADJUSTMENT_RANGE = (math.exp(bro.LOG_ADJUSTMENT_MIN), math.exp(bro.LOG_ADJUSTMENT_MAX), True, True,
+                     f"a number in (e^{bro.LOG_ADJUSTMENT_MIN:g}, e^{bro.LOG_ADJUSTMENT_MAX:g}) = "
+                     f"({math.exp(bro.LOG_ADJUSTMENT_MIN):.3g}, {math.exp(bro.LOG_ADJUSTMENT_MAX):.4g})")
+
 _RANGES = {
     # key: (low, high, low_open, high_open, text)
     "lr": (0.0, math.inf, False, True, "a finite number >= 0"),
@@ -226,6 +299,15 @@ _RANGES = {
     # the comparison algorithms'
     "beta_ub": (0.0, math.inf, False, True, "a finite number >= 0 (the paper: 4.66; its ablation 3 and 6)"),
     "delta": (0.0, math.inf, True, True, "a finite number > 0 (the paper: 23.53)"),
+    "adjustment_lr": (0.0, math.inf, False, True, "a finite number >= 0"),
+    "init_optimism": _ADJUSTMENT_RANGE,
+    "init_regularizer": _ADJUSTMENT_RANGE,
+    "pessimism": (-math.inf, math.inf, True, True, "a finite number"),
+    "kl_target": (0.0, math.inf, True, True, "a finite number > 0"),
+    "std_multiplier": (0.0, math.inf, True, True, "a finite number > 0"),
+    "weight_decay": (0.0, math.inf, False, True, "a finite number >= 0"),
+    "bandit_lr": (0.0, math.inf, False, True, "a finite number >= 0"),
+    "bandit_decay": (0.0, 1.0, False, False, "a number in [0, 1]"),
 }
 
 
@@ -244,9 +326,10 @@ def _as_values(name: str, key: str, value: Any) -> np.ndarray:
 
 def _validate(name: str, values: dict[str, Any]) -> int:
     """Check every setting; return the sweep length (0 if nothing is swept)."""
-    _check_sizes(name, "hidden_sizes", values["hidden_sizes"])
+    if "hidden_sizes" in values:
+        _check_sizes(name, "hidden_sizes", values["hidden_sizes"])
     for key in ("actor_hidden_sizes", "critic_hidden_sizes"):
-        if values[key] is not None:
+        if values.get(key) is not None:
             _check_sizes(name, key, values[key])
     _check_int(name, "num_critics", values["num_critics"], 1)
     if "policy_delay" in values:
@@ -256,7 +339,7 @@ def _validate(name: str, values: dict[str, Any]) -> int:
     if "n" in values:
         _check_int(name, "n", values["n"], 1)
         _check_int(name, "k", values["k"], 1)
-        if not isinstance(values["fuse"], (bool, np.bool_)):
+        if "fuse" in values and not isinstance(values["fuse"], (bool, np.bool_)):
             _fail(name, "fuse", values["fuse"], "True or False")
         if values["explore_actor_reduction"] not in boxd.EXPLORE_ACTOR_REDUCTIONS:
             _fail(name, "explore_actor_reduction", values["explore_actor_reduction"],

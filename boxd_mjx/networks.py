@@ -296,3 +296,125 @@ def select(flag: jax.Array, on_true: Any, on_false: Any) -> Any:
 def float32_leaves(tree: Any) -> Any:
     """Every leaf as a float32 array, so hyperparameter leaves have one dtype whether or not traced."""
     return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), tree)
+
+
+# ---------------------------------------------------------------------------------------------------
+# BRO's networks (Nauman et al., 2024; naumix/BiggerRegularizedOptimistic), also TOP's with plain MLPs.
+# Every kernel is orthogonal with gain sqrt(2) (BRO's `default_init`) except the log-std head's (gain 1)
+# and the optimistic shift's (gain 0.01, no bias); biases start at zero.
+
+
+def _trunk(x: jax.Array, hidden_sizes: Sequence[int], residual: bool, droq: bool,
+           dropout_rate: jax.Array | float, dropout_noise: jax.Array | None) -> jax.Array:
+    """The body of a BRO network, called inside a compact module.
+
+    residual (BroNet): Dense -> LayerNorm -> ReLU, then one residual block per following pair of sizes,
+    x + LN(Dense(ReLU(LN(Dense(x))))); `hidden_sizes` is (width,) * (1 + 2 * blocks).
+    plain (TOP): Dense -> ReLU per size. With `droq`, dropout follows every Dense (before its LayerNorm;
+    plain layers then gain DroQ's LayerNorm), reading its slice of `dropout_noise` as `Critic` does.
+    """
+    offset = 0
+
+    def dense(x, size):
+        nonlocal offset
+        x = nn.Dense(size, kernel_init=_hidden_init())(x)
+        if droq and dropout_noise is not None:
+            x = dropout(x, dropout_rate, dropout_noise[..., offset : offset + size])
+        offset += size
+        return x
+
+    if not residual:
+        for size in hidden_sizes:
+            x = dense(x, size)
+            x = nn.LayerNorm()(x) if droq else x
+            x = nn.relu(x)
+        return x
+    x = nn.relu(nn.LayerNorm()(dense(x, hidden_sizes[0])))
+    for first, second in zip(hidden_sizes[1::2], hidden_sizes[2::2]):
+        branch = nn.relu(nn.LayerNorm()(dense(x, first)))
+        x = x + nn.LayerNorm()(dense(branch, second))
+    return x
+
+
+class QuantileCritic(nn.Module):
+    """`num_quantiles` quantiles of Z(s, a) -> [..., num_quantiles]; BroNet (`residual`) or a plain MLP.
+    Same call signature as `Critic`, so `critic_values` and `init_critic_ensemble` serve it."""
+
+    hidden_sizes: Sequence[int] = (512,) * 5
+    residual: bool = True
+    num_quantiles: int = 100
+    droq: bool = False
+
+    @nn.compact
+    def __call__(self, obs, action, dropout_rate=0.0, dropout_noise=None) -> jax.Array:
+        x = jnp.concatenate([obs, action], axis=-1)
+        x = _trunk(x, self.hidden_sizes, self.residual, self.droq, dropout_rate, dropout_noise)
+        return nn.Dense(self.num_quantiles, kernel_init=_hidden_init())(x)
+
+
+class BroActor(nn.Module):
+    """BRO's conservative actor: the pre-tanh Gaussian's mean and log-std, the log-std squashed
+    smoothly into [LOG_STD_MIN, LOG_STD_MAX] by a tanh (BRO's `NormalTanhPolicy`)."""
+
+    action_size: int
+    hidden_sizes: Sequence[int] = (256,) * 3
+    residual: bool = True
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        x = _trunk(obs, self.hidden_sizes, self.residual, False, 0.0, None)
+        mean = nn.Dense(self.action_size, kernel_init=_hidden_init(), name="mean")(x)
+        raw = nn.Dense(self.action_size, kernel_init=orthogonal(1.0), name="log_std")(x)
+        return mean, LOG_STD_MIN + (LOG_STD_MAX - LOG_STD_MIN) * 0.5 * (1.0 + jnp.tanh(raw))
+
+
+class OptimisticShift(nn.Module):
+    """BRO's optimistic actor: a shift of the conservative mean from [obs, conservative mean]
+    (BRO's `DualTanhPolicy`); its std is the conservative std times a fixed multiplier."""
+
+    action_size: int
+    hidden_sizes: Sequence[int] = (256,) * 3
+    residual: bool = True
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, conservative_mean: jax.Array) -> jax.Array:
+        x = _trunk(jnp.concatenate([obs, conservative_mean], axis=-1), self.hidden_sizes, self.residual, False, 0.0, None)
+        return nn.Dense(self.action_size, kernel_init=orthogonal(0.01), use_bias=False)(x)
+
+
+def quantile_midpoints(num_quantiles: int) -> jax.Array:
+    """tau_i = (2i + 1) / (2N), i = 0..N-1: the quantile fractions the N outputs estimate."""
+    return (jnp.arange(num_quantiles, dtype=jnp.float32) + 0.5) / num_quantiles
+
+
+def quantile_huber_loss(quantiles: jax.Array, target: jax.Array, kappa: float = 1.0) -> jax.Array:
+    """The quantile Huber loss of predicted quantiles [B, N] against target samples [B, M] (QR-DQN):
+    mean over rows and targets j of sum over quantiles i of |tau_i - 1{u_ij < 0}| Huber_kappa(u_ij) / kappa,
+    u_ij = target_j - quantile_i. BRO's `calculate_quantile_huber_loss` (sum over i, mean over the rest)."""
+    td = target[:, None, :] - quantiles[:, :, None]  # [B, N, M]
+    huber = jnp.where(jnp.abs(td) <= kappa, 0.5 * td**2, kappa * (jnp.abs(td) - 0.5 * kappa))
+    taus = quantile_midpoints(quantiles.shape[-1])[None, :, None]
+    weight = jnp.abs(taus - jax.lax.stop_gradient((td < 0).astype(td.dtype)))
+    return jnp.mean(jnp.sum(weight * huber / kappa, axis=1))
+
+
+_ADAM_HALF = optax.scale_by_adam(b1=0.5)  # BRO's temperature and adjustment optimisers: Adam, b1 0.5
+
+
+def trainable_half(params: Any) -> Trainable:
+    """`trainable` for `adam_half_step` (the same moments; the b1 lives in the step)."""
+    return Trainable(params=params, opt_state=_ADAM_HALF.init(params))
+
+
+def adam_half_step(state: Trainable, grads: Any, learning_rate: jax.Array) -> Trainable:
+    """One Adam step with b1 = 0.5 (b2 0.999, eps 1e-8) and a traced learning rate."""
+    direction, opt_state = _ADAM_HALF.update(grads, state.opt_state, state.params)
+    params = jax.tree.map(lambda p, d: p - learning_rate * d, state.params, direction)
+    return Trainable(params=params, opt_state=opt_state)
+
+
+def adamw_step(state: Trainable, grads: Any, learning_rate: jax.Array, weight_decay: jax.Array) -> Trainable:
+    """One AdamW step, optax.adamw's: p <- p - lr (adam_direction + weight_decay p), every parameter decayed."""
+    direction, opt_state = _ADAM.update(grads, state.opt_state, state.params)
+    params = jax.tree.map(lambda p, d: p - learning_rate * (d + weight_decay * p), state.params, direction)
+    return Trainable(params=params, opt_state=opt_state)
