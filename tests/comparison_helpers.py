@@ -47,6 +47,16 @@ def flat(tree):
     return np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(tree)])
 
 
+def constant_quantile_critics(params, values):
+    """Quantile-critic params for which member j outputs the vector values[j] everywhere: with every
+    kernel zero, each LayerNorm sees zeros and gives zeros, so only the final bias is left."""
+    zeroed = jax.tree.map(jnp.zeros_like, params)["params"]
+    final = max((k for k in zeroed if k.startswith("Dense_")), key=lambda k: int(k.split("_")[1]))
+    inner = {k: dict(v) for k, v in zeroed.items()}
+    inner[final]["bias"] = jnp.asarray(values, jnp.float32)
+    return {"params": inner}
+
+
 # --- the probe problems (see test_learners_learning.py) -------------------------------------------
 
 

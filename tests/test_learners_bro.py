@@ -15,20 +15,10 @@ import scipy.stats
 
 from boxd_mjx import boxd, bro, networks as nets
 from boxd_mjx.learners import TRAINER_DEFAULTS, make_learner
-from comparison_helpers import (ACT, BATCH, JIT_OPTIONS, OBS, flat, init_state, jit, leaves_equal, make_batch,
-                                probe_truth, train_on_probe)
+from comparison_helpers import (ACT, BATCH, JIT_OPTIONS, OBS, constant_quantile_critics, flat, init_state, jit,
+                                leaves_equal, make_batch, probe_truth, train_on_probe)
 
 SMALL = {"critic_width": 16, "critic_blocks": 1, "actor_width": 16, "actor_blocks": 1, "num_quantiles": 5}
-
-
-def constant_quantile_critics(params, values):
-    """Quantile-critic params for which member j outputs the vector values[j] everywhere: with every
-    kernel zero, each LayerNorm sees zeros and gives zeros, so only the final bias is left."""
-    zeroed = jax.tree.map(jnp.zeros_like, params)["params"]
-    final = max((k for k in zeroed if k.startswith("Dense_")), key=lambda k: int(k.split("_")[1]))
-    inner = {k: dict(v) for k, v in zeroed.items()}
-    inner[final]["bias"] = jnp.asarray(values, jnp.float32)
-    return {"params": inner}
 
 
 # --- the quantile loss ----------------------------------------------------------------------------
