@@ -204,6 +204,12 @@ def make_boxd(
     )
 
 
+def dual_act(base: ModuleType) -> Callable:
+    """BOXD's unfused dual `act` over `base`: it reads only a state's `task` and `explore`, so any
+    two-learner state of that base (DERL's too) acts through it."""
+    return _dual_functions(base, False)[2]
+
+
 @functools.cache
 def _dual_reset(base: ModuleType) -> Callable:
     """The base's `scheduled_reset` hook (types.py) applied to both learners, each with its own key."""
@@ -236,7 +242,8 @@ def _member(pair: Any, index: int) -> Any:
     return member.replace(config=config.replace(**changes))
 
 
-def _metrics(task_metrics: Metrics, explore_metrics: Metrics) -> dict[str, jax.Array]:
+def dual_metrics(task_metrics: Metrics, explore_metrics: Metrics) -> dict[str, jax.Array]:
+    """The task learner's metrics, the explore learner's under `explore/`, and the two compared."""
     metrics = dict(task_metrics)
     metrics.update({f"explore/{name}": value for name, value in explore_metrics.items()})
     metrics["boxd/task_q_mean"] = task_metrics["critic/q_mean"]
@@ -268,7 +275,7 @@ def _dual_functions(base: ModuleType, fuse: bool = False) -> tuple[Callable, Cal
         task_key, explore_key = jax.random.split(key)
         task, task_metrics = base.update(state.task, batch, task_key)
         explore, explore_metrics = base.update(state.explore, batch, explore_key)
-        return BoxdState(task=task, explore=explore), _metrics(task_metrics, explore_metrics)
+        return BoxdState(task=task, explore=explore), dual_metrics(task_metrics, explore_metrics)
 
     def fused_init(key: jax.Array, obs_size: int, action_size: int, config: BoxdConfig) -> FusedBoxdState:
         """`init`'s two states (same keys, same values), fused."""
@@ -279,7 +286,7 @@ def _dual_functions(base: ModuleType, fuse: bool = False) -> tuple[Callable, Cal
         """`update` as one base update vmapped over both learners, with the same keys."""
         run = jax.vmap(lambda s, k: base.update(s, batch, k), axis_name=LEARNER_AXIS)
         pair, metrics = run(state.pair, jax.random.split(key))
-        return FusedBoxdState(pair=pair), _metrics(*({n: v[i] for n, v in metrics.items()} for i in (0, 1)))
+        return FusedBoxdState(pair=pair), dual_metrics(*({n: v[i] for n, v in metrics.items()} for i in (0, 1)))
 
     def act(
         state: BoxdState,

@@ -35,7 +35,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from boxd_mjx import bandit, boxd, bro, networks as nets, oac, redq, sac, td3
+from boxd_mjx import bandit, boxd, bro, derl, networks as nets, oac, redq, rnd, sac, td3
 from boxd_mjx.types import Learner
 
 LEARNERS = ("td3", "sac", "redq", "boxd-td3", "boxd-sac", "boxd-redq")
@@ -85,11 +85,13 @@ SWEEPABLE = frozenset({
 #     bro-boxd   BOXD's combinator over bro: bro's settings and BOXD's n, k, dropout, explore_*_reduction
 #     top        bro with plain MLPs (hidden_sizes (256, 256)) and beta per episode from TOP's bandit over
 #                {-1, 0}: bandit_lr 0.1, bandit_decay 0.9, bandit_window 5
+#     derl-td3,  the base's settings; the explore learner's reward adds rnd_coef (1.0; the paper tried
+#     derl-sac   0.1, 1, 5) times the normalised RND bonus; rnd_lr (None: lr) trains RND's predictor
 #
 # Their trainer hooks (`Learner.end_episode`, `Learner.scheduled_reset`) are described in `types.py`.
 # They are not in `LEARNERS` (the trainer's --algo choices) until the trainer calls those hooks.
 
-COMPARISONS = ("oac", "top", "bro", "bro-boxd")
+COMPARISONS = ("oac", "derl-td3", "derl-sac", "top", "bro", "bro-boxd")
 ALL_LEARNERS = LEARNERS + COMPARISONS
 
 # Trainer settings an algorithm's source fixes differently from SPEC §2: BRO's default batch is 128
@@ -98,6 +100,7 @@ TRAINER_DEFAULTS: dict[str, dict[str, Any]] = {"bro": {"batch_size": 128}, "bro-
                                                "top": {"batch_size": 256}}
 
 _OAC = {"beta_ub": oac.BETA_UB, "delta": oac.DELTA}
+_DERL = {"rnd_coef": rnd.RNDHparams.coef, "rnd_lr": None}
 _BRO_HP = bro.BROHparams()
 _BRO_LEAVES = {key: getattr(_BRO_HP, key) for key in (
     "adjustment_lr", "init_optimism", "init_regularizer", "kl_target", "std_multiplier", "weight_decay")}
@@ -113,11 +116,13 @@ _BOXD_OVER_BRO = {k: v for k, v in _BOXD.items() if k != "fuse"}
 
 DEFAULTS.update({
     "oac": {**_COMMON, **_SAC, **_OAC},
+    "derl-td3": {**_COMMON, **_TD3, **_DERL},
+    "derl-sac": {**_COMMON, **_SAC, **_DERL},
     "top": _TOP,
     "bro": _BRO,
     "bro-boxd": {**_BRO, **_BOXD_OVER_BRO},
 })
-SWEEPABLE = SWEEPABLE | {"beta_ub", "delta", "pessimism", "bandit_lr", "bandit_decay", *_BRO_LEAVES}
+SWEEPABLE = SWEEPABLE | {"beta_ub", "delta", "rnd_coef", "rnd_lr", "pessimism", "bandit_lr", "bandit_decay", *_BRO_LEAVES}
 
 
 def _make_comparison(name: str, values: dict[str, Any]) -> Learner:
@@ -125,6 +130,13 @@ def _make_comparison(name: str, values: dict[str, Any]) -> Learner:
         config = oac.default_config(_base_config("sac", sac, values))
         config = config.replace(hparams=oac.OACHparams(beta_ub=values["beta_ub"], delta=values["delta"]))
         return Learner(name=name, config=config, init=oac.init, update=oac.update, act=oac.act)
+    if name.startswith("derl-"):
+        base_name = name.removeprefix("derl-")
+        rnd_hparams = rnd.RNDHparams(lr=values["lr"] if values["rnd_lr"] is None else values["rnd_lr"],
+                                     coef=values["rnd_coef"])
+        learner = derl.make_derl(_BASES[base_name], _base_config(base_name, _BASES[base_name], values),
+                                 rnd.RNDConfig(hparams=rnd_hparams))
+        return learner._replace(name=name)
     if name in ("bro", "top"):
         config = _bro_config(name, values)
         return Learner(name=name, config=config, init=bro.init, update=bro.update, act=bro.act,
@@ -308,6 +320,8 @@ _RANGES = {
     "weight_decay": (0.0, math.inf, False, True, "a finite number >= 0"),
     "bandit_lr": (0.0, math.inf, False, True, "a finite number >= 0"),
     "bandit_decay": (0.0, 1.0, False, False, "a number in [0, 1]"),
+    "rnd_coef": (0.0, math.inf, False, True, "a finite number >= 0 (the paper tried 0.1, 1, 5)"),
+    "rnd_lr": (0.0, math.inf, False, True, "a finite number >= 0"),
 }
 
 
