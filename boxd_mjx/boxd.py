@@ -1,5 +1,8 @@
 """BOXD (paper §4, Algorithm 1): two learners of one base algorithm sharing a replay buffer.
 
+Bases: TD3, SAC, REDQ, and BRO (`bro-boxd`, paper App. E), whose scheduled resets then apply to both
+learners; DERL (`derl.py`) reuses the dual `act` (`dual_act`) and metrics (`dual_metrics`).
+
 - The *task* learner is the base algorithm unchanged (its own critic count: 2 for TD3/SAC, 10 for
   REDQ; its own target and actor rules), with DroQ critics and one dropout mask per critic in the target.
 - The *explore* learner is the same base algorithm with `n` DroQ critics whose target is Eq. 7-8,

@@ -1,7 +1,8 @@
 """The learner registry: `make_learner(name, **settings) -> Learner` for every algorithm name.
 
 Names: td3, sac, redq (baselines, plain-MLP critics) and boxd-td3, boxd-sac, boxd-redq (BOXD over that
-base, DroQ critics). Every setting is checked here, in Python, before anything is traced or compiled:
+base, DroQ critics); and the paper's comparison algorithms oac, derl-td3, derl-sac, top, bro, bro-boxd
+(`COMPARISONS`, settings in their block below). Every setting is checked here, in Python, before anything is traced or compiled:
 an unknown name, an unknown setting or a value out of range raises `ValueError` naming the setting, the
 value and what is allowed.
 
