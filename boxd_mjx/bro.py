@@ -33,7 +33,6 @@ from typing import Any, Callable, Optional
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from boxd_mjx import bandit as bandit_lib
@@ -382,7 +381,3 @@ def top_config() -> BROConfig:
     """The paper's TOP-like: BRO without BroNet (plain 2 x 256 MLPs) and beta from TOP's bandit."""
     return BROConfig(actor_hidden_sizes=nets.DEFAULT_HIDDEN_SIZES, critic_hidden_sizes=nets.DEFAULT_HIDDEN_SIZES,
                      residual=False, bandit_arms=bandit_lib.ARMS)
-
-
-def num_parameters(params: Any) -> int:
-    return int(sum(np.prod(np.shape(x)) for x in jax.tree.leaves(params)))
