@@ -16,6 +16,8 @@ from boxd_mjx.sharding import REPLICATED, SEEDS
 
 # Independent PRNG streams of one seed, all derived from PRNGKey(seed).
 INIT_STREAM, ENV_STREAM, RUN_STREAM, EVAL_STREAM = 0, 1, 2, 3
+# The observe hook's key of a step: fold_in of the step's update key (no other stream draws from it).
+OBSERVE_FOLD = 1
 
 # Reason codes of a seed's first non-finite value (a bitmask).
 NONFINITE_LOSS, NONFINITE_PARAMS, NONFINITE_ENV = 1, 2, 4
@@ -94,5 +96,6 @@ class StepOutcome:
     transition: buffer_lib.Transition  # as stored in the buffer
     episode_done: jax.Array  # [] bool, the step ended an episode (termination or time limit)
     episode_return: jax.Array  # [] float32, that episode's return where done
-    step: jax.Array  # [] int32, the env step just taken (counting from 0)
-    learning: jax.Array  # [] bool, warm-up is over
+    step: jax.Array  # [] int32, the env step just taken (counting from 0); the same for every seed
+    learning: jax.Array  # [] bool, warm-up is over; the same for every seed
+    key: jax.Array  # this seed's key for this step's hook (drawn from no other stream's keys)

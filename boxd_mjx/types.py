@@ -12,6 +12,22 @@ rate) are pytree leaves so one program can vmap over seeds and over hyperparamet
 (hidden sizes, ensemble sizes) are static. `explore` selects the explore policy of a dual (BOXD)
 learner; single-policy learners ignore it. It may be a traced boolean (it is drawn per step and per
 seed), so dual learners select between both actors' outputs with `jnp.where`.
+
+One optional hook extends the contract for learners that need to see the run as it goes; it
+defaults to None, and the trainer skips it then, so TD3, SAC, REDQ and BOXD over them run unchanged:
+
+    observe(state, outcome) -> state
+        Per seed, once per environment step, after that step's update (warm-up steps included).
+        `outcome` is a `boxd_mjx.state.StepOutcome`: the stored transition, whether the step ended an
+        episode and that episode's return, the step's index (0 on the first; the same for every
+        seed, unbatched under the trainer's `vmap`, so a `lax.cond` on it stays a branch), whether
+        warm-up is over, and a key of the seed's own for this step. TOP's bandit learns from each
+        finished episode here (`bro.observe`), and BRO re-initialises its networks at its scheduled
+        steps here, from the init key its state keeps.
+
+Learners whose exploration needs more than a policy sample (OAC's shifted action) do it inside
+their own `act`, and an intrinsic bonus with running statistics (RND in DERL) lives in the learner
+state and is updated inside `update`: neither needs the hook.
 """
 from __future__ import annotations
 
@@ -43,5 +59,5 @@ class Learner(NamedTuple):
     init: Callable[..., Any]  # (key, obs_size, action_size, config) -> state
     update: Callable[..., tuple[Any, Metrics]]  # (state, batch, key) -> (state, metrics)
     act: Callable[..., jax.Array]  # (state, obs, key, deterministic, explore=False) -> action
-    dual: bool = False  # True for BOXD: two policies, chosen per step by the annealing schedule
+    dual: bool = False  # True for BOXD and DERL: two policies, chosen per step by the annealing schedule
     observe: Optional[Callable[..., Any]] = None  # (state, StepOutcome) -> state, once per env step
