@@ -30,18 +30,24 @@ def _description() -> str:
     ported = envs.available_tasks()
     tasks = ", ".join(t if t in ported else f"{t} (not ported yet)" for t in envs.ALL_TASKS)
     defaults = {}  # a learner setting left out takes the algorithm's own default
-    for algo in learners.LEARNERS:
+    for algo in learners.ALL_LEARNERS:
         for field, setting in build.LEARNER_SETTINGS.items():
             value = learners.default_settings(algo).get(setting)
             if value is not None and build.applies(field, algo) and field not in ("boxd_n", "boxd_k"):
                 defaults.setdefault(field, {}).setdefault(value, []).append(algo)
+    # A value shared by every algorithm that has the setting is listed bare.
     listed = "; ".join(f"--{field.replace('_', '-')} " + ", ".join(
-        str(value) if len(by) == len(learners.LEARNERS) else f"{value} ({' '.join(by)})" for value, by in values.items())
+        str(value) if len(values) == 1 else f"{value} ({' '.join(by)})" for value, by in values.items())
         for field, values in defaults.items())
+    batch = {algo: build.trainer_default(algo, "batch_size") for algo in learners.ALL_LEARNERS}
+    listed += "; --batch-size " + ", ".join(
+        f"{size}" + ("" if size == build.TRAINER_SETTINGS["batch_size"] else
+                     f" ({' '.join(a for a, s in batch.items() if s == size)})") for size in sorted(set(batch.values()),
+                                                                                     reverse=True))
     return (
         f"{TrainConfig.__doc__}\n\n"
         f"Tasks: {tasks}.\n"
-        f"Algorithms: {', '.join(learners.LEARNERS)}.\n"
+        f"Algorithms: {', '.join(learners.ALL_LEARNERS)}.\n"
         f"Learner settings left unset (None) take the algorithm's own default: {listed}.\n"
         f"The paper's protocol: {PAPER_COMMAND} (10,000 random steps, eval every 10,000 steps, "
         "20 episodes, IQM over seeds). Outputs go to --out/<task>_<algo>_<time>/: config.json, "

@@ -4,7 +4,8 @@ This is the one place where a config is checked and resolved, in Python, before 
 
 - `auto` becomes what it means for this platform and seed count (`backend`, `boxd_fuse`);
 - BOXD's (n, k) come from `--preset` where not given; every other `None` becomes the learner's own
-  default (`boxd_mjx.learners.DEFAULTS`), so config.json records the values the run used;
+  default (`boxd_mjx.learners.DEFAULTS`; a batch size left out, the algorithm's trainer default in
+  `learners.TRAINER_DEFAULTS`, else 256), so config.json records the values the run used;
 - each value is checked once, against its one source: the trainer's own fields here, the learner's
   settings by the learner registry, the task, solver and backend names by the env registry.
 
@@ -21,7 +22,7 @@ import jax
 
 import envs
 from boxd_mjx import learners, schedule as schedule_lib, sharding
-from boxd_mjx.config import DEFAULT_BOXD_NK, PAPER_BOXD_NK, PRESETS, ConfigError, TrainConfig
+from boxd_mjx.config import DEFAULT_BATCH_SIZE, DEFAULT_BOXD_NK, PAPER_BOXD_NK, PRESETS, ConfigError, TrainConfig
 from boxd_mjx.types import Learner
 
 MATMUL_PRECISIONS = ("default", "high", "highest")
@@ -37,7 +38,11 @@ LEARNER_SETTINGS = {
     "init_temperature": "init_temperature", "redq_critics": "num_critics", "redq_subset": "target_subset",
     "boxd_n": "n", "boxd_k": "k", "dropout": "dropout", "explore_actor_reduction": "explore_actor_reduction",
     "explore_target_reduction": "explore_target_reduction",
+    "oac_beta_ub": "beta_ub", "oac_delta": "delta", "rnd_coef": "rnd_coef", "bro_resets": "resets",
 }
+
+# TrainConfig fields of the trainer whose default an algorithm may fix (learners.TRAINER_DEFAULTS).
+TRAINER_SETTINGS = {"batch_size": DEFAULT_BATCH_SIZE}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,6 +85,8 @@ def resolve(config: TrainConfig, platform: Optional[str] = None) -> TrainConfig:
 
 
 def _resolve(config: TrainConfig, platform: Optional[str]) -> tuple[TrainConfig, Learner]:
+    config = config.replace(**{field: trainer_default(config.algo, field) for field in TRAINER_SETTINGS
+                               if getattr(config, field) is None})
     check(config)
     platform = platform or jax.default_backend()
     n, k = boxd_nk(config)
@@ -96,6 +103,12 @@ def _resolve(config: TrainConfig, platform: Optional[str]) -> tuple[TrainConfig,
         fuse = "on" if platform != "cpu" and fusable(config) else "off"
     config = config.replace(backend=backend, boxd_fuse=fuse)
     return config, make_learner(config)
+
+
+def trainer_default(algo: str, field: str) -> Any:
+    """The default of trainer setting `field` for `algo`: the algorithm's own (BRO's batch of 128),
+    else the trainer's."""
+    return learners.TRAINER_DEFAULTS.get(algo, {}).get(field, TRAINER_SETTINGS[field])
 
 
 def applies(field: str, algo: str) -> bool:
@@ -179,7 +192,7 @@ def check(config: TrainConfig) -> TrainConfig:
     choice("task", envs.ALL_TASKS)
     if config.task not in envs.available_tasks():
         fail("task", "is not ported to MJX yet; available now: " + ", ".join(envs.available_tasks()))
-    choice("algo", learners.LEARNERS)
+    choice("algo", learners.ALL_LEARNERS)
     config.seed_list  # noqa: B018 - parses (and caches) the seeds, raising ConfigError
     integer("steps", 1)
     integer("warmup", 0)

@@ -27,6 +27,12 @@ REMOVED_FIELDS = {
               "drop the flag",
 }
 
+# The comparison algorithms' settings (None for every other algorithm).
+COMPARISON_FIELDS = ("oac_beta_ub", "oac_delta", "rnd_coef", "bro_resets")
+
+# The minibatch size of an algorithm whose source does not fix its own (learners.TRAINER_DEFAULTS).
+DEFAULT_BATCH_SIZE = 256
+
 # BOXD's (n, k) per preset. "paper" is the paper's Table 2 (Appendix C), by task and base algorithm;
 # a task or base it does not list takes the default, n = k = 2 (the paper's Fig. 8 setting).
 PRESETS = ("default", "paper")
@@ -53,7 +59,7 @@ class TrainConfig:
     task: str = "cheetah-run"
     """DeepMind Control task, e.g. cheetah-run (the list is printed above)."""
     algo: str = "boxd-td3"
-    """Algorithm: a base learner or its BOXD version (the list is printed above)."""
+    """Algorithm: a base learner, its BOXD version, or a comparison algorithm (the list is printed above)."""
     seeds: str = "0-9"
     """Seeds to train together: a range '0-9', a list '0,3,7', or both '0-4,8'."""
     steps: int = 100_000
@@ -64,8 +70,8 @@ class TrainConfig:
     """Initial steps with uniform-random actions; learner updates start after them."""
     buffer_size: int = 1_000_000
     """Replay buffer capacity per seed (transitions)."""
-    batch_size: int = 256
-    """Minibatch size of each update, drawn uniformly with replacement from the filled buffer."""
+    batch_size: Optional[int] = None
+    """Minibatch size of each update, drawn uniformly with replacement from the filled buffer (default: the algorithm's)."""
     hidden_sizes: Optional[tuple[int, ...]] = None
     """Hidden layer widths of every actor and critic."""
     lr: Optional[float] = None
@@ -90,6 +96,16 @@ class TrainConfig:
     """REDQ: ensemble size N."""
     redq_subset: Optional[int] = None
     """REDQ: critics M drawn for the target minimum."""
+
+    # --- comparison algorithms ----------------------------------------------------------------
+    oac_beta_ub: Optional[float] = None
+    """OAC: optimism beta_UB of the upper bound Q_UB = mean + beta_UB * std of the two critics."""
+    oac_delta: Optional[float] = None
+    """OAC: the KL radius delta of the exploring action's shift."""
+    rnd_coef: Optional[float] = None
+    """DERL: weight of the normalised RND bonus in the explore learner's reward."""
+    bro_resets: Optional[bool] = None
+    """BRO, TOP, BRO-BOXD: re-initialise every network at BRO's scheduled env steps."""
 
     # --- BOXD ---------------------------------------------------------------------------------
     preset: str = "default"
@@ -195,11 +211,14 @@ class TrainConfig:
 
 def upgrade(data: dict[str, Any]) -> dict[str, Any]:
     """A config dict (or checkpoint identity) as this version writes it. Older versions wrote
-    boxd_fuse as a bool, had no schedule_steps (T was steps) or preset (n and k were given), and
-    recorded a gating field, which no longer exists."""
+    boxd_fuse as a bool, had no schedule_steps (T was steps), preset (n and k were given) or
+    comparison-algorithm settings, and recorded a gating field, which no longer exists."""
     values = {k: v for k, v in data.items() if k not in REMOVED_FIELDS}
     values.setdefault("schedule_steps", None)
     values.setdefault("preset", "default")
+    values.setdefault("batch_size", DEFAULT_BATCH_SIZE)  # older runs always ran SPEC's 256
+    for name in COMPARISON_FIELDS:  # older runs had none of the comparison algorithms' settings
+        values.setdefault(name, None)
     if isinstance(values.get("boxd_fuse"), bool):
         values["boxd_fuse"] = "on" if values["boxd_fuse"] else "off"
     return values

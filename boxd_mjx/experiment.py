@@ -9,7 +9,7 @@ a finished pair is skipped, an unfinished one resumes from its latest checkpoint
 reached a checkpoint starts over (its old directory is kept aside as `<name>.restarted-<time>`).
 `--concurrent N` runs N pairs at once as separate processes, which share the machine (on a GPU each
 gets an equal share of its memory). `OUT/manifest.json` records every pair's command, status, wall
-time and final IQM, with the versions and the device.
+time and final IQM (on the PointMazes also the final success rates), with the versions and the device.
 """
 from __future__ import annotations
 
@@ -163,6 +163,8 @@ def run_experiment(args: argparse.Namespace, extra: Sequence[str], log=print) ->
                     with open(os.path.join(args.out, name, "summary.json")) as f:
                         summary = json.load(f)
                     entry["final"] = summary.get("final")
+                    if "final_success" in summary:  # a goal task (the PointMazes): its success rates too
+                        entry["final_success"] = summary["final_success"]
                     entry["step"] = summary.get("step")
                 except (OSError, ValueError):
                     pass
@@ -191,7 +193,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m boxd_mjx.experiment", description=__doc__.split("\n\n")[0],
                                      epilog="Flags after -- are passed to every train.py run.")
     parser.add_argument("--tasks", nargs="+", required=True, help="tasks, e.g. cheetah-run hopper-hop")
-    parser.add_argument("--algos", nargs="+", required=True, help="algorithms, e.g. td3 boxd-td3")
+    parser.add_argument("--algos", nargs="+", required=True,
+                        help="algorithms, e.g. td3 boxd-td3 (any of train.py's --algo: python train.py --help)")
     parser.add_argument("--seeds", default="0-9", help="seeds of every run (default 0-9)")
     parser.add_argument("--steps", type=int, default=1_000_000, help="environment steps per seed (default 1,000,000)")
     parser.add_argument("--out", required=True, help="the experiment's directory")

@@ -6,7 +6,8 @@
                                   seeds, evaluate, export the policy, log, checkpoint
 
 A run directory holds config.json (the resolved config), eval.csv, train.csv, summary.json,
-curve.png, policy/ and checkpoints/ (`boxd_mjx.metrics`). A resume (`--resume DIR`) takes the
+curve.png, policy/ and checkpoints/ (`boxd_mjx.metrics`); a goal task's (the PointMazes') also
+record each seed's success rate. A resume (`--resume DIR`) takes the
 run's config for every setting left unset, refuses a conflicting one, verifies the newest
 checkpoint before compiling (falling back to an older one unless `resume_strict`) and replays the
 same chunk boundaries, so it ends bitwise equal to an uninterrupted run. SIGINT or SIGTERM stops
@@ -32,6 +33,7 @@ from boxd_mjx import build as build_lib
 from boxd_mjx import buffer as buffer_lib
 from boxd_mjx import checkpoint as checkpoint_lib
 from boxd_mjx import config as config_lib
+from boxd_mjx import evaluation
 from boxd_mjx import metrics as metrics_lib
 from boxd_mjx import policy as policy_lib
 from boxd_mjx import rundir as rundir_lib
@@ -129,7 +131,8 @@ def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: b
     report = buffer_lib.check_fits(layout.seeds_per_device, config.buffer_size, program.obs_size, program.action_size)
     log(report if layout.num_devices == 1 else f"per device: {report}")
 
-    logger = metrics_lib.RunLogger(run_dir, f"{config.task} / {config.algo} ({len(seeds)} seeds)")
+    logger = metrics_lib.RunLogger(run_dir, f"{config.task} / {config.algo} ({len(seeds)} seeds)",
+                                   success=program.with_success)
     checkpointer = checkpoint_lib.Checkpointer(run_dir, config.identity(), keep=config.keep_checkpoints,
                                                upgrade=config_lib.upgrade)
     previous = {"train_s": 0.0, "failed": {}}
@@ -233,13 +236,14 @@ def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: b
 
             # EVALUATE, export the policy, LOG
             tick = time.perf_counter()
-            returns = program.host_seeds(evaluate(state)).mean(axis=1)
+            scores = program.host_seeds(evaluate(state))
             pace.eval_s = time.perf_counter() - tick
-            last_iqm = logger.log_eval(step, seeds, returns)["iqm"]
+            success = None if scores.success is None else evaluation.success_rate(scores.success)
+            last_iqm = logger.log_eval(step, seeds, scores.returns.mean(axis=1), success)["iqm"]
             actors = program.host_seeds(policy_lib.actors_of(state.seeds.learner, program.learner.dual))
             policy_lib.export(run_dir, actors, task=config.task, algo=config.algo, seeds=seeds, step=step,
                               obs_size=program.obs_size, action_size=program.action_size,
-                              hidden_sizes=config.hidden_sizes)
+                              **policy_lib.actor_shape(program.learner.config))
             means = chunk_means(chunk_stats)
             means["failed_step"] = failed_step
             logger.log_train(step, seeds, means, {"charts/seed_steps_per_s": seed_steps_per_s})
@@ -292,6 +296,7 @@ def summary_of(config: TrainConfig, run_dir: str, program: TrainProgram, logger:
             "returns": {str(s): r for s, r in logger.eval_history.get(step, {}).items()},
         },
         "best_iqm": float(np.max(iqms)) if len(iqms) else None,
+        **(success_summary(logger, step) if logger.success else {}),
         "failed_seeds": failed, "nonfinite_policy": config.nonfinite, "timing": timing,
         "buffer_bytes": program.buffer_bytes(),
         "physics_backend": getattr(getattr(program.env, "unwrapped", program.env), "backend", "?"),
@@ -304,6 +309,21 @@ def summary_of(config: TrainConfig, run_dir: str, program: TrainProgram, logger:
 # ---------------------------------------------------------------------------------------------
 # The run directory
 # ---------------------------------------------------------------------------------------------
+
+
+def success_summary(logger: metrics_lib.RunLogger, step: int) -> dict:
+    """summary.json's success rates of a goal task: the final IQM, IQM-std and per-seed rates, and
+    the best IQM over the evaluations."""
+    steps_logged, iqms, iqm_stds = logger.curve(logger.success_history)
+    return {
+        "final_success": {
+            "step": int(steps_logged[-1]) if len(steps_logged) else None,
+            "iqm": float(iqms[-1]) if len(iqms) else None,
+            "iqm_std": float(iqm_stds[-1]) if len(iqm_stds) else None,
+            "rates": {str(s): r for s, r in logger.success_history.get(step, {}).items()},
+        },
+        "best_success_iqm": float(np.max(iqms)) if len(iqms) else None,
+    }
 
 
 def load_run_config(run_dir: str) -> TrainConfig:
@@ -321,7 +341,7 @@ def load_run_config(run_dir: str) -> TrainConfig:
 def inherit(config: TrainConfig, saved: TrainConfig) -> TrainConfig:
     """`config` with every setting it leaves to the run ("auto", a learner default) as the run had it."""
     unset = [name for name in config_lib.AUTO_FIELDS if getattr(config, name) == "auto"]
-    unset += [name for name in build_lib.LEARNER_SETTINGS if getattr(config, name) is None]
+    unset += [name for name in (*build_lib.LEARNER_SETTINGS, *build_lib.TRAINER_SETTINGS) if getattr(config, name) is None]
     return config.replace(**{name: getattr(saved, name) for name in unset})
 
 

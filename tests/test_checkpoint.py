@@ -102,7 +102,8 @@ def test_an_identity_written_by_an_older_version_is_upgraded_before_the_comparis
 
     state = toy()
     checkpoint.Checkpointer(str(tmp_path), {"boxd_fuse": False, "steps": 5}).save(10, state)  # before "auto"
-    now = {"boxd_fuse": "off", "steps": 5, "schedule_steps": None, "preset": "default"}  # as upgrade() writes it
+    now = config.upgrade({"boxd_fuse": "off", "steps": 5})  # as upgrade() writes it
+    assert now["schedule_steps"] is None and now["batch_size"] == 256 and now["oac_beta_ub"] is None
     with pytest.raises(checkpoint.CheckpointError, match="boxd_fuse: False \\(checkpoint\\) vs 'off' \\(now\\)"):
         checkpoint.Checkpointer(str(tmp_path), now, create=False).check(abstract(state))
     restored, step, _ = checkpoint.Checkpointer(str(tmp_path), now, create=False, upgrade=config.upgrade).restore(

@@ -19,7 +19,8 @@ def test_defaults_are_the_documented_run():
     assert (cfg.task, cfg.algo, cfg.seeds) == ("cheetah-run", "boxd-td3", "0-9")
     assert cfg.seed_list == tuple(range(10))
     assert (cfg.warmup, cfg.buffer_size, cfg.batch_size, cfg.eval_every, cfg.eval_episodes) == (
-        10_000, 1_000_000, 256, 10_000, 20)
+        10_000, 1_000_000, None, 10_000, 20)
+    assert build.resolve(cfg).batch_size == 256  # the algorithm's default
     assert (cfg.lr, cfg.hidden_sizes, cfg.boxd_n, cfg.dropout) == (None, None, None, None)  # left to the learner
     assert (cfg.preset, cfg.schedule, cfg.matmul_precision) == ("default", "step", "highest")
     assert (cfg.backend, cfg.boxd_fuse, cfg.overlap) == ("auto", "auto", False)
@@ -52,8 +53,10 @@ def test_help_lists_tasks_and_algorithms():
     import envs
     from boxd_mjx import learners
 
-    for name in envs.ALL_TASKS + learners.LEARNERS:
+    for name in envs.ALL_TASKS + learners.ALL_LEARNERS:
         assert name in text, name
+    for flag in ("--oac-beta-ub", "--oac-delta", "--rnd-coef", "--bro-resets"):
+        assert flag in text, flag
     for flag in ("--seeds", "--steps", "--resume", "--boxd-n", "--boxd-k", "--dropout", "--schedule", "--out"):
         assert flag in text
     assert "take the algorithm's own default: --hidden-sizes (256, 256); --lr 0.0003;" in text and "--gating" not in text
@@ -99,6 +102,10 @@ def test_help_lists_tasks_and_algorithms():
     (["--gating", "cond"], "--gating", "always gated by a select"),  # removed: says what replaced it
     (["--explore-target-reduction", "min"], "--explore-target-reduction", "one of max, mean"),
     (["--algo", "boxd-redq", "--boxd-fuse", "on"], "--algo", "fuse=True needs both BOXD learners to have the same shapes"),
+    (["--algo", "oac", "--oac-beta-ub", "-1"], "--oac-beta-ub", "a finite number >= 0 (the paper: 4.66"),
+    (["--algo", "oac", "--oac-delta", "0"], "--oac-delta", "a finite number > 0"),
+    (["--algo", "derl-sac", "--rnd-coef", "-0.5"], "--rnd-coef", "a finite number >= 0 (the paper tried 0.1, 1, 5)"),
+    (["--algo", "bro", "--batch-size", "2000000"], "--batch-size", "at most --buffer-size"),
     (["--solver", "exact"], "--solver", "fast"),
     (["--backend", "warp"], "--backend", "mjx, mujoco"),  # the env registry's names
     (["--devices", "0"], "--devices", "use a number from 1 to 1"),  # this CPU has one device
@@ -114,6 +121,29 @@ def test_bad_value_is_rejected_before_compiling(flags, field, words, monkeypatch
     assert code == 2
     assert f"error: {field} " in err and words in err, err
     assert not os.listdir(tmp_path), "a run directory was created for a bad config"
+
+
+@pytest.mark.parametrize("algo, batch", [("bro", 128), ("bro-boxd", 128), ("top", 256), ("oac", 256),
+                                         ("derl-td3", 256), ("derl-sac", 256)])
+def test_comparison_algorithms_resolve_with_their_trainer_defaults(algo, batch):
+    from boxd_mjx import learners
+
+    assert algo in learners.ALL_LEARNERS
+    cfg = build.resolve(train.parse_args(["--algo", algo]))
+    assert cfg.batch_size == batch  # what config.json records
+    assert build.resolve(train.parse_args(["--algo", algo, "--batch-size", "64"])).batch_size == 64
+    assert build.make_learner(cfg).dual == (algo.startswith("derl-") or algo == "bro-boxd")
+    if algo == "oac":
+        assert cfg.oac_beta_ub == 4.66 and build.resolve(train.parse_args(["--algo", "oac", "--oac-beta-ub", "3"])
+                                                         ).oac_beta_ub == 3.0
+    if algo.startswith("derl-"):
+        learner = build.make_learner(build.resolve(train.parse_args(["--algo", algo, "--rnd-coef", "5"])))
+        assert float(learner.config.rnd.hparams.coef) == 5.0
+    if algo.startswith("bro"):
+        assert cfg.bro_resets is True
+        off = build.make_learner(build.resolve(train.parse_args(["--algo", algo, "--bro-resets", "False"])))
+        assert off.observe is None
+    assert cfg.oac_beta_ub is None or algo == "oac"  # a setting of another algorithm stays unset
 
 
 def test_resume_of_a_missing_run_is_a_clear_error(capsys, tmp_path):

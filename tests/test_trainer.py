@@ -337,13 +337,16 @@ def test_a_run_records_what_auto_became_and_a_resume_keeps_it(tmp_path):
 
 
 def test_configs_written_before_the_redesign_still_load():
-    """Older config.json files: boxd_fuse as a bool, no schedule_steps or preset, a gating field."""
-    old = config_lib.TrainConfig().to_dict() | {"boxd_fuse": False, "gating": "cond"}
-    del old["preset"]
+    """Older config.json files: boxd_fuse as a bool, no schedule_steps, preset, batch-size default or
+    comparison settings, a gating field."""
+    old = config_lib.TrainConfig().to_dict() | {"boxd_fuse": False, "gating": "cond", "batch_size": 256}
+    for name in ("preset", *config_lib.COMPARISON_FIELDS):
+        del old[name]
     loaded = config_lib.TrainConfig.from_dict(old)
-    assert loaded.boxd_fuse == "off" and loaded.preset == "default"
+    assert loaded.boxd_fuse == "off" and loaded.preset == "default" and loaded.rnd_coef is None
     assert config_lib.upgrade({"boxd_fuse": True, "steps": 5, "gating": "select"}) == {
-        "boxd_fuse": "on", "steps": 5, "schedule_steps": None, "preset": "default"}
+        "boxd_fuse": "on", "steps": 5, "schedule_steps": None, "preset": "default", "batch_size": 256,
+        **{name: None for name in config_lib.COMPARISON_FIELDS}}
 
 
 def test_checkpoints_keep_the_last_few(tmp_path):
