@@ -12,7 +12,8 @@ actor), without critics, optimiser moments or the replay buffer:
 
 `load` and `act` run on the CPU and need neither a GPU nor anything of the run but these two files.
 The actor is rebuilt from `boxd_mjx.networks`, the very module the learner trained, so the action is
-the one the trainer's evaluation takes (TD3: tanh of the MLP; SAC/REDQ: tanh of the Gaussian's mean).
+the one the trainer's evaluation takes (TD3: tanh of the MLP; SAC/REDQ/OAC: tanh of the Gaussian's
+mean; BRO/TOP: tanh of the conservative actor's mean). DERL's and BOXD's policies are their base's.
 """
 from __future__ import annotations
 
@@ -28,8 +29,10 @@ META_FILE = "policy.json"
 PARAMS_FILE = "actors.msgpack"
 FORMAT = 1
 
-# The actor each base algorithm trains, by the name of its `boxd_mjx.networks` module.
-ACTOR_KINDS = {"td3": "DeterministicActor", "sac": "TanhGaussianActor", "redq": "TanhGaussianActor"}
+# The actor each base algorithm trains, by the name of its `boxd_mjx.networks` module (OAC trains
+# SAC's actor and only shifts its exploring action; TOP is BRO with plain MLPs).
+ACTOR_KINDS = {"td3": "DeterministicActor", "sac": "TanhGaussianActor", "redq": "TanhGaussianActor",
+               "oac": "TanhGaussianActor", "bro": "BroActor", "top": "BroActor"}
 
 
 class PolicyError(ValueError):
@@ -37,7 +40,19 @@ class PolicyError(ValueError):
 
 
 def base_algo(algo: str) -> str:
-    return algo.removeprefix("boxd-")
+    """The algorithm whose actor `algo` trains: BOXD's and DERL's base, BRO for bro-boxd."""
+    return algo.removeprefix("boxd-").removeprefix("derl-").removesuffix("-boxd")
+
+
+def actor_shape(learner_config: Any) -> dict:
+    """The task actor's shape settings of a learner config: its hidden sizes, and for BRO's actor
+    whether it is a residual BroNet (a dual learner's task config; OAC's SAC config)."""
+    config = getattr(learner_config, "task", learner_config)
+    config = getattr(config, "sac", config)
+    shape = {"hidden_sizes": tuple(config.actor_hidden_sizes)}
+    if hasattr(config, "residual"):
+        shape["residual"] = bool(config.residual)
+    return shape
 
 
 def actor_params(learner_state: Any, explore: bool = False) -> Any:
@@ -60,7 +75,7 @@ def actors_of(learner_states: Any, dual: bool) -> dict:
 
 
 def export(directory: str, actors: dict, *, task: str, algo: str, seeds: list[int], step: int,
-           obs_size: int, action_size: int, hidden_sizes: tuple[int, ...]) -> str:
+           obs_size: int, action_size: int, hidden_sizes: tuple[int, ...], residual: Optional[bool] = None) -> str:
     """Writes `directory/policy/` from `actors_of` the seeds' learner states (host arrays of the
     real seeds). Each file is written to a fresh temporary name and renamed into place, so a reader
     never sees half a policy. Returns the policy directory."""
@@ -75,6 +90,8 @@ def export(directory: str, actors: dict, *, task: str, algo: str, seeds: list[in
         "hidden_sizes": list(hidden_sizes), "obs_size": int(obs_size), "action_size": int(action_size),
         "seeds": [int(s) for s in seeds], "step": int(step), "actors": sorted(actors),
     }
+    if residual is not None:  # BRO's actor: a BroNet or (TOP) a plain MLP trunk
+        meta["residual"] = bool(residual)
     out = os.path.join(directory, POLICY_DIR)
     os.makedirs(out, exist_ok=True)
     metrics_lib.write_bytes(os.path.join(out, PARAMS_FILE), serialization.msgpack_serialize(actors))
@@ -100,8 +117,10 @@ class Policy:
 
         from boxd_mjx import networks
 
-        module = getattr(networks, self.meta["actor"])(action_size=self.action_size,
-                                                       hidden_sizes=tuple(self.meta["hidden_sizes"]))
+        shape = {"hidden_sizes": tuple(self.meta["hidden_sizes"])}
+        if "residual" in self.meta:
+            shape["residual"] = bool(self.meta["residual"])
+        module = getattr(networks, self.meta["actor"])(action_size=self.action_size, **shape)
 
         def action(params, obs):
             out = module.apply(params, obs)
