@@ -2,14 +2,17 @@
 
     RUN_DIR/
       config.json     the full TrainConfig (python train.py --resume RUN_DIR reruns from it)
-      eval.csv        step, seed, return            (one row per seed per evaluation)
+      eval.csv        step, seed, return            (one row per seed per evaluation; on goal tasks,
+                      the PointMazes, also success: the seed's share of successful episodes)
       train.csv       step, seed, the learner's metrics (losses, Q means, ...; means over the chunk's
                       updates), charts/explore_share (share of post-warm-up steps acted by the explore
                       policy), charts/episode_return (mean of episodes finished in the chunk),
                       charts/updates, failed_step (-1 while finite), charts/seed_steps_per_s
                                                     (one row per seed per chunk)
-      summary.json    final and best IQM, per-seed returns, failed seeds, timings, versions
-      curve.png       IQM +- IQM-std of the evaluation returns against env steps
+      summary.json    final and best IQM, per-seed returns (goal tasks: the same of the success
+                      rate), failed seeds, timings, versions
+      curve.png       IQM +- IQM-std of the evaluation returns against env steps (goal tasks: and
+                      of the success rate, in a second panel)
       tb/             TensorBoard event files of the same numbers (boxd_mjx.tensorboard)
       checkpoints/    orbax checkpoints (boxd_mjx.checkpoint)
 
@@ -38,6 +41,7 @@ TRAIN_FILE = "train.csv"
 SUMMARY_FILE = "summary.json"
 CURVE_FILE = "curve.png"
 EVAL_COLUMNS = ("step", "seed", "return")
+SUCCESS_COLUMN = "success"  # eval.csv's column of goal tasks only, so other runs' files read as before
 
 
 def write_bytes(path: str, data: bytes) -> None:
@@ -106,15 +110,21 @@ def _format(value) -> str:
 class RunLogger:
     """Appends to eval.csv / train.csv and redraws summary.json and curve.png after each eval."""
 
-    def __init__(self, run_dir: str, title: str, tensorboard: bool = False):
+    def __init__(self, run_dir: str, title: str, tensorboard: bool = False, success: bool = False):
         self.run_dir = run_dir
         self.title = title
+        self.success = success  # a goal task: eval.csv has a success column
+        self.eval_columns = EVAL_COLUMNS + ((SUCCESS_COLUMN,) if success else ())
         os.makedirs(run_dir, exist_ok=True)
         self.tb = tensorboard_lib.TensorBoardLog(run_dir) if tensorboard else None
-        # step -> per-seed returns, rebuilt from eval.csv so a resumed run redraws the whole curve.
+        # step -> per-seed returns (and success rates), rebuilt from eval.csv so a resumed run redraws
+        # the whole curve.
         self.eval_history: dict[int, dict[int, float]] = {}
+        self.success_history: dict[int, dict[int, float]] = {}
         for row in read_csv(self.path(EVAL_FILE)):
             self.eval_history.setdefault(int(row["step"]), {})[int(row["seed"])] = float(row["return"])
+            if success and row.get(SUCCESS_COLUMN) not in (None, ""):
+                self.success_history.setdefault(int(row["step"]), {})[int(row["seed"])] = float(row[SUCCESS_COLUMN])
 
     def path(self, name: str) -> str:
         return os.path.join(self.run_dir, name)
@@ -124,6 +134,7 @@ class RunLogger:
         for name in (EVAL_FILE, TRAIN_FILE):
             truncate_csv(self.path(name), max_step)
         self.eval_history = {s: r for s, r in self.eval_history.items() if s <= max_step}
+        self.success_history = {s: r for s, r in self.success_history.items() if s <= max_step}
         if self.tb is not None:
             self.tb.purge_after(max_step)
 
@@ -143,14 +154,23 @@ class RunLogger:
                 writer.writerow([_format(row[c]) for c in columns])
             f.flush()
 
-    def log_eval(self, step: int, seeds: Sequence[int], returns: Sequence[float]) -> dict[str, float]:
-        """Records each seed's mean return at `step`; returns the IQM and IQM-std over seeds."""
+    def log_eval(self, step: int, seeds: Sequence[int], returns: Sequence[float],
+                 success: Sequence[float] | None = None) -> dict[str, float]:
+        """Records each seed's mean return (and, on a goal task, success rate) at `step`; returns the
+        IQM and IQM-std over seeds (and success_iqm, success_iqm_std)."""
+        if (success is not None) != self.success:
+            raise ValueError(f"this run's eval.csv {'has' if self.success else 'has no'} a success column")
         returns = [float(r) for r in returns]
-        self._append(EVAL_FILE, EVAL_COLUMNS, (
-            {"step": step, "seed": seed, "return": ret} for seed, ret in zip(seeds, returns)
+        rates = [float(r) for r in success] if success is not None else [None] * len(returns)
+        self._append(EVAL_FILE, self.eval_columns, (
+            {"step": step, "seed": seed, "return": ret, SUCCESS_COLUMN: rate}
+            for seed, ret, rate in zip(seeds, returns, rates)
         ))
         self.eval_history[int(step)] = dict(zip(map(int, seeds), returns))
         aggregate = {"iqm": evaluation.iqm(returns), "iqm_std": evaluation.iqm_std(returns)}
+        if success is not None:
+            self.success_history[int(step)] = dict(zip(map(int, seeds), rates))
+            aggregate.update(success_iqm=evaluation.iqm(rates), success_iqm_std=evaluation.iqm_std(rates))
         if self.tb is not None:
             self.tb.eval(step, seeds, returns, aggregate["iqm"], aggregate["iqm_std"])
         return aggregate
@@ -168,10 +188,13 @@ class RunLogger:
         if self.tb is not None:
             self.tb.train(step, per_seed, shared)
 
-    def curve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Steps, IQM and IQM-std of the evaluations so far."""
-        steps = np.array(sorted(self.eval_history), dtype=np.int64)
-        scores = [list(self.eval_history[s].values()) for s in steps]
+    def curve(self, history: Mapping[int, Mapping[int, float]] | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Steps, IQM and IQM-std of the evaluations so far: of the returns, or of `history`
+        (`success_history` for the success rate)."""
+        history = self.eval_history if history is None else history
+        steps = np.array(sorted(history), dtype=np.int64)
+        scores = [list(history[s].values()) for s in steps]
         return (
             steps,
             np.array([evaluation.iqm(x) for x in scores]),
@@ -179,21 +202,26 @@ class RunLogger:
         )
 
     def plot(self) -> str:
-        """Redraws curve.png (IQM +- IQM-std against steps) atomically; returns its path."""
+        """Redraws curve.png (IQM +- IQM-std against steps; goal tasks: of the success rate beside
+        it) atomically; returns its path."""
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        steps, mean, spread = self.curve()
-        fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
-        ax.plot(steps, mean, marker="o" if len(steps) < 30 else None, label="IQM")
-        ax.fill_between(steps, mean - spread, mean + spread, alpha=0.25, label="IQM-std")
-        ax.set_xlabel("environment steps")
-        ax.set_ylabel("evaluation return")
-        ax.set_title(self.title)
-        ax.grid(alpha=0.3)
-        ax.legend(loc="lower right")
+        panels = [(self.eval_history, "evaluation return")]
+        if self.success:
+            panels.append((self.success_history, "success rate"))
+        fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), dpi=100, squeeze=False)
+        for ax, (history, label) in zip(axes[0], panels):
+            steps, mean, spread = self.curve(history)
+            ax.plot(steps, mean, marker="o" if len(steps) < 30 else None, label="IQM")
+            ax.fill_between(steps, mean - spread, mean + spread, alpha=0.25, label="IQM-std")
+            ax.set_xlabel("environment steps")
+            ax.set_ylabel(label)
+            ax.set_title(self.title)
+            ax.grid(alpha=0.3)
+            ax.legend(loc="lower right")
         fig.tight_layout()
         path = self.path(CURVE_FILE)
         image = io.BytesIO()

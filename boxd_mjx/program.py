@@ -5,7 +5,9 @@
     init_fn(seed_ints)        -> TrainState               seed i's part depends on seed_ints[i] alone
     chunk_fn(state, n)        -> TrainState, ChunkStats   n more steps of every seed (a fori_loop of
                                                           step.train_step; n is traced: one program)
-    evaluate_fn(state)        -> returns[seeds, episodes] deterministic task policy
+    evaluate_fn(state)        -> EpisodeScores            the deterministic task policy's returns
+                                                          [seeds, episodes], and success flags on
+                                                          goal tasks (None elsewhere)
 
 and the same jitted over the devices (`init`, `run_chunk`, which donates its state, `evaluate`):
 each device runs the pure function on its block of seeds under `shard_map` (`boxd_mjx.sharding`).
@@ -76,11 +78,12 @@ class TrainProgram:
     # Pure functions of a block of seeds (`jax.jit(chunk_fn, donate_argnums=0)` is the one-device program):
     init_fn: Callable[[jax.Array], TrainState]
     chunk_fn: Callable[[TrainState, jax.Array], tuple[TrainState, ChunkStats]]
-    evaluate_fn: Callable[[TrainState], jax.Array]
+    evaluate_fn: Callable[[TrainState], evaluation.EpisodeScores]
     # The same over all devices, jitted with the layout's shardings; run_chunk donates its state:
     init: Callable[[jax.Array], TrainState]
     run_chunk: Callable[[TrainState, jax.Array], tuple[TrainState, ChunkStats]]
-    evaluate: Callable[[TrainState], jax.Array]
+    evaluate: Callable[[TrainState], evaluation.EpisodeScores]
+    with_success: bool = False  # the evaluation scores episodes by success too (goal tasks: the PointMazes)
     compiler_options: Optional[dict] = None  # what every program above was compiled with
     _compiled: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
 
@@ -214,10 +217,12 @@ def make_train(parts: Parts | TrainConfig, compiler_options: Optional[dict] = No
                                       StepCarry(seeds=state.seeds, stats=stats, prefetch=first))
             return state.replace(seeds=carry.seeds, step=start + jnp.asarray(num_steps, jnp.int32)), carry.stats
 
-    evaluate_seeds = evaluation.make_evaluate(parts.eval_env, learner.act, config.eval_episodes, config.horizon)
+    evaluate_seeds = evaluation.make_evaluate_episodes(parts.eval_env, learner.act, config.eval_episodes,
+                                                       config.horizon)
+    with_success = "success" in jax.eval_shape(parts.eval_env.reset, jax.random.PRNGKey(0)).info
 
-    def evaluate_fn(state: TrainState) -> jax.Array:
-        """Returns [seeds, episodes]; episode keys depend only on (seed, step), not on training."""
+    def evaluate_fn(state: TrainState) -> evaluation.EpisodeScores:
+        """Returns and success flags [seeds, episodes]; episode keys depend only on (seed, step)."""
         with numerics(config.matmul_precision):
             eval_key = lambda s: jax.random.fold_in(jax.random.fold_in(seed_key(s), EVAL_STREAM), state.step)
             return evaluate_seeds(state.seeds.learner, jax.vmap(eval_key)(state.seeds.seed))
@@ -230,5 +235,5 @@ def make_train(parts: Parts | TrainConfig, compiler_options: Optional[dict] = No
         init=layout.compile_fn(init_fn, (SEEDS,), STATE_SPECS, **jit),
         run_chunk=layout.compile_fn(chunk_fn, (STATE_SPECS, REPLICATED), (STATE_SPECS, SEEDS), donate_argnums=0, **jit),
         evaluate=layout.compile_fn(evaluate_fn, (STATE_SPECS,), SEEDS, **jit),
-        compiler_options=jit["compiler_options"],
+        with_success=with_success, compiler_options=jit["compiler_options"],
     )
