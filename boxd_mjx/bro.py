@@ -110,7 +110,7 @@ class BROState:
     regularizer: nets.Trainable  # the same, for the KL weight
     bandit: Optional[bandit_lib.BanditState]  # TOP's; None for BRO
     step: jax.Array  # updates since the last (re)initialisation
-    init_key: jax.Array  # the key `init` was given: a scheduled reset restores exactly the initial networks
+    init_key: jax.Array  # the key `init` was given: a scheduled reset redraws the initial networks
     config: BROConfig
     obs_size: int = struct.field(pytree_node=False)
     action_size: int = struct.field(pytree_node=False)
@@ -351,8 +351,9 @@ def act(state: BROState, obs: jax.Array, key: jax.Array, deterministic: bool | j
 
 def reset(state: BROState) -> BROState:
     """Every network, target, optimiser moment, temperature, optimism and KL weight re-initialised
-    from the state's init key (so exactly as at the start), and the update counter zeroed; TOP's
-    bandit (an episode-level controller) is kept."""
+    from the state's init key (the same draws as at the start; under a `vmap` the orthogonal
+    init's QR may round differently in the last bits), and the update counter zeroed; TOP's bandit
+    (an episode-level controller) is kept."""
     fresh = init(state.init_key, state.obs_size, state.action_size, state.config)
     return fresh.replace(bandit=state.bandit)
 

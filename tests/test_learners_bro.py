@@ -221,6 +221,7 @@ def test_scheduled_reset_restores_the_initial_state_with_no_stale_optimiser_mome
     assert make_learner("sac").observe is None and make_learner("boxd-td3").observe is None
 
 
+@pytest.mark.slow  # the fast e2e run in tests/test_trainer_comparisons.py resets under the seeds' vmap
 def test_reset_under_vmap_over_seeds_with_one_shared_step():
     learner = make_learner("bro", **SMALL)
     keys = jax.random.split(jax.random.PRNGKey(0), 3)
@@ -315,6 +316,7 @@ def test_bro_boxd_is_boxds_combinator_over_bro_through_the_target_hook():
 # --- sweeps and learning --------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # a sweep of a leaf, as tested fast for OAC's beta_ub
 def test_jit_vmap_over_seeds_and_kl_target():
     learner = make_learner("bro", kl_target=[1e-9, 1e9], **SMALL)  # every KL is above / below
     batch = make_batch(jax.random.PRNGKey(1))
@@ -334,7 +336,8 @@ def test_jit_vmap_over_seeds_and_kl_target():
     assert np.all(optimism[0] < 1.0) and np.all(optimism[1] > 1.0)
 
 
-@pytest.mark.parametrize("name", ["bro", "bro-boxd"])
+# bro-boxd's probes compile two learners each (its combinator test stays fast).
+@pytest.mark.parametrize("name", ["bro", pytest.param("bro-boxd", marks=pytest.mark.slow)])
 @pytest.mark.parametrize("terminal_probe", [True, False], ids=["terminal", "discount"])
 def test_q_approaches_the_truth_on_probe_problems(name, terminal_probe):
     learner = make_learner(name, lr=1e-3, gamma=0.5, tau=0.05, init_temperature=1e-4, temperature_lr=0.0, **SMALL)

@@ -105,6 +105,7 @@ def test_reset_keeps_the_bandit():
     assert leaves_equal(reset.replace(bandit=state.bandit), state)
 
 
+@pytest.mark.slow  # the hook under vmap also runs in the fast e2e run of tests/test_trainer_comparisons.py
 def test_jit_vmap_over_seeds_and_bandit_lr_with_the_episode_hook():
     """Per seed: 6 episodes of 2 steps, each step an update, the hook every step (ended on the second)."""
     learner = make_learner("top", bandit_lr=[0.1, 1.0], **SMALL)
