@@ -3,11 +3,13 @@ trainer's compiled step, on the tiny PointEnv (trainer_fakes): their hooks act i
 (TOP's bandit learns from each finished episode, BRO's scheduled reset restores the initial
 networks), and the exported policy of each actor kind acts like the learner.
 
-The fast selection runs TOP, BRO and OAC; DERL-TD3 and BRO-BOXD, each another compile, run under
-`-m slow` (their learners are also checked on their own in tests/test_learners_{derl,bro}.py).
+The fast selection runs BRO (its reset, the BroActor export) and OAC; TOP, DERL-TD3 and BRO-BOXD,
+each another compile, run under `-m slow` (their learners are also checked on their own in
+tests/test_learners_{top,derl,bro}.py).
 """
 import json
 import os
+import types
 
 import jax
 import numpy as np
@@ -34,11 +36,18 @@ def small_learner(algo):
     return learner
 
 
+_PROGRAMS: dict = {}
+
+
 def train(tmp_path, algo, **overrides):
+    """A run of `algo`; runs of one algorithm share one program (they differ only in the step
+    budget, the evaluation period and the checkpoints, none of which is compiled)."""
     config = fakes.small_config(tmp_path, algo=algo, seeds="0-1", **overrides)
-    learner = small_learner(algo)
-    build = lambda c: program.make_train(fakes.make_parts(c, learner=learner), compiler_options=fakes.TEST_JIT_OPTIONS)
-    return trainer.run(config, build=build, log=lambda _: None)
+    if algo not in _PROGRAMS:
+        learner = small_learner(algo)
+        _PROGRAMS[algo] = program.make_train(fakes.make_parts(config, learner=learner),
+                                             compiler_options=fakes.TEST_JIT_OPTIONS)
+    return trainer.run(config, program=_PROGRAMS[algo], log=lambda _: None)
 
 
 def initial_learners(result):
@@ -63,6 +72,7 @@ def check_policy(result, algo, kind):
         np.testing.assert_allclose(loaded.act(obs, seed), expected, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_top_bandit_learns_from_each_episode_and_bro_actor_exports(tmp_path):
     # 120 steps of 25-step episodes: 4 finished episodes per seed, the bandit fed after each one.
     result = train(tmp_path, "top")
@@ -83,7 +93,13 @@ def test_bro_reset_inside_the_compiled_run_restores_the_initial_networks(tmp_pat
                    checkpoint_every=RESET_STEP - 1)
     final, initial = result.host_state().seeds.learner, initial_learners(result)
     assert [int(r["charts/updates"]) for r in csv_rows(result.run_dir, "train.csv")] == [RESET_STEP - 21] * 2
-    assert leaves_equal(final, initial)  # every network, target, moment and counter as at the start
+    # Every network, target, moment and counter as at the start: the critics and targets bitwise; the
+    # actors' orthogonal init (a QR) re-run under the seeds' vmap may differ in the last bits.
+    assert leaves_equal(final.critic, initial.critic) and leaves_equal(final.target_critic_params,
+                                                                       initial.target_critic_params)
+    np.testing.assert_array_equal(final.step, [0, 0])  # after 48 kept updates
+    for got, want in zip(jax.tree.leaves(final), jax.tree.leaves(initial)):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
     check_policy(result, "bro", "BroActor")
 
 
@@ -117,7 +133,11 @@ def test_bro_boxd_resets_both_learners_together(tmp_path):
     result = train(tmp_path, "bro-boxd", steps=RESET_STEP - 1, warmup=20, eval_every=RESET_STEP - 1,
                    checkpoint_every=RESET_STEP - 1)
     final, initial = result.host_state().seeds.learner, initial_learners(result)
-    assert leaves_equal(final.task, initial.task) and leaves_equal(final.explore, initial.explore)
+    for learner in ("task", "explore"):
+        got, want = getattr(final, learner), getattr(initial, learner)
+        assert leaves_equal(got.critic, want.critic) and int(np.max(got.step)) == 0
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
     check_policy(result, "bro-boxd", "BroActor")
 
 
@@ -130,5 +150,6 @@ def csv_rows(run_dir, name):
 
 def test_bro_reset_step_is_bros():
     """The hook after 0-based step t resets where BRO's env step t + 2 (1-based) is a reset step."""
-    state = small_learner("bro").init(jax.random.PRNGKey(0), 2, 2, small_learner("bro").config)
+    state = types.SimpleNamespace(config=small_learner("bro").config)  # reset_due reads the schedule only
     assert bool(bro.reset_due(state, RESET_STEP - 2)) and not bool(bro.reset_due(state, RESET_STEP - 1))
+    assert not bool(bro.reset_due(state, 0)) and not bool(bro.reset_due(state, RESET_STEP - 3))
