@@ -1,5 +1,8 @@
 """BOXD (paper §4, Algorithm 1): two learners of one base algorithm sharing a replay buffer.
 
+Bases: TD3, SAC, REDQ, and BRO (`bro-boxd`, paper App. E), whose scheduled resets (its `observe` hook) then
+apply to both learners; DERL (`derl.py`) reuses the dual `act` (`dual_act`) and metrics (`dual_metrics`).
+
 - The *task* learner is the base algorithm unchanged (its own critic count: 2 for TD3/SAC, 10 for
   REDQ; its own target and actor rules), with DroQ critics and one dropout mask per critic in the target.
 - The *explore* learner is the same base algorithm with `n` DroQ critics whose target is Eq. 7-8,
@@ -200,7 +203,27 @@ def make_boxd(
         update=update,
         act=act,
         dual=True,
+        observe=_dual_observe(base) if hasattr(base, "observe") and not fuse else None,
     )
+
+
+def dual_act(base: ModuleType) -> Callable:
+    """BOXD's unfused dual `act` over `base`: it reads only a state's `task` and `explore`, so any
+    two-learner state of that base (DERL's too) acts through it."""
+    return _dual_functions(base, False)[2]
+
+
+@functools.cache
+def _dual_observe(base: ModuleType) -> Callable:
+    """The base's `observe` hook (types.py) applied to both learners with the same outcome, each
+    with its own half of the outcome's key (BRO's resets then re-initialise both at once)."""
+
+    def observe(state: BoxdState, outcome: Any) -> BoxdState:
+        task_key, explore_key = jax.random.split(outcome.key)
+        return BoxdState(task=base.observe(state.task, outcome.replace(key=task_key)),
+                         explore=base.observe(state.explore, outcome.replace(key=explore_key)))
+
+    return observe
 
 
 def _fuse(task: Any, explore: Any) -> FusedBoxdState:
@@ -223,7 +246,8 @@ def _member(pair: Any, index: int) -> Any:
     return member.replace(config=config.replace(**changes))
 
 
-def _metrics(task_metrics: Metrics, explore_metrics: Metrics) -> dict[str, jax.Array]:
+def dual_metrics(task_metrics: Metrics, explore_metrics: Metrics) -> dict[str, jax.Array]:
+    """The task learner's metrics, the explore learner's under `explore/`, and the two compared."""
     metrics = dict(task_metrics)
     metrics.update({f"explore/{name}": value for name, value in explore_metrics.items()})
     metrics["boxd/task_q_mean"] = task_metrics["critic/q_mean"]
@@ -255,7 +279,7 @@ def _dual_functions(base: ModuleType, fuse: bool = False) -> tuple[Callable, Cal
         task_key, explore_key = jax.random.split(key)
         task, task_metrics = base.update(state.task, batch, task_key)
         explore, explore_metrics = base.update(state.explore, batch, explore_key)
-        return BoxdState(task=task, explore=explore), _metrics(task_metrics, explore_metrics)
+        return BoxdState(task=task, explore=explore), dual_metrics(task_metrics, explore_metrics)
 
     def fused_init(key: jax.Array, obs_size: int, action_size: int, config: BoxdConfig) -> FusedBoxdState:
         """`init`'s two states (same keys, same values), fused."""
@@ -266,7 +290,7 @@ def _dual_functions(base: ModuleType, fuse: bool = False) -> tuple[Callable, Cal
         """`update` as one base update vmapped over both learners, with the same keys."""
         run = jax.vmap(lambda s, k: base.update(s, batch, k), axis_name=LEARNER_AXIS)
         pair, metrics = run(state.pair, jax.random.split(key))
-        return FusedBoxdState(pair=pair), _metrics(*({n: v[i] for n, v in metrics.items()} for i in (0, 1)))
+        return FusedBoxdState(pair=pair), dual_metrics(*({n: v[i] for n, v in metrics.items()} for i in (0, 1)))
 
     def act(
         state: BoxdState,

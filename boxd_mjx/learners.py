@@ -1,7 +1,8 @@
 """The learner registry: `make_learner(name, **settings) -> Learner` for every algorithm name.
 
 Names: td3, sac, redq (baselines, plain-MLP critics) and boxd-td3, boxd-sac, boxd-redq (BOXD over that
-base, DroQ critics). Every setting is checked here, in Python, before anything is traced or compiled:
+base, DroQ critics); and the paper's comparison algorithms oac, derl-td3, derl-sac, top, bro, bro-boxd
+(`COMPARISONS`, settings in their block below). Every setting is checked here, in Python, before anything is traced or compiled:
 an unknown name, an unknown setting or a value out of range raises `ValueError` naming the setting, the
 value and what is allowed.
 
@@ -35,7 +36,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from boxd_mjx import boxd, networks as nets, redq, sac, td3
+from boxd_mjx import bandit, boxd, bro, derl, networks as nets, oac, redq, rnd, sac, td3
 from boxd_mjx.types import Learner
 
 LEARNERS = ("td3", "sac", "redq", "boxd-td3", "boxd-sac", "boxd-redq")
@@ -74,6 +75,116 @@ SWEEPABLE = frozenset({
 })
 
 
+# --- the paper's comparison algorithms (App. C, E), on the same contract ------------------------------
+#
+#     oac        SAC's training; acting shifted along grad Q_UB within a KL ball:
+#                beta_ub 4.66 (the ablation: 3, 6), delta 23.53; needs num_critics 2
+#     bro        BroNet quantile critics (critic_width 512, critic_blocks 2; actor_width 256, actor_blocks 1),
+#                num_quantiles 100, dual actor (kl_target 0.05, std_multiplier 0.75, init_optimism 1.0,
+#                init_regularizer 0.25, adjustment_lr 3e-5), pessimism 0.0, AdamW (weight_decay 1e-4),
+#                resets True (at bro.RESET_STEPS)
+#     bro-boxd   BOXD's combinator over bro: bro's settings and BOXD's n, k, dropout, explore_*_reduction
+#     top        bro with plain MLPs (hidden_sizes (256, 256)) and beta per episode from TOP's bandit over
+#                {-1, 0}: bandit_lr 0.1, bandit_decay 0.9, bandit_window 5
+#     derl-td3,  the base's settings; the explore learner's reward adds rnd_coef (1.0; the paper tried
+#     derl-sac   0.1, 1, 5) times the normalised RND bonus; rnd_lr (None: lr) trains RND's predictor
+#
+# TOP's bandit and BRO's resets run in the trainer's per-step hook, `Learner.observe` (types.py).
+
+COMPARISONS = ("oac", "derl-td3", "derl-sac", "top", "bro", "bro-boxd")
+ALL_LEARNERS = LEARNERS + COMPARISONS
+
+# Trainer settings an algorithm's source fixes differently from SPEC §2: BRO's default batch is 128
+# (the paper: "all default hyperparameters"); the paper runs TOP-like at 256 "instead of 128".
+TRAINER_DEFAULTS: dict[str, dict[str, Any]] = {"bro": {"batch_size": 128}, "bro-boxd": {"batch_size": 128},
+                                               "top": {"batch_size": 256}}
+
+_OAC = {"beta_ub": oac.BETA_UB, "delta": oac.DELTA}
+_DERL = {"rnd_coef": rnd.RNDHparams.coef, "rnd_lr": None}
+_BRO_HP = bro.BROHparams()
+_BRO_LEAVES = {key: getattr(_BRO_HP, key) for key in (
+    "adjustment_lr", "init_optimism", "init_regularizer", "kl_target", "std_multiplier", "weight_decay")}
+_BRO_SHARED = {**{k: v for k, v in _COMMON.items() if not k.endswith("hidden_sizes")},
+               "temperature_lr": None, "init_temperature": _BRO_HP.init_temperature,
+               "target_entropy_per_action_dim": _BRO_HP.target_entropy_per_action_dim,
+               "num_quantiles": bro.NUM_QUANTILES, "resets": True, **_BRO_LEAVES}
+_BRO = {**_BRO_SHARED, "critic_width": bro.CRITIC_WIDTH, "critic_blocks": bro.CRITIC_BLOCKS,
+        "actor_width": bro.ACTOR_WIDTH, "actor_blocks": bro.ACTOR_BLOCKS, "pessimism": _BRO_HP.pessimism}
+_TOP = {**_BRO_SHARED, **{k: _COMMON[k] for k in ("hidden_sizes", "actor_hidden_sizes", "critic_hidden_sizes")},
+        "bandit_lr": bandit.LR, "bandit_decay": bandit.DECAY, "bandit_window": bandit.WINDOW}
+_BOXD_OVER_BRO = {k: v for k, v in _BOXD.items() if k != "fuse"}
+
+DEFAULTS.update({
+    "oac": {**_COMMON, **_SAC, **_OAC},
+    "derl-td3": {**_COMMON, **_TD3, **_DERL},
+    "derl-sac": {**_COMMON, **_SAC, **_DERL},
+    "top": _TOP,
+    "bro": _BRO,
+    "bro-boxd": {**_BRO, **_BOXD_OVER_BRO},
+})
+SWEEPABLE = SWEEPABLE | {"beta_ub", "delta", "rnd_coef", "rnd_lr", "pessimism", "bandit_lr", "bandit_decay", *_BRO_LEAVES}
+
+
+def _make_comparison(name: str, values: dict[str, Any]) -> Learner:
+    if name == "oac":
+        config = oac.default_config(_base_config("sac", sac, values))
+        config = config.replace(hparams=oac.OACHparams(beta_ub=values["beta_ub"], delta=values["delta"]))
+        return Learner(name=name, config=config, init=oac.init, update=oac.update, act=oac.act)
+    if name.startswith("derl-"):
+        base_name = name.removeprefix("derl-")
+        rnd_hparams = rnd.RNDHparams(lr=values["lr"] if values["rnd_lr"] is None else values["rnd_lr"],
+                                     coef=values["rnd_coef"])
+        learner = derl.make_derl(_BASES[base_name], _base_config(base_name, _BASES[base_name], values),
+                                 rnd.RNDConfig(hparams=rnd_hparams))
+        return learner._replace(name=name)
+    if name in ("bro", "top"):
+        config = _bro_config(name, values)
+        return Learner(name=name, config=config, init=bro.init, update=bro.update, act=bro.act,
+                       observe=bro.observe if bro.needs_observe(config) else None)
+    if name == "bro-boxd":
+        learner = boxd.make_boxd(
+            bro, values["n"], values["k"], values["dropout"], values["explore_actor_reduction"],
+            base_config=_bro_config(name, values), explore_target_reduction=values["explore_target_reduction"],
+        )
+        return learner._replace(name=name, observe=learner.observe if values["resets"] else None)
+    raise AssertionError(name)  # _check_name admits only registered names
+
+
+def _bro_config(name: str, values: dict[str, Any]) -> bro.BROConfig:
+    lr = values["lr"]
+    inherit = lambda key, fallback: fallback if values.get(key) is None else values[key]
+    if name == "top":
+        hidden = tuple(values["hidden_sizes"])
+        config = bro.top_config().replace(
+            actor_hidden_sizes=tuple(inherit("actor_hidden_sizes", hidden)),
+            critic_hidden_sizes=tuple(inherit("critic_hidden_sizes", hidden)),
+            bandit_window=int(values["bandit_window"]),
+        )
+    else:
+        config = bro.default_config().replace(
+            actor_hidden_sizes=bro.bronet_sizes(int(values["actor_width"]), int(values["actor_blocks"])),
+            critic_hidden_sizes=bro.bronet_sizes(int(values["critic_width"]), int(values["critic_blocks"])),
+        )
+    config = config.replace(num_quantiles=int(values["num_quantiles"]), num_critics=int(values["num_critics"]),
+                            reset_steps=bro.RESET_STEPS if values["resets"] else ())
+    leaves = {key: values[key] for key in (*_BRO_LEAVES, "gamma", "tau", "init_temperature",
+                                           "target_entropy_per_action_dim", "pessimism", "bandit_lr", "bandit_decay")
+              if key in values}
+    return config.replace(hparams=config.hparams.replace(
+        actor_lr=inherit("actor_lr", lr), critic_lr=inherit("critic_lr", lr),
+        temperature_lr=inherit("temperature_lr", lr), **leaves))
+
+
+def _validate_comparison(name: str, values: dict[str, Any]) -> None:
+    if name == "oac" and values["num_critics"] != 2:
+        _fail(name, "num_critics", values["num_critics"], "2 (Q_UB is built from two critics)")
+    for key in ("critic_width", "critic_blocks", "actor_width", "actor_blocks", "num_quantiles", "bandit_window"):
+        if key in values:
+            _check_int(name, key, values[key], 1)
+    if "resets" in values and not isinstance(values["resets"], (bool, np.bool_)):
+        _fail(name, "resets", values["resets"], "True or False")
+
+
 def default_settings(name: str) -> dict[str, Any]:
     """A copy of `name`'s default settings."""
     _check_name(name)
@@ -93,6 +204,9 @@ def make_learner(name: str, **settings: Any) -> Learner:
     # Swept values become arrays now, so a list is one leaf and not a pytree of leaves.
     values = {k: np.asarray(v, np.float32) if k in SWEEPABLE and np.ndim(v) == 1 else v for k, v in values.items()}
 
+    if name in COMPARISONS:
+        learner = _make_comparison(name, values)
+        return learner._replace(config=_broadcast_leaves(learner.config, sweep_length)) if sweep_length else learner
     base_name = name.removeprefix("boxd-")
     base = _BASES[base_name]
     config = _base_config(base_name, base, values)
@@ -159,8 +273,8 @@ class SettingError(ValueError):
 
 
 def _check_name(name: str) -> None:
-    if name not in LEARNERS:
-        raise ValueError(f"unknown learner {name!r}; choose one of {', '.join(LEARNERS)}")
+    if name not in ALL_LEARNERS:
+        raise ValueError(f"unknown learner {name!r}; choose one of {', '.join(ALL_LEARNERS)}")
 
 
 def _fail(name: str, key: str, value: Any, expected: str) -> None:
@@ -182,6 +296,11 @@ def _check_sizes(name: str, key: str, value: Any) -> None:
         _fail(name, key, value, "a non-empty sequence of positive integers, e.g. (256, 256)")
 
 
+# BRO's Adjustment holds its value in (e^-10, e^7.5).
+_ADJUSTMENT_RANGE = (math.exp(bro.LOG_ADJUSTMENT_MIN), math.exp(bro.LOG_ADJUSTMENT_MAX), True, True,
+                     f"a number in (e^{bro.LOG_ADJUSTMENT_MIN:g}, e^{bro.LOG_ADJUSTMENT_MAX:g}) = "
+                     f"({math.exp(bro.LOG_ADJUSTMENT_MIN):.3g}, {math.exp(bro.LOG_ADJUSTMENT_MAX):.4g})")
+
 _RANGES = {
     # key: (low, high, low_open, high_open, text)
     "lr": (0.0, math.inf, False, True, "a finite number >= 0"),
@@ -196,6 +315,20 @@ _RANGES = {
     "init_temperature": (0.0, math.inf, True, True, "a finite number > 0"),
     "target_entropy_per_action_dim": (-math.inf, math.inf, True, True, "a finite number"),
     "dropout": (0.0, 1.0, False, True, "a number in [0, 1)"),
+    # the comparison algorithms'
+    "beta_ub": (0.0, math.inf, False, True, "a finite number >= 0 (the paper: 4.66; its ablation 3 and 6)"),
+    "delta": (0.0, math.inf, True, True, "a finite number > 0 (the paper: 23.53)"),
+    "adjustment_lr": (0.0, math.inf, False, True, "a finite number >= 0"),
+    "init_optimism": _ADJUSTMENT_RANGE,
+    "init_regularizer": _ADJUSTMENT_RANGE,
+    "pessimism": (-math.inf, math.inf, True, True, "a finite number"),
+    "kl_target": (0.0, math.inf, True, True, "a finite number > 0"),
+    "std_multiplier": (0.0, math.inf, True, True, "a finite number > 0"),
+    "weight_decay": (0.0, math.inf, False, True, "a finite number >= 0"),
+    "bandit_lr": (0.0, math.inf, False, True, "a finite number >= 0"),
+    "bandit_decay": (0.0, 1.0, False, False, "a number in [0, 1]"),
+    "rnd_coef": (0.0, math.inf, False, True, "a finite number >= 0 (the paper tried 0.1, 1, 5)"),
+    "rnd_lr": (0.0, math.inf, False, True, "a finite number >= 0"),
 }
 
 
@@ -214,9 +347,10 @@ def _as_values(name: str, key: str, value: Any) -> np.ndarray:
 
 def _validate(name: str, values: dict[str, Any]) -> int:
     """Check every setting; return the sweep length (0 if nothing is swept)."""
-    _check_sizes(name, "hidden_sizes", values["hidden_sizes"])
+    if "hidden_sizes" in values:
+        _check_sizes(name, "hidden_sizes", values["hidden_sizes"])
     for key in ("actor_hidden_sizes", "critic_hidden_sizes"):
-        if values[key] is not None:
+        if values.get(key) is not None:
             _check_sizes(name, key, values[key])
     _check_int(name, "num_critics", values["num_critics"], 1)
     if "policy_delay" in values:
@@ -226,7 +360,7 @@ def _validate(name: str, values: dict[str, Any]) -> int:
     if "n" in values:
         _check_int(name, "n", values["n"], 1)
         _check_int(name, "k", values["k"], 1)
-        if not isinstance(values["fuse"], (bool, np.bool_)):
+        if "fuse" in values and not isinstance(values["fuse"], (bool, np.bool_)):
             _fail(name, "fuse", values["fuse"], "True or False")
         if values["explore_actor_reduction"] not in boxd.EXPLORE_ACTOR_REDUCTIONS:
             _fail(name, "explore_actor_reduction", values["explore_actor_reduction"],
@@ -234,6 +368,9 @@ def _validate(name: str, values: dict[str, Any]) -> int:
         if values["explore_target_reduction"] not in boxd.EXPLORE_TARGET_REDUCTIONS:
             _fail(name, "explore_target_reduction", values["explore_target_reduction"],
                   f"one of {', '.join(boxd.EXPLORE_TARGET_REDUCTIONS)}")
+
+    if name in COMPARISONS:
+        _validate_comparison(name, values)
 
     lengths = {}
     for key, (low, high, low_open, high_open, text) in _RANGES.items():

@@ -31,7 +31,8 @@ import jax
 import jax.numpy as jnp
 
 from boxd_mjx import buffer as buffer_lib
-from boxd_mjx.state import (NONFINITE_ENV, NONFINITE_LOSS, NONFINITE_PARAMS, ChunkStats, Prefetch, SeedState,
+from boxd_mjx.state import (NONFINITE_ENV, NONFINITE_LOSS, NONFINITE_PARAMS, OBSERVE_FOLD, ChunkStats, Prefetch,
+                            SeedState,
                             StepCarry, StepOutcome)
 from boxd_mjx.types import Learner
 from envs import wrappers as env_wrappers
@@ -152,15 +153,19 @@ def freeze(seeds: SeedState, new_learner: Any, reason: jax.Array, learning: jax.
 
 
 def observe(learner: Learner, seeds: SeedState, learner_state: Any, transition: buffer_lib.Transition,
-            done: jax.Array, episode_return: jax.Array, step: jax.Array, learning: jax.Array) -> Any:
+            done: jax.Array, episode_return: jax.Array, step: jax.Array, learning: jax.Array,
+            update_key: jax.Array) -> Any:
     """The learner's per-step hook (`types.Learner.observe`) for the seeds still healthy; the
-    learner state unchanged if it has none."""
+    learner state unchanged if it has none. `step` and `learning` stay unbatched under the vmap,
+    so a learner's `lax.cond` on the step is a real branch. The hook's key is a fold_in of the
+    step's update key, so learners without the hook draw exactly the keys they always did."""
     if learner.observe is None:
         return learner_state
-    shared = lambda x: jnp.broadcast_to(x, done.shape)
+    key = jax.vmap(lambda k: jax.random.fold_in(k, OBSERVE_FOLD))(update_key)
     outcome = StepOutcome(transition=transition, episode_done=done > 0, episode_return=episode_return,
-                          step=shared(step), learning=shared(learning))
-    observed = jax.vmap(learner.observe)(learner_state, outcome)
+                          step=step, learning=learning, key=key)
+    axes = StepOutcome(transition=0, episode_done=0, episode_return=0, step=None, learning=None, key=0)
+    observed = jax.vmap(learner.observe, in_axes=(0, axes))(learner_state, outcome)
     return buffer_lib.select_rows(seeds.failed_step < 0, observed, learner_state)
 
 
@@ -200,7 +205,8 @@ def train_step(parts: Any, step: jax.Array, warmup: jax.Array, total_steps: jax.
     new_learner, kept, seeds = freeze(seeds, new_learner, reason, learning, step)
     done = env_state.done.astype(jnp.float32)
     episode_return = seeds.episode_return + env_state.reward
-    new_learner = observe(learner, seeds, new_learner, transition, done, episode_return, step, learning)
+    new_learner = observe(learner, seeds, new_learner, transition, done, episode_return, step, learning,
+                          keys.update)
     stats = tally(carry.stats, metrics, kept, learning, explore, done, episode_return)
 
     seeds = seeds.replace(learner=new_learner, env=env_state, buffer=buffer, key=keys.next,

@@ -3,7 +3,8 @@
     tensorboard --logdir runs          # every run under runs/, one line each
 
 Train tags (`losses/...`, `charts/...`) hold the mean over seeds of each chunk's row; evaluation
-writes `eval/iqm`, `eval/iqm_std` and one `eval/return/seed_S` per seed. A resumed run purges the
+writes `eval/iqm`, `eval/iqm_std` and one `eval/return/seed_S` per seed (and `eval/success_iqm` on
+goal tasks). A resumed run purges the
 events after its checkpoint's step (TensorBoard's purge_step), as train.csv drops those rows.
 `read_scalars` reads the files back without TensorBoard installed.
 """
@@ -53,10 +54,13 @@ class TensorBoardLog:
             writer.add_scalar(tag, float(value), step)
         writer.flush()
 
-    def eval(self, step: int, seeds: Sequence[int], returns: Sequence[float], iqm: float, iqm_std: float) -> None:
+    def eval(self, step: int, seeds: Sequence[int], returns: Sequence[float], iqm: float, iqm_std: float,
+             success_iqm: float | None = None) -> None:
         writer = self._open()
         writer.add_scalar("eval/iqm", float(iqm), step)
         writer.add_scalar("eval/iqm_std", float(iqm_std), step)
+        if success_iqm is not None:  # goal tasks: the IQM over seeds of the success rate
+            writer.add_scalar("eval/success_iqm", float(success_iqm), step)
         for seed, ret in zip(seeds, returns):
             writer.add_scalar(f"eval/return/seed_{int(seed)}", float(ret), step)
         writer.flush()
