@@ -220,8 +220,12 @@ def test_per_learner_hooks_pick_each_learners_reduction_by_the_learner_axis():
 
 
 @pytest.mark.parametrize("name, settings", [
-    ("boxd-td3", {}), ("boxd-sac", {}), ("boxd-td3", {"explore_actor_reduction": "max"}),
-    ("boxd-td3", {"explore_target_reduction": "mean"}),
+    ("boxd-td3", {}), ("boxd-sac", {}),
+    # Slow: the other reductions compile both paths again. In CI the fused path runs with the default
+    # reductions above; the per-learner pick of a reduction (test_per_learner_hooks_...), the mean
+    # target's values (test above) and the settings' mapping (test_learners_registry) are checked.
+    pytest.param("boxd-td3", {"explore_actor_reduction": "max"}, marks=pytest.mark.slow),
+    pytest.param("boxd-td3", {"explore_target_reduction": "mean"}, marks=pytest.mark.slow),
 ])
 def test_fused_update_and_act_equal_unfused(name, settings):
     """One vmapped base update for both learners on their stacked state: with dropout 0 every leaf of

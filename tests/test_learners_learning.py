@@ -61,7 +61,12 @@ def critic_errors(state, terminal_probe, key):
     return jnp.mean(jnp.abs(q - truth[None]), axis=1)
 
 
-@pytest.mark.parametrize("name", LEARNERS)
+@pytest.mark.parametrize("name", [
+    # Slow: boxd-redq is the BOXD combinator (learning here over td3 and sac) over redq (learning
+    # here alone); its own update compiles, at 10 critics a learner, the largest program of the file.
+    pytest.param(name, marks=pytest.mark.slow) if name == "boxd-redq" else name
+    for name in LEARNERS
+])
 @pytest.mark.parametrize("terminal_probe", [True, False], ids=["terminal", "discount"])
 def test_q_approaches_the_truth_on_probe_problems(name, terminal_probe):
     extra = {} if "td3" in name else {"init_temperature": 1e-4, "temperature_lr": 0.0}
