@@ -55,10 +55,18 @@ def test_annealed_is_ucb_at_w_one_and_sarsa_at_w_zero_and_terminals_have_no_futu
         toy.update("optimistic", q, theta, 0, 0, 3, 0.5)
 
 
-def test_ucb_estimates_the_far_reward_faster_than_sarsa():
+@pytest.fixture(scope="module")
+def short_experiment(tmp_path_factory):
+    """The CLI's 20 runs of 20k steps (one compiled program per rule, shared by the two tests below)."""
+    out = tmp_path_factory.mktemp("toy")
+    result = toy.main(["--steps", "20000", "--record-every", "2000", "--runs", "20", "--seed", "0", "--out", str(out)])
+    return result, out
+
+
+def test_ucb_estimates_the_far_reward_faster_than_sarsa(short_experiment):
     """The paper's Figure 2: over 20 runs on the same seeds, the UCB rule's estimate of Q(s0, a1) is
     above SARSA's from the start and its policy prefers a1 sooner; both head for Q* (8.1 and 1)."""
-    result = toy.experiment(steps=20_000, record_every=2_000, runs=20, seed=0)
+    result, _ = short_experiment
     q = {rule: np.asarray(result["rules"][rule]["q_s0"]["mean"]) for rule in toy.RULES}
     pi = {rule: np.asarray(result["rules"][rule]["pi_s0_a1"]["mean"]) for rule in toy.RULES}
     assert np.all(q["ucb"][:, 1] > q["sarsa"][:, 1]) and np.all(q["annealed"][:, 1] > q["sarsa"][:, 1])
@@ -69,13 +77,14 @@ def test_ucb_estimates_the_far_reward_faster_than_sarsa():
         toy.make_run("sarsa", 1_000, 300)
 
 
-def test_cli_writes_json_and_figure(tmp_path):
-    toy.main(["--steps", "2000", "--record-every", "500", "--runs", "3", "--out", str(tmp_path)])
-    assert (tmp_path / "toy.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+def test_cli_writes_json_and_figure(short_experiment):
+    returned, out = short_experiment
+    assert (out / "toy.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     import json
 
-    result = json.loads((tmp_path / "toy.json").read_text())
-    assert result["steps"] == [500, 1000, 1500, 2000] and set(result["rules"]) == set(toy.RULES)
+    result = json.loads((out / "toy.json").read_text())
+    assert result["steps"] == list(range(2000, 20001, 2000)) and set(result["rules"]) == set(toy.RULES)
+    assert result["runs"] == 20 and result == json.loads(json.dumps(returned))
 
 
 def test_the_expected_fixed_point_is_not_greedy_and_is_not_q_star():
