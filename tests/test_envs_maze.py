@@ -140,7 +140,7 @@ class _Episodic(pointmaze.Large):
 
 def test_episodic_variant_terminates_at_the_goal_host():
     """gymnasium-robotics' continuing_task=False: reaching the goal terminates (done, no truncation)."""
-    env = _Episodic(backend="mujoco")
+    env = _Episodic(physics=envs.BACKENDS["mujoco"])
     step = jax.jit(wrappers.TimeLimit(env, env.episode_length).step)
     errors = parity.gymnasium_rollout_parity(env, "pointmaze-large", [2], 120, step, seek_goal=True,
                                              gym_kwargs={"continuing_task": False})
@@ -153,7 +153,7 @@ class _ResetTarget(pointmaze.Large):
 
 
 def test_reset_target_redraws_a_reached_goal_host():
-    env = _ResetTarget(backend="mujoco")
+    env = _ResetTarget(physics=envs.BACKENDS["mujoco"])
     step = jax.jit(env.step)
     state = jax.jit(env.reset)(jax.random.PRNGKey(0))
     goal = state.info["goal"]
