@@ -219,8 +219,8 @@ def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: b
             chunk_stats, last, end, queued, dispatched_to = None, tick, step + length, collections.deque(), step
             paused = 0.0  # seconds spent on mid-chunk checkpoints
             while dispatched_to < end or queued:
-                pause = stop.requested or (bool(queued) and checkpoint_due())  # drain to a step to save at
-                while dispatched_to < end and len(queued) < 2 and not pause:
+                # A stop request, or a checkpoint due by the clock, lets the queue drain to a step to save at.
+                while dispatched_to < end and len(queued) < 2 and not (stop.requested or (queued and checkpoint_due())):
                     piece = piece_length(pace, dispatched_to, end, config.progress_every)
                     state, stats = run_chunk(state, program.steps_array(piece))
                     queued.append((piece, stats))
