@@ -103,6 +103,7 @@ def test_bro_reset_inside_the_compiled_run_restores_the_initial_networks(tmp_pat
     check_policy(result, "bro", "BroActor")
 
 
+@pytest.mark.slow  # the reset itself is checked fast above; this checks the updates after it
 def test_bro_runs_on_after_its_reset(tmp_path):
     result = train(tmp_path, "bro", steps=RESET_STEP + 5, warmup=20, eval_every=RESET_STEP + 5,
                    checkpoint_every=RESET_STEP + 5)
