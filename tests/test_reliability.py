@@ -237,10 +237,11 @@ def test_a_stop_signal_checkpoints_mid_chunk_and_the_resume_is_bitwise_equal(tmp
 
     config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40, progress_every=10)
     program = _SignalOnPiece(fakes.shared_program(config), n=5, signum=getattr(signal, signum))
+    before = signal.getsignal(signal.SIGINT)
     with pytest.raises(trainer.Interrupted) as stopped:
         trainer.run(config, program=program, log=lambda _: None)
     assert stopped.value.exit_code == 128 + getattr(signal, signum) and stopped.value.step == 50  # 5 pieces of 10
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+    assert signal.getsignal(signal.SIGINT) is before  # handlers restored (SIG_IGN where a shell started us in the background)
     run_dir = str(tmp_path / "run")
     assert checkpoint.Checkpointer(run_dir, {}, create=False).steps() == [40, 50]
     summary = json.load(open(os.path.join(run_dir, "summary.json")))
