@@ -6,8 +6,6 @@ import os
 import shutil
 import sys
 
-import jax
-import numpy as np
 import pytest
 
 import trainer_fakes as fakes
@@ -18,15 +16,7 @@ sys.path.insert(0, ROOT)
 import train  # noqa: E402
 
 
-def tree_equal(a, b) -> bool:
-    la, ta = jax.tree_util.tree_flatten(jax.device_get(a))
-    lb, tb = jax.tree_util.tree_flatten(jax.device_get(b))
-    return ta == tb and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
-
-
-def _run(config, logs=None, **kwargs):
-    return trainer.run(config, build=fakes.shared_program, log=(logs.append if logs is not None else lambda _: None),
-                       **kwargs)
+from test_reliability import _run, tree_equal  # noqa: E402 - the same fake-program runner
 
 
 @pytest.fixture(scope="module")
