@@ -46,9 +46,9 @@ import jax.numpy as jnp
 from flax import struct
 
 from boxd_mjx import networks as nets
+from boxd_mjx.names import EXPLORE_ACTOR_REDUCTIONS, EXPLORE_TARGET_REDUCTIONS
 from boxd_mjx.types import Batch, Learner, Metrics
 
-EXPLORE_ACTOR_REDUCTIONS = ("base", "mean", "max")
 _ACTOR_REDUCTION = {"mean": nets.actor_mean, "max": nets.actor_max}
 LEARNER_AXIS = "boxd_learner"  # the vmap axis of a fused update: index 0 the task learner, 1 explore
 
@@ -66,7 +66,6 @@ def target_mean_of_means(q_next: jax.Array, key: jax.Array) -> jax.Array:
     return jnp.mean(q_next, axis=(0, 1))
 
 
-EXPLORE_TARGET_REDUCTIONS = ("max", "mean")
 _TARGET_REDUCTION = {"max": target_max_of_means, "mean": target_mean_of_means}
 
 

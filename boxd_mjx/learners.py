@@ -37,9 +37,9 @@ import jax
 import numpy as np
 
 from boxd_mjx import bandit, boxd, bro, derl, networks as nets, oac, redq, rnd, sac, td3
+from boxd_mjx.names import ALL_LEARNERS, COMPARISONS, LEARNERS
 from boxd_mjx.types import Learner
 
-LEARNERS = ("td3", "sac", "redq", "boxd-td3", "boxd-sac", "boxd-redq")
 _BASES = {"td3": td3, "sac": sac, "redq": redq}
 
 _COMMON = {
@@ -90,9 +90,6 @@ SWEEPABLE = frozenset({
 #     derl-sac   0.1, 1, 5) times the normalised RND bonus; rnd_lr (None: lr) trains RND's predictor
 #
 # TOP's bandit and BRO's resets run in the trainer's per-step hook, `Learner.observe` (types.py).
-
-COMPARISONS = ("oac", "derl-td3", "derl-sac", "top", "bro", "bro-boxd")
-ALL_LEARNERS = LEARNERS + COMPARISONS
 
 # Trainer settings an algorithm's source fixes differently from SPEC §2: BRO's default batch is 128
 # (the paper: "all default hyperparameters"); the paper runs TOP-like at 256 "instead of 128".

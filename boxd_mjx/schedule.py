@@ -26,8 +26,9 @@ import scipy.integrate
 import scipy.stats
 from flax import struct
 
+from boxd_mjx.names import SCHEDULES
+
 STEP, LINEAR, FIXED = 0, 1, 2
-SCHEDULES = ("step", "linear", "fixed:x")
 
 
 @struct.dataclass

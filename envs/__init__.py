@@ -5,56 +5,60 @@
     env = envs.wrappers.wrap(env)                # 1000-step limit + fresh auto-reset
     state = envs.from_dm_control(env, physics)   # parity hook against dm_control
 
+`import envs` is cheap: the task, backend and solver names (`envs.names`) import nothing, and
+everything else, MuJoCo, JAX and the registry's registration of every task with Brax, loads on
+first use of a name below (or with `import envs.registry`).
 See envs/README.md for model edits, solver settings and measured parity.
 """
 
 import contextlib as _contextlib
+import importlib as _importlib
+import importlib.util as _importlib_util
 import io as _io
+import sys as _sys
 
-# mujoco-mjx prints "Failed to import warp" when its optional Warp backend is absent (we run MJX's
-# JAX backend): imported here first, so that line stays out of every command's output.
-with _contextlib.redirect_stdout(_io.StringIO()):
-    import mujoco.mjx  # noqa: F401
+from envs.names import ALL_TASKS, HARD_TASKS, SPARSE_TASKS, TASKS, TEST_TASKS
 
-from envs import base, rewards, wrappers
-from envs.base import DEFAULT_SOLVER, SOLVER_SETTINGS, DMCEnv, SolverSetting
-from envs.registry import (
-    ALL_TASKS,
-    AUTO_MUJOCO_MAX_BATCH,
-    BACKENDS,
-    HARD_TASKS,
-    SPARSE_TASKS,
-    TASKS,
-    TEST_TASKS,
-    auto_backend,
-    available_tasks,
-    dm_control_tasks,
-    from_dm_control,
-    from_gymnasium,
-    make,
-    task_class,
-)
 
-__all__ = [
-    "ALL_TASKS",
-    "AUTO_MUJOCO_MAX_BATCH",
-    "BACKENDS",
-    "DEFAULT_SOLVER",
-    "DMCEnv",
-    "HARD_TASKS",
-    "SOLVER_SETTINGS",
-    "SPARSE_TASKS",
-    "SolverSetting",
-    "TASKS",
-    "TEST_TASKS",
-    "auto_backend",
-    "available_tasks",
-    "base",
-    "dm_control_tasks",
-    "from_dm_control",
-    "from_gymnasium",
-    "make",
-    "rewards",
-    "task_class",
-    "wrappers",
-]
+class _QuietMjx:
+    """Before the first envs module other than `envs.names` loads, imports mujoco.mjx with its
+    stdout swallowed: mujoco-mjx prints "Failed to import warp" when its optional Warp backend is
+    absent (we run MJX's JAX backend), and that line stays out of every command's output."""
+
+    @classmethod
+    def find_spec(cls, fullname, path=None, target=None):
+        if fullname.startswith("envs.") and fullname != "envs.names" and cls in _sys.meta_path:
+            _sys.meta_path.remove(cls)
+            with _contextlib.redirect_stdout(_io.StringIO()):
+                import mujoco.mjx  # noqa: F401
+        return None  # the usual finders load the module itself
+
+
+if "mujoco.mjx" not in _sys.modules:
+    _sys.meta_path.insert(0, _QuietMjx)
+
+# name -> the module that defines it, imported on first use.
+_EXPORTS = {
+    "DEFAULT_SOLVER": "envs.base",
+    "SOLVER_SETTINGS": "envs.base",
+    "DMCEnv": "envs.base",
+    "SolverSetting": "envs.base",
+    **{name: "envs.registry" for name in (
+        "AUTO_MUJOCO_MAX_BATCH", "BACKENDS", "auto_backend", "available_tasks", "dm_control_tasks",
+        "from_dm_control", "from_gymnasium", "make", "task_class")},
+}
+
+__all__ = sorted([*_EXPORTS, "ALL_TASKS", "HARD_TASKS", "SPARSE_TASKS", "TASKS", "TEST_TASKS", "base", "names",
+                  "rewards", "wrappers"])
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(_importlib.import_module(_EXPORTS[name]), name)
+    if not name.startswith("_") and _importlib_util.find_spec(f"envs.{name}") is not None:
+        return _importlib.import_module(f"envs.{name}")  # a submodule: envs.wrappers, envs.parity, ...
+    raise AttributeError(f"module 'envs' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -41,6 +41,8 @@ from mujoco import mjx
 from mujoco.mjx._src import constraint as mjx_constraint
 from mujoco.mjx._src import math as mjx_math
 
+from envs.names import SOLVER_NAMES
+
 # dm_control's Environment checks that the control timestep is an integer multiple of the physics
 # timestep with this tolerance (dm_control.rl.control.compute_n_steps).
 _SUBSTEP_TOLERANCE = 1e-8
@@ -89,6 +91,8 @@ SOLVER_SETTINGS: Mapping[str, SolverSetting] = {
         description="8 solver / 16 line-search iterations (one-step error: envs/README.md).",
     ),
 }
+if set(SOLVER_SETTINGS) != set(SOLVER_NAMES):
+    raise ImportError("envs.base.SOLVER_SETTINGS must hold exactly the settings named in envs.names")
 
 # The fastest setting whose one-step dynamics stay within the stated tolerance (envs/README.md).
 DEFAULT_SOLVER = "fast"

@@ -1,7 +1,8 @@
-"""Task names, `make(name, **config)`, and registration with Brax's env registry.
+"""The task classes, `make(name, **config)`, and registration with Brax's env registry.
 
-Adding a domain is one file plus one line here: write `envs/<domain>.py` with one `DMCEnv`
-subclass per task, and map each `domain-task` name to `"<domain>:<ClassName>"` in `_TASK_CLASSES`.
+Adding a domain is one file plus two lines: write `envs/<domain>.py` with one `DMCEnv` subclass
+per task, name each `domain-task` in `envs/names.py`, and map it to `"<domain>:<ClassName>"` in
+`_TASK_CLASSES`.
 The paper's tasks are listed already; a name whose domain file does not exist yet is reported by
 `make` as "not ported yet", and `available_tasks()` leaves it out (so the parameterised tests pick
 new domains up automatically).
@@ -17,36 +18,10 @@ from typing import Any
 import brax.envs
 
 from envs import base, host
+from envs.names import ALL_TASKS, BACKEND_NAMES, HARD_TASKS, SPARSE_TASKS, TASKS, TEST_TASKS
 
-# The physics backends by name: MJX on the device, or MuJoCo C on host threads (envs/host.py).
+# The physics backends by name (the names' one list is envs.names.BACKEND_NAMES).
 BACKENDS: dict[str, type] = {"mjx": base.MjxPhysics, "mujoco": host.MujocoPhysics}
-
-# The paper's 11 DeepMind Control tasks (Section 5), in the paper's order.
-TASKS: tuple[str, ...] = (
-    "cheetah-run",
-    "finger-turn_hard",
-    "fish-swim",
-    "hopper-hop",
-    "hopper-stand",
-    "humanoid-run",
-    "humanoid-stand",
-    "humanoid-walk",
-    "quadruped-run",
-    "quadruped-walk",
-    "walker-run",
-)
-
-# Two cheap tasks that learn fast, for our own end-to-end learning tests.
-TEST_TASKS: tuple[str, ...] = ("cartpole-balance", "point_mass-easy")
-
-# The paper's hard tasks (Figure 5): DeepMind Control's dog, our largest model.
-HARD_TASKS: tuple[str, ...] = ("dog-run", "dog-stand", "dog-trot", "dog-walk")
-
-# Sparse-reward goal-reaching tasks of gymnasium-robotics, scored by success rate. The paper names
-# PointMaze-Large; the medium maze is our reading of its second sparse task (envs/README.md).
-SPARSE_TASKS: tuple[str, ...] = ("pointmaze-large", "pointmaze-medium")
-
-ALL_TASKS: tuple[str, ...] = TASKS + HARD_TASKS + SPARSE_TASKS + TEST_TASKS
 
 # name -> "module:Class" inside the envs package. One line per task.
 _TASK_CLASSES: dict[str, str] = {
@@ -70,6 +45,9 @@ _TASK_CLASSES: dict[str, str] = {
     "quadruped-walk": "quadruped:Walk",
     "walker-run": "walker:Run",
 }
+
+if tuple(BACKENDS) != BACKEND_NAMES or set(_TASK_CLASSES) != set(ALL_TASKS):
+    raise ImportError("envs.registry's tables must name exactly the backends and tasks of envs.names")
 
 # Config accepted by every task: key -> (default, description for errors and docs).
 CONFIG_KEYS: dict[str, tuple[Any, str]] = {

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from brax.training.agents.ppo import train as ppo
 
-import envs  # noqa: F401  (registers the tasks with Brax)
+import envs.registry  # noqa: F401  (registers the tasks with Brax)
 
 NUM_TIMESTEPS = 320  # env steps: 4 PPO iterations of 4 envs x 2 minibatches x 10 unroll steps
 
