@@ -2,11 +2,12 @@
 """Train an algorithm on a DeepMind Control task for many seeds at once, in one compiled program.
 
     python train.py                                  # boxd-td3 on cheetah-run, seeds 0-9
-    python train.py --task hopper-hop --algo boxd-sac --seeds 0-9 --steps 3000000   # the paper
+    python train.py --task hopper-hop --algo boxd-sac --steps 3000000 --preset paper   # the paper's run
     python train.py --resume runs/cheetah-run_boxd-td3_20261214-101500              # continue a run
     python train.py --seeds 0-39 --devices 4         # seeds split over 4 GPUs (default: all of them)
     python train.py --config run.json --seeds 0-4    # settings from a file (JSON or YAML), flags override
-    python train.py --help                           # every setting, the tasks and the algorithms
+    python train.py --algo sac --print-config        # the settings a run would use, and exit
+    python train.py --help                           # every setting by section, with its valid values
 
 All the work is in `boxd_mjx.trainer.run`; this file only turns the command line into a
 `boxd_mjx.config.TrainConfig` (with tyro) and reports where the outputs went.
@@ -15,46 +16,91 @@ or --nonfinite stop), 130 / 143 stopped by SIGINT / SIGTERM with a checkpoint.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
-from typing import Optional, Sequence
+from typing import Any, Literal, Optional, Sequence, Union, get_args, get_origin
 
-PAPER_COMMAND = "python train.py --task TASK --algo ALGO --seeds 0-9 --steps 3000000"
+PAPER_COMMAND = "python train.py --task TASK --algo ALGO --seeds 0-9 --steps 3000000 --preset paper"
+
+DESCRIPTION = (
+    "Train one algorithm on one task for many seeds at once, in one compiled program.\n\n"
+    f"The paper's protocol: {PAPER_COMMAND} (10,000 random steps, evaluation every 10,000 steps with 20 "
+    "episodes, IQM over seeds). A run writes OUT/NAME/: config.json, eval.csv, train.csv, summary.json, "
+    "curve.png, tb/, checkpoints/ and policy/."
+)
+
+# Metavars clearer than the type's own (--schedule's lists the schedules' names).
+METAVARS = {"seeds": "SEEDS", "hidden_sizes": "INT [INT ...]", "out": "DIR", "name": "NAME", "resume": "RUN_DIR"}
 
 
-def _description() -> str:
-    import envs
-    from boxd_mjx import build, learners
-    from boxd_mjx.config import TrainConfig
+def _field_help(cls: type) -> dict[str, str]:
+    """Each field's help: the string under it in the class body (what tyro itself reads)."""
+    import ast
+    import inspect
+    import textwrap
 
-    ported = envs.available_tasks()
-    tasks = ", ".join(t if t in ported else f"{t} (not ported yet)" for t in envs.ALL_TASKS)
-    defaults = {}  # a learner setting left out takes the algorithm's own default
-    for algo in learners.ALL_LEARNERS:
-        for field, setting in build.LEARNER_SETTINGS.items():
-            value = learners.default_settings(algo).get(setting)
-            if value is not None and build.applies(field, algo) and field not in ("boxd_n", "boxd_k"):
-                defaults.setdefault(field, {}).setdefault(value, []).append(algo)
-    # A value shared by every algorithm that has the setting is listed bare.
-    listed = "; ".join(f"--{field.replace('_', '-')} " + ", ".join(
-        str(value) if len(values) == 1 else f"{value} ({' '.join(by)})" for value, by in values.items())
-        for field, values in defaults.items())
-    batch = {algo: build.trainer_default(algo, "batch_size") for algo in learners.ALL_LEARNERS}
-    listed += "; --batch-size " + ", ".join(
-        f"{size}" + ("" if size == build.TRAINER_SETTINGS["batch_size"] else
-                     f" ({' '.join(a for a, s in batch.items() if s == size)})") for size in sorted(set(batch.values()),
-                                                                                     reverse=True))
-    return (
-        f"{TrainConfig.__doc__}\n\n"
-        f"Tasks: {tasks}.\n"
-        f"Algorithms: {', '.join(learners.ALL_LEARNERS)}.\n"
-        f"Learner settings left unset (None) take the algorithm's own default: {listed}.\n"
-        f"The paper's protocol: {PAPER_COMMAND} (10,000 random steps, eval every 10,000 steps, "
-        "20 episodes, IQM over seeds). Outputs go to --out/<task>_<algo>_<time>/: config.json, "
-        "eval.csv, train.csv, summary.json, curve.png, tb/, checkpoints/, policy/. "
-        "--config FILE.json|yaml takes settings from a file (any run's config.json is one); flags override it."
-    )
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    return {node.target.id: " ".join(after.value.value.split()) for node, after in zip(body, body[1:])
+            if isinstance(node, ast.AnnAssign) and isinstance(after, ast.Expr)
+            and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)}
+
+
+def _metavar(hint: Any) -> str:
+    """The metavar of an Optional field's value type. None, its default, is left out of it (the
+    parser still accepts it)."""
+    if get_origin(hint) is Literal:
+        return "{" + ",".join(str(v) for v in get_args(hint)) + "}"
+    return {bool: "{True,False}", int: "INT", float: "FLOAT", str: "STR"}.get(hint, "VALUE")
+
+
+def _command(default):
+    """The command line's dataclass for `default` (a TrainConfig): one nested section per
+    `config.GROUPS` entry, whose flags keep their flat names (--task, not --run.task), and the
+    --config and --print-config flags. Each flag's default is `default`'s value."""
+    import typing
+
+    import tyro
+
+    from boxd_mjx.config import GROUPS, TrainConfig
+    from boxd_mjx.names import SCHEDULES
+
+    metavars = {**METAVARS, "schedule": "{" + ",".join(SCHEDULES) + "}"}
+    hints = typing.get_type_hints(TrainConfig)
+    helps = _field_help(TrainConfig)
+    grouped = [name for _, names in GROUPS.values() for name in names]
+    if sorted(grouped) != sorted(hints):  # a new field must be given a section of --help
+        raise RuntimeError(f"config.GROUPS must hold every TrainConfig field once: {sorted(set(hints) ^ set(grouped))}")
+    sections = []
+    for title, (about, names) in GROUPS.items():
+        fields = []
+        for name in names:
+            text, _, meaning = helps[name].partition(" (default: ")
+            value, hint = getattr(default, name), hints[name]
+            options = {"help": text}
+            if value is None and meaning:  # say what None means, once
+                options["help_behavior_hint"] = f"(default: {meaning}"
+            if name in metavars:
+                options["metavar"] = metavars[name]
+            elif get_origin(hint) is Union and type(None) in get_args(hint):
+                options["metavar"] = _metavar(next(a for a in get_args(hint) if a is not type(None)))
+            fields.append((name, typing.Annotated[hint, tyro.conf.arg(**options)], dataclasses.field(default=value)))
+        section = dataclasses.make_dataclass(title.title().replace(" ", ""), fields, frozen=True)
+        sections.append((title.replace(" ", "_"), typing.Annotated[section, tyro.conf.OmitArgPrefixes,
+                                                                  tyro.conf.arg(name=title, help=about)],
+                         dataclasses.field(default=section())))
+    extra = [
+        ("config", typing.Annotated[Optional[str], tyro.conf.arg(
+            metavar="FILE", help_behavior_hint="",
+            help="Take settings from this JSON or YAML file (any run's config.json is one); flags beside it "
+                 "override it.")], dataclasses.field(default=None)),
+        ("print_config", typing.Annotated[bool, tyro.conf.FlagCreatePairsOff, tyro.conf.arg(
+            help_behavior_hint="",
+            help="Print the settings this command resolves to, every default filled in, and exit.")],
+         dataclasses.field(default=False)),
+    ]
+    return dataclasses.make_dataclass("TrainCommand", extra + sections, frozen=True)
 
 
 def _flag_value(argv: Sequence[str], flag: str) -> Optional[str]:
@@ -65,18 +111,6 @@ def _flag_value(argv: Sequence[str], flag: str) -> Optional[str]:
         if arg.startswith(flag + "="):
             return arg.split("=", 1)[1]
     return None
-
-
-def _without_flag(argv: Sequence[str], flag: str) -> list[str]:
-    out, skip = [], False
-    for arg in argv:
-        if skip:
-            skip = False
-        elif arg == flag:
-            skip = True
-        elif not arg.startswith(flag + "="):
-            out.append(arg)
-    return out
 
 
 def load_config_file(path: str):
@@ -110,14 +144,13 @@ def parse_args(argv: Optional[Sequence[str]] = None):
     defaults (except --devices), so only flags that differ from it are reported as a mismatch."""
     import tyro
 
-    from boxd_mjx.config import TrainConfig
+    from boxd_mjx.config import CHOICES, TrainConfig, check_choice
 
     argv = list(sys.argv[1:] if argv is None else argv)
     default = TrainConfig()
     config_file = _flag_value(argv, "--config")
     if config_file is not None:  # the file's values become the defaults; flags still override them
         default = load_config_file(config_file)
-        argv = _without_flag(argv, "--config")
     resume = _flag_value(argv, "--resume")
     if resume is not None:
         config_path = os.path.join(resume, "config.json")
@@ -126,8 +159,18 @@ def parse_args(argv: Optional[Sequence[str]] = None):
                 # The device count is the new machine's business: a run written on 4 GPUs resumes on all
                 # the GPUs present unless --devices says otherwise.
                 default = TrainConfig.from_dict(json.load(f)).replace(resume=resume, devices=None)
-    description = _description() if any(a in ("-h", "--help") for a in argv) else TrainConfig.__doc__
-    return tyro.cli(TrainConfig, args=argv, default=default, description=description)
+    for field in CHOICES:  # a file's bad name is named here, unless a flag replaces it
+        if getattr(default, field) not in CHOICES[field]:
+            if _flag_value(argv, "--" + field.replace("_", "-")) is None:
+                check_choice(field, getattr(default, field))
+            default = default.replace(**{field: getattr(TrainConfig(), field)})
+    command = tyro.cli(_command(default), args=argv, description=DESCRIPTION)
+    values = {}
+    for field in dataclasses.fields(command):  # the sections' values, flat again (--config is read above)
+        section = getattr(command, field.name)
+        if dataclasses.is_dataclass(section):
+            values.update({f.name: getattr(section, f.name) for f in dataclasses.fields(section)})
+    return TrainConfig(**values)
 
 
 COMPILE_CACHE_DIR = os.path.expanduser("~/.cache/boxd-mjx/jax")
@@ -152,7 +195,7 @@ def every_seed_frozen(summary: dict) -> bool:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     # Training renders nothing: without this, dm_control tries GLFW and warns that no display exists.
     os.environ.setdefault("MUJOCO_GL", "disabled")
-    from boxd_mjx import checkpoint, config, rundir, trainer
+    from boxd_mjx import config  # plain data: --help and a bad flag load nothing heavy
 
     argv = list(sys.argv[1:] if argv is None else argv)
     removed = config.removed_flag(argv)
@@ -161,9 +204,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 2
     try:
         cfg = parse_args(argv)
+        if "--print-config" in argv:
+            from boxd_mjx import build
+
+            print(json.dumps(build.resolve(cfg).to_dict(), indent=2, sort_keys=True))
+            return 0
     except config.ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    from boxd_mjx import checkpoint, rundir, trainer
+
     if cfg.compile_cache:
         enable_compile_cache()
     try:

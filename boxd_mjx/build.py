@@ -22,8 +22,8 @@ import jax
 
 import envs
 from boxd_mjx import learners, schedule as schedule_lib, sharding
-from boxd_mjx.config import (DEFAULT_BATCH_SIZE, DEFAULT_BOXD_NK, FUSES, MATMUL_PRECISIONS, NONFINITE_POLICIES,
-                             PAPER_BOXD_NK, PRESETS, ConfigError, TrainConfig)
+from boxd_mjx.config import (DEFAULT_BATCH_SIZE, DEFAULT_BOXD_NK, PAPER_BOXD_NK, ConfigError, TrainConfig,
+                             check_choices)
 from boxd_mjx.types import Learner
 
 MAX_INT32 = 2**31 - 1  # buffer slots and step counts are int32
@@ -172,10 +172,6 @@ def check(config: TrainConfig) -> TrainConfig:
     def fail(field: str, problem: str) -> None:
         raise ConfigError(f"--{field.replace('_', '-')} {getattr(config, field)!r}: {problem}")
 
-    def choice(field: str, valid) -> None:
-        if getattr(config, field) not in valid:
-            fail(field, "not one of: " + ", ".join(valid))
-
     def integer(field: str, minimum: int, maximum: int = MAX_INT32, optional: bool = False) -> None:
         value = getattr(config, field)
         if value is None and optional:
@@ -187,10 +183,9 @@ def check(config: TrainConfig) -> TrainConfig:
         if value > maximum:
             fail(field, f"must be at most {maximum:,}")
 
-    choice("task", envs.ALL_TASKS)
+    check_choices(config)  # task, algo, solver, backend, ...: the registries' names
     if config.task not in envs.available_tasks():
         fail("task", "is not ported to MJX yet; available now: " + ", ".join(envs.available_tasks()))
-    choice("algo", learners.ALL_LEARNERS)
     config.seed_list  # noqa: B018 - parses (and caches) the seeds, raising ConfigError
     integer("steps", 1)
     integer("warmup", 0)
@@ -202,7 +197,6 @@ def check(config: TrainConfig) -> TrainConfig:
         fail("batch_size", f"must be at most --buffer-size ({config.buffer_size:,}): a batch is drawn from the buffer")
     if config.hidden_sizes is not None and not isinstance(config.hidden_sizes, tuple):
         fail("hidden_sizes", "must be a tuple of positive integers, e.g. 256 256")
-    choice("preset", PRESETS)
     try:
         if not isinstance(config.schedule, str):
             raise ValueError("must be a string")
@@ -211,7 +205,6 @@ def check(config: TrainConfig) -> TrainConfig:
         raise ConfigError(f"--schedule {config.schedule!r}: not a schedule ({error}); valid: "
                           f"{', '.join(schedule_lib.SCHEDULES)} (x in [0, 1]; fixed:0 always explores)") from None
     integer("schedule_steps", 1, optional=True)
-    choice("boxd_fuse", FUSES)
     for field in ("eval_every", "eval_episodes", "episode_length", "checkpoint_every", "keep_checkpoints",
                   "progress_every"):
         integer(field, 1)
@@ -228,10 +221,6 @@ def check(config: TrainConfig) -> TrainConfig:
     for field in ("overlap", "progress", "resume_strict", "compile_cache", "tensorboard"):
         if not isinstance(getattr(config, field), bool):
             fail(field, "must be True or False")
-    choice("matmul_precision", MATMUL_PRECISIONS)
-    choice("nonfinite", NONFINITE_POLICIES)
-    choice("solver", tuple(envs.SOLVER_SETTINGS))
-    choice("backend", ("auto", *envs.BACKENDS))
     if config.devices is not None:  # asks the backend for its device count (compiles nothing)
         try:
             sharding.check_device_count(config.devices)

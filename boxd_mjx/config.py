@@ -1,9 +1,13 @@
 """`TrainConfig`: every setting of a training run, with one line of help each (train.py's --help).
 
-The config is plain data: it imports nothing from this project, starts no JAX backend, and checks
-nothing but its own spelling. What the values mean, their valid ranges and the defaults left to the
-learner (`None`) are decided in one place, `boxd_mjx.build`. A run writes the resolved config (no
-`auto`, no `None` the learner fills) to its config.json, so a resume computes exactly the same.
+The config is plain data: it imports nothing from this project but the name lists (`envs.names`,
+`boxd_mjx.names`, which import nothing), starts no JAX backend, and checks nothing but its own
+spelling. What the values mean, their valid ranges and the defaults left to the learner (`None`)
+are decided in one place, `boxd_mjx.build`. A run writes the resolved config (no `auto`, no `None`
+the learner fills) to its config.json, so a resume computes exactly the same.
+
+A field's help is the string under it. Where a field defaults to None, the help ends with
+"(default: ...)", saying what None means; `GROUPS` sorts the fields into --help's sections.
 """
 from __future__ import annotations
 
@@ -11,7 +15,11 @@ import dataclasses
 import functools
 import json
 import re
+import typing
 from typing import Any, Literal, Optional, get_args
+
+from boxd_mjx.names import ALL_LEARNERS, EXPLORE_ACTOR_REDUCTIONS, EXPLORE_TARGET_REDUCTIONS
+from envs.names import ALL_TASKS, BACKEND_NAMES, SOLVER_NAMES
 
 # Fields whose "auto" is resolved when a run starts, from the platform and the seed count.
 AUTO_FIELDS = ("backend", "boxd_fuse")
@@ -33,15 +41,21 @@ COMPARISON_FIELDS = ("oac_beta_ub", "oac_delta", "rnd_coef", "bro_resets")
 # The minibatch size of an algorithm whose source does not fix its own (learners.TRAINER_DEFAULTS).
 DEFAULT_BATCH_SIZE = 256
 
-# BOXD's (n, k) per preset. "paper" is the paper's Table 2 (Appendix C), by task and base algorithm;
-# a task or base it does not list takes the default, n = k = 2 (the paper's Fig. 8 setting).
-# The choices of the trainer's own settings (`--help` lists them; build.check enforces them).
+# The settings with a fixed set of values: --help lists them, the parser refuses others, and
+# `CHOICES` (below) is what build.check enforces. The names come from the registries' name lists.
+Task = Literal[ALL_TASKS]
+Algo = Literal[ALL_LEARNERS]
 Preset = Literal["default", "paper"]
 Fuse = Literal["auto", "on", "off"]
+ActorReduction = Literal[EXPLORE_ACTOR_REDUCTIONS]
+TargetReduction = Literal[EXPLORE_TARGET_REDUCTIONS]
 MatmulPrecision = Literal["default", "high", "highest"]
 NonFinitePolicy = Literal["freeze", "stop"]
-PRESETS, FUSES = get_args(Preset), get_args(Fuse)
-MATMUL_PRECISIONS, NONFINITE_POLICIES = get_args(MatmulPrecision), get_args(NonFinitePolicy)
+Solver = Literal[SOLVER_NAMES]
+Backend = Literal[("auto", *BACKEND_NAMES)]
+
+# BOXD's (n, k) per preset. "paper" is the paper's Table 2 (Appendix C), by task and base algorithm;
+# a task or base it does not list takes the default, n = k = 2 (the paper's Fig. 8 setting).
 DEFAULT_BOXD_NK = (2, 2)
 PAPER_BOXD_NK = {
     ("hopper-hop", "td3"): (10, 2), ("hopper-hop", "sac"): (10, 2),
@@ -61,125 +75,125 @@ class ConfigError(ValueError):
 class TrainConfig:
     """Train one algorithm on one task for many seeds at once, in one compiled program."""
 
-    # --- what to run --------------------------------------------------------------------------
-    task: str = "cheetah-run"
-    """DeepMind Control task, e.g. cheetah-run (the list is printed above)."""
-    algo: str = "boxd-td3"
-    """Algorithm: a base learner, its BOXD version, or a comparison algorithm (the list is printed above)."""
+    # --- task and run -------------------------------------------------------------------------
+    task: Task = "cheetah-run"
+    """Task to train on."""
+    algo: Algo = "boxd-td3"
+    """Algorithm: a baseline, BOXD over one (boxd-*), or one of the paper's comparison algorithms."""
     seeds: str = "0-9"
     """Seeds to train together: a range '0-9', a list '0,3,7', or both '0-4,8'."""
     steps: int = 100_000
     """Environment steps per seed (the paper: 3,000,000)."""
+    episode_length: int = 1000
+    """Control steps per episode, the time limit (DeepMind Control: 1000)."""
 
-    # --- shared hyperparameters (None: the algorithm's own default, listed above) -------------
+    # --- algorithm: shared hyperparameters ----------------------------------------------------
     warmup: int = 10_000
-    """Initial steps with uniform-random actions; learner updates start after them."""
+    """Initial steps with uniform-random actions; updates start after them."""
     buffer_size: int = 1_000_000
-    """Replay buffer capacity per seed (transitions)."""
+    """Replay buffer capacity per seed, in transitions."""
     batch_size: Optional[int] = None
-    """Minibatch size of each update, drawn uniformly with replacement from the filled buffer (default: the algorithm's)."""
+    """Minibatch size of each update, drawn with replacement from the buffer. (default: the algorithm's)"""
     hidden_sizes: Optional[tuple[int, ...]] = None
-    """Hidden layer widths of every actor and critic."""
+    """Hidden layer widths of every actor and critic, e.g. 256 256. (default: the algorithm's)"""
     lr: Optional[float] = None
-    """Adam learning rate of actors, critics (and SAC's temperature)."""
+    """Adam learning rate of actors, critics and SAC's temperature. (default: the algorithm's)"""
     gamma: Optional[float] = None
-    """Discount factor."""
+    """Discount factor. (default: the algorithm's)"""
     tau: Optional[float] = None
-    """Polyak rate of the target networks."""
+    """Polyak rate of the target networks. (default: the algorithm's)"""
 
-    # --- base-algorithm details ---------------------------------------------------------------
+    # --- algorithm: base-algorithm details ----------------------------------------------------
     exploration_noise: Optional[float] = None
-    """TD3: std of the Gaussian noise added to acting actions."""
+    """TD3: std of the Gaussian noise added to acting actions. (default: the algorithm's)"""
     target_noise: Optional[float] = None
-    """TD3: std of the target-policy smoothing noise."""
+    """TD3: std of the target-policy smoothing noise. (default: the algorithm's)"""
     target_noise_clip: Optional[float] = None
-    """TD3: clip of the target-policy smoothing noise."""
+    """TD3: clip of the target-policy smoothing noise. (default: the algorithm's)"""
     policy_delay: Optional[int] = None
-    """TD3: actor and target updates every this many critic updates."""
+    """TD3: actor and target updates every this many critic updates. (default: the algorithm's)"""
     init_temperature: Optional[float] = None
-    """SAC/REDQ: initial entropy temperature alpha."""
+    """SAC, REDQ: initial entropy temperature alpha. (default: the algorithm's)"""
     redq_critics: Optional[int] = None
-    """REDQ: ensemble size N."""
+    """REDQ: ensemble size N. (default: the algorithm's)"""
     redq_subset: Optional[int] = None
-    """REDQ: critics M drawn for the target minimum."""
+    """REDQ: critics M drawn for the target minimum. (default: the algorithm's)"""
 
-    # --- comparison algorithms ----------------------------------------------------------------
+    # --- algorithm: comparison algorithms -----------------------------------------------------
     oac_beta_ub: Optional[float] = None
-    """OAC: optimism beta_UB of the upper bound Q_UB = mean + beta_UB * std of the two critics."""
+    """OAC: optimism beta_UB of the bound Q_UB = mean + beta_UB * std of the two critics. (default: the algorithm's)"""
     oac_delta: Optional[float] = None
-    """OAC: the KL radius delta of the exploring action's shift."""
+    """OAC: KL radius delta of the exploring action's shift. (default: the algorithm's)"""
     rnd_coef: Optional[float] = None
-    """DERL: weight of the normalised RND bonus in the explore learner's reward."""
+    """DERL: weight of the normalised RND bonus in the explore learner's reward. (default: the algorithm's)"""
     bro_resets: Optional[bool] = None
-    """BRO, TOP, BRO-BOXD: re-initialise every network at BRO's scheduled env steps."""
+    """BRO, TOP, BRO-BOXD: re-initialise every network at BRO's scheduled env steps. (default: the algorithm's)"""
 
     # --- BOXD ---------------------------------------------------------------------------------
     preset: Preset = "default"
-    """BOXD: where --boxd-n and --boxd-k come from when not given: default (n = k = 2) or paper (its Table 2)."""
+    """Where --boxd-n and --boxd-k come from when not given: default (n = k = 2) or paper (its Table 2)."""
     boxd_n: Optional[int] = None
-    """BOXD: critics n of the explore learner; None: from --preset."""
+    """Critics n of the explore learner. (default: from --preset)"""
     boxd_k: Optional[int] = None
-    """BOXD: dropout samples k per critic in the explore target; None: from --preset."""
+    """Dropout samples k per critic in the explore target. (default: from --preset)"""
     dropout: Optional[float] = None
-    """BOXD: DroQ dropout rate p of the critics."""
+    """DroQ dropout rate p of the critics. (default: the algorithm's)"""
     schedule: str = "step"
-    """BOXD: annealing of the acting policy: step (Eq. 9), linear, or fixed:<s> (fixed:0 = always explore)."""
+    """Annealing of the acting policy: step (Eq. 9), linear, or fixed:x (fixed:0 always explores)."""
     schedule_steps: Optional[int] = None
-    """BOXD: the horizon T of the annealing schedule; None: --steps."""
-    explore_actor_reduction: Optional[str] = None
-    """BOXD: how the explore actor reduces its n critics: base (TD3 first, SAC min, REDQ mean), mean or max."""
-    explore_target_reduction: Optional[str] = None
-    """BOXD: the explore critics' target over their n critics: max (Eq. 7, the UCB) or mean (no optimism)."""
+    """Horizon T of the annealing schedule. (default: --steps)"""
+    explore_actor_reduction: Optional[ActorReduction] = None
+    """How the explore actor reduces its n critics: base (TD3 first, SAC min, REDQ mean), mean or max. (default: the algorithm's)"""
+    explore_target_reduction: Optional[TargetReduction] = None
+    """The explore critics' target over their n critics: max (Eq. 7, the UCB) or mean (no optimism). (default: the algorithm's)"""
     boxd_fuse: Fuse = "auto"
-    """BOXD: run both learners' updates as one vmapped update (on, off, or auto: on for a GPU where n fits)."""
+    """Run both learners' updates as one vmapped update; auto: on for a GPU where n fits."""
 
     # --- evaluation ---------------------------------------------------------------------------
     eval_every: int = 10_000
     """Evaluate (and log) every this many steps; also the length of one compiled chunk."""
     eval_episodes: int = 20
-    """Evaluation episodes per seed, deterministic task policy."""
-    episode_length: int = 1000
-    """Control steps per episode (time limit; DMC uses 1000)."""
+    """Evaluation episodes per seed, with the deterministic task policy."""
     eval_horizon: Optional[int] = None
-    """Steps per evaluation episode; None: --episode-length."""
+    """Steps per evaluation episode. (default: --episode-length)"""
 
-    # --- outputs and resume -------------------------------------------------------------------
+    # --- outputs, checkpoints and resume ------------------------------------------------------
     out: str = "runs"
     """Directory under which the run directory is created."""
     name: Optional[str] = None
-    """Run directory name under --out; None: <task>_<algo>_<date>-<time>."""
+    """Run directory name under --out. (default: TASK_ALGO_DATE-TIME)"""
     resume: Optional[str] = None
-    """Continue the run in this directory from its latest checkpoint (its config.json is the config)."""
+    """Continue the run in this directory from its latest checkpoint, with its config.json. (default: a new run)"""
     resume_strict: bool = False
     """With --resume: refuse a checkpoint that fails its integrity check instead of using an older one."""
     checkpoint_every: int = 50_000
     """Checkpoint at the first evaluation at or after every multiple of this many steps, and at the end."""
     checkpoint_minutes: Optional[float] = None
-    """Also checkpoint whenever this many minutes passed since the last checkpoint (mid-chunk; e.g. 15 on a CPU)."""
+    """Also checkpoint whenever this many minutes have passed since the last checkpoint (mid-chunk). (default: off)"""
     keep_checkpoints: int = 3
     """Checkpoints kept; older ones are deleted."""
     tensorboard: bool = True
     """Write TensorBoard event files to RUN_DIR/tb (view with: tensorboard --logdir OUT)."""
-
-    # --- numerics and hardware ----------------------------------------------------------------
-    matmul_precision: MatmulPrecision = "highest"
-    """Matmul precision of every learner and env computation: default, high or highest."""
-    nonfinite: NonFinitePolicy = "freeze"
-    """On a non-finite value in a seed: freeze (keep its last finite learner, go on) or stop (end the run)."""
-    solver: str = "fast"
-    """Physics solver: fast (fewer iterations) or faithful (dm_control's own settings)."""
-    backend: str = "auto"
-    """Physics backend: mjx (JAX on the device), mujoco (MuJoCo C on host threads), or auto (the faster here)."""
-    overlap: bool = False
-    """Update on the buffer as it stood before this step's transition, so host physics runs during the update."""
-    devices: Optional[int] = None
-    """Devices to spread the seeds over (None: all); seeds are padded to a multiple of it."""
-    compile_cache: bool = True
-    """Keep compiled programs in ~/.cache/boxd-mjx/jax, so a second run of a config compiles less."""
     progress: bool = True
     """Show a progress bar."""
     progress_every: int = 1_000
     """At most this many steps between progress-bar updates (results do not depend on it)."""
+
+    # --- hardware and numerics ----------------------------------------------------------------
+    devices: Optional[int] = None
+    """Devices to spread the seeds over; seeds are padded to a multiple of it. (default: all)"""
+    backend: Backend = "auto"
+    """Physics backend: mjx (JAX on the device), mujoco (MuJoCo C on host threads), or auto (the faster here)."""
+    solver: Solver = "fast"
+    """Physics solver: fast (fewer iterations) or faithful (dm_control's own settings)."""
+    overlap: bool = False
+    """Update on the buffer as it stood before this step's transition, so host physics runs during the update."""
+    matmul_precision: MatmulPrecision = "highest"
+    """Matmul precision of every learner and env computation."""
+    nonfinite: NonFinitePolicy = "freeze"
+    """On a non-finite value in a seed: freeze (keep its last finite learner, go on) or stop (end the run)."""
+    compile_cache: bool = True
+    """Keep compiled programs in ~/.cache/boxd-mjx/jax, so a second run of a config compiles less."""
 
     # --- derived ------------------------------------------------------------------------------
     @functools.cached_property
@@ -218,6 +232,54 @@ class TrainConfig:
     def replace(self, **changes: Any) -> "TrainConfig":
         return dataclasses.replace(self, **changes)
 
+
+# --help's sections: name -> (what the section holds, its fields). Every field is in exactly one.
+GROUPS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "task and run": ("What to train, and for how long.", ("task", "algo", "seeds", "steps", "episode_length")),
+    "algorithm": ("The learner's hyperparameters; one left out takes the algorithm's own (--print-config shows it).", (
+        "warmup", "buffer_size", "batch_size", "hidden_sizes", "lr", "gamma", "tau", "exploration_noise",
+        "target_noise", "target_noise_clip", "policy_delay", "init_temperature", "redq_critics", "redq_subset",
+        "oac_beta_ub", "oac_delta", "rnd_coef", "bro_resets")),
+    "boxd": ("BOXD's explore learner and the annealing of the acting policy.", (
+        "preset", "boxd_n", "boxd_k", "dropout", "schedule", "schedule_steps", "explore_actor_reduction",
+        "explore_target_reduction", "boxd_fuse")),
+    "evaluation": ("Evaluation of the task policy.", ("eval_every", "eval_episodes", "eval_horizon")),
+    "outputs": ("The run directory, checkpoints, resume and progress.", (
+        "out", "name", "resume", "resume_strict", "checkpoint_every", "checkpoint_minutes", "keep_checkpoints",
+        "tensorboard", "progress", "progress_every")),
+    "hardware": ("Devices, physics and numerics.", (
+        "devices", "backend", "solver", "overlap", "matmul_precision", "nonfinite", "compile_cache")),
+}
+
+
+def _choices(hint: Any) -> Optional[tuple]:
+    """The values of a Literal, or of an Optional Literal (with None among them); else None."""
+    if typing.get_origin(hint) is Literal:
+        return get_args(hint)
+    if typing.get_origin(hint) is typing.Union and type(None) in get_args(hint):
+        (inner,) = [arg for arg in get_args(hint) if arg is not type(None)]
+        return (*get_args(inner), None) if typing.get_origin(inner) is Literal else None
+    return None
+
+
+# field -> its valid values, for every setting with a fixed set of them (from the types above).
+CHOICES: dict[str, tuple] = {name: values for name, hint in typing.get_type_hints(TrainConfig).items()
+                             if (values := _choices(hint)) is not None}
+
+
+
+def check_choice(field: str, value: Any) -> None:
+    """ConfigError unless `value` is one of field's CHOICES."""
+    if value not in CHOICES[field]:
+        valid = ", ".join(v for v in CHOICES[field] if v is not None)
+        raise ConfigError(f"--{field.replace('_', '-')} {value!r}: not one of: {valid}")
+
+
+def check_choices(config: TrainConfig) -> TrainConfig:
+    """`config`, if every setting with a fixed set of values holds one of them; else ConfigError."""
+    for field in CHOICES:
+        check_choice(field, getattr(config, field))
+    return config
 
 def upgrade(data: dict[str, Any]) -> dict[str, Any]:
     """A config dict (or checkpoint identity) as this version writes it. Older versions wrote

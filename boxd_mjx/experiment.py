@@ -65,6 +65,8 @@ def check_pairs(args: argparse.Namespace, extra: Sequence[str]) -> None:
         for algo in args.algos:
             command = pair_command(task, algo, args, extra, resume=False)[2:]
             try:
+                config_lib.check_choice("task", task)
+                config_lib.check_choice("algo", algo)
                 removed = config_lib.removed_flag(command)
                 if removed:
                     raise config_lib.ConfigError(removed)

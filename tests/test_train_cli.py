@@ -1,6 +1,9 @@
-"""train.py: parsing, --help, and every bad value rejected (with the field named) before compiling."""
+"""train.py: parsing, --help (sections, choices, no heavy import), --config and --print-config, and every
+bad value rejected (with the field named) before compiling."""
+import dataclasses
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -42,29 +45,134 @@ def test_flags_parse_into_the_config():
     assert build.resolve(cfg).init_temperature == 1.0  # SAC's own default
 
 
-def test_help_lists_tasks_and_algorithms():
+def _help_text() -> str:
     quiet_env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}  # as a user's shell has it
     out = subprocess.run([sys.executable, "train.py", "--help"], cwd=ROOT, capture_output=True, text=True,
-                         env={**quiet_env, "COLUMNS": "200"}, timeout=300)
+                         env={**quiet_env, "COLUMNS": "120"}, timeout=300)  # one column of sections
     assert out.returncode == 0, out.stderr
-    for noise in ("Failed to import warp", "GLFWError", "DISPLAY"):  # third-party import noise is silenced
+    for noise in ("Failed to import warp", "GLFWError", "DISPLAY", "Warning"):  # no third-party import noise
         assert noise not in out.stdout + out.stderr, noise
-    text = " ".join(out.stdout.split())
-    import envs
-    from boxd_mjx import learners
+    return out.stdout
 
-    for name in envs.ALL_TASKS + learners.ALL_LEARNERS:
-        assert name in text, name
-    for flag in ("--oac-beta-ub", "--oac-delta", "--rnd-coef", "--bro-resets"):
-        assert flag in text, flag
-    for flag in ("--seeds", "--steps", "--resume", "--boxd-n", "--boxd-k", "--dropout", "--schedule", "--out"):
-        assert flag in text
-    assert "take the algorithm's own default: --hidden-sizes (256, 256); --lr 0.0003;" in text and "--gating" not in text
+
+def _sections(text: str) -> dict[str, str]:
+    """--help's sections by title ("task and run", ...), each section's text with its box drawn out."""
+    sections, title = {}, None
+    for line in text.splitlines():
+        if line.startswith("╭─ "):
+            title = line.removeprefix("╭─ ").rstrip("─╮ ").removesuffix("options").strip() or "options"
+            sections[title] = ""
+        elif title is not None and line.startswith("│"):
+            sections[title] += " " + line.strip("│ ")
+    return {name: " ".join(body.split()) for name, body in sections.items()}
+
+
+def test_help_lists_every_choice_in_its_section_with_one_default_each():
+    from boxd_mjx import learners, schedule
+    from envs import names
+
+    sections = _sections(_help_text())
+    assert list(sections) == ["options", *C.GROUPS]  # -h, --config, --print-config; then the sections in order
+    for title, (about, fields) in C.GROUPS.items():
+        body = sections[title]
+        assert about in body
+        for field in fields:  # each flag in its own section, under its own name
+            assert re.search(f"--{field.replace('_', '-')}[ ,]", body), (title, field)
+    text = " ".join(sections.values())
+    packed = "".join(text.split())  # a long list of values wraps anywhere
+    # A setting with a fixed set of values shows them, from the registries' own name lists.
+    listed = {"task": names.ALL_TASKS, "algo": learners.ALL_LEARNERS, "solver": names.SOLVER_NAMES,
+              "backend": ("auto", *names.BACKEND_NAMES), "schedule": schedule.SCHEDULES}
+    for field, values in {**{f: tuple(v for v in vs if v is not None) for f, vs in C.CHOICES.items()},
+                          **listed}.items():
+        assert f"--{field.replace('_', '-')}{{{','.join(values)}}}" in packed, field
+    assert " STR " not in text and "{None}" not in text
+    for flag in ("--config FILE", "--print-config", "--resume RUN_DIR", "--hidden-sizes INT [INT ...]"):
+        assert flag in sections["options"] + sections["outputs"] + sections["algorithm"], flag
+    # Each default once, and a None default said in words.
+    assert "(default: None)" not in text and text.count("(default:") == len(dataclasses.fields(C.TrainConfig))
+    assert "--lr FLOAT Adam learning rate of actors, critics and SAC's temperature. (default: the algorithm's)" in text
+    assert "--schedule-steps INT Horizon T of the annealing schedule. (default: --steps)" in text
+    assert "--gating" not in text
+
+
+def test_parsing_and_help_load_nothing_heavy():
+    """--help, a good command line, and a bad name are all answered before JAX, MuJoCo or a registry loads."""
+    code = (
+        "import sys, train\n"
+        "heavy = ('jax', 'mujoco', 'flax', 'optax', 'brax', 'envs.registry', 'boxd_mjx.learners')\n"
+        "train.parse_args(['--task', 'hopper-hop', '--algo', 'sac', '--hidden-sizes', '64', '64'])\n"
+        "for argv in (['--help'], ['--task', 'cartpole-swingup']):\n"
+        "    try:\n"
+        "        train.main(argv)\n"
+        "    except SystemExit as exited:\n"
+        "        print('exit', exited.code)\n"
+        "print('loaded:', sorted(m for m in heavy if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "PYTHONPATH": ROOT})
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert "exit 0" in lines and "exit 2" in lines and "invalid choice 'cartpole-swingup'" in out.stderr
+    assert lines[-1] == "loaded: []", lines[-1]
+
+
+def test_the_choices_are_the_registries_own_lists():
+    """One list of names each: the registries take theirs from the name modules the config reads."""
+    import envs
+    from boxd_mjx import boxd, learners, names, schedule
+    from envs import base, names as env_names, registry
+
+    assert registry.ALL_TASKS is env_names.ALL_TASKS and envs.ALL_TASKS is env_names.ALL_TASKS
+    assert learners.ALL_LEARNERS is names.ALL_LEARNERS and learners.COMPARISONS is names.COMPARISONS
+    assert boxd.EXPLORE_ACTOR_REDUCTIONS is names.EXPLORE_ACTOR_REDUCTIONS
+    assert boxd.EXPLORE_TARGET_REDUCTIONS is names.EXPLORE_TARGET_REDUCTIONS and schedule.SCHEDULES is names.SCHEDULES
+    assert tuple(registry.BACKENDS) == env_names.BACKEND_NAMES and set(base.SOLVER_SETTINGS) == set(env_names.SOLVER_NAMES)
+    assert set(learners.DEFAULTS) == set(names.ALL_LEARNERS) and envs.available_tasks() == env_names.ALL_TASKS
+    assert C.CHOICES["task"] == env_names.ALL_TASKS and C.CHOICES["algo"] == names.ALL_LEARNERS
+    assert C.CHOICES["backend"] == ("auto", *env_names.BACKEND_NAMES)
+    assert sorted(f for _, fields in C.GROUPS.values() for f in fields) == sorted(
+        f.name for f in dataclasses.fields(C.TrainConfig))  # every field in exactly one section
+
+
+def test_print_config_shows_the_resolved_settings_and_runs_nothing(capsys, tmp_path, monkeypatch):
+    monkeypatch.setattr(trainer, "run", lambda *a, **k: (_ for _ in ()).throw(AssertionError("ran")))
+    assert train.main(["--algo", "bro", "--task", "cartpole-balance", "--out", str(tmp_path), "--print-config"]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    resolved = build.resolve(train.parse_args(["--algo", "bro", "--task", "cartpole-balance", "--out", str(tmp_path)]))
+    assert shown == json.loads(json.dumps(resolved.to_dict()))  # what config.json would record
+    assert (shown["batch_size"], shown["bro_resets"], shown["lr"]) == (128, True, 3e-4)  # BRO's own defaults
+    assert not os.listdir(tmp_path)
+
+
+def test_print_config_prints_json_alone():
+    """Nothing else reaches stdout: mujoco-mjx's notice about its optional Warp backend is swallowed
+    wherever the env registry first loads it."""
+    out = subprocess.run([sys.executable, "train.py", "--task", "cartpole-balance", "--algo", "sac", "--print-config"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    shown = json.loads(out.stdout)
+    assert (shown["backend"], shown["init_temperature"]) == ("mujoco", 1.0)  # auto and the learner's default, resolved
+    assert "warp" not in out.stdout + out.stderr
+
+
+def test_an_old_runs_config_json_still_loads_with_config(tmp_path):
+    """tests/fixtures/old_run/config.json was written before the redesign (it has the removed gating field)."""
+    path = os.path.join(ROOT, "tests", "fixtures", "old_run", "config.json")
+    saved = json.load(open(path))
+    assert "gating" in saved
+    cfg = train.parse_args(["--config", path])
+    for field, value in saved.items():
+        if field not in ("gating", "resume"):
+            assert getattr(cfg, field) == (tuple(value) if field == "hidden_sizes" else value), field
+    assert train.parse_args(["--config", path, "--steps", "240"]).replace(steps=120) == cfg  # flags override
+    resolved = build.resolve(cfg)
+    assert (resolved.task, resolved.algo, resolved.backend, resolved.batch_size) == ("point_mass-easy", "td3", "mujoco", 8)
+    run_dir = os.path.dirname(path)  # and as the defaults of --resume (parsing only: nothing is written)
+    assert train.parse_args(["--resume", run_dir]) == cfg.replace(resume=run_dir, devices=None)
 
 
 @pytest.mark.parametrize("flags, field, words", [
-    (["--task", "cartpole-swingup"], "--task", "not one of"),
-    (["--algo", "ppo"], "--algo", "boxd-td3"),
     (["--seeds", "3-1"], "--seeds", "backwards"),
     (["--seeds", "a,b"], "--seeds", "cannot read"),
     (["--seeds", "1,1"], "--seeds", "more than once"),
@@ -88,7 +196,6 @@ def test_help_lists_tasks_and_algorithms():
     (["--dropout", "1.0"], "--dropout", "a number in [0, 1)"),
     (["--schedule", "cosine"], "--schedule", "step, linear"),
     (["--schedule", "fixed:1.5"], "--schedule", "[0, 1]"),
-    (["--explore-actor-reduction", "median"], "--explore-actor-reduction", "one of base, mean, max"),
     (["--eval-every", "0"], "--eval-every", "at least 1"),
     (["--eval-episodes", "0"], "--eval-episodes", "at least 1"),
     (["--episode-length", "0"], "--episode-length", "at least 1"),
@@ -98,14 +205,11 @@ def test_help_lists_tasks_and_algorithms():
     (["--progress-every", "0"], "--progress-every", "at least 1"),
     (["--name", "a/b"], "--name", "plain directory name"),
     (["--gating", "cond"], "--gating", "always gated by a select"),  # removed: says what replaced it
-    (["--explore-target-reduction", "min"], "--explore-target-reduction", "one of max, mean"),
     (["--algo", "boxd-redq", "--boxd-fuse", "on"], "--algo", "fuse=True needs both BOXD learners to have the same shapes"),
     (["--algo", "oac", "--oac-beta-ub", "-1"], "--oac-beta-ub", "a finite number >= 0 (the paper: 4.66"),
     (["--algo", "oac", "--oac-delta", "0"], "--oac-delta", "a finite number > 0"),
     (["--algo", "derl-sac", "--rnd-coef", "-0.5"], "--rnd-coef", "a finite number >= 0 (the paper tried 0.1, 1, 5)"),
     (["--algo", "bro", "--batch-size", "2000000"], "--batch-size", "at most --buffer-size"),
-    (["--solver", "exact"], "--solver", "fast"),
-    (["--backend", "warp"], "--backend", "mjx, mujoco"),  # the env registry's names
     (["--devices", "0"], "--devices", "use a number from 1 to 1"),  # this CPU has one device
     (["--devices", "4"], "--devices", "has 1 cpu device; use a number from 1 to 1"),
 ])
@@ -121,22 +225,29 @@ def test_bad_value_is_rejected_before_compiling(flags, field, words, monkeypatch
     assert not os.listdir(tmp_path), "a run directory was created for a bad config"
 
 
-@pytest.mark.parametrize("flag, bad, choices", [
-    ("--matmul-precision", "tf32", "('default', 'high', 'highest')"),
-    ("--nonfinite", "ignore", "('freeze', 'stop')"),
-    ("--preset", "tuned", "('default', 'paper')"),
-    ("--boxd-fuse", "yes", "('auto', 'on', 'off')"),
+@pytest.mark.parametrize("flag, bad", [
+    ("--task", "cartpole-swingup"), ("--algo", "ppo"), ("--solver", "exact"), ("--backend", "warp"),
+    ("--explore-actor-reduction", "median"), ("--explore-target-reduction", "min"),
+    ("--matmul-precision", "tf32"), ("--nonfinite", "ignore"), ("--preset", "tuned"), ("--boxd-fuse", "yes"),
 ])
-def test_a_setting_with_fixed_choices_lists_them_and_refuses_others(flag, bad, choices, monkeypatch, capsys, tmp_path):
-    monkeypatch.setenv("COLUMNS", "200")  # the parser's box would wrap the message
+def test_a_setting_with_fixed_choices_lists_them_and_refuses_others(flag, bad, monkeypatch, capsys, tmp_path):
+    field = flag.removeprefix("--").replace("-", "_")
+    choices = tuple(v for v in C.CHOICES[field] if v is not None)
+    monkeypatch.setattr(trainer, "make_train", lambda *a, **k: (_ for _ in ()).throw(AssertionError("built")))
     with pytest.raises(SystemExit) as exited:
         train.main([flag, bad, "--out", str(tmp_path)])
-    err = capsys.readouterr().err
-    assert exited.value.code == 2 and f"invalid choice '{bad}' for argument '{flag}'" in err and choices in err, err
+    err = " ".join(capsys.readouterr().err.replace("│", " ").split())  # the parser's box, unwrapped
+    assert exited.value.code == 2 and f"invalid choice '{bad}' for argument '{flag}'" in err, err
+    listed = re.search(r"Expected one of \((.*?)\)\.", err).group(1)  # an Optional one takes None too
+    assert set(re.findall(r"'([^']*)'", listed)) == {str(v) for v in C.CHOICES[field]}, err
     assert not os.listdir(tmp_path)
-    field = flag.removeprefix("--").replace("-", "_")
-    with pytest.raises(C.ConfigError, match=f"{flag} '{bad}': not one of"):  # the same check without the CLI
+    with pytest.raises(C.ConfigError, match=f"{flag} '{bad}': not one of: {', '.join(choices)}$"):  # without the CLI
         build.resolve(C.TrainConfig(**{field: bad}))
+    bad_file = tmp_path / "bad.json"  # and from a config file, before the parser sees it
+    bad_file.write_text(json.dumps({field: bad}))
+    assert train.main(["--config", str(bad_file), "--out", str(tmp_path / "out")]) == 2
+    assert f"error: {flag} '{bad}': not one of: {', '.join(choices)}" in capsys.readouterr().err
+    assert train.parse_args(["--config", str(bad_file), flag, choices[-1]]) == C.TrainConfig.from_dict({field: choices[-1]})
 
 
 @pytest.mark.parametrize("algo, batch", [("bro", 128), ("bro-boxd", 128), ("top", 256), ("oac", 256),
@@ -210,13 +321,13 @@ def test_config_round_trips_through_json():
     assert "out" not in cfg.identity() and "resume" not in cfg.identity() and "steps" in cfg.identity()
 
 
-def test_library_imports_without_tyro_and_the_config_imports_nothing_of_ours():
+def test_library_imports_without_tyro_and_the_config_imports_only_the_name_lists():
     code = ("import sys; sys.modules['tyro'] = None; import boxd_mjx.config; "
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('boxd_mjx', 'envs', 'jax'))); "
             "import boxd_mjx.trainer; print('ok')")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr
-    assert out.stdout.splitlines()[0] == "['boxd_mjx', 'boxd_mjx.config']"
+    assert out.stdout.splitlines()[0] == "['boxd_mjx', 'boxd_mjx.config', 'boxd_mjx.names', 'envs', 'envs.names']"
 
 
 def test_paper_preset_sets_table_2_and_given_flags_win():
