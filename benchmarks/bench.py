@@ -2,9 +2,11 @@
 
     python -m benchmarks.bench --tasks cheetah-run humanoid-run --algo boxd-td3 \
         --backends mjx mujoco --seeds 10 100 --iters 200
+    python -m benchmarks.bench --tasks cheetah-run --backends mujoco --seeds 10 --algo all --iters 50
 
-For each (task, backend, seed count) it builds the trainer's own program (`build` and `make_train`
-of a `TrainConfig`, warm-up 0 so every iteration acts, steps, stores and updates) and reports:
+For each (task, algorithm, backend, seed count) it builds the trainer's own program (`build` and
+`make_train` of a `TrainConfig`, warm-up 0 so every iteration acts, steps, stores and updates) and
+reports:
 
 - `iter_ms`: one full iteration of all seeds: the median over `--reps` timed chunks of `--iters`
   iterations, after two warm-up chunks; the clock is read after `block_until_ready`;
@@ -20,7 +22,9 @@ XLA compiles outside the GIL), then the cases are timed one after another, each 
 device with its own freshly allocated state. `compile_s` is therefore measured under that
 concurrency (an upper bound on compiling the program alone); the JSON's `compile` block gives the
 wall time of the whole compilation and the sum of the programs' times. `--precision` takes
-several values (a row each).
+several values (a row each). Each algorithm runs with its own defaults (e.g. BRO's batch of 128) unless
+`--batch-size` says otherwise; a row records the resolved trainer config (`config`) and the learner's
+resolved settings (`learner_settings`, network sizes included).
 
 env_ms and update_ms run the functions of `boxd_mjx.step` on the program's own parts, so they time
 exactly what the training step runs. Results print as a table and go to
@@ -49,8 +53,9 @@ import jax.numpy as jnp
 
 from benchmarks.envs_bench import compile_all, default_workers
 from boxd_mjx import buffer as buffer_lib
-from boxd_mjx import build, program as program_lib, step
-from boxd_mjx.config import TrainConfig
+from boxd_mjx import build, learners, program as program_lib, step
+from boxd_mjx.config import ConfigError, TrainConfig
+from boxd_mjx.names import ALL_LEARNERS
 
 
 def device_tag() -> str:
@@ -78,6 +83,13 @@ def peak_bytes() -> int | None:
     except Exception:  # noqa: BLE001
         return None
     return int(stats["peak_bytes_in_use"]) if stats and "peak_bytes_in_use" in stats else None
+
+
+def _load_average() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:  # not every platform reports it
+        return None
 
 
 def _flops(compiled) -> float | None:
@@ -129,18 +141,27 @@ class Case:
     update_flops: float | None = None  # from the lowered one-update program, where the backend can tell
 
 
+def bench_config(task: str, algo: str, backend: str, num_seeds: int, solver: str, precision: str,
+                 buffer_size: int, episode_length: int, overlap: bool = False, fuse: str = "off",
+                 batch_size: int | None = None) -> TrainConfig:
+    """The trainer config a row times: warm-up 0, so every iteration acts, steps, stores and updates."""
+    return TrainConfig(
+        task=task, algo=algo, seeds=f"0-{num_seeds - 1}", steps=10**7, warmup=0,
+        buffer_size=buffer_size, solver=solver, backend=backend, matmul_precision=precision,
+        episode_length=episode_length, progress=False, overlap=overlap, boxd_fuse=fuse, batch_size=batch_size,
+    )
+
+
 def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, reps: int,
                  solver: str, precision: str, buffer_size: int, episode_length: int,
                  compiler_options: dict | None = None, overlap: bool = False, components: bool = True,
-                 fuse: str = "off", platform_options: bool = True) -> Case:
+                 fuse: str = "off", platform_options: bool = True, batch_size: int | None = None) -> Case:
     """Build one row's programs and lower them from abstract shapes. `overlap`: the trainer's
     `overlap` setting. `components=False` lowers only the full iteration (env_ms / update_ms /
-    FLOPs do not depend on `overlap`, so its second row skips them)."""
-    config = TrainConfig(
-        task=task, algo=algo, seeds=f"0-{num_seeds - 1}", steps=10**7, warmup=0,
-        buffer_size=buffer_size, solver=solver, backend=backend, matmul_precision=precision,
-        episode_length=episode_length, progress=False, overlap=overlap, boxd_fuse=fuse,
-    )
+    FLOPs do not depend on `overlap`, so its second row skips them). `batch_size` None: the
+    algorithm's own default, as in the trainer."""
+    config = bench_config(task, algo, backend, num_seeds, solver, precision, buffer_size, episode_length,
+                          overlap, fuse, batch_size)
     program = program_lib.make_train(build.build(config), compiler_options=compiler_options,
                                      platform_options=platform_options)
     config = program.config  # "auto" resolved: a row is timed, and recorded, as what it became here
@@ -149,7 +170,8 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
                            "iters": iters, "reps": reps, "solver": solver, "matmul_precision": precision,
                            "buffer_size": buffer_size, "episode_length": episode_length, "overlap": overlap,
                            "fuse": fuse, "platform_options": platform_options,
-                           "compiler_options": program.compiler_options}
+                           "compiler_options": program.compiler_options, "batch_size": config.batch_size,
+                           "config": _jsonable(config.to_dict()), "learner_settings": resolved_settings(config)}
     abstract = program.abstract_state()
     n = jax.ShapeDtypeStruct((), jnp.int32)
     # The full iteration: the trainer's own chunk, with its shardings and donation.
@@ -163,6 +185,22 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
         if flops is not None:
             del lowered["one_update"]
     return Case(row, program, lowered, components, flops)
+
+
+def resolved_settings(config: TrainConfig) -> dict:
+    """The learner's settings as the registry resolves them for `config`: its defaults under the
+    config's values (what `learners.make_learner` builds from), network sizes included."""
+    return _jsonable({**learners.default_settings(config.algo), **build.learner_settings(config)})
+
+
+def _jsonable(tree):
+    if isinstance(tree, dict):
+        return {str(k): _jsonable(v) for k, v in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return [_jsonable(v) for v in tree]
+    if hasattr(tree, "tolist"):  # numpy scalars and arrays (a swept setting)
+        return tree.tolist()
+    return tree
 
 
 def _component_programs(program, seeds_state, num_seeds: int) -> dict:
@@ -247,26 +285,39 @@ def _keys(seed: int, num_seeds: int) -> jax.Array:
 
 
 def format_table(rows: Sequence[dict]) -> str:
-    head = (f"{'task':<14} {'backend':<7} {'prec':<7} {'ovl':>3} {'fuse':>4} {'plat':>4} {'seeds':>5} {'iter ms':>8} {'seed-st/s':>10} "
+    head = (f"{'task':<14} {'algo':<9} {'batch':>5} {'backend':<7} {'prec':<7} {'ovl':>3} {'fuse':>4} {'plat':>4} {'seeds':>5} {'iter ms':>8} {'seed-st/s':>10} "
             f"{'env ms':>7} "
             f"{'upd ms':>7} {'compile s':>9} {'GFLOP/upd':>9} {'TFLOP/s':>7} {'prog MB':>8}")
     lines = [head, "-" * len(head)]
     for r in rows:
         if "error" in r:
-            lines.append(f"{r['task']:<14} {r['backend']:<7} {r['seeds']:>5}  ERROR {r['error'][:60]}")
+            lines.append(f"{r['task']:<14} {r.get('algo', '?'):<9} {'':>5} {r['backend']:<7} {r['seeds']:>5}  "
+                         f"ERROR {r['error'][:60]}")
             continue
         gf = f"{r['update_flops'] / 1e9:.2f}" if r.get("update_flops") else "-"
         tf = f"{r['update_tflops']:.3f}" if r.get("update_tflops") else "-"
         pk = f"{r['device_bytes'] / 2**20:.0f}" if r.get("device_bytes") else "-"
         ms = lambda key: f"{r[key]:.3f}" if r.get(key) is not None else "-"
         lines.append(
-            f"{r['task']:<14} {r['backend']:<7} {r.get('matmul_precision', '?'):<7} "
+            f"{r['task']:<14} {r.get('algo', '?'):<9} {r.get('batch_size') or '-':>5} {r['backend']:<7} "
+            f"{r.get('matmul_precision', '?'):<7} "
             f"{'on' if r.get('overlap') else 'off':>3} "
             f"{on_off(r.get('fuse')):>4} {'off' if r.get('platform_options') is False else 'on':>4} "
             f"{r['seeds']:>5} "
             f"{r['iter_ms']:>8.3f} {r['seed_steps_per_s']:>10.0f} "
             f"{ms('env_ms'):>7} {ms('update_ms'):>7} {r['compile_s']:>9.1f} {gf:>9} {tf:>7} {pk:>8}")
     return "\n".join(lines)
+
+
+def algo_names(names: Sequence[str]) -> list[str]:
+    """--algo's names in order, "all" expanded to every algorithm, each once."""
+    return list(dict.fromkeys(a for name in names for a in (ALL_LEARNERS if name == "all" else [name])))
+
+
+def fuse_values(algo: str, fuses: Sequence[str]) -> list[str]:
+    """The --fuse values that make distinct rows for `algo`: one ("auto", i.e. off) for an algorithm
+    without a fused form."""
+    return list(dict.fromkeys(fuses)) if "fuse" in learners.default_settings(algo) else ["auto"]
 
 
 def on_off(flag) -> str:
@@ -277,7 +328,9 @@ def on_off(flag) -> str:
 def main(argv: Sequence[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--tasks", nargs="+", default=["cheetah-run"])
-    p.add_argument("--algo", default="boxd-td3")
+    p.add_argument("--algo", "--algos", dest="algo", nargs="+", choices=(*ALL_LEARNERS, "all"), default=["boxd-td3"],
+                   metavar="ALGO", help="algorithm(s), a row each, in this order: " + ", ".join(ALL_LEARNERS)
+                   + "; all: every one")
     p.add_argument("--backends", nargs="+", default=["mjx", "mujoco"])
     p.add_argument("--seeds", nargs="+", type=int, default=[10])
     p.add_argument("--iters", type=int, default=200, help="iterations per timed chunk")
@@ -286,6 +339,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--precision", nargs="+", default=["highest"],
                    help="matmul precision(s), one row each (default: the trainer's default, highest)")
     p.add_argument("--buffer-size", type=int, default=100_000)
+    p.add_argument("--batch-size", type=int, default=None,
+                   help="minibatch size for every algorithm (default: each algorithm's own, as the trainer's)")
     p.add_argument("--episode-length", type=int, default=1000)
     p.add_argument("--overlap", choices=("off", "on", "both"), default="off",
                    help="the trainer's --overlap; 'both' adds an overlapped row (full iteration only) after each case")
@@ -299,11 +354,13 @@ def main(argv: Sequence[str] | None = None) -> dict:
                    help="programs compiled at once (default: half the CPUs)")
     p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/<date>_<device>_bench.json)")
     args = p.parse_args(argv)
+    args.algo = algo_names(args.algo)
 
     date = datetime.date.today().isoformat()
     out = args.out or os.path.join("benchmarks", "results", f"{date}_{device_tag()}_bench.json")
     rows: list[dict] = []
     compile_info: dict = {}
+    load_at_start = _load_average()
     compiler_options = None if args.opt_level is None else {"xla_backend_optimization_level": args.opt_level}
 
     def write() -> dict:
@@ -320,6 +377,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
             "process_peak_bytes": peak_bytes(),
             "xla_backend_optimization_level": args.opt_level,
             "argv": list(sys.argv[1:] if argv is None else argv),
+            # The host's 1/5/15-minute load averages when the run began and at this write: a busy
+            # shared host makes the timings rough.
+            "load_average": {"start": load_at_start, "end": _load_average()},
             "rows": rows,
         }
         os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
@@ -330,24 +390,32 @@ def main(argv: Sequence[str] | None = None) -> dict:
     # Task by task, every case's programs are lowered first, then all compile at once on a thread
     # pool (compilation is most of a GPU run's time), then the cases are timed one at a time. A run
     # cut short by a time limit keeps the finished tasks' rows.
+    # Bad input is said before anything is built or compiled: each case's config resolved as the trainer would.
+    for task, algo, backend, s, precision in itertools.product(args.tasks, args.algo, args.backends, args.seeds,
+                                                               args.precision):
+        for fuse in fuse_values(algo, args.fuse):
+            try:
+                build.resolve(bench_config(task, algo, backend, s, args.solver, precision, args.buffer_size,
+                                           args.episode_length, fuse=fuse, batch_size=args.batch_size))
+            except ConfigError as e:
+                p.error(f"{task} {algo}: {e}")
     variants = {"off": [(False, True)], "on": [(True, True)], "both": [(False, True), (True, False)]}
     for task in args.tasks:
         cases: list[Case | dict] = []
-        for backend in args.backends:
-            for s in args.seeds:
-                for precision in args.precision:
-                    for (overlap, components), fuse, platform_options in itertools.product(
-                            variants["off" if args.overlap == "both" and backend != "mujoco" else args.overlap],
-                            args.fuse, [o == "on" for o in args.platform_options]):
-                        try:
-                            cases.append(prepare_case(task, args.algo, backend, s, args.iters, args.reps, args.solver,
-                                                      precision, args.buffer_size, args.episode_length,
-                                                      compiler_options, overlap=overlap, components=components,
-                                                      fuse=fuse, platform_options=platform_options))
-                        except Exception as e:  # noqa: BLE001 - report and go on with the other cases
-                            cases.append({"task": task, "backend": backend, "seeds": s, "overlap": overlap,
-                                          "fuse": {"on": True, "off": False}.get(fuse, fuse),
-                                          "matmul_precision": precision, "error": f"{type(e).__name__}: {e}"})
+        for algo, backend, s, precision in itertools.product(args.algo, args.backends, args.seeds, args.precision):
+            for (overlap, components), fuse, platform_options in itertools.product(
+                    variants["off" if args.overlap == "both" and backend != "mujoco" else args.overlap],
+                    fuse_values(algo, args.fuse), [o == "on" for o in args.platform_options]):
+                try:
+                    cases.append(prepare_case(task, algo, backend, s, args.iters, args.reps, args.solver,
+                                              precision, args.buffer_size, args.episode_length,
+                                              compiler_options, overlap=overlap, components=components,
+                                              fuse=fuse, platform_options=platform_options,
+                                              batch_size=args.batch_size))
+                except Exception as e:  # noqa: BLE001 - report and go on with the other cases
+                    cases.append({"task": task, "algo": algo, "backend": backend, "seeds": s, "overlap": overlap,
+                                  "fuse": {"on": True, "off": False}.get(fuse, fuse),
+                                  "matmul_precision": precision, "error": f"{type(e).__name__}: {e}"})
         lowered = {(i, name): low for i, case in enumerate(cases) if isinstance(case, Case)
                    for name, low in case.lowered.items()}
         compiled, seconds, wall = compile_all(lowered, args.compile_workers)
@@ -362,7 +430,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 try:
                     row = run_case(case, mine, {name: t for (j, name), t in seconds.items() if j == i})
                 except Exception as e:  # noqa: BLE001 - report and go on with the other cases
-                    row = {key: case.row[key] for key in ("task", "backend", "seeds", "overlap", "fuse",
+                    row = {key: case.row[key] for key in ("task", "algo", "backend", "seeds", "overlap", "fuse",
                                                           "matmul_precision")}
                     row["error"] = f"{type(e).__name__}: {e}"[:500]
                 cases[i] = case = row

@@ -3,20 +3,21 @@
 # at once on a thread pool (compilation is most of a GPU run's time), then times them one by one.
 #   bench      python -m benchmarks.bench   BENCH_TASKS x BENCH_BACKENDS x SEEDS, boxd-td3, OVERLAP (both)
 #   precision  python -m benchmarks.bench   cheetah-run, mujoco, SEEDS, matmul precision PRECISIONS
+#   algos      python -m benchmarks.bench   cheetah-run, mujoco, 10 seeds, every algorithm (ALGOS, default all)
 #   pipeline   benchmarks/paper_pipeline.py  dm_control on CPU + jitted update on GPU, 1 and 10 processes
 #   envs       python -m benchmarks.envs_bench       ENV_TASKS, MJX fast + faithful and host MuJoCo C, ENV_BATCHES
 #   column     benchmarks/env_column.py   the env column's layers (callback, physics, obs, act) and a profile
 #   threads    python -m benchmarks.envs_bench       host MuJoCo C only, per BOXD_HOST_THREADS in HOST_THREADS (1 2 4 16)
 #   sharding   benchmarks/sharding_cost.py  the sharded chunk against plain jit on one GPU
-# Parts run in the order bench, pipeline, envs, column, precision, threads, sharding, each under its own `timeout`:
+# Parts run in the order bench, algos, pipeline, envs, column, precision, threads, sharding, each under its own `timeout`:
 # min(its T_*, what is left of DEADLINE), so a slow one cannot eat the others; each tool rewrites its JSON
 # after every row, so a piece cut short still returns what it measured. All JSON and the log go
 # under "$OUT"; a compact summary table is printed last.
 #
 # From the project root, with .device/ filled (../shared/device/pack.sh), through the device tool:
 #   run(command="PARTS='bench pipeline' bash benchmarks/gpu_suite.sh", carry=[".device"], timeout_s=600)
-# Knobs: PARTS (default "bench pipeline"; then "envs column precision threads"); COLUMN_CASES (task:batches); T_BENCH T_PREC T_PIPE T_ENVS T_SHARD
-# (seconds); ITERS (iterations per timed chunk); BENCH_TASKS BENCH_BACKENDS SEEDS OVERLAP FUSE COMPILE_WORKERS PRECISIONS;
+# Knobs: PARTS (default "bench pipeline"; then "algos envs column precision threads"); COLUMN_CASES (task:batches); T_BENCH T_ALGOS T_PREC T_PIPE T_ENVS T_SHARD
+# (seconds); ITERS (iterations per timed chunk; ALGO_ITERS for algos); BENCH_TASKS BENCH_BACKENDS SEEDS OVERLAP FUSE COMPILE_WORKERS PRECISIONS;
 # PIPE_TASKS PIPE_STEPS; ENV_TASKS ENV_BATCHES ENV_STEPS; T_THREADS HOST_THREADS.
 set -u
 : "${OUT:=/tmp/gpu_suite_out}"
@@ -24,6 +25,7 @@ mkdir -p "$OUT"
 LOG="$OUT/gpu_suite.log"
 T_BENCH=${T_BENCH:-330}
 T_PREC=${T_PREC:-200}
+T_ALGOS=${T_ALGOS:-330}
 T_PIPE=${T_PIPE:-200}
 T_ENVS=${T_ENVS:-400}
 T_SHARD=${T_SHARD:-90}
@@ -56,6 +58,13 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
     timeout -k 5 "$(lim "$T_BENCH")" python -m benchmarks.bench --tasks ${BENCH_TASKS:-cheetah-run humanoid-run} --algo boxd-td3 \
       --backends ${BENCH_BACKENDS:-mujoco mjx} --seeds ${SEEDS:-10 100} --iters "$ITERS" --reps 3 --buffer-size 100000 \
       --overlap "${OVERLAP:-both}" --fuse ${FUSE:-auto} ${COMPILE_WORKERS:+--compile-workers $COMPILE_WORKERS} --out "$OUT/bench.json" || echo "boxd_mjx.bench rc=$?"
+  fi
+
+  if has algos && (( $(lim "$T_ALGOS") > 0 )); then  # 12 algorithms x 3-4 programs: compile on most CPUs
+    echo "== boxd_mjx.bench algorithms (limit $(lim "$T_ALGOS") s)"
+    timeout -k 5 "$(lim "$T_ALGOS")" python -m benchmarks.bench --tasks cheetah-run --algo ${ALGOS:-all} --backends mujoco \
+      --seeds 10 --iters "${ALGO_ITERS:-50}" --reps 3 --buffer-size 100000 --compile-workers "${COMPILE_WORKERS:-14}" \
+      --out "$OUT/bench_algorithms.json" || echo "boxd_mjx.bench algorithms rc=$?"
   fi
 
   if has pipeline && (( $(lim "$T_PIPE") > 0 )); then
@@ -154,7 +163,7 @@ for path in sorted(glob.glob(os.path.join(out, "*.json"))):
             print(f"   {r.get('task')} {r.get('backend', '')} {r.get('seeds', r.get('procs', ''))}: ERROR {r['error'][:100]}")
         elif "iter_ms" in r:
             tf = r.get("update_tflops")
-            print(f"   {r['task']:<13} {r['backend']:<6} {r.get('matmul_precision', ''):<7} "
+            print(f"   {r['task']:<13} {r.get('algo', ''):<9} {r['backend']:<6} {r.get('matmul_precision', ''):<7} "
                   f"ovl {'on ' if r.get('overlap') else 'off'} fuse {'on ' if r.get('fuse') else 'off'} seeds {r['seeds']:>4}: iter {r['iter_ms']:.3f} ms, "
                   f"{r['seed_steps_per_s']:,.0f} seed-steps/s, env {r.get('env_ms') or 0:.3f} ms, "
                   f"upd {r.get('update_ms') or 0:.3f} ms, "

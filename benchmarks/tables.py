@@ -6,7 +6,8 @@ Each file is recognised by its shape: `python -m benchmarks.bench` (rows with `i
 `benchmarks/paper_pipeline.py` (rows with `procs`) or `python -m benchmarks.envs_bench` (`mjx` rows). When
 both a trainer bench and a paper-pipeline file are given, a last table compares seed-steps/s: ours
 at each seed count and matmul precision (the fastest such row) over the pipeline's fastest row
-of at most that many processes, measured on the same card.
+of at most that many processes, measured on the same card. A trainer bench of several algorithms
+also gets a table of each algorithm's cost relative to boxd-td3's row of the same case.
 """
 from __future__ import annotations
 
@@ -45,6 +46,50 @@ def trainer_table(data: dict) -> str:
         lines.append(head + f"| {r['iter_ms']:.3f} | {r['seed_steps_per_s']:,.0f} | {_ms(r.get('env_ms'))} "
                      f"| {_ms(r.get('update_ms'))} | {gflop} | {tflops} | {r['compile_s']:.0f} | {mb} |")
     return "\n".join(lines)
+
+
+def algorithms_table(data: dict, reference: str = "boxd-td3") -> str:
+    """Each algorithm's iteration, update and update FLOPs beside `reference`'s row of the same task,
+    backend, seed count, precision and overlap (its first such row)."""
+    case = lambda r: (r["task"], r["backend"], r["seeds"], r.get("matmul_precision"), bool(r.get("overlap")))
+    refs: dict[tuple, dict] = {}
+    for r in data["rows"]:
+        if r.get("algo") == reference and "error" not in r:
+            refs.setdefault(case(r), r)
+    ratio = lambda r, ref, key: (f"{r[key] / ref[key]:.2f}" if ref and r.get(key) and ref.get(key) else "-")
+    lines = [f"| task | seeds | algorithm | batch | critics | iteration ms | env ms | update ms | seed-steps/s "
+             f"| GFLOP/update | update GFLOP/s | iteration / {reference} | update / {reference} | FLOPs / {reference} |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        head = f"| {r['task']} | {r['seeds']} | {r.get('algo', '?')} "
+        if "error" in r:
+            lines.append(head + f"| error: {r['error'][:80]} |" + " |" * 11)
+            continue
+        ref = refs.get(case(r))
+        gflop = f"{r['update_flops'] / 1e9:.1f}" if r.get("update_flops") else "-"
+        rate = f"{r['update_tflops'] * 1e3:,.1f}" if r.get("update_tflops") else "-"
+        lines.append(head + f"| {r.get('batch_size') or '-'} | {_critics(r.get('learner_settings') or {})} "
+                     f"| {r['iter_ms']:.1f} | {_ms(r.get('env_ms'))} | {_ms(r.get('update_ms'))} "
+                     f"| {r['seed_steps_per_s']:,.1f} | {gflop} | {rate} | {ratio(r, ref, 'iter_ms')} "
+                     f"| {ratio(r, ref, 'update_ms')} | {ratio(r, ref, 'update_flops')} |")
+    return "\n".join(lines)
+
+
+def _critics(settings: dict) -> str:
+    """A learner's critic ensemble from its resolved settings: count x hidden sizes (BroNet: width x blocks),
+    and BOXD's n explore critics."""
+    if not settings:
+        return "-"
+    if "critic_width" in settings:
+        sizes = f"BroNet {settings['critic_width']} x {settings['critic_blocks']} blocks"
+    else:
+        sizes = "-".join(str(h) for h in (settings.get("critic_hidden_sizes") or settings["hidden_sizes"]))
+    text = f"{settings['num_critics']} x {sizes}"
+    if "num_quantiles" in settings:
+        text += f", {settings['num_quantiles']} quantiles"
+    if "n" in settings:
+        text += f"; explore {settings['n']}"
+    return text
 
 
 def _options(options: dict | None) -> str:
@@ -120,6 +165,8 @@ def main(paths: Sequence[str]) -> str:
         else:
             trainer.append(data)
             out.append(trainer_table(data))
+            if len({r.get("algo") for r in data["rows"]}) > 1:
+                out += ["", algorithms_table(data)]
         out.append("")
     if trainer and pipelines:
         out += ["### ours against the paper pipeline\n", speedup_table(trainer, pipelines), ""]
