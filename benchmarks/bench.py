@@ -132,7 +132,8 @@ class Case:
 def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, reps: int,
                  solver: str, precision: str, buffer_size: int, episode_length: int,
                  compiler_options: dict | None = None, overlap: bool = False, components: bool = True,
-                 fuse: str = "off", platform_options: bool = True) -> Case:
+                 fuse: str = "off", platform_options: bool = True, hidden_sizes: tuple[int, ...] | None = None,
+                 batch_size: int | None = None) -> Case:
     """Build one row's programs and lower them from abstract shapes. `overlap`: the trainer's
     `overlap` setting. `components=False` lowers only the full iteration (env_ms / update_ms /
     FLOPs do not depend on `overlap`, so its second row skips them)."""
@@ -140,6 +141,7 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
         task=task, algo=algo, seeds=f"0-{num_seeds - 1}", steps=10**7, warmup=0,
         buffer_size=buffer_size, solver=solver, backend=backend, matmul_precision=precision,
         episode_length=episode_length, progress=False, overlap=overlap, boxd_fuse=fuse,
+        hidden_sizes=hidden_sizes, batch_size=batch_size,  # None: the algorithm's defaults
     )
     program = program_lib.make_train(build.build(config), compiler_options=compiler_options,
                                      platform_options=platform_options)
@@ -149,6 +151,7 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
                            "iters": iters, "reps": reps, "solver": solver, "matmul_precision": precision,
                            "buffer_size": buffer_size, "episode_length": episode_length, "overlap": overlap,
                            "fuse": fuse, "platform_options": platform_options,
+                           "hidden_sizes": config.hidden_sizes, "batch_size": config.batch_size,
                            "compiler_options": program.compiler_options}
     abstract = program.abstract_state()
     n = jax.ShapeDtypeStruct((), jnp.int32)
@@ -286,6 +289,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--precision", nargs="+", default=["highest"],
                    help="matmul precision(s), one row each (default: the trainer's default, highest)")
     p.add_argument("--buffer-size", type=int, default=100_000)
+    p.add_argument("--hidden-sizes", nargs="+", type=int, default=None,
+                   help="hidden layer widths of every network (default: the algorithm's)")
+    p.add_argument("--batch-size", type=int, default=None, help="minibatch size (default: the algorithm's)")
     p.add_argument("--episode-length", type=int, default=1000)
     p.add_argument("--overlap", choices=("off", "on", "both"), default="off",
                    help="the trainer's --overlap; 'both' adds an overlapped row (full iteration only) after each case")
@@ -343,7 +349,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
                             cases.append(prepare_case(task, args.algo, backend, s, args.iters, args.reps, args.solver,
                                                       precision, args.buffer_size, args.episode_length,
                                                       compiler_options, overlap=overlap, components=components,
-                                                      fuse=fuse, platform_options=platform_options))
+                                                      fuse=fuse, platform_options=platform_options,
+                                                      hidden_sizes=args.hidden_sizes and tuple(args.hidden_sizes),
+                                                      batch_size=args.batch_size))
                         except Exception as e:  # noqa: BLE001 - report and go on with the other cases
                             cases.append({"task": task, "backend": backend, "seeds": s, "overlap": overlap,
                                           "fuse": {"on": True, "off": False}.get(fuse, fuse),

@@ -74,7 +74,7 @@ def profile(compiled, args, calls: int = 3) -> dict:
 
 
 def run_case(task: str, algo: str, seeds: int, fuse: bool, option_set: str, reps: int, batch: int,
-             hidden: int, with_profile: bool, partitionable: bool = False) -> dict:
+             hidden: int, with_profile: bool, partitionable: bool = False, opt_level: int | None = None) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -101,6 +101,8 @@ def run_case(task: str, algo: str, seeds: int, fuse: bool, option_set: str, reps
             terminated=jnp.zeros((seeds, batch), jnp.float32),
         )
         options = options_for(option_set, jax.devices()[0].platform)
+        if opt_level is not None:
+            options["xla_backend_optimization_level"] = opt_level
         update = jax.jit(jax.vmap(learner.update), donate_argnums=0, compiler_options=options or None)
         tick = time.perf_counter()
         compiled = update.lower(state, minibatch, keys).compile()
@@ -148,6 +150,8 @@ def main(argv=None) -> dict:
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--hidden", type=int, default=256)
     p.add_argument("--profile", action="store_true", help="also trace one call per case and group op times")
+    p.add_argument("--opt-level", type=int, default=None,
+                   help="XLA backend optimisation level (0 compiles faster; times then understate optimised code)")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
 
@@ -163,7 +167,7 @@ def main(argv=None) -> dict:
             for option_set in args.options:
                 rows.append(run_case(args.task, args.algo, seeds, fuse == "on", option_set, args.reps,
                                      args.batch_size, args.hidden, args.profile,
-                                     args.threefry_partitionable == "on"))
+                                     args.threefry_partitionable == "on", args.opt_level))
                 print(format_table(rows[-1:]).splitlines()[-1 - ("profile_ms_by_op_kind" in rows[-1])], flush=True)
                 result = {"date": date, "device": str(jax.devices()[0]), "cpu_count": os.cpu_count(),
                           "versions": versions(), "argv": list(sys.argv[1:] if argv is None else argv), "rows": rows}

@@ -11,8 +11,11 @@ import pytest
 from benchmarks import bench, envs_bench
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+# Small networks and minibatches: the tools are checked for running end to end, not for their numbers.
+HIDDEN, BATCH = 32, 32
 TINY = ["--tasks", "cartpole-balance", "--backends", "mujoco", "--seeds", "2", "--iters", "2", "--reps", "1",
-        "--buffer-size", "300", "--episode-length", "50", "--opt-level", "0"]
+        "--buffer-size", "300", "--episode-length", "50", "--opt-level", "0",
+        "--hidden-sizes", str(HIDDEN), str(HIDDEN), "--batch-size", str(BATCH)]
 
 
 def load_script(name):
@@ -39,7 +42,10 @@ def test_bench_times_the_step_functions_and_writes_every_column(tmp_path, capsys
     assert plain["fuse"] is False and "gating" not in plain  # --fuse auto, recorded as what it became
     for key in ("iter_ms", "seed_steps_per_s", "env_ms", "update_ms", "compile_s", "update_flops", "update_tflops"):
         assert plain[key] is not None and plain[key] > 0, key
-    assert plain["update_flops"] > 1e6
+    # At least the critics' first layer on the minibatch, for both learners' two critics and both seeds.
+    obs_size, action_size = 5, 1  # cartpole
+    assert plain["update_flops"] >= 2 * 2 * 2 * 2 * BATCH * (obs_size + action_size) * HIDDEN
+    assert (plain["hidden_sizes"], plain["batch_size"]) == ([HIDDEN, HIDDEN], BATCH)
     assert overlapped["iter_ms"] > 0 and "env_ms" not in overlapped  # full iteration only
     assert written["platform"] == "cpu" and written["versions"]
     table = capsys.readouterr().out
@@ -129,7 +135,8 @@ def test_update_profile_writes_a_row_per_case_and_the_fused_update_has_fewer_ops
     update_profile = load_script("update_profile")
     out = tmp_path / "profile.json"
     result = update_profile.main(["--seeds", "2", "--fuse", "off", "on", "--options", "trainer", "--reps", "2",
-                                  "--hidden", "8", "--batch-size", "4", "--profile", "--out", str(out)])
+                                  "--hidden", "8", "--batch-size", "4", "--profile", "--opt-level", "0",
+                                  "--out", str(out)])
     rows = json.load(open(out))["rows"]
     assert [(r["seeds"], r["fuse"]) for r in rows] == [(2, False), (2, True)] and rows == result["rows"]
     assert all(r["update_ms"] > 0 and r["profile_ms_by_op_kind"] for r in rows)
