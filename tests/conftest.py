@@ -1,8 +1,10 @@
-"""Test-session set-up: a persistent JAX compilation cache, headless dm_control, shared env handles.
+"""Test-session set-up: a persistent JAX compilation cache, headless dm_control, shared env handles,
+one shared short training run.
 
 CPU compilation of an MJX step takes tens of seconds, so everything compiled is cached on disk at
-~/.cache/boxd-mjx/jax or $JAX_COMPILATION_CACHE_DIR (second runs skip XLA), and the env tests share
-one set of jitted functions per (task, solver) through the `env_handle` fixture.
+~/.cache/boxd-mjx/jax or $JAX_COMPILATION_CACHE_DIR (second runs skip XLA), the env tests share
+one set of jitted functions per (task, solver) through the `env_handle` fixture, and the tests that
+read a real run's outputs share the one `cartpole_run`.
 """
 
 from __future__ import annotations
@@ -147,3 +149,37 @@ def env_handle():
         return _env_handle(name, solver or envs.DEFAULT_SOLVER)
 
     return get
+
+
+# One program shape for the real-task train.py runs: cartpole-balance, BOXD-TD3, 2 seeds, small networks.
+CARTPOLE_FLAGS = [
+    "--task", "cartpole-balance", "--algo", "boxd-td3", "--seeds", "0-1",
+    "--hidden-sizes", "32", "32", "--batch-size", "32", "--buffer-size", "5000",
+    "--eval-horizon", "1000", "--no-progress",
+]
+# The shared run: warm-up, updates, three evaluations of 8 full-length episodes per seed (enough for
+# test_evaluate's comparison with dm_control) and two kept checkpoints.
+CARTPOLE_RUN_FLAGS = CARTPOLE_FLAGS + [
+    "--steps", "600", "--warmup", "200", "--eval-every", "250", "--eval-episodes", "8",
+    "--checkpoint-every", "250", "--keep-checkpoints", "2",
+]
+
+
+@pytest.fixture(scope="session")
+def cartpole_run(tmp_path_factory):
+    """`(run_dir, stdout)` of `python train.py CARTPOLE_RUN_FLAGS` (on the CPU: MuJoCo C on host threads),
+    compiled without LLVM optimisation; trained once per session. test_trainer_e2e checks every output,
+    test_evaluate plays its policy in dm_control. Tests may add files to run_dir, never change one."""
+    import contextlib
+    import io
+
+    import train
+    from boxd_mjx import program, trainer
+
+    out = tmp_path_factory.mktemp("cartpole_run")
+    stdout = io.StringIO()
+    with pytest.MonkeyPatch.context() as patch, contextlib.redirect_stdout(stdout):
+        patch.setattr(trainer, "make_train", functools.partial(program.make_train, compiler_options=TEST_JIT_OPTIONS))
+        code = train.main(CARTPOLE_RUN_FLAGS + ["--out", str(out), "--name", "e2e"])
+    assert code == 0, stdout.getvalue()[-3000:]
+    return out / "e2e", stdout.getvalue()

@@ -1,33 +1,29 @@
 """`boxd_mjx.evaluate`: a trained policy played in the real dm_control suite, next to the port's eval.csv.
 
-One tiny TD3 run on cartpole-balance is trained once for the module (host MuJoCo physics, networks
-compiled without LLVM optimisation as in test_trainer_e2e.py) and played once in dm_control.
+The policy is the session's short BOXD-TD3 run on cartpole-balance (conftest's `cartpole_run`, host
+MuJoCo physics, the run test_trainer_e2e checks), played once for the module in dm_control.
 """
-import functools
 import json
 
 import numpy as np
 import pytest
 
-from boxd_mjx import TrainConfig, evaluate, policy, run, trainer
+from boxd_mjx import evaluate, policy
 
 SEEDS = (0, 1)
 EPISODES = 5  # dm_control episodes per seed
-PORT_EPISODES = 8  # the trainer's own evaluation episodes per seed, on our port
+PORT_EPISODES = 8  # the trainer's own evaluation episodes per seed, on our port (the run's --eval-episodes)
+STEP = 600  # the run's last step, whose policy is played
 OUT = "dm_control_eval.json"
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    # episode_length 1000 = dm_control's time limit, so both sides play the same episode.
-    config = TrainConfig(task="cartpole-balance", algo="td3", seeds="0-1", steps=2000, warmup=1000,
-                         eval_every=2000, eval_episodes=PORT_EPISODES, episode_length=1000, buffer_size=5000,
-                         batch_size=32, hidden_sizes=(32, 32), out=str(tmp_path_factory.mktemp("runs")),
-                         progress=False)
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(trainer, "make_train", functools.partial(
-            trainer.make_train, compiler_options={"xla_backend_optimization_level": 0}))
-        return run(config, log=lambda message: None).run_dir
+def run_dir(cartpole_run):
+    # Full-length evaluation episodes (--eval-horizon 1000 = dm_control's time limit), so both sides
+    # play the same episode.
+    run_dir = str(cartpole_run[0])
+    assert json.load(open(f"{run_dir}/config.json"))["eval_episodes"] == PORT_EPISODES
+    return run_dir
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +32,7 @@ def result(run_dir):
 
 
 def test_returns_per_seed_and_episode_and_writes_json(run_dir, result):
-    assert result["task"] == "cartpole-balance" and result["algo"] == "td3" and result["step"] == 2000
+    assert result["task"] == "cartpole-balance" and result["algo"] == "boxd-td3" and result["step"] == STEP
     assert result["seeds"] == list(SEEDS) and result["episodes"] == EPISODES
     returns = result["dm_control"]["returns"]
     assert sorted(returns) == ["0", "1"] and all(len(r) == EPISODES for r in returns.values())
@@ -93,13 +89,20 @@ def test_bad_seeds_and_paths_are_clear_errors(run_dir, tmp_path, capsys):
     assert "holds no policy" in capsys.readouterr().err
     assert evaluate.main([run_dir, "--seeds", "x"]) == 2
     assert "--seeds 'x'" in capsys.readouterr().err
-    assert evaluate.main([run_dir, "--explore"]) == 2  # TD3 has no explore actor
-    assert "no explore actor" in capsys.readouterr().err
+    # (A policy without an explore actor refusing --explore: tests/test_policy.py.)
 
 
 def test_cli_prints_the_table(run_dir, result, capsys):
     assert evaluate.main([f"{run_dir}/policy", "--episodes", "1", "--seeds", "0", "--out", f"{run_dir}/one.json"]) == 0
     out = capsys.readouterr().out
-    assert "cartpole-balance td3 at step 2,000" in out and "IQM" in out and "one.json" in out
+    assert "cartpole-balance boxd-td3 at step 600" in out and "IQM" in out and "one.json" in out
     assert json.load(open(f"{run_dir}/one.json"))["dm_control"]["returns"]["0"] == pytest.approx(
         result["dm_control"]["returns"]["0"][:1], rel=1e-5)
+
+
+def test_explore_plays_boxds_explore_actor(run_dir, result):
+    # The same dm_control episode as the task actor's first, played by the other actor; the port's
+    # evaluation (task actor only) is not compared.
+    explore = evaluate.evaluate(run_dir, episodes=1, seeds="0", explore=True, out=f"{run_dir}/explore.json")
+    assert explore["explore"] is True and explore["port"]["mean"] == {}
+    assert explore["dm_control"]["returns"]["0"] != pytest.approx(result["dm_control"]["returns"]["0"][:1], rel=1e-5)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import trainer_fakes as fakes
-from boxd_mjx import policy, trainer
+from boxd_mjx import evaluate, policy, trainer
 
 
 def _run(config):
@@ -50,7 +50,7 @@ def test_exported_policy_acts_like_the_learner(tmp_path, overrides):
     assert size < 100_000  # actors only: no critics, optimiser moments or replay buffer
 
 
-def test_policy_errors_are_clear(tmp_path):
+def test_policy_errors_are_clear(tmp_path, capsys):
     config = fakes.small_config(tmp_path, steps=80)
     result = _run(config)
     loaded = policy.load(result.run_dir)
@@ -58,6 +58,9 @@ def test_policy_errors_are_clear(tmp_path):
         loaded.act(np.zeros(loaded.obs_size), 7)
     with pytest.raises(KeyError, match="no 'explore' actor"):
         loaded.act(np.zeros(loaded.obs_size), 0, explore=True)
+    # boxd_mjx.evaluate refuses --explore for it before playing anything.
+    assert evaluate.main([result.run_dir, "--explore"]) == 2
+    assert "this td3 policy has no explore actor" in capsys.readouterr().err
     with pytest.raises(ValueError, match="obs of shape"):
         loaded.act(np.zeros(loaded.obs_size + 1), 0)
     with pytest.raises(policy.PolicyError, match="holds no policy"):

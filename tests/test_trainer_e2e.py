@@ -1,7 +1,8 @@
 """End to end on a real task: `python train.py ...` writes every output of the run directory.
 
-The fast test trains on the default CPU physics (MuJoCo C on host threads); the MJX one (`-m slow`)
-compiles an MJX step, minutes on this CPU. Both compile without LLVM optimisation.
+The fast test reads the session's shared run (conftest's `cartpole_run`, on the default CPU physics:
+MuJoCo C on host threads); the MJX one (`-m slow`) compiles an MJX step, minutes on this CPU. Both
+compile without LLVM optimisation.
 """
 import csv
 import functools
@@ -12,15 +13,7 @@ import pytest
 
 import train
 from boxd_mjx import program
-
-TEST_JIT_OPTIONS = {"xla_backend_optimization_level": 0}
-
-# One program shape for the non-slow runs: cartpole-balance, 2 seeds, small networks.
-SHAPE_FLAGS = [
-    "--task", "cartpole-balance", "--algo", "boxd-td3", "--seeds", "0-1",
-    "--hidden-sizes", "32", "32", "--batch-size", "32", "--buffer-size", "5000",
-    "--eval-episodes", "2", "--eval-horizon", "1000", "--no-progress",
-]
+from conftest import CARTPOLE_FLAGS, TEST_JIT_OPTIONS
 
 
 @pytest.fixture
@@ -30,14 +23,10 @@ def fast_compile(monkeypatch):
     monkeypatch.setattr(trainer, "make_train", functools.partial(program.make_train, compiler_options=TEST_JIT_OPTIONS))
 
 
-def test_train_py_writes_every_output(tmp_path, fast_compile, capsys):
+def test_train_py_writes_every_output(cartpole_run):
     # The defaults --backend auto and --boxd-fuse auto resolve on the CPU to MuJoCo C on host threads
     # (envs.auto_backend) and the unfused pair; config.json records what auto became.
-    flags = SHAPE_FLAGS + ["--steps", "600", "--warmup", "200", "--eval-every", "250",
-                           "--checkpoint-every", "250", "--keep-checkpoints", "2", "--out", str(tmp_path), "--name", "e2e"]
-    assert train.main(flags) == 0
-    out = capsys.readouterr().out
-    run_dir = tmp_path / "e2e"
+    run_dir, out = cartpole_run  # 600 steps, warm-up 200, evaluations and checkpoints every 250, 2 kept
     assert str(run_dir) in out and "replay buffers: 2 seeds x 5,000 transitions" in out
     assert "(mujoco physics)" in out and "auto settings for 2 seeds on cpu: --backend mujoco, --boxd-fuse off" in out
 
@@ -78,8 +67,8 @@ def test_train_py_writes_every_output(tmp_path, fast_compile, capsys):
 
 @pytest.mark.slow  # an MJX cartpole step compiles for minutes on this CPU
 def test_train_py_trains_on_mjx_physics(tmp_path, fast_compile, capsys):
-    flags = SHAPE_FLAGS + ["--backend", "mjx", "--steps", "300", "--warmup", "100", "--eval-every", "300",
-                           "--checkpoint-every", "300", "--out", str(tmp_path), "--name", "mjx"]
+    flags = CARTPOLE_FLAGS + ["--backend", "mjx", "--steps", "300", "--warmup", "100", "--eval-every", "300",
+                              "--eval-episodes", "2", "--checkpoint-every", "300", "--out", str(tmp_path), "--name", "mjx"]
     assert train.main(flags) == 0
     assert "(mjx physics)" in capsys.readouterr().out
     summary = json.load(open(tmp_path / "mjx" / "summary.json"))
