@@ -17,9 +17,11 @@ def _run(config):
     return trainer.run(config, build=fakes.shared_program, log=lambda _: None)
 
 
+# BOXD with dropout 0 (the actors do not depend on the critics' dropout): the programs of
+# tests/test_trainer.py's fused-vs-unfused test, so a session compiles them once.
 @pytest.mark.parametrize("overrides", [
     {"algo": "td3"},
-    {"algo": "boxd-td3", "boxd_fuse": "off"},
+    {"algo": "boxd-td3", "boxd_fuse": "off", "dropout": 0.0},
     {"algo": "boxd-td3", "boxd_fuse": "on", "dropout": 0.0},
     {"algo": "sac"},
 ])
@@ -95,7 +97,8 @@ def test_explore_share_follows_the_schedule_horizon_not_the_run_length(tmp_path)
     deciles 3-6 and 6-9 of T = steps = 120."""
     shares = {}
     for name, schedule_steps in (("t400", 400), ("t1200", 1200), ("t120", None)):
-        config = fakes.small_config(tmp_path, algo="boxd-td3", steps=120, name=name, schedule_steps=schedule_steps)
+        config = fakes.small_config(tmp_path, algo="boxd-td3", dropout=0.0, steps=120, name=name,
+                                    schedule_steps=schedule_steps)
         shares[name] = _explore_shares(_run(config).run_dir)
         assert json.load(open(os.path.join(tmp_path, name, "config.json")))["schedule_steps"] == schedule_steps
     assert shares["t1200"] == {80: 1.0, 120: 1.0}

@@ -148,7 +148,7 @@ def test_explore_share_follows_the_schedule(tmp_path):
     """The schedule is a per-seed leaf of the state: here each seed runs another one."""
     from boxd_mjx import schedule
 
-    config = fakes.small_config(tmp_path, algo="boxd-td3")
+    config = fakes.small_config(tmp_path, algo="boxd-td3", dropout=0.0)  # the unfused program of the tests above
     program = fakes.shared_program(config)
     state = program.init(program.seed_array())
     per_seed = schedule.stack_schedules([schedule.parse_schedule(s) for s in ("fixed:0", "fixed:1", "fixed:0.5")])
