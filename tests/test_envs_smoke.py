@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import envs
+from conftest import dmc_tasks_under_test
 from envs import parity
 
 AVAILABLE = envs.available_tasks()  # the full-episode check needs point_mass ported
@@ -97,13 +98,18 @@ def test_full_episode_is_1000_steps(env_handle, reset_states):
     assert np.all(state.done) and np.all(state.info["truncation"] == 1)
 
 
-def test_raw_env_actions_are_clipped(dmc_task, env_handle):
+# MJX clamps every limited actuator by one rule, so CI checks it on the cheapest task (its step is the
+# one test_envs_parity compiles); the other tasks, quadruped's uneven ranges among them, with -m slow.
+@pytest.mark.parametrize("task", [
+    pytest.param(name, marks=() if name == CHEAPEST_TASK else pytest.mark.slow) for name in dmc_tasks_under_test()
+])
+def test_raw_env_actions_are_clipped(task, env_handle):
     """Out-of-range actions act like the clipped ones (MuJoCo clamps ctrl the same way)."""
-    handle = env_handle(dmc_task)
+    handle = env_handle(task)
     env = handle.env
     # A dm_control reset as the state (any state shows the clamp): no reset program of its own to
     # compile, and the step is the one test_envs_parity compiles for the same structure of state.
-    dm_env = parity.load_dm_control(dmc_task, seed=3)
+    dm_env = parity.load_dm_control(task, seed=3)
     dm_env.reset()
     state = envs.from_dm_control(env, dm_env.physics, dm_env.task)
     action = jnp.linspace(-3.0, 3.0, env.action_size)
