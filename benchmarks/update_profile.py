@@ -88,8 +88,11 @@ def run_case(task: str, algo: str, seeds: int, fuse: bool, option_set: str, reps
         settings["fuse"] = True
     learner = learners.make_learner(algo, **settings)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    level = {} if opt_level is None else {"xla_backend_optimization_level": opt_level}
+    options = {**options_for(option_set, jax.devices()[0].platform), **level}
     with jax.default_matmul_precision("highest"), jax.threefry_partitionable(partitionable):
-        init = jax.jit(jax.vmap(learner.init, in_axes=(0, None, None, None)), static_argnums=(1, 2))
+        init = jax.jit(jax.vmap(learner.init, in_axes=(0, None, None, None)), static_argnums=(1, 2),
+                       compiler_options=level or None)
         state = init(keys, obs_size, action_size, learner.config)
         rng = np.random.default_rng(0)
         f32 = lambda x: jnp.asarray(x, jnp.float32)
@@ -100,9 +103,6 @@ def run_case(task: str, algo: str, seeds: int, fuse: bool, option_set: str, reps
             next_obs=f32(rng.normal(size=(seeds, batch, obs_size))),
             terminated=jnp.zeros((seeds, batch), jnp.float32),
         )
-        options = options_for(option_set, jax.devices()[0].platform)
-        if opt_level is not None:
-            options["xla_backend_optimization_level"] = opt_level
         update = jax.jit(jax.vmap(learner.update), donate_argnums=0, compiler_options=options or None)
         tick = time.perf_counter()
         compiled = update.lower(state, minibatch, keys).compile()

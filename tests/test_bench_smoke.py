@@ -25,20 +25,25 @@ def load_script(name):
     return module
 
 
-def test_bench_times_the_step_functions_and_writes_every_column(tmp_path, capsys, monkeypatch):
-    """One plain and one overlapped row. The lowered module's FLOP count is withheld (as on a GPU),
-    so the row's FLOPs come from the compiled one-update program of the step's own functions."""
+@pytest.mark.parametrize("overlap", [
+    "off",
+    pytest.param("both", marks=pytest.mark.slow),  # adds the overlapped row: another training chunk to compile
+])
+def test_bench_times_the_step_functions_and_writes_every_column(tmp_path, capsys, monkeypatch, overlap):
+    """A plain row, and with --overlap both an overlapped one after it. The lowered module's FLOP count
+    is withheld (as on a GPU), so the row's FLOPs come from the compiled one-update program of the
+    step's own functions."""
     def no_analysis(self):
         raise NotImplementedError("no FLOPs from the lowered module")
 
     monkeypatch.setattr(jax.stages.Lowered, "cost_analysis", no_analysis)
     out = tmp_path / "bench.json"
-    result = bench.main(TINY + ["--overlap", "both", "--out", str(out)])
+    result = bench.main(TINY + ["--overlap", overlap, "--out", str(out)])
     written = json.loads(out.read_text())
     assert written["rows"] == json.loads(json.dumps(result["rows"]))
-    plain, overlapped = written["rows"]
-    assert "error" not in plain and "error" not in overlapped, written["rows"]
-    assert (plain["overlap"], overlapped["overlap"]) == (False, True)
+    plain, *overlapped = written["rows"]
+    assert len(overlapped) == (overlap == "both")
+    assert "error" not in plain and plain["overlap"] is False, plain
     assert plain["fuse"] is False and "gating" not in plain  # --fuse auto, recorded as what it became
     for key in ("iter_ms", "seed_steps_per_s", "env_ms", "update_ms", "compile_s", "update_flops", "update_tflops"):
         assert plain[key] is not None and plain[key] > 0, key
@@ -46,10 +51,12 @@ def test_bench_times_the_step_functions_and_writes_every_column(tmp_path, capsys
     obs_size, action_size = 5, 1  # cartpole
     assert plain["update_flops"] >= 2 * 2 * 2 * 2 * BATCH * (obs_size + action_size) * HIDDEN
     assert (plain["hidden_sizes"], plain["batch_size"]) == ([HIDDEN, HIDDEN], BATCH)
-    assert overlapped["iter_ms"] > 0 and "env_ms" not in overlapped  # full iteration only
+    for row in overlapped:  # the full iteration only
+        assert "error" not in row and row["overlap"] is True, row
+        assert row["iter_ms"] > 0 and "env_ms" not in row
     assert written["platform"] == "cpu" and written["versions"]
     table = capsys.readouterr().out
-    assert "cartpole-balance" in table and " on " in table and "off" in table
+    assert "cartpole-balance" in table and "off" in table and "iter ms" in table
 
 
 @pytest.mark.parametrize("backends", [
