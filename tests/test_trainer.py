@@ -74,6 +74,20 @@ def test_fused_boxd_trains_as_unfused_with_dropout_zero(tmp_path):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
 
 
+def test_explore_target_reduction_is_the_explore_learners_only(tmp_path):
+    """--explore-target-reduction sets the explore learner's target reduction of the program the trainer
+    builds; the task learner keeps TD3's min. (Its effect inside the compiled run: the slow test below.)"""
+    from boxd_mjx import boxd, networks
+
+    for reduction, target in (("max", boxd.target_max_of_means), ("mean", boxd.target_mean_of_means)):
+        config = fakes.small_config(tmp_path, algo="boxd-td3", explore_target_reduction=reduction)
+        learner = fakes.make_parts(config).learner
+        assert learner.config.explore.target_reduction is target
+        assert learner.config.task.target_reduction is networks.target_min
+
+
+# Another reduction is another compiled program; the fast BOXD runs here all go through the same hook (max).
+@pytest.mark.slow
 def test_explore_target_reduction_reaches_the_explore_critics_only(tmp_path):
     """--explore-target-reduction mean (the ablation of the max) changes the explore critics' first
     update and leaves the task learner's equal (same seeds, same batch: only the explore target differs)."""
