@@ -11,10 +11,11 @@ import pytest
 from benchmarks import bench, envs_bench
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-# Small networks and minibatches: the tools are checked for running end to end, not for their numbers.
+# TD3 (one learner to trace and compile; every algorithm's program comes from the same build and
+# step), small networks and minibatches: the tools are checked for running end to end, not for speed.
 HIDDEN, BATCH = 32, 32
-TINY = ["--tasks", "cartpole-balance", "--backends", "mujoco", "--seeds", "2", "--iters", "2", "--reps", "1",
-        "--buffer-size", "300", "--episode-length", "50", "--opt-level", "0",
+TINY = ["--tasks", "cartpole-balance", "--algo", "td3", "--backends", "mujoco", "--seeds", "2", "--iters", "2",
+        "--reps", "1", "--buffer-size", "300", "--episode-length", "50", "--opt-level", "0",
         "--hidden-sizes", str(HIDDEN), str(HIDDEN), "--batch-size", str(BATCH)]
 
 
@@ -44,12 +45,12 @@ def test_bench_times_the_step_functions_and_writes_every_column(tmp_path, capsys
     plain, *overlapped = written["rows"]
     assert len(overlapped) == (overlap == "both")
     assert "error" not in plain and plain["overlap"] is False, plain
-    assert plain["fuse"] is False and "gating" not in plain  # --fuse auto, recorded as what it became
+    assert plain["algo"] == "td3" and plain["fuse"] is False and "gating" not in plain  # --fuse auto, as it became
     for key in ("iter_ms", "seed_steps_per_s", "env_ms", "update_ms", "compile_s", "update_flops", "update_tflops"):
         assert plain[key] is not None and plain[key] > 0, key
-    # At least the critics' first layer on the minibatch, for both learners' two critics and both seeds.
+    # At least the first layer of TD3's two critics on the minibatch (a multiply-add: 2 FLOPs), both seeds.
     obs_size, action_size = 5, 1  # cartpole
-    assert plain["update_flops"] >= 2 * 2 * 2 * 2 * BATCH * (obs_size + action_size) * HIDDEN
+    assert plain["update_flops"] >= 2 * 2 * 2 * BATCH * (obs_size + action_size) * HIDDEN
     assert (plain["hidden_sizes"], plain["batch_size"]) == ([HIDDEN, HIDDEN], BATCH)
     for row in overlapped:  # the full iteration only
         assert "error" not in row and row["overlap"] is True, row
