@@ -44,6 +44,7 @@ CI_TASKS = ("cartpole-balance", "point_mass-easy", "cheetah-run")
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "slow: long cases; run with BOXD_SLOW=1 / -m slow")
+    config.addinivalue_line("markers", "fast_dmc_tasks(*names): the tasks a `dmc_task` test runs in the default selection")
 
 
 def dmc_tasks_under_test() -> tuple[str, ...]:
@@ -68,9 +69,12 @@ def pytest_generate_tests(metafunc):
     # as their file exists.
     # Tasks outside CI_TASKS are marked slow: CI (-m "not slow") checks the cheap tasks and the
     # mechanism, `-m slow` checks every other domain (minutes of MJX compiles each on a 2-core CPU).
-    # A test module may keep fewer tasks fast by naming them in FAST_DMC_TASKS.
+    # A test module may keep fewer tasks fast by naming them in FAST_DMC_TASKS, a test by its
+    # `fast_dmc_tasks` mark.
     if "dmc_task" in metafunc.fixturenames:
         fast = getattr(metafunc.module, "FAST_DMC_TASKS", CI_TASKS)
+        marked = metafunc.definition.get_closest_marker("fast_dmc_tasks")
+        fast = marked.args if marked else fast
         metafunc.parametrize(
             "dmc_task",
             [

@@ -14,8 +14,8 @@ from envs import parity
 
 # Each of cheetah's 200 resets settles for 200 physics steps: about a minute of MJX on 2 CPU cores,
 # so cheetah runs with -m slow. In CI the two tasks below check the sampling and the test's power;
-# cheetah's settling reset runs in test_envs_smoke (MJX, batched and through auto-reset) and
-# test_envs_host (host physics, batch against loop bitwise).
+# cheetah's settling reset runs in test_envs_smoke (MJX, batched; through auto-reset with -m slow)
+# and test_envs_host (host physics, batch against loop bitwise).
 FAST_DMC_TASKS = ("cartpole-balance", "point_mass-easy")
 _SAMPLES = {}  # name -> (ours, dm_control, dimension labels), shared by the two tests of a task
 

@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 
 import envs
-from conftest import dmc_tasks_under_test
 from envs import parity
 
 AVAILABLE = envs.available_tasks()  # the full-episode check needs point_mass ported
 ROLLOUT_STEPS = 20  # random-action steps in the smoke rollout
 CHEAPEST_TASK = "point_mass-easy"  # the one task run for a real full 1000-step episode
-# CI runs the wrappers on the cheapest task and on cheetah (contacts, the settling reset inside
-# auto-reset); cartpole's batched wrapped step compiles in test_trainer_e2e's MJX training run, and
-# its RK4 step is checked against dm_control in test_envs_parity.
+# CI resets the cheapest task and cheetah (its reset lets the random pose settle for 200 MJX physics
+# steps) and runs the wrapped step (rollout, truncation, auto-reset) on the cheapest task. Cheetah's
+# wrapped step, whose auto-reset holds that settling reset, is another MJX compile of minutes: -m slow;
+# its contacts are checked step by step against dm_control in test_envs_parity.
 FAST_DMC_TASKS = (CHEAPEST_TASK, "cheetah-run")
 
 
@@ -39,14 +39,21 @@ def reset_states(env_handle):
     return get
 
 
-def test_reset_and_rollout(dmc_task, env_handle, reset_states):
-    handle = env_handle(dmc_task)
-    env = handle.env
+def test_reset(dmc_task, env_handle, reset_states):
+    env = env_handle(dmc_task).env
     state = reset_states(dmc_task)
     batch = state.obs.shape[0]
     assert state.obs.shape == (batch, env.observation_size) and state.obs.dtype == jnp.float32
     assert state.reward.shape == state.done.shape == (batch,)
     assert np.all(np.isfinite(state.obs))
+
+
+@pytest.mark.fast_dmc_tasks(CHEAPEST_TASK)
+def test_rollout(dmc_task, env_handle, reset_states):
+    handle = env_handle(dmc_task)
+    env = handle.env
+    state = reset_states(dmc_task)
+    batch = state.obs.shape[0]
     keys = jax.random.split(jax.random.PRNGKey(1), ROLLOUT_STEPS)
     for i, key in enumerate(keys):
         state = handle.wrapped_step(state, _random_actions(key, batch, env.action_size))
@@ -58,6 +65,7 @@ def test_reset_and_rollout(dmc_task, env_handle, reset_states):
     np.testing.assert_array_equal(state.info["steps"], ROLLOUT_STEPS)
 
 
+@pytest.mark.fast_dmc_tasks(CHEAPEST_TASK)
 def test_truncation_at_1000_and_fresh_auto_reset(dmc_task, env_handle, reset_states):
     """Half of the batch is moved to step 998; two steps later exactly those envs truncate and
     restart from fresh initial states, the rest carry on untouched."""
@@ -100,16 +108,14 @@ def test_full_episode_is_1000_steps(env_handle, reset_states):
 
 # MJX clamps every limited actuator by one rule, so CI checks it on the cheapest task (its step is the
 # one test_envs_parity compiles); the other tasks, quadruped's uneven ranges among them, with -m slow.
-@pytest.mark.parametrize("task", [
-    pytest.param(name, marks=() if name == CHEAPEST_TASK else pytest.mark.slow) for name in dmc_tasks_under_test()
-])
-def test_raw_env_actions_are_clipped(task, env_handle):
+@pytest.mark.fast_dmc_tasks(CHEAPEST_TASK)
+def test_raw_env_actions_are_clipped(dmc_task, env_handle):
     """Out-of-range actions act like the clipped ones (MuJoCo clamps ctrl the same way)."""
-    handle = env_handle(task)
+    handle = env_handle(dmc_task)
     env = handle.env
     # A dm_control reset as the state (any state shows the clamp): no reset program of its own to
     # compile, and the step is the one test_envs_parity compiles for the same structure of state.
-    dm_env = parity.load_dm_control(task, seed=3)
+    dm_env = parity.load_dm_control(dmc_task, seed=3)
     dm_env.reset()
     state = envs.from_dm_control(env, dm_env.physics, dm_env.task)
     action = jnp.linspace(-3.0, 3.0, env.action_size)
