@@ -47,6 +47,16 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "fast_dmc_tasks(*names): the tasks a `dmc_task` test runs in the default selection")
 
 
+def pytest_collection_modifyitems(items):
+    # The tests that read the session's one `cartpole_run` run one after another: xdist hands each
+    # worker consecutive tests, so they share one run (and its compile) instead of training it twice.
+    users = [item for item in items if "cartpole_run" in getattr(item, "fixturenames", ())]
+    if users:
+        first, shared = items.index(users[0]), set(users)
+        rest = [item for item in items if item not in shared]
+        items[:] = rest[:first] + users + rest[first:]
+
+
 def dmc_tasks_under_test() -> tuple[str, ...]:
     """Every ported dm_control task but the dog (`envs.HARD_TASKS`, which tests/test_envs_dog.py covers at
     sizes its minutes-long MJX compiles allow), or the comma-separated subset in $BOXD_ENV_TASKS. The
