@@ -183,7 +183,8 @@ CARTPOLE_RUN_FLAGS = CARTPOLE_FLAGS + [
 def cartpole_run(tmp_path_factory):
     """`(run_dir, stdout)` of `python train.py CARTPOLE_RUN_FLAGS` (on the CPU: MuJoCo C on host threads),
     compiled without LLVM optimisation; trained once per session. test_trainer_e2e checks every output,
-    test_evaluate plays its policy in dm_control. Tests may add files to run_dir, never change one."""
+    test_evaluate plays its policy in dm_control. Tests may add files to run_dir, never change one.
+    (stdout is caught with redirect_stdout, which pytest's live logging, --log-cli-level, undoes.)"""
     import contextlib
     import io
 
