@@ -143,25 +143,28 @@ class Case:
 
 def bench_config(task: str, algo: str, backend: str, num_seeds: int, solver: str, precision: str,
                  buffer_size: int, episode_length: int, overlap: bool = False, fuse: str = "off",
-                 batch_size: int | None = None) -> TrainConfig:
-    """The trainer config a row times: warm-up 0, so every iteration acts, steps, stores and updates."""
+                 batch_size: int | None = None, hidden_sizes: tuple[int, ...] | None = None) -> TrainConfig:
+    """The trainer config a row times: warm-up 0, so every iteration acts, steps, stores and updates.
+    `batch_size` / `hidden_sizes` None: the algorithm's own, as in the trainer."""
     return TrainConfig(
         task=task, algo=algo, seeds=f"0-{num_seeds - 1}", steps=10**7, warmup=0,
         buffer_size=buffer_size, solver=solver, backend=backend, matmul_precision=precision,
         episode_length=episode_length, progress=False, overlap=overlap, boxd_fuse=fuse, batch_size=batch_size,
+        hidden_sizes=hidden_sizes,
     )
 
 
 def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, reps: int,
                  solver: str, precision: str, buffer_size: int, episode_length: int,
                  compiler_options: dict | None = None, overlap: bool = False, components: bool = True,
-                 fuse: str = "off", platform_options: bool = True, batch_size: int | None = None) -> Case:
+                 fuse: str = "off", platform_options: bool = True, batch_size: int | None = None,
+                 hidden_sizes: tuple[int, ...] | None = None) -> Case:
     """Build one row's programs and lower them from abstract shapes. `overlap`: the trainer's
     `overlap` setting. `components=False` lowers only the full iteration (env_ms / update_ms /
     FLOPs do not depend on `overlap`, so its second row skips them). `batch_size` None: the
     algorithm's own default, as in the trainer."""
     config = bench_config(task, algo, backend, num_seeds, solver, precision, buffer_size, episode_length,
-                          overlap, fuse, batch_size)
+                          overlap, fuse, batch_size, hidden_sizes)
     program = program_lib.make_train(build.build(config), compiler_options=compiler_options,
                                      platform_options=platform_options)
     config = program.config  # "auto" resolved: a row is timed, and recorded, as what it became here
@@ -171,6 +174,7 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
                            "buffer_size": buffer_size, "episode_length": episode_length, "overlap": overlap,
                            "fuse": fuse, "platform_options": platform_options,
                            "compiler_options": program.compiler_options, "batch_size": config.batch_size,
+                           "hidden_sizes": config.hidden_sizes,
                            "config": _jsonable(config.to_dict()), "learner_settings": resolved_settings(config)}
     abstract = program.abstract_state()
     n = jax.ShapeDtypeStruct((), jnp.int32)
@@ -341,6 +345,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--buffer-size", type=int, default=100_000)
     p.add_argument("--batch-size", type=int, default=None,
                    help="minibatch size for every algorithm (default: each algorithm's own, as the trainer's)")
+    p.add_argument("--hidden-sizes", nargs="+", type=int, default=None,
+                   help="hidden layer widths of every network (default: each algorithm's own)")
     p.add_argument("--episode-length", type=int, default=1000)
     p.add_argument("--overlap", choices=("off", "on", "both"), default="off",
                    help="the trainer's --overlap; 'both' adds an overlapped row (full iteration only) after each case")
@@ -411,7 +417,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                                               precision, args.buffer_size, args.episode_length,
                                               compiler_options, overlap=overlap, components=components,
                                               fuse=fuse, platform_options=platform_options,
-                                              batch_size=args.batch_size))
+                                              batch_size=args.batch_size,
+                                              hidden_sizes=args.hidden_sizes and tuple(args.hidden_sizes)))
                 except Exception as e:  # noqa: BLE001 - report and go on with the other cases
                     cases.append({"task": task, "algo": algo, "backend": backend, "seeds": s, "overlap": overlap,
                                   "fuse": {"on": True, "off": False}.get(fuse, fuse),

@@ -11,8 +11,12 @@ import pytest
 from benchmarks import bench, envs_bench
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-TINY = ["--tasks", "cartpole-balance", "--backends", "mujoco", "--seeds", "2", "--iters", "2", "--reps", "1",
-        "--buffer-size", "300", "--episode-length", "50", "--opt-level", "0"]
+# TD3 (one learner to trace and compile; every algorithm's program comes from the same build and
+# step), small networks and minibatches: the tools are checked for running end to end, not for speed.
+HIDDEN, BATCH = 32, 32
+TINY = ["--tasks", "cartpole-balance", "--algo", "td3", "--backends", "mujoco", "--seeds", "2", "--iters", "2",
+        "--reps", "1", "--buffer-size", "300", "--episode-length", "50", "--opt-level", "0",
+        "--hidden-sizes", str(HIDDEN), str(HIDDEN), "--batch-size", str(BATCH)]
 
 
 def load_script(name):
@@ -22,28 +26,38 @@ def load_script(name):
     return module
 
 
-def test_bench_times_the_step_functions_and_writes_every_column(tmp_path, capsys, monkeypatch):
-    """One plain and one overlapped row. The lowered module's FLOP count is withheld (as on a GPU),
-    so the row's FLOPs come from the compiled one-update program of the step's own functions."""
+@pytest.mark.parametrize("overlap", [
+    "off",
+    pytest.param("both", marks=pytest.mark.slow),  # adds the overlapped row: another training chunk to compile
+])
+def test_bench_times_the_step_functions_and_writes_every_column(tmp_path, capsys, monkeypatch, overlap):
+    """A plain row, and with --overlap both an overlapped one after it. The lowered module's FLOP count
+    is withheld (as on a GPU), so the row's FLOPs come from the compiled one-update program of the
+    step's own functions."""
     def no_analysis(self):
         raise NotImplementedError("no FLOPs from the lowered module")
 
     monkeypatch.setattr(jax.stages.Lowered, "cost_analysis", no_analysis)
     out = tmp_path / "bench.json"
-    result = bench.main(TINY + ["--overlap", "both", "--out", str(out)])
+    result = bench.main(TINY + ["--overlap", overlap, "--out", str(out)])
     written = json.loads(out.read_text())
     assert written["rows"] == json.loads(json.dumps(result["rows"]))
-    plain, overlapped = written["rows"]
-    assert "error" not in plain and "error" not in overlapped, written["rows"]
-    assert (plain["overlap"], overlapped["overlap"]) == (False, True)
-    assert plain["fuse"] is False and "gating" not in plain  # --fuse auto, recorded as what it became
+    plain, *overlapped = written["rows"]
+    assert len(overlapped) == (overlap == "both")
+    assert "error" not in plain and plain["overlap"] is False, plain
+    assert plain["algo"] == "td3" and plain["fuse"] is False and "gating" not in plain  # --fuse auto, as it became
     for key in ("iter_ms", "seed_steps_per_s", "env_ms", "update_ms", "compile_s", "update_flops", "update_tflops"):
         assert plain[key] is not None and plain[key] > 0, key
-    assert plain["update_flops"] > 1e6
-    assert overlapped["iter_ms"] > 0 and "env_ms" not in overlapped  # full iteration only
+    # At least the first layer of TD3's two critics on the minibatch (a multiply-add: 2 FLOPs), both seeds.
+    obs_size, action_size = 5, 1  # cartpole
+    assert plain["update_flops"] >= 2 * 2 * 2 * BATCH * (obs_size + action_size) * HIDDEN
+    assert (plain["hidden_sizes"], plain["batch_size"]) == ([HIDDEN, HIDDEN], BATCH)
+    for row in overlapped:  # the full iteration only
+        assert "error" not in row and row["overlap"] is True, row
+        assert row["iter_ms"] > 0 and "env_ms" not in row
     assert written["platform"] == "cpu" and written["versions"]
     table = capsys.readouterr().out
-    assert "cartpole-balance" in table and " on " in table and "off" in table
+    assert "cartpole-balance" in table and "off" in table and "iter ms" in table
 
 
 @pytest.mark.parametrize("backends", [
@@ -129,7 +143,8 @@ def test_update_profile_writes_a_row_per_case_and_the_fused_update_has_fewer_ops
     update_profile = load_script("update_profile")
     out = tmp_path / "profile.json"
     result = update_profile.main(["--seeds", "2", "--fuse", "off", "on", "--options", "trainer", "--reps", "2",
-                                  "--hidden", "8", "--batch-size", "4", "--profile", "--out", str(out)])
+                                  "--hidden", "8", "--batch-size", "4", "--profile", "--opt-level", "0",
+                                  "--out", str(out)])
     rows = json.load(open(out))["rows"]
     assert [(r["seeds"], r["fuse"]) for r in rows] == [(2, False), (2, True)] and rows == result["rows"]
     assert all(r["update_ms"] > 0 and r["profile_ms_by_op_kind"] for r in rows)

@@ -10,16 +10,18 @@ import numpy as np
 import pytest
 
 import trainer_fakes as fakes
-from boxd_mjx import policy, trainer
+from boxd_mjx import evaluate, policy, trainer
 
 
 def _run(config):
     return trainer.run(config, build=fakes.shared_program, log=lambda _: None)
 
 
+# BOXD with dropout 0 (the actors do not depend on the critics' dropout): the programs of
+# tests/test_trainer.py's fused-vs-unfused test, so a session compiles them once.
 @pytest.mark.parametrize("overrides", [
     {"algo": "td3"},
-    {"algo": "boxd-td3", "boxd_fuse": "off"},
+    {"algo": "boxd-td3", "boxd_fuse": "off", "dropout": 0.0},
     {"algo": "boxd-td3", "boxd_fuse": "on", "dropout": 0.0},
     {"algo": "sac"},
 ])
@@ -50,7 +52,7 @@ def test_exported_policy_acts_like_the_learner(tmp_path, overrides):
     assert size < 100_000  # actors only: no critics, optimiser moments or replay buffer
 
 
-def test_policy_errors_are_clear(tmp_path):
+def test_policy_errors_are_clear(tmp_path, capsys):
     config = fakes.small_config(tmp_path, steps=80)
     result = _run(config)
     loaded = policy.load(result.run_dir)
@@ -58,6 +60,9 @@ def test_policy_errors_are_clear(tmp_path):
         loaded.act(np.zeros(loaded.obs_size), 7)
     with pytest.raises(KeyError, match="no 'explore' actor"):
         loaded.act(np.zeros(loaded.obs_size), 0, explore=True)
+    # boxd_mjx.evaluate refuses --explore for it before playing anything.
+    assert evaluate.main([result.run_dir, "--explore"]) == 2
+    assert "this td3 policy has no explore actor" in capsys.readouterr().err
     with pytest.raises(ValueError, match="obs of shape"):
         loaded.act(np.zeros(loaded.obs_size + 1), 0)
     with pytest.raises(policy.PolicyError, match="holds no policy"):
@@ -92,7 +97,8 @@ def test_explore_share_follows_the_schedule_horizon_not_the_run_length(tmp_path)
     deciles 3-6 and 6-9 of T = steps = 120."""
     shares = {}
     for name, schedule_steps in (("t400", 400), ("t1200", 1200), ("t120", None)):
-        config = fakes.small_config(tmp_path, algo="boxd-td3", steps=120, name=name, schedule_steps=schedule_steps)
+        config = fakes.small_config(tmp_path, algo="boxd-td3", dropout=0.0, steps=120, name=name,
+                                    schedule_steps=schedule_steps)
         shares[name] = _explore_shares(_run(config).run_dir)
         assert json.load(open(os.path.join(tmp_path, name, "config.json")))["schedule_steps"] == schedule_steps
     assert shares["t1200"] == {80: 1.0, 120: 1.0}
