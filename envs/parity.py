@@ -131,16 +131,39 @@ def mujoco_step(model, source, action, nstep: int, scratch=None) -> np.ndarray:
     return np.concatenate([data.qpos, data.qvel])
 
 
-def edit_cost_rollout(env, name: str, seeds: Sequence[int], n_steps: int, step_fn=None) -> dict:
+@dataclasses.dataclass
+class StepErrors:
+    """Per-state errors of one control step against a reference step from the same state."""
+
+    state: list[float] = dataclasses.field(default_factory=list)  # (qpos, qvel)
+    obs: list[float] = dataclasses.field(default_factory=list)
+    reward: list[float] = dataclasses.field(default_factory=list)
+
+    def add(self, state, obs, reward, ref_state, ref_obs, ref_reward) -> None:
+        self.state.append(scaled_error(state, ref_state))
+        self.obs.append(scaled_error(obs, ref_obs))
+        self.reward.append(abs(float(reward) - float(ref_reward)))
+
+
+# Labels of `edit_cost_rollout` besides the edit names: MuJoCo C on the env's own model (all edits
+# and the env's solver setting), and the env's step against it and against dm_control.
+EDITED_C = "edited C"
+OURS_VS_EDITED_C = "ours vs edited C"
+OURS_VS_DM_CONTROL = "ours vs dm_control"
+
+
+def edit_cost_rollout(env, name: str, seeds: Sequence[int], n_steps: int, step_fn=None) -> dict[str, StepErrors]:
     """One-step cost of the env's `MODEL_EDITS` in MuJoCo C (float64), from dm_control states.
 
     At each state of random-action dm_control rollouts, one control step of dm_control's model
-    with each edit alone, and with all of them, against dm_control's own step (same solver, so
-    only the edit shows). With `step_fn` (our jitted step), also our step against MuJoCo C on
-    `env.mj_model` itself (the edits and the env's solver setting): what the backend adds on top.
-    Returns {label: per-state errors}, labels "all edits", each edit's name and, with `step_fn`,
-    "ours vs edited C" and "ours vs dm_control"."""
+    with each edit alone, with all of them ("all edits"; dm_control's solver, so only the edits
+    show) and with `env.mj_model` itself (`EDITED_C`: the edits and the env's solver setting),
+    against dm_control's own step; observation and reward come from dm_control's own task code on
+    a dm_control physics of the edited model. With `step_fn` (our jitted step), also our step
+    against `EDITED_C` (what the backend adds on top of its model) and against dm_control.
+    Returns {label: StepErrors}."""
     import mujoco
+    from dm_control.mujoco import wrapper
 
     from envs import base
 
@@ -148,17 +171,17 @@ def edit_cost_rollout(env, name: str, seeds: Sequence[int], n_steps: int, step_f
     edits = env.unwrapped.MODEL_EDITS
     models = {edit.name: base.load_model(xml, assets, (edit,)) for edit in edits}
     models["all edits"] = base.load_model(xml, assets, edits)
-    scratch = {label: mujoco.MjData(m) for label, m in models.items()}
-    own = env.unwrapped.mj_model
-    own_scratch = mujoco.MjData(own)
+    models[EDITED_C] = env.unwrapped.mj_model
     nstep = env.unwrapped.n_substeps
-    errors = {label: [] for label in models}
+    errors = {label: StepErrors() for label in models}
     if step_fn is not None:
-        errors["ours vs edited C"] = []
-        errors["ours vs dm_control"] = []
+        errors[OURS_VS_EDITED_C] = StepErrors()
+        errors[OURS_VS_DM_CONTROL] = StepErrors()
     for seed in seeds:
         dm_env = load_dm_control(name, seed)
-        physics = dm_env.physics
+        physics, task = dm_env.physics, dm_env.task
+        # The task's own Physics class around each edited model, for dm_control's obs and reward.
+        edited_physics = {label: type(physics).from_model(wrapper.MjModel(m)) for label, m in models.items()}
         spec = dm_env.action_spec()
         rng = np.random.RandomState(seed)
         dm_env.reset()
@@ -166,20 +189,25 @@ def edit_cost_rollout(env, name: str, seeds: Sequence[int], n_steps: int, step_f
             action = rng.uniform(spec.minimum, spec.maximum).astype(np.float32)
             source = mujoco.MjData(physics.model.ptr)
             mujoco.mj_copyData(source, physics.model.ptr, physics.data.ptr)
-            ours = None
+            stepped = None
             if step_fn is not None:
-                stepped = step_fn(registry.from_dm_control(env, physics, dm_env.task), jnp.asarray(action))
-                ours = np.concatenate([stepped.pipeline_state.qpos, stepped.pipeline_state.qvel])
-            dm_env.step(action)
-            ref = np.concatenate([physics.data.qpos, physics.data.qvel])
+                stepped = step_fn(registry.from_dm_control(env, physics, task), jnp.asarray(action))
+            time_step = dm_env.step(action)
+            ref = (np.concatenate([physics.data.qpos, physics.data.qvel]),
+                   flat_dm_observation(time_step.observation), time_step.reward)
+            edited = None
             for label, model in models.items():
-                errors[label].append(
-                    scaled_error(mujoco_step(model, source, action, nstep, scratch[label]), ref)
-                )
-            if ours is not None:
-                edited = mujoco_step(own, source, action, nstep, own_scratch)
-                errors["ours vs edited C"].append(scaled_error(ours, edited))
-                errors["ours vs dm_control"].append(scaled_error(ours, ref))
+                p = edited_physics[label]
+                state = mujoco_step(model, source, action, nstep, p.data.ptr)
+                result = (state, flat_dm_observation(task.get_observation(p)), task.get_reward(p))
+                errors[label].add(*result, *ref)
+                if label == EDITED_C:
+                    edited = result
+            if stepped is not None:
+                ours = (np.concatenate([stepped.pipeline_state.qpos, stepped.pipeline_state.qvel]),
+                        stepped.obs, stepped.reward)
+                errors[OURS_VS_EDITED_C].add(*ours, *edited)
+                errors[OURS_VS_DM_CONTROL].add(*ours, *ref)
     return errors
 
 
@@ -533,26 +561,35 @@ def edit_cost_table(tasks: Sequence[str], seeds: Sequence[int], n_steps: int, ba
         start = time.time()
         step_fn = jax.jit(env.step) if backend else None
         for label, errors in edit_cost_rollout(env, name, seeds, n_steps, step_fn).items():
-            e = np.asarray(errors)
-            rows.append(dict(task=name, compared=label, states=len(e), median=float(np.median(e)),
-                             max=float(e.max()), share_above_1e3=float(np.mean(e > 1e-3))))
+            state, obs, reward = (np.asarray(e) for e in (errors.state, errors.obs, errors.reward))
+            rows.append(dict(
+                task=name, compared=label, states=len(state), median=float(np.median(state)),
+                max=float(state.max()), share_above_1e3=float(np.mean(state > 1e-3)),
+                obs_median=float(np.median(obs)), obs_max=float(obs.max()),
+                obs_share_above_1e4=float(np.mean(obs > 1e-4)), reward_median=float(np.median(reward)),
+                reward_max=float(reward.max()), reward_share_above_1e4=float(np.mean(reward > 1e-4)),
+            ))
             print(_format_edit_row(rows[-1]), flush=True)
         rows[-1]["seconds"] = time.time() - start
     return rows
 
 
 _EDIT_HEADER = (
-    "| task | one control step | states | err median | err max | states with err > 1e-3 |"
-    "\n|---|---|---|---|---|---|"
+    "| task | one control step | states | state err median | state err max | state err > 1e-3 "
+    "| obs err median | obs err max | obs err > 1e-4 | reward err max | reward err > 1e-4 |"
+    "\n|---|---|---|---|---|---|---|---|---|---|---|"
 )
 
 
 def _format_edit_row(row: dict) -> str:
-    what = {"ours vs edited C": "ours vs MuJoCo C on the edited model",
-            "ours vs dm_control": "ours vs dm_control"}.get(
+    what = {EDITED_C: "MuJoCo C on the env's model vs dm_control",
+            OURS_VS_EDITED_C: "ours vs MuJoCo C on the env's model",
+            OURS_VS_DM_CONTROL: "ours vs dm_control"}.get(
         row["compared"], f"MuJoCo C with {row['compared']} vs dm_control")
+    share = lambda key: f"{100 * row[key]:.1f} %"
     return (f"| {row['task']} | {what} | {row['states']} | {row['median']:.1e} | {row['max']:.1e} "
-            f"| {100 * row['share_above_1e3']:.1f} % |")
+            f"| {share('share_above_1e3')} | {row['obs_median']:.1e} | {row['obs_max']:.1e} "
+            f"| {share('obs_share_above_1e4')} | {row['reward_max']:.1e} | {share('reward_share_above_1e4')} |")
 
 
 def main(argv: Sequence[str] | None = None) -> None:
