@@ -47,6 +47,7 @@ os.environ.setdefault("MUJOCO_GL", "disabled")
 import jax
 import jax.numpy as jnp
 
+import envs
 from benchmarks.envs_bench import compile_all, default_workers
 from boxd_mjx import buffer as buffer_lib
 from boxd_mjx import build, program as program_lib, step
@@ -276,7 +277,8 @@ def on_off(flag) -> str:
 
 def main(argv: Sequence[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--tasks", nargs="+", default=["cheetah-run"])
+    p.add_argument("--tasks", nargs="+", default=["cheetah-run"], choices=envs.available_tasks(), metavar="TASK",
+                   help="tasks to time: any of envs.available_tasks(), the dog tasks (envs.HARD_TASKS) included")
     p.add_argument("--algo", default="boxd-td3")
     p.add_argument("--backends", nargs="+", default=["mjx", "mujoco"])
     p.add_argument("--seeds", nargs="+", type=int, default=[10])

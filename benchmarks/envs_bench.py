@@ -182,7 +182,9 @@ def format_table(results: list[dict], dm_results: dict, batches: Sequence[int]) 
 
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--tasks", nargs="+", default=list(registry.dm_control_tasks()))
+    parser.add_argument("--tasks", nargs="+", default=list(registry.dm_control_tasks()),
+                        choices=registry.dm_control_tasks(), metavar="TASK",
+                        help="tasks to time (default: every dm_control task, the dog tasks included)")
     parser.add_argument(
         "--solvers", nargs="+", default=["fast", "faithful"], help='names or "ITER/LS_ITER"'
     )

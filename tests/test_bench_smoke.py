@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
+import envs
 from benchmarks import bench, envs_bench
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -69,6 +70,15 @@ def test_envs_bench_writes_a_row_per_physics_and_batch(tmp_path, capsys, backend
     assert compiled["programs"] == 3 * len(backends) and compiled["workers"] == 2
     assert written["dm_control"]["cartpole-balance"]["steps_per_s"] > 0
     assert "host MuJoCo C" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("main", [bench.main, envs_bench.main], ids=["bench", "envs_bench"])
+def test_benchmarks_take_the_dog_tasks_and_name_the_choices_for_a_bad_one(main, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--tasks", "dog-fetch"])  # refused by argparse, before anything is built
+    assert exit_info.value.code == 2
+    message = capsys.readouterr().err
+    assert "dog-fetch" in message and all(name in message for name in envs.HARD_TASKS)
 
 
 def test_compile_all_hands_back_a_failed_compilation_in_its_place():
