@@ -51,6 +51,7 @@ os.environ.setdefault("MUJOCO_GL", "disabled")
 import jax
 import jax.numpy as jnp
 
+import envs
 from benchmarks.envs_bench import compile_all, default_workers
 from boxd_mjx import buffer as buffer_lib
 from boxd_mjx import build, learners, program as program_lib, step
@@ -331,7 +332,8 @@ def on_off(flag) -> str:
 
 def main(argv: Sequence[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--tasks", nargs="+", default=["cheetah-run"])
+    p.add_argument("--tasks", nargs="+", default=["cheetah-run"], choices=envs.available_tasks(), metavar="TASK",
+                   help="tasks to time: any of envs.available_tasks(), the dog tasks (envs.HARD_TASKS) included")
     p.add_argument("--algo", "--algos", dest="algo", nargs="+", choices=(*ALL_LEARNERS, "all"), default=["boxd-td3"],
                    metavar="ALGO", help="algorithm(s), a row each, in this order: " + ", ".join(ALL_LEARNERS)
                    + "; all: every one")
