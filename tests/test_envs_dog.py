@@ -2,8 +2,8 @@
 
 dog is the largest model (nq 80, nv 79, 38 actuators, 223-dim obs); MJX allocates 6,092 contact
 slots for it, so an MJX dog step takes about 4 minutes to compile and 1.3 s to run on a 2-core
-CPU. The fast selection therefore checks the MJX edit on the model, the MJX step by tracing it
-(no compile), and one task on the host backend; everything else is `-m slow`.
+CPU. The fast selection therefore checks the MJX edit on the model (no compile) and one task on
+the host backend; everything else, the traced MJX step included, is `-m slow`.
 
 - Host backend (dm_control's unedited model and solver in MuJoCo C): obs and reward through
   `envs.from_dm_control` within 1e-4 (1 + |ref|) and 1e-4; one control step within float32
@@ -145,8 +145,10 @@ def test_host_batched_reset_step_and_auto_reset():
     assert not np.allclose(np.asarray(state.obs[0]), np.asarray(state.obs[1]))
 
 
+@pytest.mark.slow
 def test_mjx_step_traces_on_the_edited_model():
-    """The fast MJX check: the edited model loads (put_model), and the whole MJX step traces from a
+    """The cheap MJX check (30-50 s of tracing on a 2-core CPU, so -m slow; MJX's code path is in
+    the fast suite through the other tasks): the edited model loads (put_model), and the whole MJX step traces from a
     dm_control state with the right shapes and no (ellipsoid, box) contact slot. Tracing takes
     30-50 s here; compiling it would take about 4 minutes."""
     env = envs.make("dog-run", backend="mjx")
