@@ -1,9 +1,9 @@
 """Runs trainer jobs in a fresh process, for tests that need simulated devices.
 
-`XLA_FLAGS=--xla_force_host_platform_device_count=4` only acts before JAX starts its CPU backend, and
+`XLA_FLAGS=--xla_force_host_platform_device_count=N` only acts before JAX starts its CPU backend, and
 a pytest worker has started it long before, with one device; so tests/test_sharding.py launches
 
-    XLA_FLAGS=--xla_force_host_platform_device_count=4 JAX_PLATFORMS=cpu python tests/sharding_worker.py JOBS.json
+    XLA_FLAGS=--xla_force_host_platform_device_count=N JAX_PLATFORMS=cpu python tests/sharding_worker.py JOBS.json
 
 where JOBS.json is a list of {"config": {TrainConfig overrides of trainer_fakes.small_config},
 "stop_at_step": int or null, "state": path or null, "hlo": path or null, "real_env": bool}. Each job is

@@ -1,12 +1,14 @@
-"""Seeds spread over several devices (boxd_mjx.sharding), on 4 simulated CPU devices.
+"""Seeds spread over several devices (boxd_mjx.sharding), on simulated CPU devices.
 
-`--xla_force_host_platform_device_count=4` must be set before JAX starts its CPU backend, which this
-pytest process (or xdist worker) has long done with one device; so the 4-device runs happen in a
-subprocess (tests/sharding_worker.py) and the one-device runs here, on this process's own device.
-Checkpoints go both ways between the two.
+`--xla_force_host_platform_device_count=N` must be set before JAX starts its CPU backend, which this
+pytest process (or xdist worker) has long done with one device; so the several-device runs happen in
+a subprocess (tests/sharding_worker.py) and the one-device runs here, on this process's own device.
+Checkpoints go both ways between the two. The main test spreads the trainer tests' usual 3 seeds
+over 2 devices (2 per device, 1 padding copy), so its one-device runs use the program those tests
+compile.
 
 What is equal, and how exactly:
-- Before learning starts (step 40) the 4-device and 1-device runs are bitwise equal.
+- Before learning starts (step 40) the sharded and 1-device runs are bitwise equal.
 - After learning they agree to float tolerance (rtol 1e-5), not bitwise. The sharded program is
   the one-device program on each device's block of seeds, but XLA compiles it through its SPMD
   pipeline, which keeps a few divisions in Adam's update (optax `scale_by_adam`) that the one-device
@@ -32,25 +34,25 @@ from boxd_mjx import build
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WORKER = os.path.join(ROOT, "tests", "sharding_worker.py")
-FOUR_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
-SEEDS = "0-4"  # 5 seeds: on 4 devices, 2 per device and 3 padding copies of seed 4
+DEVICES = 2  # the main test's device count
+SEEDS = "0-2"  # trainer_fakes.small_config's: on 2 devices, 2 per device and 1 padding copy of seed 2
 RTOL, ATOL = 1e-5, 1e-6
 
 pytestmark = pytest.mark.skipif(jax.default_backend() != "cpu", reason="compares against simulated CPU devices")
 
 
-def four_device_python(args, timeout=600) -> subprocess.CompletedProcess:
-    env = dict(os.environ, **FOUR_DEVICES)
+def python_on_devices(args, devices, timeout=600) -> subprocess.CompletedProcess:
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", JAX_PLATFORMS="cpu")
     out = subprocess.run([sys.executable, *args], cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
     return out
 
 
-def run_on_four_devices(tmp_path, jobs) -> str:
+def run_on_devices(tmp_path, jobs, devices) -> str:
     path = tmp_path / "jobs.json"
     path.write_text(json.dumps(jobs))
-    out = four_device_python([WORKER, str(path)])
+    out = python_on_devices([WORKER, str(path)], devices)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-5000:]
-    assert "devices: 4" in out.stdout, out.stdout
+    assert f"devices: {devices}" in out.stdout, out.stdout
     return out.stdout
 
 
@@ -81,59 +83,59 @@ def eval_rows(run_dir):
     return [(int(r["step"]), int(r["seed"]), float(r["return"])) for r in csv.DictReader(open(os.path.join(run_dir, "eval.csv")))]
 
 
-def test_four_devices_agree_with_one_and_checkpoints_move_between_them(tmp_path):
+def test_several_devices_agree_with_one_and_checkpoints_move_between_them(tmp_path):
     config = fakes.small_config(tmp_path, seeds=SEEDS)  # 120 steps, warm-up 40, a checkpoint every 40
     job = lambda name, **kw: {"config": {"out": str(tmp_path), "seeds": SEEDS, "name": name, **kw}}
 
-    # Written on 1 device, stopped after step 80: resumed on 4 below.
+    # Written on 1 device, stopped after step 80: resumed on 2 below.
     run_here(config.replace(name="one_part"), stop_at_step=80)
 
-    log = run_on_four_devices(tmp_path, [
-        dict(job("four"), state=str(tmp_path / "four.npz"), hlo=str(tmp_path / "four.hlo")),
-        dict(job("four_part"), stop_at_step=80, state=str(tmp_path / "four_at_80.npz")),
-        dict(job("one_part", resume=str(tmp_path / "one_part")), state=str(tmp_path / "one_then_four.npz")),
-    ])
-    assert "5 seeds on 4 cpu devices, 2 per device (3 padding copies of seed 4" in log, log
+    log = run_on_devices(tmp_path, [
+        dict(job("sharded"), state=str(tmp_path / "sharded.npz"), hlo=str(tmp_path / "sharded.hlo")),
+        dict(job("sharded_part"), stop_at_step=80, state=str(tmp_path / "sharded_at_80.npz")),
+        dict(job("one_part", resume=str(tmp_path / "one_part")), state=str(tmp_path / "one_then_sharded.npz")),
+    ], DEVICES)
+    assert "3 seeds on 2 cpu devices, 2 per device (1 padding copy of seed 2" in log, log
 
     one = run_here(config.replace(name="one"))
-    four_then_one = run_here(config.replace(name="four_part", resume=str(tmp_path / "four_part")))
+    sharded_then_one = run_here(config.replace(name="sharded_part", resume=str(tmp_path / "sharded_part")))
     reference = leaves(one.host_state())
 
-    # (a) The same seeds give the same results on 4 devices as on 1 (see the docstring for how exactly).
-    assert_close(load(tmp_path / "four.npz"), reference, "4 devices vs 1")
-    four_evals, one_evals = eval_rows(tmp_path / "four"), eval_rows(tmp_path / "one")
-    assert [r[:2] for r in four_evals] == [r[:2] for r in one_evals]
-    np.testing.assert_allclose([r[2] for r in four_evals], [r[2] for r in one_evals], rtol=RTOL)
-    assert [r for r in four_evals if r[0] == 40] == [r for r in one_evals if r[0] == 40], "not bitwise before learning"
+    # (a) The same seeds give the same results on 2 devices as on 1 (see the docstring for how exactly).
+    assert_close(load(tmp_path / "sharded.npz"), reference, "2 devices vs 1")
+    sharded_evals, one_evals = eval_rows(tmp_path / "sharded"), eval_rows(tmp_path / "one")
+    assert [r[:2] for r in sharded_evals] == [r[:2] for r in one_evals]
+    np.testing.assert_allclose([r[2] for r in sharded_evals], [r[2] for r in one_evals], rtol=RTOL)
+    assert [r for r in sharded_evals if r[0] == 40] == [r for r in one_evals if r[0] == 40], "not bitwise before learning"
 
-    # (b) A checkpoint written on 4 devices resumes on 1, and one written on 1 resumes on 4; both end
-    # as the uninterrupted runs do. Its arrays move bitwise: restored here, the 4-device checkpoint
-    # of step 80 is exactly the 4-device state at step 80.
-    assert_close(leaves(four_then_one.host_state()), reference, "written on 4, resumed on 1")
-    assert_close(load(tmp_path / "one_then_four.npz"), reference, "written on 1, resumed on 4")
+    # (b) A checkpoint written on 2 devices resumes on 1, and one written on 1 resumes on 2; both end
+    # as the uninterrupted runs do. Its arrays move bitwise: restored here, the 2-device checkpoint
+    # of step 80 is exactly the 2-device state at step 80.
+    assert_close(leaves(sharded_then_one.host_state()), reference, "written on 2, resumed on 1")
+    assert_close(load(tmp_path / "one_then_sharded.npz"), reference, "written on 1, resumed on 2")
     program = fakes.shared_program(config)
     identity = build.resolve(config).identity()  # the config the run wrote: "auto" resolved
-    restored, step, _ = checkpoint.Checkpointer(str(tmp_path / "four_part"), identity, create=False).restore(
+    restored, step, _ = checkpoint.Checkpointer(str(tmp_path / "sharded_part"), identity, create=False).restore(
         program.saved_abstract_state(), step=80)
     assert step == 80
-    at_80 = load(tmp_path / "four_at_80.npz")
+    at_80 = load(tmp_path / "sharded_at_80.npz")
     assert all(np.array_equal(a, b) for a, b in zip(leaves(restored), at_80)) and len(leaves(restored)) == len(at_80)
     assert all(np.array_equal(a, b) for a, b in zip(leaves(program.host_state(program.place_state(restored))), at_80))
 
-    # (d) 5 seeds on 4 devices run as 8; the 3 padding copies appear nowhere.
-    summary = json.load(open(tmp_path / "four" / "summary.json"))
-    assert summary["seeds"] == [0, 1, 2, 3, 4] and summary["padding_seeds"] == 3
-    assert summary["seeds_per_device"] == 2 and len(summary["devices"]) == 4
-    assert sorted({r[1] for r in four_evals}) == [0, 1, 2, 3, 4] and len(four_evals) == 3 * 5
-    train_rows = list(csv.DictReader(open(tmp_path / "four" / "train.csv")))
-    assert len(train_rows) == 3 * 5 and sorted({int(r["seed"]) for r in train_rows}) == [0, 1, 2, 3, 4]
-    assert set(summary["final"]["returns"]) == {"0", "1", "2", "3", "4"}
-    meta = checkpoint.Checkpointer(str(tmp_path / "four"), {}, create=False).read_meta(120)
+    # (d) 3 seeds on 2 devices run as 4; the padding copy appears nowhere.
+    summary = json.load(open(tmp_path / "sharded" / "summary.json"))
+    assert summary["seeds"] == [0, 1, 2] and summary["padding_seeds"] == 1
+    assert summary["seeds_per_device"] == 2 and len(summary["devices"]) == 2
+    assert sorted({r[1] for r in sharded_evals}) == [0, 1, 2] and len(sharded_evals) == 3 * 3
+    train_rows = list(csv.DictReader(open(tmp_path / "sharded" / "train.csv")))
+    assert len(train_rows) == 3 * 3 and sorted({int(r["seed"]) for r in train_rows}) == [0, 1, 2]
+    assert set(summary["final"]["returns"]) == {"0", "1", "2"}
+    meta = checkpoint.Checkpointer(str(tmp_path / "sharded"), {}, create=False).read_meta(120)
     seed_leaves = [shape for path, shape, _ in meta["leaves"] if path.startswith(".seeds")]
-    assert seed_leaves and all(shape[0] == 5 for shape in seed_leaves)
+    assert seed_leaves and all(shape[0] == 3 for shape in seed_leaves)
 
     # No array crosses devices inside a chunk: the sharded program has no collectives.
-    hlo = (tmp_path / "four.hlo").read_text()
+    hlo = (tmp_path / "sharded.hlo").read_text()
     assert not re.search(r"\b(all-reduce|all-gather|all-to-all|collective-permute|reduce-scatter)\b", hlo)
 
 
@@ -149,7 +151,7 @@ def test_host_physics_on_four_devices_steps_each_devices_own_envs(tmp_path):
                     eval_episodes=1, eval_horizon=3)
     jobs = [{"config": {"out": str(tmp_path), "name": f"four_{overlap}", "overlap": overlap, **settings},
              "state": str(tmp_path / f"four_{overlap}.npz"), "real_env": True} for overlap in (False, True)]
-    run_on_four_devices(tmp_path, jobs)
+    run_on_devices(tmp_path, jobs, 4)
     one = trainer.run(fakes.small_config(tmp_path, name="one", **settings), log=lambda _: None)
     program = one.program
     obs_index = [i for i, (path, _) in enumerate(jax.tree_util.tree_flatten_with_path(one.host_state())[0])
@@ -173,7 +175,7 @@ for flag in ("5", "0", "-1"):
 print(sharding.make_layout(range(10), 4).describe())
 print(sharding.make_layout(range(4), 2).describe())
 """
-    out = four_device_python(["-c", code], timeout=300)
+    out = python_on_devices(["-c", code], 4, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.count("rc 2") == 3, out.stdout
     for flag in ("5", "0", "-1"):
