@@ -26,6 +26,12 @@ def _ms(value) -> str:
     return "-" if value is None else f"{value:.3f}"
 
 
+def _gating(data: dict, row: dict) -> str:
+    """How a row's step gated warm-up and freezing: recorded since the choice existed; before it, the
+    step branched (cond); since the redesign of 2026-12-17 it always selects (and says so)."""
+    return row.get("gating") or ("select" if (data.get("date") or "") >= "2026-12-17" else "cond")
+
+
 def trainer_table(data: dict) -> str:
     lines = [f"{data.get('device_kind') or data.get('device')}, jax {data['versions'].get('jax')}, "
              f"{data.get('cpu_count')} host CPUs, {data['date']}; compile: {data.get('compile')}", "",
@@ -35,7 +41,7 @@ def trainer_table(data: dict) -> str:
     for r in data["rows"]:
         overlap = "on" if r.get("overlap") else "off"
         head = (f"| {r['task']} | {r['backend']} | {r.get('matmul_precision', '')} | {overlap} "
-                f"| {r.get('gating', 'cond')} | {on_off(r.get('fuse'))} "
+                f"| {_gating(data, r)} | {on_off(r.get('fuse'))} "
                 f"| {_options(r.get('compiler_options'))} | {r['seeds']} ")
         if "error" in r:
             lines.append(head + f"| error: {r['error'][:80]} |" + " |" * 7)  # 8 value columns after seeds
@@ -135,7 +141,7 @@ def speedup_table(trainer: Sequence[dict], pipelines: Sequence[dict]) -> str:
         for r in data["rows"]:
             key = (r["task"], r["seeds"], r.get("matmul_precision", ""))
             if "error" not in r and r["seed_steps_per_s"] > best_ours.get(key, {}).get("seed_steps_per_s", 0):
-                best_ours[key] = r
+                best_ours[key] = {**r, "gating": _gating(data, r)}
     lines = ["| task | seeds | precision | ours: seed-steps/s (row) | paper pipeline: seed-steps/s (processes) "
              "| ours / paper |", "|---|---|---|---|---|---|"]
     for (task, seeds, precision), r in sorted(best_ours.items()):
@@ -144,7 +150,7 @@ def speedup_table(trainer: Sequence[dict], pipelines: Sequence[dict]) -> str:
             continue
         pipe = max(fitting, key=lambda p: p["seed_steps_per_s"])
         row = (f"{r['backend']}, overlap {'on' if r.get('overlap') else 'off'}, "
-               f"gating {r.get('gating', 'cond')}, fused {on_off(r.get('fuse'))}")
+               f"gating {r['gating']}, fused {on_off(r.get('fuse'))}")
         lines.append(f"| {task} | {seeds} | {precision} | {r['seed_steps_per_s']:,.0f} ({row}) | "
                      f"{pipe['seed_steps_per_s']:,.0f} ({pipe['procs']}) | "
                      f"{r['seed_steps_per_s'] / pipe['seed_steps_per_s']:.1f}x |")

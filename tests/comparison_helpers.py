@@ -13,14 +13,18 @@ from boxd_mjx.learners import make_learner
 from boxd_mjx.state import StepOutcome
 from boxd_mjx.types import Batch
 
+import xla_codegen
+
 OBS, ACT, HIDDEN, BATCH = 3, 2, (16, 16), 8  # as in test_learners.py
 JIT_OPTIONS = {"xla_backend_optimization_level": 0}  # as in conftest's test_jit
 
 
 @functools.cache
-def jit(fn, static_argnums=()):
-    """One jitted wrapper per function: settings that are leaves never recompile."""
-    return jax.jit(fn, static_argnums=static_argnums, compiler_options=JIT_OPTIONS)
+def jit(fn, static_argnums=(), as_train_py=False):
+    """One jitted wrapper per function: settings that are leaves never recompile. `as_train_py`: XLA:CPU's
+    code generation as train.py has it, for bits compared across programs (tests/xla_codegen.py)."""
+    return jax.jit(fn, static_argnums=static_argnums,
+                   compiler_options={**JIT_OPTIONS, **(xla_codegen.as_train_py() if as_train_py else {})})
 
 
 def init_state(name, key=0, **settings):

@@ -17,6 +17,13 @@ import os
 # also silences GLFW's "DISPLAY missing" warning). A value set by the user wins.
 os.environ.setdefault("MUJOCO_GL", "disabled")
 
+
+# XLA:CPU without its fusion emitters for the session: compiling is most of the suite's time
+# (tests/xla_codegen.py says which tests compile as train.py does instead).
+import xla_codegen  # noqa: E402
+
+xla_codegen.compile_faster()
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
@@ -48,9 +55,11 @@ def pytest_configure(config):
 
 
 def pytest_collection_modifyitems(items):
-    # The tests that read the session's one `cartpole_run` run one after another: xdist hands each
-    # worker consecutive tests, so they share one run (and its compile) instead of training it twice.
+    # The tests that read the session's one `cartpole_run` go to one xdist worker (the `loadgroup`
+    # distribution set in pyproject.toml), one after another, so the run is trained once, not per worker.
     users = [item for item in items if "cartpole_run" in getattr(item, "fixturenames", ())]
+    for item in users:
+        item.add_marker(pytest.mark.xdist_group("cartpole_run"))
     if users:
         first, shared = items.index(users[0]), set(users)
         rest = [item for item in items if item not in shared]

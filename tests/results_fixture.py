@@ -16,6 +16,8 @@ import tempfile
 import jax
 import numpy as np
 
+import xla_codegen
+
 FIXTURE = os.path.join(os.path.dirname(__file__), "fixtures", "results.json")
 
 # Short runs crossing warm-up, two evaluations and a checkpoint; small networks and batches.
@@ -51,7 +53,8 @@ def run_case(name: str, out: str, fast: bool) -> dict:
     from boxd_mjx.config import TrainConfig
 
     config = TrainConfig(**COMMON, **CASES[name], out=out, name=name)
-    build = functools.partial(program.make_train, compiler_options=FAST_COMPILER_OPTIONS) if fast else None
+    options = {**(FAST_COMPILER_OPTIONS if fast else {}), **xla_codegen.as_train_py()}  # compiled as recorded
+    build = functools.partial(program.make_train, compiler_options=options) if options else None
     result = trainer.run(config, log=lambda _: None, build=build)
     state = result.host_state()
     with open(os.path.join(result.run_dir, "eval.csv")) as f:

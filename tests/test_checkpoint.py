@@ -132,7 +132,7 @@ def test_a_run_written_before_the_trainer_redesign_resumes_and_ends_as_it_would_
     assert json.load(open(run_dir / "config.json"))["gating"] == "select"
     expected = json.load(open(os.path.join(FIXTURES, "old_run_expected.json")))
     config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40, resume=str(run_dir))
-    result = trainer.run(config, build=fakes.shared_program, log=lambda _: None)
+    result = trainer.run(config, build=lambda c: fakes.shared_program(c, as_train_py=True), log=lambda _: None)
     flat, _ = jax.tree_util.tree_flatten_with_path(result.host_state())
     got = {jax.tree_util.keystr(path): checkpoint.array_hash(np.asarray(x)) for path, x in flat}
     assert got == expected["state"]

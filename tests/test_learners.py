@@ -433,8 +433,8 @@ def test_temperature_moves_toward_the_entropy_target(entropy_target, direction):
 
 @pytest.mark.parametrize("name", [
     # Slow: boxd-td3 and boxd-redq vmap the same dual-learner code as boxd-sac (kept, the cheapest
-    # BOXD), over bases whose own vmapped updates run here as td3 and redq.
-    pytest.param(name, marks=pytest.mark.slow) if name in ("boxd-td3", "boxd-redq") else name
+    # BOXD), over bases whose own vmapped updates run here as td3 and redq; sac runs inside boxd-sac.
+    pytest.param(name, marks=pytest.mark.slow) if name in ("boxd-td3", "boxd-redq", "sac") else name
     for name in LEARNERS
 ])
 def test_jit_vmap_over_seeds_and_learning_rate(name):

@@ -307,9 +307,19 @@ def test_bro_boxd_is_boxds_combinator_over_bro_through_the_target_hook():
     mixed = jit(learner.act)(state, obs, jax.random.PRNGKey(4), True, rows)
     np.testing.assert_allclose(mixed[1], jit(bro.act)(state.task, obs, jax.random.PRNGKey(0), True)[1], rtol=1e-6)
     np.testing.assert_allclose(mixed[0], jit(bro.act)(state.explore, obs, jax.random.PRNGKey(0), True)[0], rtol=1e-6)
-    trained, metrics = jit(learner.update)(state, batch, jax.random.PRNGKey(5))
+    # The update's metrics name both members (its shapes suffice: BRO's update is compiled in the tests above).
+    metrics = jax.eval_shape(learner.update, state, batch, jax.random.PRNGKey(5))[1]
     assert "explore/critic/loss" in metrics and "boxd/target_gap" in metrics
-    reset = jit(learner.observe)(trained, outcome(bro.RESET_STEPS[0] - 2))
+    # Every float of both members moved (networks, targets, moments, temperatures), as by training:
+    # the scheduled reset restores all of them.
+    def move(member):
+        trained = {f: jax.tree.map(lambda x: x + 1, getattr(member, f)) for f in (
+            "actor", "optimistic_actor", "critic", "target_critic_params", "log_temperature", "optimism", "regularizer")}
+        return member.replace(step=member.step + 48, **trained)
+
+    moved = state.replace(task=move(state.task), explore=move(state.explore))
+    assert not leaves_equal(moved.task, state.task) and not leaves_equal(moved.explore, state.explore)
+    reset = jit(learner.observe)(moved, outcome(bro.RESET_STEPS[0] - 2))
     assert leaves_equal(reset, state)
 
 

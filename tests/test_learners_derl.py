@@ -61,26 +61,28 @@ def test_bonus_is_normalised_by_the_running_std_of_raw_bonuses():
     np.testing.assert_allclose(normalised, raws[-1] / np.sqrt(var), rtol=1e-3)
 
 
-@pytest.mark.parametrize("name", ["derl-td3", "derl-sac"])
+# Slow: derl-sac routes the rewards through the same code as derl-td3 (its update runs fast in the probe test).
+@pytest.mark.parametrize("name", ["derl-td3", pytest.param("derl-sac", marks=pytest.mark.slow)])
 def test_task_learner_sees_the_extrinsic_reward_and_explore_the_bonus(name):
     base = td3 if name == "derl-td3" else sac
     learner, state = init_state(name, hidden_sizes=HIDDEN, rnd_coef=5.0)
     assert learner.dual and learner.act is boxd.dual_act(base)
     batch = make_batch(jax.random.PRNGKey(1))
     key = jax.random.PRNGKey(2)
-    new, metrics = jit(learner.update)(state, batch, key)
+    # Its update's bits against those of the parts run on their own: compiled as train.py compiles.
+    new, metrics = jit(learner.update, as_train_py=True)(state, batch, key)
 
     task_key, explore_key = jax.random.split(key)  # derl's documented order
-    rnd_state, bonus, _ = jit(rnd.update)(state.rnd, batch.next_obs)
+    rnd_state, bonus, _ = jit(rnd.update, as_train_py=True)(state.rnd, batch.next_obs)
     assert np.all(np.asarray(bonus) > 0)
-    task, _ = jit(base.update)(state.task, batch, task_key)
-    explore, _ = jit(base.update)(state.explore, batch.replace(reward=batch.reward + 5.0 * bonus), explore_key)
+    task, _ = jit(base.update, as_train_py=True)(state.task, batch, task_key)
+    explore, _ = jit(base.update, as_train_py=True)(state.explore, batch.replace(reward=batch.reward + 5.0 * bonus), explore_key)
     assert leaves_equal(new.task, task) and leaves_equal(new.explore, explore) and leaves_equal(new.rnd, rnd_state)
     assert "rnd/bonus_mean" in metrics and "explore/critic/loss" in metrics
     # rnd_coef 0: the explore learner is trained on the extrinsic reward too.
     learner0, state0 = init_state(name, hidden_sizes=HIDDEN, rnd_coef=0.0)
-    new0, _ = jit(learner0.update)(state0, batch, key)
-    plain, _ = jit(base.update)(state0.explore, batch, explore_key)
+    new0, _ = jit(learner0.update, as_train_py=True)(state0, batch, key)
+    plain, _ = jit(base.update, as_train_py=True)(state0.explore, batch, explore_key)
     assert leaves_equal(new0.explore, plain)
 
 
@@ -99,6 +101,7 @@ def test_each_optimiser_moves_only_its_own_parameters():
         assert leaves_equal(getattr(new, member).actor.params, getattr(state, member).actor.params)
 
 
+@pytest.mark.slow  # a sweep of a leaf, as tested fast for OAC's beta_ub and the base learners' learning rate
 def test_jit_vmap_over_seeds_and_rnd_coef():
     coefs = list(derl.COEFS)
     learner = make_learner("derl-td3", hidden_sizes=HIDDEN, rnd_coef=coefs)
@@ -128,8 +131,11 @@ def test_bad_settings_name_the_valid_range():
     assert float(config.rnd.hparams.coef) == 1.0 and not config.task.droq and config.explore == config.task
 
 
-@pytest.mark.parametrize("name", ["derl-td3", "derl-sac"])
-@pytest.mark.parametrize("terminal_probe", [True, False], ids=["terminal", "discount"])
+# Fast: each base once, each probe once (terminal derl-td3, discount derl-sac); the other two under -m slow.
+@pytest.mark.parametrize("name, terminal_probe", [
+    ("derl-td3", True), ("derl-sac", False),
+    pytest.param("derl-td3", False, marks=pytest.mark.slow), pytest.param("derl-sac", True, marks=pytest.mark.slow),
+], ids=["terminal-derl-td3", "discount-derl-sac", "discount-derl-td3", "terminal-derl-sac"])
 def test_q_approaches_the_truth_on_probe_problems(name, terminal_probe):
     """The task learner always; the explore learner with rnd_coef 0 (with a bonus its truth moves)."""
     extra = {} if "td3" in name else {"init_temperature": 1e-4, "temperature_lr": 0.0}

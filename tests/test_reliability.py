@@ -289,6 +289,7 @@ def fault_reference(tmp_path_factory):
     return _final_hashes(str(out / "whole"))
 
 
+@pytest.mark.xdist_group("fault_reference")  # one worker runs these, so the reference run is trained once
 @pytest.mark.parametrize("delay_s", _fault_moments(3), ids=lambda d: f"{d:.2f}s")
 def test_killed_at_a_random_moment_the_resumed_run_is_bitwise_equal(tmp_path, delay_s, fault_reference):
     assert _kill_and_resume(tmp_path, "killed", delay_s) == fault_reference

@@ -62,7 +62,7 @@ def test_fused_boxd_trains_as_unfused_with_dropout_zero(tmp_path):
     for fuse in (False, True):
         config = fakes.small_config(tmp_path, algo="boxd-td3", dropout=0.0, boxd_fuse="on" if fuse else "off")
         program = fakes.shared_program(config)
-        state = program.init(program.seed_array())
+        state = fakes.fresh_state(program, config)
         run_chunk, _ = program.compiled()
         state, stats = run_chunk(state, jnp.int32(config.warmup + 6))
         learner = state.seeds.learner  # leaves [seeds, ...]; fused: [seeds, 2, ...]
@@ -96,7 +96,7 @@ def test_explore_target_reduction_reaches_the_explore_critics_only(tmp_path):
         config = fakes.small_config(tmp_path, algo="boxd-td3", dropout=0.0, explore_target_reduction=reduction)
         program = fakes.shared_program(config)
         run_chunk, _ = program.compiled()
-        state, _ = run_chunk(program.init(program.seed_array()), jnp.int32(config.warmup + 1))
+        state, _ = run_chunk(fakes.fresh_state(program, config), jnp.int32(config.warmup + 1))
         learners[reduction] = jax.device_get(state.seeds.learner)
     same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
     assert same(learners["max"].task.critic, learners["mean"].task.critic)
@@ -164,7 +164,7 @@ def test_explore_share_follows_the_schedule(tmp_path):
 
     config = fakes.small_config(tmp_path, algo="boxd-td3", dropout=0.0)  # the unfused program of the tests above
     program = fakes.shared_program(config)
-    state = program.init(program.seed_array())
+    state = fakes.fresh_state(program, config)
     per_seed = schedule.stack_schedules([schedule.parse_schedule(s) for s in ("fixed:0", "fixed:1", "fixed:0.5")])
     state = state.replace(seeds=state.seeds.replace(schedule=per_seed))
     run_chunk, _ = program.compiled()
@@ -174,7 +174,7 @@ def test_explore_share_follows_the_schedule(tmp_path):
     share = np.asarray(stats.explore_steps) / np.asarray(stats.policy_steps)
     assert share[0] == 1.0 and share[1] == 0.0 and 0.25 < share[2] < 0.75, share
     # The default step schedule (Eq. 9): over steps 40..119 of 120, P(explore) = 1 - floor(10 t / T) / 10.
-    default_state = program.init(program.seed_array())
+    default_state = fakes.fresh_state(program, config)
     default_state, _ = run_chunk(default_state, jnp.int32(config.warmup))
     _, stats = run_chunk(default_state, jnp.int32(80))
     expected = np.mean([1 - np.floor(10 * t / config.steps) / 10 for t in range(40, 120)])

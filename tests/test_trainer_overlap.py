@@ -8,6 +8,7 @@ from brax.envs.base import Wrapper
 
 import envs
 import trainer_fakes as fakes
+import xla_codegen
 from boxd_mjx import build, program as program_lib, trainer
 
 
@@ -23,7 +24,8 @@ def _host_program(config, hide_two_phase: bool):
     raw = envs.make("cartpole-balance", backend="mujoco")
     inner = _OnePhase(raw) if hide_two_phase else raw
     env = envs.wrappers.wrap(inner, episode_length=config.episode_length, batched=True)
-    return program_lib.make_train(build.build(config, env=env, eval_env=raw), compiler_options=fakes.TEST_JIT_OPTIONS)
+    options = {**fakes.TEST_JIT_OPTIONS, **xla_codegen.as_train_py()}  # the two programs' bits are compared
+    return program_lib.make_train(build.build(config, env=env, eval_env=raw), compiler_options=options)
 
 
 def test_overlapped_host_step_equals_the_unsplit_step(tmp_path):

@@ -16,6 +16,8 @@ from boxd_mjx import build, program
 from boxd_mjx.config import TrainConfig
 from boxd_mjx.types import Learner
 
+import xla_codegen
+
 TEST_JIT_OPTIONS = {"xla_backend_optimization_level": 0}
 
 
@@ -80,15 +82,25 @@ def make_parts(config: TrainConfig, learner: Learner | None = None) -> build.Par
     return build.build(config, env=env, eval_env=raw, learner=learner)
 
 
-def make_program(config: TrainConfig, learner: Learner | None = None):
-    """A fresh TrainProgram for `config` on PointEnv (compiled lazily)."""
-    return program.make_train(make_parts(config, learner), compiler_options=TEST_JIT_OPTIONS)
+def make_program(config: TrainConfig, learner: Learner | None = None, as_train_py: bool = False):
+    """A fresh TrainProgram for `config` on PointEnv (compiled lazily); with `as_train_py`, with XLA:CPU's
+    code generation as train.py has it, for tests that compare bits across programs (tests/xla_codegen.py)."""
+    options = {**TEST_JIT_OPTIONS, **(xla_codegen.as_train_py() if as_train_py else {})}
+    return program.make_train(make_parts(config, learner), compiler_options=options)
+
+
+def fresh_state(program, config: TrainConfig):
+    """`program`'s initial state with `config`'s warm-up and schedule horizon, as trainer.run sets them
+    (a shared program may have been built for a config with other values of these leaves)."""
+    state = program.init(program.seed_array())
+    return state.replace(warmup=program.steps_array(config.warmup),
+                         total_steps=program.steps_array(config.schedule_horizon))
 
 
 _PROGRAMS: dict = {}
 
 
-def shared_program(config: TrainConfig, poison_after: int | None = None):
+def shared_program(config: TrainConfig, poison_after: int | None = None, as_train_py: bool = False):
     """One TrainProgram (and its compiled executables) per computation-defining config in this test
     session: tests that differ only in output paths, step budget or resume reuse it.
 
@@ -99,10 +111,10 @@ def shared_program(config: TrainConfig, poison_after: int | None = None):
     identity = build.resolve(config).identity()
     for name in ("steps", "schedule_steps", "warmup", "checkpoint_every", "keep_checkpoints", "nonfinite"):  # leaves or host-side
         identity.pop(name)
-    key = (json.dumps(identity, sort_keys=True), config.devices, poison_after)  # devices: not identity, but the mesh
+    key = (json.dumps(identity, sort_keys=True), config.devices, poison_after, as_train_py)  # devices: the mesh
     if key not in _PROGRAMS:
         learner = None if poison_after is None else poisoned(real_learner(config), poison_after)
-        _PROGRAMS[key] = make_program(config, learner)
+        _PROGRAMS[key] = make_program(config, learner, as_train_py)
     return _PROGRAMS[key]
 
 
