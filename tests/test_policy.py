@@ -19,6 +19,7 @@ def _run(config):
 
 # BOXD with dropout 0 (the actors do not depend on the critics' dropout): the programs of
 # tests/test_trainer.py's fused-vs-unfused test, so a session compiles them once.
+@pytest.mark.xdist_group("boxd_dropout0")  # one worker compiles the BOXD programs
 @pytest.mark.parametrize("overrides", [
     {"algo": "td3"},
     {"algo": "boxd-td3", "boxd_fuse": "off", "dropout": 0.0},
@@ -91,6 +92,7 @@ def _explore_shares(run_dir):
     return {step: float(np.mean(v)) for step, v in sorted(by_step.items()) if not np.isnan(np.mean(v))}
 
 
+@pytest.mark.xdist_group("boxd_dropout0")  # the BOXD dropout-0 programs: one worker compiles them
 def test_explore_share_follows_the_schedule_horizon_not_the_run_length(tmp_path):
     """Eq. 9 with T: P(explore at t) = 1 - floor(10 t / T) / 10. Steps 40-79 and 80-119 of a
     120-step run are deciles 1 and 2 of T = 400 (P = 0.9, 0.8), decile 0 of T = 1200 (P = 1), and

@@ -55,6 +55,7 @@ def test_warmup_is_gated_by_select_and_no_update_counts_before_it(tmp_path):
     assert not tree_equal(params_of(state), initial)
 
 
+@pytest.mark.xdist_group("boxd_dropout0")  # the BOXD dropout-0 programs: one worker compiles them
 def test_fused_boxd_trains_as_unfused_with_dropout_zero(tmp_path):
     """--boxd-fuse through the trainer: with dropout 0 (so the target masks cannot differ) the same run
     as the two separate updates, to float rounding, across the end of warm-up."""
@@ -158,6 +159,7 @@ def test_transitions_stored_with_true_next_obs_and_truncation(tmp_path):
     np.testing.assert_allclose(replay.next_obs[:, t], expected, rtol=1e-6)
 
 
+@pytest.mark.xdist_group("boxd_dropout0")  # the BOXD dropout-0 programs: one worker compiles them
 def test_explore_share_follows_the_schedule(tmp_path):
     """The schedule is a per-seed leaf of the state: here each seed runs another one."""
     from boxd_mjx import schedule
