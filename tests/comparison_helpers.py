@@ -16,7 +16,7 @@ from boxd_mjx.types import Batch
 import xla_codegen
 
 OBS, ACT, HIDDEN, BATCH = 3, 2, (16, 16), 8  # as in test_learners.py
-JIT_OPTIONS = {"xla_backend_optimization_level": 0}  # as in conftest's test_jit
+JIT_OPTIONS = xla_codegen.JIT_OPTIONS
 
 
 @functools.cache
@@ -24,7 +24,7 @@ def jit(fn, static_argnums=(), as_train_py=False):
     """One jitted wrapper per function: settings that are leaves never recompile. `as_train_py`: XLA:CPU's
     code generation as train.py has it, for bits compared across programs (tests/xla_codegen.py)."""
     return jax.jit(fn, static_argnums=static_argnums,
-                   compiler_options={**JIT_OPTIONS, **(xla_codegen.as_train_py() if as_train_py else {})})
+                   compiler_options=xla_codegen.jit_options(as_train_py))
 
 
 def init_state(name, key=0, **settings):

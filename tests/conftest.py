@@ -35,9 +35,7 @@ jax.config.update("jax_compilation_cache_dir", JAX_CACHE_DIR)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
-# Env functions in tests are compiled without LLVM optimisation: on CPU this roughly halves the
-# compile time of an MJX step, which dominates these tests, and does not slow the short runs.
-TEST_JIT_OPTIONS = {"xla_backend_optimization_level": 0}
+TEST_JIT_OPTIONS = xla_codegen.JIT_OPTIONS  # without LLVM optimisation (tests/xla_codegen.py)
 
 # Batch of the wrapped env in the env tests. It is small because MJX on CPU costs about the same
 # per env whatever the batch; the distribution test draws its many resets by calling this one
@@ -56,14 +54,10 @@ def pytest_configure(config):
 
 def pytest_collection_modifyitems(items):
     # The tests that read the session's one `cartpole_run` go to one xdist worker (the `loadgroup`
-    # distribution set in pyproject.toml), one after another, so the run is trained once, not per worker.
-    users = [item for item in items if "cartpole_run" in getattr(item, "fixturenames", ())]
-    for item in users:
-        item.add_marker(pytest.mark.xdist_group("cartpole_run"))
-    if users:
-        first, shared = items.index(users[0]), set(users)
-        rest = [item for item in items if item not in shared]
-        items[:] = rest[:first] + users + rest[first:]
+    # distribution set in pyproject.toml), so the run is trained once, not per worker.
+    for item in items:
+        if "cartpole_run" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("cartpole_run"))
 
 
 def dmc_tasks_under_test() -> tuple[str, ...]:

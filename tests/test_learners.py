@@ -21,11 +21,12 @@ import scipy.stats
 from boxd_mjx import boxd, networks as nets, redq, sac, td3
 from boxd_mjx.learners import LEARNERS, make_learner
 from boxd_mjx.types import Batch
+import xla_codegen
 
 # test_learners_learning.py uses the same shapes, so one pytest process compiles each update once.
 OBS, ACT, HIDDEN, BATCH = 3, 2, (16, 16), 8
-# As in conftest's test_jit: no LLVM optimisation, which cuts CPU compile time severalfold here.
-JIT_OPTIONS = {"xla_backend_optimization_level": 0}
+# No LLVM optimisation (tests/xla_codegen.py), which cuts CPU compile time severalfold here.
+JIT_OPTIONS = xla_codegen.JIT_OPTIONS
 
 
 def make_batch(key, size=BATCH, terminated=None):

@@ -23,9 +23,10 @@ import pytest
 from boxd_mjx import networks as nets, sac, td3
 from boxd_mjx.learners import LEARNERS, make_learner
 from boxd_mjx.types import Batch
+import xla_codegen
 
 OBS, ACT, HIDDEN, BATCH = 3, 2, (16, 16), 8  # as in test_learners.py
-JIT_OPTIONS = {"xla_backend_optimization_level": 0}  # as in conftest's test_jit
+JIT_OPTIONS = xla_codegen.JIT_OPTIONS
 UPDATES = 1500
 TOLERANCE = 0.15  # mean |Q - Q*| over 256 fresh transitions, per critic
 

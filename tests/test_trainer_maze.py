@@ -10,8 +10,9 @@ import numpy as np
 
 from boxd_mjx import metrics, program, trainer
 from boxd_mjx.config import TrainConfig
+import xla_codegen
 
-TEST_JIT_OPTIONS = {"xla_backend_optimization_level": 0}
+TEST_JIT_OPTIONS = xla_codegen.JIT_OPTIONS
 
 
 def test_pointmaze_medium_logs_success_rates(tmp_path):

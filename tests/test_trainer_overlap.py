@@ -24,8 +24,8 @@ def _host_program(config, hide_two_phase: bool):
     raw = envs.make("cartpole-balance", backend="mujoco")
     inner = _OnePhase(raw) if hide_two_phase else raw
     env = envs.wrappers.wrap(inner, episode_length=config.episode_length, batched=True)
-    options = {**fakes.TEST_JIT_OPTIONS, **xla_codegen.as_train_py()}  # the two programs' bits are compared
-    return program_lib.make_train(build.build(config, env=env, eval_env=raw), compiler_options=options)
+    # The two programs' bits are compared: compiled as train.py compiles.
+    return program_lib.make_train(build.build(config, env=env, eval_env=raw), compiler_options=xla_codegen.jit_options(True))
 
 
 def test_overlapped_host_step_equals_the_unsplit_step(tmp_path):

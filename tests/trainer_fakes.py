@@ -18,7 +18,7 @@ from boxd_mjx.types import Learner
 
 import xla_codegen
 
-TEST_JIT_OPTIONS = {"xla_backend_optimization_level": 0}
+TEST_JIT_OPTIONS = xla_codegen.JIT_OPTIONS
 
 
 class PointEnv(Env):
@@ -85,8 +85,7 @@ def make_parts(config: TrainConfig, learner: Learner | None = None) -> build.Par
 def make_program(config: TrainConfig, learner: Learner | None = None, as_train_py: bool = False):
     """A fresh TrainProgram for `config` on PointEnv (compiled lazily); with `as_train_py`, with XLA:CPU's
     code generation as train.py has it, for tests that compare bits across programs (tests/xla_codegen.py)."""
-    options = {**TEST_JIT_OPTIONS, **(xla_codegen.as_train_py() if as_train_py else {})}
-    return program.make_train(make_parts(config, learner), compiler_options=options)
+    return program.make_train(make_parts(config, learner), compiler_options=xla_codegen.jit_options(as_train_py))
 
 
 def fresh_state(program, config: TrainConfig):

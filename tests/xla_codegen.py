@@ -15,6 +15,10 @@ import sys
 
 FLAG = "xla_cpu_use_fusion_emitters"
 
+# Every test program is compiled without LLVM optimisation: on the CPU this roughly halves the compile
+# time of an MJX step and does not slow the short runs the tests make.
+JIT_OPTIONS = {"xla_backend_optimization_level": 0}
+
 
 def compile_faster() -> None:
     """Add `--FLAG=false` to XLA_FLAGS where this jaxlib knows the flag (an unknown flag would abort
@@ -32,3 +36,8 @@ def compile_faster() -> None:
 def as_train_py() -> dict:
     """Compiler options that turn the emitters back on where the session turned them off."""
     return {FLAG: True} if f"--{FLAG}=false" in os.environ.get("XLA_FLAGS", "") else {}
+
+
+def jit_options(as_train_py_codegen: bool = False) -> dict:
+    """The tests' compiler options; with `as_train_py_codegen`, with the emitters as train.py has them."""
+    return {**JIT_OPTIONS, **(as_train_py() if as_train_py_codegen else {})}
