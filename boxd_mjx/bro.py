@@ -220,8 +220,7 @@ def critic_target(state: BROState, batch: Batch, key: jax.Array) -> jax.Array:
     mean, log_std = conservative_policy(state, state.actor.params, batch.next_obs)
     action, log_prob = nets.tanh_gaussian_sample(mean, log_std, action_key)
     value = bootstrap_value(state, batch.next_obs, action, log_prob, value_key)
-    target = batch.reward[:, None] + state.config.hparams.gamma * (1.0 - batch.terminated)[:, None] * value
-    return jax.lax.stop_gradient(target)
+    return nets.bellman_target(batch, state.config.hparams.gamma, value)
 
 
 def critic_loss(critic_params: Any, state: BROState, batch: Batch, target: jax.Array,

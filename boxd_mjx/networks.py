@@ -182,13 +182,33 @@ def init_critic_ensemble(
 
 
 def td_loss(
-    critic: Critic, params: Any, obs: jax.Array, action: jax.Array, target: jax.Array,
-    dropout_rate: jax.Array | float, key: jax.Array,
+    critic: Critic, params: Any, batch: Any, target: jax.Array, dropout_rate: jax.Array | float, key: jax.Array,
 ) -> tuple[jax.Array, jax.Array]:
     """Mean over members and batch of (Q_j(s, a) - y)^2, one fresh dropout mask per member; and Q
     [ensemble, batch]. The critic loss of every base learner (TD3, SAC, REDQ)."""
-    q = critic_values(critic, params, obs, action, dropout_rate, key)[:, 0]
+    q = critic_values(critic, params, batch.obs, batch.action, dropout_rate, key)[:, 0]
     return jnp.mean((q - target[None]) ** 2), q
+
+
+def reduced_target_value(
+    critic: Critic, config: Any, target_params: Any, next_obs: jax.Array, next_action: jax.Array, key: jax.Array
+) -> jax.Array:
+    """`config.target_reduction` of the target critics at (s', a'), each under `config.target_samples`
+    dropout masks: [B]. `key` splits into (dropout_key, reduction_key), in that order."""
+    dropout_key, reduction_key = jax.random.split(key)
+    q_next = critic_values(
+        critic, target_params, next_obs, next_action, config.hparams.dropout_rate, dropout_key, config.target_samples
+    )
+    return config.target_reduction(q_next, reduction_key)
+
+
+def bellman_target(batch: Any, gamma: jax.Array, value: jax.Array) -> jax.Array:
+    """y = r + gamma (1 - terminated) V(s'), held constant; `value` is [B] or [B, samples]."""
+    def per_row(x: jax.Array) -> jax.Array:
+        return x.reshape(x.shape + (1,) * (value.ndim - 1))
+
+    target = per_row(batch.reward) + gamma * per_row(1.0 - batch.terminated) * value
+    return jax.lax.stop_gradient(target)
 
 
 def ensemble_size(params: Any) -> int:
@@ -278,7 +298,12 @@ def trainable(params: Any) -> Trainable:
 
 def adam_step(state: Trainable, grads: Any, learning_rate: jax.Array) -> Trainable:
     """One Adam step with a traced learning rate (so runs may differ in it under vmap)."""
-    direction, opt_state = _ADAM.update(grads, state.opt_state, state.params)
+    return _descend(_ADAM, state, grads, learning_rate)
+
+
+def _descend(adam: optax.GradientTransformation, state: Trainable, grads: Any, learning_rate: jax.Array) -> Trainable:
+    """p <- p - learning_rate * `adam`'s direction, its moments advanced."""
+    direction, opt_state = adam.update(grads, state.opt_state, state.params)
     params = jax.tree.map(lambda p, d: p - learning_rate * d, state.params, direction)
     return Trainable(params=params, opt_state=opt_state)
 
@@ -408,9 +433,7 @@ def trainable_half(params: Any) -> Trainable:
 
 def adam_half_step(state: Trainable, grads: Any, learning_rate: jax.Array) -> Trainable:
     """One Adam step with b1 = 0.5 (b2 0.999, eps 1e-8) and a traced learning rate."""
-    direction, opt_state = _ADAM_HALF.update(grads, state.opt_state, state.params)
-    params = jax.tree.map(lambda p, d: p - learning_rate * d, state.params, direction)
-    return Trainable(params=params, opt_state=opt_state)
+    return _descend(_ADAM_HALF, state, grads, learning_rate)
 
 
 def adamw_step(state: Trainable, grads: Any, learning_rate: jax.Array, weight_decay: jax.Array) -> Trainable:

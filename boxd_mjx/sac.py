@@ -121,17 +121,10 @@ def bootstrap_value(
     state: SACState, next_obs: jax.Array, next_action: jax.Array, next_log_prob: jax.Array, key: jax.Array
 ) -> jax.Array:
     """target_reduction(Qbar(s', a')) - alpha * log pi(a'|s'): [B]. `key`: (dropout_key, reduction_key)."""
-    dropout_key, reduction_key = jax.random.split(key)
-    q_next = nets.critic_values(
-        critic_module(state.config),
-        state.target_critic_params,
-        next_obs,
-        next_action,
-        state.config.hparams.dropout_rate,
-        dropout_key,
-        state.config.target_samples,
+    value = nets.reduced_target_value(
+        critic_module(state.config), state.config, state.target_critic_params, next_obs, next_action, key
     )
-    return state.config.target_reduction(q_next, reduction_key) - temperature(state) * next_log_prob
+    return value - temperature(state) * next_log_prob
 
 
 def critic_target(state: SACState, batch: Batch, key: jax.Array) -> jax.Array:
@@ -139,8 +132,7 @@ def critic_target(state: SACState, batch: Batch, key: jax.Array) -> jax.Array:
     action_key, value_key = jax.random.split(key)
     action, log_prob = next_action(state, batch.next_obs, action_key)
     value = bootstrap_value(state, batch.next_obs, action, log_prob, value_key)
-    target = batch.reward + state.config.hparams.gamma * (1.0 - batch.terminated) * value
-    return jax.lax.stop_gradient(target)
+    return nets.bellman_target(batch, state.config.hparams.gamma, value)
 
 
 # --- losses ----------------------------------------------------------------------------------------
@@ -150,10 +142,7 @@ def critic_loss(
     critic_params: Any, state: SACState, batch: Batch, target: jax.Array, key: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
     """`networks.td_loss` of this learner's critics: the mean squared TD error, and Q."""
-    return nets.td_loss(
-        critic_module(state.config), critic_params, batch.obs, batch.action, target,
-        state.config.hparams.dropout_rate, key,
-    )
+    return nets.td_loss(critic_module(state.config), critic_params, batch, target, state.config.hparams.dropout_rate, key)
 
 
 def actor_loss(

@@ -114,25 +114,16 @@ def next_action(state: TD3State, next_obs: jax.Array, key: jax.Array) -> jax.Arr
 
 def bootstrap_value(state: TD3State, next_obs: jax.Array, next_action: jax.Array, key: jax.Array) -> jax.Array:
     """target_reduction of the target critics at (s', a'), each under `target_samples` masks: [B]."""
-    dropout_key, reduction_key = jax.random.split(key)
-    q_next = nets.critic_values(
-        critic_module(state.config),
-        state.target_critic_params,
-        next_obs,
-        next_action,
-        state.config.hparams.dropout_rate,
-        dropout_key,
-        state.config.target_samples,
+    return nets.reduced_target_value(
+        critic_module(state.config), state.config, state.target_critic_params, next_obs, next_action, key
     )
-    return state.config.target_reduction(q_next, reduction_key)
 
 
 def critic_target(state: TD3State, batch: Batch, key: jax.Array) -> jax.Array:
     """y = r + gamma (1 - terminated) V(s'). `key` splits into (action_key, value_key), in that order."""
     action_key, value_key = jax.random.split(key)
     value = bootstrap_value(state, batch.next_obs, next_action(state, batch.next_obs, action_key), value_key)
-    target = batch.reward + state.config.hparams.gamma * (1.0 - batch.terminated) * value
-    return jax.lax.stop_gradient(target)
+    return nets.bellman_target(batch, state.config.hparams.gamma, value)
 
 
 # --- losses ----------------------------------------------------------------------------------------
@@ -142,10 +133,7 @@ def critic_loss(
     critic_params: Any, state: TD3State, batch: Batch, target: jax.Array, key: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
     """`networks.td_loss` of this learner's critics: the mean squared TD error, and Q."""
-    return nets.td_loss(
-        critic_module(state.config), critic_params, batch.obs, batch.action, target,
-        state.config.hparams.dropout_rate, key,
-    )
+    return nets.td_loss(critic_module(state.config), critic_params, batch, target, state.config.hparams.dropout_rate, key)
 
 
 def actor_loss(actor_params: Any, critic_params: Any, state: TD3State, obs: jax.Array, key: jax.Array) -> jax.Array:
