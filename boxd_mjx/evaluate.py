@@ -1,100 +1,290 @@
-"""Plays a trained policy in the real dm_control suite, next to the run's own evaluation on our port.
+"""Plays a trained policy in its task's reference suite, next to the run's own evaluation on our port.
 
-The trainer evaluates on our MJX/MuJoCo port of the task; this checks the exported policy against
-dm_control itself, so a score can be quoted as a DeepMind Control Suite score:
+The trainer evaluates on our MJX/MuJoCo port of the task; this plays the exported policy in the
+suite the port reproduces, so a score can be quoted as a DeepMind Control Suite score (the DMC
+tasks) or a gymnasium-robotics score (the PointMazes):
 
     python -m boxd_mjx.evaluate RUN_DIR_OR_POLICY [--episodes 20] [--seeds 0-2,5] [--out FILE.json] [--explore]
 
     from boxd_mjx.evaluate import evaluate
     result = evaluate("runs/cheetah-run_td3_.../", episodes=20)   # also writes the JSON
-    result["dm_control"]["iqm"], result["port"]["iqm"]
+    result["reference"], result["dm_control"]["iqm"], result["port"]["iqm"]
 
-Episode e of policy seed s plays its own environment, `suite.load(domain, task,
-task_kwargs={"random": s * 1000 + e})`, so every episode starts from its own initial state (hence
-at most 1000 episodes) and a call repeated gives identical returns. The episodes of one seed run in
-lockstep: the policy acts on the batch [episodes, obs_size] once per control step. (The batch size
-is `episodes`, and float32 matmuls of another shape may round differently: the same episode played
-with another --episodes agrees to rounding, not bit for bit.) Each episode lasts until
-dm_control's time limit (1000 steps for the DMC tasks). The deterministic task actor plays
-(`--explore`: BOXD's explore actor). A seed's score is its mean return (spread: the std, ddof=0,
-over episodes), aggregated over seeds with the IQM and IQM-std as in `boxd_mjx.evaluation`; the
-port's values are the rows of the run's eval.csv at the policy's step (the run directory is the
-one holding policy/).
+Episode e of policy seed s plays its own environment, seeded with s * 1000 + e: dm_control's
+`suite.load(domain, task, task_kwargs={"random": s * 1000 + e})`, or gymnasium-robotics'
+`gymnasium.make(id, max_episode_steps=H)` reset once with `reset(seed=s * 1000 + e)`, which seeds
+its goal and start draws. So every episode starts from its own initial state (hence at most 1000
+episodes) and a call repeated gives identical returns. The episodes of one seed run in lockstep:
+the policy acts on the batch [episodes, obs_size] once per control step. (The batch size is
+`episodes`, and float32 matmuls of another shape may round differently: the same episode played
+with another --episodes agrees to rounding, not bit for bit.) The deterministic task actor plays
+(`--explore`: BOXD's explore actor).
+
+A DMC episode lasts until dm_control's time limit (1000 steps). A PointMaze is
+`PointMaze_{Large,Medium}-v3` with gymnasium-robotics' defaults, which our port has (sparse reward;
+a continuing task: reaching the goal ends nothing and the goal stays), played for H steps, the
+horizon of the trainer's evaluation of our port: the run's config.json (eval_horizon, else
+episode_length), or gymnasium-robotics' own limit (800, 600) for a policy without its run. Its
+return is the sum of the rewards (the steps that end within the goal radius), and it succeeds if
+its last step ends there (`info["success"]`), as `boxd_mjx.evaluation` scores our port.
+
+A seed's score is its mean return (spread: the std, ddof=0, over episodes), aggregated over seeds
+with the IQM and IQM-std as in `boxd_mjx.evaluation`; the port's values are the rows of the run's
+eval.csv at the policy's step (the run directory is the one holding policy/). The JSON names the
+suite in "reference" and holds its scores under "dm_control" for either suite (a maze's success
+rates beside them); it is `dm_control_eval.json` or `gymnasium_eval.json` in the run directory.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import importlib.util
+import json
 import os
 import sys
 import time
 from importlib import metadata
-from typing import Iterable, Optional, Union
+from typing import Callable, Iterable, NamedTuple, Optional, Union
 
-os.environ.setdefault("MUJOCO_GL", "disabled")  # nothing is rendered
+os.environ.setdefault("MUJOCO_GL", "disabled")  # nothing is rendered (boxd_mjx.render chooses its own)
 
 import numpy as np
 
 from boxd_mjx import config as config_lib
 from boxd_mjx import evaluation, metrics
 from boxd_mjx import policy as policy_lib
+from envs.names import ALL_TASKS, SPARSE_TASKS
 
-OUT_FILE = "dm_control_eval.json"
-EPISODE_STRIDE = 1000  # dm_control random of episode e of seed s: s * EPISODE_STRIDE + e
-MAX_RANDOM = 2**32 - 1  # numpy's RandomState seeds are 32-bit
+EPISODE_STRIDE = 1000  # the reference seed of episode e of seed s: s * EPISODE_STRIDE + e
 
 
 class EvaluateError(ValueError):
     """Bad arguments: a seed the policy lacks, an episode count out of range, a missing actor."""
 
 
-def dm_control_random(seed: int, episode: int) -> int:
+def episode_seed(seed: int, episode: int) -> int:
+    """The reference env's seed of episode `episode` of policy seed `seed` (either suite)."""
     return seed * EPISODE_STRIDE + episode
 
 
-def play_seed(policy: policy_lib.Policy, seed: int, episodes: int, explore: bool = False) -> list[float]:
-    """The returns of `episodes` dm_control episodes of `seed`'s policy, played in lockstep."""
-    from envs.parity import flat_dm_observation, load_dm_control
-
-    envs = [load_dm_control(policy.task, dm_control_random(seed, e)) for e in range(episodes)]
-    spec = envs[0].action_spec()
-    low, high = np.asarray(spec.minimum, np.float64), np.asarray(spec.maximum, np.float64)
-    steps = [env.reset() for env in envs]
-    returns = np.zeros(episodes)
-    while not all(ts.last() for ts in steps):
-        obs = np.stack([flat_dm_observation(ts.observation) for ts in steps])
-        actions = policy.act(obs, seed, explore=explore)
-        actions = low + (actions + 1.0) * 0.5 * (high - low)  # [-1, 1] -> the spec (identity for DMC)
-        for i, env in enumerate(envs):
-            if not steps[i].last():  # DMC episodes all end together, at the time limit
-                steps[i] = env.step(actions[i])
-                returns[i] += steps[i].reward or 0.0
-    return returns.tolist()
+# ---------------------------------------------------------------------------------------------
+# One episode of a reference suite
+# ---------------------------------------------------------------------------------------------
 
 
-def port_returns(run_dir: str, step: int) -> dict[int, float]:
-    """seed -> the port's evaluation return in the run's eval.csv at `step` ({} if none)."""
+class Episode:
+    """One reference episode: `reset() -> obs`, `step(action in [-1, 1]) -> (obs, reward, done,
+    success)` (success None for a task without one), `frame() -> RGB image` (made with `frame=
+    (height, width, camera)`; camera None: 0, or -1, the free camera, in a model without cameras,
+    resolved in `camera`), its `model` (an MjModel) and `control_timestep` in seconds."""
+
+    low: np.ndarray
+    high: np.ndarray
+
+    def to_env_action(self, action: np.ndarray) -> np.ndarray:
+        return self.low + (action + 1.0) * 0.5 * (self.high - self.low)  # [-1, 1] -> the env's range
+
+
+class DmControlEpisode(Episode):
+    """`suite.load(domain, task, task_kwargs={"random": seed})`; its own time limit ends it."""
+
+    def __init__(self, task: str, seed: int, horizon: Optional[int] = None, frame: Optional[tuple] = None):
+        from envs.parity import load_dm_control
+
+        del horizon  # dm_control's time limit (1000 steps for the DMC tasks)
+        self.env = load_dm_control(task, seed)
+        spec = self.env.action_spec()
+        self.low, self.high = np.asarray(spec.minimum, np.float64), np.asarray(spec.maximum, np.float64)
+        self.model = self.env.physics.model.ptr
+        self.control_timestep = self.env.control_timestep()
+        self._frame = frame
+        if frame is not None:
+            self.camera = frame[2] if frame[2] is not None else (0 if self.model.ncam else -1)
+
+    def reset(self) -> np.ndarray:
+        from envs.parity import flat_dm_observation
+
+        return flat_dm_observation(self.env.reset().observation)
+
+    def step(self, action: np.ndarray):
+        from envs.parity import flat_dm_observation
+
+        ts = self.env.step(self.to_env_action(action))
+        return flat_dm_observation(ts.observation), ts.reward or 0.0, ts.last(), None
+
+    def frame(self) -> np.ndarray:
+        height, width, _ = self._frame
+        return self.env.physics.render(height, width, camera_id=self.camera)
+
+
+class GymnasiumEpisode(Episode):
+    """A PointMaze: `gymnasium.make(id, max_episode_steps=horizon)` (gymnasium-robotics' other
+    defaults, as `envs.parity` loads it), reset with `reset(seed=seed)`; the step limit ends it."""
+
+    def __init__(self, task: str, seed: int, horizon: int, frame: Optional[tuple] = None):
+        from envs.parity import load_gymnasium
+
+        kwargs = {"max_episode_steps": horizon}
+        if frame is not None:  # gymnasium-robotics' own renderer; the maze has no camera but the free one
+            height, width, camera = frame
+            kwargs.update(render_mode="rgb_array", height=height, width=width)
+            if camera is not None:
+                kwargs["camera_name" if isinstance(camera, str) else "camera_id"] = camera
+            self.camera = -1 if camera is None else camera
+        self.env = load_gymnasium(task, **kwargs)
+        self.seed = seed
+        space = self.env.action_space
+        self.low, self.high = np.asarray(space.low, np.float64), np.asarray(space.high, np.float64)
+        self.model = self.env.unwrapped.point_env.model
+        self.control_timestep = self.env.unwrapped.point_env.dt
+
+    def reset(self) -> np.ndarray:
+        from envs.parity import flat_goal_observation
+
+        obs, _ = self.env.reset(seed=self.seed)
+        return flat_goal_observation(obs)
+
+    def step(self, action: np.ndarray):
+        from envs.parity import flat_goal_observation
+
+        obs, reward, terminated, truncated, info = self.env.step(self.to_env_action(action))
+        return flat_goal_observation(obs), float(reward), terminated or truncated, float(info["success"])
+
+    def frame(self) -> np.ndarray:
+        return self.env.render()
+
+
+# ---------------------------------------------------------------------------------------------
+# The reference suite of a task
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Reference:
+    """The suite a task's port reproduces, and what the JSON records of it."""
+
+    name: str  # the JSON's "reference"
+    episode: Callable[..., Episode]  # (task, seed, horizon, frame=None) -> Episode
+    seed_key: str  # the JSON key that says how an episode is seeded
+    out_file: str
+    packages: tuple[str, ...]  # distributions whose versions the JSON records
+    module: str  # what must be importable, and how to get it
+    install: str
+    max_seed: Optional[int] = None  # the largest seed it takes
+    # task -> the suite's own step limit, where an episode plays the run's evaluation horizon
+    # instead (None: the suite's time limit always ends it)
+    own_limit: Optional[Callable[[str], int]] = None
+
+    def check_installed(self) -> None:
+        if importlib.util.find_spec(self.module) is None:
+            raise EvaluateError(f"{self.name} is not installed; {self.install}")
+
+
+DM_CONTROL = Reference("dm_control", DmControlEpisode, "dm_control_random", "dm_control_eval.json",
+                       ("dm_control", "mujoco"), "dm_control", "pip install dm-control",
+                       max_seed=2**32 - 1)  # numpy's RandomState seeds are 32-bit
+
+
+def _gymnasium_limit(task: str) -> int:
+    from envs.parity import load_gymnasium
+
+    return load_gymnasium(task).spec.max_episode_steps  # the registered limit: 800 (Large), 600 (Medium)
+
+
+GYMNASIUM_ROBOTICS = Reference("gymnasium-robotics", GymnasiumEpisode, "gymnasium_seed", "gymnasium_eval.json",
+                               ("gymnasium", "gymnasium-robotics", "mujoco"), "gymnasium_robotics",
+                               'pip install "gymnasium-robotics==1.4.2" (or pip install -e ".[dev]")',
+                               own_limit=_gymnasium_limit)
+
+
+def reference_of(task: str) -> Reference:
+    """The PointMazes' gymnasium-robotics, every other task's dm_control; EvaluateError if unknown."""
+    if task not in ALL_TASKS:
+        raise EvaluateError(f"task {task!r} has no reference suite; known tasks: {', '.join(ALL_TASKS)}")
+    return GYMNASIUM_ROBOTICS if task in SPARSE_TASKS else DM_CONTROL
+
+
+def run_horizon(run_dir: str) -> Optional[int]:
+    """The horizon of the trainer's evaluation in the run's config.json, or None without one."""
+    path = os.path.join(run_dir, metrics.CONFIG_FILE)
+    if not os.path.isfile(path):
+        return None
+    try:
+        with open(path) as f:
+            return config_lib.TrainConfig.from_dict(json.load(f)).horizon
+    except (json.JSONDecodeError, TypeError, AttributeError) as error:
+        raise EvaluateError(f"{path} is not a readable run config: {error}") from error
+
+
+def reference_horizon(task: str, run_dir: str) -> Optional[int]:
+    """The step limit a maze episode plays (module docstring); None for dm_control's own limit."""
+    reference = reference_of(task)
+    if reference.own_limit is None:
+        return None
+    return run_horizon(run_dir) or reference.own_limit(task)
+
+
+# ---------------------------------------------------------------------------------------------
+# Playing and scoring
+# ---------------------------------------------------------------------------------------------
+
+
+class Scores(NamedTuple):
+    """One seed's episodes in the reference suite."""
+
+    returns: list[float]
+    success: Optional[list[float]]  # 1.0 where the last step ended in success; None without success
+    steps: int  # control steps of the longest episode
+
+
+def play_seed(policy: policy_lib.Policy, seed: int, episodes: int, explore: bool = False,
+              horizon: Optional[int] = None) -> Scores:
+    """`episodes` reference episodes of `seed`'s policy, played in lockstep (module docstring)."""
+    reference = reference_of(policy.task)
+    envs = [reference.episode(policy.task, episode_seed(seed, e), horizon) for e in range(episodes)]
+    obs = [env.reset() for env in envs]
+    returns, success, live = np.zeros(episodes), [None] * episodes, np.ones(episodes, bool)
+    steps = 0
+    while live.any():
+        actions = policy.act(np.stack(obs), seed, explore=explore)
+        for i in np.flatnonzero(live):
+            obs[i], reward, done, success[i] = envs[i].step(actions[i])
+            returns[i] += reward
+            live[i] = not done
+        steps += 1
+    return Scores(returns.tolist(), None if success[0] is None else [float(s) for s in success], steps)
+
+
+def port_rows(run_dir: str, step: int) -> dict[int, dict]:
+    """seed -> the run's eval.csv row at `step` ({} if none): the port's return (and success rate)."""
     rows = metrics.read_csv(os.path.join(run_dir, metrics.EVAL_FILE))
-    return {int(r["seed"]): float(r["return"]) for r in rows if int(r["step"]) == step}
+    return {int(r["seed"]): r for r in rows if int(r["step"]) == step}
 
 
-def _aggregate(values: Iterable[float]) -> dict:
+def _aggregate(values: Iterable[float], prefix: str = "") -> dict:
     values = list(values)
-    return {"iqm": evaluation.iqm(values), "iqm_std": evaluation.iqm_std(values)} if values else \
-        {"iqm": None, "iqm_std": None}
+    return {f"{prefix}iqm": evaluation.iqm(values) if values else None,
+            f"{prefix}iqm_std": evaluation.iqm_std(values) if values else None}
+
+
+def _success(rates: dict[int, float]) -> dict:
+    return {"success_rate": {str(s): r for s, r in rates.items()}, **_aggregate(rates.values(), "success_")}
 
 
 def evaluate(path: str, episodes: int = 20, seeds: Union[None, str, Iterable[int]] = None,
              explore: bool = False, out: Optional[str] = None) -> dict:
-    """Plays the policy in `path` (a run or policy directory) in dm_control and writes the result
-    as JSON to `out` (default `<run_dir>/dm_control_eval.json`). `seeds`: "0-2,5", ints or None
-    (all the policy's). Raises PolicyError for a path without a policy, EvaluateError/ConfigError
-    for bad arguments, before anything is played."""
+    """Plays the policy in `path` (a run or policy directory) in its task's reference suite and writes
+    the result as JSON to `out` (default `<run_dir>/dm_control_eval.json`, a maze's
+    `<run_dir>/gymnasium_eval.json`). `seeds`: "0-2,5", ints or None (all the policy's). Raises
+    PolicyError for a path without a policy, EvaluateError/ConfigError for bad arguments, before
+    anything is played."""
     start = time.perf_counter()
     if not os.path.exists(path):
         raise policy_lib.PolicyError(f"{path!r} does not exist")
     policy = policy_lib.load(path)
     policy_dir = policy_lib.policy_dir(path)
-    run_dir = os.path.dirname(os.path.abspath(policy_dir))  # eval.csv lives beside policy/
+    run_dir = os.path.dirname(os.path.abspath(policy_dir))  # eval.csv and config.json live beside policy/
+    reference = reference_of(policy.task)
 
     if seeds is None:
         seeds = list(policy.seeds)
@@ -107,31 +297,44 @@ def evaluate(path: str, episodes: int = 20, seeds: Union[None, str, Iterable[int
     if missing:
         raise EvaluateError(f"seeds {missing} are not in the policy at {policy_dir}; its seeds are {list(policy.seeds)}")
     if not 1 <= episodes <= EPISODE_STRIDE:
-        raise EvaluateError(f"episodes={episodes}: give 1 to {EPISODE_STRIDE} (each needs its own dm_control seed)")
-    if dm_control_random(max(seeds), episodes - 1) > MAX_RANDOM:
-        raise EvaluateError(f"seed {max(seeds)} is too large: dm_control's random would pass 2**32")
+        raise EvaluateError(f"episodes={episodes}: give 1 to {EPISODE_STRIDE} (each needs its own {reference.name} seed)")
+    if reference.max_seed is not None and episode_seed(max(seeds), episodes - 1) > reference.max_seed:
+        raise EvaluateError(f"seed {max(seeds)} is too large: {reference.name}'s seed would pass {reference.max_seed}")
     if explore and not policy.has_explore:
         raise EvaluateError(f"this {policy.algo} policy has no explore actor (only BOXD policies do)")
+    reference.check_installed()
+    port_horizon = run_horizon(run_dir)  # a bad config.json is a ConfigError here, before any play
+    horizon = reference_horizon(policy.task, run_dir)
 
-    dm_returns = {s: play_seed(policy, s, episodes, explore) for s in seeds}
-    dm_means = {s: float(np.mean(r)) for s, r in dm_returns.items()}
-    port = port_returns(run_dir, policy.step) if not explore else {}  # the port evaluates the task actor
+    scores = {s: play_seed(policy, s, episodes, explore, horizon) for s in seeds}
+    means = {s: float(np.mean(r.returns)) for s, r in scores.items()}
+    port = port_rows(run_dir, policy.step) if not explore else {}  # the port evaluates the task actor
     port = {s: port[s] for s in seeds if s in port}
+    port_means = {s: float(row["return"]) for s, row in port.items()}
+    scored = {
+        "returns": {str(s): r.returns for s, r in scores.items()},
+        "mean": {str(s): m for s, m in means.items()},
+        "std": {str(s): float(np.std(r.returns)) for s, r in scores.items()},
+        **_aggregate(means.values()),
+    }
+    port_scores = {"step": policy.step, "horizon": port_horizon, "mean": {str(s): r for s, r in port_means.items()},
+                   **_aggregate(port_means.values())}
+    if scores[seeds[0]].success is not None:  # a goal task: success rates, the trainer's other score
+        scored["success"] = {str(s): r.success for s, r in scores.items()}
+        scored.update(_success({s: float(np.mean(r.success)) for s, r in scores.items()}))
+        port_scores.update(_success({s: float(row[metrics.SUCCESS_COLUMN]) for s, row in port.items()
+                                     if row.get(metrics.SUCCESS_COLUMN) not in (None, "")}))
     result = {
         "task": policy.task, "algo": policy.algo, "step": policy.step, "episodes": episodes,
         "explore": explore, "seeds": seeds, "policy_dir": os.path.abspath(policy_dir), "run_dir": run_dir,
-        "dm_control_random": f"seed * {EPISODE_STRIDE} + episode",
-        "dm_control": {
-            "returns": {str(s): r for s, r in dm_returns.items()},
-            "mean": {str(s): m for s, m in dm_means.items()},
-            "std": {str(s): float(np.std(r)) for s, r in dm_returns.items()},
-            **_aggregate(dm_means.values()),
-        },
-        "port": {"step": policy.step, "mean": {str(s): r for s, r in port.items()}, **_aggregate(port.values())},
-        "versions": {name: metadata.version(name) for name in ("dm_control", "mujoco")},
+        "reference": reference.name, "horizon": max(r.steps for r in scores.values()),
+        reference.seed_key: f"seed * {EPISODE_STRIDE} + episode",
+        "dm_control": scored,  # the reference suite's scores, whichever it is
+        "port": port_scores,
+        "versions": {name: metadata.version(name) for name in reference.packages},
     }
     result["wall_s"] = time.perf_counter() - start
-    out = out or os.path.join(run_dir, OUT_FILE)
+    out = out or os.path.join(run_dir, reference.out_file)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     metrics.write_json(out, result)
     result["out"] = os.path.abspath(out)
@@ -139,30 +342,46 @@ def evaluate(path: str, episodes: int = 20, seeds: Union[None, str, Iterable[int
 
 
 def format_table(result: dict) -> str:
-    """Per seed the dm_control mean +- std over episodes and the port's return, then the IQMs."""
-    dm, port = result["dm_control"], result["port"]
+    """Per seed the reference's mean +- std over episodes and the port's return (a maze's success
+    rates beside them), then the IQMs."""
+    ref, port, name = result["dm_control"], result["port"], result["reference"]
+    success = "success_rate" in ref
+    width = max(18, len(name) + 6)
 
-    def cell(value, spread=None):
+    def cell(value, spread=None, w=width):
         if value is None:
-            return f"{'-':>18}"
-        return f"{value:9.1f} +- {spread:5.1f}" if spread is not None else f"{value:18.1f}"
+            return f"{'-':>{w}}"
+        return f"{f'{value:9.1f} +- {spread:5.1f}':>{w}}" if spread is not None else f"{value:{w}.1f}"
 
-    lines = [f"{result['task']} {result['algo']} at step {result['step']:,}, {result['episodes']} dm_control "
-             f"episodes per seed{' (explore actor)' if result['explore'] else ''}",
-             f"{'seed':>6}  {'dm_control (std)':>18}  {'port eval.csv':>18}"]
+    def rate(value):
+        return f"{'-':>8}" if value is None else f"{value:8.2f}"
+
+    horizon = f" of {result['horizon']:,} steps"
+    if port["horizon"] is not None and port["horizon"] != result["horizon"] and port["mean"]:
+        horizon += f" (the port's eval.csv: {port['horizon']:,} steps)"
+    lines = [f"{result['task']} {result['algo']} at step {result['step']:,}, {result['episodes']} {name} "
+             f"episodes{horizon} per seed{' (explore actor)' if result['explore'] else ''}",
+             f"{'seed':>6}  {name + ' (std)':>{width}}  {'port eval.csv':>{width}}"
+             + (f"  {'success':>8}  {'port':>8}" if success else "")]
     for s in map(str, result["seeds"]):
-        lines.append(f"{s:>6}  {cell(dm['mean'][s], dm['std'][s])}  {cell(port['mean'].get(s))}")
-    lines.append(f"{'IQM':>6}  {cell(dm['iqm'], dm['iqm_std'])}  "
-                 f"{cell(port['iqm'], port['iqm_std']) if port['iqm'] is not None else cell(None)}")
+        line = f"{s:>6}  {cell(ref['mean'][s], ref['std'][s])}  {cell(port['mean'].get(s))}"
+        if success:
+            line += f"  {rate(ref['success_rate'][s])}  {rate(port['success_rate'].get(s))}"
+        lines.append(line)
+    line = f"{'IQM':>6}  {cell(ref['iqm'], ref['iqm_std'])}  {cell(port['iqm'], port['iqm_std']) if port['iqm'] is not None else cell(None)}"
+    if success:
+        line += f"  {rate(ref['success_iqm'])}  {rate(port['success_iqm'])}"
+    lines.append(line)
     return "\n".join(lines)
 
 
 def main(argv: Optional[list[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m boxd_mjx.evaluate", description=__doc__.split("\n\n")[0])
     parser.add_argument("path", help="a run directory or its policy/ directory")
-    parser.add_argument("--episodes", type=int, default=20, help="dm_control episodes per seed (default 20)")
+    parser.add_argument("--episodes", type=int, default=20, help="reference episodes per seed (default 20)")
     parser.add_argument("--seeds", default=None, help="seeds to play, e.g. 0-2,5 (default: all the policy's)")
-    parser.add_argument("--out", default=None, help=f"JSON output (default RUN_DIR/{OUT_FILE})")
+    parser.add_argument("--out", default=None, help=f"JSON output (default RUN_DIR/{DM_CONTROL.out_file}, "
+                                                    f"a maze's RUN_DIR/{GYMNASIUM_ROBOTICS.out_file})")
     parser.add_argument("--explore", action="store_true", help="play BOXD's explore actor instead of the task actor")
     args = parser.parse_args(argv)
     try:

@@ -1,4 +1,4 @@
-"""Renders one dm_control episode of an exported policy to a video (MP4, or GIF as a fallback).
+"""Renders one reference episode of an exported policy to a video (MP4, or GIF as a fallback).
 
     python -m boxd_mjx.render RUN_DIR_OR_POLICY --seed S [--out video.mp4] [--episode-seed R]
         [--steps 1000] [--width 480 --height 360] [--camera 0] [--fps 30] [--frame-every N] [--gif] [--explore]
@@ -7,12 +7,15 @@
     info = render_episode("runs/cheetah-run_td3_.../", seed=0, out="cheetah.mp4")
     info["paths"], info["return"], info["frames"]
 
-Seed S's deterministic task actor (`--explore`: BOXD's explore actor) plays the dm_control env that
-`boxd_mjx.evaluate` plays; by default its episode 0 (`--episode-seed` = S * 1000), so the printed
-return is that episode's return there. Frames come from dm_control's `physics.render`: one of the
-initial state, then one every `--frame-every` control steps, i.e. 1 + steps // frame_every frames.
-The default frame_every is round(1 / (fps * control timestep)), about real time: 3 at 30 fps for
-cheetah-run (0.01 s steps, so 1000 steps = 10 s of sim time make an 11 s video at 0.9x speed).
+Seed S's deterministic task actor (`--explore`: BOXD's explore actor) plays the env that
+`boxd_mjx.evaluate` plays (dm_control's, or for a PointMaze gymnasium-robotics', for the same
+number of steps); by default its episode 0 (`--episode-seed` = S * 1000), so the printed return is
+that episode's return there. Frames come from the suite's own renderer (dm_control's
+`physics.render`, gymnasium-robotics' `render_mode="rgb_array"`): one of the initial state, then
+one every `--frame-every` control steps, i.e. 1 + steps // frame_every frames. The default
+frame_every is round(1 / (fps * control timestep)), about real time: 3 at 30 fps for cheetah-run
+(0.01 s steps, so 1000 steps = 10 s of sim time make an 11 s video at 0.9x speed). The default
+camera is the task's camera 0, or the free camera (-1) of a model without cameras (the mazes).
 
 An MP4 needs `imageio` and `imageio-ffmpeg`; without them (or for an --out ending in .gif, or with
 --gif as well) a GIF is written with Pillow. The GL backend is MuJoCo's `MUJOCO_GL`: a value of
@@ -54,10 +57,11 @@ def _loadable(names: tuple[str, ...]) -> bool:
     return False
 
 
-def choose_backend() -> str:
-    """Sets MUJOCO_GL to a backend that can work (see the module docstring) and returns it."""
+def choose_backend(dm_control: bool = True) -> str:
+    """Sets MUJOCO_GL to a backend that can work (see the module docstring) and returns it.
+    `dm_control`: the episode renders with dm_control, whose backend is fixed once imported."""
     hint = "; ".join(f"{b}: {install}" for b, (_, install) in BACKENDS.items())
-    loaded = sys.modules.get("dm_control._render")
+    loaded = sys.modules.get("dm_control._render") if dm_control else None
     if loaded is not None:  # dm_control already chose; it cannot be changed in this process
         if loaded.BACKEND in AUTO:
             raise RenderError(f"dm_control was imported in this process with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
@@ -101,58 +105,65 @@ def write_video(frames: list, out: str, fps: int, gif: bool = False) -> list[str
 
 
 def render_episode(path: str, seed: int, out: Optional[str] = None, episode_seed: Optional[int] = None,
-                   steps: int = 1000, width: int = 480, height: int = 360, camera: int | str = 0, fps: int = 30,
-                   frame_every: Optional[int] = None, explore: bool = False, gif: bool = False) -> dict:
+                   steps: int = 1000, width: int = 480, height: int = 360, camera: int | str | None = None,
+                   fps: int = 30, frame_every: Optional[int] = None, explore: bool = False, gif: bool = False) -> dict:
     """Plays and renders one episode (see the module docstring); `out` defaults to
     RUN_DIR/render_seed{seed}.mp4. Returns the paths written, the return, the frame count and more."""
+    from boxd_mjx import config as config_lib
+    from boxd_mjx import evaluate
+
     policy = policy_lib.load(path)
     if seed not in policy.seeds:
         raise RenderError(f"seed {seed} is not in this policy; its seeds are {list(policy.seeds)}")
     if explore and not policy.has_explore:
         raise RenderError(f"this {policy.algo} policy has no explore actor (only BOXD policies do)")
-    if steps < 0 or fps < 1 or (frame_every is not None and frame_every < 1):
-        raise RenderError("steps must be >= 0, fps and frame_every >= 1")
+    if steps < 0 or fps < 1 or (frame_every is not None and frame_every < 1) or width < 1 or height < 1:
+        raise RenderError("steps must be >= 0, fps, frame_every, width and height >= 1")
     run_dir = os.path.dirname(os.path.abspath(policy_lib.policy_dir(path)))
+    try:  # the suite evaluate plays, for as many steps
+        reference = evaluate.reference_of(policy.task)
+        reference.check_installed()
+        horizon = evaluate.reference_horizon(policy.task, run_dir)
+    except (evaluate.EvaluateError, config_lib.ConfigError) as error:
+        raise RenderError(str(error)) from error
     out = out or os.path.join(run_dir, f"render_seed{seed}.mp4")
-    camera = int(camera) if str(camera).lstrip("-").isdigit() else camera
-    backend = choose_backend()  # before dm_control is imported, here or below
-    from boxd_mjx.evaluate import dm_control_random
-    from envs.parity import flat_dm_observation, load_dm_control
-
-    episode_seed = dm_control_random(seed, 0) if episode_seed is None else episode_seed
-    try:  # dm_control opens the backend at import (EGL: its display) and the context at the first frame
-        from dm_control import suite  # noqa: F401
-
-        env = load_dm_control(policy.task, episode_seed)
-        ts = env.reset()
-        buffer = env.physics.model.vis.global_  # dm_control renders into the model's offscreen buffer
+    if camera is not None:
+        camera = int(camera) if str(camera).lstrip("-").isdigit() else camera
+    backend = choose_backend(dm_control=reference is evaluate.DM_CONTROL)  # before dm_control is imported
+    import mujoco
+    episode_seed = evaluate.episode_seed(seed, 0) if episode_seed is None else episode_seed
+    try:  # the backend opens at import (EGL: its display) and the context at the first frame
+        env = reference.episode(policy.task, episode_seed, horizon, frame=(height, width, camera))
+        model, camera = env.model, env.camera
+        buffer = model.vis.global_  # the offscreen buffer the suite renders into
         if width > buffer.offwidth or height > buffer.offheight:
             raise RenderError(f"{width}x{height} exceeds {policy.task}'s offscreen buffer, "
                               f"{buffer.offwidth}x{buffer.offheight}")
-        if isinstance(camera, int) and not -1 <= camera < env.physics.model.ncam:
-            raise RenderError(f"camera {camera}: {policy.task} has cameras -1 (free) to {env.physics.model.ncam - 1}")
-        frames = [env.physics.render(height, width, camera_id=camera)]
+        if isinstance(camera, int) and not -1 <= camera < model.ncam:
+            raise RenderError(f"camera {camera}: {policy.task} has cameras -1 (free) to {model.ncam - 1}")
+        if isinstance(camera, str) and mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
+            names = [model.camera(i).name for i in range(model.ncam)]
+            raise RenderError(f"camera {camera!r}: {policy.task} has no such camera; its cameras: {names or 'none'}")
+        obs = env.reset()
+        frames = [env.frame()]
     except RenderError:
         raise
     except Exception as error:
         raise RenderError(f"rendering with MUJOCO_GL={backend} failed: {type(error).__name__}: {str(error).rstrip('.')}. "
                           f"Set MUJOCO_GL to another backend (egl, osmesa) or install one: "
                           + "; ".join(install for _, install in BACKENDS.values())) from error
-    frame_every = frame_every or max(1, round(1 / (fps * env.control_timestep())))
-    spec = env.action_spec()
-    low, high = np.asarray(spec.minimum, np.float64), np.asarray(spec.maximum, np.float64)
-    total, played = 0.0, 0
-    while played < steps and not ts.last():
-        action = policy.act(flat_dm_observation(ts.observation), seed, explore=explore)
-        ts = env.step(low + (action + 1.0) * 0.5 * (high - low))  # [-1, 1] -> the spec, as evaluate does
-        total, played = total + (ts.reward or 0.0), played + 1
+    frame_every = frame_every or max(1, round(1 / (fps * env.control_timestep)))
+    total, played, done = 0.0, 0, False
+    while played < steps and not done:
+        obs, reward, done, _ = env.step(policy.act(obs, seed, explore=explore))
+        total, played = total + reward, played + 1
         if played % frame_every == 0:
-            frames.append(env.physics.render(height, width, camera_id=camera))
+            frames.append(env.frame())
     paths = write_video(frames, out, fps, gif=gif)
     return {"paths": [os.path.abspath(p) for p in paths], "return": float(total), "frames": len(frames),
             "steps": played, "task": policy.task, "seed": seed, "episode_seed": episode_seed,
-            "frame_every": frame_every, "fps": fps, "backend": backend,
-            "speed": frame_every * env.control_timestep() * fps}  # sim seconds per video second
+            "reference": reference.name, "camera": camera, "frame_every": frame_every, "fps": fps, "backend": backend,
+            "speed": frame_every * env.control_timestep * fps}  # sim seconds per video second
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -160,11 +171,12 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("path", help="a run directory or its policy/ directory")
     parser.add_argument("--seed", type=int, required=True, help="the policy seed to play")
     parser.add_argument("--out", default=None, help="video path, .mp4 or .gif (default RUN_DIR/render_seed{S}.mp4)")
-    parser.add_argument("--episode-seed", type=int, default=None, help="dm_control random (default S * 1000)")
+    parser.add_argument("--episode-seed", type=int, default=None,
+                        help="the env's seed: dm_control's random, gymnasium's reset seed (default S * 1000)")
     parser.add_argument("--steps", type=int, default=1000, help="control steps at most (default 1000)")
     parser.add_argument("--width", type=int, default=480)
     parser.add_argument("--height", type=int, default=360)
-    parser.add_argument("--camera", default="0", help="camera id or name (default 0)")
+    parser.add_argument("--camera", default=None, help="camera id or name (default 0; -1, the free camera, for the mazes)")
     parser.add_argument("--fps", type=int, default=30)
     parser.add_argument("--frame-every", type=int, default=None, help="control steps per frame (default: about real time)")
     parser.add_argument("--gif", action="store_true", help="write a GIF next to the MP4 as well")

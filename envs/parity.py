@@ -331,8 +331,14 @@ GYMNASIUM_IDS = {"pointmaze-large": "PointMaze_Large-v3", "pointmaze-medium": "P
 
 def load_gymnasium(name: str, **kwargs):
     """gymnasium-robotics' own env for one of our `SPARSE_TASKS` (kwargs go to `gymnasium.make`)."""
-    import gymnasium
-    import gymnasium_robotics
+    import contextlib
+    import io
+
+    # gymnasium-robotics prints a notice about its Adroit tasks to stderr when imported (as a plugin,
+    # gymnasium imports it too); it says nothing about the mazes.
+    with contextlib.redirect_stderr(io.StringIO()):
+        import gymnasium
+        import gymnasium_robotics
 
     gymnasium.register_envs(gymnasium_robotics)
     return gymnasium.make(GYMNASIUM_IDS[name], **kwargs)

@@ -1,6 +1,8 @@
-"""`boxd_mjx.render`: a policy's dm_control episode rendered to MP4/GIF, or a clear error without GL.
+"""`boxd_mjx.render`: a policy's dm_control episode rendered to MP4/GIF, or a clear error without GL;
+and a PointMaze policy's gymnasium-robotics episode, the one `boxd_mjx.evaluate` plays.
 
-The policy is exported straight from freshly initialised actors (no training). Rendering runs in a
+The DMC policy is exported straight from freshly initialised actors (no training), the maze policy
+is tests/maze_policy.py's goal-seeking controller. Rendering runs in a
 subprocess: the test session has set MUJOCO_GL=disabled (conftest.py), and dm_control fixes its
 backend at import. Which branch the CLI test checks comes from probing egl and osmesa with plain
 dm_control in subprocesses: frames and files where one renders, the exit-2 error where none does.
@@ -17,7 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from boxd_mjx import networks, policy, render
+import maze_policy
+from boxd_mjx import evaluate, networks, policy, render
 
 TASK, OBS_SIZE, ACTION_SIZE = "cartpole-balance", 5, 1  # dm_control's position (3) + velocity (2); slider force
 HIDDEN = (16, 16)
@@ -123,3 +126,38 @@ def test_gif_fallback_keeps_every_frame(tmp_path):
 
     with Image.open(paths[0]) as gif:
         assert gif.n_frames == 4 and gif.size == (12, 8)
+
+
+@pytest.fixture(scope="module")
+def maze_policy_path(tmp_path_factory):
+    run_dir = str(tmp_path_factory.mktemp("maze_run"))  # no config.json: gymnasium's own 600 steps
+    maze_policy.export(run_dir, {0: 4.0, 1: 2.5})
+    return run_dir
+
+
+def test_maze_renders_evaluates_gymnasium_episode(gl_backend, maze_policy_path, tmp_path):
+    pytest.importorskip("gymnasium_robotics")
+    out = str(tmp_path / "maze.gif")
+    argv = [maze_policy_path, "--seed", "1", "--frame-every", "100", "--width", "64", "--height", "48", "--out", out]
+    script = ("import sys; from boxd_mjx import render\n"
+              f"rc = render.main({argv!r})\n"
+              f"if rc == 0: rc = 3 * render.main({argv[:3] + ['--camera', '0', '--out', out]!r})\n"
+              "sys.exit(rc)\n")
+    done = subprocess.run([sys.executable, "-c", script], env=_env(), capture_output=True, text=True, timeout=300)
+    if gl_backend is None:
+        assert done.returncode == 2, done.stderr
+        assert "egl" in done.stderr and "osmesa" in done.stderr and "apt-get install" in done.stderr
+        return
+    assert done.returncode == 6, done.stdout + done.stderr  # the first renders, the second refuses camera 0
+    assert "camera 0: pointmaze-medium has cameras -1 (free) to -1" in done.stderr
+    # The whole episode to gymnasium-robotics' step limit: the initial frame and one every 100 steps.
+    assert "(episode seed 1000)" in done.stdout and "over 600 steps, 7 frames" in done.stdout, done.stdout
+    assert "MUJOCO_GL=" in done.stdout and os.path.getsize(out) > 0
+    from PIL import Image
+
+    with Image.open(out) as gif:
+        assert gif.size == (64, 48)
+    # The return is that of boxd_mjx.evaluate's episode 0 of seed 1 (printed to 0.1).
+    played = evaluate.evaluate(maze_policy_path, episodes=1, seeds="1", out=str(tmp_path / "eval.json"))
+    printed = float(re.search(r"return (\S+) over", done.stdout).group(1))
+    assert played["dm_control"]["returns"]["1"][0] > 0 and printed == pytest.approx(played["dm_control"]["returns"]["1"][0], abs=2)
