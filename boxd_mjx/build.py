@@ -65,7 +65,7 @@ def build(config: TrainConfig, *, env: Any = None, eval_env: Any = None, learner
     learner = made_learner if learner is None else learner
     if env is None or eval_env is None:
         raw = envs.make(config.task, solver=config.solver, backend=config.backend)
-        env = envs.wrappers.wrap(raw, episode_length=config.episode_length, batched=True) if env is None else env
+        env = envs.wrappers.wrap(raw, episode_length=config.time_limit, batched=True) if env is None else env
         eval_env = raw if eval_env is None else eval_env
     if not learner.dual:
         schedule = None
@@ -86,6 +86,7 @@ def _resolve(config: TrainConfig, platform: Optional[str]) -> tuple[TrainConfig,
     config = config.replace(**{field: trainer_default(config.algo, field) for field in TRAINER_SETTINGS
                                if getattr(config, field) is None})
     check(config)
+    config = config.replace(episode_length=config.time_limit)  # the task's own limit, unless given
     platform = platform or jax.default_backend()
     n, k = boxd_nk(config)
     config = config.replace(boxd_n=n, boxd_k=k) if config.algo.startswith("boxd-") else config
@@ -205,9 +206,9 @@ def check(config: TrainConfig) -> TrainConfig:
         raise ConfigError(f"--schedule {config.schedule!r}: not a schedule ({error}); valid: "
                           f"{', '.join(schedule_lib.SCHEDULES)} (x in [0, 1]; fixed:0 always explores)") from None
     integer("schedule_steps", 1, optional=True)
-    for field in ("eval_every", "eval_episodes", "episode_length", "checkpoint_every", "keep_checkpoints",
-                  "progress_every"):
+    for field in ("eval_every", "eval_episodes", "checkpoint_every", "keep_checkpoints", "progress_every"):
         integer(field, 1)
+    integer("episode_length", 1, optional=True)
     integer("eval_horizon", 1, optional=True)
     if not isinstance(config.out, str) or not config.out:
         fail("out", "must be a directory path")

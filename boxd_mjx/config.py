@@ -19,7 +19,7 @@ import typing
 from typing import Any, Literal, Optional, get_args
 
 from boxd_mjx.names import ALL_LEARNERS, EXPLORE_ACTOR_REDUCTIONS, EXPLORE_TARGET_REDUCTIONS
-from envs.names import ALL_TASKS, BACKEND_NAMES, SOLVER_NAMES
+from envs.names import ALL_TASKS, BACKEND_NAMES, EPISODE_LENGTHS, SOLVER_NAMES
 
 # Fields whose "auto" is resolved when a run starts, from the platform and the seed count.
 AUTO_FIELDS = ("backend", "boxd_fuse")
@@ -84,8 +84,9 @@ class TrainConfig:
     """Seeds to train together: a range '0-9', a list '0,3,7', or both '0-4,8'."""
     steps: int = 100_000
     """Environment steps per seed (the paper: 3,000,000)."""
-    episode_length: int = 1000
-    """Control steps per episode, the time limit (DeepMind Control: 1000)."""
+    episode_length: Optional[int] = None
+    """Control steps per episode, the time limit. (default: the task's own: DeepMind Control's 1000,
+    gymnasium-robotics' max_episode_steps for the PointMazes)"""
 
     # --- algorithm: shared hyperparameters ----------------------------------------------------
     warmup: int = 10_000
@@ -207,8 +208,14 @@ class TrainConfig:
         return self.steps if self.schedule_steps is None else self.schedule_steps
 
     @property
+    def time_limit(self) -> int:
+        """Control steps per episode: episode_length, or the task's own limit when it is not given."""
+        return EPISODE_LENGTHS[self.task] if self.episode_length is None else self.episode_length
+
+    @property
     def horizon(self) -> int:
-        return self.episode_length if self.eval_horizon is None else self.eval_horizon
+        """Steps of each evaluation episode: eval_horizon, or the time limit when it is not given."""
+        return self.time_limit if self.eval_horizon is None else self.eval_horizon
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

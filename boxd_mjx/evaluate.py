@@ -24,7 +24,7 @@ A DMC episode lasts until dm_control's time limit (1000 steps). A PointMaze is
 `PointMaze_{Large,Medium}-v3` with gymnasium-robotics' defaults, which our port has (sparse reward;
 a continuing task: reaching the goal ends nothing and the goal stays), played for H steps, the
 horizon of the trainer's evaluation of our port: the run's config.json (eval_horizon, else
-episode_length), or gymnasium-robotics' own limit (800, 600) for a policy without its run. Its
+its time limit), or gymnasium-robotics' own limit (800, 600) for a policy without its run. Its
 return is the sum of the rewards (the steps that end within the goal radius), and it succeeds if
 its last step ends there (`info["success"]`), as `boxd_mjx.evaluation` scores our port.
 

@@ -31,6 +31,14 @@ SPARSE_TASKS: tuple[str, ...] = ("pointmaze-large", "pointmaze-medium")
 
 ALL_TASKS: tuple[str, ...] = TASKS + HARD_TASKS + SPARSE_TASKS + TEST_TASKS
 
+# Control steps per episode of each task's own time limit: DeepMind Control's 1000, and
+# gymnasium-robotics' max_episode_steps for the mazes. Each env's `episode_length` equals its entry.
+EPISODE_LENGTHS: dict[str, int] = {
+    **{name: 1000 for name in TASKS + HARD_TASKS + TEST_TASKS},
+    "pointmaze-large": 800,
+    "pointmaze-medium": 600,
+}
+
 # The physics backends: MJX on the device, or MuJoCo C on host threads (envs/host.py).
 BACKEND_NAMES: tuple[str, ...] = ("mjx", "mujoco")
 

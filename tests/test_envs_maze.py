@@ -27,6 +27,7 @@ pytest.importorskip("gymnasium_robotics")
 
 import envs  # noqa: E402
 from envs import parity, pointmaze, wrappers  # noqa: E402
+from envs.names import EPISODE_LENGTHS  # noqa: E402
 
 # As in conftest's test_jit: no LLVM optimisation, which halves the CPU compile time of an MJX step.
 def _jit(fn):
@@ -88,7 +89,7 @@ def test_model_maps_and_limits_are_gymnasium_robotics(name):
     cells = pointmaze.open_cells(env.MAZE_MAP)
     np.testing.assert_array_equal(cells, np.array(maze.unique_goal_locations))
     np.testing.assert_array_equal(cells, np.array(maze.unique_reset_locations))
-    assert env.episode_length == gym_env.spec.max_episode_steps  # 800 (Large), 600 (Medium)
+    assert env.episode_length == gym_env.spec.max_episode_steps == EPISODE_LENGTHS[name]  # 800 (Large), 600 (Medium)
     assert (env.observation_size, env.action_size) == (8, 2)
     assert gym_env.unwrapped.reward_type == "sparse" and gym_env.unwrapped.continuing_task
     assert not gym_env.unwrapped.reset_target and env.CONTINUING_TASK and not env.RESET_TARGET

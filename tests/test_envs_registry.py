@@ -88,7 +88,7 @@ def test_model_and_timing_match_dm_control(dmc_task):
         np.testing.assert_array_equal(getattr(env.mj_model.opt, field), getattr(ref.opt, field), field)
     assert env.mj_model.opt.iterations == ref.opt.iterations
     assert env.n_substeps == dm_env._n_sub_steps  # pylint: disable=protected-access
-    assert env.episode_length == dm_env._step_limit == envs.base.DEFAULT_EPISODE_LENGTH
+    assert env.episode_length == dm_env._step_limit == envs.names.EPISODE_LENGTHS[dmc_task]
     obs_dim = sum(int(np.prod(spec.shape)) for spec in dm_env.observation_spec().values())
     assert env.observation_size == obs_dim
     assert env.action_size == dm_env.action_spec().shape[0]

@@ -381,3 +381,12 @@ def test_every_seed_frozen_is_exit_3():
     assert train.every_seed_frozen(summary)
     assert not train.every_seed_frozen({**summary, "failed_seeds": {"0": {"step": 5}}})
     assert not train.every_seed_frozen({**summary, "failed_seeds": {}})
+
+
+@pytest.mark.parametrize("task, limit", [("cheetah-run", 1000), ("pointmaze-large", 800), ("pointmaze-medium", 600)])
+def test_episode_length_defaults_to_the_tasks_own_limit(task, limit):
+    cfg = build.resolve(train.parse_args(["--task", task, "--algo", "td3"]))
+    assert (cfg.episode_length, cfg.horizon) == (limit, limit)  # what config.json records
+    given = build.resolve(train.parse_args(["--task", task, "--algo", "td3", "--episode-length", "50"]))
+    assert (given.episode_length, given.horizon) == (50, 50)
+    assert C.TrainConfig(task=task).time_limit == limit  # unresolved configs build the same env
