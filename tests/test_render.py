@@ -62,6 +62,16 @@ def policy_path(tmp_path_factory):
     return run_dir
 
 
+def _run_script(script: str, gl_backend):
+    """Runs `script` in a fresh process; without a GL backend checks the install hint and returns None."""
+    done = subprocess.run([sys.executable, "-c", script], env=_env(), capture_output=True, text=True, timeout=300)
+    if gl_backend is None:
+        assert done.returncode == 2, done.stderr
+        assert "egl" in done.stderr and "osmesa" in done.stderr and "apt-get install" in done.stderr
+        return None
+    return done
+
+
 def test_cli_renders_an_episode_or_explains_the_missing_backend(gl_backend, policy_path, tmp_path):
     out = str(tmp_path / "video.mp4")
     argv = [policy_path, "--seed", "1", "--steps", str(STEPS), "--frame-every", "1", "--gif",
@@ -73,10 +83,8 @@ def test_cli_renders_an_episode_or_explains_the_missing_backend(gl_backend, poli
               f"rc = render.main({argv!r})\n"
               f"if rc == 0: print('INFO', json.dumps(render.render_episode(**{api!r})))\n"
               "sys.exit(rc)\n")
-    done = subprocess.run([sys.executable, "-c", script], env=_env(), capture_output=True, text=True, timeout=300)
-    if gl_backend is None:
-        assert done.returncode == 2, done.stderr
-        assert "egl" in done.stderr and "osmesa" in done.stderr and "apt-get install" in done.stderr
+    done = _run_script(script, gl_backend)
+    if done is None:
         return
     assert done.returncode == 0, done.stderr
     assert f"over {STEPS} steps, {STEPS + 1} frames" in done.stdout, done.stdout  # the initial state + every step
@@ -143,10 +151,8 @@ def test_maze_renders_evaluates_gymnasium_episode(gl_backend, maze_policy_path, 
               f"rc = render.main({argv!r})\n"
               f"if rc == 0: rc = 3 * render.main({argv[:3] + ['--camera', '0', '--out', out]!r})\n"
               "sys.exit(rc)\n")
-    done = subprocess.run([sys.executable, "-c", script], env=_env(), capture_output=True, text=True, timeout=300)
-    if gl_backend is None:
-        assert done.returncode == 2, done.stderr
-        assert "egl" in done.stderr and "osmesa" in done.stderr and "apt-get install" in done.stderr
+    done = _run_script(script, gl_backend)
+    if done is None:
         return
     assert done.returncode == 6, done.stdout + done.stderr  # the first renders, the second refuses camera 0
     assert "camera 0: pointmaze-medium has cameras -1 (free) to -1" in done.stderr
