@@ -53,7 +53,7 @@ import numpy as np
 from boxd_mjx import config as config_lib
 from boxd_mjx import evaluation, metrics
 from boxd_mjx import policy as policy_lib
-from envs.names import ALL_TASKS, SPARSE_TASKS
+from envs.names import ALL_TASKS, EPISODE_LENGTHS, SPARSE_TASKS
 
 EPISODE_STRIDE = 1000  # the reference seed of episode e of seed s: s * EPISODE_STRIDE + e
 
@@ -171,9 +171,7 @@ class Reference:
     module: str  # what must be importable, and how to get it
     install: str
     max_seed: Optional[int] = None  # the largest seed it takes
-    # task -> the suite's own step limit, where an episode plays the run's evaluation horizon
-    # instead (None: the suite's time limit always ends it)
-    own_limit: Optional[Callable[[str], int]] = None
+    plays_run_horizon: bool = False  # episodes last the run's evaluation horizon, not the suite's own limit
 
     def check_installed(self) -> None:
         if importlib.util.find_spec(self.module) is None:
@@ -185,16 +183,10 @@ DM_CONTROL = Reference("dm_control", DmControlEpisode, "dm_control_random", "dm_
                        max_seed=2**32 - 1)  # numpy's RandomState seeds are 32-bit
 
 
-def _gymnasium_limit(task: str) -> int:
-    from envs.parity import load_gymnasium
-
-    return load_gymnasium(task).spec.max_episode_steps  # the registered limit: 800 (Large), 600 (Medium)
-
-
 GYMNASIUM_ROBOTICS = Reference("gymnasium-robotics", GymnasiumEpisode, "gymnasium_seed", "gymnasium_eval.json",
                                ("gymnasium", "gymnasium-robotics", "mujoco"), "gymnasium_robotics",
                                'pip install "gymnasium-robotics==1.4.2" (or pip install -e ".[dev]")',
-                               own_limit=_gymnasium_limit)
+                               plays_run_horizon=True)
 
 
 def reference_of(task: str) -> Reference:
@@ -218,10 +210,9 @@ def run_horizon(run_dir: str) -> Optional[int]:
 
 def reference_horizon(task: str, run_dir: str) -> Optional[int]:
     """The step limit a maze episode plays (module docstring); None for dm_control's own limit."""
-    reference = reference_of(task)
-    if reference.own_limit is None:
+    if not reference_of(task).plays_run_horizon:
         return None
-    return run_horizon(run_dir) or reference.own_limit(task)
+    return run_horizon(run_dir) or EPISODE_LENGTHS[task]  # without its run: the task's own limit
 
 
 # ---------------------------------------------------------------------------------------------
