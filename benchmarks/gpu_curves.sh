@@ -4,6 +4,8 @@
 #   bash benchmarks/gpu_curves.sh poll      # a short table of each run's step and last eval IQM, copied to $OUT
 #   bash benchmarks/gpu_curves.sh collect   # one tar.gz a run of its small files (no checkpoints) into $OUT
 #   bash benchmarks/gpu_curves.sh stop      # kill every run (each keeps the files of its last evaluation)
+#   bash benchmarks/gpu_curves.sh ingest FILES DEST   # here, on the CPU: unpack the collected tarballs into
+#                                           # DEST, replay each run's policies in dm_control, plot, tabulate concurrency
 # Each run is `train.py --seeds SEEDS --steps STEPS --schedule-steps SCHEDULE --preset paper` under runs/gpu/<task>_<algo>.
 # A poller appends "unix_time run step" to runs/gpu/timeline.txt every 2 s (the step of each run's last
 # train.csv row), so the seed-steps/s of each run can be read against how many ran beside it.
@@ -78,5 +80,15 @@ PY
     # A hard stop: the runs' files stay as their last evaluation wrote them. (SIGINT would first write
     # a checkpoint with the replay buffer, gigabytes that never leave the machine.)
     pkill -9 -f "python3 train.py"; pkill -f "date +%s.%N"; true
+    ;;
+  ingest)
+    files=${2:?usage: ingest FILES_DIR DEST}; dest=${3:?usage: ingest FILES_DIR DEST}
+    mkdir -p "$dest"
+    for t in "$files"/*.tar.gz; do tar -xzf "$t" -C "$dest"; done
+    # Two replays at a time: dm_control's physics is one thread per process.
+    ls -d "$dest"/*/policy | xargs -P 2 -I{} sh -c 'python -m boxd_mjx.evaluate "$(dirname {})" --episodes 20 > "$(dirname {})/evaluate.txt" 2>&1'
+    grep -hv "^WARNING" "$dest"/*/evaluate.txt
+    python -m boxd_mjx.plot "$dest" --reference docs/results/reference/published_points.json
+    python benchmarks/concurrency.py "$dest" --out "$dest/concurrency.json"
     ;;
 esac
