@@ -37,6 +37,7 @@ from flax import struct
 
 from boxd_mjx import bandit as bandit_lib
 from boxd_mjx import networks as nets
+from boxd_mjx import sac
 from boxd_mjx.types import Batch, Metrics
 
 # BRO's `reset_list` (env steps at which every network and optimiser is re-initialised); its code
@@ -270,10 +271,6 @@ def optimistic_actor_loss(shift_params: Any, actor_params: Any, critic_params: A
     return -jnp.mean(q_ub) + kl_weight * jnp.mean(kl), kl
 
 
-def temperature_loss(log_alpha: jax.Array, entropy: jax.Array, target: jax.Array) -> jax.Array:
-    return jnp.exp(log_alpha) * jax.lax.stop_gradient(entropy - target)
-
-
 def optimism_loss(raw: jax.Array, kl_per_dim: jax.Array, kl_target: jax.Array, pessimism_value: jax.Array) -> jax.Array:
     """(optimism - pessimism)(KL/|A| - kl_target): optimism falls while pi_o strays further than the target."""
     return (adjustment(raw) - pessimism_value) * jax.lax.stop_gradient(kl_per_dim - kl_target)
@@ -306,7 +303,7 @@ def update(state: BROState, batch: Batch, key: jax.Array) -> tuple[BROState, Met
     optimistic_actor = nets.adamw_step(state.optimistic_actor, shift_grads, hp.actor_lr, hp.weight_decay)
 
     entropy = -jnp.mean(log_prob)
-    alpha_loss, alpha_grad = jax.value_and_grad(temperature_loss)(
+    alpha_loss, alpha_grad = jax.value_and_grad(sac.temperature_loss)(
         state.log_temperature.params, entropy, target_entropy(state))
     kl_per_dim = jnp.mean(kl) / state.action_size
     optimism_grad = jax.grad(optimism_loss)(state.optimism.params, kl_per_dim, hp.kl_target, pessimism(state))
