@@ -85,6 +85,7 @@ PY
     files=${2:?usage: ingest FILES_DIR DEST}; dest=${3:?usage: ingest FILES_DIR DEST}
     mkdir -p "$dest"
     for t in "$files"/*.tar.gz; do tar -xzf "$t" -C "$dest"; done
+    find "$dest" -name .lock -delete  # the live run's writer lock, meaningless in a copy
     # Two replays at a time: dm_control's physics is one thread per process.
     ls -d "$dest"/*/policy | xargs -P 2 -I{} sh -c 'python -m boxd_mjx.evaluate "$(dirname {})" --episodes 20 > "$(dirname {})/evaluate.txt" 2>&1'
     grep -hv "^WARNING" "$dest"/*/evaluate.txt

@@ -16,6 +16,7 @@ learner, the annealing schedule (dual learners only) and the seeds' device layou
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 from typing import Any, Optional
 
 import jax
@@ -222,6 +223,8 @@ def check(config: TrainConfig) -> TrainConfig:
     for field in ("overlap", "progress", "resume_strict", "compile_cache", "tensorboard"):
         if not isinstance(getattr(config, field), bool):
             fail(field, "must be True or False")
+    if config.tensorboard and importlib.util.find_spec("tensorboardX") is None:  # imported at the first log
+        fail("tensorboard", "needs tensorboardX (pip install tensorboardX); pass --no-tensorboard to train without it")
     if config.devices is not None:  # asks the backend for its device count (compiles nothing)
         try:
             sharding.check_device_count(config.devices)

@@ -46,6 +46,7 @@ import numpy as np
 import scipy.stats
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
+from matplotlib.ticker import FuncFormatter
 
 from boxd_mjx.evaluation import IQM_CUT, iqm, iqm_std
 
@@ -236,6 +237,13 @@ def algo_styles(algos) -> dict[str, dict]:
                 "linestyle": "-" if a.startswith("boxd-") else "--"} for a in paired}
 
 
+def steps_label(x: float, _pos=None) -> str:
+    """Env steps as tick text: 150k, 1M, 2.5M (full numbers collide on a narrow panel)."""
+    if abs(x) >= 1e6:
+        return f"{x / 1e6:g}M"
+    return f"{x / 1e3:g}k" if abs(x) >= 1e3 else f"{x:g}"
+
+
 def _draw_tasks(curves, styles, reference, source, path):
     """One panel per task. References are drawn only up to the panel's last evaluated step (plus the
     next reference step), so a short run is compared at the steps it reached; the panel lists them
@@ -263,14 +271,15 @@ def _draw_tasks(curves, styles, reference, source, path):
         if marks:  # the algorithms are in the figure legend; each panel lists its references
             ax.legend(handles=marks, fontsize=6.5, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
         ax.set(title=task, xlabel="env steps", ylabel="eval return (IQM ± IQM-std)")
+        ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
         ax.grid(alpha=0.3)
     for ax in axes[len(tasks):]:
         ax.set_visible(False)
     handles = [Line2D([], [], **styles[a]) for a in styles]
     fig.legend(handles, list(styles), loc="outside upper center", ncols=min(6, len(styles)))
     if reference and source:
-        fig.text(0.01, 0.005, "References: " + textwrap.shorten(source, 260), fontsize=6, wrap=True,
-                 va="bottom")
+        # As the figure's x label, so the constrained layout keeps it clear of the panels' own labels.
+        fig.supxlabel("References: " + textwrap.shorten(source, 260), fontsize=6, wrap=True, x=0.01, ha="left")
     fig.savefig(path, dpi=110)
 
 
@@ -286,6 +295,7 @@ def _draw_aggregate(aggregate, styles, path):
         ax.text(0.99, 0.02, "\n".join(notes), transform=ax.transAxes, ha="right", va="bottom",
                 fontsize=6.5, bbox={"facecolor": "white", "alpha": 0.8, "lw": 0})
     ax.set(title="IQM over tasks of the per-task IQM", xlabel="env steps", ylabel="eval return")
+    ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.savefig(path, dpi=110)

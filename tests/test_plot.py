@@ -189,3 +189,8 @@ def test_bootstrap_is_the_stratified_percentile_procedure():
     point = iqm(np.concatenate(scores))
     got = plot.stratified_bootstrap_iqm(scores, reps=50, seed=7)
     assert got == pytest.approx((point, low, high))
+
+
+def test_step_ticks_read_as_k_and_m():
+    assert [plot.steps_label(x) for x in (0, 500, 10_000, 150_000, 1_000_000, 2_500_000)] == [
+        "0", "500", "10k", "150k", "1M", "2.5M"]

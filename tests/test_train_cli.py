@@ -376,6 +376,18 @@ def test_bad_out_and_batch_are_clear_errors(tmp_path, capsys):
     assert "--batch-size 2000: must be at most --buffer-size (1,000)" in capsys.readouterr().err
 
 
+def test_tensorboard_without_tensorboardx_fails_before_compiling(monkeypatch, capsys):
+    """The writer is opened at the first log, after the compile; its missing package is named up front."""
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "tensorboardX" else real(name, *a))
+    small = ["--task", "cartpole-balance", "--algo", "td3", "--steps", "200", "--warmup", "100", "--no-progress"]
+    assert train.main(small) == 2
+    assert "--tensorboard True: needs tensorboardX" in capsys.readouterr().err
+    assert build.check(build.resolve(train.parse_args([*small, "--no-tensorboard"]))).tensorboard is False
+
+
 def test_every_seed_frozen_is_exit_3():
     summary = {"seeds": [0, 1], "failed_seeds": {"0": {"step": 5}, "1": {"step": 9}}}
     assert train.every_seed_frozen(summary)
