@@ -208,6 +208,14 @@ def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: b
             log(f"estimate: about {format_duration(eta)} on this {where} for {len(seeds)} seeds x "
                 f"{config.steps - start_step:,} steps, plus {evals} evaluations (timed from the first one on)")
 
+    def interrupt() -> None:  # SIGINT / SIGTERM: a checkpoint of this exact step, then exit
+        nonlocal status
+        if checkpointer.latest_step() != step:
+            save()
+        status = f"interrupted ({stop.name})"
+        logger.write_summary(summarise())
+        raise Interrupted(stop.signum, step, run_dir)
+
     estimated = False
     stop = StopSignals()
     log(f"training from step {start_step:,}; Ctrl-C (or SIGTERM) stops after the running piece, with a checkpoint")
@@ -244,12 +252,8 @@ def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: b
                 if bar is not None:
                     show(evals_done=False)
             train_s += last - tick - paused
-            if stop.requested:  # SIGINT / SIGTERM: a checkpoint of this exact step, then exit
-                if checkpointer.latest_step() != step:
-                    save()
-                status = f"interrupted ({stop.name})"
-                logger.write_summary(summarise())
-                raise Interrupted(stop.signum, step, run_dir)
+            if stop.requested and step < end:  # mid-chunk; a stop as the chunk ends waits for its evaluation
+                interrupt()
             seed_steps_per_s = len(seeds) * length / (last - tick - paused)
 
             # NON-FINITE seeds, reported once with their seed and step
@@ -267,7 +271,8 @@ def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: b
             scores = program.host_seeds(evaluate(state))
             pace.eval_s = time.perf_counter() - tick
             success = None if scores.success is None else evaluation.success_rate(scores.success)
-            last_iqm = logger.log_eval(step, seeds, scores.returns.mean(axis=1), success)["iqm"]
+            aggregate = logger.log_eval(step, seeds, scores.returns.mean(axis=1), success)
+            last_iqm = aggregate["iqm"]
             actors = program.host_seeds(policy_lib.actors_of(state.seeds.learner, program.learner.dual))
             policy_lib.export(run_dir, actors, task=config.task, algo=config.algo, seeds=seeds, step=step,
                               obs_size=program.obs_size, action_size=program.action_size,
@@ -295,6 +300,13 @@ def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: b
             logger.write_summary(summarise())
             if bar is not None:
                 show(evals_done=True)
+            else:  # a log without the bar (a batch job, a log file) gets one line per evaluation
+                eta = pace.eta(step, True)
+                log(f"step {step:,}/{config.steps:,}: eval IQM {last_iqm:.1f} (IQM-std {aggregate['iqm_std']:.1f}), "
+                    f"{seed_steps_per_s:,.0f} seed-steps/s, "
+                    + ("done" if step == config.steps else f"ETA {'?' if eta is None else format_duration(eta)}"))
+            if stop.requested and step < config.steps:  # the chunk was complete: its evaluation is logged
+                interrupt()
             if stop_at_step is not None and step >= stop_at_step:
                 break
     finally:

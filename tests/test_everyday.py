@@ -47,6 +47,15 @@ def test_the_first_piece_gives_an_estimate_of_the_whole_run(uninterrupted):
     assert "3 seeds x 120 steps" in line and "3 evaluations" in line
 
 
+def test_without_the_bar_each_evaluation_logs_its_step_iqm_rate_and_eta(uninterrupted):
+    result, logs = uninterrupted
+    lines = [line for line in logs if line.startswith("step ")]
+    assert [line.split(":")[0] for line in lines] == ["step 40/120", "step 80/120", "step 120/120"]
+    for line, (_, iqm) in zip(lines, _eval_iqms(result.run_dir)):
+        assert f"eval IQM {iqm:.1f} (IQM-std " in line and " seed-steps/s, " in line
+    assert "ETA " in lines[0] and lines[-1].endswith("seed-steps/s, done")
+
+
 def test_the_eta_is_known_from_the_first_warmup_piece():
     pace = pacing.Pace(warmup=100, total=1000, eval_every=250)
     pace.add(0, 10, 1.0)  # warm-up only: its rate stands in for updating, which runs the same step

@@ -230,6 +230,27 @@ class _SignalOnPiece:
         return counted, evaluate
 
 
+def test_a_stop_as_a_chunk_ends_logs_its_evaluation_before_exiting(tmp_path, uninterrupted):
+    """The signal lands before the chunk's last piece: the run evaluates step 40, then stops there, so
+    the resumed run's eval.csv and train.csv are those of a run never stopped."""
+    import signal
+
+    whole = fakes.small_config(tmp_path / "whole", steps=120, checkpoint_every=40, progress_every=10)
+    _run(whole)
+    config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40, progress_every=10)
+    program = _SignalOnPiece(fakes.shared_program(config), n=4, signum=signal.SIGINT)  # pieces 1-4 end at 40
+    with pytest.raises(trainer.Interrupted) as stopped:
+        trainer.run(config, program=program, log=lambda _: None)
+    assert stopped.value.step == 40
+    run_dir = str(tmp_path / "run")
+    rows = lambda d, name: [line.split(",")[:2] for line in open(os.path.join(d, name)).read().splitlines()]
+    assert {step for step, _ in rows(run_dir, "eval.csv")[1:]} == {"40"}
+    resumed = _run(config.replace(resume=run_dir))
+    assert tree_equal(resumed.host_state(), uninterrupted)
+    for name in ("eval.csv", "train.csv"):
+        assert rows(run_dir, name) == rows(str(tmp_path / "whole" / "run"), name)
+
+
 @pytest.mark.parametrize("signum", ["SIGINT", "SIGTERM"])
 def test_a_stop_signal_checkpoints_mid_chunk_and_the_resume_is_bitwise_equal(tmp_path, signum, uninterrupted):
     import json
