@@ -45,7 +45,7 @@ _EXPORTS = {
     "SolverSetting": "envs.base",
     **{name: "envs.registry" for name in (
         "AUTO_MUJOCO_MAX_BATCH", "BACKENDS", "auto_backend", "available_tasks", "dm_control_tasks",
-        "from_dm_control", "from_gymnasium", "make", "task_class")},
+        "domain_of", "from_dm_control", "from_gymnasium", "make", "make_task_set", "task_class")},
 }
 
 __all__ = sorted([*_EXPORTS, "ALL_TASKS", "HARD_TASKS", "SPARSE_TASKS", "TASKS", "TEST_TASKS", "base", "names",

@@ -17,7 +17,7 @@ from typing import Any
 
 import brax.envs
 
-from envs import base, host
+from envs import base, host, tasksets
 from envs.names import ALL_TASKS, BACKEND_NAMES, HARD_TASKS, SPARSE_TASKS, TASKS, TEST_TASKS
 
 # The physics backends by name (the names' one list is envs.names.BACKEND_NAMES).
@@ -91,10 +91,33 @@ def make(name: str, **config) -> base.DMCEnv:
     ("mjx"). Unknown keys and bad values raise ValueError naming the key.
     """
     cls = task_class(name)
+    solver, backend = _checked_config(f"make({name!r})", config)
+    return cls(solver=solver, physics=BACKENDS[backend])
+
+
+def make_task_set(names, **config) -> tasksets.TaskSet:
+    """Tasks of one domain (e.g. hopper-stand and hopper-hop) as one env of one physics model, each
+    row playing the task it was reset to (`envs.tasksets`). Config as `make`'s; tasks that cannot
+    share a model raise ValueError naming them."""
+    names = tuple(names)
+    classes = [task_class(name) for name in names]
+    if len(set(names)) != len(names):
+        raise ValueError(f"a task set names each task once, got {list(names)}")
+    solver, backend = _checked_config(f"make_task_set({list(names)})", config)
+    return tasksets.TaskSet(classes, solver=solver, physics=BACKENDS[backend])
+
+
+def domain_of(name: str) -> str:
+    """The dm_control domain of task `name` (its env class's DOMAIN), e.g. "hopper"."""
+    return task_class(name).DOMAIN
+
+
+def _checked_config(call: str, config: dict) -> tuple[Any, str]:
+    """(solver, backend) of a make call's config; ValueError naming a bad key or value."""
     unknown = sorted(set(config) - set(CONFIG_KEYS))
     if unknown:
         valid = ", ".join(f"{k} ({doc})" for k, (_, doc) in CONFIG_KEYS.items())
-        raise ValueError(f"unknown config key(s) {unknown} for make({name!r}); valid keys: {valid}")
+        raise ValueError(f"unknown config key(s) {unknown} for {call}; valid keys: {valid}")
     # Validate values here so errors name the key before any model is compiled.
     solver = config.get("solver", CONFIG_KEYS["solver"][0])
     if not isinstance(solver, (str, base.SolverSetting)):
@@ -103,7 +126,7 @@ def make(name: str, **config) -> base.DMCEnv:
     backend = config.get("backend", CONFIG_KEYS["backend"][0])
     if backend not in BACKENDS:
         raise ValueError(f"config 'backend'={backend!r} is not valid; choose one of {sorted(BACKENDS)}")
-    return cls(solver=solver, physics=BACKENDS[backend])
+    return solver, backend
 
 
 # The physics backend that serves a batch of envs fastest (measured: docs/performance.md):

@@ -30,6 +30,7 @@ from brax.envs.wrappers.training import VmapWrapper
 from flax import struct
 
 from envs.base import DEFAULT_EPISODE_LENGTH
+from envs.tasksets import TASK_KEY
 
 # Per-step flags in `info` that describe the finished step: after an auto-reset they keep that
 # step's value, not the fresh episode's.
@@ -85,7 +86,11 @@ class TwoPhase(Wrapper):
 
 
 class Batched(VmapWrapper):
-    """Brax's VmapWrapper, with the two halves of the step vmapped as well."""
+    """Brax's VmapWrapper, with the two halves of the step vmapped as well (and a task set's
+    `reset_task`, one task per row)."""
+
+    def reset_task(self, rng: jax.Array, task: jax.Array) -> State:
+        return jax.vmap(self.env.reset_task)(rng, task)
 
     def step_begin(self, state: State, action: jax.Array) -> Any:
         return jax.vmap(lambda s, a: step_begin(self.env, s, a))(state, action)
@@ -104,7 +109,13 @@ class TimeLimit(TwoPhase):
         self.episode_length = int(episode_length)
 
     def reset(self, rng: jax.Array) -> State:
-        state = self.env.reset(rng)
+        return self._started(self.env.reset(rng))
+
+    def reset_task(self, rng: jax.Array, task: jax.Array) -> State:
+        return self._started(self.env.reset_task(rng, task))
+
+    @staticmethod
+    def _started(state: State) -> State:
         info = dict(state.info)
         info["steps"] = jnp.zeros(state.done.shape, jnp.int32)
         info["truncation"] = jnp.zeros(state.done.shape, jnp.float32)
@@ -124,9 +135,16 @@ class AutoReset(TwoPhase):
     """Resets done episodes to a freshly sampled initial state (see the module docstring)."""
 
     def reset(self, rng: jax.Array) -> State:
-        rng = _raw_keys(rng)
-        pairs = _split(rng)  # (..., 2, 2): one key for this reset, one carried for the next
-        state = self.env.reset(pairs[..., 0, :])
+        return self._first(rng, self.env.reset)
+
+    def reset_task(self, rng: jax.Array, task: jax.Array) -> State:
+        """A task set's reset (envs.tasksets): the row keeps `task` over its auto-resets."""
+        return self._first(rng, lambda keys: self.env.reset_task(keys, task))
+
+    @staticmethod
+    def _first(rng: jax.Array, reset) -> State:
+        pairs = _split(_raw_keys(rng))  # (..., 2, 2): one key for this reset, one carried for the next
+        state = reset(pairs[..., 0, :])
         info = dict(state.info, reset_key=pairs[..., 1, :], final_obs=state.obs)
         return state.replace(info=info)
 
@@ -135,7 +153,10 @@ class AutoReset(TwoPhase):
 
         def reset_done(state: State) -> State:
             pairs = _split(state.info["reset_key"])
-            fresh = self.env.reset(pairs[..., 0, :])
+            if TASK_KEY in state.info:  # a task set's row starts its own task again
+                fresh = self.env.reset_task(pairs[..., 0, :], state.info[TASK_KEY])
+            else:
+                fresh = self.env.reset(pairs[..., 0, :])
             info = dict(state.info)
             for key, value in fresh.info.items():
                 if key not in STEP_FLAGS:  # the finished step's flags stay visible to the learner
