@@ -72,14 +72,18 @@ def make_evaluate_episodes(
     `env` is a Brax-API env without auto-reset; each episode starts from `env.reset` and runs
     `horizon` steps (rewards after an early `done` are masked, though DMC never terminates early).
     `act` is the learner's `act(state, obs, key, deterministic, explore=False)`; it is called with
-    `deterministic=True` and the task policy. `learner_states` and `keys` carry a leading seed axis.
+    `deterministic=True` and the task policy. `learner_states` and `keys` carry a leading seed axis;
+    with a task set for `env` (envs.tasksets), so do the seeds' task indices, a third argument.
     If the env's state carries `info["success"]`, `success` holds each episode's last live step's
     flag (module docstring); otherwise it is None.
     """
 
-    def evaluate_seed(learner_state, key):
+    def evaluate_seed(learner_state, key, task=None):
         reset_keys = jax.random.split(key, episodes)
-        env_state = jax.vmap(env.reset)(reset_keys)
+        if task is None:
+            env_state = jax.vmap(env.reset)(reset_keys)
+        else:  # a task set's row: every episode plays the seed's own task
+            env_state = jax.vmap(env.reset_task, in_axes=(0, None))(reset_keys, task)
         with_success = "success" in env_state.info  # known when traced: no cost for other tasks
         act_key = jax.random.fold_in(key, 1)  # deterministic: the key is unused, passed for the contract
 

@@ -182,24 +182,42 @@ def tally(stats: ChunkStats, metrics: dict, kept: jax.Array, learning: jax.Array
     )
 
 
-def train_step(parts: Any, step: jax.Array, warmup: jax.Array, total_steps: jax.Array, carry: StepCarry) -> StepCarry:
-    """Step `step` of every seed: `parts` (a build.Parts) gives the env, learner and schedule."""
-    seeds, learner = carry.seeds, parts.learner
+class Acting(NamedTuple):
+    """What a step has decided before its env step: the keys, warm-up's end, the acting policy, the action."""
+
+    keys: StepKeys
+    learning: jax.Array  # [] bool, unbatched
+    explore: jax.Array  # [S] bool
+    action: jax.Array  # [S, A]
+
+
+def begin(parts: Any, step: jax.Array, warmup: jax.Array, total_steps: jax.Array, carry: StepCarry) -> Acting:
+    """The first phases of step `step`: keys, the acting policy and the action of every seed."""
+    seeds = carry.seeds
     keys = step_keys(seeds.key)
     learning = step >= warmup  # unbatched: one value for all seeds
-
     explore = choose_policy(parts.schedule, seeds, keys.choose, step, total_steps)
-    action = act(learner, seeds, keys.act, explore, learning)
-    if parts.config.overlap:  # the update of the prefetched batch runs during the physics step
-        env_state, (new_learner, metrics) = env_step(
-            parts.env, seeds.env, action, alongside=lambda state, batch: update(learner, state, batch, keys.update, learning),
-            inputs=(seeds.learner, carry.prefetch.rows))
-        buffer, transition = store(seeds, action, env_state)
-    else:
-        env_state, _ = env_step(parts.env, seeds.env, action)
-        buffer, transition = store(seeds, action, env_state)
+    return Acting(keys=keys, learning=learning, explore=explore,
+                  action=act(parts.learner, seeds, keys.act, explore, learning))
+
+
+def overlapped_update(parts: Any, acting: Acting) -> Callable:
+    """With `overlap`, the update of the prefetched batch as `env_step`'s `alongside` (its inputs:
+    the learner state and the prefetched rows)."""
+    return lambda state, batch: update(parts.learner, state, batch, acting.keys.update, acting.learning)
+
+
+def finish(parts: Any, step: jax.Array, carry: StepCarry, acting: Acting, env_state: Any,
+           overlapped: Optional[tuple[Any, dict]] = None) -> StepCarry:
+    """The phases after the env step: store, update (unless `overlapped` holds its result), freeze,
+    observe, tally, and the next step's minibatch."""
+    seeds, learner, keys, learning = carry.seeds, parts.learner, acting.keys, acting.learning
+    buffer, transition = store(seeds, acting.action, env_state)
+    if overlapped is None:
         batch = complete(carry.prefetch, seeds.buffer, transition)
         new_learner, metrics = update(learner, seeds.learner, batch, keys.update, learning)
+    else:
+        new_learner, metrics = overlapped
 
     reason = nonfinite_reason(metrics, new_learner, transition, learning)
     new_learner, kept, seeds = freeze(seeds, new_learner, reason, learning, step)
@@ -207,12 +225,24 @@ def train_step(parts: Any, step: jax.Array, warmup: jax.Array, total_steps: jax.
     episode_return = seeds.episode_return + env_state.reward
     new_learner = observe(learner, seeds, new_learner, transition, done, episode_return, step, learning,
                           keys.update)
-    stats = tally(carry.stats, metrics, kept, learning, explore, done, episode_return)
+    stats = tally(carry.stats, metrics, kept, learning, acting.explore, done, episode_return)
 
     seeds = seeds.replace(learner=new_learner, env=env_state, buffer=buffer, key=keys.next,
                           episode_return=jnp.where(done > 0, 0.0, episode_return))
     return StepCarry(seeds=seeds, stats=stats,
                      prefetch=prefetch(buffer, step_keys(keys.next), parts.config.batch_size, parts.config.overlap))
+
+
+def train_step(parts: Any, step: jax.Array, warmup: jax.Array, total_steps: jax.Array, carry: StepCarry) -> StepCarry:
+    """Step `step` of every seed: `parts` (a build.Parts) gives the env, learner and schedule."""
+    acting = begin(parts, step, warmup, total_steps, carry)
+    if parts.config.overlap:  # the update of the prefetched batch runs during the physics step
+        env_state, overlapped = env_step(parts.env, carry.seeds.env, acting.action,
+                                         alongside=overlapped_update(parts, acting),
+                                         inputs=(carry.seeds.learner, carry.prefetch.rows))
+    else:
+        (env_state, _), overlapped = env_step(parts.env, carry.seeds.env, acting.action), None
+    return finish(parts, step, carry, acting, env_state, overlapped)
 
 
 def is_finite_tree(tree: Any) -> jax.Array:

@@ -1,0 +1,382 @@
+"""Many runs in one compiled program, as rows beside the seed axis.
+
+    plan(configs)              -> which runs share a program: lists of indices into `configs`
+    build_pack(configs)        -> PackParts: the shared env, the groups, each run's rows
+    make_packed_train(parts)   -> PackedProgram: init, chunk and evaluation of every group at once
+
+Runs share a *group* when their learners have one structure: the same algorithm, batch size, buffer
+and static learner settings (network sizes, critic counts, BOXD's n and k), so that they differ at
+most in hyperparameter leaves (learning rates, noise scales, dropout, ...), their annealing schedule,
+their seeds and their task. A group's rows are its runs' seeds one after another, and each row
+carries its own hyperparameters, schedule and task. Groups share a *program* when they agree on
+everything else: one physics model (one task, or tasks of one domain as an `envs.tasksets.TaskSet`),
+the steps, the warm-up, the evaluation, the physics and the numerics. Each step then steps every
+group's envs as one batch, so host physics is one call, and updates each group with its own learner.
+
+A run's rows are bitwise what the run alone computes: seed s's streams come from PRNGKey(s), a row's
+learner is initialised from its own seed and settings (`lax.map`), a task set steps a row as its
+task alone, and every update is vmapped row by row (tests/test_pack.py).
+
+The state of a packed program is a tuple of `TrainState`s, one a group, sharing the step counter's
+value; the rows of one run, cut out of its group's state (`PackedProgram.run_state`), are that
+run's own `TrainState`, the very state a `train.py` run of it checkpoints.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+import envs
+from boxd_mjx import build as build_lib
+from boxd_mjx import buffer as buffer_lib
+from boxd_mjx import evaluation
+from boxd_mjx import schedule as schedule_lib
+from boxd_mjx import sharding as sharding_lib
+from boxd_mjx import step as step_lib
+from boxd_mjx.build import Parts
+from boxd_mjx.config import ConfigError, TrainConfig
+from boxd_mjx.program import numerics, platform_compiler_options
+from boxd_mjx.sharding import REPLICATED, SEEDS
+from boxd_mjx.state import (ENV_STREAM, EVAL_STREAM, INIT_STREAM, RUN_STREAM, STATE_SPECS, ChunkStats, SeedState,
+                            StepCarry, TrainState, seed_key)
+from envs import wrappers as env_wrappers
+from envs.tasksets import TASK_KEY
+
+# Fields that are a run's own: its rows (seeds, task), where it writes, and how it was started.
+RUN_FIELDS = frozenset({"seeds", "task", "name", "out", "resume"})
+# Fields a group's learner is made of: equal structure is checked on the learners themselves.
+GROUP_FIELDS = frozenset({"algo", "batch_size", "buffer_size", "boxd_fuse", "preset", "schedule",
+                          *build_lib.LEARNER_SETTINGS})
+
+
+def program_key(config: TrainConfig) -> tuple:
+    """What runs of one program must share: every field but a run's and a group's own, and the
+    physics model (the task's domain)."""
+    shared = {k: v for k, v in config.identity().items() if k not in RUN_FIELDS | GROUP_FIELDS}
+    return (envs.domain_of(config.task), tuple(sorted((k, repr(v)) for k, v in shared.items())))
+
+
+def group_key(config: TrainConfig, learner: Any) -> tuple:
+    """What runs of one group must share: the algorithm, the batch, the buffer and the learner's
+    structure (its config's tree: static fields, sizes and reductions, not the hyperparameter leaves)."""
+    return (config.algo, config.batch_size, config.buffer_size, jax.tree.structure(learner.config))
+
+
+def plan(configs: Sequence[TrainConfig]) -> list[list[int]]:
+    """The runs (resolved configs) grouped into programs, in order of first appearance; a program
+    whose runs' tasks cannot share one physics model is split by task."""
+    programs: dict[tuple, list[int]] = {}
+    for index, config in enumerate(configs):
+        programs.setdefault(program_key(config), []).append(index)
+    packs = []
+    for members in programs.values():
+        tasks = list(dict.fromkeys(configs[i].task for i in members))
+        try:
+            if len(tasks) > 1:
+                envs.make_task_set(tasks)  # the model check, on MJX physics (cheap to build)
+            packs.append(members)
+        except ValueError:
+            packs.extend([i for i in members if configs[i].task == task] for task in tasks)
+    return packs
+
+
+@struct.dataclass
+class Rows:
+    """Per-row inputs of a group's init, real rows only (host arrays, leading row axis)."""
+
+    seeds: np.ndarray  # [R] uint32
+    learner_configs: Any  # the learners' configs, every leaf stacked [R, ...]
+    schedules: Any  # stacked schedules [R], or None for single-policy learners
+    tasks: np.ndarray  # [R] int32, indices into PackParts.tasks
+
+
+@dataclasses.dataclass(frozen=True)
+class Group:
+    """Runs of one learner structure: `parts` (from its first run, over the pack's env) gives the learner
+    and the group's settings; `members` index `PackParts.configs`; `member_rows[i]` are member i's rows."""
+
+    parts: Parts
+    members: tuple[int, ...]
+    member_rows: tuple[slice, ...]
+    rows: Rows
+    layout: sharding_lib.SeedLayout  # the rows over the devices, padded by copies of the last row
+
+
+@dataclasses.dataclass(frozen=True)
+class PackParts:
+    """Every part of one packed program."""
+
+    configs: tuple[TrainConfig, ...]  # resolved, one a run
+    tasks: tuple[str, ...]  # the tasks of the program's physics model, in index order
+    env: Any  # batched over every row of every group, time limit, fresh auto-reset
+    eval_env: Any  # one plain env (a task set if several tasks), for evaluation
+    groups: tuple[Group, ...]
+    obs_size: int
+    action_size: int
+
+    def locate(self, member: int) -> tuple[int, slice]:
+        """(group index, rows in that group) of run `member`."""
+        for index, group in enumerate(self.groups):
+            if member in group.members:
+                return index, group.member_rows[group.members.index(member)]
+        raise IndexError(member)
+
+
+def _stack(trees: Sequence[Any]) -> Any:
+    return jax.tree.map(lambda *leaves: np.stack([np.asarray(x) for x in leaves]), *trees)
+
+
+def build_pack(configs: Sequence[TrainConfig], *, raw_env: Any = None, platform: Optional[str] = None) -> PackParts:
+    """The parts of one program for `configs` (their runs must share a program: see `plan`).
+    `raw_env`, the unwrapped env of the runs' tasks (a task set for several), defaults to the one
+    the configs name (tests inject their own)."""
+    configs = tuple(build_lib.resolve(c, platform) for c in configs)
+    if len({program_key(c) for c in configs}) != 1:
+        raise ConfigError("these runs cannot share one program: " + ", ".join(f"{c.task} / {c.algo}" for c in configs))
+    first = configs[0]
+    tasks = tuple(dict.fromkeys(c.task for c in configs))
+    raw = raw_env
+    if raw is None and len(tasks) == 1:
+        raw = envs.make(first.task, solver=first.solver, backend=first.backend)
+    elif raw is None:
+        raw = envs.make_task_set(tasks, solver=first.solver, backend=first.backend)
+    env = env_wrappers.wrap(raw, episode_length=first.time_limit, batched=True)
+
+    learners = [build_lib.make_learner(c) for c in configs]
+    by_group: dict[tuple, list[int]] = {}
+    for index, (config, learner) in enumerate(zip(configs, learners)):
+        by_group.setdefault(group_key(config, learner), []).append(index)
+    groups = []
+    for members in by_group.values():
+        parts = build_lib.build(configs[members[0]], env=env, eval_env=raw, learner=learners[members[0]],
+                                platform=platform)
+        seeds, tasks_of_rows, member_rows, row_configs, row_schedules = [], [], [], [], []
+        for index in members:
+            config, start = configs[index], len(seeds)
+            seeds += config.seed_list
+            member_rows.append(slice(start, len(seeds)))
+            tasks_of_rows += [tasks.index(config.task)] * len(config.seed_list)
+            row_configs += [learners[index].config] * len(config.seed_list)
+            if parts.schedule is not None:
+                row_schedules += [schedule_lib.parse_schedule(config.schedule)] * len(config.seed_list)
+        rows = Rows(seeds=np.asarray(seeds, np.uint32), learner_configs=_stack(row_configs),
+                    schedules=_stack(row_schedules) if row_schedules else None,
+                    tasks=np.asarray(tasks_of_rows, np.int32))
+        groups.append(Group(parts=parts, members=tuple(members), member_rows=tuple(member_rows), rows=rows,
+                            layout=sharding_lib.make_layout(seeds, first.devices)))
+    return PackParts(configs=configs, tasks=tasks, env=env, eval_env=raw, groups=tuple(groups),
+                     obs_size=int(env.observation_size), action_size=int(env.action_size))
+
+
+# ---------------------------------------------------------------------------------------------
+# The program
+# ---------------------------------------------------------------------------------------------
+
+
+def concat_rows(trees: Sequence[Any]) -> Any:
+    """Pytrees of one structure joined along their leading (row) axis; one tree as it is."""
+    return trees[0] if len(trees) == 1 else jax.tree.map(lambda *xs: jnp.concatenate(xs), *trees)
+
+
+def split_rows(tree: Any, sizes: Sequence[int]) -> list[Any]:
+    """`concat_rows`' inverse: consecutive blocks of `sizes` rows."""
+    if len(sizes) == 1:
+        return [tree]
+    bounds = np.cumsum([0, *sizes])
+    return [jax.tree.map(lambda x: x[a:b], tree) for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+def packed_step(groups: Sequence[Parts], env: Any, step: jax.Array, warmup: jax.Array, total_steps: jax.Array,
+                carries: Sequence[StepCarry]) -> tuple[StepCarry, ...]:
+    """Step `step` of every row of every group: each group acts, all envs step as one batch, each
+    group stores and updates (`boxd_mjx.step`'s phases; with one group, `step.train_step` itself)."""
+    actings = [step_lib.begin(g, step, warmup, total_steps, c) for g, c in zip(groups, carries)]
+    env_in = concat_rows([c.seeds.env for c in carries])
+    action = concat_rows([a.action for a in actings])
+    if groups[0].config.overlap:  # every group's update runs during the one physics step
+        updates = [step_lib.overlapped_update(g, a) for g, a in zip(groups, actings)]
+        env_out, overlapped = step_lib.env_step(
+            env, env_in, action, alongside=lambda *inputs: [u(*i) for u, i in zip(updates, inputs)],
+            inputs=tuple((c.seeds.learner, c.prefetch.rows) for c in carries))
+    else:
+        (env_out, _), overlapped = step_lib.env_step(env, env_in, action), [None] * len(groups)
+    env_states = split_rows(env_out, [a.action.shape[0] for a in actings])
+    return tuple(step_lib.finish(g, step, c, a, e, o)
+                 for g, c, a, e, o in zip(groups, carries, actings, env_states, overlapped))
+
+
+@dataclasses.dataclass(frozen=True)
+class PackedProgram:
+    """The pure and jitted functions of a packed program (see `boxd_mjx.program.TrainProgram`, its
+    one-run counterpart). States are tuples of `TrainState`s, one a group, padding rows included."""
+
+    parts: PackParts
+    metric_names: tuple[tuple[str, ...], ...]  # per group
+    init_fn: Callable
+    chunk_fn: Callable
+    evaluate_fn: Callable
+    init: Callable
+    run_chunk: Callable
+    evaluate: Callable
+    compiler_options: Optional[dict] = None
+    _compiled: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def groups(self) -> tuple[Group, ...]:
+        return self.parts.groups
+
+    @property
+    def mesh(self):
+        return self.groups[0].layout.mesh
+
+    def init_inputs(self) -> tuple:
+        """`init`'s arguments: every group's padded rows, placed on the devices."""
+        return tuple(g.layout.place(g.layout.pad(g.rows), SEEDS) for g in self.groups)
+
+    def abstract_state(self) -> tuple[TrainState, ...]:
+        if "abstract" not in self._compiled:
+            abstract = jax.eval_shape(self.init_fn, self.init_inputs())
+            self._compiled["abstract"] = tuple(
+                jax.tree_util.tree_map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), state,
+                                       jax.tree_util.tree_broadcast(g.layout.shardings(STATE_SPECS), state))
+                for g, state in zip(self.groups, abstract))
+        return self._compiled["abstract"]
+
+    def compiled(self) -> tuple[Callable, Callable]:
+        """(run_chunk, evaluate) compiled ahead of time, once."""
+        if "run_chunk" not in self._compiled:
+            abstract = self.abstract_state()
+            steps = jax.ShapeDtypeStruct((), jnp.int32, sharding=self.groups[0].layout.replicated)
+            self._compiled["run_chunk"] = self.run_chunk.lower(abstract, steps).compile()
+            self._compiled["evaluate"] = self.evaluate.lower(abstract).compile()
+        return self._compiled["run_chunk"], self._compiled["evaluate"]
+
+    def steps_array(self, n: int) -> jax.Array:
+        return jax.device_put(np.int32(n), self.groups[0].layout.replicated)
+
+    # --- one run's part ------------------------------------------------------------------------
+    def run_rows(self, member: int) -> tuple[int, slice]:
+        return self.parts.locate(member)
+
+    def run_state(self, states: Sequence[TrainState], member: int) -> TrainState:
+        """Run `member`'s own TrainState, as host arrays: what a run of it alone carries and
+        checkpoints (a task set's task index, which that run has no use for, left out)."""
+        group, rows = self.run_rows(member)
+        host = sharding_lib.to_host(states[group])
+        seeds = jax.tree.map(lambda x: x[rows], host.seeds)
+        info = {k: v for k, v in seeds.env.info.items() if k != TASK_KEY}
+        return host.replace(seeds=seeds.replace(env=seeds.env.replace(info=info)))
+
+    def run_outputs(self, per_group: Sequence[Any], member: int) -> Any:
+        """Run `member`'s rows of per-group, per-row outputs (stats, scores), as host arrays."""
+        group, rows = self.run_rows(member)
+        return jax.tree.map(lambda x: np.asarray(x)[rows], sharding_lib.to_host(per_group[group]))
+
+    def place_states(self, runs: Sequence[TrainState]) -> tuple[TrainState, ...]:
+        """Every group's state on the devices from its runs' own states (host arrays, in member order)."""
+        placed = []
+        for group in self.groups:
+            states = [runs[m] for m in group.members]
+            seeds = jax.tree.map(lambda *xs: np.concatenate(xs), *[s.seeds for s in states])
+            if len(self.parts.tasks) > 1:  # the rows' tasks, as init gave them
+                seeds = seeds.replace(env=seeds.env.replace(info={**seeds.env.info, TASK_KEY: group.rows.tasks}))
+            host = states[0].replace(seeds=group.layout.pad(seeds))
+            placed.append(group.layout.place(host, STATE_SPECS))
+        return tuple(placed)
+
+
+def make_packed_train(parts: PackParts, compiler_options: Optional[dict] = None,
+                      platform_options: bool = True) -> PackedProgram:
+    """The program of `parts`; `compiler_options` as for `program.make_train`."""
+    groups = parts.groups
+    config = parts.configs[0]  # the program's shared settings are every run's
+    task_set = len(parts.tasks) > 1
+
+    def metric_names_of(group: Group) -> tuple[str, ...]:
+        learner = group.parts.learner
+        state = jax.eval_shape(lambda: learner.init(jax.random.PRNGKey(0), parts.obs_size, parts.action_size,
+                                                    jax.tree.map(lambda x: x[0], group.rows.learner_configs)))
+        batch = jax.eval_shape(lambda: buffer_lib.sample(
+            buffer_lib.init(group.parts.config.buffer_size, parts.obs_size, parts.action_size), jax.random.PRNGKey(0), 1))
+        return tuple(sorted(jax.eval_shape(learner.update, state, batch, jax.random.PRNGKey(0))[1]))
+
+    metric_names = tuple(metric_names_of(g) for g in groups)
+
+    def init_group(group: Group, rows: Rows) -> TrainState:
+        gparts, learner = group.parts, group.parts.learner
+        num_rows = rows.seeds.shape[0]
+
+        def init_learner(args):
+            seed, learner_config = args
+            return learner.init(jax.random.fold_in(seed_key(seed), INIT_STREAM), parts.obs_size, parts.action_size,
+                                learner_config)
+
+        env_keys = jax.vmap(lambda s: jax.random.fold_in(seed_key(s), ENV_STREAM))(rows.seeds)
+        seeds = SeedState(
+            learner=jax.lax.map(init_learner, (rows.seeds, rows.learner_configs)),
+            env=parts.env.reset_task(env_keys, rows.tasks) if task_set else parts.env.reset(env_keys),
+            buffer=jax.vmap(lambda _: buffer_lib.init(gparts.config.buffer_size, parts.obs_size, parts.action_size))(
+                rows.seeds),
+            schedule=rows.schedules,
+            key=jax.vmap(lambda s: jax.random.fold_in(seed_key(s), RUN_STREAM))(rows.seeds),
+            seed=rows.seeds.astype(jnp.uint32),
+            episode_return=jnp.zeros((num_rows,), jnp.float32),
+            failed_step=jnp.full((num_rows,), -1, jnp.int32),
+            failed_reason=jnp.zeros((num_rows,), jnp.int32),
+        )
+        return TrainState(seeds=seeds, step=jnp.zeros((), jnp.int32), warmup=jnp.asarray(config.warmup, jnp.int32),
+                          total_steps=jnp.asarray(config.schedule_horizon, jnp.int32))
+
+    def init_fn(rows: tuple[Rows, ...]) -> tuple[TrainState, ...]:
+        with numerics(config.matmul_precision):
+            return tuple(init_group(g, r) for g, r in zip(groups, rows))
+
+    def chunk_fn(states: tuple[TrainState, ...], num_steps: jax.Array):
+        with numerics(config.matmul_precision):
+            first_state, steps = states[0], jnp.asarray(num_steps, jnp.int32)
+            carries = []
+            for group, names, state in zip(groups, metric_names, states):
+                rows = state.seeds.key.shape[0]
+                zeros, counts = jnp.zeros((rows,), jnp.float32), jnp.zeros((rows,), jnp.int32)
+                stats = ChunkStats(metric_sums={n: zeros for n in names}, updates=counts, policy_steps=counts,
+                                   explore_steps=counts, episodes=counts, return_sum=zeros)
+                first = step_lib.prefetch(state.seeds.buffer, step_lib.step_keys(state.seeds.key),
+                                          group.parts.config.batch_size, config.overlap)
+                carries.append(StepCarry(seeds=state.seeds, stats=stats, prefetch=first))
+            start = first_state.step
+            body = lambda i, c: packed_step([g.parts for g in groups], parts.env, start + i, first_state.warmup,
+                                            first_state.total_steps, c)
+            carries = jax.lax.fori_loop(0, steps, body, tuple(carries))
+            return (tuple(s.replace(seeds=c.seeds, step=start + steps) for s, c in zip(states, carries)),
+                    tuple(c.stats for c in carries))
+
+    evaluators = [evaluation.make_evaluate_episodes(parts.eval_env, g.parts.learner.act, config.eval_episodes,
+                                                    config.horizon) for g in groups]
+
+    def evaluate_fn(states: tuple[TrainState, ...]):
+        with numerics(config.matmul_precision):
+            scores = []
+            for evaluate_seeds, state in zip(evaluators, states):
+                eval_key = lambda s: jax.random.fold_in(jax.random.fold_in(seed_key(s), EVAL_STREAM), state.step)
+                args = (state.seeds.learner, jax.vmap(eval_key)(state.seeds.seed))
+                scores.append(evaluate_seeds(*args, state.seeds.env.info[TASK_KEY]) if task_set
+                              else evaluate_seeds(*args))
+            return tuple(scores)
+
+    layout = groups[0].layout
+    platform = dict(platform_compiler_options(layout.mesh.devices.ravel()[0].platform)) if platform_options else {}
+    jit = {"compiler_options": {**platform, **(compiler_options or {})} or None}
+    state_specs = tuple(STATE_SPECS for _ in groups)
+    return PackedProgram(
+        parts=parts, metric_names=metric_names, init_fn=init_fn, chunk_fn=chunk_fn, evaluate_fn=evaluate_fn,
+        init=layout.compile_fn(init_fn, (tuple(SEEDS for _ in groups),), state_specs, **jit),
+        run_chunk=layout.compile_fn(chunk_fn, (state_specs, REPLICATED), (state_specs, tuple(SEEDS for _ in groups)),
+                                    donate_argnums=0, **jit),
+        evaluate=layout.compile_fn(evaluate_fn, (state_specs,), tuple(SEEDS for _ in groups), **jit),
+        compiler_options=jit["compiler_options"],
+    )
