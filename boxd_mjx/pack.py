@@ -58,6 +58,7 @@ def program_key(config: TrainConfig) -> tuple:
     """What runs of one program must share: every field but a run's and a group's own, and the
     physics model (the task's domain)."""
     shared = {k: v for k, v in config.identity().items() if k not in RUN_FIELDS | GROUP_FIELDS}
+    shared["devices"] = config.devices  # the mesh, which identity() leaves to the machine
     return (envs.domain_of(config.task), tuple(sorted((k, repr(v)) for k, v in shared.items())))
 
 
