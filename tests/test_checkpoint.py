@@ -120,10 +120,13 @@ FIXTURES = os.path.join(os.path.dirname(__file__), "fixtures")
 def test_a_run_written_before_the_trainer_redesign_resumes_and_ends_as_it_would_have(tmp_path):
     """tests/fixtures/old_run was written by the trainer before its redesign (its config.json and
     checkpoint identity still have the removed gating field) and stopped at step 80 of 120. Resumed
-    now, it ends bitwise as the old code's uninterrupted run ended (old_run_expected.json)."""
+    now, it ends as the old code's uninterrupted run ended (old_run_expected.npz, whose arrays hash
+    to what that run recorded in old_run_expected.json): to tests/recordings.py's tolerances, since
+    the recording's bits are those of the CPU that made it."""
     import json
     import shutil
 
+    import recordings
     import trainer_fakes as fakes
     from boxd_mjx import trainer
 
@@ -131,9 +134,10 @@ def test_a_run_written_before_the_trainer_redesign_resumes_and_ends_as_it_would_
     shutil.copytree(os.path.join(FIXTURES, "old_run"), run_dir)
     assert json.load(open(run_dir / "config.json"))["gating"] == "select"
     expected = json.load(open(os.path.join(FIXTURES, "old_run_expected.json")))
+    want = recordings.load_arrays(os.path.join(FIXTURES, "old_run_expected.npz"))
+    assert recordings.hashes(want) == expected["state"]
     config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40, resume=str(run_dir))
     result = trainer.run(config, build=lambda c: fakes.shared_program(c, as_train_py=True), log=lambda _: None)
-    flat, _ = jax.tree_util.tree_flatten_with_path(result.host_state())
-    got = {jax.tree_util.keystr(path): checkpoint.array_hash(np.asarray(x)) for path, x in flat}
-    assert got == expected["state"]
-    assert open(run_dir / "eval.csv").read() == expected["eval_csv"]
+    comparison = recordings.compare_leaves(recordings.flatten(result.host_state()), want)
+    problems = recordings.compare_eval_csv(open(run_dir / "eval.csv").read(), expected["eval_csv"]) + comparison.problems
+    assert not problems, recordings.message("the resumed pre-redesign run", problems, comparison, expected["recorded_on"])

@@ -3,7 +3,7 @@
 The suite compiles hundreds of small programs, and compiling is most of its time. Without XLA:CPU's
 fusion emitters it takes about a third less, so conftest turns them off for the session through
 XLA_FLAGS (`compile_faster`). The programs compute the same math, rounded differently in places. A
-test that compares bits with a recording, or across two different programs, compiles as train.py
+test that compares with a recording, or bits across two different programs, compiles as train.py
 does: it adds `as_train_py()` to its compiler options. Imports nothing heavy: conftest calls it
 before jax starts.
 """
