@@ -5,7 +5,8 @@ which picks its kernel from the CPU at run time, so another CPU rounds them diff
 fixture's docstring, tests/results_fixture.py, has the evidence). So a recording holds the arrays
 themselves, beside their hashes and a description of the machine, and a run is compared with it:
 
-- integer, boolean and key leaves exactly;
+- integer, boolean and key leaves exactly, and the learners' hyperparameter leaves (set from the
+  config, not computed, so the same bits on any CPU);
 - each float leaf to LEAF_RTOL: max |got - recorded| <= LEAF_RTOL * max |recorded|;
 - eval.csv: the same rows, steps and seeds exactly, each return to EVAL_RTOL * max(|recorded|, 1).
 
@@ -107,6 +108,11 @@ def load_arrays(path: str, prefix: str = "") -> dict[str, np.ndarray]:
         return {name[len(prefix):]: f[name] for name in f.files if name.startswith(prefix)}
 
 
+def is_setting(name: str) -> bool:
+    """A learner's hyperparameter leaf (`...config.hparams...`)."""
+    return ".config.hparams." in name
+
+
 @dataclasses.dataclass
 class Comparison:
     problems: list[str]
@@ -130,7 +136,7 @@ def compare_leaves(got: dict[str, np.ndarray], want: dict[str, np.ndarray], rtol
         if np.array_equal(a, b, equal_nan=a.dtype.kind in "fc"):
             result.bitwise += 1
             continue
-        if a.dtype.kind not in "fc":
+        if a.dtype.kind not in "fc" or is_setting(name):
             result.problems.append(f"{name}: {int(np.sum(a != b))} of {a.size} values differ (compared exactly)")
             continue
         scale = float(np.max(np.abs(b)))
