@@ -26,7 +26,7 @@ several values (a row each). Each algorithm runs with its own defaults (e.g. BRO
 `--batch-size` says otherwise; a row records the resolved trainer config (`config`) and the learner's
 resolved settings (`learner_settings`, network sizes included).
 
-env_ms and update_ms run the functions of `boxd_mjx.step` on the program's own parts, so they time
+env_ms and update_ms run the functions of `boxd_mjx.training.step` on the program's own parts, so they time
 exactly what the training step runs. Results print as a table and go to
 benchmarks/results/<date>_<device>_bench.json (or --out).
 """
@@ -53,10 +53,11 @@ import jax.numpy as jnp
 
 import envs
 from benchmarks.envs_bench import compile_all, default_workers
-from boxd_mjx import buffer as buffer_lib
-from boxd_mjx import build, learners, program as program_lib, step
-from boxd_mjx.config import ConfigError, TrainConfig
-from boxd_mjx.names import ALL_LEARNERS
+from boxd_mjx.training import buffer as buffer_lib
+from boxd_mjx.agents import registry
+from boxd_mjx.training import build, program as program_lib, step
+from boxd_mjx.training.config import ConfigError, TrainConfig
+from boxd_mjx.agents.names import ALL_LEARNERS
 
 
 def device_tag() -> str:
@@ -194,8 +195,8 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
 
 def resolved_settings(config: TrainConfig) -> dict:
     """The learner's settings as the registry resolves them for `config`: its defaults under the
-    config's values (what `learners.make_learner` builds from), network sizes included."""
-    return _jsonable({**learners.default_settings(config.algo), **build.learner_settings(config)})
+    config's values (what `registry.make_learner` builds from), network sizes included."""
+    return _jsonable({**registry.default_settings(config.algo), **build.learner_settings(config)})
 
 
 def _jsonable(tree):
@@ -322,7 +323,7 @@ def algo_names(names: Sequence[str]) -> list[str]:
 def fuse_values(algo: str, fuses: Sequence[str]) -> list[str]:
     """The --fuse values that make distinct rows for `algo`: one ("auto", i.e. off) for an algorithm
     without a fused form."""
-    return list(dict.fromkeys(fuses)) if "fuse" in learners.default_settings(algo) else ["auto"]
+    return list(dict.fromkeys(fuses)) if "fuse" in registry.default_settings(algo) else ["auto"]
 
 
 def on_off(flag) -> str:

@@ -45,7 +45,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from benchmarks import bench as trainer_bench  # noqa: E402
-from boxd_mjx.config import TrainConfig  # noqa: E402
+from boxd_mjx.training.config import TrainConfig  # noqa: E402
 
 
 def _loop(body: Callable, iters: int) -> Callable:
@@ -66,7 +66,7 @@ def _time(fn, carry, iters: int, reps: int) -> float:
 
 def _programs(task: str, algo: str, batch: int, precision: str) -> tuple[dict, Any, Any]:
     """(name -> (loop body, initial carry), the batched env, the learner) for one batch of seeds."""
-    from boxd_mjx import build
+    from boxd_mjx.training import build
 
     config = TrainConfig(task=task, algo=algo, seeds=f"0-{batch - 1}", backend="mujoco",
                          matmul_precision=precision, progress=False)
@@ -200,7 +200,7 @@ def _profile(fn, carry, iters: int, top: int) -> dict:
 
 def _profile_trainer(task: str, algo: str, batch: int, precision: str, top: int, iters: int = 20) -> dict:
     """`_profile` of the trainer's own chunk (benchmarks.bench's full iteration, learning from step 0)."""
-    from boxd_mjx import program as program_lib
+    from boxd_mjx.training import program as program_lib
 
     config = TrainConfig(task=task, algo=algo, seeds=f"0-{batch - 1}", steps=10**7, warmup=0, buffer_size=100_000,
                          backend="mujoco", matmul_precision=precision, progress=False)

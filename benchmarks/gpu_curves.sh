@@ -88,9 +88,9 @@ PY
     find "$dest" -name .lock -delete  # the live run's writer lock, meaningless in a copy
     # Two replays at a time: dm_control's physics is one thread per process.
     find "$dest" -mindepth 1 -maxdepth 1 -type d -exec test -d {}/policy \; -print0 \
-      | xargs -0 -P 2 -n 1 sh -c 'python -m boxd_mjx.evaluate "$1" --episodes 20 > "$1/evaluate.txt" 2>&1' sh
+      | xargs -0 -P 2 -n 1 sh -c 'python -m boxd_mjx.tools.rescore "$1" --episodes 20 > "$1/evaluate.txt" 2>&1' sh
     grep -hv "^WARNING" "$dest"/*/evaluate.txt
-    python -m boxd_mjx.plot "$dest" --reference docs/results/reference/published_points.json
+    python -m boxd_mjx.tools.plot "$dest" --reference docs/results/reference/published_points.json
     python benchmarks/concurrency.py "$dest" --out "$dest/concurrency.json"
     ;;
 esac

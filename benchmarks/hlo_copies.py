@@ -17,8 +17,8 @@ import re
 import jax
 import jax.numpy as jnp
 
-from boxd_mjx import program as program_lib
-from boxd_mjx.config import TrainConfig
+from boxd_mjx.training import program as program_lib
+from boxd_mjx.training.config import TrainConfig
 
 _BYTES = {"f32": 4, "s32": 4, "u32": 4, "pred": 1, "f64": 8, "s64": 8, "u8": 1, "bf16": 2}
 _HEADER = re.compile(r"^(?:ENTRY )?%?([\w.\-]+) .*\{\s*$")

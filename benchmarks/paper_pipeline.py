@@ -2,7 +2,7 @@
 
 This is the jaxrl way of training: each process loads dm_control (`suite.load`), steps it from
 Python, keeps a host (numpy) replay buffer, and per env step calls a jitted `act` and a jitted
-`update` of the same learner our trainer uses (`boxd_mjx.learners.make_learner`, boxd-td3 by
+`update` of the same learner our trainer uses (`boxd_mjx.agents.registry.make_learner`, boxd-td3 by
 default, batch 256, 2x256) on a minibatch sampled with numpy and copied to the accelerator.
 
     python benchmarks/paper_pipeline.py --tasks cheetah-run humanoid-run --procs 1 10 \
@@ -43,8 +43,9 @@ def _worker(task: str, algo: str, seed: int, warmup: int, steps: int, batch_size
         import numpy as np
         from dm_control import suite
 
-        from boxd_mjx import learners, program
-        from boxd_mjx.types import Batch
+        from boxd_mjx.agents import registry
+        from boxd_mjx.training import program
+        from boxd_mjx.agents.types import Batch
 
         domain, name = task.split("-", 1)
         env = suite.load(domain, name, task_kwargs={"random": seed})
@@ -56,7 +57,7 @@ def _worker(task: str, algo: str, seed: int, warmup: int, steps: int, batch_size
 
         if xla_options == "ours":  # the trainer's threefry layout (program.numerics), from the first draw on
             jax.config.update("jax_threefry_partitionable", False)
-        learner = learners.make_learner(algo, hidden_sizes=(256, 256))
+        learner = registry.make_learner(algo, hidden_sizes=(256, 256))
         key = jax.random.PRNGKey(seed)
         key, init_key = jax.random.split(key)
         state = learner.init(init_key, obs_size, action_size, learner.config)

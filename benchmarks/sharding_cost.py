@@ -1,5 +1,5 @@
 """Does the seed mesh cost anything on one device? The trainer's sharded chunk against the plain
-`jax.jit(chunk_fn)` on the same state: the same instructions (`boxd_mjx.sharding.hlo_instructions`)?
+`jax.jit(chunk_fn)` on the same state: the same instructions (`boxd_mjx.training.sharding.hlo_instructions`)?
 the same speed? ('s one-GPU check)
 
     python benchmarks/sharding_cost.py --task cheetah-run --seeds 0-9 > sharding_1gpu.json
@@ -14,8 +14,8 @@ from typing import Optional, Sequence
 
 import jax
 
-from boxd_mjx import build, program as program_lib, sharding
-from boxd_mjx.config import TrainConfig
+from boxd_mjx.training import build, program as program_lib, sharding
+from boxd_mjx.training.config import TrainConfig
 
 
 def compare_with_unsharded(config, iters: int = 200, reps: int = 5) -> dict:

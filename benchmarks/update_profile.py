@@ -11,7 +11,7 @@ counts (fusions, dots, copies: on a GPU each top-level op is about one kernel) a
 `--profile`, the per-op times of one traced call grouped by op kind (on the CPU: XLA's thunks).
 
 Option sets: `default` (XLA's own) and `trainer` (what the trainer compiles with on this platform:
-`boxd_mjx.program.platform_compiler_options`; on the CPU, no YNNPACK fusions).
+`boxd_mjx.training.program.platform_compiler_options`; on the CPU, no YNNPACK fusions).
 Prints a table and writes JSON (device, versions, date) to benchmarks/results/.
 """
 from __future__ import annotations
@@ -37,7 +37,7 @@ SIZES = {"cheetah-run": (17, 6), "humanoid-run": (67, 21)}  # (obs, action): dm_
 
 
 def options_for(name: str, platform: str) -> dict:
-    from boxd_mjx import program
+    from boxd_mjx.training import program
 
     if name == "trainer":
         return dict(program.platform_compiler_options(platform))
@@ -79,14 +79,14 @@ def run_case(task: str, algo: str, seeds: int, fuse: bool, option_set: str, reps
     import jax.numpy as jnp
     import numpy as np
 
-    from boxd_mjx import learners
-    from boxd_mjx.types import Batch
+    from boxd_mjx.agents import registry
+    from boxd_mjx.agents.types import Batch
 
     obs_size, action_size = SIZES[task]
     settings = {"hidden_sizes": (hidden, hidden)}
     if fuse:
         settings["fuse"] = True
-    learner = learners.make_learner(algo, **settings)
+    learner = registry.make_learner(algo, **settings)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     level = {} if opt_level is None else {"xla_backend_optimization_level": opt_level}
     options = {**options_for(option_set, jax.devices()[0].platform), **level}
@@ -145,7 +145,7 @@ def main(argv=None) -> dict:
     p.add_argument("--fuse", nargs="+", choices=("off", "on"), default=["off"])
     p.add_argument("--options", nargs="+", choices=OPTION_SETS, default=["default", "trainer"])
     p.add_argument("--threefry-partitionable", choices=("off", "on"), default="off",
-                   help="JAX's threefry layout: off is the trainer's (boxd_mjx.program.numerics), on jax's default")
+                   help="JAX's threefry layout: off is the trainer's (boxd_mjx.training.program.numerics), on jax's default")
     p.add_argument("--reps", type=int, default=5)
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--hidden", type=int, default=256)

@@ -12,7 +12,7 @@ as named functions), `program` (make_train: the compiled program), `trainer` (th
 directory's files), `checkpoint`, `rundir` (lock, no symlinks), `sharding` (seeds over devices),
 `policy` (exported actors), `evaluate` (dm_control scores), `render`, `experiment` (task x algo
 runner), `plot` (the paper's figures). docs/architecture.md walks through them.
-The names below are imported on first use, so `import boxd_mjx.types` stays cheap.
+The names below are imported on first use, so `import boxd_mjx.agents.types` stays cheap.
 """
 from __future__ import annotations
 
@@ -22,22 +22,22 @@ from typing import Any
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "TrainConfig": "boxd_mjx.config",
-    "ConfigError": "boxd_mjx.config",
-    "parse_seeds": "boxd_mjx.config",
-    "resolve": "boxd_mjx.build",
-    "Parts": "boxd_mjx.build",
-    "make_train": "boxd_mjx.program",
-    "TrainProgram": "boxd_mjx.program",
-    "TrainState": "boxd_mjx.state",
-    "SeedState": "boxd_mjx.state",
-    "run": "boxd_mjx.trainer",
-    "NonFiniteError": "boxd_mjx.trainer",
-    "CheckpointError": "boxd_mjx.checkpoint",
-    "make_learner": "boxd_mjx.learners",
-    "ReplayBuffer": "boxd_mjx.buffer",
-    "iqm": "boxd_mjx.evaluation",
-    "iqm_std": "boxd_mjx.evaluation",
+    "TrainConfig": "boxd_mjx.training.config",
+    "ConfigError": "boxd_mjx.training.config",
+    "parse_seeds": "boxd_mjx.training.config",
+    "resolve": "boxd_mjx.training.build",
+    "Parts": "boxd_mjx.training.build",
+    "make_train": "boxd_mjx.training.program",
+    "TrainProgram": "boxd_mjx.training.program",
+    "TrainState": "boxd_mjx.training.state",
+    "SeedState": "boxd_mjx.training.state",
+    "run": "boxd_mjx.training.trainer",
+    "NonFiniteError": "boxd_mjx.training.trainer",
+    "CheckpointError": "boxd_mjx.training.checkpoint",
+    "make_learner": "boxd_mjx.agents.registry",
+    "ReplayBuffer": "boxd_mjx.training.buffer",
+    "iqm": "boxd_mjx.training.scoring",
+    "iqm_std": "boxd_mjx.training.scoring",
 }
 
 __all__ = sorted(_EXPORTS)

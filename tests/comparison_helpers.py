@@ -9,9 +9,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from boxd_mjx.learners import make_learner
-from boxd_mjx.state import StepOutcome
-from boxd_mjx.types import Batch
+from boxd_mjx.agents.registry import make_learner
+from boxd_mjx.training.state import StepOutcome
+from boxd_mjx.agents.types import Batch
 
 import xla_codegen
 

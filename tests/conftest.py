@@ -191,8 +191,8 @@ def cartpole_run(tmp_path_factory):
     import contextlib
     import io
 
-    import train
-    from boxd_mjx import program, trainer
+    from boxd_mjx.tools import train
+    from boxd_mjx.training import program, trainer
 
     out = tmp_path_factory.mktemp("cartpole_run")
     stdout = io.StringIO()

@@ -18,7 +18,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
 import trainer_fakes as fakes  # noqa: E402
-from boxd_mjx import trainer  # noqa: E402
+from boxd_mjx.training import trainer  # noqa: E402
 
 CONFIG = dict(steps=1200, eval_every=200, checkpoint_every=200, progress_every=20, keep_checkpoints=2)
 

@@ -9,7 +9,7 @@ reaches the goal of the medium maze and stays there.
 import jax
 import numpy as np
 
-from boxd_mjx import policy
+from boxd_mjx.training import policy
 
 TASK = "pointmaze-medium"
 HIDDEN = (4,)

@@ -34,7 +34,7 @@ CASES = {
 
 def leaf_hashes(tree) -> dict[str, str]:
     """keypath -> BLAKE2b of the leaf's dtype, shape and bytes."""
-    from boxd_mjx.checkpoint import array_hash
+    from boxd_mjx.training.checkpoint import array_hash
 
     flat, _ = jax.tree_util.tree_flatten_with_path(jax.device_get(tree))
     return {jax.tree_util.keystr(path): array_hash(np.asarray(x)) for path, x in flat}
@@ -49,8 +49,8 @@ def run_case(name: str, out: str, fast: bool) -> dict:
     """One case trained in `out`: hashes of every learner and buffer leaf, the step, and eval.csv."""
     import functools
 
-    from boxd_mjx import program, trainer
-    from boxd_mjx.config import TrainConfig
+    from boxd_mjx.training import program, trainer
+    from boxd_mjx.training.config import TrainConfig
 
     config = TrainConfig(**COMMON, **CASES[name], out=out, name=name)
     options = {**(FAST_COMPILER_OPTIONS if fast else {}), **xla_codegen.as_train_py()}  # compiled as recorded

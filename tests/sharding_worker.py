@@ -27,8 +27,9 @@ jax.config.update("jax_compilation_cache_dir", os.environ.get(
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # this checkout's package
 import trainer_fakes as fakes  # noqa: E402  (tests/ is this script's directory)
-from boxd_mjx import trainer  # noqa: E402
+from boxd_mjx.training import trainer  # noqa: E402
 
 
 def save_leaves(path: str, tree) -> None:

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from boxd_mjx import buffer as B
+from boxd_mjx.training import buffer as B
 
 
 def transition(i: int, obs_size: int = 3, action_size: int = 2) -> B.Transition:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from flax import struct
 
-from boxd_mjx import checkpoint
+from boxd_mjx.training import checkpoint
 
 
 @struct.dataclass
@@ -98,7 +98,7 @@ def test_config_mismatches_lists_every_field():
 
 
 def test_an_identity_written_by_an_older_version_is_upgraded_before_the_comparison(tmp_path):
-    from boxd_mjx import config
+    from boxd_mjx.training import config
 
     state = toy()
     checkpoint.Checkpointer(str(tmp_path), {"boxd_fuse": False, "steps": 5}).save(10, state)  # before "auto"
@@ -125,7 +125,7 @@ def test_a_run_written_before_the_trainer_redesign_resumes_and_ends_as_it_would_
     import shutil
 
     import trainer_fakes as fakes
-    from boxd_mjx import trainer
+    from boxd_mjx.training import trainer
 
     run_dir = tmp_path / "old_run"
     shutil.copytree(os.path.join(FIXTURES, "old_run"), run_dir)

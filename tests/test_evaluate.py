@@ -1,4 +1,4 @@
-"""`boxd_mjx.evaluate`: a trained policy played in the real dm_control suite, next to the port's eval.csv.
+"""`boxd_mjx.tools.rescore`: a trained policy played in the real dm_control suite, next to the port's eval.csv.
 
 The policy is the session's short BOXD-TD3 run on cartpole-balance (conftest's `cartpole_run`, host
 MuJoCo physics, the run test_trainer_e2e checks), played once for the module in dm_control.
@@ -8,7 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from boxd_mjx import evaluate, policy
+from boxd_mjx.tools import rescore
+from boxd_mjx.training import policy
 
 SEEDS = (0, 1)
 EPISODES = 5  # dm_control episodes per seed
@@ -28,7 +29,7 @@ def run_dir(cartpole_run):
 
 @pytest.fixture(scope="module")
 def result(run_dir):
-    return evaluate.evaluate(run_dir, episodes=EPISODES)
+    return rescore.evaluate(run_dir, episodes=EPISODES)
 
 
 def test_returns_per_seed_and_episode_and_writes_json(run_dir, result):
@@ -69,31 +70,31 @@ def test_same_call_gives_identical_returns(run_dir, result):
     # Seed 1's first episode, twice: bit for bit the same. The 5-episode call played that episode
     # from the same state, with the policy on a batch of 5: float32 matmuls of another shape round
     # differently, so there it agrees to rounding only (measured: 7e-9 relative).
-    first = evaluate.evaluate(run_dir, episodes=1, seeds="1", out=f"{run_dir}/again.json")
-    second = evaluate.evaluate(run_dir, episodes=1, seeds=[1], out=f"{run_dir}/again.json")
+    first = rescore.evaluate(run_dir, episodes=1, seeds="1", out=f"{run_dir}/again.json")
+    second = rescore.evaluate(run_dir, episodes=1, seeds=[1], out=f"{run_dir}/again.json")
     assert first["dm_control"]["returns"] == second["dm_control"]["returns"]
     assert first["dm_control"]["returns"]["1"] == pytest.approx(result["dm_control"]["returns"]["1"][:1], rel=1e-5)
 
 
 def test_bad_seeds_and_paths_are_clear_errors(run_dir, tmp_path, capsys):
-    with pytest.raises(evaluate.EvaluateError, match=r"seeds \[7\] are not in the policy.*\[0, 1\]"):
-        evaluate.evaluate(run_dir, seeds="0,7")
+    with pytest.raises(rescore.EvaluateError, match=r"seeds \[7\] are not in the policy.*\[0, 1\]"):
+        rescore.evaluate(run_dir, seeds="0,7")
     with pytest.raises(policy.PolicyError, match="holds no policy"):
-        evaluate.evaluate(str(tmp_path))
+        rescore.evaluate(str(tmp_path))
     with pytest.raises(policy.PolicyError, match="does not exist"):
-        evaluate.evaluate(str(tmp_path / "missing"))
+        rescore.evaluate(str(tmp_path / "missing"))
 
-    assert evaluate.main([run_dir, "--seeds", "0-2"]) == 2
+    assert rescore.main([run_dir, "--seeds", "0-2"]) == 2
     assert "seeds [2] are not in the policy" in capsys.readouterr().err
-    assert evaluate.main([str(tmp_path), "--episodes", "1"]) == 2
+    assert rescore.main([str(tmp_path), "--episodes", "1"]) == 2
     assert "holds no policy" in capsys.readouterr().err
-    assert evaluate.main([run_dir, "--seeds", "x"]) == 2
+    assert rescore.main([run_dir, "--seeds", "x"]) == 2
     assert "--seeds 'x'" in capsys.readouterr().err
     # (A policy without an explore actor refusing --explore: tests/test_policy.py.)
 
 
 def test_cli_prints_the_table(run_dir, result, capsys):
-    assert evaluate.main([f"{run_dir}/policy", "--episodes", "1", "--seeds", "0", "--out", f"{run_dir}/one.json"]) == 0
+    assert rescore.main([f"{run_dir}/policy", "--episodes", "1", "--seeds", "0", "--out", f"{run_dir}/one.json"]) == 0
     out = capsys.readouterr().out
     assert "cartpole-balance boxd-td3 at step 600" in out and "IQM" in out and "one.json" in out
     assert json.load(open(f"{run_dir}/one.json"))["dm_control"]["returns"]["0"] == pytest.approx(
@@ -103,6 +104,6 @@ def test_cli_prints_the_table(run_dir, result, capsys):
 def test_explore_plays_boxds_explore_actor(run_dir, result):
     # The same dm_control episode as the task actor's first, played by the other actor; the port's
     # evaluation (task actor only) is not compared.
-    explore = evaluate.evaluate(run_dir, episodes=1, seeds="0", explore=True, out=f"{run_dir}/explore.json")
+    explore = rescore.evaluate(run_dir, episodes=1, seeds="0", explore=True, out=f"{run_dir}/explore.json")
     assert explore["explore"] is True and explore["port"]["mean"] == {}
     assert explore["dm_control"]["returns"]["0"] != pytest.approx(result["dm_control"]["returns"]["0"][:1], rel=1e-5)

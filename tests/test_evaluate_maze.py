@@ -1,10 +1,10 @@
-"""`boxd_mjx.evaluate` on a PointMaze: the policy played in gymnasium-robotics' own env.
+"""`boxd_mjx.tools.rescore` on a PointMaze: the policy played in gymnasium-robotics' own env.
 
 The policy is built by hand, so its actions are known (tests/maze_policy.py: the controller
 a = tanh(gain (goal - position) - velocity) as a TD3 actor; seed 1 has another gain), and reaches
 the goal from most starts in the medium maze. It is exported as a run's policy/ beside a
 config.json (evaluation horizon 150 steps) and an eval.csv written by the trainer's own evaluation
-(`evaluation.make_evaluate_episodes`) of that policy on our port.
+(`scoring.make_evaluate_episodes`) of that policy on our port.
 
 Checked: a repeated call gives identical returns; each episode is the gymnasium-robotics episode
 a direct rollout written here gives (reset(seed=s * 1000 + e), max_episode_steps 150); our port,
@@ -24,8 +24,10 @@ import pytest
 pytest.importorskip("gymnasium_robotics")
 
 import maze_policy  # noqa: E402
-from boxd_mjx import evaluate, evaluation, metrics, networks, policy  # noqa: E402
-from boxd_mjx.config import TrainConfig  # noqa: E402
+from boxd_mjx.agents import networks  # noqa: E402
+from boxd_mjx.tools import rescore
+from boxd_mjx.training import scoring, metrics, policy
+from boxd_mjx.training.config import TrainConfig  # noqa: E402
 from maze_policy import HIDDEN, TASK, known_action  # noqa: E402
 
 GYM_ID = "PointMaze_Medium-v3"
@@ -57,16 +59,16 @@ def run_dir(tmp_path_factory, port_env):
     # The trainer's evaluation of this policy on our port (its own reset keys), as eval.csv rows.
     actor = networks.DeterministicActor(action_size=2, hidden_sizes=HIDDEN)
     act = lambda params, obs, key, deterministic, explore=False: actor.apply(params, obs)
-    scores = evaluation.make_evaluate_episodes(port_env, act, PORT_EPISODES, HORIZON)(
+    scores = scoring.make_evaluate_episodes(port_env, act, PORT_EPISODES, HORIZON)(
         jax.tree_util.tree_map(jnp.asarray, stacked), jax.random.split(jax.random.PRNGKey(0), len(SEEDS)))
     logger = metrics.RunLogger(run_dir, "maze", success=True)
-    logger.log_eval(0, list(SEEDS), np.asarray(scores.returns).mean(axis=1), evaluation.success_rate(scores.success))
+    logger.log_eval(0, list(SEEDS), np.asarray(scores.returns).mean(axis=1), scoring.success_rate(scores.success))
     return run_dir
 
 
 @pytest.fixture(scope="module")
 def result(run_dir):
-    return evaluate.evaluate(run_dir, episodes=EPISODES)
+    return rescore.evaluate(run_dir, episodes=EPISODES)
 
 
 def test_the_policy_is_the_known_controller(run_dir):
@@ -99,7 +101,7 @@ def test_scores_per_seed_and_episode_and_writes_json(run_dir, result):
 
 
 def test_same_call_gives_identical_returns(run_dir, result):
-    again = evaluate.evaluate(run_dir, episodes=EPISODES, out=os.path.join(run_dir, "again.json"))
+    again = rescore.evaluate(run_dir, episodes=EPISODES, out=os.path.join(run_dir, "again.json"))
     assert again["dm_control"]["returns"] == result["dm_control"]["returns"]
     assert again["dm_control"]["success"] == result["dm_control"]["success"]
 
@@ -135,7 +137,7 @@ def test_our_port_scores_the_same_from_the_same_states(run_dir, result, port_env
     for seed in SEEDS:
         for episode in range(EPISODES):
             gym_env = parity.load_gymnasium(TASK, max_episode_steps=HORIZON)
-            gym_env.reset(seed=evaluate.episode_seed(seed, episode))
+            gym_env.reset(seed=rescore.episode_seed(seed, episode))
             state = envs.from_gymnasium(port_env, gym_env)  # the episode's initial state, in our port
             total = 0.0
             for _ in range(HORIZON):
@@ -154,7 +156,7 @@ def test_port_column_is_the_runs_eval_csv(run_dir, result, capsys):
         assert port["success_rate"][str(seed)] == float(rows[seed]["success"])
     assert port["success_iqm"] == pytest.approx(np.mean([float(rows[s]["success"]) for s in SEEDS]))
 
-    assert evaluate.main([run_dir, "--episodes", "1", "--seeds", "1", "--out", os.path.join(run_dir, "one.json")]) == 0
+    assert rescore.main([run_dir, "--episodes", "1", "--seeds", "1", "--out", os.path.join(run_dir, "one.json")]) == 0
     out = capsys.readouterr().out
     assert "1 gymnasium-robotics episodes of 150 steps per seed" in out and "success" in out and "IQM" in out
     assert json.load(open(os.path.join(run_dir, "one.json")))["dm_control"]["returns"]["1"] == pytest.approx(
@@ -164,7 +166,7 @@ def test_port_column_is_the_runs_eval_csv(run_dir, result, capsys):
 def test_without_its_run_the_registered_limit_plays(tmp_path):
     # A policy/ carried away from its run: no config.json, so gymnasium-robotics' own 600 steps.
     _export(str(tmp_path))
-    alone = evaluate.evaluate(os.path.join(tmp_path, "policy"), episodes=1, seeds="0")
+    alone = rescore.evaluate(os.path.join(tmp_path, "policy"), episodes=1, seeds="0")
     assert alone["horizon"] == 600 and alone["port"] == {
         "step": 0, "horizon": None, "mean": {}, "iqm": None, "iqm_std": None,
         "success_rate": {}, "success_iqm": None, "success_iqm_std": None}
@@ -174,30 +176,30 @@ def test_bad_input_fails_before_anything_plays(run_dir, tmp_path, monkeypatch, c
     def no_play(*args, **kwargs):
         raise AssertionError("played before the arguments were checked")
 
-    monkeypatch.setattr(evaluate, "play_seed", no_play)
-    with pytest.raises(evaluate.EvaluateError, match=r"seeds \[5\] are not in the policy"):
-        evaluate.evaluate(run_dir, seeds="5")
-    with pytest.raises(evaluate.EvaluateError, match="episodes=0: give 1 to 1000"):
-        evaluate.evaluate(run_dir, episodes=0)
-    with pytest.raises(evaluate.EvaluateError, match="no explore actor"):
-        evaluate.evaluate(run_dir, explore=True)
+    monkeypatch.setattr(rescore, "play_seed", no_play)
+    with pytest.raises(rescore.EvaluateError, match=r"seeds \[5\] are not in the policy"):
+        rescore.evaluate(run_dir, seeds="5")
+    with pytest.raises(rescore.EvaluateError, match="episodes=0: give 1 to 1000"):
+        rescore.evaluate(run_dir, episodes=0)
+    with pytest.raises(rescore.EvaluateError, match="no explore actor"):
+        rescore.evaluate(run_dir, explore=True)
 
     broken = tmp_path / "broken"
     _export(str(broken))
     (broken / metrics.CONFIG_FILE).write_text("{not json")
-    with pytest.raises(evaluate.EvaluateError, match="not a readable run config"):
-        evaluate.evaluate(str(broken))
+    with pytest.raises(rescore.EvaluateError, match="not a readable run config"):
+        rescore.evaluate(str(broken))
 
     unknown = tmp_path / "unknown"
     _export(str(unknown))
     meta_path = unknown / "policy" / policy.META_FILE
     meta_path.write_text(json.dumps(json.loads(meta_path.read_text()) | {"task": "pointmaze-huge"}))
-    assert evaluate.main([str(unknown)]) == 2
+    assert rescore.main([str(unknown)]) == 2
     assert "task 'pointmaze-huge' has no reference suite; known tasks:" in capsys.readouterr().err
 
-    missing = dataclasses.replace(evaluate.GYMNASIUM_ROBOTICS, module="gymnasium_robotics_not_installed")
-    monkeypatch.setattr(evaluate, "GYMNASIUM_ROBOTICS", missing)
-    assert evaluate.main([run_dir]) == 2
+    missing = dataclasses.replace(rescore.GYMNASIUM_ROBOTICS, module="gymnasium_robotics_not_installed")
+    monkeypatch.setattr(rescore, "GYMNASIUM_ROBOTICS", missing)
+    assert rescore.main([run_dir]) == 2
     assert "gymnasium-robotics is not installed; pip install" in capsys.readouterr().err
 
 
@@ -207,15 +209,15 @@ def test_a_trained_maze_run(tmp_path):
     import functools
 
     import xla_codegen
-    from boxd_mjx import program, trainer
+    from boxd_mjx.training import program, trainer
 
     config = TrainConfig(task=TASK, algo="td3", seeds="0-1", steps=60, warmup=20, eval_every=30,
                          checkpoint_every=60, buffer_size=100, batch_size=8, hidden_sizes=(8,), eval_episodes=4,
                          episode_length=30, eval_horizon=30, out=str(tmp_path), name="maze", progress=False)
     build = functools.partial(program.make_train, compiler_options=xla_codegen.JIT_OPTIONS)
     run = trainer.run(config, build=build, log=lambda _: None)
-    first = evaluate.evaluate(run.run_dir, episodes=2)
-    again = evaluate.evaluate(run.run_dir, episodes=2, out=os.path.join(run.run_dir, "again.json"))
+    first = rescore.evaluate(run.run_dir, episodes=2)
+    again = rescore.evaluate(run.run_dir, episodes=2, out=os.path.join(run.run_dir, "again.json"))
     assert first["dm_control"]["returns"] == again["dm_control"]["returns"]
     assert first["step"] == 60 and first["horizon"] == 30 and first["port"]["horizon"] == 30
     rows = [r for r in metrics.read_csv(os.path.join(run.run_dir, metrics.EVAL_FILE)) if int(r["step"]) == 60]

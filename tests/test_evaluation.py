@@ -1,4 +1,4 @@
-"""`boxd_mjx.evaluation`: per-episode success flags and per-seed success rates, on hand-computed cases.
+"""`boxd_mjx.training.scoring`: per-episode success flags and per-seed success rates, on hand-computed cases.
 
 A toy goal task on a line: x starts at 0, each step adds the action, the goal is x = 3 (radius 0.5),
 reward 1 and `info["success"]` = 1 while |x - 3| <= 0.5. The "policy" of seed s moves at a fixed
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from brax.envs.base import Env, State
 
-from boxd_mjx import evaluation
+from boxd_mjx.training import scoring
 
 
 class LineGoal(Env):
@@ -55,7 +55,7 @@ EPISODES = 4
 
 
 def _scores(env, horizon):
-    evaluate = evaluation.make_evaluate_episodes(env, act, EPISODES, horizon)
+    evaluate = scoring.make_evaluate_episodes(env, act, EPISODES, horizon)
     keys = jax.random.split(jax.random.PRNGKey(0), SPEEDS.shape[0])
     return evaluate(SPEEDS, keys)
 
@@ -75,19 +75,19 @@ def test_success_is_the_last_live_step_flag(horizon, terminate, returns, success
     assert scores.returns.shape == scores.success.shape == (3, EPISODES)
     np.testing.assert_array_equal(scores.returns, np.repeat(np.array(returns, np.float32)[:, None], EPISODES, 1))
     np.testing.assert_array_equal(scores.success, np.repeat(np.array(success, np.float32)[:, None], EPISODES, 1))
-    np.testing.assert_array_equal(evaluation.success_rate(scores.success), success)
+    np.testing.assert_array_equal(scoring.success_rate(scores.success), success)
 
 
 def test_tasks_without_success_keep_the_returns_contract():
     scores = _scores(LineGoal(with_success=False), 4)
     assert scores.success is None
-    returns = evaluation.make_evaluate(LineGoal(with_success=False), act, EPISODES, 4)(
+    returns = scoring.make_evaluate(LineGoal(with_success=False), act, EPISODES, 4)(
         SPEEDS, jax.random.split(jax.random.PRNGKey(0), 3))
     np.testing.assert_array_equal(returns, scores.returns)
 
 
 def test_success_rate_hand_computed():
     flags = np.array([[1, 0, 1, 1], [0, 0, 0, 0], [1, 1, 1, 1]], np.float32)
-    np.testing.assert_allclose(evaluation.success_rate(flags), [0.75, 0.0, 1.0])
+    np.testing.assert_allclose(scoring.success_rate(flags), [0.75, 0.0, 1.0])
     with pytest.raises(ValueError, match=r"\[seeds, episodes\]"):
-        evaluation.success_rate(flags[0])
+        scoring.success_rate(flags[0])

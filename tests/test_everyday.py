@@ -9,11 +9,11 @@ import sys
 import pytest
 
 import trainer_fakes as fakes
-from boxd_mjx import checkpoint, evaluation, pacing, tensorboard, trainer
+from boxd_mjx.training import checkpoint, scoring, pacing, tensorboard, trainer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-import train  # noqa: E402
+from boxd_mjx.tools import train  # noqa: E402
 
 
 from test_reliability import _run, tree_equal  # noqa: E402 - the same fake-program runner
@@ -30,7 +30,7 @@ def uninterrupted(tmp_path_factory):
 def _eval_iqms(run_dir):
     rows = list(csv.DictReader(open(os.path.join(run_dir, "eval.csv"))))
     steps = sorted({int(r["step"]) for r in rows})
-    return [(s, evaluation.iqm([float(r["return"]) for r in rows if int(r["step"]) == s])) for s in steps]
+    return [(s, scoring.iqm([float(r["return"]) for r in rows if int(r["step"]) == s])) for s in steps]
 
 
 def test_a_run_writes_tensorboard_events_equal_to_its_csvs(uninterrupted):

@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from boxd_mjx import experiment
+from boxd_mjx.tools import experiment
 
 TINY = ["--warmup", "500", "--eval-every", "1000", "--eval-episodes", "1", "--episode-length", "100",
         "--buffer-size", "5000", "--hidden-sizes", "32", "32", "--batch-size", "32"]

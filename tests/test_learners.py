@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from boxd_mjx import boxd, networks as nets, redq, sac, td3
-from boxd_mjx.learners import LEARNERS, make_learner
-from boxd_mjx.types import Batch
+from boxd_mjx.agents import boxd, networks as nets, redq, sac, td3
+from boxd_mjx.agents.registry import LEARNERS, make_learner
+from boxd_mjx.agents.types import Batch
 import xla_codegen
 
 # test_learners_learning.py uses the same shapes, so one pytest process compiles each update once.

@@ -13,8 +13,8 @@ import pytest
 import scipy.optimize
 import scipy.stats
 
-from boxd_mjx import boxd, bro, networks as nets
-from boxd_mjx.learners import TRAINER_DEFAULTS, make_learner
+from boxd_mjx.agents import boxd, bro, networks as nets
+from boxd_mjx.agents.registry import TRAINER_DEFAULTS, make_learner
 from comparison_helpers import (ACT, BATCH, JIT_OPTIONS, OBS, constant_quantile_critics, flat, init_state, jit, outcome,
                                 leaves_equal, make_batch, probe_truth, train_on_probe)
 

@@ -20,9 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from boxd_mjx import networks as nets, sac, td3
-from boxd_mjx.learners import LEARNERS, make_learner
-from boxd_mjx.types import Batch
+from boxd_mjx.agents import networks as nets, sac, td3
+from boxd_mjx.agents.registry import LEARNERS, make_learner
+from boxd_mjx.agents.types import Batch
 import xla_codegen
 
 OBS, ACT, HIDDEN, BATCH = 3, 2, (16, 16), 8  # as in test_learners.py

@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from boxd_mjx import networks as nets, oac, sac
-from boxd_mjx.learners import make_learner
+from boxd_mjx.agents import networks as nets, oac, sac
+from boxd_mjx.agents.registry import make_learner
 from comparison_helpers import (ACT, HIDDEN, JIT_OPTIONS, OBS, flat, init_state, jit, leaves_equal, make_batch,
                                 probe_truth, train_on_probe)
 

@@ -5,8 +5,8 @@ import jax
 import numpy as np
 import pytest
 
-from boxd_mjx import boxd, networks as nets, redq
-from boxd_mjx.learners import DEFAULTS, LEARNERS, default_settings, make_learner
+from boxd_mjx.agents import boxd, networks as nets, redq
+from boxd_mjx.agents.registry import DEFAULTS, LEARNERS, default_settings, make_learner
 
 
 def test_all_six_names_build_with_paper_defaults():

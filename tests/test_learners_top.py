@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from boxd_mjx import bandit, bro, networks as nets
-from boxd_mjx.learners import TRAINER_DEFAULTS, make_learner
-from boxd_mjx.state import StepOutcome
+from boxd_mjx.agents import bandit, bro, networks as nets
+from boxd_mjx.agents.registry import TRAINER_DEFAULTS, make_learner
+from boxd_mjx.training.state import StepOutcome
 from comparison_helpers import (ACT, BATCH, JIT_OPTIONS, OBS, constant_quantile_critics, init_state, jit, leaves_equal,
                                 make_batch, outcome, probe_truth, train_on_probe)
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from boxd_mjx import evaluation, metrics
+from boxd_mjx.training import scoring, metrics
 
 
 def rliable_iqm(scores):
@@ -19,25 +19,25 @@ def rliable_iqm(scores):
 def test_iqm_matches_rliable_definition(n):
     rng = np.random.default_rng(n)
     scores = rng.normal(500, 200, size=n) ** 1.0
-    assert evaluation.iqm(scores) == pytest.approx(rliable_iqm(scores), rel=1e-12, abs=1e-9)
+    assert scoring.iqm(scores) == pytest.approx(rliable_iqm(scores), rel=1e-12, abs=1e-9)
 
 
 def test_iqm_hand_computed():
     scores = [0, 1, 2, 3, 4, 5, 6, 7, 8, 100]  # n=10: floor(2.5)=2 dropped each side -> 2..7
-    assert evaluation.iqm(scores) == pytest.approx(4.5)
-    kept = evaluation.interquartile_samples(scores)
+    assert scoring.iqm(scores) == pytest.approx(4.5)
+    kept = scoring.interquartile_samples(scores)
     np.testing.assert_array_equal(kept, [2, 3, 4, 5, 6, 7])
-    assert evaluation.iqm_std(scores) == pytest.approx(np.std([2, 3, 4, 5, 6, 7]))  # ddof=0
+    assert scoring.iqm_std(scores) == pytest.approx(np.std([2, 3, 4, 5, 6, 7]))  # ddof=0
 
 
 def test_iqm_std_uses_exactly_the_samples_iqm_averages():
     rng = np.random.default_rng(0)
     for n in range(1, 30):
         scores = rng.normal(size=n)
-        kept = evaluation.interquartile_samples(scores)
+        kept = scoring.interquartile_samples(scores)
         assert np.mean(kept) == pytest.approx(rliable_iqm(scores))
-        assert evaluation.iqm_std(scores) == pytest.approx(np.std(kept))
-    assert evaluation.iqm_std([3.0]) == 0.0
+        assert scoring.iqm_std(scores) == pytest.approx(np.std(kept))
+    assert scoring.iqm_std([3.0]) == 0.0
 
 
 def test_run_logger_writes_and_truncates(tmp_path):

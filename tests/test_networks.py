@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from boxd_mjx import learners, networks
+from boxd_mjx.agents import registry, networks
 
 
 @pytest.mark.parametrize("shape", [(23, 256), (256, 256), (256, 6), (256, 1), (5, 5), (3, 4, 7)])
@@ -33,7 +33,7 @@ def test_orthogonal_rejects_vectors():
 def test_vmapped_boxd_init_has_no_lapack_call_and_returns():
     # Two seeds of BOXD-TD3: two learners' critic ensembles, vmapped. With jax's QR initializer this
     # lowered to concurrent LAPACK kernels that deadlocked XLA's 2-thread CPU pool.
-    learner = learners.make_learner("boxd-td3", hidden_sizes=(32, 32))
+    learner = registry.make_learner("boxd-td3", hidden_sizes=(32, 32))
     # No LLVM optimisation (as conftest's test_jit): it halves the compile, and neither the lowered
     # text checked below nor the threading of the kernels that deadlocked depends on it.
     init = jax.jit(jax.vmap(lambda k: learner.init(k, 5, 2, learner.config)),

@@ -12,8 +12,8 @@ import pathlib
 import numpy as np
 import pytest
 
-from boxd_mjx import build
-from boxd_mjx import trainer
+from boxd_mjx.training import build
+from boxd_mjx.training import trainer
 
 NOTEBOOKS = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
 

@@ -1,4 +1,4 @@
-"""boxd_mjx.plot on fabricated run directories whose IQMs are known by hand (no JAX compile)."""
+"""boxd_mjx.tools.plot on fabricated run directories whose IQMs are known by hand (no JAX compile)."""
 from __future__ import annotations
 
 import csv
@@ -8,7 +8,7 @@ import os
 import numpy as np
 import pytest
 
-from boxd_mjx import plot
+from boxd_mjx.tools import plot
 
 TASKS = ("cartpole-balance", "cheetah-run")
 ALGOS = ("td3", "boxd-td3")
@@ -177,7 +177,7 @@ def test_no_runs_is_an_error(tmp_path, capsys):
 def test_bootstrap_is_the_stratified_percentile_procedure():
     # The same Generator drawn by hand: per task, seeds with replacement; IQM of the pooled draw;
     # 2.5 / 97.5 percentiles over the resamples.
-    from boxd_mjx.evaluation import iqm
+    from boxd_mjx.training.scoring import iqm
 
     scores = [np.array([1.0, 5.0, 2.0, 9.0, 4.0]), np.array([10.0, 30.0, 20.0])]
     rng = np.random.default_rng(7)

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import trainer_fakes as fakes
-from boxd_mjx import evaluate, policy, trainer
+from boxd_mjx.tools import rescore
+from boxd_mjx.training import policy, trainer
 
 
 def _run(config):
@@ -61,8 +62,8 @@ def test_policy_errors_are_clear(tmp_path, capsys):
         loaded.act(np.zeros(loaded.obs_size), 7)
     with pytest.raises(KeyError, match="no 'explore' actor"):
         loaded.act(np.zeros(loaded.obs_size), 0, explore=True)
-    # boxd_mjx.evaluate refuses --explore for it before playing anything.
-    assert evaluate.main([result.run_dir, "--explore"]) == 2
+    # boxd_mjx.tools.rescore refuses --explore for it before playing anything.
+    assert rescore.main([result.run_dir, "--explore"]) == 2
     assert "this td3 policy has no explore actor" in capsys.readouterr().err
     with pytest.raises(ValueError, match="obs of shape"):
         loaded.act(np.zeros(loaded.obs_size + 1), 0)

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import trainer_fakes as fakes
-from boxd_mjx import checkpoint, rundir, trainer
-from boxd_mjx.config import ConfigError
+from boxd_mjx.training import checkpoint, rundir, trainer
+from boxd_mjx.training.config import ConfigError
 
 
 def tree_equal(a, b) -> bool:
@@ -121,7 +121,7 @@ def test_a_second_process_on_a_run_directory_is_refused_with_the_holders_pid(tmp
 
 
 def test_no_write_goes_through_a_symlink(tmp_path):
-    from boxd_mjx import metrics
+    from boxd_mjx.training import metrics
 
     outside = tmp_path / "outside.json"
     outside.write_text("keep")

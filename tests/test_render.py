@@ -1,5 +1,5 @@
-"""`boxd_mjx.render`: a policy's dm_control episode rendered to MP4/GIF, or a clear error without GL;
-and a PointMaze policy's gymnasium-robotics episode, the one `boxd_mjx.evaluate` plays.
+"""`boxd_mjx.tools.render`: a policy's dm_control episode rendered to MP4/GIF, or a clear error without GL;
+and a PointMaze policy's gymnasium-robotics episode, the one `boxd_mjx.tools.rescore` plays.
 
 The DMC policy is exported straight from freshly initialised actors (no training), the maze policy
 is tests/maze_policy.py's goal-seeking controller. Rendering runs in a
@@ -20,7 +20,9 @@ import numpy as np
 import pytest
 
 import maze_policy
-from boxd_mjx import evaluate, networks, policy, render
+from boxd_mjx.agents import networks
+from boxd_mjx.tools import rescore, render
+from boxd_mjx.training import policy
 
 TASK, OBS_SIZE, ACTION_SIZE = "cartpole-balance", 5, 1  # dm_control's position (3) + velocity (2); slider force
 HIDDEN = (16, 16)
@@ -163,7 +165,7 @@ def test_maze_renders_evaluates_gymnasium_episode(gl_backend, maze_policy_path, 
 
     with Image.open(out) as gif:
         assert gif.size == (64, 48)
-    # The return is that of boxd_mjx.evaluate's episode 0 of seed 1 (printed to 0.1).
-    played = evaluate.evaluate(maze_policy_path, episodes=1, seeds="1", out=str(tmp_path / "eval.json"))
+    # The return is that of boxd_mjx.tools.rescore's episode 0 of seed 1 (printed to 0.1).
+    played = rescore.evaluate(maze_policy_path, episodes=1, seeds="1", out=str(tmp_path / "eval.json"))
     printed = float(re.search(r"return (\S+) over", done.stdout).group(1))
     assert played["dm_control"]["returns"]["1"][0] > 0 and printed == pytest.approx(played["dm_control"]["returns"]["1"][0], abs=2)

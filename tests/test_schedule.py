@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from boxd_mjx import schedule as sched
+from boxd_mjx.agents import schedule as sched
 
 TOTAL = 20_000
 VARIANTS = ["step", "linear", "fixed:0", "fixed:0.1", "fixed:0.5"]

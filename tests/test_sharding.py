@@ -1,4 +1,4 @@
-"""Seeds spread over several devices (boxd_mjx.sharding), on simulated CPU devices.
+"""Seeds spread over several devices (boxd_mjx.training.sharding), on simulated CPU devices.
 
 `--xla_force_host_platform_device_count=N` must be set before JAX starts its CPU backend, which this
 pytest process (or xdist worker) has long done with one device; so the several-device runs happen in
@@ -29,8 +29,8 @@ import numpy as np
 import pytest
 
 import trainer_fakes as fakes
-from boxd_mjx import checkpoint, sharding, trainer
-from boxd_mjx import build
+from boxd_mjx.training import checkpoint, sharding, trainer
+from boxd_mjx.training import build
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WORKER = os.path.join(ROOT, "tests", "sharding_worker.py")
@@ -167,8 +167,8 @@ def test_host_physics_on_four_devices_steps_each_devices_own_envs(tmp_path):
 def test_bad_device_counts_fail_before_compiling(tmp_path):
     code = f"""
 import sys
-import train
-from boxd_mjx import sharding, trainer
+from boxd_mjx.tools import train
+from boxd_mjx.training import sharding, trainer
 trainer.make_train = lambda *a, **k: sys.exit("built a program despite a bad --devices")
 for flag in ("5", "0", "-1"):
     print("rc", train.main(["--devices", flag, "--task", "point_mass-easy", "--out", {str(tmp_path)!r}, "--no-progress"]))

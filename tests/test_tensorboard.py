@@ -4,7 +4,7 @@ import os
 import numpy as np
 import pytest
 
-from boxd_mjx import metrics, tensorboard
+from boxd_mjx.training import metrics, tensorboard
 
 
 def _log_chunk(logger, step, seeds, scale):

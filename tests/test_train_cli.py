@@ -9,9 +9,9 @@ import sys
 
 import pytest
 
-import train
-from boxd_mjx import build, trainer
-from boxd_mjx import config as C
+from boxd_mjx.tools import train
+from boxd_mjx.training import build, trainer
+from boxd_mjx.training import config as C
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -68,7 +68,7 @@ def _sections(text: str) -> dict[str, str]:
 
 
 def test_help_lists_every_choice_in_its_section_with_one_default_each():
-    from boxd_mjx import learners, schedule
+    from boxd_mjx.agents import registry, schedule
     from envs import names
 
     sections = _sections(_help_text())
@@ -81,7 +81,7 @@ def test_help_lists_every_choice_in_its_section_with_one_default_each():
     text = " ".join(sections.values())
     packed = "".join(text.split())  # a long list of values wraps anywhere
     # A setting with a fixed set of values shows them, from the registries' own name lists.
-    listed = {"task": names.ALL_TASKS, "algo": learners.ALL_LEARNERS, "solver": names.SOLVER_NAMES,
+    listed = {"task": names.ALL_TASKS, "algo": registry.ALL_LEARNERS, "solver": names.SOLVER_NAMES,
               "backend": ("auto", *names.BACKEND_NAMES), "schedule": schedule.SCHEDULES}
     for field, values in {**{f: tuple(v for v in vs if v is not None) for f, vs in C.CHOICES.items()},
                           **listed}.items():
@@ -99,8 +99,8 @@ def test_help_lists_every_choice_in_its_section_with_one_default_each():
 def test_parsing_and_help_load_nothing_heavy():
     """--help, a good command line, and a bad name are all answered before JAX, MuJoCo or a registry loads."""
     code = (
-        "import sys, train\n"
-        "heavy = ('jax', 'mujoco', 'flax', 'optax', 'brax', 'envs.registry', 'boxd_mjx.learners')\n"
+        "import sys\nfrom boxd_mjx.tools import train\n"
+        "heavy = ('jax', 'mujoco', 'flax', 'optax', 'brax', 'envs.registry', 'boxd_mjx.agents.registry')\n"
         "train.parse_args(['--task', 'hopper-hop', '--algo', 'sac', '--hidden-sizes', '64', '64'])\n"
         "for argv in (['--help'], ['--task', 'cartpole-swingup']):\n"
         "    try:\n"
@@ -120,7 +120,8 @@ def test_parsing_and_help_load_nothing_heavy():
 def test_the_choices_are_the_registries_own_lists():
     """One list of names each: the registries take theirs from the name modules the config reads."""
     import envs
-    from boxd_mjx import boxd, learners, names, schedule
+    from boxd_mjx.agents import boxd, names, schedule
+    from boxd_mjx.agents import registry as learners
     from envs import base, names as env_names, registry
 
     assert registry.ALL_TASKS is env_names.ALL_TASKS and envs.ALL_TASKS is env_names.ALL_TASKS
@@ -253,9 +254,9 @@ def test_a_setting_with_fixed_choices_lists_them_and_refuses_others(flag, bad, m
 @pytest.mark.parametrize("algo, batch", [("bro", 128), ("bro-boxd", 128), ("top", 256), ("oac", 256),
                                          ("derl-td3", 256), ("derl-sac", 256)])
 def test_comparison_algorithms_resolve_with_their_trainer_defaults(algo, batch):
-    from boxd_mjx import learners
+    from boxd_mjx.agents import registry
 
-    assert algo in learners.ALL_LEARNERS
+    assert algo in registry.ALL_LEARNERS
     cfg = build.resolve(train.parse_args(["--algo", algo]))
     assert cfg.batch_size == batch  # what config.json records
     assert build.resolve(train.parse_args(["--algo", algo, "--batch-size", "64"])).batch_size == 64
@@ -322,12 +323,13 @@ def test_config_round_trips_through_json():
 
 
 def test_library_imports_without_tyro_and_the_config_imports_only_the_name_lists():
-    code = ("import sys; sys.modules['tyro'] = None; import boxd_mjx.config; "
+    code = ("import sys; sys.modules['tyro'] = None; import boxd_mjx.training.config; "
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('boxd_mjx', 'envs', 'jax'))); "
-            "import boxd_mjx.trainer; print('ok')")
+            "import boxd_mjx.training.trainer; print('ok')")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr
-    assert out.stdout.splitlines()[0] == "['boxd_mjx', 'boxd_mjx.config', 'boxd_mjx.names', 'envs', 'envs.names']"
+    assert out.stdout.splitlines()[0] == ("['boxd_mjx', 'boxd_mjx.agents', 'boxd_mjx.agents.names', 'boxd_mjx.training', "
+                                          "'boxd_mjx.training.config', 'envs', 'envs.names']")
 
 
 def test_paper_preset_sets_table_2_and_given_flags_win():

@@ -12,9 +12,9 @@ import pytest
 from flax import struct
 
 import trainer_fakes as fakes
-from boxd_mjx import build, checkpoint, pacing, program as program_lib, state as state_lib, trainer
-from boxd_mjx import config as config_lib
-from boxd_mjx.config import ConfigError
+from boxd_mjx.training import build, checkpoint, pacing, program as program_lib, state as state_lib, trainer
+from boxd_mjx.training import config as config_lib
+from boxd_mjx.training.config import ConfigError
 
 
 def tree_equal(a, b) -> bool:
@@ -78,7 +78,7 @@ def test_fused_boxd_trains_as_unfused_with_dropout_zero(tmp_path):
 def test_explore_target_reduction_is_the_explore_learners_only(tmp_path):
     """--explore-target-reduction sets the explore learner's target reduction of the program the trainer
     builds; the task learner keeps TD3's min. (Its effect inside the compiled run: the slow test below.)"""
-    from boxd_mjx import boxd, networks
+    from boxd_mjx.agents import boxd, networks
 
     for reduction, target in (("max", boxd.target_max_of_means), ("mean", boxd.target_mean_of_means)):
         config = fakes.small_config(tmp_path, algo="boxd-td3", explore_target_reduction=reduction)
@@ -162,7 +162,7 @@ def test_transitions_stored_with_true_next_obs_and_truncation(tmp_path):
 @pytest.mark.xdist_group("boxd_dropout0")  # the BOXD dropout-0 programs: one worker compiles them
 def test_explore_share_follows_the_schedule(tmp_path):
     """The schedule is a per-seed leaf of the state: here each seed runs another one."""
-    from boxd_mjx import schedule
+    from boxd_mjx.agents import schedule
 
     config = fakes.small_config(tmp_path, algo="boxd-td3", dropout=0.0)  # the unfused program of the tests above
     program = fakes.shared_program(config)
@@ -294,7 +294,7 @@ def test_pace_keeps_warmup_and_updating_rates_apart():
 def test_auto_settings_resolve_per_platform_and_seed_count():
     """backend and boxd_fuse "auto" become the measured fastest choice for the platform and seed
     count (docs/performance.md); explicit values stay; learner settings left out become the learner's."""
-    from boxd_mjx.config import TrainConfig
+    from boxd_mjx.training.config import TrainConfig
 
     ten = TrainConfig(algo="boxd-td3", seeds="0-9")
     assert (ten.backend, ten.boxd_fuse, ten.lr) == ("auto", "auto", None)  # the defaults
@@ -315,10 +315,10 @@ def test_auto_settings_resolve_per_platform_and_seed_count():
     explicit = ten.replace(backend="mjx", boxd_fuse="off")
     assert chosen(explicit, "gpu") == ("mjx", "off")
     assert build.learner_settings(explicit.replace(boxd_fuse="on"))["fuse"] is True
-    from boxd_mjx import learners
+    from boxd_mjx.agents import registry
 
     resolved = build.resolve(ten, "cpu")
-    defaults = learners.default_settings("boxd-td3")
+    defaults = registry.default_settings("boxd-td3")
     assert (resolved.lr, resolved.gamma, resolved.tau, resolved.hidden_sizes) == (
         defaults["lr"], defaults["gamma"], defaults["tau"], tuple(defaults["hidden_sizes"]))
     assert (resolved.boxd_n, resolved.boxd_k, resolved.redq_critics) == (2, 2, None)  # REDQ's N: not TD3's
@@ -329,7 +329,7 @@ def test_a_run_records_what_auto_became_and_a_resume_keeps_it(tmp_path):
     """config.json holds the resolved values; resuming with "auto" takes the run's own choice (here a
     run started on a GPU, fused, resumed on this CPU, where auto alone would not fuse); an explicit
     other value is refused before anything is built."""
-    from boxd_mjx.config import TrainConfig
+    from boxd_mjx.training.config import TrainConfig
 
     config = TrainConfig(algo="boxd-td3", seeds="0-2", out=str(tmp_path), name="cpu_run")
     started = build.resolve(config)

@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 import trainer_fakes as fakes
-from boxd_mjx import bro, learners, policy, program, trainer
+from boxd_mjx.agents import bro, registry
+from boxd_mjx.training import policy, program, trainer
 
 SMALL_BRO = dict(critic_width=8, critic_blocks=1, actor_width=8, actor_blocks=1, num_quantiles=3)
 RESET_STEP = 70  # BRO's env step (1-based) of the test's one reset, inside a 69-step run
@@ -26,7 +27,7 @@ def small_learner(algo):
     """`algo`'s learner at the smallest shapes; BRO's resets moved to RESET_STEP."""
     settings = {"top": dict(hidden_sizes=(8,), num_quantiles=3), "bro": SMALL_BRO,
                 "bro-boxd": SMALL_BRO}.get(algo, dict(hidden_sizes=(8,)))
-    learner = learners.make_learner(algo, **settings)
+    learner = registry.make_learner(algo, **settings)
     if algo in ("bro", "top"):
         learner = learner._replace(config=learner.config.replace(reset_steps=(RESET_STEP,)))
     if algo == "bro-boxd":

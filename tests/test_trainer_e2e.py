@@ -11,14 +11,14 @@ import json
 import numpy as np
 import pytest
 
-import train
-from boxd_mjx import program
+from boxd_mjx.tools import train
+from boxd_mjx.training import program
 from conftest import CARTPOLE_FLAGS, TEST_JIT_OPTIONS
 
 
 @pytest.fixture
 def fast_compile(monkeypatch):
-    from boxd_mjx import trainer
+    from boxd_mjx.training import trainer
 
     monkeypatch.setattr(trainer, "make_train", functools.partial(program.make_train, compiler_options=TEST_JIT_OPTIONS))
 
@@ -60,7 +60,7 @@ def test_train_py_writes_every_output(cartpole_run):
     image = matplotlib.image.imread(str(png))
     assert image.ndim == 3 and image.shape[0] > 100 and image.shape[1] > 100
 
-    from boxd_mjx import checkpoint
+    from boxd_mjx.training import checkpoint
 
     assert checkpoint.Checkpointer(str(run_dir), {}, create=False).steps() == [500, 600]
 

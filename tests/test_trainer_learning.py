@@ -23,8 +23,8 @@ import numpy as np
 import pytest
 
 import trainer_fakes as fakes
-from boxd_mjx import metrics, trainer
-from boxd_mjx.config import TrainConfig
+from boxd_mjx.training import metrics, trainer
+from boxd_mjx.training.config import TrainConfig
 
 
 def final_returns(result):

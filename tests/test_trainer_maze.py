@@ -8,8 +8,8 @@ import os
 
 import numpy as np
 
-from boxd_mjx import metrics, program, trainer
-from boxd_mjx.config import TrainConfig
+from boxd_mjx.training import metrics, program, trainer
+from boxd_mjx.training.config import TrainConfig
 import xla_codegen
 
 TEST_JIT_OPTIONS = xla_codegen.JIT_OPTIONS
@@ -45,7 +45,7 @@ def test_success_column_only_for_goal_tasks(tmp_path):
     plain = metrics.RunLogger(str(tmp_path / "plain"), "plain")
     plain.log_eval(10, [0, 1], [1.0, 2.0])
     with open(os.path.join(plain.run_dir, metrics.EVAL_FILE)) as f:
-        assert next(csv.reader(f)) == ["step", "seed", "return"]  # boxd_mjx.plot reads it as before
+        assert next(csv.reader(f)) == ["step", "seed", "return"]  # boxd_mjx.tools.plot reads it as before
     goal = metrics.RunLogger(str(tmp_path / "goal"), "goal", success=True)
     aggregate = goal.log_eval(10, [0, 1, 2, 3], [1.0, 2.0, 3.0, 4.0], [0.0, 0.5, 0.5, 1.0])
     assert aggregate["success_iqm"] == 0.5 and aggregate["iqm"] == 2.5

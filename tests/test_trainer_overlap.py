@@ -9,7 +9,7 @@ from brax.envs.base import Wrapper
 import envs
 import trainer_fakes as fakes
 import xla_codegen
-from boxd_mjx import build, program as program_lib, trainer
+from boxd_mjx.training import build, program as program_lib, trainer
 
 
 def _leaves_equal(a, b) -> bool:

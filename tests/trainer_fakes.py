@@ -12,9 +12,9 @@ from brax.envs.base import Env, State
 from flax import struct
 
 import envs
-from boxd_mjx import build, program
-from boxd_mjx.config import TrainConfig
-from boxd_mjx.types import Learner
+from boxd_mjx.training import build, program
+from boxd_mjx.training.config import TrainConfig
+from boxd_mjx.agents.types import Learner
 
 import xla_codegen
 

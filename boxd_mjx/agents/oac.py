@@ -23,9 +23,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from boxd_mjx import networks as nets
-from boxd_mjx import sac
-from boxd_mjx.types import Batch, Metrics
+from boxd_mjx.agents import networks as nets
+from boxd_mjx.agents import sac
+from boxd_mjx.agents.types import Batch, Metrics
 
 BETA_UB = 4.66  # the official implementation's value, which the paper uses (App. C)
 DELTA = 23.53

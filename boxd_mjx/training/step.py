@@ -30,11 +30,11 @@ from typing import Any, Callable, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from boxd_mjx import buffer as buffer_lib
-from boxd_mjx.state import (NONFINITE_ENV, NONFINITE_LOSS, NONFINITE_PARAMS, OBSERVE_FOLD, ChunkStats, Prefetch,
+from boxd_mjx.training import buffer as buffer_lib
+from boxd_mjx.training.state import (NONFINITE_ENV, NONFINITE_LOSS, NONFINITE_PARAMS, OBSERVE_FOLD, ChunkStats, Prefetch,
                             SeedState,
                             StepCarry, StepOutcome)
-from boxd_mjx.types import Learner
+from boxd_mjx.agents.types import Learner
 from envs import wrappers as env_wrappers
 
 

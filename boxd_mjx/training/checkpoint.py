@@ -26,7 +26,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from boxd_mjx import rundir
+from boxd_mjx.training import rundir
 
 # 2: host arrays, real seeds only, and SeedState.seed (1: device arrays, no seed integers).
 FORMAT_VERSION = 2

@@ -29,8 +29,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from boxd_mjx import networks as nets
-from boxd_mjx.types import Batch, Metrics
+from boxd_mjx.agents import networks as nets
+from boxd_mjx.agents.types import Batch, Metrics
 
 
 @struct.dataclass

@@ -14,7 +14,7 @@ H_target = `target_entropy_per_action_dim` * |A|, -|A|/2 by default. The tempera
 alpha * (H - H_target): entropy above target lowers alpha, below raises it.
 
 REDQ is this module with a 10-critic ensemble, a random-subset-min target reduction and a mean actor
-reduction (`boxd_mjx.redq`); BOXD's explore learner is this module with the target reduction swapped.
+reduction (`boxd_mjx.agents.redq`); BOXD's explore learner is this module with the target reduction swapped.
 """
 from __future__ import annotations
 
@@ -24,8 +24,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from boxd_mjx import networks as nets
-from boxd_mjx.types import Batch, Metrics
+from boxd_mjx.agents import networks as nets
+from boxd_mjx.agents.types import Batch, Metrics
 
 
 @struct.dataclass

@@ -1,7 +1,7 @@
 """The names the learner registry, BOXD and the annealing schedule know.
 
 Plain tuples that import nothing, so the command line can list and check them without loading
-JAX. `boxd_mjx.learners`, `boxd_mjx.boxd` and `boxd_mjx.schedule` take their names from here.
+JAX. `boxd_mjx.agents.registry`, `boxd_mjx.agents.boxd` and `boxd_mjx.agents.schedule` take their names from here.
 """
 
 # Baselines (plain-MLP critics) and BOXD over each base (DroQ critics).

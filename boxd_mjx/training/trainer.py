@@ -6,7 +6,7 @@
                                   seeds, evaluate, export the policy, log, checkpoint
 
 A run directory holds config.json (the resolved config), eval.csv, train.csv, summary.json,
-curve.png, policy/ and checkpoints/ (`boxd_mjx.metrics`); a goal task's (the PointMazes') also
+curve.png, policy/ and checkpoints/ (`boxd_mjx.training.metrics`); a goal task's (the PointMazes') also
 record each seed's success rate. A resume (`--resume DIR`) takes the
 run's config for every setting left unset, refuses a conflicting one, verifies the newest
 checkpoint before compiling (falling back to an older one unless `resume_strict`) and replays the
@@ -29,18 +29,18 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from boxd_mjx import build as build_lib
-from boxd_mjx import buffer as buffer_lib
-from boxd_mjx import checkpoint as checkpoint_lib
-from boxd_mjx import config as config_lib
-from boxd_mjx import evaluation
-from boxd_mjx import metrics as metrics_lib
-from boxd_mjx import policy as policy_lib
-from boxd_mjx import rundir as rundir_lib
-from boxd_mjx.config import TrainConfig
-from boxd_mjx.pacing import Interrupted, Pace, StopSignals, chunk_plan, format_duration, piece_length
-from boxd_mjx.program import TrainProgram, make_train
-from boxd_mjx.state import NONFINITE_REASONS, ChunkStats, TrainState
+from boxd_mjx.training import build as build_lib
+from boxd_mjx.training import buffer as buffer_lib
+from boxd_mjx.training import checkpoint as checkpoint_lib
+from boxd_mjx.training import config as config_lib
+from boxd_mjx.training import scoring
+from boxd_mjx.training import metrics as metrics_lib
+from boxd_mjx.training import policy as policy_lib
+from boxd_mjx.training import rundir as rundir_lib
+from boxd_mjx.training.config import TrainConfig
+from boxd_mjx.training.pacing import Interrupted, Pace, StopSignals, chunk_plan, format_duration, piece_length
+from boxd_mjx.training.program import TrainProgram, make_train
+from boxd_mjx.training.state import NONFINITE_REASONS, ChunkStats, TrainState
 
 __all__ = ["Interrupted", "NonFiniteError", "RunResult", "chunk_plan", "make_train", "run"]
 
@@ -270,7 +270,7 @@ def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: b
             tick = time.perf_counter()
             scores = program.host_seeds(evaluate(state))
             pace.eval_s = time.perf_counter() - tick
-            success = None if scores.success is None else evaluation.success_rate(scores.success)
+            success = None if scores.success is None else scoring.success_rate(scores.success)
             aggregate = logger.log_eval(step, seeds, scores.returns.mean(axis=1), success)
             last_iqm = aggregate["iqm"]
             actors = program.host_seeds(policy_lib.actors_of(state.seeds.learner, program.learner.dual))

@@ -26,7 +26,7 @@ import scipy.integrate
 import scipy.stats
 from flax import struct
 
-from boxd_mjx.names import SCHEDULES
+from boxd_mjx.agents.names import SCHEDULES
 
 STEP, LINEAR, FIXED = 0, 1, 2
 

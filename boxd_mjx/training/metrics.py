@@ -13,8 +13,8 @@
                       rate), failed seeds, timings, versions
       curve.png       IQM +- IQM-std of the evaluation returns against env steps (goal tasks: and
                       of the success rate, in a second panel)
-      tb/             TensorBoard event files of the same numbers (boxd_mjx.tensorboard)
-      checkpoints/    orbax checkpoints (boxd_mjx.checkpoint)
+      tb/             TensorBoard event files of the same numbers (boxd_mjx.training.tensorboard)
+      checkpoints/    orbax checkpoints (boxd_mjx.training.checkpoint)
 
 Every file is rewritten atomically (temporary file + os.replace) or appended a whole row at a time,
 so a run killed at any moment leaves readable files; on resume, rows newer than the checkpoint are
@@ -32,8 +32,8 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from boxd_mjx import evaluation, rundir
-from boxd_mjx import tensorboard as tensorboard_lib
+from boxd_mjx.training import scoring, rundir
+from boxd_mjx.training import tensorboard as tensorboard_lib
 
 CONFIG_FILE = "config.json"
 EVAL_FILE = "eval.csv"
@@ -167,10 +167,10 @@ class RunLogger:
             for seed, ret, rate in zip(seeds, returns, rates)
         ))
         self.eval_history[int(step)] = dict(zip(map(int, seeds), returns))
-        aggregate = {"iqm": evaluation.iqm(returns), "iqm_std": evaluation.iqm_std(returns)}
+        aggregate = {"iqm": scoring.iqm(returns), "iqm_std": scoring.iqm_std(returns)}
         if success is not None:
             self.success_history[int(step)] = dict(zip(map(int, seeds), rates))
-            aggregate.update(success_iqm=evaluation.iqm(rates), success_iqm_std=evaluation.iqm_std(rates))
+            aggregate.update(success_iqm=scoring.iqm(rates), success_iqm_std=scoring.iqm_std(rates))
         if self.tb is not None:
             self.tb.eval(step, seeds, returns, aggregate["iqm"], aggregate["iqm_std"], aggregate.get("success_iqm"))
         return aggregate
@@ -197,8 +197,8 @@ class RunLogger:
         scores = [list(history[s].values()) for s in steps]
         return (
             steps,
-            np.array([evaluation.iqm(x) for x in scores]),
-            np.array([evaluation.iqm_std(x) for x in scores]),
+            np.array([scoring.iqm(x) for x in scores]),
+            np.array([scoring.iqm_std(x) for x in scores]),
         )
 
     def plot(self) -> str:

@@ -18,7 +18,7 @@ defaults to None, and the trainer skips it then, so TD3, SAC, REDQ and BOXD over
 
     observe(state, outcome) -> state
         Per seed, once per environment step, after that step's update (warm-up steps included).
-        `outcome` is a `boxd_mjx.state.StepOutcome`: the stored transition, whether the step ended an
+        `outcome` is a `boxd_mjx.training.state.StepOutcome`: the stored transition, whether the step ended an
         episode and that episode's return, the step's index (0 on the first; the same for every
         seed, unbatched under the trainer's `vmap`, so a `lax.cond` on it stays a branch), whether
         warm-up is over, and a key of the seed's own for this step. TOP's bandit learns from each

@@ -45,9 +45,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from boxd_mjx import networks as nets
-from boxd_mjx.names import EXPLORE_ACTOR_REDUCTIONS, EXPLORE_TARGET_REDUCTIONS
-from boxd_mjx.types import Batch, Learner, Metrics
+from boxd_mjx.agents import networks as nets
+from boxd_mjx.agents.names import EXPLORE_ACTOR_REDUCTIONS, EXPLORE_TARGET_REDUCTIONS
+from boxd_mjx.agents.types import Batch, Learner, Metrics
 
 _ACTOR_REDUCTION = {"mean": nets.actor_mean, "max": nets.actor_max}
 LEARNER_AXIS = "boxd_learner"  # the vmap axis of a fused update: index 0 the task learner, 1 explore

@@ -4,8 +4,8 @@ This is the one place where a config is checked and resolved, in Python, before 
 
 - `auto` becomes what it means for this platform and seed count (`backend`, `boxd_fuse`);
 - BOXD's (n, k) come from `--preset` where not given; every other `None` becomes the learner's own
-  default (`boxd_mjx.learners.DEFAULTS`; a batch size left out, the algorithm's trainer default in
-  `learners.TRAINER_DEFAULTS`, else 256), so config.json records the values the run used;
+  default (`boxd_mjx.agents.registry.DEFAULTS`; a batch size left out, the algorithm's trainer default in
+  `registry.TRAINER_DEFAULTS`, else 256), so config.json records the values the run used;
 - each value is checked once, against its one source: the trainer's own fields here, the learner's
   settings by the learner registry, the task, solver and backend names by the env registry.
 
@@ -22,10 +22,11 @@ from typing import Any, Optional
 import jax
 
 import envs
-from boxd_mjx import learners, schedule as schedule_lib, sharding
-from boxd_mjx.config import (DEFAULT_BATCH_SIZE, DEFAULT_BOXD_NK, PAPER_BOXD_NK, ConfigError, TrainConfig,
+from boxd_mjx.agents import registry, schedule as schedule_lib
+from boxd_mjx.training import sharding
+from boxd_mjx.training.config import (DEFAULT_BATCH_SIZE, DEFAULT_BOXD_NK, PAPER_BOXD_NK, ConfigError, TrainConfig,
                              check_choices)
-from boxd_mjx.types import Learner
+from boxd_mjx.agents.types import Learner
 
 MAX_INT32 = 2**31 - 1  # buffer slots and step counts are int32
 
@@ -40,7 +41,7 @@ LEARNER_SETTINGS = {
     "oac_beta_ub": "beta_ub", "oac_delta": "delta", "rnd_coef": "rnd_coef", "bro_resets": "resets",
 }
 
-# TrainConfig fields of the trainer whose default an algorithm may fix (learners.TRAINER_DEFAULTS).
+# TrainConfig fields of the trainer whose default an algorithm may fix (registry.TRAINER_DEFAULTS).
 TRAINER_SETTINGS = {"batch_size": DEFAULT_BATCH_SIZE}
 
 
@@ -92,7 +93,7 @@ def _resolve(config: TrainConfig, platform: Optional[str]) -> tuple[TrainConfig,
     n, k = boxd_nk(config)
     config = config.replace(boxd_n=n, boxd_k=k) if config.algo.startswith("boxd-") else config
     given = {field: getattr(config, field) for field in LEARNER_SETTINGS if getattr(config, field) is not None}
-    defaults = learners.default_settings(config.algo)
+    defaults = registry.default_settings(config.algo)
     for field, setting in LEARNER_SETTINGS.items():
         if field not in given and setting in defaults and applies(field, config.algo):
             given[field] = defaults[setting]
@@ -108,7 +109,7 @@ def _resolve(config: TrainConfig, platform: Optional[str]) -> tuple[TrainConfig,
 def trainer_default(algo: str, field: str) -> Any:
     """The default of trainer setting `field` for `algo`: the algorithm's own (BRO's batch of 128),
     else the trainer's."""
-    return learners.TRAINER_DEFAULTS.get(algo, {}).get(field, TRAINER_SETTINGS[field])
+    return registry.TRAINER_DEFAULTS.get(algo, {}).get(field, TRAINER_SETTINGS[field])
 
 
 def applies(field: str, algo: str) -> bool:
@@ -118,7 +119,7 @@ def applies(field: str, algo: str) -> bool:
 
 def learner_settings(config: TrainConfig) -> dict[str, Any]:
     """The settings `config` gives the learner registry, by its names (None: the learner's default)."""
-    accepted = learners.default_settings(config.algo)
+    accepted = registry.default_settings(config.algo)
     settings = {setting: getattr(config, field) for field, setting in LEARNER_SETTINGS.items()
                 if setting in accepted and applies(field, config.algo) and getattr(config, field) is not None}
     if "fuse" in accepted:
@@ -129,7 +130,7 @@ def learner_settings(config: TrainConfig) -> dict[str, Any]:
 def make_learner(config: TrainConfig) -> Learner:
     """The learner of `config`; its registry checks every setting (the ranges' one source)."""
     try:
-        return learners.make_learner(config.algo, **learner_settings(config))
+        return registry.make_learner(config.algo, **learner_settings(config))
     except ValueError as error:
         setting = getattr(error, "setting", None)
         field = next((f for f, s in LEARNER_SETTINGS.items() if s == setting), None)
@@ -154,7 +155,7 @@ def base_critics(config: TrainConfig) -> int:
     """The base learner's critic count: REDQ's ensemble, or the registry's default (TD3, SAC: 2)."""
     if config.algo.endswith("redq") and config.redq_critics is not None:
         return config.redq_critics
-    return learners.default_settings(config.algo)["num_critics"]
+    return registry.default_settings(config.algo)["num_critics"]
 
 
 def fusable(config: TrainConfig) -> bool:

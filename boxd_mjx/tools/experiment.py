@@ -1,6 +1,6 @@
 """Run every (task, algorithm) pair of an experiment, each as its own training run.
 
-    python -m boxd_mjx.experiment --tasks cheetah-run hopper-hop --algos td3 boxd-td3 \
+    python -m boxd_mjx.tools.experiment --tasks cheetah-run hopper-hop --algos td3 boxd-td3 \
         --seeds 0-9 --steps 1000000 --out runs/first --concurrent 2 -- --schedule-steps 3000000
 
 Each pair trains all its seeds in one program, in `OUT/<task>_<algo>/`, as `train.py` would (flags
@@ -56,10 +56,9 @@ def pair_command(task: str, algo: str, args: argparse.Namespace, extra: Sequence
 
 def check_pairs(args: argparse.Namespace, extra: Sequence[str]) -> None:
     """Every pair's config is parsed and validated before any run starts (train.py's own checks)."""
-    sys.path.insert(0, ROOT)
-    import train
-    from boxd_mjx import build
-    from boxd_mjx import config as config_lib
+    from boxd_mjx.tools import train
+    from boxd_mjx.training import build
+    from boxd_mjx.training import config as config_lib
 
     for task in args.tasks:
         for algo in args.algos:
@@ -118,7 +117,7 @@ def run_experiment(args: argparse.Namespace, extra: Sequence[str], log=print) ->
             manifest["pairs"] = json.load(f).get("pairs", {})
 
     def write_manifest() -> None:
-        from boxd_mjx import metrics
+        from boxd_mjx.training import metrics
 
         metrics.write_json(manifest_path, manifest)
 
@@ -192,7 +191,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if "--" in argv:
         cut = argv.index("--")
         argv, extra = argv[:cut], argv[cut + 1:]
-    parser = argparse.ArgumentParser(prog="python -m boxd_mjx.experiment", description=__doc__.split("\n\n")[0],
+    parser = argparse.ArgumentParser(prog="python -m boxd_mjx.tools.experiment", description=__doc__.split("\n\n")[0],
                                      epilog="Flags after -- are passed to every train.py run.")
     parser.add_argument("--tasks", nargs="+", required=True, help="tasks, e.g. cheetah-run hopper-hop")
     parser.add_argument("--algos", nargs="+", required=True,
@@ -203,7 +202,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--concurrent", type=int, default=1, help="runs at once (default 1)")
     parser.add_argument("--poll-s", type=float, default=2.0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    from boxd_mjx import config as config_lib
+    from boxd_mjx.training import config as config_lib
 
     try:
         if args.concurrent < 1:

@@ -1,9 +1,9 @@
 """`TrainConfig`: every setting of a training run, with one line of help each (train.py's --help).
 
 The config is plain data: it imports nothing from this project but the name lists (`envs.names`,
-`boxd_mjx.names`, which import nothing), starts no JAX backend, and checks nothing but its own
+`boxd_mjx.agents.names`, which import nothing), starts no JAX backend, and checks nothing but its own
 spelling. What the values mean, their valid ranges and the defaults left to the learner (`None`)
-are decided in one place, `boxd_mjx.build`. A run writes the resolved config (no `auto`, no `None`
+are decided in one place, `boxd_mjx.training.build`. A run writes the resolved config (no `auto`, no `None`
 the learner fills) to its config.json, so a resume computes exactly the same.
 
 A field's help is the string under it. Where a field defaults to None, the help ends with
@@ -18,7 +18,7 @@ import re
 import typing
 from typing import Any, Literal, Optional, get_args
 
-from boxd_mjx.names import ALL_LEARNERS, EXPLORE_ACTOR_REDUCTIONS, EXPLORE_TARGET_REDUCTIONS
+from boxd_mjx.agents.names import ALL_LEARNERS, EXPLORE_ACTOR_REDUCTIONS, EXPLORE_TARGET_REDUCTIONS
 from envs.names import ALL_TASKS, BACKEND_NAMES, EPISODE_LENGTHS, SOLVER_NAMES
 
 # Fields whose "auto" is resolved when a run starts, from the platform and the seed count.

@@ -10,7 +10,7 @@
                                                           goal tasks (None elsewhere)
 
 and the same jitted over the devices (`init`, `run_chunk`, which donates its state, `evaluate`):
-each device runs the pure function on its block of seeds under `shard_map` (`boxd_mjx.sharding`).
+each device runs the pure function on its block of seeds under `shard_map` (`boxd_mjx.training.sharding`).
 
 Keys: all of seed s's streams come from PRNGKey(s), so a seed's run depends neither on the seeds
 beside it nor on the device that runs it; evaluation keys depend on (seed, step) only.
@@ -28,14 +28,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from boxd_mjx import buffer as buffer_lib
-from boxd_mjx import evaluation
-from boxd_mjx import sharding as sharding_lib
-from boxd_mjx import step as step_lib
-from boxd_mjx.build import Parts, build
-from boxd_mjx.config import TrainConfig
-from boxd_mjx.sharding import REPLICATED, SEEDS
-from boxd_mjx.state import (ENV_STREAM, EVAL_STREAM, INIT_STREAM, RUN_STREAM, STATE_SPECS, ChunkStats, SeedState,
+from boxd_mjx.training import buffer as buffer_lib
+from boxd_mjx.training import scoring
+from boxd_mjx.training import sharding as sharding_lib
+from boxd_mjx.training import step as step_lib
+from boxd_mjx.training.build import Parts, build
+from boxd_mjx.training.config import TrainConfig
+from boxd_mjx.training.sharding import REPLICATED, SEEDS
+from boxd_mjx.training.state import (ENV_STREAM, EVAL_STREAM, INIT_STREAM, RUN_STREAM, STATE_SPECS, ChunkStats, SeedState,
                             StepCarry, TrainState, seed_key)
 
 
@@ -78,11 +78,11 @@ class TrainProgram:
     # Pure functions of a block of seeds (`jax.jit(chunk_fn, donate_argnums=0)` is the one-device program):
     init_fn: Callable[[jax.Array], TrainState]
     chunk_fn: Callable[[TrainState, jax.Array], tuple[TrainState, ChunkStats]]
-    evaluate_fn: Callable[[TrainState], evaluation.EpisodeScores]
+    evaluate_fn: Callable[[TrainState], scoring.EpisodeScores]
     # The same over all devices, jitted with the layout's shardings; run_chunk donates its state:
     init: Callable[[jax.Array], TrainState]
     run_chunk: Callable[[TrainState, jax.Array], tuple[TrainState, ChunkStats]]
-    evaluate: Callable[[TrainState], evaluation.EpisodeScores]
+    evaluate: Callable[[TrainState], scoring.EpisodeScores]
     with_success: bool = False  # the evaluation scores episodes by success too (goal tasks: the PointMazes)
     compiler_options: Optional[dict] = None  # what every program above was compiled with
     _compiled: dict = dataclasses.field(default_factory=dict, repr=False, compare=False)
@@ -217,11 +217,11 @@ def make_train(parts: Parts | TrainConfig, compiler_options: Optional[dict] = No
                                       StepCarry(seeds=state.seeds, stats=stats, prefetch=first))
             return state.replace(seeds=carry.seeds, step=start + jnp.asarray(num_steps, jnp.int32)), carry.stats
 
-    evaluate_seeds = evaluation.make_evaluate_episodes(parts.eval_env, learner.act, config.eval_episodes,
+    evaluate_seeds = scoring.make_evaluate_episodes(parts.eval_env, learner.act, config.eval_episodes,
                                                        config.horizon)
     with_success = "success" in jax.eval_shape(parts.eval_env.reset, jax.random.PRNGKey(0)).info
 
-    def evaluate_fn(state: TrainState) -> evaluation.EpisodeScores:
+    def evaluate_fn(state: TrainState) -> scoring.EpisodeScores:
         """Returns and success flags [seeds, episodes]; episode keys depend only on (seed, step)."""
         with numerics(config.matmul_precision):
             eval_key = lambda s: jax.random.fold_in(jax.random.fold_in(seed_key(s), EVAL_STREAM), state.step)

@@ -16,8 +16,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from boxd_mjx import networks as nets
-from boxd_mjx import sac
+from boxd_mjx.agents import networks as nets
+from boxd_mjx.agents import sac
 
 NUM_CRITICS = 10
 SUBSET_SIZE = 2

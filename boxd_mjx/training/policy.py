@@ -6,12 +6,12 @@ actor), without critics, optimiser moments or the replay buffer:
     policy/policy.json     task, algorithm, seeds, step, obs and action sizes, the actor's shape
     policy/actors.msgpack  flax msgpack of {"task": params, "explore": params}, leaves [seeds, ...]
 
-    from boxd_mjx import policy
+    from boxd_mjx.training import policy
     p = policy.load("runs/cheetah-run_boxd-td3_.../")     # a run directory or its policy/
     action = p.act(obs, seed=p.seeds[0])                  # numpy obs -> numpy action in [-1, 1]
 
 `load` and `act` run on the CPU and need neither a GPU nor anything of the run but these two files.
-The actor is rebuilt from `boxd_mjx.networks`, the very module the learner trained, so the action is
+The actor is rebuilt from `boxd_mjx.agents.networks`, the very module the learner trained, so the action is
 the one the trainer's evaluation takes (TD3: tanh of the MLP; SAC/REDQ/OAC: tanh of the Gaussian's
 mean; BRO/TOP: tanh of the conservative actor's mean). DERL's and BOXD's policies are their base's.
 """
@@ -29,7 +29,7 @@ META_FILE = "policy.json"
 PARAMS_FILE = "actors.msgpack"
 FORMAT = 1
 
-# The actor each base algorithm trains, by the name of its `boxd_mjx.networks` module (OAC trains
+# The actor each base algorithm trains, by the name of its `boxd_mjx.agents.networks` module (OAC trains
 # SAC's actor and only shifts its exploring action; TOP is BRO with plain MLPs).
 ACTOR_KINDS = {"td3": "DeterministicActor", "sac": "TanhGaussianActor", "redq": "TanhGaussianActor",
                "oac": "TanhGaussianActor", "bro": "BroActor", "top": "BroActor"}
@@ -82,7 +82,7 @@ def export(directory: str, actors: dict, *, task: str, algo: str, seeds: list[in
     import jax
     from flax import serialization
 
-    from boxd_mjx import metrics as metrics_lib
+    from boxd_mjx.training import metrics as metrics_lib
 
     actors = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float32), actors)
     meta = {
@@ -115,7 +115,7 @@ class Policy:
     def __post_init__(self):
         import jax
 
-        from boxd_mjx import networks
+        from boxd_mjx.agents import networks
 
         shape = {"hidden_sizes": tuple(self.meta["hidden_sizes"])}
         if "residual" in self.meta:

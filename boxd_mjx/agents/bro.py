@@ -20,7 +20,7 @@ Acting (not deterministic) samples pi_o; evaluation is tanh of pi_c's mean.
 - `bro`: BroNet critics (512 wide, 2 residual blocks) and actors (256, 1 block), 100 quantiles,
   pessimism 0, resets at BRO's env steps (`RESET_STEPS`).
 - `top` (paper App. C, "TOP-like"): the same with plain MLPs, and beta per episode from TOP's bandit
-  over the arms {-1, 0} (`boxd_mjx.bandit`), learning in `observe`, the trainer's per-step hook (types.py).
+  over the arms {-1, 0} (`boxd_mjx.agents.bandit`), learning in `observe`, the trainer's per-step hook (types.py).
 
 The hook: `config.target_reduction(q_next [E, K, B, N], key) -> [B, N]` when set (BOXD's explore
 learner: max over critics of the mean over dropout samples, per quantile); None is BRO's own rule
@@ -35,10 +35,10 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from boxd_mjx import bandit as bandit_lib
-from boxd_mjx import networks as nets
-from boxd_mjx import sac
-from boxd_mjx.types import Batch, Metrics
+from boxd_mjx.agents import bandit as bandit_lib
+from boxd_mjx.agents import networks as nets
+from boxd_mjx.agents import sac
+from boxd_mjx.agents.types import Batch, Metrics
 
 # BRO's `reset_list` (env steps at which every network and optimiser is re-initialised); its code
 # keeps all of them unless updates_per_step == 2, so at UTD 1 all apply.

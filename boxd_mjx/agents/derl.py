@@ -6,7 +6,7 @@ acting schedule of Eq. 9 chooses which actor acts, per step and per seed):
 
 - the *task* learner is the base algorithm unchanged, trained on the extrinsic reward r;
 - the *explore* learner is the base algorithm unchanged, trained on r + coef * bonus(s'), the
-  normalised RND bonus of the transition's next observation (`boxd_mjx.rnd`), computed and its
+  normalised RND bonus of the transition's next observation (`boxd_mjx.agents.rnd`), computed and its
   statistics and predictor updated inside `update`, from the minibatch.
 
 Both have the base's plain critics and rules; nothing of the base is re-implemented, and acting is
@@ -21,8 +21,8 @@ from typing import Any, Callable
 import jax
 from flax import struct
 
-from boxd_mjx import boxd, rnd
-from boxd_mjx.types import Batch, Learner, Metrics
+from boxd_mjx.agents import boxd, rnd
+from boxd_mjx.agents.types import Batch, Learner, Metrics
 
 COEFS = (0.1, 1.0, 5.0)  # the bonus weights the paper tried (App. C)
 

@@ -36,9 +36,9 @@ from typing import Any
 import jax
 import numpy as np
 
-from boxd_mjx import bandit, boxd, bro, derl, networks as nets, oac, redq, rnd, sac, td3
-from boxd_mjx.names import ALL_LEARNERS, COMPARISONS, LEARNERS
-from boxd_mjx.types import Learner
+from boxd_mjx.agents import bandit, boxd, bro, derl, networks as nets, oac, redq, rnd, sac, td3
+from boxd_mjx.agents.names import ALL_LEARNERS, COMPARISONS, LEARNERS
+from boxd_mjx.agents.types import Learner
 
 _BASES = {"td3": td3, "sac": sac, "redq": redq}
 

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from boxd_mjx.types import Batch
+from boxd_mjx.agents.types import Batch
 
 # obs, action, reward, next_obs, terminated, truncated are all float32.
 _BYTES_PER_FLOAT = 4

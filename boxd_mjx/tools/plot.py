@@ -1,6 +1,6 @@
 """Paper-style figures from training run directories.
 
-    python -m boxd_mjx.plot RUNS_DIR_OR_RUN_DIRS... [--out DIR] [--reference FILE.json|FILE.md]
+    python -m boxd_mjx.tools.plot RUNS_DIR_OR_RUN_DIRS... [--out DIR] [--reference FILE.json|FILE.md]
 
 Every directory holding eval.csv + config.json under the given paths is a run. Runs are grouped by
 the config's (task, algo); several directories of one pair have their seeds merged (a seed that
@@ -16,7 +16,7 @@ evaluated. Written into --out (default: the first path):
                        its tasks share, with a 95 % stratified-bootstrap confidence interval
     plot_summary.json  the numbers drawn
 
-IQM and IQM-std are `boxd_mjx.evaluation.iqm` / `iqm_std`. The interval is rliable's
+IQM and IQM-std are `boxd_mjx.training.scoring.iqm` / `iqm_std`. The interval is rliable's
 (`get_interval_estimates`, percentile stratified bootstrap): each task is a stratum whose seeds are
 resampled with replacement independently of the other tasks, the IQM is recomputed over the pooled
 resample, and the 2.5 / 97.5 percentiles over `reps` resamples bound it; the point is the IQM of
@@ -48,7 +48,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.ticker import FuncFormatter
 
-from boxd_mjx.evaluation import IQM_CUT, iqm, iqm_std
+from boxd_mjx.training.scoring import IQM_CUT, iqm, iqm_std
 
 try:  # rliable's own stratified bootstrap, when installed
     from rliable import library as rly
@@ -364,7 +364,7 @@ def plot(paths: Sequence[str], out: str | None = None, reference: str | None = N
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m boxd_mjx.plot",
+    parser = argparse.ArgumentParser(prog="python -m boxd_mjx.tools.plot",
                                      description=__doc__.split("\n")[0])
     parser.add_argument("paths", nargs="+", help="run directories, or directories holding them")
     parser.add_argument("--out", help="where the figures go (default: the first path)")

@@ -1,14 +1,14 @@
 """Renders one reference episode of an exported policy to a video (MP4, or GIF as a fallback).
 
-    python -m boxd_mjx.render RUN_DIR_OR_POLICY --seed S [--out video.mp4] [--episode-seed R]
+    python -m boxd_mjx.tools.render RUN_DIR_OR_POLICY --seed S [--out video.mp4] [--episode-seed R]
         [--steps 1000] [--width 480 --height 360] [--camera 0] [--fps 30] [--frame-every N] [--gif] [--explore]
 
-    from boxd_mjx.render import render_episode
+    from boxd_mjx.tools.render import render_episode
     info = render_episode("runs/cheetah-run_td3_.../", seed=0, out="cheetah.mp4")
     info["paths"], info["return"], info["frames"]
 
 Seed S's deterministic task actor (`--explore`: BOXD's explore actor) plays the env that
-`boxd_mjx.evaluate` plays (dm_control's, or for a PointMaze gymnasium-robotics', for the same
+`boxd_mjx.tools.rescore` plays (dm_control's, or for a PointMaze gymnasium-robotics', for the same
 number of steps); by default its episode 0 (`--episode-seed` = S * 1000), so the printed return is
 that episode's return there. Frames come from the suite's own renderer (dm_control's
 `physics.render`, gymnasium-robotics' `render_mode="rgb_array"`): one of the initial state, then
@@ -34,7 +34,7 @@ from typing import Optional
 
 import numpy as np
 
-from boxd_mjx import policy as policy_lib
+from boxd_mjx.training import policy as policy_lib
 
 BACKENDS = {  # MUJOCO_GL value -> (shared libraries it loads, what to install when they are missing)
     "egl": (("libEGL.so.1", "libEGL.so"), "apt-get install libegl1 (plus the NVIDIA driver, or Mesa's libegl-mesa0 on a CPU)"),
@@ -65,7 +65,7 @@ def choose_backend(dm_control: bool = True) -> str:
     if loaded is not None:  # dm_control already chose; it cannot be changed in this process
         if loaded.BACKEND in AUTO:
             raise RenderError(f"dm_control was imported in this process with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
-                              "(no rendering); render in a fresh process, e.g. python -m boxd_mjx.render")
+                              "(no rendering); render in a fresh process, e.g. python -m boxd_mjx.tools.render")
         return loaded.BACKEND
     wanted = os.environ.get("MUJOCO_GL")
     if wanted not in AUTO:
@@ -109,8 +109,8 @@ def render_episode(path: str, seed: int, out: Optional[str] = None, episode_seed
                    fps: int = 30, frame_every: Optional[int] = None, explore: bool = False, gif: bool = False) -> dict:
     """Plays and renders one episode (see the module docstring); `out` defaults to
     RUN_DIR/render_seed{seed}.mp4. Returns the paths written, the return, the frame count and more."""
-    from boxd_mjx import config as config_lib
-    from boxd_mjx import evaluate
+    from boxd_mjx.training import config as config_lib
+    from boxd_mjx.tools import rescore
 
     policy = policy_lib.load(path)
     if seed not in policy.seeds:
@@ -121,17 +121,17 @@ def render_episode(path: str, seed: int, out: Optional[str] = None, episode_seed
         raise RenderError("steps must be >= 0, fps, frame_every, width and height >= 1")
     run_dir = os.path.dirname(os.path.abspath(policy_lib.policy_dir(path)))
     try:  # the suite evaluate plays, for as many steps
-        reference = evaluate.reference_of(policy.task)
+        reference = rescore.reference_of(policy.task)
         reference.check_installed()
-        horizon = evaluate.reference_horizon(policy.task, run_dir)
-    except (evaluate.EvaluateError, config_lib.ConfigError) as error:
+        horizon = rescore.reference_horizon(policy.task, run_dir)
+    except (rescore.EvaluateError, config_lib.ConfigError) as error:
         raise RenderError(str(error)) from error
     out = out or os.path.join(run_dir, f"render_seed{seed}.mp4")
     if camera is not None:
         camera = int(camera) if str(camera).lstrip("-").isdigit() else camera
-    backend = choose_backend(dm_control=reference is evaluate.DM_CONTROL)  # before dm_control is imported
+    backend = choose_backend(dm_control=reference is rescore.DM_CONTROL)  # before dm_control is imported
     import mujoco
-    episode_seed = evaluate.episode_seed(seed, 0) if episode_seed is None else episode_seed
+    episode_seed = rescore.episode_seed(seed, 0) if episode_seed is None else episode_seed
     try:  # the backend opens at import (EGL: its display) and the context at the first frame
         env = reference.episode(policy.task, episode_seed, horizon, frame=(height, width, camera))
         model, camera = env.model, env.camera
@@ -167,7 +167,7 @@ def render_episode(path: str, seed: int, out: Optional[str] = None, episode_seed
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m boxd_mjx.render", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m boxd_mjx.tools.render", description=__doc__.split("\n\n")[0])
     parser.add_argument("path", help="a run directory or its policy/ directory")
     parser.add_argument("--seed", type=int, required=True, help="the policy seed to play")
     parser.add_argument("--out", default=None, help="video path, .mp4 or .gif (default RUN_DIR/render_seed{S}.mp4)")

@@ -4,9 +4,9 @@ The trainer evaluates on our MJX/MuJoCo port of the task; this plays the exporte
 suite the port reproduces, so a score can be quoted as a DeepMind Control Suite score (the DMC
 tasks) or a gymnasium-robotics score (the PointMazes):
 
-    python -m boxd_mjx.evaluate RUN_DIR_OR_POLICY [--episodes 20] [--seeds 0-2,5] [--out FILE.json] [--explore]
+    python -m boxd_mjx.tools.rescore RUN_DIR_OR_POLICY [--episodes 20] [--seeds 0-2,5] [--out FILE.json] [--explore]
 
-    from boxd_mjx.evaluate import evaluate
+    from boxd_mjx.tools.rescore import evaluate
     result = evaluate("runs/cheetah-run_td3_.../", episodes=20)   # also writes the JSON
     result["reference"], result["dm_control"]["iqm"], result["port"]["iqm"]
 
@@ -26,10 +26,10 @@ a continuing task: reaching the goal ends nothing and the goal stays), played fo
 horizon of the trainer's evaluation of our port: the run's config.json (eval_horizon, else
 its time limit), or gymnasium-robotics' own limit (800, 600) for a policy without its run. Its
 return is the sum of the rewards (the steps that end within the goal radius), and it succeeds if
-its last step ends there (`info["success"]`), as `boxd_mjx.evaluation` scores our port.
+its last step ends there (`info["success"]`), as `boxd_mjx.training.scoring` scores our port.
 
 A seed's score is its mean return (spread: the std, ddof=0, over episodes), aggregated over seeds
-with the IQM and IQM-std as in `boxd_mjx.evaluation`; the port's values are the rows of the run's
+with the IQM and IQM-std as in `boxd_mjx.training.scoring`; the port's values are the rows of the run's
 eval.csv at the policy's step (the run directory is the one holding policy/). The JSON names the
 suite in "reference" and holds its scores under "dm_control" for either suite (a maze's success
 rates beside them); it is `dm_control_eval.json` or `gymnasium_eval.json` in the run directory.
@@ -46,13 +46,13 @@ import time
 from importlib import metadata
 from typing import Callable, Iterable, NamedTuple, Optional, Union
 
-os.environ.setdefault("MUJOCO_GL", "disabled")  # nothing is rendered (boxd_mjx.render chooses its own)
+os.environ.setdefault("MUJOCO_GL", "disabled")  # nothing is rendered (boxd_mjx.tools.render chooses its own)
 
 import numpy as np
 
-from boxd_mjx import config as config_lib
-from boxd_mjx import evaluation, metrics
-from boxd_mjx import policy as policy_lib
+from boxd_mjx.training import config as config_lib
+from boxd_mjx.training import scoring, metrics
+from boxd_mjx.training import policy as policy_lib
 from envs.names import ALL_TASKS, EPISODE_LENGTHS, SPARSE_TASKS
 
 EPISODE_STRIDE = 1000  # the reference seed of episode e of seed s: s * EPISODE_STRIDE + e
@@ -254,8 +254,8 @@ def port_rows(run_dir: str, step: int) -> dict[int, dict]:
 
 def _aggregate(values: Iterable[float], prefix: str = "") -> dict:
     values = list(values)
-    return {f"{prefix}iqm": evaluation.iqm(values) if values else None,
-            f"{prefix}iqm_std": evaluation.iqm_std(values) if values else None}
+    return {f"{prefix}iqm": scoring.iqm(values) if values else None,
+            f"{prefix}iqm_std": scoring.iqm_std(values) if values else None}
 
 
 def _success(rates: dict[int, float]) -> dict:
@@ -367,7 +367,7 @@ def format_table(result: dict) -> str:
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m boxd_mjx.evaluate", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m boxd_mjx.tools.rescore", description=__doc__.split("\n\n")[0])
     parser.add_argument("path", help="a run directory or its policy/ directory")
     parser.add_argument("--episodes", type=int, default=20, help="reference episodes per seed (default 20)")
     parser.add_argument("--seeds", default=None, help="seeds to play, e.g. 0-2,5 (default: all the policy's)")

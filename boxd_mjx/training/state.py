@@ -11,8 +11,8 @@ from typing import Any
 import jax
 from flax import struct
 
-from boxd_mjx import buffer as buffer_lib
-from boxd_mjx.sharding import REPLICATED, SEEDS
+from boxd_mjx.training import buffer as buffer_lib
+from boxd_mjx.training.sharding import REPLICATED, SEEDS
 
 # Independent PRNG streams of one seed, all derived from PRNGKey(seed).
 INIT_STREAM, ENV_STREAM, RUN_STREAM, EVAL_STREAM = 0, 1, 2, 3

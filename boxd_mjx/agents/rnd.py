@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from boxd_mjx import networks as nets
+from boxd_mjx.agents import networks as nets
 
 HIDDEN_SIZES = (256, 256)
 EMBEDDING_SIZE = 128

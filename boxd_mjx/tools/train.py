@@ -1,0 +1,253 @@
+#!/usr/bin/env python3
+"""Train an algorithm on a DeepMind Control task for many seeds at once, in one compiled program.
+
+    python train.py                                  # boxd-td3 on cheetah-run, seeds 0-9
+    python train.py --task hopper-hop --algo boxd-sac --steps 3000000 --preset paper   # the paper's run
+    python train.py --resume runs/cheetah-run_boxd-td3_20261214-101500              # continue a run
+    python train.py --seeds 0-39 --devices 4         # seeds split over 4 GPUs (default: all of them)
+    python train.py --config run.json --seeds 0-4    # settings from a file (JSON or YAML), flags override
+    python train.py --algo sac --print-config        # the settings a run would use, and exit
+    python train.py --help                           # every setting by section, with its valid values
+
+All the work is in `boxd_mjx.training.trainer.run`; this file only turns the command line into a
+`boxd_mjx.training.config.TrainConfig` (with tyro) and reports where the outputs went.
+Exit codes: 0 done, 2 a bad setting or an unusable run directory, 3 non-finite (every seed frozen,
+or --nonfinite stop), 130 / 143 stopped by SIGINT / SIGTERM with a checkpoint.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+from typing import Any, Literal, Optional, Sequence, Union, get_args, get_origin
+
+PAPER_COMMAND = "python train.py --task TASK --algo ALGO --seeds 0-9 --steps 3000000 --preset paper"
+
+DESCRIPTION = (
+    "Train one algorithm on one task for many seeds at once, in one compiled program.\n\n"
+    f"The paper's protocol: {PAPER_COMMAND} (10,000 random steps, evaluation every 10,000 steps with 20 "
+    "episodes, IQM over seeds). A run writes OUT/NAME/: config.json, eval.csv, train.csv, summary.json, "
+    "curve.png, tb/, checkpoints/ and policy/."
+)
+
+# Metavars clearer than the type's own (--schedule's lists the schedules' names).
+METAVARS = {"seeds": "SEEDS", "hidden_sizes": "INT [INT ...]", "out": "DIR", "name": "NAME", "resume": "RUN_DIR"}
+
+
+def _field_help(cls: type) -> dict[str, str]:
+    """Each field's help: the string under it in the class body (what tyro itself reads)."""
+    import ast
+    import inspect
+    import textwrap
+
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    return {node.target.id: " ".join(after.value.value.split()) for node, after in zip(body, body[1:])
+            if isinstance(node, ast.AnnAssign) and isinstance(after, ast.Expr)
+            and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)}
+
+
+def _metavar(hint: Any) -> str:
+    """The metavar of an Optional field's value type. None, its default, is left out of it (the
+    parser still accepts it)."""
+    if get_origin(hint) is Literal:
+        return "{" + ",".join(str(v) for v in get_args(hint)) + "}"
+    return {bool: "{True,False}", int: "INT", float: "FLOAT", str: "STR"}.get(hint, "VALUE")
+
+
+def _command(default):
+    """The command line's dataclass for `default` (a TrainConfig): one nested section per
+    `config.GROUPS` entry, whose flags keep their flat names (--task, not --run.task), and the
+    --config and --print-config flags. Each flag's default is `default`'s value."""
+    import typing
+
+    import tyro
+
+    from boxd_mjx.training.config import GROUPS, TrainConfig
+    from boxd_mjx.agents.names import SCHEDULES
+
+    metavars = {**METAVARS, "schedule": "{" + ",".join(SCHEDULES) + "}"}
+    hints = typing.get_type_hints(TrainConfig)
+    helps = _field_help(TrainConfig)
+    grouped = [name for _, names in GROUPS.values() for name in names]
+    if sorted(grouped) != sorted(hints):  # a new field must be given a section of --help
+        raise RuntimeError(f"config.GROUPS must hold every TrainConfig field once: {sorted(set(hints) ^ set(grouped))}")
+    sections = []
+    for title, (about, names) in GROUPS.items():
+        fields = []
+        for name in names:
+            text, _, meaning = helps[name].partition(" (default: ")
+            value, hint = getattr(default, name), hints[name]
+            options = {"help": text}
+            if value is None and meaning:  # say what None means, once
+                options["help_behavior_hint"] = f"(default: {meaning}"
+            if name in metavars:
+                options["metavar"] = metavars[name]
+            elif get_origin(hint) is Union and type(None) in get_args(hint):
+                options["metavar"] = _metavar(next(a for a in get_args(hint) if a is not type(None)))
+            fields.append((name, typing.Annotated[hint, tyro.conf.arg(**options)], dataclasses.field(default=value)))
+        section = dataclasses.make_dataclass(title.title().replace(" ", ""), fields, frozen=True)
+        sections.append((title.replace(" ", "_"), typing.Annotated[section, tyro.conf.OmitArgPrefixes,
+                                                                  tyro.conf.arg(name=title, help=about)],
+                         dataclasses.field(default=section())))
+    extra = [
+        ("config", typing.Annotated[Optional[str], tyro.conf.arg(
+            metavar="FILE", help_behavior_hint="",
+            help="Take settings from this JSON or YAML file (any run's config.json is one); flags beside it "
+                 "override it.")], dataclasses.field(default=None)),
+        ("print_config", typing.Annotated[bool, tyro.conf.FlagCreatePairsOff, tyro.conf.arg(
+            help_behavior_hint="",
+            help="Print the settings this command resolves to, every default filled in, and exit.")],
+         dataclasses.field(default=False)),
+    ]
+    return dataclasses.make_dataclass("TrainCommand", extra + sections, frozen=True)
+
+
+def _flag_value(argv: Sequence[str], flag: str) -> Optional[str]:
+    """The value of `flag` in argv, if any (read before tyro, to take a config's values as defaults)."""
+    for i, arg in enumerate(argv):
+        if arg == flag and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith(flag + "="):
+            return arg.split("=", 1)[1]
+    return None
+
+
+def load_config_file(path: str):
+    """A TrainConfig from a JSON or YAML file of TrainConfig fields (any run's config.json is one).
+    Fields it leaves out keep their defaults; `resume` is dropped (a config file starts a new run)."""
+    from boxd_mjx.training.config import ConfigError, TrainConfig
+
+    try:
+        with open(path) as f:
+            text = f.read()
+    except OSError as error:
+        raise ConfigError(f"--config {path!r}: cannot read it ({error.strerror})") from None
+    try:
+        if path.endswith((".yaml", ".yml")):
+            import yaml
+
+            data = yaml.safe_load(text)
+        else:
+            data = json.loads(text)
+    except Exception as error:  # the parsers' own error types differ
+        raise ConfigError(f"--config {path!r}: not valid {'YAML' if path.endswith(('.yaml', '.yml')) else 'JSON'} "
+                          f"({error})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"--config {path!r}: must hold a mapping of settings, e.g. {{\"task\": \"hopper-hop\"}}")
+    data.pop("resume", None)
+    return TrainConfig.from_dict(data)
+
+
+def parse_args(argv: Optional[Sequence[str]] = None):
+    """TrainConfig from the command line. With --resume RUN_DIR, the run's config.json supplies the
+    defaults (except --devices), so only flags that differ from it are reported as a mismatch."""
+    import tyro
+
+    from boxd_mjx.training.config import CHOICES, TrainConfig, check_choice
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    default = TrainConfig()
+    config_file = _flag_value(argv, "--config")
+    if config_file is not None:  # the file's values become the defaults; flags still override them
+        default = load_config_file(config_file)
+    resume = _flag_value(argv, "--resume")
+    if resume is not None:
+        config_path = os.path.join(resume, "config.json")
+        if os.path.exists(config_path):
+            with open(config_path) as f:
+                # The device count is the new machine's business: a run written on 4 GPUs resumes on all
+                # the GPUs present unless --devices says otherwise.
+                default = TrainConfig.from_dict(json.load(f)).replace(resume=resume, devices=None)
+    for field in CHOICES:  # a file's bad name is named here, unless a flag replaces it
+        if getattr(default, field) not in CHOICES[field]:
+            if _flag_value(argv, "--" + field.replace("_", "-")) is None:
+                check_choice(field, getattr(default, field))
+            default = default.replace(**{field: getattr(TrainConfig(), field)})
+    command = tyro.cli(_command(default), args=argv, description=DESCRIPTION)
+    values = {}
+    for field in dataclasses.fields(command):  # the sections' values, flat again (--config is read above)
+        section = getattr(command, field.name)
+        if dataclasses.is_dataclass(section):
+            values.update({f.name: getattr(section, f.name) for f in dataclasses.fields(section)})
+    return TrainConfig(**values)
+
+
+COMPILE_CACHE_DIR = os.path.expanduser("~/.cache/boxd-mjx/jax")
+
+
+def enable_compile_cache(directory: str = COMPILE_CACHE_DIR) -> None:
+    """JAX's persistent compilation cache in `directory` (programs that call back to host physics
+    are compiled every time: JAX does not cache them)."""
+    import jax
+
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):  # a cache the user chose wins
+        jax.config.update("jax_compilation_cache_dir", directory)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def every_seed_frozen(summary: dict) -> bool:
+    """True when every seed of a finished run went non-finite: nothing learned, so exit 3."""
+    failed = summary.get("failed_seeds") or {}
+    return bool(failed) and {str(s) for s in summary["seeds"]} <= set(failed)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    # Training renders nothing: without this, dm_control tries GLFW and warns that no display exists.
+    os.environ.setdefault("MUJOCO_GL", "disabled")
+    from boxd_mjx.training import config  # plain data: --help and a bad flag load nothing heavy
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    removed = config.removed_flag(argv)
+    if removed:
+        print(f"error: {removed}", file=sys.stderr)
+        return 2
+    try:
+        cfg = parse_args(argv)
+        if "--print-config" in argv:
+            from boxd_mjx.training import build
+
+            print(json.dumps(build.resolve(cfg).to_dict(), indent=2, sort_keys=True))
+            return 0
+    except config.ConfigError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    from boxd_mjx.training import checkpoint, rundir, trainer
+
+    if cfg.compile_cache:
+        enable_compile_cache()
+    try:
+        result = trainer.run(cfg)
+    except (config.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except MemoryError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except trainer.NonFiniteError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 3
+    except trainer.Interrupted as stopped:
+        print(f"\n{stopped}", file=sys.stderr)
+        return stopped.exit_code
+    except KeyboardInterrupt:
+        print("\ninterrupted at once: resume from the last checkpoint with --resume RUN_DIR (printed above)",
+              file=sys.stderr)
+        return 130
+    if every_seed_frozen(result.summary):
+        print(f"error: every seed went non-finite and was frozen ({result.summary['failed_seeds']}); the run's "
+              f"outputs are in {os.path.abspath(result.run_dir)}", file=sys.stderr)
+        return 3
+    final = result.summary["final"]
+    iqm = "n/a" if final["iqm"] is None else f"{final['iqm']:.1f} +- {final['iqm_std']:.1f}"
+    print(f"final eval IQM over {len(result.summary['seeds'])} seeds at step {final['step']:,}: {iqm}")
+    print(f"outputs: {os.path.abspath(result.run_dir)}")
+    for name in ("config.json", "eval.csv", "train.csv", "summary.json", "curve.png", "policy/", "checkpoints/",
+                 *(["tb/"] if cfg.tensorboard else [])):
+        print(f"  {name}")
+    print(f"resume with: python train.py --resume {result.run_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
