@@ -1,10 +1,10 @@
 """Run every (task, algorithm) pair of an experiment, each as its own training run.
 
-    python -m boxd_mjx.tools.experiment --tasks cheetah-run hopper-hop --algos td3 boxd-td3 \
+    boxd-experiment --tasks cheetah-run hopper-hop --algos td3 boxd-td3 \
         --seeds 0-9 --steps 1000000 --out runs/first --concurrent 2 -- --schedule-steps 3000000
 
-Each pair trains all its seeds in one program, in `OUT/<task>_<algo>/`, as `train.py` would (flags
-after `--` go to every run). The experiment can be stopped and started again with the same command:
+Each pair trains all its seeds in one program, in `OUT/<task>_<algo>/`, as `boxd-train` would (flags
+after `--` go to every run; each run is a process of its own, importing this very package). The experiment can be stopped and started again with the same command:
 a finished pair is skipped, an unfinished one resumes from its latest checkpoint, and one that never
 reached a checkpoint starts over (its old directory is kept aside as `<name>.restarted-<time>`).
 `--concurrent N` runs N pairs at once as separate processes, which share the machine (on a GPU each
@@ -23,8 +23,8 @@ import sys
 import time
 from typing import Optional, Sequence
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MANIFEST = "manifest.json"
+TRAIN = [sys.executable, "-m", "boxd_mjx.tools.train"]  # the training command of every pair
 
 
 def pair_name(task: str, algo: str) -> str:
@@ -49,20 +49,20 @@ def pair_state(run_dir: str) -> str:
 def pair_command(task: str, algo: str, args: argparse.Namespace, extra: Sequence[str], resume: bool) -> list[str]:
     run_dir = os.path.join(args.out, pair_name(task, algo))
     if resume:
-        return [sys.executable, os.path.join(ROOT, "train.py"), "--resume", run_dir, "--no-progress"]
-    return [sys.executable, os.path.join(ROOT, "train.py"), "--task", task, "--algo", algo, "--seeds", args.seeds,
+        return [*TRAIN, "--resume", run_dir, "--no-progress"]
+    return [*TRAIN, "--task", task, "--algo", algo, "--seeds", args.seeds,
             "--steps", str(args.steps), "--out", args.out, "--name", pair_name(task, algo), "--no-progress", *extra]
 
 
 def check_pairs(args: argparse.Namespace, extra: Sequence[str]) -> None:
-    """Every pair's config is parsed and validated before any run starts (train.py's own checks)."""
+    """Every pair's config is parsed and validated before any run starts (the training command's own checks)."""
     from boxd_mjx.tools import train
     from boxd_mjx.training import build
     from boxd_mjx.training import config as config_lib
 
     for task in args.tasks:
         for algo in args.algos:
-            command = pair_command(task, algo, args, extra, resume=False)[2:]
+            command = pair_command(task, algo, args, extra, resume=False)[len(TRAIN):]
             try:
                 config_lib.check_choice("task", task)
                 config_lib.check_choice("algo", algo)
@@ -78,6 +78,9 @@ def check_pairs(args: argparse.Namespace, extra: Sequence[str]) -> None:
 
 def _environment(concurrent: int) -> dict[str, str]:
     env = dict(os.environ)
+    # The runs import the package this process imported (a checkout's, or the installed one).
+    package_root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
     if concurrent > 1:  # each process would otherwise take 75 % of the GPU's memory
         env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / concurrent:.3f}")
     return env
@@ -144,7 +147,7 @@ def run_experiment(args: argparse.Namespace, extra: Sequence[str], log=print) ->
                 name, command = queue.pop(0)
                 log(f"{name}: {'resuming' if '--resume' in command else 'starting'}")
                 with open(os.path.join(args.out, f"{name}.log"), "a") as out:
-                    process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT,
+                    process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT,
                                                env=_environment(args.concurrent))
                 running[name] = (process, time.time())
                 manifest["pairs"][name] = {"command": command, "status": "running",
@@ -191,11 +194,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if "--" in argv:
         cut = argv.index("--")
         argv, extra = argv[:cut], argv[cut + 1:]
-    parser = argparse.ArgumentParser(prog="python -m boxd_mjx.tools.experiment", description=__doc__.split("\n\n")[0],
-                                     epilog="Flags after -- are passed to every train.py run.")
+    parser = argparse.ArgumentParser(prog="boxd-experiment", description=__doc__.split("\n\n")[0],
+                                     epilog="Flags after -- are passed to every boxd-train run.")
     parser.add_argument("--tasks", nargs="+", required=True, help="tasks, e.g. cheetah-run hopper-hop")
     parser.add_argument("--algos", nargs="+", required=True,
-                        help="algorithms, e.g. td3 boxd-td3 (any of train.py's --algo: python train.py --help)")
+                        help="algorithms, e.g. td3 boxd-td3 (any of boxd-train's --algo: boxd-train --help)")
     parser.add_argument("--seeds", default="0-9", help="seeds of every run (default 0-9)")
     parser.add_argument("--steps", type=int, default=1_000_000, help="environment steps per seed (default 1,000,000)")
     parser.add_argument("--out", required=True, help="the experiment's directory")

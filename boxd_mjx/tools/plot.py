@@ -1,6 +1,6 @@
 """Paper-style figures from training run directories.
 
-    python -m boxd_mjx.tools.plot RUNS_DIR_OR_RUN_DIRS... [--out DIR] [--reference FILE.json|FILE.md]
+    boxd-plot RUNS_DIR_OR_RUN_DIRS... [--out DIR] [--reference FILE.json|FILE.md]
 
 Every directory holding eval.csv + config.json under the given paths is a run. Runs are grouped by
 the config's (task, algo); several directories of one pair have their seeds merged (a seed that
@@ -364,7 +364,7 @@ def plot(paths: Sequence[str], out: str | None = None, reference: str | None = N
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m boxd_mjx.tools.plot",
+    parser = argparse.ArgumentParser(prog="boxd-plot",
                                      description=__doc__.split("\n")[0])
     parser.add_argument("paths", nargs="+", help="run directories, or directories holding them")
     parser.add_argument("--out", help="where the figures go (default: the first path)")

@@ -1,6 +1,6 @@
 """Renders one reference episode of an exported policy to a video (MP4, or GIF as a fallback).
 
-    python -m boxd_mjx.tools.render RUN_DIR_OR_POLICY --seed S [--out video.mp4] [--episode-seed R]
+    boxd-render RUN_DIR_OR_POLICY --seed S [--out video.mp4] [--episode-seed R]
         [--steps 1000] [--width 480 --height 360] [--camera 0] [--fps 30] [--frame-every N] [--gif] [--explore]
 
     from boxd_mjx.tools.render import render_episode
@@ -65,7 +65,7 @@ def choose_backend(dm_control: bool = True) -> str:
     if loaded is not None:  # dm_control already chose; it cannot be changed in this process
         if loaded.BACKEND in AUTO:
             raise RenderError(f"dm_control was imported in this process with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
-                              "(no rendering); render in a fresh process, e.g. python -m boxd_mjx.tools.render")
+                              "(no rendering); render in a fresh process, e.g. boxd-render")
         return loaded.BACKEND
     wanted = os.environ.get("MUJOCO_GL")
     if wanted not in AUTO:
@@ -167,7 +167,7 @@ def render_episode(path: str, seed: int, out: Optional[str] = None, episode_seed
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m boxd_mjx.tools.render", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="boxd-render", description=__doc__.split("\n\n")[0])
     parser.add_argument("path", help="a run directory or its policy/ directory")
     parser.add_argument("--seed", type=int, required=True, help="the policy seed to play")
     parser.add_argument("--out", default=None, help="video path, .mp4 or .gif (default RUN_DIR/render_seed{S}.mp4)")

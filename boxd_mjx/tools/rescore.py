@@ -4,7 +4,7 @@ The trainer evaluates on our MJX/MuJoCo port of the task; this plays the exporte
 suite the port reproduces, so a score can be quoted as a DeepMind Control Suite score (the DMC
 tasks) or a gymnasium-robotics score (the PointMazes):
 
-    python -m boxd_mjx.tools.rescore RUN_DIR_OR_POLICY [--episodes 20] [--seeds 0-2,5] [--out FILE.json] [--explore]
+    boxd-rescore RUN_DIR_OR_POLICY [--episodes 20] [--seeds 0-2,5] [--out FILE.json] [--explore]
 
     from boxd_mjx.tools.rescore import evaluate
     result = evaluate("runs/cheetah-run_td3_.../", episodes=20)   # also writes the JSON
@@ -367,7 +367,7 @@ def format_table(result: dict) -> str:
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m boxd_mjx.tools.rescore", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="boxd-rescore", description=__doc__.split("\n\n")[0])
     parser.add_argument("path", help="a run directory or its policy/ directory")
     parser.add_argument("--episodes", type=int, default=20, help="reference episodes per seed (default 20)")
     parser.add_argument("--seeds", default=None, help="seeds to play, e.g. 0-2,5 (default: all the policy's)")

@@ -1,15 +1,15 @@
-#!/usr/bin/env python3
-"""Train an algorithm on a DeepMind Control task for many seeds at once, in one compiled program.
+"""The training command line, `boxd-train` (in a checkout also `python train.py`): one algorithm on one
+task for many seeds at once, in one compiled program.
 
-    python train.py                                  # boxd-td3 on cheetah-run, seeds 0-9
-    python train.py --task hopper-hop --algo boxd-sac --steps 3000000 --preset paper   # the paper's run
-    python train.py --resume runs/cheetah-run_boxd-td3_20261214-101500              # continue a run
-    python train.py --seeds 0-39 --devices 4         # seeds split over 4 GPUs (default: all of them)
-    python train.py --config run.json --seeds 0-4    # settings from a file (JSON or YAML), flags override
-    python train.py --algo sac --print-config        # the settings a run would use, and exit
-    python train.py --help                           # every setting by section, with its valid values
+    boxd-train                                      # boxd-td3 on cheetah-run, seeds 0-9
+    boxd-train --task hopper-hop --algo boxd-sac --steps 3000000 --preset paper   # the paper's run
+    boxd-train --resume runs/cheetah-run_boxd-td3_20261214-101500              # continue a run
+    boxd-train --seeds 0-39 --devices 4         # seeds split over 4 GPUs (default: all of them)
+    boxd-train --config run.json --seeds 0-4    # settings from a file (JSON or YAML), flags override
+    boxd-train --algo sac --print-config        # the settings a run would use, and exit
+    boxd-train --help                           # every setting by section, with its valid values
 
-All the work is in `boxd_mjx.training.trainer.run`; this file only turns the command line into a
+All the work is in `boxd_mjx.training.trainer.run`; this module only turns the command line into a
 `boxd_mjx.training.config.TrainConfig` (with tyro) and reports where the outputs went.
 Exit codes: 0 done, 2 a bad setting or an unusable run directory, 3 non-finite (every seed frozen,
 or --nonfinite stop), 130 / 143 stopped by SIGINT / SIGTERM with a checkpoint.
@@ -22,7 +22,7 @@ import os
 import sys
 from typing import Any, Literal, Optional, Sequence, Union, get_args, get_origin
 
-PAPER_COMMAND = "python train.py --task TASK --algo ALGO --seeds 0-9 --steps 3000000 --preset paper"
+PAPER_COMMAND = "boxd-train --task TASK --algo ALGO --seeds 0-9 --steps 3000000 --preset paper"
 
 DESCRIPTION = (
     "Train one algorithm on one task for many seeds at once, in one compiled program.\n\n"
@@ -245,7 +245,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for name in ("config.json", "eval.csv", "train.csv", "summary.json", "curve.png", "policy/", "checkpoints/",
                  *(["tb/"] if cfg.tensorboard else [])):
         print(f"  {name}")
-    print(f"resume with: python train.py --resume {result.run_dir}")
+    print(f"resume with: boxd-train --resume {result.run_dir}")
     return 0
 
 

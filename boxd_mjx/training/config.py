@@ -1,4 +1,4 @@
-"""`TrainConfig`: every setting of a training run, with one line of help each (train.py's --help).
+"""`TrainConfig`: every setting of a training run, with one line of help each (boxd-train's --help).
 
 The config is plain data: it imports nothing from this project but the name lists (`envs.names`,
 `boxd_mjx.agents.names`, which import nothing), starts no JAX backend, and checks nothing but its own

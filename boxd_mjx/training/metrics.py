@@ -1,7 +1,7 @@
 """The run directory's logs: eval.csv, train.csv, summary.json and the learning-curve PNG.
 
     RUN_DIR/
-      config.json     the full TrainConfig (python train.py --resume RUN_DIR reruns from it)
+      config.json     the full TrainConfig (boxd-train --resume RUN_DIR reruns from it)
       eval.csv        step, seed, return            (one row per seed per evaluation; on goal tasks,
                       the PointMazes, also success: the seed's share of successful episodes)
       train.csv       step, seed, the learner's metrics (losses, Q means, ...; means over the chunk's

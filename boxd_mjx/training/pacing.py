@@ -18,7 +18,7 @@ class Interrupted(Exception):
 
     def __init__(self, signum: int, step: int, run_dir: str):
         super().__init__(f"interrupted by {signal.Signals(signum).name} at step {step:,}: a checkpoint of that step "
-                         f"is in {run_dir}; continue with: python train.py --resume {run_dir}")
+                         f"is in {run_dir}; continue with: boxd-train --resume {run_dir}")
         self.signum, self.step, self.run_dir = signum, step, run_dir
 
     @property
