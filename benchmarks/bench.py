@@ -323,7 +323,7 @@ def algo_names(names: Sequence[str]) -> list[str]:
 def fuse_values(algo: str, fuses: Sequence[str]) -> list[str]:
     """The --fuse values that make distinct rows for `algo`: one ("auto", i.e. off) for an algorithm
     without a fused form."""
-    return list(dict.fromkeys(fuses)) if "fuse" in registry.default_settings(algo) else ["auto"]
+    return list(dict.fromkeys(fuses)) if "boxd_fuse" in registry.default_settings(algo) else ["auto"]
 
 
 def on_off(flag) -> str:
@@ -404,7 +404,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                                                                args.precision):
         for fuse in fuse_values(algo, args.fuse):
             try:
-                build.resolve(bench_config(task, algo, backend, s, args.solver, precision, args.buffer_size,
+                build.settle(bench_config(task, algo, backend, s, args.solver, precision, args.buffer_size,
                                            args.episode_length, fuse=fuse, batch_size=args.batch_size))
             except ConfigError as e:
                 p.error(f"{task} {algo}: {e}")

@@ -61,7 +61,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--buffer-size", type=int, default=1_000_000)
     args = parser.parse_args(argv)
-    config = build.resolve(TrainConfig(task=args.task, algo=args.algo, seeds=args.seeds, devices=args.devices,
+    config = build.settle(TrainConfig(task=args.task, algo=args.algo, seeds=args.seeds, devices=args.devices,
                                   steps=10**7, warmup=0, buffer_size=args.buffer_size, progress=False))
     print(json.dumps(compare_with_unsharded(config, args.iters, args.reps), indent=1))
 

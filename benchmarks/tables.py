@@ -90,11 +90,13 @@ def _critics(settings: dict) -> str:
         sizes = f"BroNet {settings['critic_width']} x {settings['critic_blocks']} blocks"
     else:
         sizes = "-".join(str(h) for h in (settings.get("critic_hidden_sizes") or settings["hidden_sizes"]))
-    text = f"{settings['num_critics']} x {sizes}"
+    # The registry's names (results recorded before they were the flags' read as they were written).
+    text = f"{settings.get('redq_critics', settings.get('num_critics'))} x {sizes}"
     if "num_quantiles" in settings:
         text += f", {settings['num_quantiles']} quantiles"
-    if "n" in settings:
-        text += f"; explore {settings['n']}"
+    explore = settings.get("boxd_n", settings.get("n"))
+    if explore is not None:
+        text += f"; explore {explore}"
     return text
 
 

@@ -85,7 +85,7 @@ def run_case(task: str, algo: str, seeds: int, fuse: bool, option_set: str, reps
     obs_size, action_size = SIZES[task]
     settings = {"hidden_sizes": (hidden, hidden)}
     if fuse:
-        settings["fuse"] = True
+        settings["boxd_fuse"] = True
     learner = registry.make_learner(algo, **settings)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     level = {} if opt_level is None else {"xla_backend_optimization_level": opt_level}

@@ -25,7 +25,7 @@ _EXPORTS = {
     "TrainConfig": "boxd_mjx.training.config",
     "ConfigError": "boxd_mjx.training.config",
     "parse_seeds": "boxd_mjx.training.config",
-    "resolve": "boxd_mjx.training.build",
+    "settle": "boxd_mjx.training.build",
     "Parts": "boxd_mjx.training.build",
     "make_train": "boxd_mjx.training.program",
     "TrainProgram": "boxd_mjx.training.program",

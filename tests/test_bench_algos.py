@@ -53,9 +53,9 @@ def test_each_algorithm_keeps_its_own_batch_unless_told_and_bad_input_stops_befo
     for algo, own in (("td3", 256), ("bro", 128), ("bro-boxd", 128), ("top", 256)):
         config = lambda batch: bench.bench_config("cartpole-balance", algo, "mujoco", 2, "fast", "highest", 300, 50,
                                                   batch_size=batch)
-        assert build.resolve(config(None)).batch_size == own
-        assert build.resolve(config(64)).batch_size == 64
-    bro = bench.resolved_settings(build.resolve(bench.bench_config("cartpole-balance", "bro", "mujoco", 2, "fast",
+        assert build.settle(config(None)).batch_size == own
+        assert build.settle(config(64)).batch_size == 64
+    bro = bench.resolved_settings(build.settle(bench.bench_config("cartpole-balance", "bro", "mujoco", 2, "fast",
                                                                    "highest", 300, 50)))
     assert bro["critic_width"] == 512 and bro["num_quantiles"] == 100 and "hidden_sizes" not in bro
 

@@ -236,7 +236,7 @@ def test_fused_update_and_act_equal_unfused(name, settings):
     explore_rows = jnp.arange(BATCH) % 2 == 0
 
     def run(fuse, dropout):
-        learner, state = init_state(name, dropout=dropout, fuse=fuse, **settings)
+        learner, state = init_state(name, dropout=dropout, boxd_fuse=fuse, **settings)
         for step in range(3):  # TD3: off- and on-steps of the policy delay
             state, metrics = jit(learner.update)(state, batch, jax.random.PRNGKey(10 + step))
         action = jit(learner.act)(state, batch.obs, jax.random.PRNGKey(9), False, explore_rows)
@@ -263,10 +263,10 @@ def test_fused_update_and_act_equal_unfused(name, settings):
 
 def test_fuse_needs_equal_shapes_and_a_bool():
     with pytest.raises(ValueError, match=r"boxd-redq: fuse=True .* n=2 .* num_critics=10"):
-        make_learner("boxd-redq", fuse=True)
-    make_learner("boxd-redq", fuse=True, n=10)  # equal shapes: allowed
-    with pytest.raises(ValueError, match="fuse='yes'.*True or False"):
-        make_learner("boxd-td3", fuse="yes")
+        make_learner("boxd-redq", boxd_fuse=True)
+    make_learner("boxd-redq", boxd_fuse=True, boxd_n=10)  # equal shapes: allowed
+    with pytest.raises(ValueError, match="boxd_fuse='yes'.*True or False"):
+        make_learner("boxd-td3", boxd_fuse="yes")
 
 
 def test_dropout_zero_gives_identical_samples_and_positive_rate_does_not():

@@ -217,7 +217,7 @@ def test_scheduled_reset_restores_the_initial_state_with_no_stale_optimiser_mome
     for step in (0, bro.RESET_STEPS[0] - 3, bro.RESET_STEPS[0] - 1, 3_000_000):
         assert leaves_equal(observe(trained, outcome(step)), trained)
     # Without resets (and no bandit): no hook at all.
-    assert make_learner("bro", resets=False, **SMALL).observe is None
+    assert make_learner("bro", bro_resets=False, **SMALL).observe is None
     assert make_learner("sac").observe is None and make_learner("boxd-td3").observe is None
 
 
@@ -266,10 +266,10 @@ def test_default_networks_are_brobet_sized_and_the_settings_are_bros():
     ("bro", {"num_quantiles": 2.5}, ["num_quantiles=2.5", "integer"]),
     ("bro", {"kl_target": 0.0}, ["kl_target=0.0", "> 0"]),
     ("bro", {"init_optimism": 2000.0}, ["init_optimism=2000.0", "(e^-10, e^7.5)"]),
-    ("bro", {"resets": "yes"}, ["resets='yes'", "True or False"]),
+    ("bro", {"bro_resets": "yes"}, ["bro_resets='yes'", "True or False"]),
     ("bro", {"hidden_sizes": (64, 64)}, ["unknown setting 'hidden_sizes'", "critic_width"]),
-    ("bro-boxd", {"fuse": True}, ["unknown setting 'fuse'"]),
-    ("bro-boxd", {"k": 0}, ["k=0", "integer >= 1"]),
+    ("bro-boxd", {"boxd_fuse": True}, ["unknown setting 'boxd_fuse'"]),
+    ("bro-boxd", {"boxd_k": 0}, ["boxd_k=0", "integer >= 1"]),
 ])
 def test_bad_settings_raise_a_clear_error(name, settings, words):
     with pytest.raises(ValueError) as error:
@@ -282,7 +282,7 @@ def test_bad_settings_raise_a_clear_error(name, settings, words):
 
 
 def test_bro_boxd_is_boxds_combinator_over_bro_through_the_target_hook():
-    learner, state = init_state("bro-boxd", dropout=0.2, gamma=0.9, init_temperature=1e-8, n=3, **SMALL)
+    learner, state = init_state("bro-boxd", dropout=0.2, gamma=0.9, init_temperature=1e-8, boxd_n=3, **SMALL)
     init, update, act = boxd._dual_functions(bro, False)  # as make_boxd calls it
     assert (learner.init, learner.update, learner.act) == (init, update, act) and learner.dual
     config = learner.config

@@ -125,8 +125,8 @@ def test_jit_vmap_over_seeds_and_rnd_coef():
 def test_bad_settings_name_the_valid_range():
     with pytest.raises(ValueError, match=r"derl-sac: setting rnd_coef=-1.0 .*>= 0"):
         make_learner("derl-sac", rnd_coef=-1.0)
-    with pytest.raises(ValueError, match="derl-td3: unknown setting 'n'"):
-        make_learner("derl-td3", n=2)
+    with pytest.raises(ValueError, match="derl-td3: unknown setting 'boxd_n'"):
+        make_learner("derl-td3", boxd_n=2)
     config = make_learner("derl-td3").config
     assert float(config.rnd.hparams.coef) == 1.0 and not config.task.droq and config.explore == config.task
 

@@ -39,7 +39,7 @@ def constant_policy(params):
 
 
 def controlled_state(beta_ub, delta):
-    _, state = init_state("oac", hidden_sizes=HIDDEN, beta_ub=beta_ub, delta=delta)
+    _, state = init_state("oac", hidden_sizes=HIDDEN, oac_beta_ub=beta_ub, oac_delta=delta)
     s = state.sac
     s = s.replace(critic=s.critic.replace(params=linear_critics(s.critic.params)),
                   actor=s.actor.replace(params=constant_policy(s.actor.params)))
@@ -112,7 +112,7 @@ def test_critic_loss_moves_only_critics_and_actor_loss_only_the_actor():
 
 def test_jit_vmap_over_seeds_and_beta_ub():
     betas = [3.0, 4.66, 6.0]  # the paper's ablation and default
-    learner = make_learner("oac", hidden_sizes=HIDDEN, beta_ub=betas)
+    learner = make_learner("oac", hidden_sizes=HIDDEN, oac_beta_ub=betas)
     batch = make_batch(jax.random.PRNGKey(1))
 
     def run(seed, config):
@@ -133,10 +133,10 @@ def test_jit_vmap_over_seeds_and_beta_ub():
 
 
 def test_bad_settings_name_the_valid_range():
-    with pytest.raises(ValueError, match=r"oac: setting beta_ub=-1.0 .*>= 0"):
-        make_learner("oac", beta_ub=-1.0)
-    with pytest.raises(ValueError, match=r"oac: setting delta=0.0 .*> 0"):
-        make_learner("oac", delta=0.0)
+    with pytest.raises(ValueError, match=r"oac: setting oac_beta_ub=-1.0 .*>= 0"):
+        make_learner("oac", oac_beta_ub=-1.0)
+    with pytest.raises(ValueError, match=r"oac: setting oac_delta=0.0 .*> 0"):
+        make_learner("oac", oac_delta=0.0)
     with pytest.raises(ValueError, match=r"oac: setting num_critics=3 .*2"):
         make_learner("oac", num_critics=3)
     config = make_learner("oac").config

@@ -40,7 +40,7 @@ def test_boxd_configs_follow_the_spec():
     assert make_learner("boxd-sac", explore_actor_reduction="max").config.explore.actor_reduction is nets.actor_max
     mean = make_learner("boxd-td3", explore_target_reduction="mean").config
     assert mean.explore.target_reduction is boxd.target_mean_of_means and mean.task.target_reduction is nets.target_min
-    custom = make_learner("boxd-td3", n=10, k=4, dropout=0.01).config
+    custom = make_learner("boxd-td3", boxd_n=10, boxd_k=4, dropout=0.01).config
     assert (custom.explore.num_critics, custom.explore.target_samples) == (10, 4)
     assert custom.task.num_critics == 2
 
@@ -53,8 +53,8 @@ def test_settings_override_and_inherit():
     assert config.critic_hidden_sizes == (512, 512, 512) and config.actor_hidden_sizes == (256, 256)
     hash(config.replace(hparams=None))  # static part hashable: usable as a treedef
     defaults = default_settings("boxd-td3")
-    defaults["n"] = 99
-    assert DEFAULTS["boxd-td3"]["n"] == 2  # a copy
+    defaults["boxd_n"] = 99
+    assert DEFAULTS["boxd-td3"]["boxd_n"] == 2  # a copy
 
 
 def test_a_sweep_gives_every_leaf_the_same_leading_axis():
@@ -70,9 +70,9 @@ def test_a_sweep_gives_every_leaf_the_same_leading_axis():
     "name, settings, words",
     [
         ("ppo", {}, ["unknown learner 'ppo'", "td3", "boxd-redq"]),
-        ("boxd-td3", {"k": 0}, ["k=0", "integer >= 1"]),
-        ("boxd-sac", {"n": 0}, ["n=0", "integer >= 1"]),
-        ("boxd-sac", {"n": 2.5}, ["n=2.5", "integer"]),
+        ("boxd-td3", {"boxd_k": 0}, ["boxd_k=0", "integer >= 1"]),
+        ("boxd-sac", {"boxd_n": 0}, ["boxd_n=0", "integer >= 1"]),
+        ("boxd-sac", {"boxd_n": 2.5}, ["boxd_n=2.5", "integer"]),
         ("boxd-td3", {"dropout": 1.0}, ["dropout=1.0", "[0, 1)"]),
         ("boxd-td3", {"dropout": -0.1}, ["dropout=-0.1", "[0, 1)"]),
         ("td3", {"lr": -3e-4}, ["lr=-0.0003", ">= 0"]),
@@ -83,12 +83,13 @@ def test_a_sweep_gives_every_leaf_the_same_leading_axis():
         ("sac", {"init_temperature": 0.0}, ["init_temperature=0.0", "> 0"]),
         ("td3", {"exploration_noise": -1.0}, ["exploration_noise=-1.0", ">= 0"]),
         ("td3", {"policy_delay": 0}, ["policy_delay=0", "integer >= 1"]),
-        ("redq", {"target_subset": 11}, ["target_subset=11", "[1, 10]"]),
+        ("redq", {"redq_subset": 11}, ["redq_subset=11", "[1, 10]"]),
+        ("redq", {"num_critics": 4}, ["unknown setting 'num_critics'", "redq_critics"]),
         ("td3", {"hidden_sizes": (256, 0)}, ["hidden_sizes=(256, 0)", "positive integers"]),
         ("td3", {"hidden_sizes": ()}, ["hidden_sizes=()"]),
         ("td3", {"num_critics": 0}, ["num_critics=0", "integer >= 1"]),
         ("td3", {"temperature_lr": 1e-3}, ["unknown setting 'temperature_lr'", "valid settings"]),
-        ("sac", {"n": 2}, ["unknown setting 'n'"]),
+        ("sac", {"boxd_n": 2}, ["unknown setting 'boxd_n'"]),
         ("td3", {"learning_rate": 1e-3}, ["unknown setting 'learning_rate'"]),
         ("boxd-td3", {"explore_actor_reduction": "min"}, ["explore_actor_reduction='min'", "base", "max"]),
         ("boxd-td3", {"explore_target_reduction": "min"}, ["explore_target_reduction='min'", "max, mean"]),

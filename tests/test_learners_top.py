@@ -86,7 +86,7 @@ def test_top_is_bro_with_plain_mlps_and_the_bandit():
     assert learner.observe is bro.observe
     assert TRAINER_DEFAULTS["top"] == {"batch_size": 256}
     assert make_learner("bro").config.bandit_arms == ()  # BRO's pessimism is a fixed 0
-    assert make_learner("top", resets=False).observe is bro.observe  # the bandit still learns
+    assert make_learner("top", bro_resets=False).observe is bro.observe  # the bandit still learns
     shapes = jax.eval_shape(lambda key: learner.init(key, 17, 6, config), jax.random.PRNGKey(0))
     assert not any(k.startswith("LayerNorm") for k in shapes.critic.params["params"])
     with pytest.raises(ValueError, match=r"top: setting bandit_decay=1.5 .*\[0, 1\]"):

@@ -45,7 +45,7 @@ def test_quickstart_cells_parse_and_its_configs_are_valid(tmp_path, monkeypatch,
     assert namespace["QUICK"] == (quick == "1")
     assert namespace["ALGOS"] == ("boxd-td3", "td3")
     for algo in namespace["ALGOS"]:
-        build.resolve(namespace["base"].replace(algo=algo))  # every check, nothing compiled
+        build.settle(namespace["base"].replace(algo=algo))  # every check, nothing compiled
 
 
 @pytest.mark.slow

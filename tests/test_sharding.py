@@ -114,7 +114,7 @@ def test_several_devices_agree_with_one_and_checkpoints_move_between_them(tmp_pa
     assert_close(leaves(sharded_then_one.host_state()), reference, "written on 2, resumed on 1")
     assert_close(load(tmp_path / "one_then_sharded.npz"), reference, "written on 1, resumed on 2")
     program = fakes.shared_program(config)
-    identity = build.resolve(config).identity()  # the config the run wrote: "auto" resolved
+    identity = build.settle(config).identity()  # the config the run wrote: "auto" resolved
     restored, step, _ = checkpoint.Checkpointer(str(tmp_path / "sharded_part"), identity, create=False).restore(
         program.saved_abstract_state(), step=80)
     assert step == 80

@@ -23,11 +23,11 @@ def test_defaults_are_the_documented_run():
     assert cfg.seed_list == tuple(range(10))
     assert (cfg.warmup, cfg.buffer_size, cfg.batch_size, cfg.eval_every, cfg.eval_episodes) == (
         10_000, 1_000_000, None, 10_000, 20)
-    assert build.resolve(cfg).batch_size == 256  # the algorithm's default
+    assert build.settle(cfg).batch_size == 256  # the algorithm's default
     assert (cfg.lr, cfg.hidden_sizes, cfg.boxd_n, cfg.dropout) == (None, None, None, None)  # left to the learner
     assert (cfg.preset, cfg.schedule, cfg.matmul_precision) == ("default", "step", "highest")
     assert (cfg.backend, cfg.boxd_fuse, cfg.overlap) == ("auto", "auto", False)
-    resolved = build.resolve(cfg)
+    resolved = build.settle(cfg)
     assert (resolved.hidden_sizes, resolved.lr, resolved.gamma, resolved.tau) == ((256, 256), 3e-4, 0.99, 0.005)
     assert (resolved.boxd_n, resolved.boxd_k, resolved.dropout, resolved.policy_delay) == (2, 2, 0.001, 2)
     assert (resolved.exploration_noise, resolved.target_noise, resolved.target_noise_clip) == (0.1, 0.2, 0.5)
@@ -42,7 +42,7 @@ def test_flags_parse_into_the_config():
     ])
     assert cfg.seed_list == (0, 3, 7) and cfg.hidden_sizes == (32, 32) and cfg.eval_horizon == 50
     assert not cfg.progress and cfg.schedule == "fixed:0.1" and cfg.boxd_n == 3
-    assert build.resolve(cfg).init_temperature == 1.0  # SAC's own default
+    assert build.settle(cfg).init_temperature == 1.0  # SAC's own default
 
 
 def _help_text() -> str:
@@ -140,7 +140,7 @@ def test_print_config_shows_the_resolved_settings_and_runs_nothing(capsys, tmp_p
     monkeypatch.setattr(trainer, "run", lambda *a, **k: (_ for _ in ()).throw(AssertionError("ran")))
     assert train.main(["--algo", "bro", "--task", "cartpole-balance", "--out", str(tmp_path), "--print-config"]) == 0
     shown = json.loads(capsys.readouterr().out)
-    resolved = build.resolve(train.parse_args(["--algo", "bro", "--task", "cartpole-balance", "--out", str(tmp_path)]))
+    resolved = build.settle(train.parse_args(["--algo", "bro", "--task", "cartpole-balance", "--out", str(tmp_path)]))
     assert shown == json.loads(json.dumps(resolved.to_dict()))  # what config.json would record
     assert (shown["batch_size"], shown["bro_resets"], shown["lr"]) == (128, True, 3e-4)  # BRO's own defaults
     assert not os.listdir(tmp_path)
@@ -167,10 +167,10 @@ def test_an_old_runs_config_json_still_loads_with_config(tmp_path):
         if field not in ("gating", "resume"):
             assert getattr(cfg, field) == (tuple(value) if field == "hidden_sizes" else value), field
     assert train.parse_args(["--config", path, "--steps", "240"]).replace(steps=120) == cfg  # flags override
-    resolved = build.resolve(cfg)
+    resolved = build.settle(cfg)
     assert (resolved.task, resolved.algo, resolved.backend, resolved.batch_size) == ("point_mass-easy", "td3", "mujoco", 8)
-    run_dir = os.path.dirname(path)  # and as the defaults of --resume (parsing only: nothing is written)
-    assert train.parse_args(["--resume", run_dir]) == cfg.replace(resume=run_dir, devices=None)
+    run_dir = os.path.dirname(path)  # and as the run --resume continues (settling only: nothing is written)
+    assert train.settled_config(["--resume", run_dir]) == resolved.replace(resume=run_dir, devices=None)
 
 
 @pytest.mark.parametrize("flags, field, words", [
@@ -206,7 +206,7 @@ def test_an_old_runs_config_json_still_loads_with_config(tmp_path):
     (["--progress-every", "0"], "--progress-every", "at least 1"),
     (["--name", "a/b"], "--name", "plain directory name"),
     (["--gating", "cond"], "--gating", "always gated by a select"),  # removed: says what replaced it
-    (["--algo", "boxd-redq", "--boxd-fuse", "on"], "--algo", "fuse=True needs both BOXD learners to have the same shapes"),
+    (["--algo", "boxd-redq", "--boxd-fuse", "on"], "--boxd-fuse", "fuse=True needs both BOXD learners to have the same shapes"),
     (["--algo", "oac", "--oac-beta-ub", "-1"], "--oac-beta-ub", "a finite number >= 0 (the paper: 4.66"),
     (["--algo", "oac", "--oac-delta", "0"], "--oac-delta", "a finite number > 0"),
     (["--algo", "derl-sac", "--rnd-coef", "-0.5"], "--rnd-coef", "a finite number >= 0 (the paper tried 0.1, 1, 5)"),
@@ -242,12 +242,16 @@ def test_a_setting_with_fixed_choices_lists_them_and_refuses_others(flag, bad, m
     listed = re.search(r"Expected one of \((.*?)\)\.", err).group(1)  # an Optional one takes None too
     assert set(re.findall(r"'([^']*)'", listed)) == {str(v) for v in C.CHOICES[field]}, err
     assert not os.listdir(tmp_path)
-    with pytest.raises(C.ConfigError, match=f"{flag} '{bad}': not one of: {', '.join(choices)}$"):  # without the CLI
-        build.resolve(C.TrainConfig(**{field: bad}))
-    bad_file = tmp_path / "bad.json"  # and from a config file, before the parser sees it
+    # Without the CLI, the config is refused when it settles: BOXD's reductions by the learner registry
+    # (the default algorithm is boxd-td3), every other choice by the config's own check.
+    said = (f"{flag} '{bad}': boxd-td3: setting {field}='{bad}' is invalid; expected one of: {', '.join(choices)}"
+            if field.startswith("explore_") else f"{flag} '{bad}': not one of: {', '.join(choices)}")
+    with pytest.raises(C.ConfigError, match=re.escape(said) + "$"):
+        build.settle(C.TrainConfig(**{field: bad}))
+    bad_file = tmp_path / "bad.json"  # and from a config file, which the parser lets through to that check
     bad_file.write_text(json.dumps({field: bad}))
     assert train.main(["--config", str(bad_file), "--out", str(tmp_path / "out")]) == 2
-    assert f"error: {flag} '{bad}': not one of: {', '.join(choices)}" in capsys.readouterr().err
+    assert f"error: {said}" in capsys.readouterr().err
     assert train.parse_args(["--config", str(bad_file), flag, choices[-1]]) == C.TrainConfig.from_dict({field: choices[-1]})
 
 
@@ -257,19 +261,19 @@ def test_comparison_algorithms_resolve_with_their_trainer_defaults(algo, batch):
     from boxd_mjx.agents import registry
 
     assert algo in registry.ALL_LEARNERS
-    cfg = build.resolve(train.parse_args(["--algo", algo]))
+    cfg = build.settle(train.parse_args(["--algo", algo]))
     assert cfg.batch_size == batch  # what config.json records
-    assert build.resolve(train.parse_args(["--algo", algo, "--batch-size", "64"])).batch_size == 64
+    assert build.settle(train.parse_args(["--algo", algo, "--batch-size", "64"])).batch_size == 64
     assert build.make_learner(cfg).dual == (algo.startswith("derl-") or algo == "bro-boxd")
     if algo == "oac":
-        assert cfg.oac_beta_ub == 4.66 and build.resolve(train.parse_args(["--algo", "oac", "--oac-beta-ub", "3"])
+        assert cfg.oac_beta_ub == 4.66 and build.settle(train.parse_args(["--algo", "oac", "--oac-beta-ub", "3"])
                                                          ).oac_beta_ub == 3.0
     if algo.startswith("derl-"):
-        learner = build.make_learner(build.resolve(train.parse_args(["--algo", algo, "--rnd-coef", "5"])))
+        learner = build.make_learner(build.settle(train.parse_args(["--algo", algo, "--rnd-coef", "5"])))
         assert float(learner.config.rnd.hparams.coef) == 5.0
     if algo.startswith("bro"):
         assert cfg.bro_resets is True
-        off = build.make_learner(build.resolve(train.parse_args(["--algo", algo, "--bro-resets", "False"])))
+        off = build.make_learner(build.settle(train.parse_args(["--algo", algo, "--bro-resets", "False"])))
         assert off.observe is None
     assert cfg.oac_beta_ub is None or algo == "oac"  # a setting of another algorithm stays unset
 
@@ -285,8 +289,10 @@ def test_resume_takes_the_runs_config_and_reports_changed_flags(tmp_path, monkey
     saved = C.TrainConfig(task="cartpole-balance", algo="td3", seeds="0-2", steps=3000, warmup=100, out=str(tmp_path), name="old")
     with open(run_dir / "config.json", "w") as f:
         json.dump(saved.to_dict(), f)
-    cfg = train.parse_args(["--resume", str(run_dir)])
-    assert cfg.replace(resume=None) == saved and cfg.resume == str(run_dir)
+    assert train.parse_args(["--resume", str(run_dir)]) == C.TrainConfig(resume=str(run_dir))  # the command's own
+    assert train.given_flags(["--resume", str(run_dir), "--no-progress", "--steps=5"]) == {"resume", "progress", "steps"}
+    cfg = train.settled_config(["--resume", str(run_dir)])  # the run's, settled
+    assert cfg.replace(resume=None) == build.settle(saved) and cfg.resume == str(run_dir)
 
     monkeypatch.setattr(trainer, "make_train", lambda *a, **k: (_ for _ in ()).throw(AssertionError("built")))
     assert train.main(["--resume", str(run_dir), "--steps", "6000"]) == 2
@@ -300,8 +306,8 @@ def test_resume_does_not_inherit_the_device_count(tmp_path):
     saved = C.TrainConfig(task="cartpole-balance", devices=4, out=str(tmp_path), name="on_four")
     with open(run_dir / "config.json", "w") as f:
         json.dump(saved.to_dict(), f)
-    assert train.parse_args(["--resume", str(run_dir)]).devices is None  # all devices of this machine
-    assert train.parse_args(["--resume", str(run_dir), "--devices", "1"]).devices == 1
+    assert train.settled_config(["--resume", str(run_dir)]).devices is None  # all devices of this machine
+    assert train.settled_config(["--resume", str(run_dir), "--devices", "1"]).devices == 1
 
 
 def test_parse_seeds():
@@ -334,7 +340,7 @@ def test_library_imports_without_tyro_and_the_config_imports_only_the_name_lists
 
 def test_paper_preset_sets_table_2_and_given_flags_win():
     """The paper's Table 2 (Appendix C): (n, k) per task and base; n = k = 2 elsewhere."""
-    paper = lambda *args: build.resolve(train.parse_args(["--preset", "paper", *args]), platform="gpu")
+    paper = lambda *args: build.settle(train.parse_args(["--preset", "paper", *args]), platform="gpu")
     table = {
         ("hopper-hop", "boxd-td3"): (10, 2), ("hopper-hop", "boxd-sac"): (10, 2), ("hopper-hop", "boxd-redq"): (2, 2),
         ("quadruped-run", "boxd-td3"): (2, 10), ("quadruped-run", "boxd-sac"): (2, 3),
@@ -350,7 +356,7 @@ def test_paper_preset_sets_table_2_and_given_flags_win():
     assert paper("--task", "cheetah-run", "--algo", "boxd-td3").boxd_fuse == "on"
     given = paper("--task", "hopper-hop", "--algo", "boxd-td3", "--boxd-n", "3")
     assert (given.boxd_n, given.boxd_k) == (3, 2)
-    assert build.resolve(train.parse_args(["--task", "hopper-hop"])).boxd_n == 2  # the default preset
+    assert build.settle(train.parse_args(["--task", "hopper-hop"])).boxd_n == 2  # the default preset
 
 
 def test_seed_parsing_is_linear_and_bounded():
@@ -387,7 +393,7 @@ def test_tensorboard_without_tensorboardx_fails_before_compiling(monkeypatch, ca
     small = ["--task", "cartpole-balance", "--algo", "td3", "--steps", "200", "--warmup", "100", "--no-progress"]
     assert train.main(small) == 2
     assert "--tensorboard True: needs tensorboardX" in capsys.readouterr().err
-    assert build.check(build.resolve(train.parse_args([*small, "--no-tensorboard"]))).tensorboard is False
+    assert build.check(build.settle(train.parse_args([*small, "--no-tensorboard"]))).tensorboard is False
 
 
 def test_every_seed_frozen_is_exit_3():
@@ -399,8 +405,8 @@ def test_every_seed_frozen_is_exit_3():
 
 @pytest.mark.parametrize("task, limit", [("cheetah-run", 1000), ("pointmaze-large", 800), ("pointmaze-medium", 600)])
 def test_episode_length_defaults_to_the_tasks_own_limit(task, limit):
-    cfg = build.resolve(train.parse_args(["--task", task, "--algo", "td3"]))
+    cfg = build.settle(train.parse_args(["--task", task, "--algo", "td3"]))
     assert (cfg.episode_length, cfg.horizon) == (limit, limit)  # what config.json records
-    given = build.resolve(train.parse_args(["--task", task, "--algo", "td3", "--episode-length", "50"]))
+    given = build.settle(train.parse_args(["--task", task, "--algo", "td3", "--episode-length", "50"]))
     assert (given.episode_length, given.horizon) == (50, 50)
     assert C.TrainConfig(task=task).time_limit == limit  # unresolved configs build the same env

@@ -12,7 +12,7 @@ import pytest
 from flax import struct
 
 import trainer_fakes as fakes
-from boxd_mjx.training import build, checkpoint, pacing, program as program_lib, state as state_lib, trainer
+from boxd_mjx.training import build, checkpoint, pacing, program as program_lib, resume, state as state_lib, trainer
 from boxd_mjx.training import config as config_lib
 from boxd_mjx.training.config import ConfigError
 
@@ -300,8 +300,8 @@ def test_auto_settings_resolve_per_platform_and_seed_count():
     assert (ten.backend, ten.boxd_fuse, ten.lr) == ("auto", "auto", None)  # the defaults
 
     def chosen(config, platform):
-        resolved = build.resolve(config, platform)
-        return resolved.backend, resolved.boxd_fuse
+        settled = build.settle(config, platform)
+        return settled.backend, settled.boxd_fuse
 
     assert chosen(ten, "gpu") == ("mujoco", "on")
     assert chosen(ten, "cpu") == ("mujoco", "off")
@@ -314,15 +314,15 @@ def test_auto_settings_resolve_per_platform_and_seed_count():
     assert chosen(ten.replace(algo="td3"), "gpu")[1] == "off"  # no pair
     explicit = ten.replace(backend="mjx", boxd_fuse="off")
     assert chosen(explicit, "gpu") == ("mjx", "off")
-    assert build.learner_settings(explicit.replace(boxd_fuse="on"))["fuse"] is True
+    assert build.learner_settings(explicit.replace(boxd_fuse="on"))["boxd_fuse"] is True
     from boxd_mjx.agents import registry
 
-    resolved = build.resolve(ten, "cpu")
+    resolved = build.settle(ten, "cpu")
     defaults = registry.default_settings("boxd-td3")
     assert (resolved.lr, resolved.gamma, resolved.tau, resolved.hidden_sizes) == (
         defaults["lr"], defaults["gamma"], defaults["tau"], tuple(defaults["hidden_sizes"]))
     assert (resolved.boxd_n, resolved.boxd_k, resolved.redq_critics) == (2, 2, None)  # REDQ's N: not TD3's
-    assert build.resolve(resolved, "cpu") == resolved  # resolving twice changes nothing
+    assert build.settle(resolved, "cpu") == resolved  # settling twice changes nothing
 
 
 def test_a_run_records_what_auto_became_and_a_resume_keeps_it(tmp_path):
@@ -332,7 +332,7 @@ def test_a_run_records_what_auto_became_and_a_resume_keeps_it(tmp_path):
     from boxd_mjx.training.config import TrainConfig
 
     config = TrainConfig(algo="boxd-td3", seeds="0-2", out=str(tmp_path), name="cpu_run")
-    started = build.resolve(config)
+    started = build.settle(config)
     run_dir = trainer.prepare_run_dir(started)
     written = json.load(open(os.path.join(run_dir, "config.json")))
     assert (written["backend"], written["boxd_fuse"], written["lr"]) == ("mujoco", "off", 3e-4)
@@ -340,11 +340,11 @@ def test_a_run_records_what_auto_became_and_a_resume_keeps_it(tmp_path):
 
     gpu_dir = tmp_path / "gpu_run"
     os.makedirs(gpu_dir)
-    on_gpu = build.resolve(config.replace(name="gpu_run"), "gpu")
+    on_gpu = build.settle(config.replace(name="gpu_run"), "gpu")
     json.dump(on_gpu.to_dict(), open(gpu_dir / "config.json", "w"))
-    resumed = trainer.inherit(config.replace(resume=str(gpu_dir)), trainer.load_run_config(str(gpu_dir)))
+    resumed = resume.settle(config.replace(resume=str(gpu_dir)))
     assert (resumed.backend, resumed.boxd_fuse) == ("mujoco", "on")
-    assert build.learner_settings(resumed)["fuse"] is True
+    assert build.learner_settings(resumed)["boxd_fuse"] is True
 
     def no_build(_):
         raise AssertionError("built a program for a config the run refuses")

@@ -107,7 +107,7 @@ def shared_program(config: TrainConfig, poison_after: int | None = None, as_trai
     per-seed `poison` leaves themselves."""
     import json
 
-    identity = build.resolve(config).identity()
+    identity = build.settle(config).identity()
     for name in ("steps", "schedule_steps", "warmup", "checkpoint_every", "keep_checkpoints", "nonfinite"):  # leaves or host-side
         identity.pop(name)
     key = (json.dumps(identity, sort_keys=True), config.devices, poison_after, as_train_py)  # devices: the mesh
@@ -149,4 +149,4 @@ def poisoned(learner: Learner, poison_after: int) -> Learner:
 
 
 def real_learner(config: TrainConfig) -> Learner:
-    return build.make_learner(build.resolve(config))
+    return build.make_learner(build.settle(config))

@@ -49,6 +49,20 @@ from boxd_mjx.agents import networks as nets
 from boxd_mjx.agents.names import EXPLORE_ACTOR_REDUCTIONS, EXPLORE_TARGET_REDUCTIONS
 from boxd_mjx.agents.types import Batch, Learner, Metrics
 
+# BOXD's settings unless given: n = k = 2 (the paper's Fig. 8 setting) and DroQ's dropout rate; the
+# explore actor reduces its critics as its base does, and the explore target is Eq. 7's max.
+N, K, DROPOUT = 2, 2, 0.001
+EXPLORE_ACTOR_REDUCTION, EXPLORE_TARGET_REDUCTION = "base", "max"
+# The paper's Table 2 (Appendix C): (n, k) by task and base algorithm; a pair it does not list takes (N, K).
+PAPER_NK = {
+    ("hopper-hop", "td3"): (10, 2), ("hopper-hop", "sac"): (10, 2),
+    ("humanoid-run", "sac"): (2, 3),
+    ("humanoid-stand", "td3"): (2, 4), ("humanoid-stand", "sac"): (2, 3),
+    ("humanoid-walk", "sac"): (2, 4),
+    ("quadruped-run", "td3"): (2, 10), ("quadruped-run", "sac"): (2, 3),
+    ("quadruped-walk", "sac"): (2, 3),
+}
+
 _ACTOR_REDUCTION = {"mean": nets.actor_mean, "max": nets.actor_max}
 LEARNER_AXIS = "boxd_learner"  # the vmap axis of a fused update: index 0 the task learner, 1 explore
 
@@ -131,22 +145,17 @@ class FusedBoxdState:
 
 
 def boxd_config(base_config: Any, n: int, k: int, dropout: float, explore_actor_reduction: str,
-                explore_target_reduction: str = "max") -> BoxdConfig:
-    """The two base configs BOXD runs; `dropout` becomes both learners' `dropout_rate` leaf."""
-    if explore_actor_reduction not in EXPLORE_ACTOR_REDUCTIONS:
-        raise ValueError(
-            f"explore_actor_reduction={explore_actor_reduction!r} is not one of {EXPLORE_ACTOR_REDUCTIONS}"
-        )
-    if explore_target_reduction not in EXPLORE_TARGET_REDUCTIONS:
-        raise ValueError(
-            f"explore_target_reduction={explore_target_reduction!r} is not one of {EXPLORE_TARGET_REDUCTIONS}"
-        )
+                explore_target_reduction: str = EXPLORE_TARGET_REDUCTION) -> BoxdConfig:
+    """The two base configs BOXD runs; `dropout` becomes both learners' `dropout_rate` leaf. The
+    reductions are names of `EXPLORE_ACTOR_REDUCTIONS` / `EXPLORE_TARGET_REDUCTIONS` (the learner
+    registry checks them)."""
     task = base_config.replace(droq=True, hparams=base_config.hparams.replace(dropout_rate=dropout))
     explore = task.replace(
         num_critics=n,
         target_samples=k,
         target_reduction=_TARGET_REDUCTION[explore_target_reduction],
-        actor_reduction=_ACTOR_REDUCTION.get(explore_actor_reduction, base_config.actor_reduction),
+        actor_reduction=(base_config.actor_reduction if explore_actor_reduction == "base"
+                         else _ACTOR_REDUCTION[explore_actor_reduction]),
     )
     return BoxdConfig(task=task, explore=explore)
 
@@ -170,17 +179,17 @@ def fused_configs(task: Any, explore: Any) -> tuple[Any, Any] | None:
 
 def make_boxd(
     base: ModuleType,
-    n: int = 2,
-    k: int = 2,
-    dropout: float = 0.001,
-    explore_actor_reduction: str = "base",
+    n: int = N,
+    k: int = K,
+    dropout: float = DROPOUT,
+    explore_actor_reduction: str = EXPLORE_ACTOR_REDUCTION,
     base_config: Any = None,
     fuse: bool = False,
-    explore_target_reduction: str = "max",
+    explore_target_reduction: str = EXPLORE_TARGET_REDUCTION,
 ) -> Learner:
     """BOXD over `base` (a module with `init`, `update`, `act`, `default_config`), on the Learner contract.
 
-    `base_config` defaults to `base.default_config()`; settings are validated by `learners.make_learner`.
+    `base_config` defaults to `base.default_config()`; settings are validated by `registry.make_learner`.
     `fuse`: one vmapped base update and act for both learners (module docstring); it needs n to equal
     the base's critic count.
     """

@@ -18,5 +18,8 @@ EXPLORE_ACTOR_REDUCTIONS: tuple[str, ...] = ("base", "mean", "max")
 # The explore critics' target over their n critics: the max (Eq. 7, the UCB) or the mean (no optimism).
 EXPLORE_TARGET_REDUCTIONS: tuple[str, ...] = ("max", "mean")
 
+# Where BOXD's (n, k) come from when not given: its defaults, or the paper's Table 2 per task.
+PRESETS: tuple[str, ...] = ("default", "paper")
+
 # The acting policy's annealing schedules; fixed:x holds the threshold at x in [0, 1].
 SCHEDULES: tuple[str, ...] = ("step", "linear", "fixed:x")

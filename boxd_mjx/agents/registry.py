@@ -1,22 +1,31 @@
-"""The learner registry: `make_learner(name, **settings) -> Learner` for every algorithm name.
+"""The learner registry: every algorithm by name, with its defaults, built by `make_learner(name, **settings)`.
 
 Names: td3, sac, redq (baselines, plain-MLP critics) and boxd-td3, boxd-sac, boxd-redq (BOXD over that
 base, DroQ critics); and the paper's comparison algorithms oac, derl-td3, derl-sac, top, bro, bro-boxd
-(`COMPARISONS`, settings in their block below). Every setting is checked here, in Python, before anything is traced or compiled:
-an unknown name, an unknown setting or a value out of range raises `ValueError` naming the setting, the
-value and what is allowed.
+(`COMPARISONS`, settings in their block below).
 
-Settings (defaults in `DEFAULTS`, from SPEC §2 and the reference implementations):
+Defaults have one home each. A learner's own are its module's (each base's hyperparameter class and
+default config, BOXD's, OAC's and RND's constants, BRO's `BROHparams`); the registry reads them there
+into `DEFAULTS`, and adds the trainer settings an algorithm fixes (`TRAINER_DEFAULTS`: the minibatch
+size) and BOXD's (n, k) by preset (`preset_settings`). `algorithm_defaults` is all of them at once; the
+training config takes every default it is not given from there (`boxd-train --print-config`
+shows the values). A setting with a training flag has the flag's name (`boxd_n` is `--boxd-n`).
 
-    all      hidden_sizes (256, 256); actor_hidden_sizes, critic_hidden_sizes (None: hidden_sizes);
-             lr 3e-4; actor_lr, critic_lr (None: lr); gamma 0.99; tau 0.005;
-             num_critics (2; REDQ 10; for BOXD, the task learner's)
-    td3      exploration_noise 0.1, target_noise 0.2, target_noise_clip 0.5, policy_delay 2
-    sac/redq temperature_lr (None: lr), init_temperature 1.0, target_entropy_per_action_dim -0.5
-    redq     target_subset 2 (M)
-    boxd-*   n 2, k 2, dropout 0.001, explore_actor_reduction "base" ("base" | "mean" | "max"),
-             explore_target_reduction "max" ("max": Eq. 7 | "mean": the ablation, c = 0),
-             fuse False (True: both learners' updates as one vmapped base update; needs n == num_critics)
+Every setting is checked here, in Python, before anything is traced or compiled: an unknown name, an
+unknown setting or a value out of range raises `ValueError` naming the setting, the value and what is
+allowed (`SettingError.setting` names it).
+
+Settings:
+
+    all      hidden_sizes; actor_hidden_sizes, critic_hidden_sizes (None: hidden_sizes); lr; actor_lr,
+             critic_lr (None: lr); gamma; tau; num_critics (REDQ's: redq_critics; for BOXD, the task
+             learner's)
+    td3      exploration_noise, target_noise, target_noise_clip, policy_delay
+    sac/redq temperature_lr (None: lr), init_temperature, target_entropy_per_action_dim
+    redq     redq_critics (N), redq_subset (M)
+    boxd-*   boxd_n, boxd_k, dropout, explore_actor_reduction (base | mean | max), explore_target_reduction
+             (max: Eq. 7 | mean: the ablation, c = 0), boxd_fuse (True: both learners' updates as one
+             vmapped base update; needs boxd_n equal to the base's critic count)
 
 A per-run number (a learning rate, gamma, tau, a noise scale, the temperature settings, dropout) may be
 given as a 1-D sequence of values instead of a number: that makes a sweep of S runs, and then *every*
@@ -25,8 +34,8 @@ hyperparameter leaf of the returned `learner.config` has a leading axis of lengt
     jax.vmap(learner.init, in_axes=(0, None, None, 0))(keys, obs_size, action_size, learner.config)
 
 builds one state per value (several swept settings must have the same length; they are zipped).
-Shape and structure settings (sizes, counts, n, k, policy_delay, target_subset, the reduction) are static
-and cannot be swept.
+Shape and structure settings (sizes, counts, boxd_n, boxd_k, policy_delay, redq_subset, the reductions)
+are static and cannot be swept.
 """
 from __future__ import annotations
 
@@ -36,36 +45,39 @@ from typing import Any
 import jax
 import numpy as np
 
-from boxd_mjx.agents import bandit, boxd, bro, derl, networks as nets, oac, redq, rnd, sac, td3
+from boxd_mjx.agents import bandit, boxd, bro, derl, oac, redq, rnd, sac, td3
 from boxd_mjx.agents.names import ALL_LEARNERS, COMPARISONS, LEARNERS
 from boxd_mjx.agents.types import Learner
 
 _BASES = {"td3": td3, "sac": sac, "redq": redq}
 
-_COMMON = {
-    "hidden_sizes": nets.DEFAULT_HIDDEN_SIZES,
-    "actor_hidden_sizes": None,
-    "critic_hidden_sizes": None,
-    "lr": 3e-4,
-    "actor_lr": None,
-    "critic_lr": None,
-    "gamma": 0.99,
-    "tau": 0.005,
-    "num_critics": 2,
-}
-_TD3 = {"exploration_noise": 0.1, "target_noise": 0.2, "target_noise_clip": 0.5, "policy_delay": 2}
-_SAC = {"temperature_lr": None, "init_temperature": 1.0, "target_entropy_per_action_dim": -0.5}
-_REDQ = {**_SAC, "num_critics": redq.NUM_CRITICS, "target_subset": redq.SUBSET_SIZE}
-_BOXD = {"n": 2, "k": 2, "dropout": 0.001, "explore_actor_reduction": "base", "explore_target_reduction": "max",
-         "fuse": False}
+
+def _shared(config: Any) -> dict[str, Any]:
+    """The settings every learner has, read from its module's default config."""
+    hp = config.hparams
+    return {"hidden_sizes": config.actor_hidden_sizes, "actor_hidden_sizes": None, "critic_hidden_sizes": None,
+            "lr": hp.actor_lr, "actor_lr": None, "critic_lr": None, "gamma": hp.gamma, "tau": hp.tau,
+            "num_critics": config.num_critics}
+
+
+_TD3_CONFIG, _SAC_CONFIG, _REDQ_CONFIG = td3.default_config(), sac.default_config(), redq.default_config()
+_TD3 = {**_shared(_TD3_CONFIG), "policy_delay": _TD3_CONFIG.policy_delay,
+        **{key: getattr(_TD3_CONFIG.hparams, key) for key in ("exploration_noise", "target_noise", "target_noise_clip")}}
+_SAC = {**_shared(_SAC_CONFIG), "temperature_lr": None,
+        **{key: getattr(_SAC_CONFIG.hparams, key) for key in ("init_temperature", "target_entropy_per_action_dim")}}
+_REDQ = {**{k: v for k, v in _SAC.items() if k != "num_critics"}, "redq_critics": _REDQ_CONFIG.num_critics,
+         "redq_subset": _REDQ_CONFIG.target_reduction.subset_size}
+_BOXD = {"boxd_n": boxd.N, "boxd_k": boxd.K, "dropout": boxd.DROPOUT,
+         "explore_actor_reduction": boxd.EXPLORE_ACTOR_REDUCTION,
+         "explore_target_reduction": boxd.EXPLORE_TARGET_REDUCTION, "boxd_fuse": False}
 
 DEFAULTS: dict[str, dict[str, Any]] = {
-    "td3": {**_COMMON, **_TD3},
-    "sac": {**_COMMON, **_SAC},
-    "redq": {**_COMMON, **_REDQ},
-    "boxd-td3": {**_COMMON, **_TD3, **_BOXD},
-    "boxd-sac": {**_COMMON, **_SAC, **_BOXD},
-    "boxd-redq": {**_COMMON, **_REDQ, **_BOXD},
+    "td3": _TD3,
+    "sac": _SAC,
+    "redq": _REDQ,
+    "boxd-td3": {**_TD3, **_BOXD},
+    "boxd-sac": {**_SAC, **_BOXD},
+    "boxd-redq": {**_REDQ, **_BOXD},
 }
 
 # Settings that are pytree leaves (may be swept); all others are static.
@@ -77,55 +89,50 @@ SWEEPABLE = frozenset({
 
 # --- the paper's comparison algorithms (App. C, E), on the same contract ------------------------------
 #
-#     oac        SAC's training; acting shifted along grad Q_UB within a KL ball:
-#                beta_ub 4.66 (the ablation: 3, 6), delta 23.53; needs num_critics 2
-#     bro        BroNet quantile critics (critic_width 512, critic_blocks 2; actor_width 256, actor_blocks 1),
-#                num_quantiles 100, dual actor (kl_target 0.05, std_multiplier 0.75, init_optimism 1.0,
-#                init_regularizer 0.25, adjustment_lr 3e-5), pessimism 0.0, AdamW (weight_decay 1e-4),
-#                resets True (at bro.RESET_STEPS)
-#     bro-boxd   BOXD's combinator over bro: bro's settings and BOXD's n, k, dropout, explore_*_reduction
-#     top        bro with plain MLPs (hidden_sizes (256, 256)) and beta per episode from TOP's bandit over
-#                {-1, 0}: bandit_lr 0.1, bandit_decay 0.9, bandit_window 5
-#     derl-td3,  the base's settings; the explore learner's reward adds rnd_coef (1.0; the paper tried
-#     derl-sac   0.1, 1, 5) times the normalised RND bonus; rnd_lr (None: lr) trains RND's predictor
+#     oac        SAC's training; acting shifted along grad Q_UB within a KL ball: oac_beta_ub (the
+#                paper's ablation: 3, 6), oac_delta; needs num_critics 2
+#     bro        BroNet quantile critics (critic_width, critic_blocks; actor_width, actor_blocks),
+#                num_quantiles, dual actor (kl_target, std_multiplier, init_optimism, init_regularizer,
+#                adjustment_lr), pessimism, AdamW (weight_decay), bro_resets (at bro.RESET_STEPS)
+#     bro-boxd   BOXD's combinator over bro: bro's settings and BOXD's boxd_n, boxd_k, dropout,
+#                explore_*_reduction
+#     top        bro with plain MLPs (hidden_sizes) and beta per episode from TOP's bandit over {-1, 0}:
+#                bandit_lr, bandit_decay, bandit_window
+#     derl-td3,  the base's settings; the explore learner's reward adds rnd_coef (the paper tried 0.1,
+#     derl-sac   1, 5) times the normalised RND bonus; rnd_lr (None: lr) trains RND's predictor
 #
 # TOP's bandit and BRO's resets run in the trainer's per-step hook, `Learner.observe` (types.py).
 
-# Trainer settings an algorithm's source fixes differently from SPEC §2: BRO's default batch is 128
-# (the paper: "all default hyperparameters"); the paper runs TOP-like at 256 "instead of 128".
-TRAINER_DEFAULTS: dict[str, dict[str, Any]] = {"bro": {"batch_size": 128}, "bro-boxd": {"batch_size": 128},
-                                               "top": {"batch_size": 256}}
-
-_OAC = {"beta_ub": oac.BETA_UB, "delta": oac.DELTA}
+_OAC = {"oac_beta_ub": oac.BETA_UB, "oac_delta": oac.DELTA}
 _DERL = {"rnd_coef": rnd.RNDHparams.coef, "rnd_lr": None}
-_BRO_HP = bro.BROHparams()
-_BRO_LEAVES = {key: getattr(_BRO_HP, key) for key in (
+_BRO_CONFIG, _TOP_CONFIG = bro.default_config(), bro.top_config()
+_BRO_LEAVES = {key: getattr(_BRO_CONFIG.hparams, key) for key in (
     "adjustment_lr", "init_optimism", "init_regularizer", "kl_target", "std_multiplier", "weight_decay")}
-_BRO_SHARED = {**{k: v for k, v in _COMMON.items() if not k.endswith("hidden_sizes")},
-               "temperature_lr": None, "init_temperature": _BRO_HP.init_temperature,
-               "target_entropy_per_action_dim": _BRO_HP.target_entropy_per_action_dim,
-               "num_quantiles": bro.NUM_QUANTILES, "resets": True, **_BRO_LEAVES}
+_BRO_SHARED = {**{k: v for k, v in _shared(_BRO_CONFIG).items() if not k.endswith("hidden_sizes")},
+               "temperature_lr": None, "init_temperature": _BRO_CONFIG.hparams.init_temperature,
+               "target_entropy_per_action_dim": _BRO_CONFIG.hparams.target_entropy_per_action_dim,
+               "num_quantiles": _BRO_CONFIG.num_quantiles, "bro_resets": True, **_BRO_LEAVES}
 _BRO = {**_BRO_SHARED, "critic_width": bro.CRITIC_WIDTH, "critic_blocks": bro.CRITIC_BLOCKS,
-        "actor_width": bro.ACTOR_WIDTH, "actor_blocks": bro.ACTOR_BLOCKS, "pessimism": _BRO_HP.pessimism}
-_TOP = {**_BRO_SHARED, **{k: _COMMON[k] for k in ("hidden_sizes", "actor_hidden_sizes", "critic_hidden_sizes")},
-        "bandit_lr": bandit.LR, "bandit_decay": bandit.DECAY, "bandit_window": bandit.WINDOW}
-_BOXD_OVER_BRO = {k: v for k, v in _BOXD.items() if k != "fuse"}
+        "actor_width": bro.ACTOR_WIDTH, "actor_blocks": bro.ACTOR_BLOCKS, "pessimism": _BRO_CONFIG.hparams.pessimism}
+_TOP = {**_BRO_SHARED, **{k: v for k, v in _shared(_TOP_CONFIG).items() if k.endswith("hidden_sizes")},
+        "bandit_lr": bandit.LR, "bandit_decay": bandit.DECAY, "bandit_window": _TOP_CONFIG.bandit_window}
+_BOXD_OVER_BRO = {k: v for k, v in _BOXD.items() if k != "boxd_fuse"}
 
 DEFAULTS.update({
-    "oac": {**_COMMON, **_SAC, **_OAC},
-    "derl-td3": {**_COMMON, **_TD3, **_DERL},
-    "derl-sac": {**_COMMON, **_SAC, **_DERL},
+    "oac": {**_SAC, **_OAC},
+    "derl-td3": {**_TD3, **_DERL},
+    "derl-sac": {**_SAC, **_DERL},
     "top": _TOP,
     "bro": _BRO,
     "bro-boxd": {**_BRO, **_BOXD_OVER_BRO},
 })
-SWEEPABLE = SWEEPABLE | {"beta_ub", "delta", "rnd_coef", "rnd_lr", "pessimism", "bandit_lr", "bandit_decay", *_BRO_LEAVES}
+SWEEPABLE = SWEEPABLE | {"oac_beta_ub", "oac_delta", "rnd_coef", "rnd_lr", "pessimism", "bandit_lr", "bandit_decay", *_BRO_LEAVES}
 
 
 def _make_comparison(name: str, values: dict[str, Any]) -> Learner:
     if name == "oac":
         config = oac.default_config(_base_config("sac", sac, values))
-        config = config.replace(hparams=oac.OACHparams(beta_ub=values["beta_ub"], delta=values["delta"]))
+        config = config.replace(hparams=oac.OACHparams(beta_ub=values["oac_beta_ub"], delta=values["oac_delta"]))
         return Learner(name=name, config=config, init=oac.init, update=oac.update, act=oac.act)
     if name.startswith("derl-"):
         base_name = name.removeprefix("derl-")
@@ -140,10 +147,10 @@ def _make_comparison(name: str, values: dict[str, Any]) -> Learner:
                        observe=bro.observe if bro.needs_observe(config) else None)
     if name == "bro-boxd":
         learner = boxd.make_boxd(
-            bro, values["n"], values["k"], values["dropout"], values["explore_actor_reduction"],
+            bro, values["boxd_n"], values["boxd_k"], values["dropout"], values["explore_actor_reduction"],
             base_config=_bro_config(name, values), explore_target_reduction=values["explore_target_reduction"],
         )
-        return learner._replace(name=name, observe=learner.observe if values["resets"] else None)
+        return learner._replace(name=name, observe=learner.observe if values["bro_resets"] else None)
     raise AssertionError(name)  # _check_name admits only registered names
 
 
@@ -163,7 +170,7 @@ def _bro_config(name: str, values: dict[str, Any]) -> bro.BROConfig:
             critic_hidden_sizes=bro.bronet_sizes(int(values["critic_width"]), int(values["critic_blocks"])),
         )
     config = config.replace(num_quantiles=int(values["num_quantiles"]), num_critics=int(values["num_critics"]),
-                            reset_steps=bro.RESET_STEPS if values["resets"] else ())
+                            reset_steps=bro.RESET_STEPS if values["bro_resets"] else ())
     leaves = {key: values[key] for key in (*_BRO_LEAVES, "gamma", "tau", "init_temperature",
                                            "target_entropy_per_action_dim", "pessimism", "bandit_lr", "bandit_decay")
               if key in values}
@@ -178,14 +185,39 @@ def _validate_comparison(name: str, values: dict[str, Any]) -> None:
     for key in ("critic_width", "critic_blocks", "actor_width", "actor_blocks", "num_quantiles", "bandit_window"):
         if key in values:
             _check_int(name, key, values[key], 1)
-    if "resets" in values and not isinstance(values["resets"], (bool, np.bool_)):
-        _fail(name, "resets", values["resets"], "True or False")
+    if "bro_resets" in values and not isinstance(values["bro_resets"], (bool, np.bool_)):
+        _fail(name, "bro_resets", values["bro_resets"], "True or False")
+
+
+# The trainer settings each algorithm defaults to: its minibatch size, SPEC §2's 256 unless its source
+# fixes another. BRO's is 128 (the paper runs it with "all default hyperparameters"); the paper runs
+# TOP-like at 256 "instead of 128".
+_SPEC_BATCH_SIZE = 256
+TRAINER_DEFAULTS: dict[str, dict[str, Any]] = {
+    name: {"batch_size": 128 if name in ("bro", "bro-boxd") else _SPEC_BATCH_SIZE} for name in ALL_LEARNERS}
 
 
 def default_settings(name: str) -> dict[str, Any]:
-    """A copy of `name`'s default settings."""
+    """A copy of `name`'s default settings (what `make_learner` takes)."""
     _check_name(name)
     return dict(DEFAULTS[name])
+
+
+def preset_settings(name: str, task: str, preset: str) -> dict[str, Any]:
+    """BOXD's (boxd_n, boxd_k) for `task` under `preset`: the default (n, k), or with "paper" the
+    paper's Table 2 (`boxd.PAPER_NK`) where it lists the task and base; {} for other algorithms."""
+    _check_name(name)
+    if not name.startswith("boxd-"):
+        return {}
+    n, k = (boxd.PAPER_NK.get((task, name.removeprefix("boxd-")), (boxd.N, boxd.K)) if preset == "paper"
+            else (boxd.N, boxd.K))
+    return {"boxd_n": n, "boxd_k": k}
+
+
+def algorithm_defaults(name: str, task: str, preset: str = "default") -> dict[str, Any]:
+    """Every default of algorithm `name` on `task`: its learner's settings, its trainer settings and,
+    for BOXD, its (n, k) under `preset`. The training config fills what it is not given from here."""
+    return {**default_settings(name), **TRAINER_DEFAULTS[name], **preset_settings(name, task, preset)}
 
 
 def make_learner(name: str, **settings: Any) -> Learner:
@@ -210,11 +242,11 @@ def make_learner(name: str, **settings: Any) -> Learner:
     if name.startswith("boxd-"):
         try:
             learner = boxd.make_boxd(
-                base, values["n"], values["k"], values["dropout"], values["explore_actor_reduction"],
-                base_config=config, fuse=values["fuse"], explore_target_reduction=values["explore_target_reduction"],
+                base, values["boxd_n"], values["boxd_k"], values["dropout"], values["explore_actor_reduction"],
+                base_config=config, fuse=values["boxd_fuse"], explore_target_reduction=values["explore_target_reduction"],
             )
-        except ValueError as error:
-            raise ValueError(f"{name}: {error}") from None
+        except ValueError as error:  # boxd_fuse with shapes that cannot stack
+            raise SettingError(f"{name}: {error}", "boxd_fuse") from None
     else:
         learner = Learner(name=name, config=config, init=base.init, update=base.update, act=base.act)
     if sweep_length:
@@ -232,7 +264,7 @@ def _base_config(base_name: str, base: Any, values: dict[str, Any]) -> Any:
     config = base.default_config().replace(
         actor_hidden_sizes=tuple(inherit("actor_hidden_sizes", hidden)),
         critic_hidden_sizes=tuple(inherit("critic_hidden_sizes", hidden)),
-        num_critics=int(values["num_critics"]),
+        num_critics=int(values["redq_critics" if base_name == "redq" else "num_critics"]),
     )
     hparams = {
         "actor_lr": inherit("actor_lr", lr),
@@ -250,7 +282,7 @@ def _base_config(base_name: str, base: Any, values: dict[str, Any]) -> Any:
             "target_entropy_per_action_dim": values["target_entropy_per_action_dim"],
         })
     if base_name == "redq":
-        config = config.replace(target_reduction=redq.RandomSubsetMin(int(values["target_subset"])))
+        config = config.replace(target_reduction=redq.RandomSubsetMin(int(values["redq_subset"])))
     return config.replace(hparams=config.hparams.replace(**hparams))
 
 
@@ -313,8 +345,8 @@ _RANGES = {
     "target_entropy_per_action_dim": (-math.inf, math.inf, True, True, "a finite number"),
     "dropout": (0.0, 1.0, False, True, "a number in [0, 1)"),
     # the comparison algorithms'
-    "beta_ub": (0.0, math.inf, False, True, "a finite number >= 0 (the paper: 4.66; its ablation 3 and 6)"),
-    "delta": (0.0, math.inf, True, True, "a finite number > 0 (the paper: 23.53)"),
+    "oac_beta_ub": (0.0, math.inf, False, True, "a finite number >= 0 (the paper: 4.66; its ablation 3 and 6)"),
+    "oac_delta": (0.0, math.inf, True, True, "a finite number > 0 (the paper: 23.53)"),
     "adjustment_lr": (0.0, math.inf, False, True, "a finite number >= 0"),
     "init_optimism": _ADJUSTMENT_RANGE,
     "init_regularizer": _ADJUSTMENT_RANGE,
@@ -349,22 +381,23 @@ def _validate(name: str, values: dict[str, Any]) -> int:
     for key in ("actor_hidden_sizes", "critic_hidden_sizes"):
         if values.get(key) is not None:
             _check_sizes(name, key, values[key])
-    _check_int(name, "num_critics", values["num_critics"], 1)
+    critics = "redq_critics" if "redq_critics" in values else "num_critics"
+    _check_int(name, critics, values[critics], 1)
     if "policy_delay" in values:
         _check_int(name, "policy_delay", values["policy_delay"], 1)
-    if "target_subset" in values:
-        _check_int(name, "target_subset", values["target_subset"], 1, values["num_critics"])
-    if "n" in values:
-        _check_int(name, "n", values["n"], 1)
-        _check_int(name, "k", values["k"], 1)
-        if "fuse" in values and not isinstance(values["fuse"], (bool, np.bool_)):
-            _fail(name, "fuse", values["fuse"], "True or False")
+    if "redq_subset" in values:
+        _check_int(name, "redq_subset", values["redq_subset"], 1, values["redq_critics"])
+    if "boxd_n" in values:
+        _check_int(name, "boxd_n", values["boxd_n"], 1)
+        _check_int(name, "boxd_k", values["boxd_k"], 1)
+        if "boxd_fuse" in values and not isinstance(values["boxd_fuse"], (bool, np.bool_)):
+            _fail(name, "boxd_fuse", values["boxd_fuse"], "True or False")
         if values["explore_actor_reduction"] not in boxd.EXPLORE_ACTOR_REDUCTIONS:
             _fail(name, "explore_actor_reduction", values["explore_actor_reduction"],
-                  f"one of {', '.join(boxd.EXPLORE_ACTOR_REDUCTIONS)}")
+                  f"one of: {', '.join(boxd.EXPLORE_ACTOR_REDUCTIONS)}")
         if values["explore_target_reduction"] not in boxd.EXPLORE_TARGET_REDUCTIONS:
             _fail(name, "explore_target_reduction", values["explore_target_reduction"],
-                  f"one of {', '.join(boxd.EXPLORE_TARGET_REDUCTIONS)}")
+                  f"one of: {', '.join(boxd.EXPLORE_TARGET_REDUCTIONS)}")
 
     if name in COMPARISONS:
         _validate_comparison(name, values)

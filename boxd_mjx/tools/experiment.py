@@ -69,7 +69,7 @@ def check_pairs(args: argparse.Namespace, extra: Sequence[str]) -> None:
                 removed = config_lib.removed_flag(command)
                 if removed:
                     raise config_lib.ConfigError(removed)
-                build.resolve(train.parse_args(command))
+                build.settle(train.parse_args(command))
             except SystemExit as error:  # tyro's own parse error, already printed
                 raise config_lib.ConfigError(f"{task} / {algo}: the flags {list(extra)} do not parse") from error
             except config_lib.ConfigError as error:

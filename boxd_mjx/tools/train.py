@@ -20,6 +20,7 @@ import dataclasses
 import json
 import os
 import sys
+import warnings
 from typing import Any, Literal, Optional, Sequence, Union, get_args, get_origin
 
 PAPER_COMMAND = "boxd-train --task TASK --algo ALGO --seeds 0-9 --steps 3000000 --preset paper"
@@ -97,7 +98,7 @@ def _command(default):
                  "override it.")], dataclasses.field(default=None)),
         ("print_config", typing.Annotated[bool, tyro.conf.FlagCreatePairsOff, tyro.conf.arg(
             help_behavior_hint="",
-            help="Print the settings this command resolves to, every default filled in, and exit.")],
+            help="Print the settings this command settles to, every default filled in, and exit.")],
          dataclasses.field(default=False)),
     ]
     return dataclasses.make_dataclass("TrainCommand", extra + sections, frozen=True)
@@ -140,37 +141,53 @@ def load_config_file(path: str):
 
 
 def parse_args(argv: Optional[Sequence[str]] = None):
-    """TrainConfig from the command line. With --resume RUN_DIR, the run's config.json supplies the
-    defaults (except --devices), so only flags that differ from it are reported as a mismatch."""
+    """The TrainConfig a command line gives: its flags over --config FILE's settings, or over the
+    defaults. With --resume RUN_DIR, the flags it names (`given_flags`) are what the run may change;
+    the run's own config.json supplies the rest when the config is settled (`resume.settle`)."""
     import tyro
 
-    from boxd_mjx.training.config import CHOICES, TrainConfig, check_choice
+    from boxd_mjx.training.config import ConfigError, TrainConfig
 
     argv = list(sys.argv[1:] if argv is None else argv)
     default = TrainConfig()
     config_file = _flag_value(argv, "--config")
+    if config_file is not None and _flag_value(argv, "--resume") is not None:
+        raise ConfigError("--config with --resume: a resume takes its run's own config.json; give only the "
+                          "flags that change how it runs")
     if config_file is not None:  # the file's values become the defaults; flags still override them
         default = load_config_file(config_file)
-    resume = _flag_value(argv, "--resume")
-    if resume is not None:
-        config_path = os.path.join(resume, "config.json")
-        if os.path.exists(config_path):
-            with open(config_path) as f:
-                # The device count is the new machine's business: a run written on 4 GPUs resumes on all
-                # the GPUs present unless --devices says otherwise.
-                default = TrainConfig.from_dict(json.load(f)).replace(resume=resume, devices=None)
-    for field in CHOICES:  # a file's bad name is named here, unless a flag replaces it
-        if getattr(default, field) not in CHOICES[field]:
-            if _flag_value(argv, "--" + field.replace("_", "-")) is None:
-                check_choice(field, getattr(default, field))
-            default = default.replace(**{field: getattr(TrainConfig(), field)})
-    command = tyro.cli(_command(default), args=argv, description=DESCRIPTION)
+    with warnings.catch_warnings():  # a file's value outside a setting's choices is named when the config settles
+        warnings.filterwarnings("ignore", message="The field `", category=UserWarning)
+        command = tyro.cli(_command(default), args=argv, description=DESCRIPTION)
     values = {}
     for field in dataclasses.fields(command):  # the sections' values, flat again (--config is read above)
         section = getattr(command, field.name)
         if dataclasses.is_dataclass(section):
             values.update({f.name: getattr(section, f.name) for f in dataclasses.fields(section)})
     return TrainConfig(**values)
+
+
+def given_flags(argv: Sequence[str]) -> frozenset[str]:
+    """The settings a command line names (--steps 5, --steps=5, --no-progress): a flag's name is
+    its setting's."""
+    from boxd_mjx.training.config import TrainConfig
+
+    fields = {field.name for field in dataclasses.fields(TrainConfig)}
+    named = set()
+    for arg in argv:
+        if arg.startswith("--"):
+            name = arg[2:].split("=", 1)[0].replace("-", "_")
+            named.add(name[3:] if name.startswith("no_") and name[3:] in fields else name)
+    return frozenset(named & fields)
+
+
+def settled_config(argv: Sequence[str]):
+    """The settled config a command line runs: a new run's, or with --resume the run's own with the
+    flags it names (what --print-config prints)."""
+    from boxd_mjx.training import build, resume
+
+    config = parse_args(argv)
+    return build.settle(config) if config.resume is None else resume.settle(config, given_flags(argv))
 
 
 COMPILE_CACHE_DIR = os.path.expanduser("~/.cache/boxd-mjx/jax")
@@ -204,20 +221,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 2
     try:
         cfg = parse_args(argv)
-        if "--print-config" in argv:
-            from boxd_mjx.training import build
-
-            print(json.dumps(build.resolve(cfg).to_dict(), indent=2, sort_keys=True))
-            return 0
     except config.ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     from boxd_mjx.training import checkpoint, rundir, trainer
 
-    if cfg.compile_cache:
-        enable_compile_cache()
     try:
-        result = trainer.run(cfg)
+        if "--print-config" in argv:
+            print(json.dumps(settled_config(argv).to_dict(), indent=2, sort_keys=True))
+            return 0
+        if cfg.compile_cache:
+            enable_compile_cache()
+        result = trainer.run(cfg, given=given_flags(argv) if cfg.resume is not None else None)
     except (config.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -1,17 +1,21 @@
-"""From a `TrainConfig` to the parts of a training program: `build(config) -> Parts`.
+"""From a `TrainConfig` to the parts of a training program: `settle(config)`, then `build(config) -> Parts`.
 
-This is the one place where a config is checked and resolved, in Python, before anything is traced:
+`settle` is the one place where a config is checked and completed, in Python, before anything is
+traced. In one pass:
 
+- the names (task, algorithm, solver, backend, ...) are checked against the registries' lists;
+- every setting left to the algorithm (`None`) takes the learner registry's default for this
+  algorithm, task and preset (`registry.algorithm_defaults`: the learner's settings, its minibatch
+  size, BOXD's (n, k)), so config.json records the values the run used;
+- the trainer's own fields are checked against their ranges (`check`);
 - `auto` becomes what it means for this platform and seed count (`backend`, `boxd_fuse`);
-- BOXD's (n, k) come from `--preset` where not given; every other `None` becomes the learner's own
-  default (`boxd_mjx.agents.registry.DEFAULTS`; a batch size left out, the algorithm's trainer default in
-  `registry.TRAINER_DEFAULTS`, else 256), so config.json records the values the run used;
-- each value is checked once, against its one source: the trainer's own fields here, the learner's
-  settings by the learner registry, the task, solver and backend names by the env registry.
+- the learner is made, and with it the learner registry checks every learner setting (the ranges'
+  one source; a bad one is reported under its flag, whose name is the setting's).
 
-A bad value raises `ConfigError` naming the flag, the value and what is valid. `build` then makes
-the training env (all seeds as one batch, time limit, fresh auto-reset), the evaluation env, the
-learner, the annealing schedule (dual learners only) and the seeds' device layout.
+A bad value raises `ConfigError` naming the flag, the value and what is valid. Settling a settled
+config changes nothing. `build` then makes the training env (all seeds as one batch, time limit,
+fresh auto-reset), the evaluation env, the learner, the annealing schedule (dual learners only) and
+the seeds' device layout.
 """
 from __future__ import annotations
 
@@ -22,34 +26,21 @@ from typing import Any, Optional
 import jax
 
 import envs
-from boxd_mjx.agents import registry, schedule as schedule_lib
-from boxd_mjx.training import sharding
-from boxd_mjx.training.config import (DEFAULT_BATCH_SIZE, DEFAULT_BOXD_NK, PAPER_BOXD_NK, ConfigError, TrainConfig,
-                             check_choices)
+from boxd_mjx.agents import registry
+from boxd_mjx.agents import schedule as schedule_lib
 from boxd_mjx.agents.types import Learner
+from boxd_mjx.training import sharding
+from boxd_mjx.training.config import ConfigError, TrainConfig, check_choice, check_choices
 
 MAX_INT32 = 2**31 - 1  # buffer slots and step counts are int32
-
-# TrainConfig field -> the learner registry's name for it.
-LEARNER_SETTINGS = {
-    "hidden_sizes": "hidden_sizes", "lr": "lr", "gamma": "gamma", "tau": "tau",
-    "exploration_noise": "exploration_noise", "target_noise": "target_noise",
-    "target_noise_clip": "target_noise_clip", "policy_delay": "policy_delay",
-    "init_temperature": "init_temperature", "redq_critics": "num_critics", "redq_subset": "target_subset",
-    "boxd_n": "n", "boxd_k": "k", "dropout": "dropout", "explore_actor_reduction": "explore_actor_reduction",
-    "explore_target_reduction": "explore_target_reduction",
-    "oac_beta_ub": "beta_ub", "oac_delta": "delta", "rnd_coef": "rnd_coef", "bro_resets": "resets",
-}
-
-# TrainConfig fields of the trainer whose default an algorithm may fix (registry.TRAINER_DEFAULTS).
-TRAINER_SETTINGS = {"batch_size": DEFAULT_BATCH_SIZE}
+FIELDS = frozenset(field.name for field in dataclasses.fields(TrainConfig))
 
 
 @dataclasses.dataclass(frozen=True)
 class Parts:
-    """Everything a training program is made of, built once from a resolved config."""
+    """Everything a training program is made of, built once from a settled config."""
 
-    config: TrainConfig  # resolved: no "auto", no learner default left as None
+    config: TrainConfig  # settled: no "auto", no algorithm default left as None
     env: Any  # batched over seeds, time limit, fresh auto-reset
     eval_env: Any  # one plain env, for evaluation
     learner: Learner
@@ -61,9 +52,10 @@ class Parts:
 
 def build(config: TrainConfig, *, env: Any = None, eval_env: Any = None, learner: Optional[Learner] = None,
           schedule: Any = None, platform: Optional[str] = None) -> Parts:
-    """The parts of `config`'s program. `env`, `eval_env`, `learner` and `schedule` default to what
-    the config names (tests and benchmarks inject their own; `env` must be batched and wrapped)."""
-    config, made_learner = _resolve(config, platform)
+    """The parts of `config`'s program, `config` settled first. `env`, `eval_env`, `learner` and
+    `schedule` default to what the config names (tests and benchmarks inject their own; `env` must be
+    batched and wrapped)."""
+    config, made_learner = _settle(config, platform)
     learner = made_learner if learner is None else learner
     if env is None or eval_env is None:
         raw = envs.make(config.task, solver=config.solver, backend=config.backend)
@@ -78,52 +70,40 @@ def build(config: TrainConfig, *, env: Any = None, eval_env: Any = None, learner
                  obs_size=int(env.observation_size), action_size=int(env.action_size))
 
 
-def resolve(config: TrainConfig, platform: Optional[str] = None) -> TrainConfig:
-    """`config` checked, with every "auto" and learner default filled in (what config.json records).
-    Resolving a resolved config changes nothing."""
-    return _resolve(config, platform)[0]
+def settle(config: TrainConfig, platform: Optional[str] = None) -> TrainConfig:
+    """`config` checked, with every algorithm default and every "auto" filled in (what config.json
+    records); see the module docstring."""
+    return _settle(config, platform)[0]
 
 
-def _resolve(config: TrainConfig, platform: Optional[str]) -> tuple[TrainConfig, Learner]:
-    config = config.replace(**{field: trainer_default(config.algo, field) for field in TRAINER_SETTINGS
-                               if getattr(config, field) is None})
+def _settle(config: TrainConfig, platform: Optional[str]) -> tuple[TrainConfig, Learner]:
+    check_choice("algo", config.algo)
+    defaults = registry.algorithm_defaults(config.algo, config.task, config.preset)
+    # The learner's own choices (BOXD's reductions) are the registry's to check; boxd_fuse's auto / on /
+    # off is the config's (the registry takes a bool).
+    check_choices(config, skip=set(defaults) - {"boxd_fuse"})
+    config = config.replace(**{field: value for field, value in defaults.items()
+                               if field in FIELDS and getattr(config, field) is None})
     check(config)
-    config = config.replace(episode_length=config.time_limit)  # the task's own limit, unless given
     platform = platform or jax.default_backend()
-    n, k = boxd_nk(config)
-    config = config.replace(boxd_n=n, boxd_k=k) if config.algo.startswith("boxd-") else config
-    given = {field: getattr(config, field) for field in LEARNER_SETTINGS if getattr(config, field) is not None}
-    defaults = registry.default_settings(config.algo)
-    for field, setting in LEARNER_SETTINGS.items():
-        if field not in given and setting in defaults and applies(field, config.algo):
-            given[field] = defaults[setting]
-    config = config.replace(**given)
-    backend = envs.auto_backend(len(config.seed_list), platform) if config.backend == "auto" else config.backend
     fuse = config.boxd_fuse
     if fuse == "auto":
         fuse = "on" if platform != "cpu" and fusable(config) else "off"
-    config = config.replace(backend=backend, boxd_fuse=fuse)
+    config = config.replace(
+        episode_length=config.time_limit,  # the task's own limit, unless given
+        backend=envs.auto_backend(len(config.seed_list), platform) if config.backend == "auto" else config.backend,
+        boxd_fuse=fuse)
     return config, make_learner(config)
 
 
-def trainer_default(algo: str, field: str) -> Any:
-    """The default of trainer setting `field` for `algo`: the algorithm's own (BRO's batch of 128),
-    else the trainer's."""
-    return registry.TRAINER_DEFAULTS.get(algo, {}).get(field, TRAINER_SETTINGS[field])
-
-
-def applies(field: str, algo: str) -> bool:
-    """Whether `field` is a setting of `algo` (REDQ's ensemble size means nothing to TD3's pair)."""
-    return not field.startswith("redq_") or algo.endswith("redq")
-
-
 def learner_settings(config: TrainConfig) -> dict[str, Any]:
-    """The settings `config` gives the learner registry, by its names (None: the learner's default)."""
+    """The settings `config` gives the learner registry: every learner setting of its algorithm that
+    the config holds and has a value for (a settled config: all of them)."""
     accepted = registry.default_settings(config.algo)
-    settings = {setting: getattr(config, field) for field, setting in LEARNER_SETTINGS.items()
-                if setting in accepted and applies(field, config.algo) and getattr(config, field) is not None}
-    if "fuse" in accepted:
-        settings["fuse"] = config.boxd_fuse == "on"
+    settings = {field: getattr(config, field) for field in accepted
+                if field in FIELDS and getattr(config, field) is not None}
+    if "boxd_fuse" in accepted:
+        settings["boxd_fuse"] = config.boxd_fuse == "on"
     return settings
 
 
@@ -133,35 +113,22 @@ def make_learner(config: TrainConfig) -> Learner:
         return registry.make_learner(config.algo, **learner_settings(config))
     except ValueError as error:
         setting = getattr(error, "setting", None)
-        field = next((f for f, s in LEARNER_SETTINGS.items() if s == setting), None)
-        flag = f"--{field.replace('_', '-')} {getattr(config, field)!r}" if field else f"--algo {config.algo!r}"
+        flag = (f"--{setting.replace('_', '-')} {getattr(config, setting)!r}" if setting in FIELDS
+                else f"--algo {config.algo!r}")
         raise ConfigError(f"{flag}: {error}") from None
-
-
-def preset_nk(config: TrainConfig) -> tuple[int, int]:
-    """BOXD's (n, k) under config.preset for this task and base algorithm."""
-    if config.preset == "paper":
-        return PAPER_BOXD_NK.get((config.task, config.algo.removeprefix("boxd-")), DEFAULT_BOXD_NK)
-    return DEFAULT_BOXD_NK
-
-
-def boxd_nk(config: TrainConfig) -> tuple[int, int]:
-    """BOXD's (n, k): --boxd-n / --boxd-k where given, else the preset's."""
-    n, k = preset_nk(config)
-    return (n if config.boxd_n is None else config.boxd_n, k if config.boxd_k is None else config.boxd_k)
 
 
 def base_critics(config: TrainConfig) -> int:
     """The base learner's critic count: REDQ's ensemble, or the registry's default (TD3, SAC: 2)."""
-    if config.algo.endswith("redq") and config.redq_critics is not None:
+    if config.algo.endswith("redq"):
         return config.redq_critics
     return registry.default_settings(config.algo)["num_critics"]
 
 
 def fusable(config: TrainConfig) -> bool:
     """Whether BOXD's two learners have the same shapes, so `boxd_fuse` can stack them: the explore
-    learner's n critics equal the base's critic count."""
-    return config.algo.startswith("boxd-") and boxd_nk(config)[0] == base_critics(config)
+    learner's n critics equal the base's critic count (of a config whose defaults are filled in)."""
+    return config.algo.startswith("boxd-") and config.boxd_n == base_critics(config)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -170,7 +137,7 @@ def fusable(config: TrainConfig) -> bool:
 
 
 def check(config: TrainConfig) -> TrainConfig:
-    """Checks the fields the trainer owns and the names the registries know; raises ConfigError."""
+    """Checks the fields the trainer owns; raises ConfigError."""
 
     def fail(field: str, problem: str) -> None:
         raise ConfigError(f"--{field.replace('_', '-')} {getattr(config, field)!r}: {problem}")
@@ -186,7 +153,6 @@ def check(config: TrainConfig) -> TrainConfig:
         if value > maximum:
             fail(field, f"must be at most {maximum:,}")
 
-    check_choices(config)  # task, algo, solver, backend, ...: the registries' names
     if config.task not in envs.available_tasks():
         fail("task", "is not ported to MJX yet; available now: " + ", ".join(envs.available_tasks()))
     config.seed_list  # noqa: B018 - parses (and caches) the seeds, raising ConfigError

@@ -2,9 +2,10 @@
 
 The config is plain data: it imports nothing from this project but the name lists (`envs.names`,
 `boxd_mjx.agents.names`, which import nothing), starts no JAX backend, and checks nothing but its own
-spelling. What the values mean, their valid ranges and the defaults left to the learner (`None`)
-are decided in one place, `boxd_mjx.training.build`. A run writes the resolved config (no `auto`, no `None`
-the learner fills) to its config.json, so a resume computes exactly the same.
+spelling. A setting left to the algorithm (`None`) takes the learner registry's default
+(`boxd_mjx.agents.registry.algorithm_defaults`); what the values mean and their valid ranges are
+checked once, when the config is settled (`boxd_mjx.training.build.settle`). A run writes the settled
+config (no `auto`, no `None` the algorithm fills) to its config.json, so a resume computes exactly the same.
 
 A field's help is the string under it. Where a field defaults to None, the help ends with
 "(default: ...)", saying what None means; `GROUPS` sorts the fields into --help's sections.
@@ -16,9 +17,9 @@ import functools
 import json
 import re
 import typing
-from typing import Any, Literal, Optional, get_args
+from typing import Any, Collection, Literal, Optional, get_args
 
-from boxd_mjx.agents.names import ALL_LEARNERS, EXPLORE_ACTOR_REDUCTIONS, EXPLORE_TARGET_REDUCTIONS
+from boxd_mjx.agents.names import ALL_LEARNERS, EXPLORE_ACTOR_REDUCTIONS, EXPLORE_TARGET_REDUCTIONS, PRESETS
 from envs.names import ALL_TASKS, BACKEND_NAMES, EPISODE_LENGTHS, SOLVER_NAMES
 
 # Fields whose "auto" is resolved when a run starts, from the platform and the seed count.
@@ -38,14 +39,11 @@ REMOVED_FIELDS = {
 # The comparison algorithms' settings (None for every other algorithm).
 COMPARISON_FIELDS = ("oac_beta_ub", "oac_delta", "rnd_coef", "bro_resets")
 
-# The minibatch size of an algorithm whose source does not fix its own (learners.TRAINER_DEFAULTS).
-DEFAULT_BATCH_SIZE = 256
-
 # The settings with a fixed set of values: --help lists them, the parser refuses others, and
-# `CHOICES` (below) is what build.check enforces. The names come from the registries' name lists.
+# `CHOICES` (below) is what settling the config enforces. The names come from the registries' name lists.
 Task = Literal[ALL_TASKS]
 Algo = Literal[ALL_LEARNERS]
-Preset = Literal["default", "paper"]
+Preset = Literal[PRESETS]
 Fuse = Literal["auto", "on", "off"]
 ActorReduction = Literal[EXPLORE_ACTOR_REDUCTIONS]
 TargetReduction = Literal[EXPLORE_TARGET_REDUCTIONS]
@@ -53,19 +51,6 @@ MatmulPrecision = Literal["default", "high", "highest"]
 NonFinitePolicy = Literal["freeze", "stop"]
 Solver = Literal[SOLVER_NAMES]
 Backend = Literal[("auto", *BACKEND_NAMES)]
-
-# BOXD's (n, k) per preset. "paper" is the paper's Table 2 (Appendix C), by task and base algorithm;
-# a task or base it does not list takes the default, n = k = 2 (the paper's Fig. 8 setting).
-DEFAULT_BOXD_NK = (2, 2)
-PAPER_BOXD_NK = {
-    ("hopper-hop", "td3"): (10, 2), ("hopper-hop", "sac"): (10, 2),
-    ("humanoid-run", "sac"): (2, 3),
-    ("humanoid-stand", "td3"): (2, 4), ("humanoid-stand", "sac"): (2, 3),
-    ("humanoid-walk", "sac"): (2, 4),
-    ("quadruped-run", "td3"): (2, 10), ("quadruped-run", "sac"): (2, 3),
-    ("quadruped-walk", "sac"): (2, 3),
-}
-
 
 class ConfigError(ValueError):
     """A config value is invalid. The message names the flag, the value and the valid choices."""
@@ -228,7 +213,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
         names = {f.name for f in dataclasses.fields(cls)}
-        values = upgrade(data)
+        values = current_spelling(data)  # a field it leaves out keeps its default
         unknown = sorted(set(values) - names)
         if unknown:
             raise ConfigError(f"config has unknown fields {unknown}; known: {sorted(names)}")
@@ -274,7 +259,6 @@ CHOICES: dict[str, tuple] = {name: values for name, hint in typing.get_type_hint
                              if (values := _choices(hint)) is not None}
 
 
-
 def check_choice(field: str, value: Any) -> None:
     """ConfigError unless `value` is one of field's CHOICES."""
     if value not in CHOICES[field]:
@@ -282,22 +266,36 @@ def check_choice(field: str, value: Any) -> None:
         raise ConfigError(f"--{field.replace('_', '-')} {value!r}: not one of: {valid}")
 
 
-def check_choices(config: TrainConfig) -> TrainConfig:
-    """`config`, if every setting with a fixed set of values holds one of them; else ConfigError."""
+def check_choices(config: TrainConfig, skip: Collection[str] = ()) -> TrainConfig:
+    """`config`, if every setting with a fixed set of values holds one of them; else ConfigError. The
+    settings in `skip` are left to whoever owns them (the learner registry checks its own)."""
     for field in CHOICES:
-        check_choice(field, getattr(config, field))
+        if field not in skip:
+            check_choice(field, getattr(config, field))
     return config
 
+
 def upgrade(data: dict[str, Any]) -> dict[str, Any]:
-    """A config dict (or checkpoint identity) as this version writes it. Older versions wrote
-    boxd_fuse as a bool, had no schedule_steps (T was steps), preset (n and k were given) or
-    comparison-algorithm settings, and recorded a gating field, which no longer exists."""
-    values = {k: v for k, v in data.items() if k not in REMOVED_FIELDS}
+    """A config record (config.json, a checkpoint's identity) as this version writes it, to compare
+    with one: `current_spelling`, and the fields older versions did not record yet as those runs had
+    them (no schedule_steps: T was steps; no preset: n and k were given; none of the comparison
+    algorithms' settings; a record without a batch size: the algorithm's own)."""
+    values = current_spelling(data)
     values.setdefault("schedule_steps", None)
     values.setdefault("preset", "default")
-    values.setdefault("batch_size", DEFAULT_BATCH_SIZE)  # older runs always ran SPEC's 256
-    for name in COMPARISON_FIELDS:  # older runs had none of the comparison algorithms' settings
+    if "batch_size" not in values:  # the learner registry's, loaded only for such a record
+        from boxd_mjx.agents.registry import TRAINER_DEFAULTS
+
+        values["batch_size"] = TRAINER_DEFAULTS.get(values.get("algo", TrainConfig.algo), {}).get("batch_size")
+    for name in COMPARISON_FIELDS:
         values.setdefault(name, None)
+    return values
+
+
+def current_spelling(data: dict[str, Any]) -> dict[str, Any]:
+    """Config values as this version spells them: older versions wrote boxd_fuse as a bool, and a
+    gating field, which no longer exists. A field left out keeps its default."""
+    values = {k: v for k, v in data.items() if k not in REMOVED_FIELDS}
     if isinstance(values.get("boxd_fuse"), bool):
         values["boxd_fuse"] = "on" if values["boxd_fuse"] else "off"
     return values

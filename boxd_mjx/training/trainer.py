@@ -1,14 +1,15 @@
 """The host loop: `run(config)` trains a config end to end in a run directory.
 
-    config  -> build.build        checked, resolved, env / learner / schedule / layout made
+    config  -> resume.settle      a resume: the run's config.json with the request's changes, checked
+            -> build.build        settled (checked, defaults filled), env / learner / schedule / layout made
             -> program.make_train the compiled chunk, init and evaluation
             -> the loop below     per chunk of eval_every steps: train in pieces, report non-finite
                                   seeds, evaluate, export the policy, log, checkpoint
 
-A run directory holds config.json (the resolved config), eval.csv, train.csv, summary.json,
+A run directory holds config.json (the settled config), eval.csv, train.csv, summary.json,
 curve.png, policy/ and checkpoints/ (`boxd_mjx.training.metrics`); a goal task's (the PointMazes') also
 record each seed's success rate. A resume (`--resume DIR`) takes the
-run's config for every setting left unset, refuses a conflicting one, verifies the newest
+run's config for every setting the request does not give, refuses a conflicting one (`resume`), verifies the newest
 checkpoint before compiling (falling back to an older one unless `resume_strict`) and replays the
 same chunk boundaries, so it ends bitwise equal to an uninterrupted run. SIGINT or SIGTERM stops
 after the running piece with a checkpoint of that exact step (`pacing.Interrupted`).
@@ -18,12 +19,11 @@ from __future__ import annotations
 import collections
 import dataclasses
 import datetime
-import json
 import os
 import platform as platform_lib
 import sys
 import time
-from typing import Callable, Optional
+from typing import Callable, Collection, Optional
 
 import jax
 import numpy as np
@@ -36,6 +36,7 @@ from boxd_mjx.training import config as config_lib
 from boxd_mjx.training import scoring
 from boxd_mjx.training import metrics as metrics_lib
 from boxd_mjx.training import policy as policy_lib
+from boxd_mjx.training import resume as resume_lib
 from boxd_mjx.training import rundir as rundir_lib
 from boxd_mjx.training.config import TrainConfig
 from boxd_mjx.training.pacing import Interrupted, Pace, StopSignals, chunk_plan, format_duration, piece_length
@@ -61,44 +62,39 @@ class RunResult:
         return self.program.host_state(self.state)
 
 
-def run(config: TrainConfig, *, stop_at_step: Optional[int] = None, program: Optional[TrainProgram] = None,
-        build: Optional[Callable[[TrainConfig], TrainProgram]] = None, log: Callable[[str], None] = print,
-        keep_state: bool = True) -> RunResult:
+def run(config: TrainConfig, *, given: Optional[Collection[str]] = None, stop_at_step: Optional[int] = None,
+        program: Optional[TrainProgram] = None, build: Optional[Callable[[TrainConfig], TrainProgram]] = None,
+        log: Callable[[str], None] = print, keep_state: bool = True) -> RunResult:
     """Trains `config` end to end in a run directory (see the module docstring).
 
-    `stop_at_step` ends the loop after the chunk reaching that step, as if the process were killed
-    there right after its checkpoint (tests use it). `program` injects a prebuilt program, `build` a
-    function making one from the resolved config."""
-    requested, saved = config, None
-    if config.resume is not None:
-        saved = load_run_config(config.resume)
-        config = inherit(config, saved)
+    With `config.resume`, the rest of that run: `given` names the settings the request sets (a
+    command line's flags; default: every one `config` does not leave unset), the run's config.json
+    the others (`resume.settle`). `stop_at_step` ends the loop after the chunk reaching that step, as
+    if the process were killed there right after its checkpoint (tests use it). `program` injects a
+    prebuilt program, `build` a function making one from the settled config."""
+    requested, resuming = config, config.resume is not None
+    if resuming:
+        config = resume_lib.settle(config, given)
     parts = None
     if program is None and build is None:
         parts = build_lib.build(config)  # every check before anything is made or compiled
         config = parts.config
     else:
-        config = build_lib.resolve(config)
-    if saved is not None:
-        mismatches = checkpoint_lib.config_mismatches(saved.identity(), config.identity())
-        if mismatches:
-            raise config_lib.ConfigError(
-                f"--resume {config.resume!r}: the config differs from the run's {metrics_lib.CONFIG_FILE} "
-                "(drop these flags to resume as it was):\n  " + "\n  ".join(mismatches))
-    run_dir = config.resume if saved is not None else prepare_run_dir(config)
+        config = build_lib.settle(config)
+    run_dir = config.resume if resuming else prepare_run_dir(config)
     lock = rundir_lib.RunLock(run_dir)  # one process per run directory, from here to the exit
     if lock.describe_previous():
         log(lock.describe_previous())
     try:
-        _log_resolved(requested, config, resuming=saved is not None, log=log)
+        _log_settled(requested, config, resuming=resuming, log=log)
         if program is None:
             program = build(config) if build is not None else make_train(parts)
-        return _train(program, config, run_dir, saved is not None, stop_at_step=stop_at_step, log=log,
+        return _train(program, config, run_dir, resuming, stop_at_step=stop_at_step, log=log,
                       keep_state=keep_state)
     except BaseException:
         # A fresh run that failed before its first evaluation leaves no half-made directory behind.
         checkpoints = os.path.join(run_dir, checkpoint_lib.CHECKPOINT_DIR)
-        if (saved is None and not os.path.exists(os.path.join(run_dir, metrics_lib.EVAL_FILE))
+        if (not resuming and not os.path.exists(os.path.join(run_dir, metrics_lib.EVAL_FILE))
                 and not (os.path.isdir(checkpoints) and os.listdir(checkpoints))):
             _remove_run_dir(run_dir)
         raise
@@ -106,7 +102,7 @@ def run(config: TrainConfig, *, stop_at_step: Optional[int] = None, program: Opt
         lock.release()
 
 
-def _log_resolved(requested: TrainConfig, config: TrainConfig, resuming: bool, log: Callable[[str], None]) -> None:
+def _log_settled(requested: TrainConfig, config: TrainConfig, resuming: bool, log: Callable[[str], None]) -> None:
     autos = [f"--{name.replace('_', '-')} {getattr(config, name)}" for name in config_lib.AUTO_FIELDS
              if getattr(requested, name) == "auto"]
     if autos:
@@ -367,27 +363,8 @@ def success_summary(logger: metrics_lib.RunLogger, step: int) -> dict:
     }
 
 
-def load_run_config(run_dir: str) -> TrainConfig:
-    """The resolved config of the run in `run_dir` (CheckpointError if there is none)."""
-    config_path = os.path.join(run_dir, metrics_lib.CONFIG_FILE)
-    if not os.path.isdir(run_dir):
-        raise checkpoint_lib.CheckpointError(f"--resume {run_dir!r}: no such run directory")
-    if not os.path.exists(config_path):
-        raise checkpoint_lib.CheckpointError(
-            f"--resume {run_dir!r}: no {metrics_lib.CONFIG_FILE} there, not a run directory")
-    with open(config_path) as f:
-        return build_lib.resolve(TrainConfig.from_dict(json.load(f)))  # a no-op unless written before auto
-
-
-def inherit(config: TrainConfig, saved: TrainConfig) -> TrainConfig:
-    """`config` with every setting it leaves to the run ("auto", a learner default) as the run had it."""
-    unset = [name for name in config_lib.AUTO_FIELDS if getattr(config, name) == "auto"]
-    unset += [name for name in (*build_lib.LEARNER_SETTINGS, *build_lib.TRAINER_SETTINGS) if getattr(config, name) is None]
-    return config.replace(**{name: getattr(saved, name) for name in unset})
-
-
 def prepare_run_dir(config: TrainConfig) -> str:
-    """Creates the run directory of a fresh run and writes its (resolved) config.json."""
+    """Creates the run directory of a fresh run and writes its (settled) config.json."""
     run_dir = os.path.join(config.out, config.name or
                            f"{config.task}_{config.algo}_{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
     if config.name is None:
