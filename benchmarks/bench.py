@@ -53,11 +53,11 @@ import jax.numpy as jnp
 
 import envs
 from benchmarks.envs_bench import compile_all, default_workers
-from boxd_mjx.training import buffer as buffer_lib
 from boxd_mjx.agents import registry
+from boxd_mjx.agents.names import ALL_LEARNERS
+from boxd_mjx.training import buffer as buffer_lib
 from boxd_mjx.training import build, program as program_lib, step
 from boxd_mjx.training.config import ConfigError, TrainConfig
-from boxd_mjx.agents.names import ALL_LEARNERS
 
 
 def device_tag() -> str:
@@ -181,7 +181,7 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
     abstract = program.abstract_state()
     n = jax.ShapeDtypeStruct((), jnp.int32)
     # The full iteration: the trainer's own chunk, with its shardings and donation.
-    lowered = {"chunk": program.run_chunk.lower(abstract, n), "init": program.init.lower(program.seed_array())}
+    lowered = {"chunk": program.run_chunk.lower(abstract, n), "init": program.init.lower(*program.init_args())}
     flops = None
     if components:
         lowered.update(_component_programs(program, _abstract(abstract.seeds), num_seeds))
@@ -261,7 +261,7 @@ def run_case(case: Case, compiled: dict, compile_s: dict) -> dict:
     chunk = compiled["chunk"]
     row["compile_s"] = compile_s["chunk"]
     row["device_bytes"] = buffer_lib.program_bytes(chunk)  # exact, and per program, unlike the process peak
-    state = compiled["init"](program.seed_array())
+    state = compiled["init"](*program.init_args())
     times, state = _timed(lambda s, k: chunk(s, k)[0], state, n, reps)
     row["iter_ms"] = 1e3 * statistics.median(times)
     row["iter_ms_all"] = [1e3 * t for t in times]

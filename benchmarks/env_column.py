@@ -206,7 +206,7 @@ def _profile_trainer(task: str, algo: str, batch: int, precision: str, top: int,
                          backend="mujoco", matmul_precision=precision, progress=False)
     program = program_lib.make_train(config)
     chunk, _ = program.compiled()
-    state = program.init(program.seed_array())
+    state = program.initial_state()
     n = program.steps_array(iters)
     return _profile(lambda s: chunk(s, n)[0], state, iters, top)
 

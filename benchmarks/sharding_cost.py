@@ -29,7 +29,7 @@ def compare_with_unsharded(config, iters: int = 200, reps: int = 5) -> dict:
     plain = jax.jit(program.chunk_fn, donate_argnums=0, compiler_options=program.compiler_options)
     plain = plain.lower(program.abstract_state(), steps).compile()
     chunks = {"sharded": sharded, "plain": plain}
-    states = {name: program.init(program.seed_array()) for name in chunks}
+    states = {name: program.initial_state() for name in chunks}
     for name, chunk in chunks.items():
         states[name] = jax.block_until_ready(chunk(states[name], steps)[0])
     times = {name: [] for name in chunks}

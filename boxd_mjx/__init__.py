@@ -4,15 +4,11 @@
     result = run(TrainConfig(task="cartpole-balance", algo="boxd-td3", seeds="0-9"))
     print(result.run_dir, result.summary["final"]["iqm"])
 
-Modules: `types` (the learner contract), `networks`, `td3`/`sac`/`redq`, `boxd`, `schedule`,
-`learners` (the registry), `buffer` (on-device replay); the trainer: `config` (TrainConfig),
-`build` (config -> checked, resolved parts), `state` (the carried dataclasses), `step` (one step
-as named functions), `program` (make_train: the compiled program), `trainer` (the host loop: run),
-`pacing` (chunks, pieces, stop signals); `evaluation` (protocol, IQM), `metrics` (the run
-directory's files), `checkpoint`, `rundir` (lock, no symlinks), `sharding` (seeds over devices),
-`policy` (exported actors), `evaluate` (dm_control scores), `render`, `experiment` (task x algo
-runner), `plot` (the paper's figures). docs/architecture.md walks through them.
-The names below are imported on first use, so `import boxd_mjx.agents.types` stays cheap.
+Three subpackages, each standing on the one before: `agents` (the learners, their networks and the
+registry that builds them by name), `training` (from a TrainConfig to a finished run directory:
+settling the config, the compiled program, the host loop, checkpoints, logs) and `tools` (the
+commands: train, experiment, rescore, render, plot). docs/architecture.md walks through them.
+The names below are imported on first use, so `import boxd_mjx` stays cheap.
 """
 from __future__ import annotations
 
@@ -38,6 +34,7 @@ _EXPORTS = {
     "ReplayBuffer": "boxd_mjx.training.buffer",
     "iqm": "boxd_mjx.training.scoring",
     "iqm_std": "boxd_mjx.training.scoring",
+    "read_scalars": "boxd_mjx.training.tensorboard",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -10,8 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from boxd_mjx.agents.registry import make_learner
-from boxd_mjx.training.state import StepOutcome
 from boxd_mjx.agents.types import Batch
+from boxd_mjx.training.state import StepOutcome
 
 import xla_codegen
 

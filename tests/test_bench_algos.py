@@ -7,8 +7,8 @@ import json
 import pytest
 
 from benchmarks import bench, tables
-from boxd_mjx.training import build
 from boxd_mjx.agents.names import ALL_LEARNERS
+from boxd_mjx.training import build
 
 TINY = ["--tasks", "cartpole-balance", "--backends", "mujoco", "--seeds", "2", "--iters", "2", "--reps", "1",
         "--buffer-size", "300", "--episode-length", "50"]

@@ -26,7 +26,7 @@ pytest.importorskip("gymnasium_robotics")
 import maze_policy  # noqa: E402
 from boxd_mjx.agents import networks  # noqa: E402
 from boxd_mjx.tools import rescore
-from boxd_mjx.training import scoring, metrics, policy
+from boxd_mjx.training import metrics, policy, scoring
 from boxd_mjx.training.config import TrainConfig  # noqa: E402
 from maze_policy import HIDDEN, TASK, known_action  # noqa: E402
 

@@ -9,7 +9,7 @@ import sys
 import pytest
 
 import trainer_fakes as fakes
-from boxd_mjx.training import checkpoint, scoring, pacing, tensorboard, trainer
+from boxd_mjx.training import checkpoint, pacing, scoring, tensorboard, trainer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)

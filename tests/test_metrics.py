@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from boxd_mjx.training import scoring, metrics
+from boxd_mjx.training import metrics, scoring
 
 
 def rliable_iqm(scores):

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from boxd_mjx.agents import registry, networks
+from boxd_mjx.agents import networks, registry
 
 
 @pytest.mark.parametrize("shape", [(23, 256), (256, 256), (256, 6), (256, 1), (5, 5), (3, 4, 7)])

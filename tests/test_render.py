@@ -21,7 +21,7 @@ import pytest
 
 import maze_policy
 from boxd_mjx.agents import networks
-from boxd_mjx.tools import rescore, render
+from boxd_mjx.tools import render, rescore
 from boxd_mjx.training import policy
 
 TASK, OBS_SIZE, ACTION_SIZE = "cartpole-balance", 5, 1  # dm_control's position (3) + velocity (2); slider force

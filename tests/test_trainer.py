@@ -40,7 +40,7 @@ def test_warmup_is_gated_by_select_and_no_update_counts_before_it(tmp_path):
     is the auto-reset's."""
     config = fakes.small_config(tmp_path)
     program = fakes.shared_program(config)
-    state = program.init(program.seed_array())
+    state = program.initial_state()
     assert str(jax.make_jaxpr(program.chunk_fn)(state, jnp.int32(5))).count("cond[") == 1
 
     initial = params_of(state)
@@ -107,7 +107,7 @@ def test_explore_target_reduction_reaches_the_explore_critics_only(tmp_path):
 def test_one_compiled_program_for_every_chunk_length(tmp_path):
     config = fakes.small_config(tmp_path)
     program = fakes.shared_program(config)
-    state = program.init(program.seed_array())
+    state = program.initial_state()
     for n in (40, 40, 13, 1):
         state, _ = program.run_chunk(state, jnp.int32(n))
     assert program.run_chunk._cache_size() == 1  # the jitted function traced and compiled once
@@ -122,7 +122,7 @@ def test_one_compiled_program_for_every_chunk_length(tmp_path):
 
 def test_state_is_donated(tmp_path):
     program = fakes.shared_program(fakes.small_config(tmp_path))
-    state = program.init(program.seed_array())
+    state = program.initial_state()
     buffer_obs = state.seeds.buffer.obs
     state, _ = program.compiled()[0](state, jnp.int32(3))
     assert buffer_obs.is_deleted(), "the buffer was copied instead of donated"
@@ -139,7 +139,7 @@ def test_matmul_precision_is_baked_into_the_program(tmp_path):
 def test_transitions_stored_with_true_next_obs_and_truncation(tmp_path):
     config = fakes.small_config(tmp_path)  # episodes of 25 steps, a buffer of 64
     program = fakes.shared_program(config)
-    state, _ = program.compiled()[0](program.init(program.seed_array()), jnp.int32(60))
+    state, _ = program.compiled()[0](program.initial_state(), jnp.int32(60))
     replay = jax.device_get(state.seeds.buffer)
     assert np.all(replay.size == 60)
     truncated = replay.truncated[:, :60]
@@ -189,7 +189,7 @@ def test_explore_share_follows_the_schedule(tmp_path):
 
 def test_seed_keys_derive_from_the_integer_and_seeds_differ(tmp_path):
     program = fakes.shared_program(fakes.small_config(tmp_path))
-    state = program.init(program.seed_array())
+    state = program.initial_state()
     assert tree_equal(state_lib.seed_key(2), jax.random.PRNGKey(2))
     np.testing.assert_array_equal(
         state.seeds.key[2], jax.random.fold_in(jax.random.PRNGKey(2), state_lib.RUN_STREAM)
@@ -206,13 +206,13 @@ def test_seed_keys_derive_from_the_integer_and_seeds_differ(tmp_path):
 def test_seed_three_alone_equals_seed_three_among_others(tmp_path):
     together = fakes.make_program(fakes.small_config(tmp_path, seeds="0-9"))
     alone = fakes.make_program(fakes.small_config(tmp_path, seeds="3"))
-    state_together = together.init(together.seed_array())
-    state_alone = alone.init(alone.seed_array())
+    state_together = together.initial_state()
+    state_alone = alone.initial_state()
     assert tree_equal(seed_slice(state_together.seeds.learner, 3), seed_slice(state_alone.seeds.learner, 0))
     assert tree_equal(seed_slice(state_together.seeds.env.obs, 3), seed_slice(state_alone.seeds.env.obs, 0))
     # Also for a seed list out of order.
     listed = fakes.make_program(fakes.small_config(tmp_path, seeds="7,3"))
-    state_listed = listed.init(listed.seed_array())
+    state_listed = listed.initial_state()
     assert tree_equal(seed_slice(state_listed.seeds.learner, 1), seed_slice(state_alone.seeds.learner, 0))
 
 
@@ -421,8 +421,8 @@ def poisoned_run(tmp_path, name, nonfinite="freeze", poison_seed=1, poison_after
     logs = []
     original_init = program.init_fn
 
-    def init(seeds):  # mark one seed for poisoning
-        state = original_init(seeds)
+    def init(seeds, warmup, schedule_horizon):  # mark one seed for poisoning
+        state = original_init(seeds, warmup, schedule_horizon)
         poison = jnp.arange(len(seeds)) == poison_seed if poison_seed is not None else jnp.zeros(len(seeds), bool)
         return state.replace(seeds=state.seeds.replace(learner=state.seeds.learner.replace(poison=poison)))
 
@@ -552,7 +552,7 @@ def test_a_learners_observe_hook_sees_every_step_and_finished_episode(tmp_path):
 
     learner = base._replace(init=init, update=update, act=act, observe=observe)
     program = program_lib.make_train(fakes.make_parts(config, learner), compiler_options=fakes.TEST_JIT_OPTIONS)
-    state, stats = program.compiled()[0](program.init(program.seed_array()), jnp.int32(60))
+    state, stats = program.compiled()[0](program.initial_state(), jnp.int32(60))
     seen = jax.device_get(state.seeds.learner)
     np.testing.assert_array_equal(seen.episodes, [2, 2, 2])  # episodes of 25 steps
     np.testing.assert_array_equal(seen.episodes, stats.episodes)

@@ -53,7 +53,7 @@ def train(tmp_path, algo, **overrides):
 
 def initial_learners(result):
     prog = result.program
-    return prog.host_state(prog.init(prog.seed_array())).seeds.learner
+    return prog.host_state(prog.initial_state()).seeds.learner
 
 
 def leaves_equal(a, b):

@@ -12,9 +12,9 @@ from brax.envs.base import Env, State
 from flax import struct
 
 import envs
+from boxd_mjx.agents.types import Learner
 from boxd_mjx.training import build, program
 from boxd_mjx.training.config import TrainConfig
-from boxd_mjx.agents.types import Learner
 
 import xla_codegen
 
@@ -91,9 +91,7 @@ def make_program(config: TrainConfig, learner: Learner | None = None, as_train_p
 def fresh_state(program, config: TrainConfig):
     """`program`'s initial state with `config`'s warm-up and schedule horizon, as trainer.run sets them
     (a shared program may have been built for a config with other values of these leaves)."""
-    state = program.init(program.seed_array())
-    return state.replace(warmup=program.steps_array(config.warmup),
-                         total_steps=program.steps_array(config.schedule_horizon))
+    return program.initial_state(config)
 
 
 _PROGRAMS: dict = {}

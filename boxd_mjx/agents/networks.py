@@ -313,9 +313,12 @@ def polyak(target: Any, online: Any, tau: jax.Array) -> Any:
     return jax.tree.map(lambda t, o: tau * o + (1.0 - tau) * t, target, online)
 
 
-def select(flag: jax.Array, on_true: Any, on_false: Any) -> Any:
-    """Leafwise jnp.where over two pytrees of the same structure."""
-    return jax.tree.map(lambda a, b: jnp.where(flag, a, b), on_true, on_false)
+def select(mask: jax.Array, on_true: Any, on_false: Any) -> Any:
+    """Leafwise `where(mask, on_true, on_false)` over two pytrees of one structure. `mask` covers the
+    leading axes of `on_false`'s leaves (a scalar: all of a leaf; [S]: its rows, e.g. seeds), which
+    may have trailing axes; `on_true`'s leaves may lack the masked axes (they broadcast)."""
+    expand = lambda leaf: jnp.reshape(mask, jnp.shape(mask) + (1,) * (jnp.ndim(leaf) - jnp.ndim(mask)))
+    return jax.tree.map(lambda a, b: jnp.where(expand(b), a, b), on_true, on_false)
 
 
 def float32_leaves(tree: Any) -> Any:

@@ -189,12 +189,12 @@ def _validate_comparison(name: str, values: dict[str, Any]) -> None:
         _fail(name, "bro_resets", values["bro_resets"], "True or False")
 
 
-# The trainer settings each algorithm defaults to: its minibatch size, SPEC §2's 256 unless its source
+# The trainer settings each algorithm defaults to: its minibatch size, the paper's 256 unless its source
 # fixes another. BRO's is 128 (the paper runs it with "all default hyperparameters"); the paper runs
 # TOP-like at 256 "instead of 128".
-_SPEC_BATCH_SIZE = 256
+_PAPER_BATCH_SIZE = 256
 TRAINER_DEFAULTS: dict[str, dict[str, Any]] = {
-    name: {"batch_size": 128 if name in ("bro", "bro-boxd") else _SPEC_BATCH_SIZE} for name in ALL_LEARNERS}
+    name: {"batch_size": 128 if name in ("bro", "bro-boxd") else _PAPER_BATCH_SIZE} for name in ALL_LEARNERS}
 
 
 def default_settings(name: str) -> dict[str, Any]:

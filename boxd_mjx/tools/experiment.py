@@ -110,20 +110,56 @@ def _device() -> str:
 
 
 def run_experiment(args: argparse.Namespace, extra: Sequence[str], log=print) -> dict:
+    """Every pair not finished yet, `args.concurrent` at a time; the manifest, kept up to date."""
     os.makedirs(args.out, exist_ok=True)
-    manifest_path = os.path.join(args.out, MANIFEST)
+    manifest = open_manifest(args, extra)
+    queue = plan_pairs(args, extra, log)
+    running: dict[str, tuple[subprocess.Popen, float]] = {}
+    failures = 0
+    try:
+        while queue or running:
+            while queue and len(running) < args.concurrent:
+                name, command = queue.pop(0)
+                running[name] = start_pair(args, manifest, name, command, log)
+            time.sleep(args.poll_s)
+            for name, (process, started) in list(running.items()):
+                if process.poll() is not None:
+                    del running[name]
+                    failures += not finish_pair(args, manifest, name, process.returncode, started, log)
+    except KeyboardInterrupt:
+        for name, (process, _) in running.items():
+            process.send_signal(2)
+        for name, (process, _) in running.items():
+            process.wait()
+            manifest["pairs"][name]["status"] = "interrupted"
+        write_manifest(args, manifest)
+        raise
+    manifest["failures"] = failures
+    write_manifest(args, manifest)
+    return manifest
+
+
+def open_manifest(args: argparse.Namespace, extra: Sequence[str]) -> dict:
+    """This call's manifest, keeping the pairs an earlier call recorded."""
     manifest = {"command": sys.argv, "tasks": args.tasks, "algos": args.algos, "seeds": args.seeds,
                 "steps": args.steps, "extra_flags": list(extra), "concurrent": args.concurrent,
                 "versions": _versions(), "device": _device(), "pairs": {}}
-    if os.path.exists(manifest_path):
-        with open(manifest_path) as f:
+    path = os.path.join(args.out, MANIFEST)
+    if os.path.exists(path):
+        with open(path) as f:
             manifest["pairs"] = json.load(f).get("pairs", {})
+    return manifest
 
-    def write_manifest() -> None:
-        from boxd_mjx.training import metrics
 
-        metrics.write_json(manifest_path, manifest)
+def write_manifest(args: argparse.Namespace, manifest: dict) -> None:
+    from boxd_mjx.training import metrics
 
+    metrics.write_json(os.path.join(args.out, MANIFEST), manifest)
+
+
+def plan_pairs(args: argparse.Namespace, extra: Sequence[str], log=print) -> list[tuple[str, list[str]]]:
+    """(name, command) of every pair to run: finished ones are skipped, one with a checkpoint
+    resumes, and one that never reached a checkpoint starts over (its directory set aside)."""
     queue = []
     for task in args.tasks:
         for algo in args.algos:
@@ -138,54 +174,41 @@ def run_experiment(args: argparse.Namespace, extra: Sequence[str], log=print) ->
                 os.rename(run_dir, aside)
                 log(f"{name}: no checkpoint to resume from; the old directory is now {aside}")
             queue.append((name, pair_command(task, algo, args, extra, resume=state == "resumable")))
+    return queue
 
-    running: dict[str, tuple[subprocess.Popen, float]] = {}
-    failures = 0
+
+def start_pair(args: argparse.Namespace, manifest: dict, name: str, command: list[str],
+               log=print) -> tuple[subprocess.Popen, float]:
+    """The pair's process, started with its output appended to OUT/<name>.log, and its start time."""
+    log(f"{name}: {'resuming' if '--resume' in command else 'starting'}")
+    with open(os.path.join(args.out, f"{name}.log"), "a") as out:
+        process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=_environment(args.concurrent))
+    manifest["pairs"][name] = {"command": command, "status": "running",
+                               "started": datetime.datetime.now().isoformat(timespec="seconds")}
+    write_manifest(args, manifest)
+    return process, time.time()
+
+
+def finish_pair(args: argparse.Namespace, manifest: dict, name: str, returncode: int, started: float,
+                log=print) -> bool:
+    """A pair's ended process recorded in the manifest, with its final scores; whether it succeeded."""
+    entry = manifest["pairs"][name]
+    entry["returncode"] = returncode
+    entry["wall_s"] = entry.get("wall_s", 0.0) + time.time() - started
+    entry["status"] = "finished" if returncode == 0 else f"failed (rc {returncode})"
     try:
-        while queue or running:
-            while queue and len(running) < args.concurrent:
-                name, command = queue.pop(0)
-                log(f"{name}: {'resuming' if '--resume' in command else 'starting'}")
-                with open(os.path.join(args.out, f"{name}.log"), "a") as out:
-                    process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT,
-                                               env=_environment(args.concurrent))
-                running[name] = (process, time.time())
-                manifest["pairs"][name] = {"command": command, "status": "running",
-                                           "started": datetime.datetime.now().isoformat(timespec="seconds")}
-                write_manifest()
-            time.sleep(args.poll_s)
-            for name, (process, started) in list(running.items()):
-                if process.poll() is None:
-                    continue
-                del running[name]
-                entry = manifest["pairs"][name]
-                entry["returncode"] = process.returncode
-                entry["wall_s"] = entry.get("wall_s", 0.0) + time.time() - started
-                entry["status"] = "finished" if process.returncode == 0 else f"failed (rc {process.returncode})"
-                failures += process.returncode != 0
-                try:
-                    with open(os.path.join(args.out, name, "summary.json")) as f:
-                        summary = json.load(f)
-                    entry["final"] = summary.get("final")
-                    if "final_success" in summary:  # a goal task (the PointMazes): its success rates too
-                        entry["final_success"] = summary["final_success"]
-                    entry["step"] = summary.get("step")
-                except (OSError, ValueError):
-                    pass
-                log(f"{name}: {entry['status']}, {entry['wall_s']:.0f} s" + (
-                    f", final IQM {entry['final']['iqm']:.1f}" if entry.get("final", {}).get("iqm") is not None else ""))
-                write_manifest()
-    except KeyboardInterrupt:
-        for name, (process, _) in running.items():
-            process.send_signal(2)
-        for name, (process, _) in running.items():
-            process.wait()
-            manifest["pairs"][name]["status"] = "interrupted"
-        write_manifest()
-        raise
-    manifest["failures"] = failures
-    write_manifest()
-    return manifest
+        with open(os.path.join(args.out, name, "summary.json")) as f:
+            summary = json.load(f)
+        entry["final"] = summary.get("final")
+        if "final_success" in summary:  # a goal task (the PointMazes): its success rates too
+            entry["final_success"] = summary["final_success"]
+        entry["step"] = summary.get("step")
+    except (OSError, ValueError):
+        pass
+    log(f"{name}: {entry['status']}, {entry['wall_s']:.0f} s" + (
+        f", final IQM {entry['final']['iqm']:.1f}" if entry.get("final", {}).get("iqm") is not None else ""))
+    write_manifest(args, manifest)
+    return returncode == 0
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

@@ -51,8 +51,9 @@ os.environ.setdefault("MUJOCO_GL", "disabled")  # nothing is rendered (boxd_mjx.
 import numpy as np
 
 from boxd_mjx.training import config as config_lib
-from boxd_mjx.training import scoring, metrics
+from boxd_mjx.training import metrics
 from boxd_mjx.training import policy as policy_lib
+from boxd_mjx.training import scoring
 from envs.names import ALL_TASKS, EPISODE_LENGTHS, SPARSE_TASKS
 
 EPISODE_STRIDE = 1000  # the reference seed of episode e of seed s: s * EPISODE_STRIDE + e

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from boxd_mjx.agents import networks as nets
 from boxd_mjx.agents.types import Batch
 
 # obs, action, reward, next_obs, terminated, truncated are all float32.
@@ -105,7 +106,7 @@ def sample_before_add(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> 
 def complete_sample(idx: jax.Array, rows: Batch, position: jax.Array, transition: Transition) -> Batch:
     """`rows` from `sample_before_add`, with `transition` where an index is the slot it is written to."""
     fresh = idx == position
-    pick = lambda new, old: select_rows(fresh, jnp.asarray(new, old.dtype), old)
+    pick = lambda new, old: nets.select(fresh, jnp.asarray(new, old.dtype), old)
     return Batch(
         obs=pick(transition.obs, rows.obs),
         action=pick(transition.action, rows.action),
@@ -113,13 +114,6 @@ def complete_sample(idx: jax.Array, rows: Batch, position: jax.Array, transition
         next_obs=pick(transition.next_obs, rows.next_obs),
         terminated=pick(transition.terminated, rows.terminated),
     )
-
-
-def select_rows(mask: jax.Array, on_true: Any, on_false: Any) -> Any:
-    """Leafwise `where(mask, on_true, on_false)` for a mask over the leading axes (rows, seeds) of
-    leaves that may have trailing axes; `on_true` may lack the masked axes (it broadcasts)."""
-    expand = lambda leaf: jnp.reshape(mask, mask.shape + (1,) * (jnp.ndim(leaf) - mask.ndim))
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(expand(b), a, b), on_true, on_false)
 
 
 def rows(buffer: ReplayBuffer, idx: jax.Array) -> Batch:

@@ -137,35 +137,45 @@ def fusable(config: TrainConfig) -> bool:
 
 
 def check(config: TrainConfig) -> TrainConfig:
-    """Checks the fields the trainer owns; raises ConfigError."""
+    """Checks the fields the trainer owns: the run's counts and ranges, then its outputs and switches;
+    raises ConfigError."""
+    _check_counts(config)
+    _check_outputs(config)
+    return config
 
-    def fail(field: str, problem: str) -> None:
-        raise ConfigError(f"--{field.replace('_', '-')} {getattr(config, field)!r}: {problem}")
 
-    def integer(field: str, minimum: int, maximum: int = MAX_INT32, optional: bool = False) -> None:
-        value = getattr(config, field)
-        if value is None and optional:
-            return
-        if isinstance(value, bool) or not isinstance(value, int):
-            fail(field, "must be an integer")
-        if value < minimum:
-            fail(field, f"must be at least {minimum}")
-        if value > maximum:
-            fail(field, f"must be at most {maximum:,}")
+def _fail(config: TrainConfig, field: str, problem: str) -> None:
+    raise ConfigError(f"--{field.replace('_', '-')} {getattr(config, field)!r}: {problem}")
 
+
+def _integer(config: TrainConfig, field: str, minimum: int, maximum: int = MAX_INT32, optional: bool = False) -> None:
+    value = getattr(config, field)
+    if value is None and optional:
+        return
+    if isinstance(value, bool) or not isinstance(value, int):
+        _fail(config, field, "must be an integer")
+    if value < minimum:
+        _fail(config, field, f"must be at least {minimum}")
+    if value > maximum:
+        _fail(config, field, f"must be at most {maximum:,}")
+
+
+def _check_counts(config: TrainConfig) -> None:
+    """The task, the seeds, and every count and size of the run."""
     if config.task not in envs.available_tasks():
-        fail("task", "is not ported to MJX yet; available now: " + ", ".join(envs.available_tasks()))
+        _fail(config, "task", "is not ported to MJX yet; available now: " + ", ".join(envs.available_tasks()))
     config.seed_list  # noqa: B018 - parses (and caches) the seeds, raising ConfigError
-    integer("steps", 1)
-    integer("warmup", 0)
+    _integer(config, "steps", 1)
+    _integer(config, "warmup", 0)
     if config.warmup >= config.steps:
-        fail("warmup", f"must be below --steps ({config.steps}), or no update would ever run")
-    integer("buffer_size", 1)
-    integer("batch_size", 1)
+        _fail(config, "warmup", f"must be below --steps ({config.steps}), or no update would ever run")
+    _integer(config, "buffer_size", 1)
+    _integer(config, "batch_size", 1)
     if config.batch_size > config.buffer_size:
-        fail("batch_size", f"must be at most --buffer-size ({config.buffer_size:,}): a batch is drawn from the buffer")
+        _fail(config, "batch_size",
+              f"must be at most --buffer-size ({config.buffer_size:,}): a batch is drawn from the buffer")
     if config.hidden_sizes is not None and not isinstance(config.hidden_sizes, tuple):
-        fail("hidden_sizes", "must be a tuple of positive integers, e.g. 256 256")
+        _fail(config, "hidden_sizes", "must be a tuple of positive integers, e.g. 256 256")
     try:
         if not isinstance(config.schedule, str):
             raise ValueError("must be a string")
@@ -173,28 +183,32 @@ def check(config: TrainConfig) -> TrainConfig:
     except ValueError as error:
         raise ConfigError(f"--schedule {config.schedule!r}: not a schedule ({error}); valid: "
                           f"{', '.join(schedule_lib.SCHEDULES)} (x in [0, 1]; fixed:0 always explores)") from None
-    integer("schedule_steps", 1, optional=True)
+    _integer(config, "schedule_steps", 1, optional=True)
     for field in ("eval_every", "eval_episodes", "checkpoint_every", "keep_checkpoints", "progress_every"):
-        integer(field, 1)
-    integer("episode_length", 1, optional=True)
-    integer("eval_horizon", 1, optional=True)
+        _integer(config, field, 1)
+    _integer(config, "episode_length", 1, optional=True)
+    _integer(config, "eval_horizon", 1, optional=True)
+
+
+def _check_outputs(config: TrainConfig) -> None:
+    """Where the run writes, its switches, and the devices asked for."""
     if not isinstance(config.out, str) or not config.out:
-        fail("out", "must be a directory path")
+        _fail(config, "out", "must be a directory path")
     if config.name is not None and (not config.name or "/" in config.name or config.name in (".", "..")):
-        fail("name", "must be a plain directory name (no '/')")
+        _fail(config, "name", "must be a plain directory name (no '/')")
     if config.resume is not None and (not isinstance(config.resume, str) or not config.resume):
-        fail("resume", "must be a run directory")
+        _fail(config, "resume", "must be a run directory")
     if config.checkpoint_minutes is not None and (isinstance(config.checkpoint_minutes, bool) or not isinstance(
             config.checkpoint_minutes, (int, float)) or not config.checkpoint_minutes > 0):
-        fail("checkpoint_minutes", "must be a positive number of minutes")
+        _fail(config, "checkpoint_minutes", "must be a positive number of minutes")
     for field in ("overlap", "progress", "resume_strict", "compile_cache", "tensorboard"):
         if not isinstance(getattr(config, field), bool):
-            fail(field, "must be True or False")
+            _fail(config, field, "must be True or False")
     if config.tensorboard and importlib.util.find_spec("tensorboardX") is None:  # imported at the first log
-        fail("tensorboard", "needs tensorboardX (pip install tensorboardX); pass --no-tensorboard to train without it")
+        _fail(config, "tensorboard",
+              "needs tensorboardX (pip install tensorboardX); pass --no-tensorboard to train without it")
     if config.devices is not None:  # asks the backend for its device count (compiles nothing)
         try:
             sharding.check_device_count(config.devices)
         except sharding.DeviceCountError as error:
             raise ConfigError(str(error)) from None
-    return config

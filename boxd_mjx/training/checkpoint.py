@@ -31,6 +31,8 @@ from boxd_mjx.training import rundir
 # 2: host arrays, real seeds only, and SeedState.seed (1: device arrays, no seed integers).
 FORMAT_VERSION = 2
 CHECKPOINT_DIR = "checkpoints"
+# Leaves renamed since format 2 was written, older path -> now (the arrays are stored by position).
+RENAMED_LEAVES = {".total_steps": ".schedule_horizon"}
 
 
 class CheckpointError(RuntimeError):
@@ -153,13 +155,14 @@ class Checkpointer:
                 f"checkpoint {self.directory}/{step} was written by a different config:\n  "
                 + "\n  ".join(mismatches)
             )
-        saved_leaves, want_leaves = meta.get("leaves"), leaf_signature(abstract_state)
+        saved_leaves = [[RENAMED_LEAVES.get(path, path), *rest] for path, *rest in meta.get("leaves") or []]
+        want_leaves = leaf_signature(abstract_state)
         if saved_leaves != want_leaves:
             differ = [f"{w[0]}: {s[1:]} (checkpoint) vs {w[1:]} (now)"
-                      for s, w in zip(saved_leaves or [], want_leaves) if s != w][:5]
+                      for s, w in zip(saved_leaves, want_leaves) if s != w][:5]
             raise CheckpointError(
                 f"checkpoint {self.directory}/{step} holds a differently shaped training state "
-                f"({len(saved_leaves or [])} arrays saved, {len(want_leaves)} now): " + "; ".join(differ)
+                f"({len(saved_leaves)} arrays saved, {len(want_leaves)} now): " + "; ".join(differ)
             )
         return step, meta
 

@@ -32,7 +32,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from boxd_mjx.training import scoring, rundir
+from boxd_mjx.training import rundir, scoring
 from boxd_mjx.training import tensorboard as tensorboard_lib
 
 CONFIG_FILE = "config.json"

@@ -2,7 +2,8 @@
 
 `make_train` does the static set-up in Python and returns pure functions of named dataclasses:
 
-    init_fn(seed_ints)        -> TrainState               seed i's part depends on seed_ints[i] alone
+    init_fn(seed_ints, warmup, schedule_horizon)
+                              -> TrainState               seed i's part depends on seed_ints[i] alone
     chunk_fn(state, n)        -> TrainState, ChunkStats   n more steps of every seed (a fori_loop of
                                                           step.train_step; n is traced: one program)
     evaluate_fn(state)        -> EpisodeScores            the deterministic task policy's returns
@@ -76,11 +77,11 @@ class TrainProgram:
     parts: Parts
     metric_names: tuple[str, ...]  # the learner's metrics, as logged to train.csv
     # Pure functions of a block of seeds (`jax.jit(chunk_fn, donate_argnums=0)` is the one-device program):
-    init_fn: Callable[[jax.Array], TrainState]
+    init_fn: Callable[[jax.Array, jax.Array, jax.Array], TrainState]
     chunk_fn: Callable[[TrainState, jax.Array], tuple[TrainState, ChunkStats]]
     evaluate_fn: Callable[[TrainState], scoring.EpisodeScores]
     # The same over all devices, jitted with the layout's shardings; run_chunk donates its state:
-    init: Callable[[jax.Array], TrainState]
+    init: Callable[[jax.Array, jax.Array, jax.Array], TrainState]
     run_chunk: Callable[[TrainState, jax.Array], tuple[TrainState, ChunkStats]]
     evaluate: Callable[[TrainState], scoring.EpisodeScores]
     with_success: bool = False  # the evaluation scores episodes by success too (goal tasks: the PointMazes)
@@ -98,8 +99,19 @@ class TrainProgram:
     action_size = property(lambda self: self.parts.action_size)
 
     def seed_array(self) -> jax.Array:
-        """The padded seed integers, placed on the devices: `init`'s argument."""
+        """The padded seed integers, placed on the devices: `init`'s first argument."""
         return self.layout.place(np.asarray(self.layout.run_seeds, np.uint32), SEEDS)
+
+    def init_args(self, config: Optional[TrainConfig] = None) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """`init`'s arguments, placed: the padded seeds, and `config`'s warm-up and schedule horizon
+        (default: the program's own config). A program serves any config that differs from its own
+        only in these, or in its steps: they are leaves of the state, not constants of the program."""
+        config = self.config if config is None else config
+        return self.seed_array(), self.steps_array(config.warmup), self.steps_array(config.schedule_horizon)
+
+    def initial_state(self, config: Optional[TrainConfig] = None) -> TrainState:
+        """Every seed's initial state on the devices, for `config` (see `init_args`)."""
+        return self.init(*self.init_args(config))
 
     def abstract_state(self) -> TrainState:
         """Shapes, dtypes and shardings of the TrainState as run (padded seeds), without allocating it."""
@@ -115,7 +127,8 @@ class TrainProgram:
         return self._abstract(len(self.seeds))
 
     def _abstract(self, num_seeds: int) -> TrainState:
-        abstract = jax.eval_shape(self.init_fn, jax.ShapeDtypeStruct((num_seeds,), jnp.uint32))
+        scalar = jax.ShapeDtypeStruct((), jnp.int32)
+        abstract = jax.eval_shape(self.init_fn, jax.ShapeDtypeStruct((num_seeds,), jnp.uint32), scalar, scalar)
         for path, leaf in jax.tree_util.tree_flatten_with_path(abstract.seeds)[0]:
             if leaf.ndim == 0 or leaf.shape[0] != num_seeds:  # it could not be split by seed
                 raise ValueError(f"SeedState{jax.tree_util.keystr(path)} has shape {leaf.shape}, "
@@ -158,30 +171,54 @@ class TrainProgram:
 
 def make_train(parts: Parts | TrainConfig, compiler_options: Optional[dict] = None,
                platform_options: bool = True) -> TrainProgram:
-    """The training program of `parts` (a TrainConfig is built first). `compiler_options` go to
-    every `jax.jit` (tests lower XLA's optimisation level), over the platform's own
-    (`platform_compiler_options`) unless `platform_options` is False."""
+    """The training program of `parts` (a TrainConfig is built first): the pure functions of
+    `make_init`, `make_chunk` and `make_evaluate`, and the same jitted over the devices.
+    `compiler_options` go to every `jax.jit` (tests lower XLA's optimisation level), over the
+    platform's own (`platform_compiler_options`) unless `platform_options` is False."""
     if isinstance(parts, TrainConfig):
         parts = build(parts)
-    config, learner = parts.config, parts.learner
+    metric_names = learner_metric_names(parts)
+    init_fn, chunk_fn = make_init(parts), make_chunk(parts, metric_names)
+    evaluate_fn, with_success = make_evaluate(parts)
+    layout = parts.layout
+    platform = dict(platform_compiler_options(layout.mesh.devices.ravel()[0].platform)) if platform_options else {}
+    jit = {"compiler_options": {**platform, **(compiler_options or {})} or None}
+    return TrainProgram(
+        parts=parts, metric_names=metric_names, init_fn=init_fn, chunk_fn=chunk_fn, evaluate_fn=evaluate_fn,
+        init=layout.compile_fn(init_fn, (SEEDS, REPLICATED, REPLICATED), STATE_SPECS, **jit),
+        run_chunk=layout.compile_fn(chunk_fn, (STATE_SPECS, REPLICATED), (STATE_SPECS, SEEDS), donate_argnums=0, **jit),
+        evaluate=layout.compile_fn(evaluate_fn, (STATE_SPECS,), SEEDS, **jit),
+        with_success=with_success, compiler_options=jit["compiler_options"],
+    )
 
-    def init_learner(seed: jax.Array) -> Any:
-        return learner.init(jax.random.fold_in(seed_key(seed), INIT_STREAM), parts.obs_size, parts.action_size,
-                            learner.config)
 
-    def empty_buffer(seed: jax.Array) -> buffer_lib.ReplayBuffer:
-        del seed
-        return buffer_lib.init(config.buffer_size, parts.obs_size, parts.action_size)
+def _init_learner(parts: Parts) -> Callable[[jax.Array], Any]:
+    """One seed's initial learner state, from its integer seed alone."""
+    learner = parts.learner
+    return lambda seed: learner.init(jax.random.fold_in(seed_key(seed), INIT_STREAM), parts.obs_size,
+                                     parts.action_size, learner.config)
 
-    # The metrics' names come from the learner's update (traced for shapes only).
+
+def _empty_buffer(parts: Parts) -> buffer_lib.ReplayBuffer:
+    return buffer_lib.init(parts.config.buffer_size, parts.obs_size, parts.action_size)
+
+
+def learner_metric_names(parts: Parts) -> tuple[str, ...]:
+    """The learner's metrics, as train.csv logs them, from its update traced for shapes only."""
     seed = jnp.zeros((), jnp.uint32)
-    abstract_batch = jax.eval_shape(lambda: buffer_lib.sample(empty_buffer(seed), jax.random.PRNGKey(0), 1))
-    _, metric_shapes = jax.eval_shape(learner.update, jax.eval_shape(init_learner, seed), abstract_batch,
-                                      jax.random.PRNGKey(0))
-    metric_names = tuple(sorted(metric_shapes))
+    abstract_batch = jax.eval_shape(lambda: buffer_lib.sample(_empty_buffer(parts), jax.random.PRNGKey(0), 1))
+    _, metric_shapes = jax.eval_shape(parts.learner.update, jax.eval_shape(_init_learner(parts), seed),
+                                      abstract_batch, jax.random.PRNGKey(0))
+    return tuple(sorted(metric_shapes))
 
-    def init_fn(seed_ints: jax.Array) -> TrainState:
-        """Every seed's initial state; seed i's part depends on the integer seed_ints[i] alone."""
+
+def make_init(parts: Parts) -> Callable[[jax.Array, jax.Array, jax.Array], TrainState]:
+    """`init_fn(seed_ints, warmup, schedule_horizon)`: every seed's initial state (module docstring)."""
+    config, init_learner = parts.config, _init_learner(parts)
+
+    def init_fn(seed_ints: jax.Array, warmup: jax.Array, schedule_horizon: jax.Array) -> TrainState:
+        """Every seed's initial state; seed i's part depends on the integer seed_ints[i] alone. The
+        run's warm-up and schedule horizon T are the state's scalars."""
         with numerics(config.matmul_precision):
             num_seeds = seed_ints.shape[0]
             seeds = SeedState(
@@ -189,7 +226,7 @@ def make_train(parts: Parts | TrainConfig, compiler_options: Optional[dict] = No
                 # its weights are bitwise those of a run of that seed alone.
                 learner=jax.lax.map(init_learner, seed_ints),
                 env=parts.env.reset(jax.vmap(lambda s: jax.random.fold_in(seed_key(s), ENV_STREAM))(seed_ints)),
-                buffer=jax.vmap(empty_buffer)(seed_ints),
+                buffer=jax.vmap(lambda s: _empty_buffer(parts))(seed_ints),
                 schedule=None if parts.schedule is None else jax.tree_util.tree_map(
                     lambda x: jnp.broadcast_to(x, (num_seeds,) + jnp.shape(x)), parts.schedule),
                 key=jax.vmap(lambda s: jax.random.fold_in(seed_key(s), RUN_STREAM))(seed_ints),
@@ -198,9 +235,16 @@ def make_train(parts: Parts | TrainConfig, compiler_options: Optional[dict] = No
                 failed_step=jnp.full((num_seeds,), -1, jnp.int32),
                 failed_reason=jnp.zeros((num_seeds,), jnp.int32),
             )
-            return TrainState(seeds=seeds, step=jnp.zeros((), jnp.int32),
-                              warmup=jnp.asarray(config.warmup, jnp.int32),
-                              total_steps=jnp.asarray(config.schedule_horizon, jnp.int32))
+            return TrainState(seeds=seeds, step=jnp.zeros((), jnp.int32), warmup=jnp.asarray(warmup, jnp.int32),
+                              schedule_horizon=jnp.asarray(schedule_horizon, jnp.int32))
+
+    return init_fn
+
+
+def make_chunk(parts: Parts, metric_names: tuple[str, ...]) -> Callable[[TrainState, jax.Array],
+                                                                        tuple[TrainState, ChunkStats]]:
+    """`chunk_fn(state, n)`: n more steps of every seed, a `fori_loop` of `step.train_step`."""
+    config = parts.config
 
     def chunk_fn(state: TrainState, num_steps: jax.Array) -> tuple[TrainState, ChunkStats]:
         """`num_steps` (traced: any value, one compiled program) steps of every seed."""
@@ -212,13 +256,20 @@ def make_train(parts: Parts | TrainConfig, compiler_options: Optional[dict] = No
             first = step_lib.prefetch(state.seeds.buffer, step_lib.step_keys(state.seeds.key), config.batch_size,
                                       config.overlap)
             start = state.step
-            body = lambda i, carry: step_lib.train_step(parts, start + i, state.warmup, state.total_steps, carry)
+            body = lambda i, carry: step_lib.train_step(parts, start + i, state.warmup, state.schedule_horizon, carry)
             carry = jax.lax.fori_loop(0, jnp.asarray(num_steps, jnp.int32), body,
                                       StepCarry(seeds=state.seeds, stats=stats, prefetch=first))
             return state.replace(seeds=carry.seeds, step=start + jnp.asarray(num_steps, jnp.int32)), carry.stats
 
-    evaluate_seeds = scoring.make_evaluate_episodes(parts.eval_env, learner.act, config.eval_episodes,
-                                                       config.horizon)
+    return chunk_fn
+
+
+def make_evaluate(parts: Parts) -> tuple[Callable[[TrainState], scoring.EpisodeScores], bool]:
+    """(`evaluate_fn(state)`: the deterministic task policy's returns and success flags [seeds,
+    episodes], whether the task scores success: the goal tasks, the PointMazes)."""
+    config = parts.config
+    evaluate_seeds = scoring.make_evaluate_episodes(parts.eval_env, parts.learner.act, config.eval_episodes,
+                                                    config.horizon)
     with_success = "success" in jax.eval_shape(parts.eval_env.reset, jax.random.PRNGKey(0)).info
 
     def evaluate_fn(state: TrainState) -> scoring.EpisodeScores:
@@ -227,13 +278,4 @@ def make_train(parts: Parts | TrainConfig, compiler_options: Optional[dict] = No
             eval_key = lambda s: jax.random.fold_in(jax.random.fold_in(seed_key(s), EVAL_STREAM), state.step)
             return evaluate_seeds(state.seeds.learner, jax.vmap(eval_key)(state.seeds.seed))
 
-    layout = parts.layout
-    platform = dict(platform_compiler_options(layout.mesh.devices.ravel()[0].platform)) if platform_options else {}
-    jit = {"compiler_options": {**platform, **(compiler_options or {})} or None}
-    return TrainProgram(
-        parts=parts, metric_names=metric_names, init_fn=init_fn, chunk_fn=chunk_fn, evaluate_fn=evaluate_fn,
-        init=layout.compile_fn(init_fn, (SEEDS,), STATE_SPECS, **jit),
-        run_chunk=layout.compile_fn(chunk_fn, (STATE_SPECS, REPLICATED), (STATE_SPECS, SEEDS), donate_argnums=0, **jit),
-        evaluate=layout.compile_fn(evaluate_fn, (STATE_SPECS,), SEEDS, **jit),
-        with_success=with_success, compiler_options=jit["compiler_options"],
-    )
+    return evaluate_fn, with_success

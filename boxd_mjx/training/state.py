@@ -53,11 +53,11 @@ class TrainState:
     # Run constants as unbatched leaves rather than baked-in constants, so runs that differ only
     # in their step budget or warm-up share one compiled program (and the compile cache).
     warmup: jax.Array  # [] int32, steps of uniform-random acting before updates start
-    total_steps: jax.Array  # [] int32, T of the annealing schedule
+    schedule_horizon: jax.Array  # [] int32, T of the annealing schedule
 
 
 # How TrainState is laid out over the devices: the seed axis split, the shared scalars replicated.
-STATE_SPECS = TrainState(seeds=SEEDS, step=REPLICATED, warmup=REPLICATED, total_steps=REPLICATED)
+STATE_SPECS = TrainState(seeds=SEEDS, step=REPLICATED, warmup=REPLICATED, schedule_horizon=REPLICATED)
 
 
 @struct.dataclass

@@ -30,11 +30,11 @@ from typing import Any, Callable, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
+from boxd_mjx.agents import networks as nets
+from boxd_mjx.agents.types import Learner
 from boxd_mjx.training import buffer as buffer_lib
 from boxd_mjx.training.state import (NONFINITE_ENV, NONFINITE_LOSS, NONFINITE_PARAMS, OBSERVE_FOLD, ChunkStats, Prefetch,
-                            SeedState,
-                            StepCarry, StepOutcome)
-from boxd_mjx.agents.types import Learner
+                                     SeedState, StepCarry, StepOutcome)
 from envs import wrappers as env_wrappers
 
 
@@ -51,11 +51,12 @@ def step_keys(key: jax.Array) -> StepKeys:
     return StepKeys(keys[:, 0], keys[:, 1], keys[:, 2], keys[:, 3])
 
 
-def choose_policy(schedule: Any, seeds: SeedState, key: jax.Array, step: jax.Array, total_steps: jax.Array) -> jax.Array:
+def choose_policy(schedule: Any, seeds: SeedState, key: jax.Array, step: jax.Array,
+                  schedule_horizon: jax.Array) -> jax.Array:
     """[S] bool: which seeds act by their explore policy (always False for single-policy learners)."""
     if schedule is None:
         return jnp.zeros(seeds.key.shape[:1], bool)
-    choose = lambda s, k: s.choose_explore(k, step, total_steps)
+    choose = lambda s, k: s.choose_explore(k, step, schedule_horizon)
     return jax.vmap(choose)(seeds.schedule, key)
 
 
@@ -149,7 +150,7 @@ def freeze(seeds: SeedState, new_learner: Any, reason: jax.Array, learning: jax.
     kept = healthy & (reason == 0) & learning
     seeds = seeds.replace(failed_step=jnp.where(first_failure, step, seeds.failed_step).astype(jnp.int32),
                           failed_reason=jnp.where(first_failure, reason, seeds.failed_reason).astype(jnp.int32))
-    return buffer_lib.select_rows(kept, new_learner, seeds.learner), kept, seeds
+    return nets.select(kept, new_learner, seeds.learner), kept, seeds
 
 
 def observe(learner: Learner, seeds: SeedState, learner_state: Any, transition: buffer_lib.Transition,
@@ -166,7 +167,7 @@ def observe(learner: Learner, seeds: SeedState, learner_state: Any, transition: 
                           step=step, learning=learning, key=key)
     axes = StepOutcome(transition=0, episode_done=0, episode_return=0, step=None, learning=None, key=0)
     observed = jax.vmap(learner.observe, in_axes=(0, axes))(learner_state, outcome)
-    return buffer_lib.select_rows(seeds.failed_step < 0, observed, learner_state)
+    return nets.select(seeds.failed_step < 0, observed, learner_state)
 
 
 def tally(stats: ChunkStats, metrics: dict, kept: jax.Array, learning: jax.Array, explore: jax.Array,
@@ -182,13 +183,14 @@ def tally(stats: ChunkStats, metrics: dict, kept: jax.Array, learning: jax.Array
     )
 
 
-def train_step(parts: Any, step: jax.Array, warmup: jax.Array, total_steps: jax.Array, carry: StepCarry) -> StepCarry:
+def train_step(parts: Any, step: jax.Array, warmup: jax.Array, schedule_horizon: jax.Array,
+               carry: StepCarry) -> StepCarry:
     """Step `step` of every seed: `parts` (a build.Parts) gives the env, learner and schedule."""
     seeds, learner = carry.seeds, parts.learner
     keys = step_keys(seeds.key)
     learning = step >= warmup  # unbatched: one value for all seeds
 
-    explore = choose_policy(parts.schedule, seeds, keys.choose, step, total_steps)
+    explore = choose_policy(parts.schedule, seeds, keys.choose, step, schedule_horizon)
     action = act(learner, seeds, keys.act, explore, learning)
     if parts.config.overlap:  # the update of the prefetched batch runs during the physics step
         env_state, (new_learner, metrics) = env_step(

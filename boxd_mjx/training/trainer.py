@@ -3,16 +3,16 @@
     config  -> resume.settle      a resume: the run's config.json with the request's changes, checked
             -> build.build        settled (checked, defaults filled), env / learner / schedule / layout made
             -> program.make_train the compiled chunk, init and evaluation
-            -> the loop below     per chunk of eval_every steps: train in pieces, report non-finite
+            -> HostLoop           per chunk of eval_every steps: train it in pieces, report non-finite
                                   seeds, evaluate, export the policy, log, checkpoint
 
 A run directory holds config.json (the settled config), eval.csv, train.csv, summary.json,
-curve.png, policy/ and checkpoints/ (`boxd_mjx.training.metrics`); a goal task's (the PointMazes') also
-record each seed's success rate. A resume (`--resume DIR`) takes the
-run's config for every setting the request does not give, refuses a conflicting one (`resume`), verifies the newest
-checkpoint before compiling (falling back to an older one unless `resume_strict`) and replays the
-same chunk boundaries, so it ends bitwise equal to an uninterrupted run. SIGINT or SIGTERM stops
-after the running piece with a checkpoint of that exact step (`pacing.Interrupted`).
+curve.png, policy/ and checkpoints/ (`metrics`); a goal task's (the PointMazes') also record each
+seed's success rate. A resume (`--resume DIR`) takes the run's config for every setting the request
+does not give and refuses a conflicting one (`resume`), verifies the newest checkpoint before
+compiling (falling back to an older one unless `resume_strict`) and replays the same chunk
+boundaries, so it ends bitwise equal to an uninterrupted run. SIGINT or SIGTERM stops after the
+running piece with a checkpoint of that exact step (`pacing.Interrupted`).
 """
 from __future__ import annotations
 
@@ -33,11 +33,11 @@ from boxd_mjx.training import build as build_lib
 from boxd_mjx.training import buffer as buffer_lib
 from boxd_mjx.training import checkpoint as checkpoint_lib
 from boxd_mjx.training import config as config_lib
-from boxd_mjx.training import scoring
 from boxd_mjx.training import metrics as metrics_lib
 from boxd_mjx.training import policy as policy_lib
 from boxd_mjx.training import resume as resume_lib
 from boxd_mjx.training import rundir as rundir_lib
+from boxd_mjx.training import scoring
 from boxd_mjx.training.config import TrainConfig
 from boxd_mjx.training.pacing import Interrupted, Pace, StopSignals, chunk_plan, format_duration, piece_length
 from boxd_mjx.training.program import TrainProgram, make_train
@@ -117,205 +117,316 @@ def _log_settled(requested: TrainConfig, config: TrainConfig, resuming: bool, lo
 
 def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: bool, *,
            stop_at_step: Optional[int], log: Callable[[str], None], keep_state: bool) -> RunResult:
-    """The body of `run`, inside the run directory's lock."""
-    seeds, layout = list(program.seeds), program.layout
-    physics = getattr(getattr(program.env, "unwrapped", program.env), "backend", "?")
-    log(f"{'resuming' if resuming else 'training'} {config.algo} on {config.task} ({physics} physics), "
-        f"seeds {config.seeds}: outputs in {os.path.abspath(run_dir)}")
-    log(layout.describe())
-    # Memory, before compiling anything: each device holds its own block of seeds' buffers.
-    report = buffer_lib.check_fits(layout.seeds_per_device, config.buffer_size, program.obs_size, program.action_size)
-    log(report if layout.num_devices == 1 else f"per device: {report}")
+    """The body of `run`, inside the run directory's lock: open the loop, run it, summarise."""
+    loop = HostLoop.open(program, config, run_dir, resuming, log)
+    loop.run(stop_at_step)
+    summary = loop.summarise()
+    loop.logger.write_summary(summary)
+    return RunResult(run_dir=run_dir, summary=summary, state=loop.state if keep_state else None, program=program)
 
-    logger = metrics_lib.RunLogger(run_dir, f"{config.task} / {config.algo} ({len(seeds)} seeds)",
-                                   tensorboard=config.tensorboard, success=program.with_success)
-    checkpointer = checkpoint_lib.Checkpointer(run_dir, config.identity(), keep=config.keep_checkpoints,
-                                               upgrade=config_lib.upgrade)
-    previous = {"train_s": 0.0, "failed": {}}
-    if resuming:  # read and verify (hashes) before compiling: a corrupt newest one falls back
-        host_state, start_step, previous = checkpointer.restore_verified(
-            program.saved_abstract_state(), strict=config.resume_strict, log=log)
-    elif checkpointer.steps():
-        raise checkpoint_lib.CheckpointError(f"{checkpointer.directory} already holds checkpoints")
 
-    compile_start = time.perf_counter()
-    run_chunk, evaluate = program.compiled()  # compile once: the chunk (any length) and the evaluation
-    compile_s = time.perf_counter() - compile_start
-    log(f"compiled the training chunk and the evaluation in {compile_s:.1f} s")
-    shared = layout.num_devices if jax.default_backend() == "cpu" else 1  # virtual CPU devices share RAM
-    fits = buffer_lib.check_program_fits(run_chunk, copies=shared)
-    if fits:
-        log(fits)
+@dataclasses.dataclass
+class ChunkClock:
+    """The wall clock of one chunk: when it started, when its last piece was collected, and the
+    seconds spent on mid-chunk checkpoints (not training)."""
 
-    if resuming:
-        state = program.place_state(host_state)  # onto this run's devices, whichever wrote it
-        del host_state
-        logger.truncate(start_step)
-        log(f"resumed {run_dir} at step {start_step:,}")
-    else:
-        state, start_step = program.init(program.seed_array()), 0
-        # A program may serve configs that differ only in these two leaves (see TrainState).
-        state = state.replace(warmup=program.steps_array(config.warmup),
-                              total_steps=program.steps_array(config.schedule_horizon))
-    failed: dict[str, dict] = dict(previous.get("failed", {}))
-    train_s = float(previous.get("train_s", 0.0))
-    pace = Pace(config.warmup, config.steps, config.eval_every)
-    step, last_checkpoint, seed_steps_per_s = start_step, start_step, float("nan")
-    status, last_iqm = "running", float("nan")
+    start: float
+    last: float
+    paused: float = 0.0
 
-    def summarise() -> dict:
-        rates = pace.seed_steps_per_s(len(seeds))
-        return summary_of(config, run_dir, program, logger, status, step, failed, {
-            "compile_s": compile_s, "train_s": train_s, "seed_steps_per_s": seed_steps_per_s,
+    @property
+    def busy(self) -> float:
+        return self.last - self.start - self.paused
+
+
+@dataclasses.dataclass
+class HostLoop:
+    """The host side of one run: the devices' state and what the loop keeps between chunks.
+
+    Per chunk of `eval_every` steps: `train_chunk` (dispatch pieces, collect their stats),
+    `report_nonfinite`, `evaluate_and_log`, `checkpoint`, `report`. `open` restores or initialises
+    the state and compiles the program; `run` is the loop over chunks."""
+
+    program: TrainProgram
+    config: TrainConfig
+    run_dir: str
+    log: Callable[[str], None]
+    logger: metrics_lib.RunLogger
+    checkpointer: checkpoint_lib.Checkpointer
+    run_chunk: Callable  # the compiled chunk: (state, steps) -> (state, stats); donates its state
+    evaluate: Callable  # the compiled evaluation: state -> EpisodeScores
+    state: TrainState  # on the devices; donated to every piece, so only the latest is valid
+    start_step: int  # where this process started (0, or the step a resume restored)
+    compile_s: float
+    train_s: float = 0.0  # seconds spent training, over every process of the run
+    failed: dict = dataclasses.field(default_factory=dict)  # seed -> {"step", "reason"} of its first non-finite value
+    step: int = 0
+    last_checkpoint: int = 0  # the step of the last checkpoint at a chunk's end
+    last_save: float = dataclasses.field(default_factory=time.perf_counter)  # when the last checkpoint was written
+    seed_steps_per_s: float = float("nan")  # of the last chunk
+    last_iqm: float = float("nan")
+    status: str = "running"
+    estimated: bool = False  # the whole run's estimate is logged once, after the first timed piece
+    pace: Pace = None
+    stop: Optional[StopSignals] = None
+    bar: Optional[tqdm] = None
+
+    def __post_init__(self):
+        self.pace = Pace(self.config.warmup, self.config.steps, self.config.eval_every)
+        self.step = self.last_checkpoint = self.start_step
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(self.program.seeds)
+
+    @classmethod
+    def open(cls, program: TrainProgram, config: TrainConfig, run_dir: str, resuming: bool,
+             log: Callable[[str], None]) -> "HostLoop":
+        """The loop of a run: its logs opened, a resume's checkpoint verified (before compiling),
+        the program compiled and the state placed on the devices (restored, or initialised)."""
+        layout = program.layout
+        physics = getattr(getattr(program.env, "unwrapped", program.env), "backend", "?")
+        log(f"{'resuming' if resuming else 'training'} {config.algo} on {config.task} ({physics} physics), "
+            f"seeds {config.seeds}: outputs in {os.path.abspath(run_dir)}")
+        log(layout.describe())
+        # Memory, before compiling anything: each device holds its own block of seeds' buffers.
+        report = buffer_lib.check_fits(layout.seeds_per_device, config.buffer_size, program.obs_size,
+                                       program.action_size)
+        log(report if layout.num_devices == 1 else f"per device: {report}")
+        logger = metrics_lib.RunLogger(run_dir, f"{config.task} / {config.algo} ({len(program.seeds)} seeds)",
+                                       tensorboard=config.tensorboard, success=program.with_success)
+        checkpointer = checkpoint_lib.Checkpointer(run_dir, config.identity(), keep=config.keep_checkpoints,
+                                                   upgrade=config_lib.upgrade)
+        previous = {"train_s": 0.0, "failed": {}}
+        if resuming:  # read and verify (hashes) before compiling: a corrupt newest one falls back
+            host_state, start_step, previous = checkpointer.restore_verified(
+                program.saved_abstract_state(), strict=config.resume_strict, log=log)
+        elif checkpointer.steps():
+            raise checkpoint_lib.CheckpointError(f"{checkpointer.directory} already holds checkpoints")
+
+        compile_start = time.perf_counter()
+        run_chunk, evaluate = program.compiled()  # compile once: the chunk (any length) and the evaluation
+        compile_s = time.perf_counter() - compile_start
+        log(f"compiled the training chunk and the evaluation in {compile_s:.1f} s")
+        shared = layout.num_devices if jax.default_backend() == "cpu" else 1  # virtual CPU devices share RAM
+        fits = buffer_lib.check_program_fits(run_chunk, copies=shared)
+        if fits:
+            log(fits)
+        if resuming:
+            state = program.place_state(host_state)  # onto this run's devices, whichever wrote it
+            del host_state
+            logger.truncate(start_step)
+            log(f"resumed {run_dir} at step {start_step:,}")
+        else:
+            state, start_step = program.initial_state(config), 0
+        return cls(program=program, config=config, run_dir=run_dir, log=log, logger=logger, checkpointer=checkpointer,
+                   run_chunk=run_chunk, evaluate=evaluate, state=state, start_step=start_step, compile_s=compile_s,
+                   train_s=float(previous.get("train_s", 0.0)), failed=dict(previous.get("failed", {})))
+
+    # --- the loop -------------------------------------------------------------------------------
+    def run(self, stop_at_step: Optional[int] = None) -> None:
+        """Every chunk left, each trained, checked, evaluated, logged and checkpointed. SIGINT /
+        SIGTERM stop after the running piece (`interrupt`); `stop_at_step` after that step's chunk."""
+        config = self.config
+        if config.progress:  # tqdm's own rate would average warm-up and updating steps; Pace keeps them apart
+            self.bar = tqdm(total=config.steps, initial=self.start_step, unit="step", dynamic_ncols=True,
+                            desc=config.algo,
+                            bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
+        self.stop = StopSignals()
+        self.log(f"training from step {self.start_step:,}; Ctrl-C (or SIGTERM) stops after the running piece, "
+                 "with a checkpoint")
+        try:
+            for length in chunk_plan(self.start_step, config.steps, config.eval_every):
+                stats = self.train_chunk(length)
+                newly_failed, failed_step = self.report_nonfinite()
+                aggregate = self.evaluate_and_log(stats, failed_step)
+                if newly_failed and config.nonfinite == "stop":
+                    self.stop_nonfinite(newly_failed, failed_step)
+                self.checkpoint()
+                self.report(aggregate)
+                if self.stop.requested and self.step < config.steps:  # the chunk was complete: its evaluation is logged
+                    self.interrupt()
+                if stop_at_step is not None and self.step >= stop_at_step:
+                    break
+        finally:
+            self.close()
+        if self.step == config.steps:
+            self.status = "finished"
+
+    def close(self) -> None:
+        self.stop.restore()
+        if self.bar is not None:
+            self.bar.close()
+        self.checkpointer.close()
+        self.logger.close()
+
+    # --- TRAIN: one chunk, in pieces --------------------------------------------------------------
+    def train_chunk(self, length: int) -> ChunkStats:
+        """The chunk's `length` steps, dispatched in pieces of about two seconds, one queued behind
+        the running one so the device never waits on the host; the chunk's per-seed sums."""
+        end, now = self.step + length, time.perf_counter()
+        clock, total, queued, dispatched_to = ChunkClock(start=now, last=now), None, collections.deque(), self.step
+        while dispatched_to < end or queued:
+            dispatched_to = self.dispatch(queued, dispatched_to, end)
+            if not queued:
+                break
+            total = add_stats(total, self.collect(*queued.popleft(), clock))
+            if not queued and not self.stop.requested and self.checkpoint_due() and self.step < end:
+                self.save()  # mid-chunk: a resume replays this chunk's rest (train.csv's row: from here)
+                clock.paused += time.perf_counter() - clock.last
+                clock.last = time.perf_counter()
+            self.show(evals_done=False)
+        self.train_s += clock.busy
+        if self.stop.requested and self.step < end:  # mid-chunk; a stop as the chunk ends waits for its evaluation
+            self.interrupt()
+        self.seed_steps_per_s = len(self.seeds) * length / clock.busy
+        return total
+
+    def dispatch(self, queued: collections.deque, dispatched_to: int, end: int) -> int:
+        """Queues pieces until two are in flight or the chunk is all dispatched; a stop request, or a
+        checkpoint due by the clock, lets the queue drain instead (to a step to stop or save at). The
+        state is donated to each piece: only the returned one is valid."""
+        while dispatched_to < end and len(queued) < 2 and not (
+                self.stop.requested or (queued and self.checkpoint_due())):
+            piece = piece_length(self.pace, dispatched_to, end, self.config.progress_every)
+            self.state, stats = self.run_chunk(self.state, self.program.steps_array(piece))
+            queued.append((piece, stats))
+            dispatched_to += piece
+        return dispatched_to
+
+    def collect(self, piece: int, stats: ChunkStats, clock: ChunkClock) -> ChunkStats:
+        """The oldest queued piece's stats on the host (the gather waits for it), its rate timed."""
+        stats = self.program.host_seeds(stats)
+        now = time.perf_counter()
+        if self.step != self.start_step:  # the program's first run carries one-off costs: not a rate
+            self.pace.add(self.step, piece, now - clock.last)
+        self.step, clock.last = self.step + piece, now
+        if not self.estimated and self.pace.eta(self.start_step) is not None:
+            self.log_estimate()
+        return stats
+
+    # --- NON-FINITE seeds, EVALUATE, LOG ----------------------------------------------------------
+    def report_nonfinite(self) -> tuple[list[int], np.ndarray]:
+        """Seeds gone non-finite in this chunk, reported once each with their step and reason: (their
+        indices, every seed's failed step, -1 where healthy)."""
+        seeds = self.seeds
+        failed_step, failed_reason = self.program.host_seeds(
+            (self.state.seeds.failed_step, self.state.seeds.failed_reason))
+        newly_failed = [i for i, s in enumerate(seeds) if failed_step[i] >= 0 and str(s) not in self.failed]
+        for i in newly_failed:
+            reasons = [name for bit, name in NONFINITE_REASONS.items() if failed_reason[i] & bit]
+            self.failed[str(seeds[i])] = {"step": int(failed_step[i]), "reason": ", ".join(reasons)}
+            self.log(f"WARNING: seed {seeds[i]} produced a non-finite {' and '.join(reasons)} at step "
+                     f"{int(failed_step[i]):,}; " + ("its learner is frozen at its last finite state, the other "
+                     "seeds go on" if self.config.nonfinite == "freeze" else "stopping the run"))
+        return newly_failed, failed_step
+
+    def evaluate_and_log(self, stats: ChunkStats, failed_step: np.ndarray) -> dict:
+        """The task policy evaluated, policy/ exported, eval.csv, train.csv and curve.png written;
+        the evaluation's aggregate (IQM, IQM-std)."""
+        tick = time.perf_counter()
+        scores = self.program.host_seeds(self.evaluate(self.state))
+        self.pace.eval_s = time.perf_counter() - tick
+        success = None if scores.success is None else scoring.success_rate(scores.success)
+        aggregate = self.logger.log_eval(self.step, self.seeds, scores.returns.mean(axis=1), success)
+        self.last_iqm = aggregate["iqm"]
+        self.export_policy()
+        means = chunk_means(stats)
+        means["failed_step"] = failed_step
+        self.logger.log_train(self.step, self.seeds, means, {"charts/seed_steps_per_s": self.seed_steps_per_s})
+        self.logger.plot()
+        return aggregate
+
+    def export_policy(self) -> None:
+        program = self.program
+        actors = program.host_seeds(policy_lib.actors_of(self.state.seeds.learner, program.learner.dual))
+        policy_lib.export(self.run_dir, actors, task=self.config.task, algo=self.config.algo, seeds=self.seeds,
+                          step=self.step, obs_size=program.obs_size, action_size=program.action_size,
+                          **policy_lib.actor_shape(program.learner.config))
+
+    def stop_nonfinite(self, newly_failed: list[int], failed_step: np.ndarray) -> None:
+        """--nonfinite stop: the summary written, the run ended (its last good checkpoint kept)."""
+        seeds = self.seeds
+        self.status = "stopped: non-finite values"
+        self.logger.write_summary(self.summarise())
+        latest = self.checkpointer.latest_step()
+        raise NonFiniteError(
+            f"seeds {[seeds[i] for i in newly_failed]} went non-finite "
+            f"({', '.join(f'seed {seeds[i]} at step {int(failed_step[i]):,}' for i in newly_failed)}); "
+            + (f"the last good checkpoint is step {latest:,} in {self.checkpointer.directory}"
+               if latest is not None else "no checkpoint was written before it"))
+
+    # --- CHECKPOINT -------------------------------------------------------------------------------
+    def checkpoint(self) -> None:
+        """At the first chunk end past each multiple of checkpoint_every, and at the end; then the
+        summary, which says where the run stands."""
+        config = self.config
+        every = config.checkpoint_every
+        if self.step == config.steps or self.step // every > self.last_checkpoint // every:
+            self.save()
+            self.last_checkpoint = self.step
+        self.status = "finished" if self.step == config.steps else "running"
+        self.logger.write_summary(self.summarise())
+
+    def save(self) -> None:
+        self.checkpointer.save(self.step, self.program.host_state(self.state),
+                               {"train_s": self.train_s, "failed": self.failed})
+        self.last_save = time.perf_counter()
+
+    def checkpoint_due(self) -> bool:
+        """--checkpoint-minutes: a checkpoint between evaluations too, once that long has passed."""
+        minutes = self.config.checkpoint_minutes
+        return minutes is not None and time.perf_counter() - self.last_save >= 60 * minutes
+
+    def interrupt(self) -> None:
+        """SIGINT / SIGTERM: a checkpoint of this exact step, the summary, then `Interrupted`."""
+        if self.checkpointer.latest_step() != self.step:
+            self.save()
+        self.status = f"interrupted ({self.stop.name})"
+        self.logger.write_summary(self.summarise())
+        raise Interrupted(self.stop.signum, self.step, self.run_dir)
+
+    # --- what the user sees -----------------------------------------------------------------------
+    def report(self, aggregate: dict) -> None:
+        """After an evaluation: the progress bar, or without one (a batch job, a log file) a line."""
+        if self.bar is not None:
+            self.show(evals_done=True)
+            return
+        config = self.config
+        eta = self.pace.eta(self.step, True)
+        self.log(f"step {self.step:,}/{config.steps:,}: eval IQM {self.last_iqm:.1f} (IQM-std "
+                 f"{aggregate['iqm_std']:.1f}), {self.seed_steps_per_s:,.0f} seed-steps/s, "
+                 + ("done" if self.step == config.steps else f"ETA {'?' if eta is None else format_duration(eta)}"))
+
+    def show(self, evals_done: bool) -> None:
+        """The progress bar at this step: the current rate (warm-up or updating), ETA, last IQM."""
+        if self.bar is None:
+            return
+        eta, rate = self.pace.eta(self.step, evals_done), self.pace.seed_steps_per_s(len(self.seeds))
+        current = rate["update"] if self.step > self.config.warmup and rate["update"] else rate["warmup"]
+        self.bar.set_postfix_str(f"{current or float('nan'):,.0f} seed-steps/s, "
+                                 f"ETA {'?' if eta is None else tqdm.format_interval(eta)}, "
+                                 f"eval IQM {self.last_iqm:.1f}", refresh=False)
+        self.bar.update(self.step - self.bar.n)
+
+    def log_estimate(self) -> None:
+        """The whole of this process's run, at the first timed pieces' rates: logged once."""
+        self.estimated = True
+        eta = self.pace.eta(self.start_step)
+        config = self.config
+        evals = len(chunk_plan(self.start_step, config.steps, config.eval_every))
+        device = jax.devices()[0]
+        where = "CPU" if device.platform == "cpu" else device.device_kind
+        self.log(f"estimate: about {format_duration(eta)} on this {where} for {len(self.seeds)} seeds x "
+                 f"{config.steps - self.start_step:,} steps, plus {evals} evaluations (timed from the first one on)")
+
+    def summarise(self) -> dict:
+        rates = self.pace.seed_steps_per_s(len(self.seeds))
+        return summary_of(self.config, self.run_dir, self.program, self.logger, self.status, self.step, self.failed, {
+            "compile_s": self.compile_s, "train_s": self.train_s, "seed_steps_per_s": self.seed_steps_per_s,
             # this process's pieces only (a resumed run measures its own part)
             "warmup_seed_steps_per_s": rates["warmup"], "update_seed_steps_per_s": rates["update"],
-            "eval_s": pace.eval_s})
-
-    bar = None
-    if config.progress:  # tqdm's own rate would average warm-up and updating steps; Pace keeps them apart
-        bar = tqdm(total=config.steps, initial=start_step, unit="step", dynamic_ncols=True, desc=config.algo,
-                   bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
-
-    def show(evals_done: bool) -> None:
-        eta, rate = pace.eta(step, evals_done), pace.seed_steps_per_s(len(seeds))
-        current = rate["update"] if step > config.warmup and rate["update"] else rate["warmup"]
-        bar.set_postfix_str(f"{current or float('nan'):,.0f} seed-steps/s, "
-                            f"ETA {'?' if eta is None else tqdm.format_interval(eta)}, eval IQM {last_iqm:.1f}",
-                            refresh=False)
-        bar.update(step - bar.n)
-
-    last_save = time.perf_counter()
-
-    def save() -> None:
-        nonlocal last_save
-        checkpointer.save(step, program.host_state(state), {"train_s": train_s, "failed": failed})
-        last_save = time.perf_counter()
-
-    def checkpoint_due() -> bool:  # --checkpoint-minutes: a checkpoint between evaluations too
-        return (config.checkpoint_minutes is not None
-                and time.perf_counter() - last_save >= 60 * config.checkpoint_minutes)
-
-    def log_estimate() -> None:
-        eta = pace.eta(start_step)  # the whole of this process's run, at the first piece's rate
-        if eta is not None:
-            evals = len(chunk_plan(start_step, config.steps, config.eval_every))
-            device = jax.devices()[0]
-            where = "CPU" if device.platform == "cpu" else device.device_kind
-            log(f"estimate: about {format_duration(eta)} on this {where} for {len(seeds)} seeds x "
-                f"{config.steps - start_step:,} steps, plus {evals} evaluations (timed from the first one on)")
-
-    def interrupt() -> None:  # SIGINT / SIGTERM: a checkpoint of this exact step, then exit
-        nonlocal status
-        if checkpointer.latest_step() != step:
-            save()
-        status = f"interrupted ({stop.name})"
-        logger.write_summary(summarise())
-        raise Interrupted(stop.signum, step, run_dir)
-
-    estimated = False
-    stop = StopSignals()
-    log(f"training from step {start_step:,}; Ctrl-C (or SIGTERM) stops after the running piece, with a checkpoint")
-    try:
-        for length in chunk_plan(start_step, config.steps, config.eval_every):
-            # TRAIN one chunk in pieces (the state is donated: only the returned one is valid). One
-            # piece stays queued behind the running one, so the device never waits on the host.
-            tick = time.perf_counter()
-            chunk_stats, last, end, queued, dispatched_to = None, tick, step + length, collections.deque(), step
-            paused = 0.0  # seconds spent on mid-chunk checkpoints
-            while dispatched_to < end or queued:
-                # A stop request, or a checkpoint due by the clock, lets the queue drain to a step to save at.
-                while dispatched_to < end and len(queued) < 2 and not (stop.requested or (queued and checkpoint_due())):
-                    piece = piece_length(pace, dispatched_to, end, config.progress_every)
-                    state, stats = run_chunk(state, program.steps_array(piece))
-                    queued.append((piece, stats))
-                    dispatched_to += piece
-                if not queued:
-                    break
-                piece, stats = queued.popleft()
-                stats = program.host_seeds(stats)  # the gather blocks until this piece is done
-                now = time.perf_counter()
-                if step != start_step:  # the program's first run carries one-off costs: not a rate
-                    pace.add(step, piece, now - last)
-                step, last = step + piece, now
-                chunk_stats = add_stats(chunk_stats, stats)
-                if not estimated and pace.eta(start_step) is not None:
-                    log_estimate()
-                    estimated = True
-                if not queued and not stop.requested and checkpoint_due() and step < end:
-                    save()  # mid-chunk: a resume replays this chunk's rest (train.csv's row: from here)
-                    paused += time.perf_counter() - last
-                    last = time.perf_counter()
-                if bar is not None:
-                    show(evals_done=False)
-            train_s += last - tick - paused
-            if stop.requested and step < end:  # mid-chunk; a stop as the chunk ends waits for its evaluation
-                interrupt()
-            seed_steps_per_s = len(seeds) * length / (last - tick - paused)
-
-            # NON-FINITE seeds, reported once with their seed and step
-            failed_step, failed_reason = program.host_seeds((state.seeds.failed_step, state.seeds.failed_reason))
-            newly_failed = [i for i, s in enumerate(seeds) if failed_step[i] >= 0 and str(s) not in failed]
-            for i in newly_failed:
-                reasons = [name for bit, name in NONFINITE_REASONS.items() if failed_reason[i] & bit]
-                failed[str(seeds[i])] = {"step": int(failed_step[i]), "reason": ", ".join(reasons)}
-                log(f"WARNING: seed {seeds[i]} produced a non-finite {' and '.join(reasons)} at step "
-                    f"{int(failed_step[i]):,}; " + ("its learner is frozen at its last finite state, the other "
-                    "seeds go on" if config.nonfinite == "freeze" else "stopping the run"))
-
-            # EVALUATE, export the policy, LOG
-            tick = time.perf_counter()
-            scores = program.host_seeds(evaluate(state))
-            pace.eval_s = time.perf_counter() - tick
-            success = None if scores.success is None else scoring.success_rate(scores.success)
-            aggregate = logger.log_eval(step, seeds, scores.returns.mean(axis=1), success)
-            last_iqm = aggregate["iqm"]
-            actors = program.host_seeds(policy_lib.actors_of(state.seeds.learner, program.learner.dual))
-            policy_lib.export(run_dir, actors, task=config.task, algo=config.algo, seeds=seeds, step=step,
-                              obs_size=program.obs_size, action_size=program.action_size,
-                              **policy_lib.actor_shape(program.learner.config))
-            means = chunk_means(chunk_stats)
-            means["failed_step"] = failed_step
-            logger.log_train(step, seeds, means, {"charts/seed_steps_per_s": seed_steps_per_s})
-            logger.plot()
-
-            if newly_failed and config.nonfinite == "stop":
-                status = "stopped: non-finite values"
-                logger.write_summary(summarise())
-                latest = checkpointer.latest_step()
-                raise NonFiniteError(
-                    f"seeds {[seeds[i] for i in newly_failed]} went non-finite "
-                    f"({', '.join(f'seed {seeds[i]} at step {int(failed_step[i]):,}' for i in newly_failed)}); "
-                    + (f"the last good checkpoint is step {latest:,} in {checkpointer.directory}"
-                       if latest is not None else "no checkpoint was written before it"))
-
-            # CHECKPOINT at the first chunk end past each multiple of checkpoint_every, and at the end
-            if step == config.steps or step // config.checkpoint_every > last_checkpoint // config.checkpoint_every:
-                save()
-                last_checkpoint = step
-            status = "finished" if step == config.steps else "running"
-            logger.write_summary(summarise())
-            if bar is not None:
-                show(evals_done=True)
-            else:  # a log without the bar (a batch job, a log file) gets one line per evaluation
-                eta = pace.eta(step, True)
-                log(f"step {step:,}/{config.steps:,}: eval IQM {last_iqm:.1f} (IQM-std {aggregate['iqm_std']:.1f}), "
-                    f"{seed_steps_per_s:,.0f} seed-steps/s, "
-                    + ("done" if step == config.steps else f"ETA {'?' if eta is None else format_duration(eta)}"))
-            if stop.requested and step < config.steps:  # the chunk was complete: its evaluation is logged
-                interrupt()
-            if stop_at_step is not None and step >= stop_at_step:
-                break
-    finally:
-        stop.restore()
-        if bar is not None:
-            bar.close()
-        checkpointer.close()
-        logger.close()
-    if step == config.steps:
-        status = "finished"
-    summary = summarise()
-    logger.write_summary(summary)
-    return RunResult(run_dir=run_dir, summary=summary, state=state if keep_state else None, program=program)
+            "eval_s": self.pace.eval_s})
 
 
 def summary_of(config: TrainConfig, run_dir: str, program: TrainProgram, logger: metrics_lib.RunLogger,
