@@ -158,7 +158,8 @@ def parse_args(argv: Optional[Sequence[str]] = None):
         default = load_config_file(config_file)
     with warnings.catch_warnings():  # a file's value outside a setting's choices is named when the config settles
         warnings.filterwarnings("ignore", message="The field `", category=UserWarning)
-        command = tyro.cli(_command(default), args=argv, description=DESCRIPTION)
+        command = tyro.cli(_command(default), args=argv, description=DESCRIPTION,
+                           prog=os.path.basename(sys.argv[0]))  # boxd-train, or train.py in a checkout
     values = {}
     for field in dataclasses.fields(command):  # the sections' values, flat again (--config is read above)
         section = getattr(command, field.name)
