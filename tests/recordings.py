@@ -93,7 +93,7 @@ def flatten(tree, prefix: str = "") -> dict[str, np.ndarray]:
 
 
 def hashes(arrays: dict[str, np.ndarray]) -> dict[str, str]:
-    from boxd_mjx.checkpoint import array_hash
+    from boxd_mjx.training.checkpoint import array_hash
 
     return {name: array_hash(x) for name, x in arrays.items()}
 

@@ -67,8 +67,8 @@ def run_case(name: str, out: str, fast: bool, **overrides) -> dict:
     learner and buffer leaf ("learner..." / "buffer..." keypaths), the step, and eval.csv."""
     import functools
 
-    from boxd_mjx import program, trainer
-    from boxd_mjx.config import TrainConfig
+    from boxd_mjx.training import program, trainer
+    from boxd_mjx.training.config import TrainConfig
 
     config = TrainConfig(**{**COMMON, **CASES[name], **overrides}, out=out, name=name)
     options = {**(FAST_COMPILER_OPTIONS if fast else {}), **xla_codegen.as_train_py()}  # compiled as recorded

@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from boxd_mjx import bandit, bro, networks as nets
-from boxd_mjx.learners import TRAINER_DEFAULTS, make_learner
-from boxd_mjx.state import StepOutcome
+from boxd_mjx.agents import bandit, bro, networks as nets
+from boxd_mjx.agents.registry import TRAINER_DEFAULTS, make_learner
+from boxd_mjx.training.state import StepOutcome
 from comparison_helpers import (ACT, BATCH, JIT_OPTIONS, OBS, constant_quantile_critics, init_state, jit, leaves_equal,
                                 make_batch, outcome, probe_truth, train_on_probe)
 
@@ -86,7 +86,7 @@ def test_top_is_bro_with_plain_mlps_and_the_bandit():
     assert learner.observe is bro.observe
     assert TRAINER_DEFAULTS["top"] == {"batch_size": 256}
     assert make_learner("bro").config.bandit_arms == ()  # BRO's pessimism is a fixed 0
-    assert make_learner("top", resets=False).observe is bro.observe  # the bandit still learns
+    assert make_learner("top", bro_resets=False).observe is bro.observe  # the bandit still learns
     shapes = jax.eval_shape(lambda key: learner.init(key, 17, 6, config), jax.random.PRNGKey(0))
     assert not any(k.startswith("LayerNorm") for k in shapes.critic.params["params"])
     with pytest.raises(ValueError, match=r"top: setting bandit_decay=1.5 .*\[0, 1\]"):

@@ -12,8 +12,8 @@ import pathlib
 import numpy as np
 import pytest
 
-from boxd_mjx import build
-from boxd_mjx import trainer
+from boxd_mjx.training import build
+from boxd_mjx.training import trainer
 
 NOTEBOOKS = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
 
@@ -45,7 +45,7 @@ def test_quickstart_cells_parse_and_its_configs_are_valid(tmp_path, monkeypatch,
     assert namespace["QUICK"] == (quick == "1")
     assert namespace["ALGOS"] == ("boxd-td3", "td3")
     for algo in namespace["ALGOS"]:
-        build.resolve(namespace["base"].replace(algo=algo))  # every check, nothing compiled
+        build.settle(namespace["base"].replace(algo=algo))  # every check, nothing compiled
 
 
 @pytest.mark.slow

@@ -12,9 +12,9 @@ import pytest
 from flax import struct
 
 import trainer_fakes as fakes
-from boxd_mjx import build, checkpoint, pacing, program as program_lib, state as state_lib, trainer
-from boxd_mjx import config as config_lib
-from boxd_mjx.config import ConfigError
+from boxd_mjx.training import build, checkpoint, pacing, program as program_lib, resume, state as state_lib, trainer
+from boxd_mjx.training import config as config_lib
+from boxd_mjx.training.config import ConfigError
 
 
 def tree_equal(a, b) -> bool:
@@ -40,7 +40,7 @@ def test_warmup_is_gated_by_select_and_no_update_counts_before_it(tmp_path):
     is the auto-reset's."""
     config = fakes.small_config(tmp_path)
     program = fakes.shared_program(config)
-    state = program.init(program.seed_array())
+    state = program.initial_state()
     assert str(jax.make_jaxpr(program.chunk_fn)(state, jnp.int32(5))).count("cond[") == 1
 
     initial = params_of(state)
@@ -78,7 +78,7 @@ def test_fused_boxd_trains_as_unfused_with_dropout_zero(tmp_path):
 def test_explore_target_reduction_is_the_explore_learners_only(tmp_path):
     """--explore-target-reduction sets the explore learner's target reduction of the program the trainer
     builds; the task learner keeps TD3's min. (Its effect inside the compiled run: the slow test below.)"""
-    from boxd_mjx import boxd, networks
+    from boxd_mjx.agents import boxd, networks
 
     for reduction, target in (("max", boxd.target_max_of_means), ("mean", boxd.target_mean_of_means)):
         config = fakes.small_config(tmp_path, algo="boxd-td3", explore_target_reduction=reduction)
@@ -107,7 +107,7 @@ def test_explore_target_reduction_reaches_the_explore_critics_only(tmp_path):
 def test_one_compiled_program_for_every_chunk_length(tmp_path):
     config = fakes.small_config(tmp_path)
     program = fakes.shared_program(config)
-    state = program.init(program.seed_array())
+    state = program.initial_state()
     for n in (40, 40, 13, 1):
         state, _ = program.run_chunk(state, jnp.int32(n))
     assert program.run_chunk._cache_size() == 1  # the jitted function traced and compiled once
@@ -122,7 +122,7 @@ def test_one_compiled_program_for_every_chunk_length(tmp_path):
 
 def test_state_is_donated(tmp_path):
     program = fakes.shared_program(fakes.small_config(tmp_path))
-    state = program.init(program.seed_array())
+    state = program.initial_state()
     buffer_obs = state.seeds.buffer.obs
     state, _ = program.compiled()[0](state, jnp.int32(3))
     assert buffer_obs.is_deleted(), "the buffer was copied instead of donated"
@@ -139,7 +139,7 @@ def test_matmul_precision_is_baked_into_the_program(tmp_path):
 def test_transitions_stored_with_true_next_obs_and_truncation(tmp_path):
     config = fakes.small_config(tmp_path)  # episodes of 25 steps, a buffer of 64
     program = fakes.shared_program(config)
-    state, _ = program.compiled()[0](program.init(program.seed_array()), jnp.int32(60))
+    state, _ = program.compiled()[0](program.initial_state(), jnp.int32(60))
     replay = jax.device_get(state.seeds.buffer)
     assert np.all(replay.size == 60)
     truncated = replay.truncated[:, :60]
@@ -162,7 +162,7 @@ def test_transitions_stored_with_true_next_obs_and_truncation(tmp_path):
 @pytest.mark.xdist_group("boxd_dropout0")  # the BOXD dropout-0 programs: one worker compiles them
 def test_explore_share_follows_the_schedule(tmp_path):
     """The schedule is a per-seed leaf of the state: here each seed runs another one."""
-    from boxd_mjx import schedule
+    from boxd_mjx.agents import schedule
 
     config = fakes.small_config(tmp_path, algo="boxd-td3", dropout=0.0)  # the unfused program of the tests above
     program = fakes.shared_program(config)
@@ -189,7 +189,7 @@ def test_explore_share_follows_the_schedule(tmp_path):
 
 def test_seed_keys_derive_from_the_integer_and_seeds_differ(tmp_path):
     program = fakes.shared_program(fakes.small_config(tmp_path))
-    state = program.init(program.seed_array())
+    state = program.initial_state()
     assert tree_equal(state_lib.seed_key(2), jax.random.PRNGKey(2))
     np.testing.assert_array_equal(
         state.seeds.key[2], jax.random.fold_in(jax.random.PRNGKey(2), state_lib.RUN_STREAM)
@@ -206,13 +206,13 @@ def test_seed_keys_derive_from_the_integer_and_seeds_differ(tmp_path):
 def test_seed_three_alone_equals_seed_three_among_others(tmp_path):
     together = fakes.make_program(fakes.small_config(tmp_path, seeds="0-9"))
     alone = fakes.make_program(fakes.small_config(tmp_path, seeds="3"))
-    state_together = together.init(together.seed_array())
-    state_alone = alone.init(alone.seed_array())
+    state_together = together.initial_state()
+    state_alone = alone.initial_state()
     assert tree_equal(seed_slice(state_together.seeds.learner, 3), seed_slice(state_alone.seeds.learner, 0))
     assert tree_equal(seed_slice(state_together.seeds.env.obs, 3), seed_slice(state_alone.seeds.env.obs, 0))
     # Also for a seed list out of order.
     listed = fakes.make_program(fakes.small_config(tmp_path, seeds="7,3"))
-    state_listed = listed.init(listed.seed_array())
+    state_listed = listed.initial_state()
     assert tree_equal(seed_slice(state_listed.seeds.learner, 1), seed_slice(state_alone.seeds.learner, 0))
 
 
@@ -294,14 +294,14 @@ def test_pace_keeps_warmup_and_updating_rates_apart():
 def test_auto_settings_resolve_per_platform_and_seed_count():
     """backend and boxd_fuse "auto" become the measured fastest choice for the platform and seed
     count (docs/performance.md); explicit values stay; learner settings left out become the learner's."""
-    from boxd_mjx.config import TrainConfig
+    from boxd_mjx.training.config import TrainConfig
 
     ten = TrainConfig(algo="boxd-td3", seeds="0-9")
     assert (ten.backend, ten.boxd_fuse, ten.lr) == ("auto", "auto", None)  # the defaults
 
     def chosen(config, platform):
-        resolved = build.resolve(config, platform)
-        return resolved.backend, resolved.boxd_fuse
+        settled = build.settle(config, platform)
+        return settled.backend, settled.boxd_fuse
 
     assert chosen(ten, "gpu") == ("mujoco", "on")
     assert chosen(ten, "cpu") == ("mujoco", "off")
@@ -314,25 +314,25 @@ def test_auto_settings_resolve_per_platform_and_seed_count():
     assert chosen(ten.replace(algo="td3"), "gpu")[1] == "off"  # no pair
     explicit = ten.replace(backend="mjx", boxd_fuse="off")
     assert chosen(explicit, "gpu") == ("mjx", "off")
-    assert build.learner_settings(explicit.replace(boxd_fuse="on"))["fuse"] is True
-    from boxd_mjx import learners
+    assert build.learner_settings(explicit.replace(boxd_fuse="on"))["boxd_fuse"] is True
+    from boxd_mjx.agents import registry
 
-    resolved = build.resolve(ten, "cpu")
-    defaults = learners.default_settings("boxd-td3")
+    resolved = build.settle(ten, "cpu")
+    defaults = registry.default_settings("boxd-td3")
     assert (resolved.lr, resolved.gamma, resolved.tau, resolved.hidden_sizes) == (
         defaults["lr"], defaults["gamma"], defaults["tau"], tuple(defaults["hidden_sizes"]))
     assert (resolved.boxd_n, resolved.boxd_k, resolved.redq_critics) == (2, 2, None)  # REDQ's N: not TD3's
-    assert build.resolve(resolved, "cpu") == resolved  # resolving twice changes nothing
+    assert build.settle(resolved, "cpu") == resolved  # settling twice changes nothing
 
 
 def test_a_run_records_what_auto_became_and_a_resume_keeps_it(tmp_path):
     """config.json holds the resolved values; resuming with "auto" takes the run's own choice (here a
     run started on a GPU, fused, resumed on this CPU, where auto alone would not fuse); an explicit
     other value is refused before anything is built."""
-    from boxd_mjx.config import TrainConfig
+    from boxd_mjx.training.config import TrainConfig
 
     config = TrainConfig(algo="boxd-td3", seeds="0-2", out=str(tmp_path), name="cpu_run")
-    started = build.resolve(config)
+    started = build.settle(config)
     run_dir = trainer.prepare_run_dir(started)
     written = json.load(open(os.path.join(run_dir, "config.json")))
     assert (written["backend"], written["boxd_fuse"], written["lr"]) == ("mujoco", "off", 3e-4)
@@ -340,11 +340,11 @@ def test_a_run_records_what_auto_became_and_a_resume_keeps_it(tmp_path):
 
     gpu_dir = tmp_path / "gpu_run"
     os.makedirs(gpu_dir)
-    on_gpu = build.resolve(config.replace(name="gpu_run"), "gpu")
+    on_gpu = build.settle(config.replace(name="gpu_run"), "gpu")
     json.dump(on_gpu.to_dict(), open(gpu_dir / "config.json", "w"))
-    resumed = trainer.inherit(config.replace(resume=str(gpu_dir)), trainer.load_run_config(str(gpu_dir)))
+    resumed = resume.settle(config.replace(resume=str(gpu_dir)))
     assert (resumed.backend, resumed.boxd_fuse) == ("mujoco", "on")
-    assert build.learner_settings(resumed)["fuse"] is True
+    assert build.learner_settings(resumed)["boxd_fuse"] is True
 
     def no_build(_):
         raise AssertionError("built a program for a config the run refuses")
@@ -421,8 +421,8 @@ def poisoned_run(tmp_path, name, nonfinite="freeze", poison_seed=1, poison_after
     logs = []
     original_init = program.init_fn
 
-    def init(seeds):  # mark one seed for poisoning
-        state = original_init(seeds)
+    def init(seeds, warmup, schedule_horizon):  # mark one seed for poisoning
+        state = original_init(seeds, warmup, schedule_horizon)
         poison = jnp.arange(len(seeds)) == poison_seed if poison_seed is not None else jnp.zeros(len(seeds), bool)
         return state.replace(seeds=state.seeds.replace(learner=state.seeds.learner.replace(poison=poison)))
 
@@ -552,7 +552,7 @@ def test_a_learners_observe_hook_sees_every_step_and_finished_episode(tmp_path):
 
     learner = base._replace(init=init, update=update, act=act, observe=observe)
     program = program_lib.make_train(fakes.make_parts(config, learner), compiler_options=fakes.TEST_JIT_OPTIONS)
-    state, stats = program.compiled()[0](program.init(program.seed_array()), jnp.int32(60))
+    state, stats = program.compiled()[0](program.initial_state(), jnp.int32(60))
     seen = jax.device_get(state.seeds.learner)
     np.testing.assert_array_equal(seen.episodes, [2, 2, 2])  # episodes of 25 steps
     np.testing.assert_array_equal(seen.episodes, stats.episodes)

@@ -1,0 +1,264 @@
+"""Orbax checkpoints of the whole training carry, for exact resume.
+
+A checkpoint holds everything the next chunk reads: every seed's learner state, env state, replay
+buffer and PRNG key, the shared step counter, and a JSON record of the run config. Restoring it and
+running the remaining chunks is the same computation as never having stopped, so on the CPU a
+resumed run ends bitwise equal to an uninterrupted one.
+
+Arrays are written as host (numpy) arrays and restored as numpy arrays, so a checkpoint knows
+nothing of devices or shardings: the trainer saves the real seeds only (`TrainProgram.host_state`)
+and places a restored state with the current run's shardings (`TrainProgram.place_state`), so a run
+written on 4 GPUs resumes on 1 and vice versa.
+
+Orbax writes each step to a temporary directory and renames it into place when complete, so a run
+killed mid-save leaves either the previous checkpoint or the new one, never half of one; leftover
+temporary directories are removed when the manager opens. Saves are synchronous: the trainer donates
+the carry to the next chunk, so the arrays must be on disk before that chunk starts.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from typing import Any, Callable, Mapping
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from boxd_mjx.training import rundir
+
+# 2: host arrays, real seeds only, and SeedState.seed (1: device arrays, no seed integers).
+FORMAT_VERSION = 2
+CHECKPOINT_DIR = "checkpoints"
+# Leaves renamed since format 2 was written, older path -> now (the arrays are stored by position).
+RENAMED_LEAVES = {".total_steps": ".schedule_horizon"}
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, incomplete, or was written by a different config."""
+
+
+class CheckpointCorrupt(CheckpointError):
+    """A checkpoint's files are unreadable, or an array differs from the hash recorded at save."""
+
+
+def array_hash(x: Any) -> str:
+    """A content hash of an array's bytes (BLAKE2b, 16 bytes, hex), with its dtype and shape."""
+    x = np.ascontiguousarray(x)
+    digest = hashlib.blake2b(f"{x.dtype.str}{x.shape}".encode(), digest_size=16)
+    digest.update(memoryview(x).cast("B"))
+    return digest.hexdigest()
+
+
+def config_mismatches(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
+    """`field: saved -> current` for every field that differs (fields only one side has count)."""
+    lines = []
+    for name in sorted(set(saved) | set(current)):
+        old, new = saved.get(name, "<absent>"), current.get(name, "<absent>")
+        if old != new:
+            lines.append(f"{name}: {old!r} (checkpoint) vs {new!r} (now)")
+    return lines
+
+
+class Checkpointer:
+    """Saves and restores the training carry under `run_dir/checkpoints/<step>/`.
+
+    `identity` is the JSON-able record of everything that defines the computation (the config
+    minus output paths); restore refuses a checkpoint whose identity differs. `upgrade` rewrites a
+    stored identity as the current code writes it before the comparison (the config's own
+    `upgrade`: older versions spelled some values otherwise).
+    """
+
+    def __init__(self, run_dir: str, identity: Mapping[str, Any], keep: int = 3, create: bool = True,
+                 upgrade: Callable[[dict], dict] = dict):
+        self.directory = os.path.abspath(os.path.join(run_dir, CHECKPOINT_DIR))
+        # Orbax prunes and cleans up inside this directory: no link may lead it elsewhere.
+        rundir.refuse_symlink(self.directory)
+        if os.path.isdir(self.directory):
+            for name in os.listdir(self.directory):
+                rundir.refuse_symlink(os.path.join(self.directory, name))
+        self.identity = dict(identity)
+        self._upgrade = upgrade
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=keep,
+            create=create,
+            enable_async_checkpointing=False,
+            cleanup_tmp_directories=True,
+        )
+        self._manager = ocp.CheckpointManager(self.directory, options=options)
+
+    # -- queries ---------------------------------------------------------------------------
+    def steps(self) -> list[int]:
+        """Completed checkpoints, oldest first (temporary, unfinished ones are never listed)."""
+        self._manager.reload()  # read from disk: another process (or a resume) may have written more
+        return sorted(self._manager.all_steps())
+
+    def latest_step(self) -> int | None:
+        steps = self.steps()
+        return steps[-1] if steps else None
+
+    # -- save / restore --------------------------------------------------------------------
+    def save(self, step: int, state: Any, extra: Mapping[str, Any] | None = None) -> None:
+        """Writes `state` (a pytree of host or fully addressable device arrays) at `step` as host
+        arrays, atomically; prunes to the last `keep`."""
+        state = jax.tree_util.tree_map(np.asarray, state)
+        stored = _storable(state)
+        meta = {
+            "format_version": FORMAT_VERSION,
+            "step": int(step),
+            "identity": self.identity,
+            "leaves": leaf_signature(state),
+            "hashes": {name: array_hash(x) for name, x in stored.items()},  # checked before a resume uses it
+            "extra": dict(extra or {}),
+        }
+        self._manager.save(
+            int(step),
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(stored), meta=ocp.args.JsonSave(meta)
+            ),
+            force=True,
+        )
+        self._manager.wait_until_finished()
+
+    def read_meta(self, step: int) -> dict:
+        try:
+            restored = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+        except Exception as error:  # orbax raises several types for missing/corrupt files
+            raise CheckpointCorrupt(
+                f"checkpoint {self.directory}/{step} is incomplete or unreadable "
+                f"({type(error).__name__}: {error}). Delete that directory to resume from an "
+                f"earlier one ({self.steps()[:-1] or 'none'})."
+            ) from error
+        return dict(restored["meta"])
+
+    def check(self, abstract_state: Any, step: int | None = None) -> tuple[int, dict]:
+        """Validates the checkpoint at `step` (default: the latest) against this run without reading
+        its arrays: it exists and is complete, and it was written by the same config for a state
+        shaped like `abstract_state`. Returns (step, meta); raises CheckpointError saying what is wrong.
+        """
+        steps = self.steps()
+        if not steps:
+            raise CheckpointError(f"no completed checkpoint in {self.directory}: nothing to resume")
+        step = steps[-1] if step is None else int(step)
+        if step not in steps:
+            raise CheckpointError(f"no checkpoint for step {step} in {self.directory}; there are {steps}")
+        meta = self.read_meta(step)
+        if meta.get("format_version") != FORMAT_VERSION:
+            raise CheckpointError(
+                f"checkpoint {self.directory}/{step} has format {meta.get('format_version')}, "
+                f"this code reads format {FORMAT_VERSION}"
+            )
+        mismatches = config_mismatches(self._upgrade(meta.get("identity", {})), self.identity)
+        if mismatches:
+            raise CheckpointError(
+                f"checkpoint {self.directory}/{step} was written by a different config:\n  "
+                + "\n  ".join(mismatches)
+            )
+        saved_leaves = [[RENAMED_LEAVES.get(path, path), *rest] for path, *rest in meta.get("leaves") or []]
+        want_leaves = leaf_signature(abstract_state)
+        if saved_leaves != want_leaves:
+            differ = [f"{w[0]}: {s[1:]} (checkpoint) vs {w[1:]} (now)"
+                      for s, w in zip(saved_leaves, want_leaves) if s != w][:5]
+            raise CheckpointError(
+                f"checkpoint {self.directory}/{step} holds a differently shaped training state "
+                f"({len(saved_leaves)} arrays saved, {len(want_leaves)} now): " + "; ".join(differ)
+            )
+        return step, meta
+
+    def restore(self, abstract_state: Any, step: int | None = None) -> tuple[Any, int, dict]:
+        """The state at `step` (default: the latest) as host numpy arrays, shaped like `abstract_state`
+        (a pytree of `jax.ShapeDtypeStruct`s, e.g. from `jax.eval_shape`).
+
+        Returns (state, step, extra). Raises CheckpointError with a specific message when there is
+        no checkpoint, when it is incomplete, or when it was written by a different config."""
+        step, meta = self.check(abstract_state, step)
+        try:
+            restored = self._manager.restore(
+                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(_storable(_host_targets(abstract_state))))
+            )
+        except Exception as error:
+            raise CheckpointCorrupt(
+                f"checkpoint {self.directory}/{step} is incomplete or unreadable "
+                f"({type(error).__name__}: {error})"
+            ) from error
+        hashes = meta.get("hashes")
+        if hashes is not None:  # checkpoints written before hashes were recorded restore unverified
+            for name, x in restored["state"].items():
+                if array_hash(x) != hashes.get(name):
+                    path = next((p for i, (p, *_rest) in enumerate(meta["leaves"]) if f"{i:05d}" == name), name)
+                    raise CheckpointCorrupt(f"checkpoint {self.directory}/{step}: array {path} does not match "
+                                            "the hash recorded when it was saved (the file changed on disk)")
+        return _unstorable(restored["state"], abstract_state), step, dict(meta.get("extra", {}))
+
+    def restore_verified(self, abstract_state: Any, strict: bool = False,
+                         log: Callable[[str], None] = print) -> tuple[Any, int, dict]:
+        """`restore` of the newest checkpoint whose arrays read back and match their hashes. A corrupt
+        one is reported (which checkpoint, which array) and the next older one is tried, unless
+        `strict`, which refuses instead. A config or shape mismatch is never skipped over."""
+        steps = self.steps()
+        if not steps:
+            raise CheckpointError(f"no completed checkpoint in {self.directory}: nothing to resume")
+        errors = []
+        for step in reversed(steps):
+            try:
+                result = self.restore(abstract_state, step)
+            except CheckpointCorrupt as error:
+                errors.append(str(error))
+                if strict:
+                    raise CheckpointCorrupt(f"{error}; refusing to resume (--resume-strict)") from None
+                older = [s for s in steps if s < step]
+                log(f"WARNING: {error}; " + (f"trying the checkpoint of step {older[-1]:,}" if older else
+                                             "no older checkpoint is left"))
+                continue
+            if step != steps[-1]:
+                log(f"resuming from the checkpoint of step {step:,}, the newest that verifies")
+                self._set_aside([s for s in steps if s > step], log)
+            return result
+        raise CheckpointCorrupt(f"no checkpoint in {self.directory} verifies, nothing to resume:\n  " + "\n  ".join(errors))
+
+    def _set_aside(self, steps: list[int], log: Callable[[str], None]) -> None:
+        """Moves corrupt checkpoints out of checkpoints/ (into corrupt_checkpoints/), so the resumed
+        run can write those steps again; nothing is deleted."""
+        aside = os.path.join(os.path.dirname(self.directory), "corrupt_checkpoints")
+        os.makedirs(rundir.refuse_symlink(aside), exist_ok=True)
+        for step in steps:
+            target = os.path.join(aside, f"{step}-{time.strftime('%Y%m%d-%H%M%S')}")
+            os.rename(os.path.join(self.directory, str(step)), target)
+            log(f"moved the corrupt checkpoint of step {step:,} to {target}")
+        self._manager.reload()
+
+    def close(self) -> None:
+        self._manager.close()
+
+
+def leaf_signature(tree: Any) -> list[list]:
+    """[path, shape, dtype] of every array leaf: what a restore must match."""
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return [[jax.tree_util.keystr(path), list(x.shape), str(x.dtype)] for path, x in flat]
+
+
+def _storable(tree: Any) -> dict[str, Any]:
+    """The non-empty leaves by flat index (orbax refuses zero-size arrays, e.g. MJX's empty fields)."""
+    leaves = jax.tree_util.tree_leaves(tree)
+    return {f"{i:05d}": x for i, x in enumerate(leaves) if _size(x) > 0}
+
+
+def _unstorable(stored: Mapping[str, Any], abstract_state: Any) -> Any:
+    """Rebuilds the pytree of `abstract_state` from `_storable` output, empty leaves as zeros."""
+    leaves, treedef = jax.tree_util.tree_flatten(abstract_state)
+    rebuilt = [np.asarray(stored[f"{i:05d}"]) if _size(x) > 0 else np.zeros(x.shape, x.dtype)
+               for i, x in enumerate(leaves)]
+    return jax.tree_util.tree_unflatten(treedef, rebuilt)
+
+
+def _host_targets(abstract_state: Any) -> Any:
+    """Unallocated numpy arrays of the abstract leaves' shapes: orbax restores into numpy, not devices."""
+    return jax.tree_util.tree_map(lambda x: np.empty(x.shape, x.dtype), abstract_state)
+
+
+def _size(x: Any) -> int:
+    size = 1
+    for d in x.shape:
+        size *= d
+    return size
