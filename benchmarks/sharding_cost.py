@@ -1,5 +1,5 @@
 """Does the seed mesh cost anything on one device? The trainer's sharded chunk against the plain
-`jax.jit(chunk_fn)` on the same state: the same instructions (`boxd_mjx.sharding.hlo_instructions`)?
+`jax.jit(chunk_fn)` on the same state: the same instructions (`boxd_mjx.training.sharding.hlo_instructions`)?
 the same speed? ('s one-GPU check)
 
     python benchmarks/sharding_cost.py --task cheetah-run --seeds 0-9 > sharding_1gpu.json
@@ -14,8 +14,8 @@ from typing import Optional, Sequence
 
 import jax
 
-from boxd_mjx import build, program as program_lib, sharding
-from boxd_mjx.config import TrainConfig
+from boxd_mjx.training import build, program as program_lib, sharding
+from boxd_mjx.training.config import TrainConfig
 
 
 def compare_with_unsharded(config, iters: int = 200, reps: int = 5) -> dict:
@@ -29,7 +29,7 @@ def compare_with_unsharded(config, iters: int = 200, reps: int = 5) -> dict:
     plain = jax.jit(program.chunk_fn, donate_argnums=0, compiler_options=program.compiler_options)
     plain = plain.lower(program.abstract_state(), steps).compile()
     chunks = {"sharded": sharded, "plain": plain}
-    states = {name: program.init(program.seed_array()) for name in chunks}
+    states = {name: program.initial_state() for name in chunks}
     for name, chunk in chunks.items():
         states[name] = jax.block_until_ready(chunk(states[name], steps)[0])
     times = {name: [] for name in chunks}
@@ -61,7 +61,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--buffer-size", type=int, default=1_000_000)
     args = parser.parse_args(argv)
-    config = build.resolve(TrainConfig(task=args.task, algo=args.algo, seeds=args.seeds, devices=args.devices,
+    config = build.settle(TrainConfig(task=args.task, algo=args.algo, seeds=args.seeds, devices=args.devices,
                                   steps=10**7, warmup=0, buffer_size=args.buffer_size, progress=False))
     print(json.dumps(compare_with_unsharded(config, args.iters, args.reps), indent=1))
 

@@ -1,8 +1,8 @@
 """--grid: SETTING=V1,V2 specs, their product as runs, and how the points pack into programs."""
 import pytest
 
-from boxd_mjx import build, grid, pack
-from boxd_mjx.config import ConfigError, TrainConfig
+from boxd_mjx.training import build, grid, pack
+from boxd_mjx.training.config import ConfigError, TrainConfig
 
 
 def test_a_grid_is_the_product_of_its_settings_values():
@@ -35,13 +35,13 @@ def test_bad_grids_are_named_before_anything_runs(spec, message):
 def test_leaf_points_share_one_program_and_shape_points_get_their_own_group():
     base = TrainConfig(task="cartpole-balance", algo="boxd-td3", seeds="0-1", steps=1000, warmup=100)
     leaves = grid.expand(base, grid.parse(["lr=1e-4,3e-4", "dropout=0.01,0.1", "schedule=step,linear"]))
-    resolved = [build.resolve(p.config, "cpu") for p in leaves]
+    resolved = [build.settle(p.config, "cpu") for p in leaves]
     assert pack.plan(resolved) == [list(range(8))]
     learners = [build.make_learner(c) for c in resolved]
     assert len({pack.group_key(c, l) for c, l in zip(resolved, learners)}) == 1  # one group: rows of one vmap
     shapes = grid.expand(base, grid.parse(["boxd_k=2,4"]))
-    resolved = [build.resolve(p.config, "cpu") for p in shapes]
+    resolved = [build.settle(p.config, "cpu") for p in shapes]
     assert pack.plan(resolved) == [[0, 1]]  # one program ...
     assert len({pack.group_key(c, build.make_learner(c)) for c in resolved}) == 2  # ... of two groups
-    steps = [build.resolve(p.config, "cpu") for p in grid.expand(base, grid.parse(["steps=1000,2000"]))]
+    steps = [build.settle(p.config, "cpu") for p in grid.expand(base, grid.parse(["steps=1000,2000"]))]
     assert pack.plan(steps) == [[0], [1]]  # another step budget is another program

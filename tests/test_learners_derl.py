@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from boxd_mjx import boxd, derl, networks as nets, rnd, sac, td3
-from boxd_mjx.learners import make_learner
+from boxd_mjx.agents import boxd, derl, networks as nets, rnd, sac, td3
+from boxd_mjx.agents.registry import make_learner
 from comparison_helpers import (ACT, HIDDEN, JIT_OPTIONS, OBS, init_state, jit, leaves_equal, make_batch, probe_truth,
                                 train_on_probe)
 
@@ -125,8 +125,8 @@ def test_jit_vmap_over_seeds_and_rnd_coef():
 def test_bad_settings_name_the_valid_range():
     with pytest.raises(ValueError, match=r"derl-sac: setting rnd_coef=-1.0 .*>= 0"):
         make_learner("derl-sac", rnd_coef=-1.0)
-    with pytest.raises(ValueError, match="derl-td3: unknown setting 'n'"):
-        make_learner("derl-td3", n=2)
+    with pytest.raises(ValueError, match="derl-td3: unknown setting 'boxd_n'"):
+        make_learner("derl-td3", boxd_n=2)
     config = make_learner("derl-td3").config
     assert float(config.rnd.hparams.coef) == 1.0 and not config.task.droq and config.explore == config.task
 

@@ -10,8 +10,8 @@ from brax.envs.base import State
 
 import trainer_fakes as fakes
 import xla_codegen
-from boxd_mjx import pack, program as program_lib
-from boxd_mjx.config import ConfigError, TrainConfig
+from boxd_mjx.training import pack, program as program_lib
+from boxd_mjx.training.config import ConfigError, TrainConfig
 from envs.tasksets import TASK_KEY
 
 STEPS = 70  # warm-up 40, then 30 updates: TD3's delayed actor steps included
@@ -23,7 +23,7 @@ class TwoTargets(fakes.PointEnv):
     """A task set of two PointEnv tasks: steer to (0, 0) or to (1, 1); `reset_task` picks the row's."""
 
     TARGETS = jnp.asarray([[0.0, 0.0], [1.0, 1.0]])
-    tasks = ("hopper-stand", "hopper-hop")  # registered names of one domain, so configs resolve
+    tasks = ("hopper-stand", "hopper-hop")  # registered names of one domain, so configs settle
 
     def reset(self, rng):
         return self.reset_task(rng, jnp.zeros((), jnp.int32))
@@ -82,11 +82,11 @@ _ALONE: dict = {}
 
 def train_alone(run, raw_env=None):
     """The run trained for STEPS in its own program: (host state, stats, scores), once per session."""
-    key = (repr(pack.build_lib.resolve(run).identity()), type(raw_env).__name__, getattr(raw_env, "task", None))
+    key = (repr(pack.build_lib.settle(run).identity()), type(raw_env).__name__, getattr(raw_env, "task", None))
     if key not in _ALONE:
         program = alone(run, raw_env)
         run_chunk, evaluate = program.compiled()
-        state = program.init(program.seed_array())
+        state = program.initial_state(program.config)
         state, stats = run_chunk(state, program.steps_array(STEPS))
         _ALONE[key] = (program.host_state(state), jax.device_get(stats), jax.device_get(evaluate(state)))
     return _ALONE[key]
@@ -107,7 +107,7 @@ def test_plan_packs_runs_that_can_share_a_program(tmp_path):
     base = config(tmp_path, task="hopper-hop")
     runs = [base, base.replace(algo="boxd-td3"), base.replace(task="hopper-stand", lr=1e-3),
             base.replace(task="cheetah-run"), base.replace(steps=STEPS + 10)]
-    runs = [pack.build_lib.resolve(r) for r in runs]
+    runs = [pack.build_lib.settle(r) for r in runs]
     # hopper-hop and hopper-stand share a model; cheetah does not; a different step budget is another program
     assert pack.plan(runs) == [[0, 1, 2], [3], [4]]
     with pytest.raises(ConfigError, match="cannot share one program"):

@@ -12,9 +12,9 @@ from brax.envs.base import Env, State
 from flax import struct
 
 import envs
-from boxd_mjx import build, program
-from boxd_mjx.config import TrainConfig
-from boxd_mjx.types import Learner
+from boxd_mjx.agents.types import Learner
+from boxd_mjx.training import build, program
+from boxd_mjx.training.config import TrainConfig
 
 import xla_codegen
 
@@ -91,9 +91,7 @@ def make_program(config: TrainConfig, learner: Learner | None = None, as_train_p
 def fresh_state(program, config: TrainConfig):
     """`program`'s initial state with `config`'s warm-up and schedule horizon, as trainer.run sets them
     (a shared program may have been built for a config with other values of these leaves)."""
-    state = program.init(program.seed_array())
-    return state.replace(warmup=program.steps_array(config.warmup),
-                         total_steps=program.steps_array(config.schedule_horizon))
+    return program.initial_state(config)
 
 
 _PROGRAMS: dict = {}
@@ -107,7 +105,7 @@ def shared_program(config: TrainConfig, poison_after: int | None = None, as_trai
     per-seed `poison` leaves themselves."""
     import json
 
-    identity = build.resolve(config).identity()
+    identity = build.settle(config).identity()
     for name in ("steps", "schedule_steps", "warmup", "checkpoint_every", "keep_checkpoints", "nonfinite"):  # leaves or host-side
         identity.pop(name)
     key = (json.dumps(identity, sort_keys=True), config.devices, poison_after, as_train_py)  # devices: the mesh
@@ -149,4 +147,4 @@ def poisoned(learner: Learner, poison_after: int) -> Learner:
 
 
 def real_learner(config: TrainConfig) -> Learner:
-    return build.make_learner(build.resolve(config))
+    return build.make_learner(build.settle(config))
