@@ -1,58 +1,95 @@
-"""The experiment runner: pair states, validation before any run, and (slow) a whole resumable run."""
+"""The experiment runner: run states, validation before any run, packing runs into programs, and a
+whole experiment (one packed program, each run's directory as its run alone, a second call skipping it)."""
 import json
 import os
 
 import pytest
 
 from boxd_mjx.tools import experiment
+from boxd_mjx.tools import train as train_cli
 
-TINY = ["--warmup", "500", "--eval-every", "1000", "--eval-episodes", "1", "--episode-length", "100",
-        "--buffer-size", "5000", "--hidden-sizes", "32", "32", "--batch-size", "32"]
+TINY = ["--warmup", "100", "--eval-every", "200", "--eval-episodes", "1", "--episode-length", "100",
+        "--buffer-size", "1000", "--hidden-sizes", "8", "--batch-size", "16", "--no-tensorboard"]
 
 
-def test_pair_states(tmp_path):
+def test_run_states(tmp_path):
     run = tmp_path / "cheetah-run_td3"
-    assert experiment.pair_state(str(run)) == "new"
+    assert experiment.run_state(str(run)) == ("new", 0)
     run.mkdir()
     (run / "config.json").write_text("{}")
-    assert experiment.pair_state(str(run)) == "stale"  # a start that never reached a checkpoint
+    assert experiment.run_state(str(run)) == ("stale", 0)  # a start that never reached a checkpoint
     (run / "checkpoints" / "50000").mkdir(parents=True)
-    assert experiment.pair_state(str(run)) == "resumable"
+    (run / "checkpoints" / "100000").mkdir(parents=True)
+    assert experiment.run_state(str(run)) == ("resumable", 100000)
     (run / "summary.json").write_text(json.dumps({"status": "running"}))
-    assert experiment.pair_state(str(run)) == "resumable"
+    assert experiment.run_state(str(run)) == ("resumable", 100000)
     (run / "summary.json").write_text(json.dumps({"status": "finished"}))
-    assert experiment.pair_state(str(run)) == "finished"
+    assert experiment.run_state(str(run)) == ("finished", 0)
 
 
-def test_bad_pairs_are_refused_before_anything_runs(tmp_path, capsys):
+def test_bad_runs_are_refused_before_anything_runs(tmp_path, capsys):
     out = tmp_path / "exp"
     rc = experiment.main(["--tasks", "cheetah-run", "nope-task", "--algos", "td3", "--out", str(out)])
-    assert rc == 2 and "nope-task / td3: --task 'nope-task': not one of" in capsys.readouterr().err
+    assert rc == 2 and "--task 'nope-task': not one of" in capsys.readouterr().err
     rc = experiment.main(["--tasks", "cheetah-run", "--algos", "td3", "--out", str(out), "--", "--warmup", "-1"])
-    assert rc == 2 and "--warmup -1: must be at least 0" in capsys.readouterr().err
+    assert rc == 2 and "cheetah-run_td3: --warmup -1: must be at least 0" in capsys.readouterr().err
     rc = experiment.main(["--tasks", "cheetah-run", "--algos", "td3", "--out", str(out), "--concurrent", "0"])
     assert rc == 2 and "--concurrent 0" in capsys.readouterr().err
+    rc = experiment.main(["--tasks", "cheetah-run", "--algos", "td3", "--out", str(out), "--grid", "lr=fast"])
+    assert rc == 2 and "--grid lr=fast: 'fast' is not a number" in capsys.readouterr().err
     assert not out.exists()
 
 
-def test_commands_pass_the_flags_and_resume(tmp_path):
-    args = experiment.main.__globals__["argparse"].Namespace(out=str(tmp_path), seeds="0-9", steps=1000)
-    fresh = experiment.pair_command("hopper-hop", "boxd-td3", args, ["--preset", "paper"], resume=False)
-    assert fresh[-2:] == ["--preset", "paper"] and fresh[fresh.index("--name") + 1] == "hopper-hop_boxd-td3"
-    resumed = experiment.pair_command("hopper-hop", "boxd-td3", args, ["--preset", "paper"], resume=True)
-    assert resumed[resumed.index("--resume") + 1] == os.path.join(str(tmp_path), "hopper-hop_boxd-td3")
+def test_the_steps_default_is_the_trainers():
+    args, flags = experiment.parse(["--tasks", "cheetah-run", "--algos", "td3", "--out", "x"])
+    assert args.steps == train_cli.parse_args([]).steps
+
+
+def test_runs_pack_into_programs_by_domain_and_step(tmp_path):
+    out = str(tmp_path)
+    runs = experiment.experiment_runs(["hopper-hop", "hopper-stand", "cheetah-run"], ["td3", "boxd-td3"],
+                                      ["--seeds", "0-1", "--steps", "1000", *TINY], out)
+    names = lambda programs: [[run.name for run in program] for program in programs]
+    assert names(experiment.plan_programs(runs, pack=True)) == [
+        ["hopper-hop_td3", "hopper-hop_boxd-td3", "hopper-stand_td3", "hopper-stand_boxd-td3"],
+        ["cheetah-run_td3", "cheetah-run_boxd-td3"]]
+    assert len(experiment.plan_programs(runs, pack=False)) == 6
+    # a run that continues from a checkpoint packs only with runs at its step
+    resumable = [experiment.dataclasses.replace(runs[0], state="resumable", step=200,
+                                                config=runs[0].config.replace(resume=None))] + runs[1:4]
+    assert names(experiment.plan_programs(resumable, pack=True)) == [
+        ["hopper-hop_boxd-td3", "hopper-stand_td3", "hopper-stand_boxd-td3"], ["hopper-hop_td3"]]
+    grid = experiment.experiment_runs(["cartpole-balance"], ["td3"], ["--steps", "1000", *TINY], out,
+                                      grid_specs=["lr=1e-4,3e-4"])
+    assert [run.name for run in grid] == ["cartpole-balance_td3_lr-0.0001", "cartpole-balance_td3_lr-0.0003"]
+
+
+def test_an_experiment_runs_one_program_and_each_run_is_its_run_alone(tmp_path):
+    """Two grid points of one task: one program (manifest.json names it and its runs); each run's
+    eval.csv equals the same run trained alone by boxd-train; a second call finds them finished."""
+    out = str(tmp_path / "exp")
+    argv = ["--tasks", "cartpole-balance", "--algos", "td3", "--seeds", "0-1", "--steps", "400", "--out", out,
+            "--grid", "tau=0.005,0.01", "--", *TINY]
+    assert experiment.main(argv) == 0
+    manifest = json.load(open(os.path.join(out, "manifest.json")))
+    (program,) = manifest["programs"].values()
+    assert program["status"] == "finished" and program["runs"] == [
+        "cartpole-balance_td3_tau-0.005", "cartpole-balance_td3_tau-0.01"]
+    assert {name: run["status"] for name, run in manifest["runs"].items()} == dict.fromkeys(program["runs"], "finished")
+    alone = tmp_path / "alone"
+    assert train_cli.main(["--task", "cartpole-balance", "--algo", "td3", "--seeds", "0-1", "--steps", "400",
+                           "--tau", "0.01", "--out", str(alone), "--name", "run", "--no-progress", *TINY]) == 0
+    assert open(os.path.join(out, program["runs"][1], "eval.csv")).read() == (alone / "run" / "eval.csv").read_text()
+    mtime = os.path.getmtime(os.path.join(out, program["runs"][0], "summary.json"))
+    assert experiment.main(argv) == 0  # everything finished: nothing runs again
+    assert os.path.getmtime(os.path.join(out, program["runs"][0], "summary.json")) == mtime
 
 
 @pytest.mark.slow
-def test_two_pairs_run_concurrently_and_a_second_call_skips_them(tmp_path):
+def test_two_programs_run_concurrently(tmp_path):
     out = str(tmp_path / "exp")
-    argv = ["--tasks", "cartpole-balance", "--algos", "td3", "sac", "--seeds", "0-1", "--steps", "2000",
+    argv = ["--tasks", "cartpole-balance", "point_mass-easy", "--algos", "td3", "--seeds", "0-1", "--steps", "400",
             "--out", out, "--concurrent", "2", "--", *TINY]
     assert experiment.main(argv) == 0
     manifest = json.load(open(os.path.join(out, "manifest.json")))
-    assert {k: v["status"] for k, v in manifest["pairs"].items()} == {
-        "cartpole-balance_td3": "finished", "cartpole-balance_sac": "finished"}
-    assert all(v["final"]["step"] == 2000 for v in manifest["pairs"].values())
-    mtime = os.path.getmtime(os.path.join(out, "cartpole-balance_td3", "summary.json"))
-    assert experiment.main(argv) == 0  # everything finished: nothing runs again
-    assert os.path.getmtime(os.path.join(out, "cartpole-balance_td3", "summary.json")) == mtime
+    assert len(manifest["programs"]) == 2 and all(p["status"] == "finished" for p in manifest["programs"].values())

@@ -2,6 +2,8 @@
 
 Programs are built on the trainer tests' tiny jnp env (trainer_fakes.PointEnv, and a two-task variant
 of it as a task set), with the real wrappers and learners, so they compile in seconds."""
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,7 +12,7 @@ from brax.envs.base import State
 
 import trainer_fakes as fakes
 import xla_codegen
-from boxd_mjx.training import pack, program as program_lib
+from boxd_mjx.training import checkpoint as checkpoint_lib, pack, program as program_lib, trainer
 from boxd_mjx.training.config import ConfigError, TrainConfig
 from envs.tasksets import TASK_KEY
 
@@ -54,7 +56,7 @@ class OneTarget(TwoTargets):
 
 
 def config(tmp_path, **overrides) -> TrainConfig:
-    return fakes.small_config(tmp_path, steps=STEPS, **overrides)
+    return fakes.small_config(tmp_path, **{"steps": STEPS, **overrides})
 
 
 def packed(configs, raw_env=None):
@@ -72,7 +74,7 @@ def alone(config, raw_env=None):
 
 def train_packed(program):
     run_chunk, evaluate = program.compiled()
-    states = program.init(program.init_inputs())
+    states = program.initial_state()
     states, stats = run_chunk(states, program.steps_array(STEPS))
     return states, stats, evaluate(states)
 
@@ -123,9 +125,9 @@ def test_runs_of_one_group_are_bitwise_the_runs_alone(tmp_path):
     states, stats, scores = train_packed(program)
     for member, run in enumerate(program.parts.configs):
         state, run_stats, run_scores = train_alone(run)
-        assert_bitwise(program.run_state(states, member), state, f"run {member}'s state")
-        assert_bitwise(program.run_outputs(stats, member), run_stats, f"run {member}'s stats")
-        assert_bitwise(program.run_outputs(scores, member), run_scores, f"run {member}'s evaluation")
+        assert_bitwise(program.member_states(states)[member], state, f"run {member}'s state")
+        assert_bitwise(program.member_rows(stats, member), run_stats, f"run {member}'s stats")
+        assert_bitwise(program.member_rows(scores, member), run_scores, f"run {member}'s evaluation")
 
 
 def test_a_task_set_packs_each_task_as_its_run_alone(tmp_path):
@@ -137,11 +139,11 @@ def test_a_task_set_packs_each_task_as_its_run_alone(tmp_path):
     states, stats, scores = train_packed(program)
     for member, run in enumerate(program.parts.configs):
         state, run_stats, run_scores = train_alone(run, OneTarget(member))
-        assert_bitwise(program.run_state(states, member), state, f"{run.task}'s state")
-        assert_bitwise(program.run_outputs(stats, member), run_stats, f"{run.task}'s stats")
+        assert_bitwise(program.member_states(states)[member], state, f"{run.task}'s state")
+        assert_bitwise(program.member_rows(stats, member), run_stats, f"{run.task}'s stats")
     # the same seeds, two tasks: the rewards differed, so did the runs
-    assert not np.array_equal(program.run_state(states, 0).seeds.episode_return,
-                              program.run_state(states, 1).seeds.episode_return)
+    assert not np.array_equal(program.member_states(states)[0].seeds.episode_return,
+                              program.member_states(states)[1].seeds.episode_return)
 
 
 def test_groups_of_two_algorithms_share_the_step_and_agree_with_their_runs_to_rounding(tmp_path):
@@ -155,8 +157,8 @@ def test_groups_of_two_algorithms_share_the_step_and_agree_with_their_runs_to_ro
     states, stats, scores = train_packed(program)
     for member, run in enumerate(program.parts.configs):
         state, run_stats, _ = train_alone(run)
-        ours = program.run_state(states, member)
-        np.testing.assert_array_equal(program.run_outputs(stats, member).updates, run_stats.updates)
+        ours = program.member_states(states)[member]
+        np.testing.assert_array_equal(program.member_rows(stats, member).updates, run_stats.updates)
         np.testing.assert_array_equal(ours.seeds.buffer.position, state.seeds.buffer.position)
         for path, value in leaves(state.seeds.learner).items():
             np.testing.assert_allclose(leaves(ours.seeds.learner)[path], value, rtol=1e-4, atol=1e-6, err_msg=path)
@@ -167,7 +169,49 @@ def test_a_runs_state_round_trips_through_its_own_format(tmp_path):
     out); placing every run's state back gives the packed state."""
     runs = [config(tmp_path, task="hopper-stand", seeds="0-1"), config(tmp_path, task="hopper-hop", seeds="3")]
     program = packed(runs, raw_env=TwoTargets())
-    states = program.init(program.init_inputs())
-    mine = [program.run_state(states, m) for m in range(2)]
+    states = program.initial_state()
+    mine = [program.member_states(states)[m] for m in range(2)]
     assert TASK_KEY not in mine[0].seeds.env.info
-    assert_bitwise(jax.device_get(program.place_states(mine)), jax.device_get(states), "the packed state")
+    assert_bitwise(jax.device_get(program.place_members(mine)), jax.device_get(states), "the packed state")
+
+
+# --- whole packed runs: run directories, resume ------------------------------------------------------
+
+
+def _pack_run(tmp_path, names, stop_at_step=None, resume=False, **overrides):
+    configs = [config(tmp_path, name=name, seeds=seeds, checkpoint_every=40, **overrides, **extra)
+               for name, seeds, extra in names]
+    if resume:
+        configs = [c.replace(resume=str(tmp_path / c.name)) for c in configs]
+    return trainer.run_pack(configs, stop_at_step=stop_at_step, log=lambda _: None, compiler_options=TRAIN_PY,
+                            raw_env=fakes.PointEnv())
+
+
+RUNS = [("a", "0-1", {}), ("b", "2-3", {"lr": 1e-3})]
+
+
+def test_each_packed_run_writes_its_own_run_directory_as_its_run_alone(tmp_path):
+    results = _pack_run(tmp_path, RUNS, steps=80)
+    for (name, seeds, extra), result in zip(RUNS, results):
+        run_dir = tmp_path / name
+        assert {"config.json", "eval.csv", "train.csv", "summary.json", "policy", "checkpoints"} <= set(os.listdir(run_dir))
+        assert result.summary["status"] == "finished" and result.summary["step"] == 80
+        alone_config = config(tmp_path / "alone", name=name, seeds=seeds, steps=80, checkpoint_every=40, **extra)
+        trainer.run(alone_config, log=lambda _: None, build=lambda c: alone(c))
+        assert (run_dir / "eval.csv").read_text() == (tmp_path / "alone" / name / "eval.csv").read_text()
+        # The checkpoint is the run's own: the run's own program restores it, bitwise its state alone.
+        settled = pack.build_lib.settle(alone_config)
+        abstract = alone(settled).saved_abstract_state()
+        mine = checkpoint_lib.Checkpointer(str(run_dir), settled.identity(), create=False).restore(abstract)[0]
+        theirs = checkpoint_lib.Checkpointer(str(tmp_path / "alone" / name), settled.identity(),
+                                             create=False).restore(abstract)[0]
+        assert_bitwise(mine, theirs, f"{name}'s checkpoint")
+
+
+def test_a_stopped_pack_resumes_bitwise(tmp_path):
+    whole = _pack_run(tmp_path / "whole", RUNS, steps=80)
+    _pack_run(tmp_path / "stopped", RUNS, steps=80, stop_at_step=40)
+    resumed = _pack_run(tmp_path / "stopped", RUNS, steps=80, resume=True)
+    for (name, _, _), a, b in zip(RUNS, whole, resumed):
+        assert b.summary["status"] == "finished"
+        assert (tmp_path / "whole" / name / "eval.csv").read_text() == (tmp_path / "stopped" / name / "eval.csv").read_text()

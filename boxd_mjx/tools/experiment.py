@@ -1,19 +1,27 @@
-"""Run every (task, algorithm) pair of an experiment, each as its own training run.
+"""Run an experiment: every (task, algorithm, grid point) run, packed into as few compiled programs as they allow.
 
-    boxd-experiment --tasks cheetah-run hopper-hop --algos td3 boxd-td3 \
-        --seeds 0-9 --steps 1000000 --out runs/first --concurrent 2 -- --schedule-steps 3000000
+    boxd-experiment --tasks hopper-hop hopper-stand --algos td3 boxd-td3 --seeds 0-9 \
+        --steps 1000000 --out runs/hopper -- --schedule-steps 3000000 --preset paper
+    boxd-experiment --tasks cheetah-run --algos boxd-td3 --grid dropout=0.01,0.1 schedule=step,linear ...
 
-Each pair trains all its seeds in one program, in `OUT/<task>_<algo>/`, as `boxd-train` would (flags
-after `--` go to every run; each run is a process of its own, importing this very package). The experiment can be stopped and started again with the same command:
-a finished pair is skipped, an unfinished one resumes from its latest checkpoint, and one that never
-reached a checkpoint starts over (its old directory is kept aside as `<name>.restarted-<time>`).
-`--concurrent N` runs N pairs at once as separate processes, which share the machine (on a GPU each
-gets an equal share of its memory). `OUT/manifest.json` records every pair's command, status, wall
-time and final IQM (on the PointMazes also the final success rates), with the versions and the device.
+Each run trains all its seeds and writes its own run directory, `OUT/<task>_<algo>[_<grid point>]/`,
+exactly as `boxd-train` would (flags after `--` go to every run). Runs that can share a compiled
+program are packed into one (`--pack on`, the default): tasks of one domain and grid points of
+hyperparameters are rows of one learner's update; different algorithms are groups of one loop body
+whose envs step together. Each program is a process of its own; `--pack off` gives one process per
+run. `--concurrent N` runs N programs at once (on a GPU each gets an equal share of its memory).
+
+The experiment can be stopped and started again with the same command: a finished run is skipped,
+an unfinished one resumes from its latest checkpoint (runs resume packed with the runs at the same
+step), and one that never reached a checkpoint starts over (its old directory is kept aside as
+`<name>.restarted-<time>`). `OUT/manifest.json` records every program (its runs, command, status and
+wall time) and every run's status and final IQM, with the versions and the device. Each program's
+output goes to `OUT/<program>.log`; its evaluation lines are echoed here as they come.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import os
@@ -21,64 +29,134 @@ import platform
 import subprocess
 import sys
 import time
-from typing import Optional, Sequence
+from typing import Any, Optional, Sequence
 
 MANIFEST = "manifest.json"
-TRAIN = [sys.executable, "-m", "boxd_mjx.tools.train"]  # the training command of every pair
+PROGRAMS = "programs"  # OUT/programs/<name>.json: the configs one program trains
+EXPERIMENT = [sys.executable, "-m", "boxd_mjx.tools.experiment"]  # a program's process runs this with --program
 
 
-def pair_name(task: str, algo: str) -> str:
-    return f"{task}_{algo}"
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One run of the experiment: its name (its directory under OUT) and its config."""
+
+    name: str
+    config: Any  # a TrainConfig, out and name set; resume set when it continues a checkpoint
+    state: str  # 'new', 'resumable' or 'finished' (see `run_state`)
+    step: int = 0  # the step it continues from
 
 
-def pair_state(run_dir: str) -> str:
-    """'new', 'finished', 'resumable' (has a checkpoint) or 'stale' (a directory without one)."""
+def run_state(run_dir: str) -> tuple[str, int]:
+    """('new' | 'finished' | 'resumable' | 'stale', the step to continue from) of a run directory:
+    resumable has a checkpoint, stale is a directory without one."""
     if not os.path.isdir(run_dir) or not os.listdir(run_dir):
-        return "new"
+        return "new", 0
     try:
         with open(os.path.join(run_dir, "summary.json")) as f:
             if json.load(f).get("status") == "finished":
-                return "finished"
+                return "finished", 0
     except (OSError, ValueError):
         pass
     checkpoints = os.path.join(run_dir, "checkpoints")
-    has_checkpoint = os.path.isdir(checkpoints) and any(name.isdigit() for name in os.listdir(checkpoints))
-    return "resumable" if has_checkpoint else "stale"
+    steps = sorted(int(n) for n in os.listdir(checkpoints) if n.isdigit()) if os.path.isdir(checkpoints) else []
+    return ("resumable", steps[-1]) if steps else ("stale", 0)
 
 
-def pair_command(task: str, algo: str, args: argparse.Namespace, extra: Sequence[str], resume: bool) -> list[str]:
-    run_dir = os.path.join(args.out, pair_name(task, algo))
-    if resume:
-        return [*TRAIN, "--resume", run_dir, "--no-progress"]
-    return [*TRAIN, "--task", task, "--algo", algo, "--seeds", args.seeds,
-            "--steps", str(args.steps), "--out", args.out, "--name", pair_name(task, algo), "--no-progress", *extra]
+def run_name(task: str, algo: str, point: str = "") -> str:
+    return f"{task}_{algo}" + (f"_{point}" if point else "")
 
 
-def check_pairs(args: argparse.Namespace, extra: Sequence[str]) -> None:
-    """Every pair's config is parsed and validated before any run starts (the training command's own checks)."""
+def experiment_runs(tasks: Sequence[str], algos: Sequence[str], base_flags: Sequence[str], out: str,
+                    grid_specs: Sequence[str] = (), log=print) -> list[Run]:
+    """Every run of the experiment, each config parsed and settled before anything runs (the
+    training command's own checks); finished runs are kept (state 'finished'), stale ones set aside."""
     from boxd_mjx.tools import train
-    from boxd_mjx.training import build
+    from boxd_mjx.training import build, grid
     from boxd_mjx.training import config as config_lib
 
-    for task in args.tasks:
-        for algo in args.algos:
-            command = pair_command(task, algo, args, extra, resume=False)[len(TRAIN):]
+    removed = config_lib.removed_flag(base_flags)
+    if removed:
+        raise config_lib.ConfigError(removed)
+    points = grid.parse(grid_specs)
+    runs = []
+    for task in tasks:
+        for algo in algos:
+            config_lib.check_choice("task", task)
+            config_lib.check_choice("algo", algo)
             try:
-                config_lib.check_choice("task", task)
-                config_lib.check_choice("algo", algo)
-                removed = config_lib.removed_flag(command)
-                if removed:
-                    raise config_lib.ConfigError(removed)
-                build.settle(train.parse_args(command))
+                base = train.parse_args(["--task", task, "--algo", algo, "--out", out, "--no-progress", *base_flags])
             except SystemExit as error:  # tyro's own parse error, already printed
-                raise config_lib.ConfigError(f"{task} / {algo}: the flags {list(extra)} do not parse") from error
-            except config_lib.ConfigError as error:
-                raise config_lib.ConfigError(f"{task} / {algo}: {error}") from None
+                raise config_lib.ConfigError(f"{task} / {algo}: the flags {list(base_flags)} do not parse") from error
+            for point in grid.expand(base, points):
+                name = run_name(task, algo, point.label)
+                try:
+                    build.settle(point.config)
+                except config_lib.ConfigError as error:
+                    raise config_lib.ConfigError(f"{name}: {error}") from None
+                runs.append(_with_state(Run(name=name, config=point.config.replace(name=name), state="new"), out, log))
+    return runs
+
+
+def grid_runs(config: Any, grid_specs: Sequence[str], log=print) -> list[Run]:
+    """`config` (out: the grid's directory) at every point of the grid, a run each named by its point."""
+    from boxd_mjx.training import build, grid
+    from boxd_mjx.training import config as config_lib
+
+    runs = []
+    for point in grid.expand(config, grid.parse(grid_specs)):
+        try:
+            build.settle(point.config)
+        except config_lib.ConfigError as error:
+            raise config_lib.ConfigError(f"--grid point {point.label}: {error}") from None
+        runs.append(_with_state(Run(name=point.label, config=point.config.replace(name=point.label), state="new"),
+                                config.out, log))
+    return runs
+
+
+def _with_state(run: Run, out: str, log=print) -> Run:
+    run_dir = os.path.join(out, run.name)
+    state, step = run_state(run_dir)
+    if state == "stale":
+        aside = f"{run_dir}.restarted-{datetime.datetime.now():%Y%m%d-%H%M%S}"
+        os.rename(run_dir, aside)
+        log(f"{run.name}: no checkpoint to resume from; the old directory is now {aside}")
+        state = "new"
+    config = run.config.replace(resume=run_dir) if state == "resumable" else run.config
+    return dataclasses.replace(run, config=config, state=state, step=step)
+
+
+def plan_programs(runs: Sequence[Run], pack: bool) -> list[list[Run]]:
+    """The unfinished runs grouped into programs: with `pack`, those that share one (`pack.plan`)
+    and continue from the same step; else one program a run."""
+    from boxd_mjx.training import build, pack as pack_lib, resume
+
+    todo = [run for run in runs if run.state != "finished"]
+    if not pack:
+        return [[run] for run in todo]
+    programs = []
+    for step in sorted({run.step for run in todo}):
+        at_step = [run for run in todo if run.step == step]
+        settled = [resume.read_run_config(r.config.resume) if r.config.resume else build.settle(r.config)
+                   for r in at_step]
+        programs += [[at_step[i] for i in members] for members in pack_lib.plan(settled)]
+    return programs
+
+
+def program_name(runs: Sequence[Run]) -> str:
+    if len(runs) == 1:
+        return runs[0].name
+    tasks = "+".join(dict.fromkeys(r.config.task for r in runs))
+    return f"{tasks}_{len(runs)}runs"
+
+
+# ---------------------------------------------------------------------------------------------
+# Running the programs: one process each, `concurrent` at a time
+# ---------------------------------------------------------------------------------------------
 
 
 def _environment(concurrent: int) -> dict[str, str]:
     env = dict(os.environ)
-    # The runs import the package this process imported (a checkout's, or the installed one).
+    # The programs import the package this process imported (a checkout's, or the installed one).
     package_root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH")) if p)
     if concurrent > 1:  # each process would otherwise take 75 % of the GPU's memory
@@ -109,140 +187,220 @@ def _device() -> str:
     return f"cpu ({os.cpu_count()} cores)"
 
 
-def run_experiment(args: argparse.Namespace, extra: Sequence[str], log=print) -> dict:
-    """Every pair not finished yet, `args.concurrent` at a time; the manifest, kept up to date."""
-    os.makedirs(args.out, exist_ok=True)
-    manifest = open_manifest(args, extra)
-    queue = plan_pairs(args, extra, log)
-    running: dict[str, tuple[subprocess.Popen, float]] = {}
-    failures = 0
+@dataclasses.dataclass
+class Running:
+    """A program's process, its log (and how far this process has echoed it) and when it started."""
+
+    name: str
+    runs: list[Run]
+    process: subprocess.Popen
+    log_path: str
+    started: float
+    echoed: int = 0
+
+
+class Experiment:
+    """The experiment's directory, its manifest and its programs' processes."""
+
+    def __init__(self, args: argparse.Namespace, extra: Sequence[str], log=print):
+        self.args, self.extra, self.log = args, list(extra), log
+        self.manifest = self._open_manifest()
+
+    def _open_manifest(self) -> dict:
+        """This call's manifest, keeping the runs and programs an earlier call recorded."""
+        args = self.args
+        manifest = {"command": sys.argv, "tasks": args.tasks, "algos": args.algos, "seeds": args.seeds,
+                    "steps": args.steps, "grid": args.grid, "pack": args.pack, "extra_flags": self.extra,
+                    "concurrent": args.concurrent, "versions": _versions(), "device": _device(),
+                    "programs": {}, "runs": {}}
+        path = os.path.join(args.out, MANIFEST)
+        if os.path.exists(path):
+            with open(path) as f:
+                earlier = json.load(f)
+            manifest["programs"], manifest["runs"] = earlier.get("programs", {}), earlier.get("runs", {})
+        return manifest
+
+    def write_manifest(self) -> None:
+        from boxd_mjx.training import metrics
+
+        metrics.write_json(os.path.join(self.args.out, MANIFEST), self.manifest)
+
+    def run(self, programs: list[list[Run]]) -> int:
+        """Every program, `concurrent` at a time; the number that failed."""
+        queue, running, failures = list(programs), [], 0
+        try:
+            while queue or running:
+                while queue and len(running) < self.args.concurrent:
+                    running.append(self.start(queue.pop(0)))
+                time.sleep(self.args.poll_s)
+                for program in list(running):
+                    self.echo(program)
+                    if program.process.poll() is not None:
+                        running.remove(program)
+                        failures += not self.finish(program)
+        except KeyboardInterrupt:
+            for program in running:
+                program.process.send_signal(2)
+            for program in running:
+                program.process.wait()
+                self.echo(program)
+                self.manifest["programs"][program.name]["status"] = "interrupted"
+            self.write_manifest()
+            raise
+        self.manifest["failures"] = failures
+        self.write_manifest()
+        return failures
+
+    def start(self, runs: list[Run]) -> Running:
+        """The program's process, started on its config file with its output in OUT/<program>.log."""
+        out, name = self.args.out, program_name(runs)
+        os.makedirs(os.path.join(out, PROGRAMS), exist_ok=True)
+        spec = os.path.join(out, PROGRAMS, f"{name}.json")
+        from boxd_mjx.training import metrics
+
+        metrics.write_json(spec, {"runs": [dataclasses.asdict(run.config) for run in runs]})
+        command = [*EXPERIMENT, "--program", spec]
+        verb = "resuming" if runs[0].state == "resumable" else "starting"
+        self.log(f"{name}: {verb} {len(runs)} run{'s' if len(runs) != 1 else ''} in one program: "
+                 + ", ".join(run.name for run in runs))
+        log_path = os.path.join(out, f"{name}.log")
+        with open(log_path, "a") as log_file:
+            echoed = log_file.tell()
+            process = subprocess.Popen(command, stdout=log_file, stderr=subprocess.STDOUT,
+                                       env=_environment(self.args.concurrent))
+        self.manifest["programs"][name] = {"runs": [run.name for run in runs], "command": command, "status": "running",
+                                           "started": datetime.datetime.now().isoformat(timespec="seconds")}
+        for run in runs:
+            self.manifest["runs"][run.name] = {"program": name, "status": "running"}
+        self.write_manifest()
+        return Running(name=name, runs=runs, process=process, log_path=log_path, started=time.time(), echoed=echoed)
+
+    def echo(self, program: Running) -> None:
+        """The program's new evaluation, warning and error lines, prefixed by its name."""
+        try:
+            with open(program.log_path) as f:
+                f.seek(program.echoed)
+                text = f.read()
+                program.echoed = f.tell()
+        except OSError:
+            return
+        for line in text.splitlines():
+            if line.startswith(("step ", "WARNING", "error", "estimate", "compiled")) or " step " in line[:80]:
+                self.log(f"  [{program.name}] {line}")
+
+    def finish(self, program: Running) -> bool:
+        """A program's ended process recorded in the manifest with its runs' final scores; success."""
+        returncode = program.process.returncode
+        entry = self.manifest["programs"][program.name]
+        entry["returncode"] = returncode
+        entry["wall_s"] = entry.get("wall_s", 0.0) + time.time() - program.started
+        entry["status"] = "finished" if returncode == 0 else f"failed (rc {returncode})"
+        for run in program.runs:
+            record = self.manifest["runs"][run.name]
+            try:
+                with open(os.path.join(self.args.out, run.name, "summary.json")) as f:
+                    summary = json.load(f)
+                record.update(status=summary.get("status"), step=summary.get("step"), final=summary.get("final"))
+                if "final_success" in summary:  # a goal task (the PointMazes): its success rates too
+                    record["final_success"] = summary["final_success"]
+            except (OSError, ValueError):
+                record["status"] = entry["status"]
+            iqm = (record.get("final") or {}).get("iqm")
+            self.log(f"{run.name}: {record['status']}" + (f", final IQM {iqm:.1f}" if iqm is not None else ""))
+        self.log(f"{program.name}: {entry['status']}, {entry['wall_s']:.0f} s")
+        self.write_manifest()
+        return returncode == 0
+
+
+def run_program(spec_path: str) -> int:
+    """A program's process: its runs trained as one packed program (or alone, for one run)."""
+    os.environ.setdefault("MUJOCO_GL", "disabled")
+    from boxd_mjx.tools import train
+    from boxd_mjx.training import checkpoint, rundir, trainer
+    from boxd_mjx.training import config as config_lib
+    from boxd_mjx.training.config import TrainConfig
+
+    with open(spec_path) as f:
+        configs = [TrainConfig.from_dict(data) for data in json.load(f)["runs"]]
+    if configs[0].compile_cache:
+        train.enable_compile_cache()
     try:
-        while queue or running:
-            while queue and len(running) < args.concurrent:
-                name, command = queue.pop(0)
-                running[name] = start_pair(args, manifest, name, command, log)
-            time.sleep(args.poll_s)
-            for name, (process, started) in list(running.items()):
-                if process.poll() is not None:
-                    del running[name]
-                    failures += not finish_pair(args, manifest, name, process.returncode, started, log)
-    except KeyboardInterrupt:
-        for name, (process, _) in running.items():
-            process.send_signal(2)
-        for name, (process, _) in running.items():
-            process.wait()
-            manifest["pairs"][name]["status"] = "interrupted"
-        write_manifest(args, manifest)
-        raise
-    manifest["failures"] = failures
-    write_manifest(args, manifest)
-    return manifest
+        if len(configs) == 1:
+            trainer.run(configs[0])
+        else:
+            trainer.run_pack(configs)
+    except (config_lib.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError,
+            MemoryError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except trainer.NonFiniteError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 3
+    except trainer.Interrupted as stopped:
+        print(f"\n{stopped}", file=sys.stderr)
+        return stopped.exit_code
+    return 0
 
 
-def open_manifest(args: argparse.Namespace, extra: Sequence[str]) -> dict:
-    """This call's manifest, keeping the pairs an earlier call recorded."""
-    manifest = {"command": sys.argv, "tasks": args.tasks, "algos": args.algos, "seeds": args.seeds,
-                "steps": args.steps, "extra_flags": list(extra), "concurrent": args.concurrent,
-                "versions": _versions(), "device": _device(), "pairs": {}}
-    path = os.path.join(args.out, MANIFEST)
-    if os.path.exists(path):
-        with open(path) as f:
-            manifest["pairs"] = json.load(f).get("pairs", {})
-    return manifest
+def parse(argv: Sequence[str]) -> tuple[argparse.Namespace, list[str]]:
+    from boxd_mjx.training.config import TrainConfig
 
-
-def write_manifest(args: argparse.Namespace, manifest: dict) -> None:
-    from boxd_mjx.training import metrics
-
-    metrics.write_json(os.path.join(args.out, MANIFEST), manifest)
-
-
-def plan_pairs(args: argparse.Namespace, extra: Sequence[str], log=print) -> list[tuple[str, list[str]]]:
-    """(name, command) of every pair to run: finished ones are skipped, one with a checkpoint
-    resumes, and one that never reached a checkpoint starts over (its directory set aside)."""
-    queue = []
-    for task in args.tasks:
-        for algo in args.algos:
-            name = pair_name(task, algo)
-            run_dir = os.path.join(args.out, name)
-            state = pair_state(run_dir)
-            if state == "finished":
-                log(f"{name}: finished already, skipped")
-                continue
-            if state == "stale":
-                aside = f"{run_dir}.restarted-{datetime.datetime.now():%Y%m%d-%H%M%S}"
-                os.rename(run_dir, aside)
-                log(f"{name}: no checkpoint to resume from; the old directory is now {aside}")
-            queue.append((name, pair_command(task, algo, args, extra, resume=state == "resumable")))
-    return queue
-
-
-def start_pair(args: argparse.Namespace, manifest: dict, name: str, command: list[str],
-               log=print) -> tuple[subprocess.Popen, float]:
-    """The pair's process, started with its output appended to OUT/<name>.log, and its start time."""
-    log(f"{name}: {'resuming' if '--resume' in command else 'starting'}")
-    with open(os.path.join(args.out, f"{name}.log"), "a") as out:
-        process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=_environment(args.concurrent))
-    manifest["pairs"][name] = {"command": command, "status": "running",
-                               "started": datetime.datetime.now().isoformat(timespec="seconds")}
-    write_manifest(args, manifest)
-    return process, time.time()
-
-
-def finish_pair(args: argparse.Namespace, manifest: dict, name: str, returncode: int, started: float,
-                log=print) -> bool:
-    """A pair's ended process recorded in the manifest, with its final scores; whether it succeeded."""
-    entry = manifest["pairs"][name]
-    entry["returncode"] = returncode
-    entry["wall_s"] = entry.get("wall_s", 0.0) + time.time() - started
-    entry["status"] = "finished" if returncode == 0 else f"failed (rc {returncode})"
-    try:
-        with open(os.path.join(args.out, name, "summary.json")) as f:
-            summary = json.load(f)
-        entry["final"] = summary.get("final")
-        if "final_success" in summary:  # a goal task (the PointMazes): its success rates too
-            entry["final_success"] = summary["final_success"]
-        entry["step"] = summary.get("step")
-    except (OSError, ValueError):
-        pass
-    log(f"{name}: {entry['status']}, {entry['wall_s']:.0f} s" + (
-        f", final IQM {entry['final']['iqm']:.1f}" if entry.get("final", {}).get("iqm") is not None else ""))
-    write_manifest(args, manifest)
-    return returncode == 0
-
-
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    extra: list[str] = []
+    argv, extra = list(argv), []
     if "--" in argv:
         cut = argv.index("--")
         argv, extra = argv[:cut], argv[cut + 1:]
+    defaults = TrainConfig()
     parser = argparse.ArgumentParser(prog="boxd-experiment", description=__doc__.split("\n\n")[0],
-                                     epilog="Flags after -- are passed to every boxd-train run.")
-    parser.add_argument("--tasks", nargs="+", required=True, help="tasks, e.g. cheetah-run hopper-hop")
+                                     epilog="Flags after -- are passed to every run, as boxd-train takes them.")
+    parser.add_argument("--tasks", nargs="+", required=True, help="tasks, e.g. hopper-hop hopper-stand")
     parser.add_argument("--algos", nargs="+", required=True,
                         help="algorithms, e.g. td3 boxd-td3 (any of boxd-train's --algo: boxd-train --help)")
-    parser.add_argument("--seeds", default="0-9", help="seeds of every run (default 0-9)")
-    parser.add_argument("--steps", type=int, default=1_000_000, help="environment steps per seed (default 1,000,000)")
+    parser.add_argument("--seeds", default=defaults.seeds, help=f"seeds of every run (default {defaults.seeds})")
+    parser.add_argument("--steps", type=int, default=defaults.steps,
+                        help=f"environment steps per seed (default {defaults.steps:,}, as boxd-train's)")
+    parser.add_argument("--grid", nargs="+", default=[], metavar="SETTING=V1,V2",
+                        help="a run per point of the product of these settings' values, e.g. lr=1e-4,3e-4 "
+                             "schedule=step,linear (any boxd-train setting)")
     parser.add_argument("--out", required=True, help="the experiment's directory")
-    parser.add_argument("--concurrent", type=int, default=1, help="runs at once (default 1)")
+    parser.add_argument("--pack", choices=("on", "off"), default="on",
+                        help="on: runs that can share a compiled program train in one (default); off: one "
+                             "process a run")
+    parser.add_argument("--concurrent", type=int, default=1, help="programs at once (default 1)")
     parser.add_argument("--poll-s", type=float, default=2.0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    return args, ["--seeds", args.seeds, "--steps", str(args.steps), *extra]
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    os.environ.setdefault("MUJOCO_GL", "disabled")  # nothing renders here; dm_control would look for a display
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--program"] and len(argv) == 2:  # a program's own process (see Experiment.start)
+        return run_program(argv[1])
+    args, flags = parse(argv)
     from boxd_mjx.training import config as config_lib
 
     try:
         if args.concurrent < 1:
             raise config_lib.ConfigError(f"--concurrent {args.concurrent}: must be at least 1")
-        check_pairs(args, extra)
+        runs = experiment_runs(args.tasks, args.algos, flags, args.out, args.grid)
+        programs = plan_programs(runs, pack=args.pack == "on")
+        os.makedirs(args.out, exist_ok=True)
     except config_lib.ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    except OSError as error:
+        print(f"error: --out {args.out!r}: {error.strerror or error}", file=sys.stderr)
+        return 2
+    for run in runs:
+        if run.state == "finished":
+            print(f"{run.name}: finished already, skipped")
+    experiment = Experiment(args, flags)
     try:
-        manifest = run_experiment(args, extra)
+        failures = experiment.run(programs)
     except KeyboardInterrupt:
         print("\ninterrupted: run the same command again to resume", file=sys.stderr)
         return 130
-    return 1 if manifest["failures"] else 0
+    return 1 if failures else 0
 
 
 if __name__ == "__main__":

@@ -100,6 +100,12 @@ def _command(default):
             help_behavior_hint="",
             help="Print the settings this command settles to, every default filled in, and exit.")],
          dataclasses.field(default=False)),
+        ("grid", typing.Annotated[tuple[str, ...], tyro.conf.arg(
+            metavar="SETTING=V1,V2", help_behavior_hint="",
+            help="A run per point of the product of these settings' values, e.g. --grid lr=1e-4,3e-4 "
+                 "schedule=step,linear: each in OUT/NAME/<point>/, packed into as few compiled programs as "
+                 "they allow. The same command again resumes the unfinished points.")],
+         dataclasses.field(default=())),
     ]
     return dataclasses.make_dataclass("TrainCommand", extra + sections, frozen=True)
 
@@ -144,6 +150,11 @@ def parse_args(argv: Optional[Sequence[str]] = None):
     """The TrainConfig a command line gives: its flags over --config FILE's settings, or over the
     defaults. With --resume RUN_DIR, the flags it names (`given_flags`) are what the run may change;
     the run's own config.json supplies the rest when the config is settled (`resume.settle`)."""
+    return parse_command(argv)[0]
+
+
+def parse_command(argv: Optional[Sequence[str]] = None):
+    """(the TrainConfig a command line gives, as `parse_args`; its --grid specs)."""
     import tyro
 
     from boxd_mjx.training.config import ConfigError, TrainConfig
@@ -165,7 +176,9 @@ def parse_args(argv: Optional[Sequence[str]] = None):
         section = getattr(command, field.name)
         if dataclasses.is_dataclass(section):
             values.update({f.name: getattr(section, f.name) for f in dataclasses.fields(section)})
-    return TrainConfig(**values)
+    if command.grid and values.get("resume") is not None:
+        raise ConfigError("--grid with --resume: run the grid's own command again to continue its points")
+    return TrainConfig(**values), tuple(command.grid)
 
 
 def given_flags(argv: Sequence[str]) -> frozenset[str]:
@@ -221,10 +234,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"error: {removed}", file=sys.stderr)
         return 2
     try:
-        cfg = parse_args(argv)
+        cfg, grid = parse_command(argv)
     except config.ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    if grid and "--print-config" not in argv:
+        return train_grid(cfg, grid)
     from boxd_mjx.training import checkpoint, rundir, trainer
 
     try:
@@ -262,6 +277,49 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                  *(["tb/"] if cfg.tensorboard else [])):
         print(f"  {name}")
     print(f"resume with: boxd-train --resume {result.run_dir}")
+    return 0
+
+
+def train_grid(cfg, grid: Sequence[str]) -> int:
+    """--grid: every point a run in OUT/NAME/<point>/, the points packed into programs and trained
+    one program after another in this process; unfinished points of an earlier call resume."""
+    from boxd_mjx.tools import experiment
+    from boxd_mjx.training import checkpoint, config, rundir, trainer
+
+    out = os.path.join(cfg.out, cfg.name or f"{cfg.task}_{cfg.algo}_grid")
+    try:
+        os.makedirs(out, exist_ok=True)
+        runs = experiment.grid_runs(cfg.replace(out=out), grid)
+        for run in runs:
+            if run.state == "finished":
+                print(f"{run.name}: finished already, skipped")
+        programs = experiment.plan_programs(runs, pack=True)
+        if cfg.compile_cache:
+            enable_compile_cache()
+        for runs_of_program in programs:
+            names = ", ".join(run.name for run in runs_of_program)
+            print(f"training {len(runs_of_program)} grid point{'s' if len(runs_of_program) != 1 else ''} in one "
+                  f"program: {names}")
+            configs = [run.config for run in runs_of_program]
+            results = trainer.run_pack(configs) if len(configs) > 1 else [trainer.run(configs[0])]
+            for run, result in zip(runs_of_program, results):
+                final = result.summary["final"]
+                iqm = "n/a" if final["iqm"] is None else f"{final['iqm']:.1f} +- {final['iqm_std']:.1f}"
+                print(f"{run.name}: final eval IQM {iqm} at step {final['step']:,}")
+    except (config.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError,
+            MemoryError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:
+        print(f"error: --out {cfg.out!r}: {error.strerror or error}", file=sys.stderr)
+        return 2
+    except trainer.NonFiniteError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 3
+    except trainer.Interrupted as stopped:
+        print(f"\n{stopped}; the same command again continues every point", file=sys.stderr)
+        return stopped.exit_code
+    print(f"outputs: {os.path.abspath(out)}/<point>/ (config.json, eval.csv, train.csv, summary.json, policy/, ...)")
     return 0
 
 

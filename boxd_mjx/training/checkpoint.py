@@ -213,19 +213,20 @@ class Checkpointer:
                 continue
             if step != steps[-1]:
                 log(f"resuming from the checkpoint of step {step:,}, the newest that verifies")
-                self._set_aside([s for s in steps if s > step], log)
+                self.set_aside([s for s in steps if s > step], log)
             return result
         raise CheckpointCorrupt(f"no checkpoint in {self.directory} verifies, nothing to resume:\n  " + "\n  ".join(errors))
 
-    def _set_aside(self, steps: list[int], log: Callable[[str], None]) -> None:
-        """Moves corrupt checkpoints out of checkpoints/ (into corrupt_checkpoints/), so the resumed
-        run can write those steps again; nothing is deleted."""
-        aside = os.path.join(os.path.dirname(self.directory), "corrupt_checkpoints")
+    def set_aside(self, steps: list[int], log: Callable[[str], None], folder: str = "corrupt_checkpoints") -> None:
+        """Moves checkpoints out of checkpoints/ (into `folder` beside it: corrupt ones, or those a
+        resume continues before), so the resumed run can write those steps again; nothing is deleted."""
+        aside = os.path.join(os.path.dirname(self.directory), folder)
         os.makedirs(rundir.refuse_symlink(aside), exist_ok=True)
+        what = "corrupt checkpoint" if folder == "corrupt_checkpoints" else "checkpoint"
         for step in steps:
             target = os.path.join(aside, f"{step}-{time.strftime('%Y%m%d-%H%M%S')}")
             os.rename(os.path.join(self.directory, str(step)), target)
-            log(f"moved the corrupt checkpoint of step {step:,} to {target}")
+            log(f"moved the {what} of step {step:,} to {target}")
         self._manager.reload()
 
     def close(self) -> None:

@@ -16,9 +16,12 @@ from typing import Optional
 class Interrupted(Exception):
     """SIGINT or SIGTERM stopped the run after writing a checkpoint of `step`."""
 
-    def __init__(self, signum: int, step: int, run_dir: str):
+    def __init__(self, signum: int, step: int, run_dir: str, packed: bool = False):
+        # A packed program's runs share their parent directory: the experiment's command resumes them.
+        hint = ("run the same command again to continue its runs" if packed
+                else f"continue with: boxd-train --resume {run_dir}")
         super().__init__(f"interrupted by {signal.Signals(signum).name} at step {step:,}: a checkpoint of that step "
-                         f"is in {run_dir}; continue with: boxd-train --resume {run_dir}")
+                         f"is in {'every run of ' if packed else ''}{run_dir}; {hint}")
         self.signum, self.step, self.run_dir = signum, step, run_dir
 
     @property

@@ -234,13 +234,23 @@ class PackedProgram:
     def groups(self) -> tuple[Group, ...]:
         return self.parts.groups
 
+    # The parts, by name, as a TrainProgram has them.
+    layout = property(lambda self: self.parts.groups[0].layout)  # the mesh every group shares
+    env = property(lambda self: self.parts.env)
+    obs_size = property(lambda self: self.parts.obs_size)
+    action_size = property(lambda self: self.parts.action_size)
+
     @property
-    def mesh(self):
-        return self.groups[0].layout.mesh
+    def with_success(self) -> bool:
+        return "success" in jax.eval_shape(self.parts.eval_env.reset, jax.random.PRNGKey(0)).info
 
     def init_inputs(self) -> tuple:
         """`init`'s arguments: every group's padded rows, placed on the devices."""
         return tuple(g.layout.place(g.layout.pad(g.rows), SEEDS) for g in self.groups)
+
+    def initial_state(self, config: Optional[TrainConfig] = None) -> tuple[TrainState, ...]:
+        """Every row's initial state on the devices (the warm-up and horizon are every run's own)."""
+        return self.init(self.init_inputs())
 
     def abstract_state(self) -> tuple[TrainState, ...]:
         if "abstract" not in self._compiled:
@@ -255,33 +265,53 @@ class PackedProgram:
         """(run_chunk, evaluate) compiled ahead of time, once."""
         if "run_chunk" not in self._compiled:
             abstract = self.abstract_state()
-            steps = jax.ShapeDtypeStruct((), jnp.int32, sharding=self.groups[0].layout.replicated)
+            steps = jax.ShapeDtypeStruct((), jnp.int32, sharding=self.layout.replicated)
             self._compiled["run_chunk"] = self.run_chunk.lower(abstract, steps).compile()
             self._compiled["evaluate"] = self.evaluate.lower(abstract).compile()
         return self._compiled["run_chunk"], self._compiled["evaluate"]
 
     def steps_array(self, n: int) -> jax.Array:
-        return jax.device_put(np.int32(n), self.groups[0].layout.replicated)
+        return jax.device_put(np.int32(n), self.layout.replicated)
 
-    # --- one run's part ------------------------------------------------------------------------
-    def run_rows(self, member: int) -> tuple[int, slice]:
-        return self.parts.locate(member)
-
-    def run_state(self, states: Sequence[TrainState], member: int) -> TrainState:
-        """Run `member`'s own TrainState, as host arrays: what a run of it alone carries and
-        checkpoints (a task set's task index, which that run has no use for, left out)."""
-        group, rows = self.run_rows(member)
-        host = sharding_lib.to_host(states[group])
-        seeds = jax.tree.map(lambda x: x[rows], host.seeds)
-        info = {k: v for k, v in seeds.env.info.items() if k != TASK_KEY}
-        return host.replace(seeds=seeds.replace(env=seeds.env.replace(info=info)))
-
-    def run_outputs(self, per_group: Sequence[Any], member: int) -> Any:
+    # --- the runs the host loop serves, each its own rows of one group ------------------------------
+    def member_rows(self, per_group: Sequence[Any], member: int) -> Any:
         """Run `member`'s rows of per-group, per-row outputs (stats, scores), as host arrays."""
-        group, rows = self.run_rows(member)
+        group, rows = self.parts.locate(member)
         return jax.tree.map(lambda x: np.asarray(x)[rows], sharding_lib.to_host(per_group[group]))
 
-    def place_states(self, runs: Sequence[TrainState]) -> tuple[TrainState, ...]:
+    def member_seeds(self, member: int) -> list[int]:
+        return list(self.parts.configs[member].seed_list)
+
+    def member_learner(self, member: int) -> Any:
+        return self.groups[self.parts.locate(member)[0]].parts.learner
+
+    def member_layout(self, member: int) -> sharding_lib.SeedLayout:
+        return self.groups[self.parts.locate(member)[0]].layout
+
+    def member_abstract_state(self, member: int) -> TrainState:
+        """Shapes and dtypes of run `member`'s own TrainState: what its checkpoint holds."""
+        group, rows = self.parts.locate(member)
+        count = rows.stop - rows.start
+        state = jax.eval_shape(self.init_fn, tuple(g.rows for g in self.groups))[group]
+        seeds = jax.tree.map(lambda x: jax.ShapeDtypeStruct((count,) + x.shape[1:], x.dtype), state.seeds)
+        return _without_task(state.replace(seeds=seeds))
+
+    def member_states(self, states: Sequence[TrainState]) -> list[TrainState]:
+        """Every run's own TrainState, as host arrays: what a run of it alone carries and
+        checkpoints (a task set's task index, which that run has no use for, left out)."""
+        hosts = [sharding_lib.to_host(state) for state in states]
+        out = []
+        for member in range(len(self.parts.configs)):
+            group, rows = self.parts.locate(member)
+            host = hosts[group]
+            out.append(_without_task(host.replace(seeds=jax.tree.map(lambda x: x[rows], host.seeds))))
+        return out
+
+    def per_group(self, states: Sequence[TrainState], fn: Callable[[Any, TrainState], Any]) -> tuple:
+        """`fn(learner, state)` of every group's state: per-group, per-row outputs for `member_rows`."""
+        return tuple(fn(g.parts.learner, s) for g, s in zip(self.groups, states))
+
+    def place_members(self, runs: Sequence[TrainState]) -> tuple[TrainState, ...]:
         """Every group's state on the devices from its runs' own states (host arrays, in member order)."""
         placed = []
         for group in self.groups:
@@ -292,6 +322,26 @@ class PackedProgram:
             host = states[0].replace(seeds=group.layout.pad(seeds))
             placed.append(group.layout.place(host, STATE_SPECS))
         return tuple(placed)
+
+    def describe(self) -> str:
+        groups = ", ".join(f"{g.parts.config.algo} ({len(g.rows.seeds)} rows)" for g in self.groups)
+        devices = self.layout.mesh.devices.ravel()
+        return (f"{len(self.parts.configs)} runs in {len(self.groups)} group{'s' if len(self.groups) != 1 else ''} "
+                f"of one program: {groups}; on {len(devices)} {devices[0].platform} device"
+                f"{'s' if len(devices) != 1 else ''}")
+
+    def check_buffers_fit(self) -> str:
+        """Before compiling: every group's replay buffers on one device against its free memory (the
+        largest buffer size stands for all where they differ); the report line."""
+        rows = sum(g.layout.seeds_per_device for g in self.groups)
+        capacity = max(g.parts.config.buffer_size for g in self.groups)
+        report = buffer_lib.check_fits(rows, capacity, self.obs_size, self.action_size)
+        return report if self.layout.num_devices == 1 else f"per device: {report}"
+
+
+def _without_task(state: TrainState) -> TrainState:
+    info = {k: v for k, v in state.seeds.env.info.items() if k != TASK_KEY}
+    return state.replace(seeds=state.seeds.replace(env=state.seeds.env.replace(info=info)))
 
 
 def make_packed_train(parts: PackParts, compiler_options: Optional[dict] = None,

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from boxd_mjx.agents.types import Learner
 from boxd_mjx.training import buffer as buffer_lib
 from boxd_mjx.training import scoring
 from boxd_mjx.training import sharding as sharding_lib
@@ -158,6 +159,42 @@ class TrainProgram:
     def host_seeds(self, tree: Any) -> Any:
         """Per-seed outputs (stats, returns) as host arrays of the real seeds only."""
         return self.layout.trim(sharding_lib.to_host(tree))
+
+    # --- the runs the host loop serves: one here (a packed program serves several: pack.PackedProgram)
+    def member_seeds(self, member: int) -> list[int]:
+        return list(self.seeds)
+
+    def member_learner(self, member: int) -> Learner:
+        return self.learner
+
+    def member_layout(self, member: int) -> sharding_lib.SeedLayout:
+        return self.layout
+
+    def member_abstract_state(self, member: int) -> TrainState:
+        return self.saved_abstract_state()
+
+    def member_states(self, state: TrainState) -> list[TrainState]:
+        return [self.host_state(state)]
+
+    def member_rows(self, tree: Any, member: int) -> Any:
+        return self.host_seeds(tree)
+
+    def per_group(self, state: TrainState, fn: Callable[[Learner, TrainState], Any]) -> Any:
+        return fn(self.learner, state)
+
+    def place_members(self, states: list[TrainState]) -> TrainState:
+        return self.place_state(states[0])
+
+    def describe(self) -> str:
+        return self.layout.describe()
+
+    def check_buffers_fit(self) -> str:
+        """Before compiling: the replay buffers of each device's seeds against its free memory
+        (MemoryError naming what to lower); the report line."""
+        layout = self.layout
+        report = buffer_lib.check_fits(layout.seeds_per_device, self.config.buffer_size, self.obs_size,
+                                       self.action_size)
+        return report if layout.num_devices == 1 else f"per device: {report}"
 
     def steps_array(self, n: int) -> jax.Array:
         """A chunk length (or a TrainState scalar), placed as `run_chunk` takes it."""

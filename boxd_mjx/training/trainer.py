@@ -23,7 +23,7 @@ import os
 import platform as platform_lib
 import sys
 import time
-from typing import Callable, Collection, Optional
+from typing import Any, Callable, Collection, Optional, Sequence
 
 import jax
 import numpy as np
@@ -34,16 +34,18 @@ from boxd_mjx.training import buffer as buffer_lib
 from boxd_mjx.training import checkpoint as checkpoint_lib
 from boxd_mjx.training import config as config_lib
 from boxd_mjx.training import metrics as metrics_lib
+from boxd_mjx.training import pack as pack_lib
 from boxd_mjx.training import policy as policy_lib
 from boxd_mjx.training import resume as resume_lib
 from boxd_mjx.training import rundir as rundir_lib
 from boxd_mjx.training import scoring
+from boxd_mjx.training import sharding as sharding_lib
 from boxd_mjx.training.config import TrainConfig
 from boxd_mjx.training.pacing import Interrupted, Pace, StopSignals, chunk_plan, format_duration, piece_length
 from boxd_mjx.training.program import TrainProgram, make_train
 from boxd_mjx.training.state import NONFINITE_REASONS, ChunkStats, TrainState
 
-__all__ = ["Interrupted", "NonFiniteError", "RunResult", "chunk_plan", "make_train", "run"]
+__all__ = ["Interrupted", "NonFiniteError", "RunResult", "chunk_plan", "make_train", "run", "run_pack"]
 
 
 class NonFiniteError(RuntimeError):
@@ -92,14 +94,49 @@ def run(config: TrainConfig, *, given: Optional[Collection[str]] = None, stop_at
         return _train(program, config, run_dir, resuming, stop_at_step=stop_at_step, log=log,
                       keep_state=keep_state)
     except BaseException:
-        # A fresh run that failed before its first evaluation leaves no half-made directory behind.
-        checkpoints = os.path.join(run_dir, checkpoint_lib.CHECKPOINT_DIR)
-        if (not resuming and not os.path.exists(os.path.join(run_dir, metrics_lib.EVAL_FILE))
-                and not (os.path.isdir(checkpoints) and os.listdir(checkpoints))):
-            _remove_run_dir(run_dir)
+        if not resuming:
+            _remove_if_unstarted(run_dir)
         raise
     finally:
         lock.release()
+
+
+def run_pack(configs: Sequence[TrainConfig], *, stop_at_step: Optional[int] = None, log: Callable[[str], None] = print,
+             compiler_options: Optional[dict] = None, raw_env: Any = None) -> list[RunResult]:
+    """Trains several runs as rows of one compiled program (`pack`), each in its own run directory,
+    as `run` would train it alone: a config names a new directory (out, name) or resumes one (resume,
+    with the run's config.json as `run` takes it). The runs must share a program (`pack.plan`); a
+    resume continues them from the newest step they all have. `raw_env` as for `pack.build_pack`."""
+    settled = [resume_lib.settle(c) if c.resume is not None else build_lib.settle(c) for c in configs]
+    resuming = [c.resume is not None for c in settled]
+    program = pack_lib.make_packed_train(pack_lib.build_pack(settled, raw_env=raw_env), compiler_options)
+    dirs, locks = [], []
+    try:
+        for config, resume in zip(settled, resuming):
+            dirs.append(config.resume if resume else prepare_run_dir(config))
+            locks.append(rundir_lib.RunLock(dirs[-1]))  # one process per run directory, from here to the exit
+            if locks[-1].describe_previous():
+                log(locks[-1].describe_previous())
+        loop = HostLoop.open(program, [RunSpec(c, d, r) for c, d, r in zip(settled, dirs, resuming)], log)
+        loop.run(stop_at_step)
+        summaries = loop.write_summaries()
+    except BaseException:
+        for run_dir, resume in zip(dirs, resuming):  # the directories this call made
+            if not resume:
+                _remove_if_unstarted(run_dir)
+        raise
+    finally:
+        for lock in locks:
+            lock.release()
+    return [RunResult(run_dir=d, summary=s, state=None, program=program) for d, s in zip(dirs, summaries)]
+
+
+def _remove_if_unstarted(run_dir: str) -> None:
+    """A fresh run that failed before its first evaluation leaves no half-made directory behind."""
+    checkpoints = os.path.join(run_dir, checkpoint_lib.CHECKPOINT_DIR)
+    if (os.path.isdir(run_dir) and not os.path.exists(os.path.join(run_dir, metrics_lib.EVAL_FILE))
+            and not (os.path.isdir(checkpoints) and os.listdir(checkpoints))):
+        _remove_run_dir(run_dir)
 
 
 def _log_settled(requested: TrainConfig, config: TrainConfig, resuming: bool, log: Callable[[str], None]) -> None:
@@ -118,11 +155,19 @@ def _log_settled(requested: TrainConfig, config: TrainConfig, resuming: bool, lo
 def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: bool, *,
            stop_at_step: Optional[int], log: Callable[[str], None], keep_state: bool) -> RunResult:
     """The body of `run`, inside the run directory's lock: open the loop, run it, summarise."""
-    loop = HostLoop.open(program, config, run_dir, resuming, log)
+    loop = HostLoop.open(program, [RunSpec(config, run_dir, resuming)], log)
     loop.run(stop_at_step)
-    summary = loop.summarise()
-    loop.logger.write_summary(summary)
+    (summary,) = loop.write_summaries()
     return RunResult(run_dir=run_dir, summary=summary, state=loop.state if keep_state else None, program=program)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """A run the host loop serves: its settled config, its directory, and whether it resumes there."""
+
+    config: TrainConfig
+    run_dir: str
+    resuming: bool
 
 
 @dataclasses.dataclass
@@ -140,32 +185,49 @@ class ChunkClock:
 
 
 @dataclasses.dataclass
+class RunRecord:
+    """One run's own part of a host loop: its directory and what it writes there (eval.csv,
+    train.csv, policy/, checkpoints/, summary.json), its seeds and where it stands."""
+
+    member: int  # the run's index in its program (`TrainProgram`: 0; a packed program: its run order)
+    config: TrainConfig
+    run_dir: str
+    seeds: list[int]
+    logger: metrics_lib.RunLogger
+    checkpointer: checkpoint_lib.Checkpointer
+    train_s: float = 0.0  # seconds spent training, over every process of the run
+    failed: dict = dataclasses.field(default_factory=dict)  # seed -> {"step", "reason"} of its first non-finite value
+    last_iqm: float = float("nan")
+    last_iqm_std: float = float("nan")
+    status: str = "running"
+
+    @property
+    def name(self) -> str:
+        return os.path.basename(os.path.normpath(self.run_dir))
+
+
+@dataclasses.dataclass
 class HostLoop:
-    """The host side of one run: the devices' state and what the loop keeps between chunks.
+    """The host side of one compiled program and the runs it trains: one run (`TrainProgram`) or
+    several packed as rows of one program (`pack.PackedProgram`), each run with its own `RunRecord`.
 
     Per chunk of `eval_every` steps: `train_chunk` (dispatch pieces, collect their stats),
     `report_nonfinite`, `evaluate_and_log`, `checkpoint`, `report`. `open` restores or initialises
-    the state and compiles the program; `run` is the loop over chunks."""
+    the state and compiles the program; `run` is the loop over chunks. The runs share the program's
+    settings (steps, warm-up, evaluation, checkpoint cadence), so they move in lockstep."""
 
-    program: TrainProgram
-    config: TrainConfig
-    run_dir: str
+    program: Any  # TrainProgram or pack.PackedProgram: both serve `members` runs
+    runs: list[RunRecord]
     log: Callable[[str], None]
-    logger: metrics_lib.RunLogger
-    checkpointer: checkpoint_lib.Checkpointer
     run_chunk: Callable  # the compiled chunk: (state, steps) -> (state, stats); donates its state
-    evaluate: Callable  # the compiled evaluation: state -> EpisodeScores
-    state: TrainState  # on the devices; donated to every piece, so only the latest is valid
+    evaluate: Callable  # the compiled evaluation: state -> EpisodeScores (a tuple of them for a pack)
+    state: Any  # on the devices; donated to every piece, so only the latest is valid
     start_step: int  # where this process started (0, or the step a resume restored)
     compile_s: float
-    train_s: float = 0.0  # seconds spent training, over every process of the run
-    failed: dict = dataclasses.field(default_factory=dict)  # seed -> {"step", "reason"} of its first non-finite value
     step: int = 0
     last_checkpoint: int = 0  # the step of the last checkpoint at a chunk's end
     last_save: float = dataclasses.field(default_factory=time.perf_counter)  # when the last checkpoint was written
-    seed_steps_per_s: float = float("nan")  # of the last chunk
-    last_iqm: float = float("nan")
-    status: str = "running"
+    seed_steps_per_s: float = float("nan")  # of the last chunk, every run's seeds together
     estimated: bool = False  # the whole run's estimate is logged once, after the first timed piece
     pace: Pace = None
     stop: Optional[StopSignals] = None
@@ -176,52 +238,43 @@ class HostLoop:
         self.step = self.last_checkpoint = self.start_step
 
     @property
-    def seeds(self) -> list[int]:
-        return list(self.program.seeds)
+    def config(self) -> TrainConfig:
+        """The program's settings: every run's, but for its seeds, task, learner and directory."""
+        return self.runs[0].config
+
+    @property
+    def num_seeds(self) -> int:
+        return sum(len(run.seeds) for run in self.runs)
 
     @classmethod
-    def open(cls, program: TrainProgram, config: TrainConfig, run_dir: str, resuming: bool,
-             log: Callable[[str], None]) -> "HostLoop":
-        """The loop of a run: its logs opened, a resume's checkpoint verified (before compiling),
-        the program compiled and the state placed on the devices (restored, or initialised)."""
-        layout = program.layout
-        physics = getattr(getattr(program.env, "unwrapped", program.env), "backend", "?")
-        log(f"{'resuming' if resuming else 'training'} {config.algo} on {config.task} ({physics} physics), "
-            f"seeds {config.seeds}: outputs in {os.path.abspath(run_dir)}")
-        log(layout.describe())
-        # Memory, before compiling anything: each device holds its own block of seeds' buffers.
-        report = buffer_lib.check_fits(layout.seeds_per_device, config.buffer_size, program.obs_size,
-                                       program.action_size)
-        log(report if layout.num_devices == 1 else f"per device: {report}")
-        logger = metrics_lib.RunLogger(run_dir, f"{config.task} / {config.algo} ({len(program.seeds)} seeds)",
-                                       tensorboard=config.tensorboard, success=program.with_success)
-        checkpointer = checkpoint_lib.Checkpointer(run_dir, config.identity(), keep=config.keep_checkpoints,
-                                                   upgrade=config_lib.upgrade)
-        previous = {"train_s": 0.0, "failed": {}}
-        if resuming:  # read and verify (hashes) before compiling: a corrupt newest one falls back
-            host_state, start_step, previous = checkpointer.restore_verified(
-                program.saved_abstract_state(), strict=config.resume_strict, log=log)
-        elif checkpointer.steps():
-            raise checkpoint_lib.CheckpointError(f"{checkpointer.directory} already holds checkpoints")
+    def open(cls, program: Any, specs: list[RunSpec], log: Callable[[str], None]) -> "HostLoop":
+        """The loop of a program's runs: their logs opened, a resume's checkpoints verified (before
+        compiling), the program compiled and the state placed on the devices (restored, or initialised)."""
+        resuming = {spec.resuming for spec in specs}
+        if len(resuming) != 1:
+            raise checkpoint_lib.CheckpointError("runs packed into one program must all resume or all start")
+        resuming = resuming.pop()
+        _log_opening(program, specs, resuming, log)
+        runs = [_open_run(program, member, spec) for member, spec in enumerate(specs)]
+        host_states, start_step = _restore(program, runs, specs[0].config.resume_strict, log) if resuming else (None, 0)
 
         compile_start = time.perf_counter()
         run_chunk, evaluate = program.compiled()  # compile once: the chunk (any length) and the evaluation
         compile_s = time.perf_counter() - compile_start
         log(f"compiled the training chunk and the evaluation in {compile_s:.1f} s")
-        shared = layout.num_devices if jax.default_backend() == "cpu" else 1  # virtual CPU devices share RAM
+        shared = program.layout.num_devices if jax.default_backend() == "cpu" else 1  # virtual CPU devices share RAM
         fits = buffer_lib.check_program_fits(run_chunk, copies=shared)
         if fits:
             log(fits)
         if resuming:
-            state = program.place_state(host_state)  # onto this run's devices, whichever wrote it
-            del host_state
-            logger.truncate(start_step)
-            log(f"resumed {run_dir} at step {start_step:,}")
+            state = program.place_members(host_states)  # onto this run's devices, whichever wrote it
+            for run in runs:
+                run.logger.truncate(start_step)
+                log(f"resumed {run.run_dir} at step {start_step:,}")
         else:
-            state, start_step = program.initial_state(config), 0
-        return cls(program=program, config=config, run_dir=run_dir, log=log, logger=logger, checkpointer=checkpointer,
-                   run_chunk=run_chunk, evaluate=evaluate, state=state, start_step=start_step, compile_s=compile_s,
-                   train_s=float(previous.get("train_s", 0.0)), failed=dict(previous.get("failed", {})))
+            state = program.initial_state(specs[0].config)
+        return cls(program=program, runs=runs, log=log, run_chunk=run_chunk, evaluate=evaluate, state=state,
+                   start_step=start_step, compile_s=compile_s)
 
     # --- the loop -------------------------------------------------------------------------------
     def run(self, stop_at_step: Optional[int] = None) -> None:
@@ -229,8 +282,9 @@ class HostLoop:
         SIGTERM stop after the running piece (`interrupt`); `stop_at_step` after that step's chunk."""
         config = self.config
         if config.progress:  # tqdm's own rate would average warm-up and updating steps; Pace keeps them apart
+            desc = config.algo if len(self.runs) == 1 else f"{len(self.runs)} runs"
             self.bar = tqdm(total=config.steps, initial=self.start_step, unit="step", dynamic_ncols=True,
-                            desc=config.algo,
+                            desc=desc,
                             bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
         self.stop = StopSignals()
         self.log(f"training from step {self.start_step:,}; Ctrl-C (or SIGTERM) stops after the running piece, "
@@ -238,12 +292,12 @@ class HostLoop:
         try:
             for length in chunk_plan(self.start_step, config.steps, config.eval_every):
                 stats = self.train_chunk(length)
-                newly_failed, failed_step = self.report_nonfinite()
-                aggregate = self.evaluate_and_log(stats, failed_step)
+                newly_failed = self.report_nonfinite()
+                self.evaluate_and_log(stats)
                 if newly_failed and config.nonfinite == "stop":
-                    self.stop_nonfinite(newly_failed, failed_step)
+                    self.stop_nonfinite(newly_failed)
                 self.checkpoint()
-                self.report(aggregate)
+                self.report()
                 if self.stop.requested and self.step < config.steps:  # the chunk was complete: its evaluation is logged
                     self.interrupt()
                 if stop_at_step is not None and self.step >= stop_at_step:
@@ -251,19 +305,21 @@ class HostLoop:
         finally:
             self.close()
         if self.step == config.steps:
-            self.status = "finished"
+            for run in self.runs:
+                run.status = "finished"
 
     def close(self) -> None:
         self.stop.restore()
         if self.bar is not None:
             self.bar.close()
-        self.checkpointer.close()
-        self.logger.close()
+        for run in self.runs:
+            run.checkpointer.close()
+            run.logger.close()
 
     # --- TRAIN: one chunk, in pieces --------------------------------------------------------------
-    def train_chunk(self, length: int) -> ChunkStats:
+    def train_chunk(self, length: int) -> Any:
         """The chunk's `length` steps, dispatched in pieces of about two seconds, one queued behind
-        the running one so the device never waits on the host; the chunk's per-seed sums."""
+        the running one so the device never waits on the host; the chunk's per-seed sums (host arrays)."""
         end, now = self.step + length, time.perf_counter()
         clock, total, queued, dispatched_to = ChunkClock(start=now, last=now), None, collections.deque(), self.step
         while dispatched_to < end or queued:
@@ -276,10 +332,11 @@ class HostLoop:
                 clock.paused += time.perf_counter() - clock.last
                 clock.last = time.perf_counter()
             self.show(evals_done=False)
-        self.train_s += clock.busy
+        for run in self.runs:
+            run.train_s += clock.busy
         if self.stop.requested and self.step < end:  # mid-chunk; a stop as the chunk ends waits for its evaluation
             self.interrupt()
-        self.seed_steps_per_s = len(self.seeds) * length / clock.busy
+        self.seed_steps_per_s = self.num_seeds * length / clock.busy
         return total
 
     def dispatch(self, queued: collections.deque, dispatched_to: int, end: int) -> int:
@@ -294,9 +351,9 @@ class HostLoop:
             dispatched_to += piece
         return dispatched_to
 
-    def collect(self, piece: int, stats: ChunkStats, clock: ChunkClock) -> ChunkStats:
+    def collect(self, piece: int, stats: Any, clock: ChunkClock) -> Any:
         """The oldest queued piece's stats on the host (the gather waits for it), its rate timed."""
-        stats = self.program.host_seeds(stats)
+        stats = sharding_lib.to_host(stats)
         now = time.perf_counter()
         if self.step != self.start_step:  # the program's first run carries one-off costs: not a rate
             self.pace.add(self.step, piece, now - clock.last)
@@ -306,71 +363,85 @@ class HostLoop:
         return stats
 
     # --- NON-FINITE seeds, EVALUATE, LOG ----------------------------------------------------------
-    def report_nonfinite(self) -> tuple[list[int], np.ndarray]:
-        """Seeds gone non-finite in this chunk, reported once each with their step and reason: (their
-        indices, every seed's failed step, -1 where healthy)."""
-        seeds = self.seeds
-        failed_step, failed_reason = self.program.host_seeds(
-            (self.state.seeds.failed_step, self.state.seeds.failed_reason))
-        newly_failed = [i for i, s in enumerate(seeds) if failed_step[i] >= 0 and str(s) not in self.failed]
-        for i in newly_failed:
-            reasons = [name for bit, name in NONFINITE_REASONS.items() if failed_reason[i] & bit]
-            self.failed[str(seeds[i])] = {"step": int(failed_step[i]), "reason": ", ".join(reasons)}
-            self.log(f"WARNING: seed {seeds[i]} produced a non-finite {' and '.join(reasons)} at step "
-                     f"{int(failed_step[i]):,}; " + ("its learner is frozen at its last finite state, the other "
-                     "seeds go on" if self.config.nonfinite == "freeze" else "stopping the run"))
-        return newly_failed, failed_step
+    def report_nonfinite(self) -> dict[int, list[int]]:
+        """Seeds gone non-finite in this chunk, reported once each with their step and reason: run ->
+        the indices of its newly failed seeds."""
+        fields = sharding_lib.to_host(self.program.per_group(
+            self.state, lambda _, state: (state.seeds.failed_step, state.seeds.failed_reason)))
+        newly = {}
+        for run in self.runs:
+            failed_step, failed_reason = self.program.member_rows(fields, run.member)
+            new = [i for i, s in enumerate(run.seeds) if failed_step[i] >= 0 and str(s) not in run.failed]
+            for i in new:
+                reasons = [name for bit, name in NONFINITE_REASONS.items() if failed_reason[i] & bit]
+                run.failed[str(run.seeds[i])] = {"step": int(failed_step[i]), "reason": ", ".join(reasons)}
+                where = "" if len(self.runs) == 1 else f"{run.name}: "
+                self.log(f"WARNING: {where}seed {run.seeds[i]} produced a non-finite {' and '.join(reasons)} at step "
+                         f"{int(failed_step[i]):,}; " + ("its learner is frozen at its last finite state, the other "
+                         "seeds go on" if self.config.nonfinite == "freeze" else "stopping the run"))
+            if new:
+                newly[run.member] = new
+        return newly
 
-    def evaluate_and_log(self, stats: ChunkStats, failed_step: np.ndarray) -> dict:
-        """The task policy evaluated, policy/ exported, eval.csv, train.csv and curve.png written;
-        the evaluation's aggregate (IQM, IQM-std)."""
+    def evaluate_and_log(self, stats: Any) -> None:
+        """The task policies evaluated, every run's policy/ exported, eval.csv, train.csv and curve.png
+        written."""
         tick = time.perf_counter()
-        scores = self.program.host_seeds(self.evaluate(self.state))
+        scores = sharding_lib.to_host(self.evaluate(self.state))
         self.pace.eval_s = time.perf_counter() - tick
-        success = None if scores.success is None else scoring.success_rate(scores.success)
-        aggregate = self.logger.log_eval(self.step, self.seeds, scores.returns.mean(axis=1), success)
-        self.last_iqm = aggregate["iqm"]
-        self.export_policy()
-        means = chunk_means(stats)
-        means["failed_step"] = failed_step
-        self.logger.log_train(self.step, self.seeds, means, {"charts/seed_steps_per_s": self.seed_steps_per_s})
-        self.logger.plot()
-        return aggregate
+        actors = sharding_lib.to_host(self.program.per_group(
+            self.state, lambda learner, state: policy_lib.actors_of(state.seeds.learner, learner.dual)))
+        failed = sharding_lib.to_host(self.program.per_group(self.state, lambda _, state: state.seeds.failed_step))
+        for run in self.runs:
+            mine = self.program.member_rows(scores, run.member)
+            success = None if mine.success is None else scoring.success_rate(mine.success)
+            aggregate = run.logger.log_eval(self.step, run.seeds, mine.returns.mean(axis=1), success)
+            run.last_iqm, run.last_iqm_std = aggregate["iqm"], aggregate["iqm_std"]
+            self.export_policy(run, self.program.member_rows(actors, run.member))
+            means = chunk_means(self.program.member_rows(stats, run.member))
+            means["failed_step"] = self.program.member_rows(failed, run.member)
+            run.logger.log_train(self.step, run.seeds, means, {"charts/seed_steps_per_s": self.seed_steps_per_s})
+            run.logger.plot()
 
-    def export_policy(self) -> None:
-        program = self.program
-        actors = program.host_seeds(policy_lib.actors_of(self.state.seeds.learner, program.learner.dual))
-        policy_lib.export(self.run_dir, actors, task=self.config.task, algo=self.config.algo, seeds=self.seeds,
-                          step=self.step, obs_size=program.obs_size, action_size=program.action_size,
-                          **policy_lib.actor_shape(program.learner.config))
+    def export_policy(self, run: RunRecord, actors: Any) -> None:
+        learner = self.program.member_learner(run.member)
+        policy_lib.export(run.run_dir, actors, task=run.config.task, algo=run.config.algo, seeds=run.seeds,
+                          step=self.step, obs_size=self.program.obs_size, action_size=self.program.action_size,
+                          **policy_lib.actor_shape(learner.config))
 
-    def stop_nonfinite(self, newly_failed: list[int], failed_step: np.ndarray) -> None:
-        """--nonfinite stop: the summary written, the run ended (its last good checkpoint kept)."""
-        seeds = self.seeds
-        self.status = "stopped: non-finite values"
-        self.logger.write_summary(self.summarise())
-        latest = self.checkpointer.latest_step()
-        raise NonFiniteError(
-            f"seeds {[seeds[i] for i in newly_failed]} went non-finite "
-            f"({', '.join(f'seed {seeds[i]} at step {int(failed_step[i]):,}' for i in newly_failed)}); "
-            + (f"the last good checkpoint is step {latest:,} in {self.checkpointer.directory}"
-               if latest is not None else "no checkpoint was written before it"))
+    def stop_nonfinite(self, newly_failed: dict[int, list[int]]) -> None:
+        """--nonfinite stop: the summaries written, the runs ended (each keeps its last good checkpoint)."""
+        messages = []
+        for run in self.runs:
+            run.status = "stopped: non-finite values"
+            new = newly_failed.get(run.member, [])
+            if new:
+                latest = run.checkpointer.latest_step()
+                messages.append(
+                    f"{run.name}: seeds {[run.seeds[i] for i in new]} went non-finite ("
+                    + ", ".join(f"seed {run.seeds[i]} at step {run.failed[str(run.seeds[i])]['step']:,}" for i in new)
+                    + "); " + (f"the last good checkpoint is step {latest:,} in {run.checkpointer.directory}"
+                               if latest is not None else "no checkpoint was written before it"))
+        self.write_summaries()
+        raise NonFiniteError(messages[0].split(": ", 1)[1] if len(self.runs) == 1 else "; ".join(messages))
 
     # --- CHECKPOINT -------------------------------------------------------------------------------
     def checkpoint(self) -> None:
         """At the first chunk end past each multiple of checkpoint_every, and at the end; then the
-        summary, which says where the run stands."""
+        summaries, which say where the runs stand."""
         config = self.config
         every = config.checkpoint_every
         if self.step == config.steps or self.step // every > self.last_checkpoint // every:
             self.save()
             self.last_checkpoint = self.step
-        self.status = "finished" if self.step == config.steps else "running"
-        self.logger.write_summary(self.summarise())
+        for run in self.runs:
+            run.status = "finished" if self.step == config.steps else "running"
+        self.write_summaries()
 
     def save(self) -> None:
-        self.checkpointer.save(self.step, self.program.host_state(self.state),
-                               {"train_s": self.train_s, "failed": self.failed})
+        """Every run's checkpoint of this step, each in its own run directory, in its own format."""
+        for run, state in zip(self.runs, self.program.member_states(self.state)):
+            run.checkpointer.save(self.step, state, {"train_s": run.train_s, "failed": run.failed})
         self.last_save = time.perf_counter()
 
     def checkpoint_due(self) -> bool:
@@ -379,34 +450,39 @@ class HostLoop:
         return minutes is not None and time.perf_counter() - self.last_save >= 60 * minutes
 
     def interrupt(self) -> None:
-        """SIGINT / SIGTERM: a checkpoint of this exact step, the summary, then `Interrupted`."""
-        if self.checkpointer.latest_step() != self.step:
+        """SIGINT / SIGTERM: a checkpoint of this exact step, the summaries, then `Interrupted`."""
+        if any(run.checkpointer.latest_step() != self.step for run in self.runs):
             self.save()
-        self.status = f"interrupted ({self.stop.name})"
-        self.logger.write_summary(self.summarise())
-        raise Interrupted(self.stop.signum, self.step, self.run_dir)
+        for run in self.runs:
+            run.status = f"interrupted ({self.stop.name})"
+        self.write_summaries()
+        where = self.runs[0].run_dir if len(self.runs) == 1 else os.path.dirname(os.path.abspath(self.runs[0].run_dir))
+        raise Interrupted(self.stop.signum, self.step, where, packed=len(self.runs) > 1)
 
     # --- what the user sees -----------------------------------------------------------------------
-    def report(self, aggregate: dict) -> None:
-        """After an evaluation: the progress bar, or without one (a batch job, a log file) a line."""
+    def report(self) -> None:
+        """After an evaluation: the progress bar, or without one (a batch job, a log file) a line a run."""
         if self.bar is not None:
             self.show(evals_done=True)
             return
         config = self.config
         eta = self.pace.eta(self.step, True)
-        self.log(f"step {self.step:,}/{config.steps:,}: eval IQM {self.last_iqm:.1f} (IQM-std "
-                 f"{aggregate['iqm_std']:.1f}), {self.seed_steps_per_s:,.0f} seed-steps/s, "
-                 + ("done" if self.step == config.steps else f"ETA {'?' if eta is None else format_duration(eta)}"))
+        when = "done" if self.step == config.steps else f"ETA {'?' if eta is None else format_duration(eta)}"
+        for run in self.runs:
+            where = "" if len(self.runs) == 1 else f"{run.name}: "
+            self.log(f"{where}step {self.step:,}/{config.steps:,}: eval IQM {run.last_iqm:.1f} (IQM-std "
+                     f"{run.last_iqm_std:.1f}), {self.seed_steps_per_s:,.0f} seed-steps/s, {when}")
 
     def show(self, evals_done: bool) -> None:
         """The progress bar at this step: the current rate (warm-up or updating), ETA, last IQM."""
         if self.bar is None:
             return
-        eta, rate = self.pace.eta(self.step, evals_done), self.pace.seed_steps_per_s(len(self.seeds))
+        eta, rate = self.pace.eta(self.step, evals_done), self.pace.seed_steps_per_s(self.num_seeds)
         current = rate["update"] if self.step > self.config.warmup and rate["update"] else rate["warmup"]
+        iqm = ", ".join(f"{run.last_iqm:.1f}" for run in self.runs)
         self.bar.set_postfix_str(f"{current or float('nan'):,.0f} seed-steps/s, "
                                  f"ETA {'?' if eta is None else tqdm.format_interval(eta)}, "
-                                 f"eval IQM {self.last_iqm:.1f}", refresh=False)
+                                 f"eval IQM {iqm}", refresh=False)
         self.bar.update(self.step - self.bar.n)
 
     def log_estimate(self) -> None:
@@ -417,26 +493,81 @@ class HostLoop:
         evals = len(chunk_plan(self.start_step, config.steps, config.eval_every))
         device = jax.devices()[0]
         where = "CPU" if device.platform == "cpu" else device.device_kind
-        self.log(f"estimate: about {format_duration(eta)} on this {where} for {len(self.seeds)} seeds x "
+        what = f"{self.num_seeds} seeds" if len(self.runs) == 1 else f"{len(self.runs)} runs of {self.num_seeds} seeds"
+        self.log(f"estimate: about {format_duration(eta)} on this {where} for {what} x "
                  f"{config.steps - self.start_step:,} steps, plus {evals} evaluations (timed from the first one on)")
 
-    def summarise(self) -> dict:
-        rates = self.pace.seed_steps_per_s(len(self.seeds))
-        return summary_of(self.config, self.run_dir, self.program, self.logger, self.status, self.step, self.failed, {
-            "compile_s": self.compile_s, "train_s": self.train_s, "seed_steps_per_s": self.seed_steps_per_s,
-            # this process's pieces only (a resumed run measures its own part)
-            "warmup_seed_steps_per_s": rates["warmup"], "update_seed_steps_per_s": rates["update"],
-            "eval_s": self.pace.eval_s})
+    def write_summaries(self) -> list[dict]:
+        """Every run's summary.json, rewritten; the summaries."""
+        rates = self.pace.seed_steps_per_s(self.num_seeds)
+        summaries = []
+        for run in self.runs:
+            summary = summary_of(run, self.program, self.step, {
+                "compile_s": self.compile_s, "train_s": run.train_s, "seed_steps_per_s": self.seed_steps_per_s,
+                # this process's pieces only (a resumed run measures its own part); every run of the program
+                "warmup_seed_steps_per_s": rates["warmup"], "update_seed_steps_per_s": rates["update"],
+                "eval_s": self.pace.eval_s, "runs_in_program": len(self.runs)})
+            run.logger.write_summary(summary)
+            summaries.append(summary)
+        return summaries
 
 
-def summary_of(config: TrainConfig, run_dir: str, program: TrainProgram, logger: metrics_lib.RunLogger,
-               status: str, step: int, failed: dict, timing: dict) -> dict:
+def _log_opening(program: Any, specs: list[RunSpec], resuming: bool, log: Callable[[str], None]) -> None:
+    """What is about to train, where, and whether its replay buffers fit (before compiling)."""
+    physics = getattr(getattr(program.env, "unwrapped", program.env), "backend", "?")
+    verb = "resuming" if resuming else "training"
+    if len(specs) == 1:
+        config = specs[0].config
+        log(f"{verb} {config.algo} on {config.task} ({physics} physics), seeds {config.seeds}: outputs in "
+            f"{os.path.abspath(specs[0].run_dir)}")
+    else:
+        log(f"{verb} {len(specs)} runs in one program ({physics} physics):")
+        for spec in specs:
+            log(f"  {spec.config.task} / {spec.config.algo}, seeds {spec.config.seeds}: {os.path.abspath(spec.run_dir)}")
+    log(program.describe())
+    log(program.check_buffers_fit())
+
+
+def _open_run(program: Any, member: int, spec: RunSpec) -> RunRecord:
+    config = spec.config
+    seeds = program.member_seeds(member)
+    logger = metrics_lib.RunLogger(spec.run_dir, f"{config.task} / {config.algo} ({len(seeds)} seeds)",
+                                   tensorboard=config.tensorboard, success=program.with_success)
+    checkpointer = checkpoint_lib.Checkpointer(spec.run_dir, config.identity(), keep=config.keep_checkpoints,
+                                               upgrade=config_lib.upgrade)
+    if not spec.resuming and checkpointer.steps():
+        raise checkpoint_lib.CheckpointError(f"{checkpointer.directory} already holds checkpoints")
+    return RunRecord(member=member, config=config, run_dir=spec.run_dir, seeds=seeds, logger=logger,
+                     checkpointer=checkpointer)
+
+
+def _restore(program: Any, runs: list[RunRecord], strict: bool, log: Callable[[str], None]) -> tuple[list, int]:
+    """Every run's newest checkpoint that verifies (read and hashed before compiling); runs packed
+    together continue from the newest step they all have, and a run's newer checkpoints are set aside."""
+    restored = [run.checkpointer.restore_verified(program.member_abstract_state(run.member), strict=strict, log=log)
+                for run in runs]
+    step = min(found_step for _, found_step, _ in restored)
+    states = []
+    for run, (state, found_step, extra) in zip(runs, restored):
+        if found_step != step:  # this run's checkpoint is ahead of another's: both continue from `step`
+            log(f"{run.run_dir}: its checkpoint of step {found_step:,} is ahead of the program's other runs; "
+                f"continuing from step {step:,}")
+            state, _, extra = run.checkpointer.restore(program.member_abstract_state(run.member), step)
+            run.checkpointer.set_aside([s for s in run.checkpointer.steps() if s > step], log,
+                                       folder="superseded_checkpoints")
+        run.train_s, run.failed = float(extra.get("train_s", 0.0)), dict(extra.get("failed", {}))
+        states.append(state)
+    return states, step
+
+
+def summary_of(run: RunRecord, program: Any, step: int, timing: dict) -> dict:
     """summary.json: where the run stands, its final and best evaluation, timing, devices, versions."""
+    config, logger = run.config, run.logger
     steps_logged, iqms, iqm_stds = logger.curve()
-    layout = program.layout
+    layout = program.member_layout(run.member)
     return {
-        "run_dir": os.path.abspath(run_dir), "status": status, "task": config.task, "algo": config.algo,
-        "seeds": list(program.seeds), "step": step, "steps": config.steps,
+        "run_dir": os.path.abspath(run.run_dir), "status": run.status, "task": config.task, "algo": config.algo,
+        "seeds": list(run.seeds), "step": step, "steps": config.steps,
         "final": {
             "step": int(steps_logged[-1]) if len(steps_logged) else None,
             "iqm": float(iqms[-1]) if len(iqms) else None,
@@ -445,8 +576,9 @@ def summary_of(config: TrainConfig, run_dir: str, program: TrainProgram, logger:
         },
         "best_iqm": float(np.max(iqms)) if len(iqms) else None,
         **(success_summary(logger, step) if logger.success else {}),
-        "failed_seeds": failed, "nonfinite_policy": config.nonfinite, "timing": timing,
-        "buffer_bytes": program.buffer_bytes(),
+        "failed_seeds": run.failed, "nonfinite_policy": config.nonfinite, "timing": timing,
+        "buffer_bytes": buffer_lib.memory_bytes(len(run.seeds), config.buffer_size, program.obs_size,
+                                                program.action_size),
         "physics_backend": getattr(getattr(program.env, "unwrapped", program.env), "backend", "?"),
         "device": str(layout.mesh.devices.ravel()[0]), "devices": [str(d) for d in layout.mesh.devices.ravel()],
         "seeds_per_device": layout.seeds_per_device, "padding_seeds": layout.padding,
