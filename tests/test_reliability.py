@@ -97,7 +97,7 @@ def test_a_second_process_on_a_run_directory_is_refused_with_the_holders_pid(tmp
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     holder = subprocess.Popen([sys.executable, "-c", (
-        "import sys, time; sys.path.insert(0, sys.argv[1]); from boxd_mjx import rundir; "
+        "import sys, time; sys.path.insert(0, sys.argv[1]); from boxd_mjx.training import rundir; "
         "lock = rundir.RunLock(sys.argv[2]); print('held', flush=True); time.sleep(60)"),
         os.path.dirname(os.path.dirname(os.path.abspath(__file__))), str(run_dir)],
         stdout=subprocess.PIPE, text=True)
