@@ -81,7 +81,7 @@ def test_cli_renders_an_episode_or_explains_the_missing_backend(gl_backend, poli
     api = dict(path=policy_path, seed=1, out=str(tmp_path / "api.gif"), steps=STEPS, width=64, height=48,
                frame_every=2)  # frames of steps 0, 2 and 4
     # The CLI, then (if it rendered) the API in the same fresh process.
-    script = ("import json, sys; from boxd_mjx import render\n"
+    script = ("import json, sys; from boxd_mjx.tools import render\n"
               f"rc = render.main({argv!r})\n"
               f"if rc == 0: print('INFO', json.dumps(render.render_episode(**{api!r})))\n"
               "sys.exit(rc)\n")
@@ -149,7 +149,7 @@ def test_maze_renders_evaluates_gymnasium_episode(gl_backend, maze_policy_path, 
     pytest.importorskip("gymnasium_robotics")
     out = str(tmp_path / "maze.gif")
     argv = [maze_policy_path, "--seed", "1", "--frame-every", "100", "--width", "64", "--height", "48", "--out", out]
-    script = ("import sys; from boxd_mjx import render\n"
+    script = ("import sys; from boxd_mjx.tools import render\n"
               f"rc = render.main({argv!r})\n"
               f"if rc == 0: rc = 3 * render.main({argv[:3] + ['--camera', '0', '--out', out]!r})\n"
               "sys.exit(rc)\n")
