@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Learning runs on the GPU machine that outlive one device call: start them, poll them, collect them.
 #   bash benchmarks/gpu_curves.sh start     # launch RUNS (task:algo ...) one by one, STAGGER s apart, in new sessions
+#   TASKS='hopper-hop hopper-stand' ALGOS='td3 boxd-td3' bash benchmarks/gpu_curves.sh start-packed
+#                                           # every (task, algo) run in one boxd-experiment, packed into programs
 #   bash benchmarks/gpu_curves.sh poll      # a short table of each run's step and last eval IQM, copied to $OUT
 #   bash benchmarks/gpu_curves.sh collect   # one tar.gz a run of its small files (no checkpoints) into $OUT
 #   bash benchmarks/gpu_curves.sh stop      # kill every run (each keeps the files of its last evaluation)
@@ -49,8 +51,23 @@ case "${1:-poll}" in
       wait" >/dev/null 2>&1 < /dev/null &
     sleep 5; cat "$ROOT"/*.log 2>/dev/null | tail -5
     ;;
+  start-packed)
+    # One boxd-experiment of every (task, algo) run in TASKS x ALGOS: the runs that can share a compiled
+    # program train as one (e.g. hopper-hop and hopper-stand x TD3 and BOXD-TD3: one program), each
+    # still in its own run directory under runs/gpu/.
+    setup
+    { nvidia-smi --query-gpu=name,memory.total --format=csv,noheader; nproc; python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__)"; } > "$ROOT/machine.txt" 2>&1
+    cat "$ROOT/machine.txt"
+    setsid bash -c "while true; do for d in $ROOT/*/; do [ -f \$d/train.csv ] || continue; n=\$(basename \$d); s=\$(tail -n 1 \$d/train.csv 2>/dev/null | cut -d, -f1); echo \"\$(date +%s.%N) \$n \${s:-0}\"; done >> $ROOT/timeline.txt; sleep 2; done" >/dev/null 2>&1 < /dev/null &
+    echo "$(date +%s.%N) start experiment" >> "$ROOT/starts.txt"
+    setsid python3 -m boxd_mjx.tools.experiment --tasks ${TASKS:?TASKS} --algos ${ALGOS:?ALGOS} --seeds $SEEDS \
+      --steps $STEPS --out $ROOT -- --schedule-steps $SCHEDULE --preset paper --checkpoint-every $STEPS $EXTRA \
+      > $ROOT/experiment.log 2>&1 < /dev/null &
+    sleep 5; tail -5 "$ROOT/experiment.log"
+    ;;
   poll)
     for d in "$ROOT"/*/; do
+      [ -f "$d/config.json" ] || continue  # a run directory (not the experiment's programs/)
       n=$(basename "$d")
       python3 - "$d" "$n" <<'PY'
 import csv, sys, statistics
@@ -70,8 +87,10 @@ PY
     ;;
   collect)
     for d in "$ROOT"/*/; do
+      [ -f "$d/config.json" ] || continue  # a run directory (not the experiment's programs/)
       n=$(basename "$d")
-      tar -czf "$OUT/$n.tar.gz" -C "$ROOT" --exclude checkpoints "$n" "$n.log"
+      logs=$(cd "$ROOT" && ls "$n.log" experiment.log *runs.log 2>/dev/null)
+      tar -czf "$OUT/$n.tar.gz" -C "$ROOT" --exclude checkpoints "$n" $logs
     done
     tar -czf "$OUT/timeline.tar.gz" -C "$ROOT" timeline.txt starts.txt machine.txt
     ls -la "$OUT"
@@ -79,7 +98,7 @@ PY
   stop)
     # A hard stop: the runs' files stay as their last evaluation wrote them. (SIGINT would first write
     # a checkpoint with the replay buffer, gigabytes that never leave the machine.)
-    pkill -9 -f "python3 train.py"; pkill -f "date +%s.%N"; true
+    pkill -9 -f "python3 train.py"; pkill -9 -f "boxd_mjx.tools.experiment"; pkill -f "date +%s.%N"; true
     ;;
   ingest)
     files=${2:?usage: ingest FILES_DIR DEST}; dest=${3:?usage: ingest FILES_DIR DEST}
