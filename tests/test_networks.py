@@ -1,4 +1,5 @@
-"""The LAPACK-free orthogonal init: jax's matrices, orthonormal, and no LAPACK call under vmap."""
+"""The LAPACK-free orthogonal init (jax's matrices, orthonormal, no LAPACK call under vmap) and the
+dropout masks' generator."""
 
 import jax
 import jax.numpy as jnp
@@ -43,3 +44,40 @@ def test_vmapped_boxd_init_has_no_lapack_call_and_returns():
     state = jax.block_until_ready(init(keys))
     leaves = jax.tree_util.tree_leaves(state)
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in leaves if jnp.issubdtype(x.dtype, jnp.floating))
+
+
+# --- dropout masks ------------------------------------------------------------------------------------
+
+
+def test_dropout_bits_are_uniform_and_independent_across_units_rows_samples_and_keys():
+    """The masks' generator (a counter hash keyed by jax.random): uniform bits, a drop rate equal to
+    `rate`, no correlation between neighbouring units, rows, samples, members or keys (each within
+    five standard errors), and a key's draws are its own."""
+    shape = (2, 2, 256, 512)  # BOXD's explore target: members, samples, batch, units
+    bits = np.asarray(networks.dropout_bits(jax.random.PRNGKey(0), shape))
+    n = bits.size
+    np.testing.assert_array_equal(bits, np.asarray(networks.dropout_bits(jax.random.PRNGKey(0), shape)))
+    other = np.asarray(networks.dropout_bits(jax.random.PRNGKey(1), shape))
+    for byte in (bits >> 24, bits & 0xFF):  # high and low bits: a chi-square over 256 values
+        counts = np.bincount(byte.ravel().astype(np.int64), minlength=256)
+        chi2 = np.sum((counts - n / 256) ** 2 / (n / 256))
+        assert abs(chi2 - 255) < 5 * np.sqrt(2 * 255), chi2
+    for rate in (0.001, 0.1, 0.5):
+        kept = np.asarray(networks.dropout(jnp.ones(shape), rate, jnp.asarray(bits))) > 0
+        dropped = 1.0 - kept.mean()
+        assert abs(dropped - rate) < 5 * np.sqrt(rate * (1 - rate) / n), (rate, dropped)
+    masks = (bits < 2**31).astype(np.float64)  # rate 0.5: the most sensitive to correlation
+    other_masks = (other < 2**31).astype(np.float64)
+    pairs = {"units": (masks[..., 1:], masks[..., :-1]), "rows": (masks[:, :, 1:], masks[:, :, :-1]),
+             "samples": (masks[:, 1], masks[:, 0]), "members": (masks[1], masks[0]), "keys": (masks, other_masks)}
+    for what, (a, b) in pairs.items():
+        corr = np.corrcoef(a.ravel(), b.ravel())[0, 1]
+        assert abs(corr) < 5 / np.sqrt(a.size), (what, corr)
+
+
+def test_dropout_keeps_every_unit_at_rate_zero_and_rescales_the_kept():
+    bits = networks.dropout_bits(jax.random.PRNGKey(2), (64, 64))
+    x = jnp.full((64, 64), 2.0)
+    np.testing.assert_array_equal(networks.dropout(x, 0.0, bits), x)
+    out = np.asarray(networks.dropout(x, 0.25, bits))
+    np.testing.assert_allclose(np.unique(out), [0.0, 2.0 / 0.75], rtol=1e-6)

@@ -9,8 +9,9 @@
 
 Critic ensembles are a vmapped init: the parameters of all members carry a leading ensemble axis, so
 `critic_values` evaluates every member in one batched matmul per layer. The dropout rate is a traced
-argument (a per-run hyperparameter leaf), so dropout masks are drawn here from `jax.random.uniform`
-instead of `nn.Dropout`, whose rate is a static module attribute. The `k` dropout samples of one member
+argument (a per-run hyperparameter leaf), so dropout masks are drawn here (`dropout_bits`, a
+counter-based hash keyed by `jax.random`) instead of by `nn.Dropout`, whose rate is a static module
+attribute. The `k` dropout samples of one member
 are a vmap over mask noise with the parameters and inputs shared, so they too are one batched pass,
 and one random draw serves every member, sample and layer of a pass.
 
@@ -89,10 +90,32 @@ def _output_init() -> Callable[..., jax.Array]:
     return orthogonal(1.0)
 
 
-def dropout(x: jax.Array, rate: jax.Array, uniform_noise: jax.Array) -> jax.Array:
-    """Inverted dropout with a traced `rate` in [0, 1): keep a unit iff its U[0, 1) draw is >= rate
-    (probability 1 - rate) and rescale the kept ones by 1 / (1 - rate)."""
-    return jnp.where(uniform_noise >= rate, x / (1.0 - rate), 0.0)
+def dropout(x: jax.Array, rate: jax.Array, bits: jax.Array) -> jax.Array:
+    """Inverted dropout with a traced `rate` in [0, 1): keep a unit iff its uniform uint32 draw
+    (`dropout_bits`) is at least rate * 2^32 (probability 1 - rate, to 2^-32) and rescale the kept
+    ones by 1 / (1 - rate)."""
+    threshold = jnp.floor(jnp.asarray(rate, jnp.float32) * 2.0**32)  # below 2^32 for rate < 1
+    keep = bits >= threshold.astype(jnp.uint32)
+    return jnp.where(keep, x / (1.0 - rate), 0.0)
+
+
+def _mix32(x: jax.Array) -> jax.Array:
+    """A 32-bit integer hash with full avalanche (Wellons' "lowbias32": xorshift-multiply, 3 rounds)."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = x * jnp.uint32(0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def dropout_bits(key: jax.Array, shape: Sequence[int]) -> jax.Array:
+    """Uniform uint32 draws of `shape` for dropout masks: a counter-based hash of each element's
+    index under two 32-bit words drawn from `key` (a key's draws depend on it alone, as with
+    `jax.random`). About 30x cheaper than `jax.random`'s threefry on the CPU, which made a fifth to
+    a third of BOXD's CPU update (docs/performance.md); the masks' statistics are tested."""
+    words = jax.random.bits(key, (2,), jnp.uint32)
+    index = jax.lax.iota(jnp.uint32, int(np.prod(shape))).reshape(shape)
+    return _mix32(_mix32(index ^ words[0]) + words[1])
 
 
 class DeterministicActor(nn.Module):
@@ -143,7 +166,7 @@ def tanh_gaussian_sample(
 class Critic(nn.Module):
     """Q(s, a) -> [...]; with `droq`, Linear -> Dropout -> LayerNorm -> ReLU per hidden layer.
 
-    `dropout_noise` holds U[0, 1) draws of shape [..., sum(hidden_sizes)], one per hidden unit and
+    `dropout_noise` holds uniform uint32 draws (`dropout_bits`) of shape [..., sum(hidden_sizes)], one per hidden unit and
     row; layer l reads its own slice, so one random call serves every layer. `None` turns dropout off
     (only for inspection: every training pass, target included, passes noise).
     """
@@ -230,14 +253,14 @@ def critic_values(
     The ensemble is a vmap over stacked parameters (one batched matmul per layer); the samples are a
     vmap over mask noise with parameters and inputs shared, so the first matmul is computed once and
     the rest are batched over samples. All masks of the call (every member, sample, row and layer) come
-    from one `uniform` draw. A plain critic has no randomness: its value is computed once per member
+    from one `dropout_bits` draw. A plain critic has no randomness: its value is computed once per member
     and repeated over samples.
     """
     if not critic.droq:
         q = jax.vmap(lambda p: critic.apply(p, obs, action))(params)
         return jnp.broadcast_to(q[:, None], (q.shape[0], num_samples) + q.shape[1:])
     rows = jnp.broadcast_shapes(obs.shape[:-1], action.shape[:-1])
-    noise = jax.random.uniform(key, (ensemble_size(params), num_samples) + rows + (sum(critic.hidden_sizes),))
+    noise = dropout_bits(key, (ensemble_size(params), num_samples) + rows + (sum(critic.hidden_sizes),))
 
     def member(member_params, member_noise):
         return jax.vmap(lambda n: critic.apply(member_params, obs, action, dropout_rate, n))(member_noise)
