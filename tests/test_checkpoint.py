@@ -138,6 +138,10 @@ def test_a_run_written_before_the_trainer_redesign_resumes_and_ends_as_it_would_
     assert recordings.hashes(want) == expected["state"]
     config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40, resume=str(run_dir))
     result = trainer.run(config, build=lambda c: fakes.shared_program(c, as_train_py=True), log=lambda _: None)
-    comparison = recordings.compare_leaves(recordings.flatten(result.host_state()), want)
+    final = recordings.flatten(result.host_state())
+    # The recording predates the leaves added since (the chunk's running sums): they restored as zeros.
+    added = [path for path in final if path.startswith(checkpoint.ADDED_LEAVES)]
+    assert added and not any(path in want for path in added)
+    comparison = recordings.compare_leaves({p: x for p, x in final.items() if p not in added}, want)
     problems = recordings.compare_eval_csv(open(run_dir / "eval.csv").read(), expected["eval_csv"]) + comparison.problems
     assert not problems, recordings.message("the resumed pre-redesign run", problems, comparison, expected["recorded_on"])

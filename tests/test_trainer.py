@@ -4,6 +4,7 @@ policy, the learner's observe hook, the stored transitions and the precision set
 import csv
 import json
 import os
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -248,26 +249,45 @@ def test_resume_after_interruption_is_bitwise_exact(tmp_path, checkpoint_every, 
 
     assert tree_equal(jax.device_get(resumed.state), jax.device_get(reference.state))
     assert open(tmp_path / "parts" / "eval.csv").read() == open(tmp_path / "whole" / "eval.csv").read()
-    rows = list(csv.DictReader(open(tmp_path / "parts" / "train.csv")))
+    rows = train_rows(tmp_path / "parts")
     assert [int(r["step"]) for r in rows[::3]] == [40, 80, 120, 160]
+    assert rows == train_rows(tmp_path / "whole")
+
+
+def train_rows(run_dir) -> list[dict]:
+    """train.csv's rows, every column but the measured rate (a clock's reading, not a result)."""
+    return [{k: v for k, v in row.items() if k != "charts/seed_steps_per_s"}
+            for row in csv.DictReader(open(os.path.join(run_dir, "train.csv")))]
+
+
+def test_a_resume_mid_chunk_logs_the_whole_chunks_train_row(tmp_path):
+    """A checkpoint between evaluations holds the chunk's sums so far: the run resumed from it writes
+    the same train.csv, in every column, as the run never stopped."""
+    config = fakes.small_config(tmp_path, steps=80, progress_every=7)
+    whole = run(config.replace(name="whole"))
+    parts = config.replace(name="parts", checkpoint_minutes=1e-9)  # a checkpoint after every piece
+    run(parts, stop_at_step=80)
+    saver = checkpoint.Checkpointer(str(tmp_path / "parts"), parts.identity(), create=False)
+    steps = saver.steps()
+    saver.close()
+    assert steps[-1] == 80 and steps[-2] % config.eval_every != 0  # the one before: mid-chunk
+    shutil.rmtree(tmp_path / "parts" / checkpoint.CHECKPOINT_DIR / "80")
+    resumed = run(parts.replace(resume=str(tmp_path / "parts")))
+    assert tree_equal(jax.device_get(resumed.state), jax.device_get(whole.state))
+    assert train_rows(tmp_path / "parts") == train_rows(tmp_path / "whole")
 
 
 def test_progress_pieces_do_not_change_results(tmp_path):
-    """Chunks run in progress_every-step pieces of the same executable: state and evaluations are
-    bitwise those of whole chunks, and train.csv's per-chunk means agree (summed on the host)."""
+    """Chunks run in progress_every-step pieces of the same executable: state, evaluations and
+    train.csv are bitwise those of whole chunks (the sums go on, step by step, across pieces)."""
     whole = run(fakes.small_config(tmp_path, name="whole"))
     # 7-step pieces straddle the end of warm-up (step 40) and every chunk end; the bar is drawn.
     pieces = run(fakes.small_config(tmp_path, name="pieces", progress_every=7, progress=True))
     assert tree_equal(jax.device_get(pieces.state), jax.device_get(whole.state))
     assert open(tmp_path / "pieces" / "eval.csv").read() == open(tmp_path / "whole" / "eval.csv").read()
-    rows = {name: list(csv.DictReader(open(tmp_path / name / "train.csv"))) for name in ("whole", "pieces")}
-    assert len(rows["whole"]) == len(rows["pieces"]) == 9  # 3 chunks x 3 seeds
-    for a, b in zip(rows["whole"], rows["pieces"]):
-        assert a["step"] == b["step"] and a["charts/updates"] == b["charts/updates"]
-        compared = [k for k in a if k.split("/")[0] in ("actor", "critic")]
-        assert "critic/loss" in compared
-        for key in compared:
-            np.testing.assert_allclose(float(b[key]), float(a[key]), rtol=1e-5, equal_nan=True)
+    rows = {name: train_rows(tmp_path / name) for name in ("whole", "pieces")}
+    assert len(rows["whole"]) == 9 and "critic/loss" in rows["whole"][0]  # 3 chunks x 3 seeds
+    assert rows["pieces"] == rows["whole"]
     timing = pieces.summary["timing"]
     assert timing["warmup_seed_steps_per_s"] > 0 and timing["update_seed_steps_per_s"] > 0
 

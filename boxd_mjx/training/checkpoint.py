@@ -33,6 +33,9 @@ FORMAT_VERSION = 2
 CHECKPOINT_DIR = "checkpoints"
 # Leaves renamed since format 2 was written, older path -> now (the arrays are stored by position).
 RENAMED_LEAVES = {".total_steps": ".schedule_horizon"}
+# Leaves added since format 2 was written (path prefixes): a checkpoint without them restores them as
+# zeros. The chunk's running sums: an older checkpoint's resumed chunk sums from the resume's step.
+ADDED_LEAVES = (".seeds.chunk",)
 
 
 class CheckpointError(RuntimeError):
@@ -155,9 +158,9 @@ class Checkpointer:
                 f"checkpoint {self.directory}/{step} was written by a different config:\n  "
                 + "\n  ".join(mismatches)
             )
-        saved_leaves = [[RENAMED_LEAVES.get(path, path), *rest] for path, *rest in meta.get("leaves") or []]
+        saved_leaves = _saved_leaves(meta)
         want_leaves = leaf_signature(abstract_state)
-        if saved_leaves != want_leaves:
+        if saved_leaves != [leaf for leaf in want_leaves if leaf in saved_leaves or not _added(leaf[0])]:
             differ = [f"{w[0]}: {s[1:]} (checkpoint) vs {w[1:]} (now)"
                       for s, w in zip(saved_leaves, want_leaves) if s != w][:5]
             raise CheckpointError(
@@ -173,10 +176,11 @@ class Checkpointer:
         Returns (state, step, extra). Raises CheckpointError with a specific message when there is
         no checkpoint, when it is incomplete, or when it was written by a different config."""
         step, meta = self.check(abstract_state, step)
+        saved = _saved_leaves(meta)
+        targets = {f"{i:05d}": np.empty(shape, dtype) for i, (_, shape, dtype) in enumerate(saved)
+                   if int(np.prod(shape)) > 0}
         try:
-            restored = self._manager.restore(
-                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(_storable(_host_targets(abstract_state))))
-            )
+            restored = self._manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(targets)))
         except Exception as error:
             raise CheckpointCorrupt(
                 f"checkpoint {self.directory}/{step} is incomplete or unreadable "
@@ -189,7 +193,7 @@ class Checkpointer:
                     path = next((p for i, (p, *_rest) in enumerate(meta["leaves"]) if f"{i:05d}" == name), name)
                     raise CheckpointCorrupt(f"checkpoint {self.directory}/{step}: array {path} does not match "
                                             "the hash recorded when it was saved (the file changed on disk)")
-        return _unstorable(restored["state"], abstract_state), step, dict(meta.get("extra", {}))
+        return _unstorable(restored["state"], saved, abstract_state), step, dict(meta.get("extra", {}))
 
     def restore_verified(self, abstract_state: Any, strict: bool = False,
                          log: Callable[[str], None] = print) -> tuple[Any, int, dict]:
@@ -245,17 +249,27 @@ def _storable(tree: Any) -> dict[str, Any]:
     return {f"{i:05d}": x for i, x in enumerate(leaves) if _size(x) > 0}
 
 
-def _unstorable(stored: Mapping[str, Any], abstract_state: Any) -> Any:
-    """Rebuilds the pytree of `abstract_state` from `_storable` output, empty leaves as zeros."""
-    leaves, treedef = jax.tree_util.tree_flatten(abstract_state)
-    rebuilt = [np.asarray(stored[f"{i:05d}"]) if _size(x) > 0 else np.zeros(x.shape, x.dtype)
-               for i, x in enumerate(leaves)]
+def _saved_leaves(meta: Mapping[str, Any]) -> list[list]:
+    """The checkpoint's [path, shape, dtype] per leaf, in its order, under today's names."""
+    return [[RENAMED_LEAVES.get(path, path), *rest] for path, *rest in meta.get("leaves") or []]
+
+
+def _added(path: str) -> bool:
+    return any(path == prefix or path.startswith(prefix + ".") or path.startswith(prefix + "[")
+               for prefix in ADDED_LEAVES)
+
+
+def _unstorable(stored: Mapping[str, Any], saved: list[list], abstract_state: Any) -> Any:
+    """Rebuilds the pytree of `abstract_state` from `_storable` output (leaves by their index in
+    `saved`, matched by path); empty leaves and those added since (`ADDED_LEAVES`) as zeros."""
+    index = {path: i for i, (path, *_rest) in enumerate(saved)}
+    flat, treedef = jax.tree_util.tree_flatten_with_path(abstract_state)
+    rebuilt = []
+    for path, x in flat:
+        i = index.get(jax.tree_util.keystr(path))
+        name = None if i is None else f"{i:05d}"
+        rebuilt.append(np.asarray(stored[name]) if name in stored else np.zeros(x.shape, x.dtype))
     return jax.tree_util.tree_unflatten(treedef, rebuilt)
-
-
-def _host_targets(abstract_state: Any) -> Any:
-    """Unallocated numpy arrays of the abstract leaves' shapes: orbax restores into numpy, not devices."""
-    return jax.tree_util.tree_map(lambda x: np.empty(x.shape, x.dtype), abstract_state)
 
 
 def _size(x: Any) -> int:

@@ -361,7 +361,7 @@ def make_packed_train(parts: PackParts, compiler_options: Optional[dict] = None,
 
     metric_names = tuple(metric_names_of(g) for g in groups)
 
-    def init_group(group: Group, rows: Rows) -> TrainState:
+    def init_group(group: Group, rows: Rows, names: tuple[str, ...]) -> TrainState:
         gparts, learner = group.parts, group.parts.learner
         num_rows = rows.seeds.shape[0]
 
@@ -382,32 +382,29 @@ def make_packed_train(parts: PackParts, compiler_options: Optional[dict] = None,
             episode_return=jnp.zeros((num_rows,), jnp.float32),
             failed_step=jnp.full((num_rows,), -1, jnp.int32),
             failed_reason=jnp.zeros((num_rows,), jnp.int32),
+            chunk=step_lib.zero_stats(num_rows, names),
         )
         return TrainState(seeds=seeds, step=jnp.zeros((), jnp.int32), warmup=jnp.asarray(config.warmup, jnp.int32),
                           schedule_horizon=jnp.asarray(config.schedule_horizon, jnp.int32))
 
     def init_fn(rows: tuple[Rows, ...]) -> tuple[TrainState, ...]:
         with numerics(config.matmul_precision):
-            return tuple(init_group(g, r) for g, r in zip(groups, rows))
+            return tuple(init_group(g, r, n) for g, r, n in zip(groups, rows, metric_names))
 
     def chunk_fn(states: tuple[TrainState, ...], num_steps: jax.Array):
         with numerics(config.matmul_precision):
             first_state, steps = states[0], jnp.asarray(num_steps, jnp.int32)
             carries = []
-            for group, names, state in zip(groups, metric_names, states):
-                rows = state.seeds.key.shape[0]
-                zeros, counts = jnp.zeros((rows,), jnp.float32), jnp.zeros((rows,), jnp.int32)
-                stats = ChunkStats(metric_sums={n: zeros for n in names}, updates=counts, policy_steps=counts,
-                                   explore_steps=counts, episodes=counts, return_sum=zeros)
+            for group, state in zip(groups, states):
                 first = step_lib.prefetch(state.seeds.buffer, step_lib.step_keys(state.seeds.key),
                                           group.parts.config.batch_size, config.overlap)
-                carries.append(StepCarry(seeds=state.seeds, stats=stats, prefetch=first))
+                carries.append(StepCarry(seeds=state.seeds, prefetch=first))
             start = first_state.step
             body = lambda i, c: packed_step([g.parts for g in groups], parts.env, start + i, first_state.warmup,
                                             first_state.schedule_horizon, c)
             carries = jax.lax.fori_loop(0, steps, body, tuple(carries))
             return (tuple(s.replace(seeds=c.seeds, step=start + steps) for s, c in zip(states, carries)),
-                    tuple(c.stats for c in carries))
+                    tuple(c.seeds.chunk for c in carries))
 
     evaluators = [scoring.make_evaluate_episodes(parts.eval_env, g.parts.learner.act, config.eval_episodes,
                                                     config.horizon) for g in groups]

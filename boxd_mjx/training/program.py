@@ -215,7 +215,7 @@ def make_train(parts: Parts | TrainConfig, compiler_options: Optional[dict] = No
     if isinstance(parts, TrainConfig):
         parts = build(parts)
     metric_names = learner_metric_names(parts)
-    init_fn, chunk_fn = make_init(parts), make_chunk(parts, metric_names)
+    init_fn, chunk_fn = make_init(parts, metric_names), make_chunk(parts)
     evaluate_fn, with_success = make_evaluate(parts)
     layout = parts.layout
     platform = dict(platform_compiler_options(layout.mesh.devices.ravel()[0].platform)) if platform_options else {}
@@ -249,7 +249,7 @@ def learner_metric_names(parts: Parts) -> tuple[str, ...]:
     return tuple(sorted(metric_shapes))
 
 
-def make_init(parts: Parts) -> Callable[[jax.Array, jax.Array, jax.Array], TrainState]:
+def make_init(parts: Parts, metric_names: tuple[str, ...]) -> Callable[[jax.Array, jax.Array, jax.Array], TrainState]:
     """`init_fn(seed_ints, warmup, schedule_horizon)`: every seed's initial state (module docstring)."""
     config, init_learner = parts.config, _init_learner(parts)
 
@@ -271,6 +271,7 @@ def make_init(parts: Parts) -> Callable[[jax.Array, jax.Array, jax.Array], Train
                 episode_return=jnp.zeros((num_seeds,), jnp.float32),
                 failed_step=jnp.full((num_seeds,), -1, jnp.int32),
                 failed_reason=jnp.zeros((num_seeds,), jnp.int32),
+                chunk=step_lib.zero_stats(num_seeds, metric_names),
             )
             return TrainState(seeds=seeds, step=jnp.zeros((), jnp.int32), warmup=jnp.asarray(warmup, jnp.int32),
                               schedule_horizon=jnp.asarray(schedule_horizon, jnp.int32))
@@ -278,25 +279,22 @@ def make_init(parts: Parts) -> Callable[[jax.Array, jax.Array, jax.Array], Train
     return init_fn
 
 
-def make_chunk(parts: Parts, metric_names: tuple[str, ...]) -> Callable[[TrainState, jax.Array],
-                                                                        tuple[TrainState, ChunkStats]]:
-    """`chunk_fn(state, n)`: n more steps of every seed, a `fori_loop` of `step.train_step`."""
+def make_chunk(parts: Parts) -> Callable[[TrainState, jax.Array], tuple[TrainState, ChunkStats]]:
+    """`chunk_fn(state, n)`: n more steps of every seed, a `fori_loop` of `step.train_step`; with
+    the state, the sums of the chunk so far (`state.seeds.chunk`, which the host clears after each
+    evaluation: `cleared`)."""
     config = parts.config
 
     def chunk_fn(state: TrainState, num_steps: jax.Array) -> tuple[TrainState, ChunkStats]:
         """`num_steps` (traced: any value, one compiled program) steps of every seed."""
         with numerics(config.matmul_precision):
-            num_seeds = state.seeds.key.shape[0]
-            zeros, counts = jnp.zeros((num_seeds,), jnp.float32), jnp.zeros((num_seeds,), jnp.int32)
-            stats = ChunkStats(metric_sums={name: zeros for name in metric_names}, updates=counts,
-                               policy_steps=counts, explore_steps=counts, episodes=counts, return_sum=zeros)
             first = step_lib.prefetch(state.seeds.buffer, step_lib.step_keys(state.seeds.key), config.batch_size,
                                       config.overlap)
             start = state.step
             body = lambda i, carry: step_lib.train_step(parts, start + i, state.warmup, state.schedule_horizon, carry)
             carry = jax.lax.fori_loop(0, jnp.asarray(num_steps, jnp.int32), body,
-                                      StepCarry(seeds=state.seeds, stats=stats, prefetch=first))
-            return state.replace(seeds=carry.seeds, step=start + jnp.asarray(num_steps, jnp.int32)), carry.stats
+                                      StepCarry(seeds=state.seeds, prefetch=first))
+            return state.replace(seeds=carry.seeds, step=start + jnp.asarray(num_steps, jnp.int32)), carry.seeds.chunk
 
     return chunk_fn
 

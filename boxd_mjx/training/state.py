@@ -30,6 +30,20 @@ def seed_key(seed: jax.Array | int) -> jax.Array:
 
 
 @struct.dataclass
+class ChunkStats:
+    """Per-seed sums over the chunk in progress (since the last evaluation); the host turns them into
+    means for train.csv. Summed step by step on the device, so they do not depend on how the host
+    splits a chunk into pieces, and checkpointed with the seed, so a resume mid-chunk goes on summing."""
+
+    metric_sums: dict  # learner metric -> sum over the steps whose update was kept
+    updates: jax.Array  # [] int32, updates kept
+    policy_steps: jax.Array  # [] int32, steps acted by a learned policy (after warm-up)
+    explore_steps: jax.Array  # [] int32, of those, steps acted by the explore policy
+    episodes: jax.Array  # [] int32, episodes finished
+    return_sum: jax.Array  # [] float32, sum of the finished episodes' returns
+
+
+@struct.dataclass
 class SeedState:
     """Everything one seed carries from step to step. Under the trainer, each leaf has a leading seed axis."""
 
@@ -42,6 +56,7 @@ class SeedState:
     episode_return: jax.Array  # [] float32, return of the episode in progress
     failed_step: jax.Array  # [] int32, step of the first non-finite value; -1 while healthy
     failed_reason: jax.Array  # [] int32, NONFINITE_* bitmask of that step
+    chunk: ChunkStats  # the sums train.csv's next row is made of
 
 
 @struct.dataclass
@@ -61,18 +76,6 @@ STATE_SPECS = TrainState(seeds=SEEDS, step=REPLICATED, warmup=REPLICATED, schedu
 
 
 @struct.dataclass
-class ChunkStats:
-    """Per-seed sums over one chunk; the host turns them into means for train.csv."""
-
-    metric_sums: dict  # learner metric -> sum over the steps whose update was kept
-    updates: jax.Array  # [] int32, updates kept
-    policy_steps: jax.Array  # [] int32, steps acted by a learned policy (after warm-up)
-    explore_steps: jax.Array  # [] int32, of those, steps acted by the explore policy
-    episodes: jax.Array  # [] int32, episodes finished
-    return_sum: jax.Array  # [] float32, sum of the finished episodes' returns
-
-
-@struct.dataclass
 class Prefetch:
     """The next step's minibatch, gathered at the end of the step before: slot indices and rows."""
 
@@ -85,7 +88,6 @@ class StepCarry:
     """What one step hands the next within a chunk."""
 
     seeds: SeedState
-    stats: ChunkStats
     prefetch: Prefetch
 
 

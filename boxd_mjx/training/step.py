@@ -170,6 +170,13 @@ def observe(learner: Learner, seeds: SeedState, learner_state: Any, transition: 
     return nets.select(seeds.failed_step < 0, observed, learner_state)
 
 
+def zero_stats(num_seeds: int, metric_names: tuple[str, ...]) -> ChunkStats:
+    """A chunk's sums before its first step, for `num_seeds` seeds."""
+    zeros, counts = jnp.zeros((num_seeds,), jnp.float32), jnp.zeros((num_seeds,), jnp.int32)
+    return ChunkStats(metric_sums={name: zeros for name in metric_names}, updates=counts, policy_steps=counts,
+                      explore_steps=counts, episodes=counts, return_sum=zeros)
+
+
 def tally(stats: ChunkStats, metrics: dict, kept: jax.Array, learning: jax.Array, explore: jax.Array,
           done: jax.Array, episode_return: jax.Array) -> ChunkStats:
     """This step added to the chunk's per-seed sums."""
@@ -226,11 +233,11 @@ def finish(parts: Any, step: jax.Array, carry: StepCarry, acting: Acting, env_st
     episode_return = seeds.episode_return + env_state.reward
     new_learner = observe(learner, seeds, new_learner, transition, done, episode_return, step, learning,
                           keys.update)
-    stats = tally(carry.stats, metrics, kept, learning, acting.explore, done, episode_return)
+    stats = tally(seeds.chunk, metrics, kept, learning, acting.explore, done, episode_return)
 
-    seeds = seeds.replace(learner=new_learner, env=env_state, buffer=buffer, key=keys.next,
+    seeds = seeds.replace(learner=new_learner, env=env_state, buffer=buffer, key=keys.next, chunk=stats,
                           episode_return=jnp.where(done > 0, 0.0, episode_return))
-    return StepCarry(seeds=seeds, stats=stats,
+    return StepCarry(seeds=seeds,
                      prefetch=prefetch(buffer, step_keys(keys.next), parts.config.batch_size, parts.config.overlap))
 
 

@@ -294,6 +294,7 @@ class HostLoop:
                 stats = self.train_chunk(length)
                 newly_failed = self.report_nonfinite()
                 self.evaluate_and_log(stats)
+                self.state = cleared(self.state)  # the next row sums from here
                 if newly_failed and config.nonfinite == "stop":
                     self.stop_nonfinite(newly_failed)
                 self.checkpoint()
@@ -319,16 +320,17 @@ class HostLoop:
     # --- TRAIN: one chunk, in pieces --------------------------------------------------------------
     def train_chunk(self, length: int) -> Any:
         """The chunk's `length` steps, dispatched in pieces of about two seconds, one queued behind
-        the running one so the device never waits on the host; the chunk's per-seed sums (host arrays)."""
+        the running one so the device never waits on the host; the chunk's per-seed sums (host arrays:
+        the last piece's, since each piece goes on summing where the one before stopped)."""
         end, now = self.step + length, time.perf_counter()
         clock, total, queued, dispatched_to = ChunkClock(start=now, last=now), None, collections.deque(), self.step
         while dispatched_to < end or queued:
             dispatched_to = self.dispatch(queued, dispatched_to, end)
             if not queued:
                 break
-            total = add_stats(total, self.collect(*queued.popleft(), clock))
+            total = self.collect(*queued.popleft(), clock)
             if not queued and not self.stop.requested and self.checkpoint_due() and self.step < end:
-                self.save()  # mid-chunk: a resume replays this chunk's rest (train.csv's row: from here)
+                self.save()  # mid-chunk: with the chunk's sums so far, so a resume's row is the whole chunk's
                 clock.paused += time.perf_counter() - clock.last
                 clock.last = time.perf_counter()
             self.show(evals_done=False)
@@ -657,11 +659,14 @@ def versions() -> dict[str, str]:
     return found
 
 
-def add_stats(total: Optional[ChunkStats], stats: ChunkStats) -> ChunkStats:
-    """Host-side sum of two pieces' stats (float sums in float64)."""
-    widen = lambda a: np.asarray(a, np.float64) if np.issubdtype(np.asarray(a).dtype, np.floating) else np.asarray(a)
-    stats = jax.tree_util.tree_map(widen, stats)
-    return stats if total is None else jax.tree_util.tree_map(np.add, total, stats)
+def cleared(state: Any) -> Any:
+    """`state` (a TrainState, or a packed program's tuple of them) with its chunk sums at zero, each
+    array placed as the one it replaces."""
+    def clear(train_state):
+        chunk = jax.tree_util.tree_map(lambda x: jax.device_put(np.zeros(x.shape, x.dtype), x.sharding),
+                                       train_state.seeds.chunk)
+        return train_state.replace(seeds=train_state.seeds.replace(chunk=chunk))
+    return tuple(map(clear, state)) if isinstance(state, tuple) else clear(state)
 
 
 def chunk_means(stats: ChunkStats) -> dict[str, np.ndarray]:
