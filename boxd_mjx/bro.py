@@ -185,9 +185,18 @@ def pessimism(state: BROState) -> jax.Array:
     return -jnp.asarray(state.config.bandit_arms, jnp.float32)[state.bandit.arm]
 
 
+def critic_spread(z: jax.Array) -> jax.Array:
+    """sd_j Z_j, the population std over the leading critic axis (|Z_1 - Z_2| / 2 for two), with
+    gradient 0 where the critics agree exactly, as |Z_1 - Z_2|'s is. `jnp.std`'s gradient there is
+    0/0 = NaN, and exact float ties occur by chance among the batch x quantile entries."""
+    variance = jnp.var(z, axis=0)
+    tied = variance == 0.0
+    return jnp.where(tied, 0.0, jnp.sqrt(jnp.where(tied, 1.0, variance)))
+
+
 def mean_plus_spread(z: jax.Array, beta: jax.Array) -> jax.Array:
-    """mean_j Z_j + beta sd_j Z_j over the leading critic axis (population sd: |Z_1 - Z_2| / 2 for two)."""
-    return jnp.mean(z, axis=0) + beta * jnp.std(z, axis=0)
+    """mean_j Z_j + beta sd_j Z_j over the leading critic axis (`critic_spread`)."""
+    return jnp.mean(z, axis=0) + beta * critic_spread(z)
 
 
 def conservative_policy(state: BROState, actor_params: Any, obs: jax.Array) -> tuple[jax.Array, jax.Array]:

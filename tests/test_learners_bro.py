@@ -137,6 +137,32 @@ def test_adjustment_round_trips_and_moves_against_the_kl_error():
     assert float(metrics["bro/optimism"]) == pytest.approx(1.0, rel=1e-4)  # the value this step used
 
 
+def test_spread_is_the_population_std_with_gradient_zero_where_the_critics_agree_exactly():
+    # Columns 0 and 2 tie exactly across the critics, column 1 does not; two critics, then three.
+    for rows in ([[1.0, 2.0, -3.0], [1.0, 2.5, -3.0]], [[1.0, 2.0, -3.0], [1.0, 2.5, -3.0], [1.0, 0.0, -3.0]]):
+        z = jnp.asarray(rows, jnp.float32)
+        np.testing.assert_allclose(bro.critic_spread(z), np.std(rows, axis=0), rtol=1e-6)
+        grad = jax.grad(lambda x: jnp.sum(bro.mean_plus_spread(x, 0.7)))(z)
+        np.testing.assert_allclose(grad[:, [0, 2]], 1.0 / len(rows), rtol=1e-6)  # the mean's alone, not 0/0
+        np.testing.assert_allclose(grad[:, 1], jax.grad(lambda x: jnp.sum(jnp.mean(x, 0) + 0.7 * jnp.std(x, 0)))(z)[:, 1],
+                                   rtol=1e-6)  # jnp.std's where they differ
+    np.testing.assert_allclose(bro.critic_spread(jnp.array([[1.0], [2.5]])), [0.75])  # BRO's |Z1 - Z2| / 2
+
+
+@pytest.mark.parametrize("name, settings", [("bro", SMALL), ("top", {"hidden_sizes": (16, 16), "num_quantiles": 5})])
+def test_an_update_whose_critics_agree_exactly_stays_finite(name, settings):
+    # Both critics set to the first one's parameters: Z ties at every entry, as one tie did by chance
+    # every few hundred updates on cartpole, which made the actors' gradients NaN through jnp.std.
+    learner, state = init_state(name, **settings)
+    same = lambda tree: jax.tree.map(lambda x: jnp.broadcast_to(x[:1], x.shape), tree)
+    state = state.replace(critic=state.critic.replace(params=same(state.critic.params)),
+                          target_critic_params=same(state.target_critic_params))
+    new, metrics = jit(learner.update)(state, make_batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2))
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(new) if jnp.issubdtype(x.dtype, jnp.floating))
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+    assert not leaves_equal(new.actor.params, state.actor.params)
+
+
 # --- gradients and optimisers ---------------------------------------------------------------------
 
 
