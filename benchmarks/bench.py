@@ -195,7 +195,7 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
 def resolved_settings(config: TrainConfig) -> dict:
     """The learner's settings as the registry resolves them for `config`: its defaults under the
     config's values (what `learners.make_learner` builds from), network sizes included."""
-    return _jsonable({**learners.default_settings(config.algo), **build.learner_settings(config)})
+    return _jsonable(learners.resolved_settings(config.algo, **build.learner_settings(config)))
 
 
 def _jsonable(tree):

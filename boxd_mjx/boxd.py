@@ -1,6 +1,6 @@
 """BOXD (paper §4, Algorithm 1): two learners of one base algorithm sharing a replay buffer.
 
-Bases: TD3, SAC, REDQ, and BRO (`bro-boxd`, paper App. E), whose scheduled resets (its `observe` hook) then
+Bases: TD3, SAC, REDQ, and BRO (`bro-boxd`, paper App. E), whose scheduled resets (its `before_update` hook) then
 apply to both learners; DERL (`derl.py`) reuses the dual `act` (`dual_act`) and metrics (`dual_metrics`).
 
 - The *task* learner is the base algorithm unchanged (its own critic count: 2 for TD3/SAC, 10 for
@@ -203,6 +203,7 @@ def make_boxd(
         act=act,
         dual=True,
         observe=_dual_observe(base) if hasattr(base, "observe") and not fuse else None,
+        before_update=_dual_before_update(base) if hasattr(base, "before_update") and not fuse else None,
     )
 
 
@@ -215,7 +216,7 @@ def dual_act(base: ModuleType) -> Callable:
 @functools.cache
 def _dual_observe(base: ModuleType) -> Callable:
     """The base's `observe` hook (types.py) applied to both learners with the same outcome, each
-    with its own half of the outcome's key (BRO's resets then re-initialise both at once)."""
+    with its own half of the outcome's key."""
 
     def observe(state: BoxdState, outcome: Any) -> BoxdState:
         task_key, explore_key = jax.random.split(outcome.key)
@@ -223,6 +224,17 @@ def _dual_observe(base: ModuleType) -> Callable:
                          explore=base.observe(state.explore, outcome.replace(key=explore_key)))
 
     return observe
+
+
+@functools.cache
+def _dual_before_update(base: ModuleType) -> Callable:
+    """The base's `before_update` hook (types.py) applied to both learners at the same step (BRO's
+    resets then re-initialise both at once)."""
+
+    def before_update(state: BoxdState, step: jax.Array) -> BoxdState:
+        return BoxdState(task=base.before_update(state.task, step), explore=base.before_update(state.explore, step))
+
+    return before_update
 
 
 def _fuse(task: Any, explore: Any) -> FusedBoxdState:

@@ -21,6 +21,7 @@ Acting (not deterministic) samples pi_o; evaluation is tanh of pi_c's mean.
   pessimism 0, resets at BRO's env steps (`RESET_STEPS`).
 - `top` (paper App. C, "TOP-like"): the same with plain MLPs, and beta per episode from TOP's bandit
   over the arms {-1, 0} (`boxd_mjx.bandit`), learning in `observe`, the trainer's per-step hook (types.py).
+  The resets of both run in `before_update`, the trainer's pre-update hook.
 
 The hook: `config.target_reduction(q_next [E, K, B, N], key) -> [B, N]` when set (BOXD's explore
 learner: max over critics of the mean over dropout samples, per quantile); None is BRO's own rule
@@ -364,30 +365,34 @@ def reset(state: BROState) -> BROState:
 
 
 def reset_due(state: BROState, step: jax.Array) -> jax.Array:
-    """[] bool: whether the env step after `step` (0-based) is one of BRO's reset steps.
+    """[] bool: whether the env step `step` (0-based) is one of BRO's reset steps (1-based)."""
+    return jnp.any(jnp.asarray(step) + 1 == jnp.asarray(state.config.reset_steps))
 
-    BRO resets at env step i (1-based) after acting and before that step's update. The trainer's
-    hook runs after a step's update, so the reset is applied at the end of the step before: the
-    reset step's update is the first on the fresh networks, as in BRO, and only that one step's
-    action comes from the fresh actor rather than the old one."""
-    return jnp.any(jnp.asarray(step) + 2 == jnp.asarray(state.config.reset_steps))
+
+def before_update(state: BROState, step: jax.Array) -> BROState:
+    """The trainer's pre-update hook (types.py): BRO's scheduled reset where due. As in BRO's loop,
+    it lands after the reset step's action and before its update, so that step acts with the old
+    actor, its update is the first on the fresh networks, and the evaluation logged at the step
+    before scores the networks before the reset. `step` is unbatched, so this stays a branch."""
+    return jax.lax.cond(reset_due(state, step), reset, lambda s: s, state)
 
 
 def observe(state: BROState, outcome: Any) -> BROState:
     """The trainer's per-step hook (types.py): TOP's bandit learns from a finished episode and draws
-    the next arm; then BRO's scheduled reset where due (`reset_due`). `outcome` is a StepOutcome."""
-    if state.bandit is not None:
-        hp = state.config.hparams
-        state = state.replace(bandit=bandit_lib.end_episode(state.bandit, outcome.episode_return, outcome.episode_done,
-                                                           outcome.key, hp.bandit_lr, hp.bandit_decay))
-    if state.config.reset_steps:  # `step` is unbatched, so this stays a branch: off-schedule steps cost nothing
-        state = jax.lax.cond(reset_due(state, outcome.step), reset, lambda s: s, state)
-    return state
+    the next arm. `outcome` is a StepOutcome."""
+    hp = state.config.hparams
+    return state.replace(bandit=bandit_lib.end_episode(state.bandit, outcome.episode_return, outcome.episode_done,
+                                                       outcome.key, hp.bandit_lr, hp.bandit_decay))
 
 
 def needs_observe(config: BROConfig) -> bool:
-    """Whether a learner of `config` has anything to do in `observe` (a bandit or resets)."""
-    return bool(config.bandit_arms) or bool(config.reset_steps)
+    """Whether a learner of `config` has a bandit to feed in `observe`."""
+    return bool(config.bandit_arms)
+
+
+def needs_before_update(config: BROConfig) -> bool:
+    """Whether a learner of `config` has scheduled resets (`before_update`)."""
+    return bool(config.reset_steps)
 
 
 def default_config() -> BROConfig:

@@ -96,7 +96,8 @@ class TrainConfig:
     batch_size: Optional[int] = None
     """Minibatch size of each update, drawn with replacement from the buffer. (default: the algorithm's)"""
     hidden_sizes: Optional[tuple[int, ...]] = None
-    """Hidden layer widths of every actor and critic, e.g. 256 256. (default: the algorithm's)"""
+    """Hidden layer widths of every actor and critic, e.g. 256 256. bro and bro-boxd take one width, repeated, for
+    their residual BroNets and keep BRO's blocks (critic 2, actor 1). (default: the algorithm's)"""
     lr: Optional[float] = None
     """Adam learning rate of actors, critics and SAC's temperature. (default: the algorithm's)"""
     gamma: Optional[float] = None

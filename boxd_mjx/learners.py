@@ -82,14 +82,16 @@ SWEEPABLE = frozenset({
 #     bro        BroNet quantile critics (critic_width 512, critic_blocks 2; actor_width 256, actor_blocks 1),
 #                num_quantiles 100, dual actor (kl_target 0.05, std_multiplier 0.75, init_optimism 1.0,
 #                init_regularizer 0.25, adjustment_lr 3e-5), pessimism 0.0, AdamW (weight_decay 1e-4),
-#                resets True (at bro.RESET_STEPS)
+#                resets True (at bro.RESET_STEPS); hidden_sizes None (given: one width, repeated, for
+#                every BroNet, actors and critics, in place of actor_width and critic_width; blocks kept)
 #     bro-boxd   BOXD's combinator over bro: bro's settings and BOXD's n, k, dropout, explore_*_reduction
 #     top        bro with plain MLPs (hidden_sizes (256, 256)) and beta per episode from TOP's bandit over
 #                {-1, 0}: bandit_lr 0.1, bandit_decay 0.9, bandit_window 5
 #     derl-td3,  the base's settings; the explore learner's reward adds rnd_coef (1.0; the paper tried
 #     derl-sac   0.1, 1, 5) times the normalised RND bonus; rnd_lr (None: lr) trains RND's predictor
 #
-# TOP's bandit and BRO's resets run in the trainer's per-step hook, `Learner.observe` (types.py).
+# TOP's bandit runs in the trainer's per-step hook `Learner.observe`, BRO's resets in its pre-update
+# hook `Learner.before_update` (types.py).
 
 # Trainer settings an algorithm's source fixes differently from SPEC §2: BRO's default batch is 128
 # (the paper: "all default hyperparameters"); the paper runs TOP-like at 256 "instead of 128".
@@ -105,8 +107,10 @@ _BRO_SHARED = {**{k: v for k, v in _COMMON.items() if not k.endswith("hidden_siz
                "temperature_lr": None, "init_temperature": _BRO_HP.init_temperature,
                "target_entropy_per_action_dim": _BRO_HP.target_entropy_per_action_dim,
                "num_quantiles": bro.NUM_QUANTILES, "resets": True, **_BRO_LEAVES}
-_BRO = {**_BRO_SHARED, "critic_width": bro.CRITIC_WIDTH, "critic_blocks": bro.CRITIC_BLOCKS,
+_BRO = {**_BRO_SHARED, "hidden_sizes": None, "critic_width": bro.CRITIC_WIDTH, "critic_blocks": bro.CRITIC_BLOCKS,
         "actor_width": bro.ACTOR_WIDTH, "actor_blocks": bro.ACTOR_BLOCKS, "pessimism": _BRO_HP.pessimism}
+BRONET_LEARNERS = ("bro", "bro-boxd")  # BroNet-sized: hidden_sizes, where given, is every BroNet's width
+_BRONET_WIDTHS = ("critic_width", "actor_width")
 _TOP = {**_BRO_SHARED, **{k: _COMMON[k] for k in ("hidden_sizes", "actor_hidden_sizes", "critic_hidden_sizes")},
         "bandit_lr": bandit.LR, "bandit_decay": bandit.DECAY, "bandit_window": bandit.WINDOW}
 _BOXD_OVER_BRO = {k: v for k, v in _BOXD.items() if k != "fuse"}
@@ -137,13 +141,16 @@ def _make_comparison(name: str, values: dict[str, Any]) -> Learner:
     if name in ("bro", "top"):
         config = _bro_config(name, values)
         return Learner(name=name, config=config, init=bro.init, update=bro.update, act=bro.act,
-                       observe=bro.observe if bro.needs_observe(config) else None)
+                       observe=bro.observe if bro.needs_observe(config) else None,
+                       before_update=bro.before_update if bro.needs_before_update(config) else None)
     if name == "bro-boxd":
         learner = boxd.make_boxd(
             bro, values["n"], values["k"], values["dropout"], values["explore_actor_reduction"],
             base_config=_bro_config(name, values), explore_target_reduction=values["explore_target_reduction"],
         )
-        return learner._replace(name=name, observe=learner.observe if values["resets"] else None)
+        # BRO has no bandit to observe; its resets are the pre-update hook of both learners.
+        return learner._replace(name=name, observe=None,
+                                before_update=learner.before_update if values["resets"] else None)
     raise AssertionError(name)  # _check_name admits only registered names
 
 
@@ -172,9 +179,21 @@ def _bro_config(name: str, values: dict[str, Any]) -> bro.BROConfig:
         temperature_lr=inherit("temperature_lr", lr), **leaves))
 
 
-def _validate_comparison(name: str, values: dict[str, Any]) -> None:
+def _validate_comparison(name: str, values: dict[str, Any], given: dict[str, Any]) -> None:
     if name == "oac" and values["num_critics"] != 2:
         _fail(name, "num_critics", values["num_critics"], "2 (Q_UB is built from two critics)")
+    if name in BRONET_LEARNERS and values["hidden_sizes"] is not None:
+        sizes = values["hidden_sizes"]
+        if len(set(sizes)) != 1:
+            _fail(name, "hidden_sizes", sizes, (
+                "one width, repeated, e.g. (64, 64): BRO's residual blocks add each block's input to its output, "
+                f"so a BroNet has one width (BRO's own: critic {bro.CRITIC_WIDTH} wide with {bro.CRITIC_BLOCKS} "
+                f"blocks, actor {bro.ACTOR_WIDTH} wide with {bro.ACTOR_BLOCKS} block); hidden_sizes sets the width "
+                "of every actor and critic and keeps the blocks"))
+        both = [key for key in _BRONET_WIDTHS if key in given]
+        if both:
+            _fail(name, "hidden_sizes", sizes, f"hidden_sizes or {' and '.join(both)}, not both: hidden_sizes sets "
+                  f"{' and '.join(_BRONET_WIDTHS)}")
     for key in ("critic_width", "critic_blocks", "actor_width", "actor_blocks", "num_quantiles", "bandit_window"):
         if key in values:
             _check_int(name, key, values[key], 1)
@@ -188,6 +207,16 @@ def default_settings(name: str) -> dict[str, Any]:
     return dict(DEFAULTS[name])
 
 
+def resolved_settings(name: str, **settings: Any) -> dict[str, Any]:
+    """`name`'s settings as `make_learner` builds from them: its defaults under `settings`, and for
+    bro and bro-boxd a given `hidden_sizes` as the width of every BroNet (actor_width, critic_width)."""
+    _check_name(name)
+    values = {**DEFAULTS[name], **settings}
+    if name in BRONET_LEARNERS and values["hidden_sizes"] is not None:
+        values.update({key: int(values["hidden_sizes"][0]) for key in _BRONET_WIDTHS})
+    return values
+
+
 def make_learner(name: str, **settings: Any) -> Learner:
     """The learner called `name` with `settings` over its defaults; see the module docstring."""
     _check_name(name)
@@ -196,8 +225,8 @@ def make_learner(name: str, **settings: Any) -> Learner:
         raise ValueError(
             f"{name}: unknown setting {unknown[0]!r}; valid settings are {', '.join(sorted(DEFAULTS[name]))}"
         )
-    values = {**DEFAULTS[name], **settings}
-    sweep_length = _validate(name, values)
+    sweep_length = _validate(name, {**DEFAULTS[name], **settings}, settings)
+    values = resolved_settings(name, **settings)
     # Swept values become arrays now, so a list is one leaf and not a pytree of leaves.
     values = {k: np.asarray(v, np.float32) if k in SWEEPABLE and np.ndim(v) == 1 else v for k, v in values.items()}
 
@@ -342,9 +371,9 @@ def _as_values(name: str, key: str, value: Any) -> np.ndarray:
     return array
 
 
-def _validate(name: str, values: dict[str, Any]) -> int:
-    """Check every setting; return the sweep length (0 if nothing is swept)."""
-    if "hidden_sizes" in values:
+def _validate(name: str, values: dict[str, Any], given: dict[str, Any]) -> int:
+    """Check every setting (`given`: those the caller set); return the sweep length (0 if nothing is swept)."""
+    if "hidden_sizes" in values and not (name in BRONET_LEARNERS and values["hidden_sizes"] is None):
         _check_sizes(name, "hidden_sizes", values["hidden_sizes"])
     for key in ("actor_hidden_sizes", "critic_hidden_sizes"):
         if values.get(key) is not None:
@@ -367,7 +396,7 @@ def _validate(name: str, values: dict[str, Any]) -> int:
                   f"one of {', '.join(boxd.EXPLORE_TARGET_REDUCTIONS)}")
 
     if name in COMPARISONS:
-        _validate_comparison(name, values)
+        _validate_comparison(name, values, given)
 
     lengths = {}
     for key, (low, high, low_open, high_open, text) in _RANGES.items():

@@ -2,6 +2,7 @@
 
     choose_policy  dual learners: explore or task policy per seed, by the annealing schedule (Eq. 9)
     act            uniform random during warm-up, else the learner's own acting rule
+    before_update  the learner's own pre-update hook, if it has one (types.Learner.before_update)
     env_step       one batched env step of all seeds (auto-reset included)
     store          the transition, with the true next observation, into each seed's buffer
     update         one learner update per env step on the minibatch prefetched for this step
@@ -118,6 +119,17 @@ def complete(fetched: Prefetch, buffer: buffer_lib.ReplayBuffer, transition: buf
     return jax.vmap(buffer_lib.complete_sample)(fetched.idx, fetched.rows, buffer.position, transition)
 
 
+def before_update(learner: Learner, seeds: SeedState, step: jax.Array) -> SeedState:
+    """`seeds` with the learner's pre-update hook (`types.Learner.before_update`) applied to the
+    seeds still healthy; unchanged if it has none. `step` stays unbatched under the vmap, so a
+    learner's `lax.cond` on it is a real branch. What it returns is what the update starts from and
+    what `freeze` falls back to."""
+    if learner.before_update is None:
+        return seeds
+    hooked = jax.vmap(learner.before_update, in_axes=(0, None))(seeds.learner, step)
+    return seeds.replace(learner=buffer_lib.select_rows(seeds.failed_step < 0, hooked, seeds.learner))
+
+
 def update(learner: Learner, learner_state: Any, batch: Any, key: jax.Array, learning: jax.Array) -> tuple[Any, dict]:
     """Every seed's learner updated on its batch; metrics are zero during warm-up (the state is
     dropped then by `freeze`)."""
@@ -190,6 +202,7 @@ def train_step(parts: Any, step: jax.Array, warmup: jax.Array, total_steps: jax.
 
     explore = choose_policy(parts.schedule, seeds, keys.choose, step, total_steps)
     action = act(learner, seeds, keys.act, explore, learning)
+    seeds = before_update(learner, seeds, step)
     if parts.config.overlap:  # the update of the prefetched batch runs during the physics step
         env_state, (new_learner, metrics) = env_step(
             parts.env, seeds.env, action, alongside=lambda state, batch: update(learner, state, batch, keys.update, learning),

@@ -6,6 +6,7 @@ A learner is a bundle of three pure functions (no hidden state, keys are argumen
     update(state, batch, key) -> (state, metrics)
     act(state, obs, key, deterministic, explore=False) -> action
     observe(state, outcome) -> state          optional (None: not called)
+    before_update(state, step) -> state       optional (None: not called)
 
 `state` is a `flax.struct.dataclass`: per-run numbers (learning rates, noise scales, tau, dropout
 rate) are pytree leaves so one program can vmap over seeds and over hyperparameters; shape constants
@@ -13,8 +14,8 @@ rate) are pytree leaves so one program can vmap over seeds and over hyperparamet
 learner; single-policy learners ignore it. It may be a traced boolean (it is drawn per step and per
 seed), so dual learners select between both actors' outputs with `jnp.where`.
 
-One optional hook extends the contract for learners that need to see the run as it goes; it
-defaults to None, and the trainer skips it then, so TD3, SAC, REDQ and BOXD over them run unchanged:
+Two optional hooks extend the contract for learners that need to see the run as it goes; they
+default to None, and the trainer skips them then, so TD3, SAC, REDQ and BOXD over them run unchanged:
 
     observe(state, outcome) -> state
         Per seed, once per environment step, after that step's update (warm-up steps included).
@@ -22,8 +23,13 @@ defaults to None, and the trainer skips it then, so TD3, SAC, REDQ and BOXD over
         episode and that episode's return, the step's index (0 on the first; the same for every
         seed, unbatched under the trainer's `vmap`, so a `lax.cond` on it stays a branch), whether
         warm-up is over, and a key of the seed's own for this step. TOP's bandit learns from each
-        finished episode here (`bro.observe`), and BRO re-initialises its networks at its scheduled
-        steps here, from the init key its state keeps.
+        finished episode here (`bro.observe`).
+    before_update(state, step) -> state
+        Per seed, once per environment step, after that step's action and before its update
+        (warm-up steps included); `step` is the step's index, unbatched as above. BRO re-initialises
+        its networks at its scheduled steps here (`bro.before_update`), from the init key its state
+        keeps: the reset step acts with the old networks and updates the fresh ones, as in BRO's
+        loop, and an evaluation at the end of the step before scores the networks before the reset.
 
 Learners whose exploration needs more than a policy sample (OAC's shifted action) do it inside
 their own `act`, and an intrinsic bonus with running statistics (RND in DERL) lives in the learner
@@ -61,3 +67,4 @@ class Learner(NamedTuple):
     act: Callable[..., jax.Array]  # (state, obs, key, deterministic, explore=False) -> action
     dual: bool = False  # True for BOXD and DERL: two policies, chosen per step by the annealing schedule
     observe: Optional[Callable[..., Any]] = None  # (state, StepOutcome) -> state, once per env step
+    before_update: Optional[Callable[..., Any]] = None  # (state, step) -> state, before each step's update

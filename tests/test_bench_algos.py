@@ -57,7 +57,10 @@ def test_each_algorithm_keeps_its_own_batch_unless_told_and_bad_input_stops_befo
         assert build.resolve(config(64)).batch_size == 64
     bro = bench.resolved_settings(build.resolve(bench.bench_config("cartpole-balance", "bro", "mujoco", 2, "fast",
                                                                    "highest", 300, 50)))
-    assert bro["critic_width"] == 512 and bro["num_quantiles"] == 100 and "hidden_sizes" not in bro
+    assert bro["critic_width"] == 512 and bro["num_quantiles"] == 100 and bro["hidden_sizes"] is None
+    small = bench.resolved_settings(build.resolve(bench.bench_config("cartpole-balance", "bro", "mujoco", 2, "fast",
+                                                                     "highest", 300, 50, hidden_sizes=(64, 64))))
+    assert small["critic_width"] == small["actor_width"] == 64 and small["critic_blocks"] == 2  # what the row ran
 
     def must_not_compile(*args, **kwargs):
         raise AssertionError("compiled despite bad input")

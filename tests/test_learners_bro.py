@@ -15,7 +15,7 @@ import scipy.stats
 
 from boxd_mjx import boxd, bro, networks as nets
 from boxd_mjx.learners import TRAINER_DEFAULTS, make_learner
-from comparison_helpers import (ACT, BATCH, JIT_OPTIONS, OBS, constant_quantile_critics, flat, init_state, jit, outcome,
+from comparison_helpers import (ACT, BATCH, JIT_OPTIONS, OBS, constant_quantile_critics, flat, init_state, jit,
                                 leaves_equal, make_batch, probe_truth, train_on_probe)
 
 SMALL = {"critic_width": 16, "critic_blocks": 1, "actor_width": 16, "actor_blocks": 1, "num_quantiles": 5}
@@ -236,15 +236,16 @@ def test_scheduled_reset_restores_the_initial_state_with_no_stale_optimiser_mome
     moments = [trained.critic.opt_state.mu, trained.actor.opt_state.nu, trained.log_temperature.opt_state.mu]
     assert all(float(np.abs(flat(m)).max()) > 0 for m in moments)
     assert np.array_equal(state.init_key, init_key)
-    observe = jit(learner.observe)
-    for reset_step in bro.RESET_STEPS[:2]:  # the hook of the step before BRO's env step (1-based) resets
-        again = observe(trained, outcome(reset_step - 2))
+    before_update = jit(learner.before_update)
+    for reset_step in bro.RESET_STEPS[:2]:  # BRO's env step (1-based) is the 0-based step before it
+        again = before_update(trained, reset_step - 1)
         assert leaves_equal(again, state)  # parameters, targets, every moment and count, step 0
-    for step in (0, bro.RESET_STEPS[0] - 3, bro.RESET_STEPS[0] - 1, 3_000_000):
-        assert leaves_equal(observe(trained, outcome(step)), trained)
-    # Without resets (and no bandit): no hook at all.
-    assert make_learner("bro", resets=False, **SMALL).observe is None
-    assert make_learner("sac").observe is None and make_learner("boxd-td3").observe is None
+    for step in (0, bro.RESET_STEPS[0] - 2, bro.RESET_STEPS[0], 3_000_000):
+        assert leaves_equal(before_update(trained, step), trained)
+    # BRO has no bandit to observe; without resets it has no hook at all.
+    assert learner.observe is None and make_learner("bro", resets=False, **SMALL).before_update is None
+    for name in ("sac", "boxd-td3", "derl-sac", "oac"):
+        assert make_learner(name).observe is None and make_learner(name).before_update is None
 
 
 @pytest.mark.slow  # the fast e2e run in tests/test_trainer_comparisons.py resets under the seeds' vmap
@@ -256,13 +257,10 @@ def test_reset_under_vmap_over_seeds_with_one_shared_step():
     def run(step):
         states = jax.vmap(learner.init, (0, None, None, None))(keys, OBS, ACT, learner.config)
         trained, _ = jax.vmap(lambda s, k: learner.update(s, batch, k))(states, keys)
-        hook = outcome(step)
-        axes = hook.replace(episode_done=None, episode_return=None, step=None, learning=None, key=0)
-        hook = hook.replace(key=keys)
-        return states, jax.vmap(learner.observe, (0, axes))(trained, hook), trained
+        return states, jax.vmap(learner.before_update, (0, None))(trained, step), trained
 
     program = jax.jit(run, compiler_options=JIT_OPTIONS)
-    fresh, reset, _ = program(jnp.int32(bro.RESET_STEPS[0] - 2))
+    fresh, reset, _ = program(jnp.int32(bro.RESET_STEPS[0] - 1))
     assert leaves_equal(fresh, reset)
     _, kept, trained = program(jnp.int32(7))
     assert leaves_equal(kept, trained)
@@ -293,7 +291,10 @@ def test_default_networks_are_brobet_sized_and_the_settings_are_bros():
     ("bro", {"kl_target": 0.0}, ["kl_target=0.0", "> 0"]),
     ("bro", {"init_optimism": 2000.0}, ["init_optimism=2000.0", "(e^-10, e^7.5)"]),
     ("bro", {"resets": "yes"}, ["resets='yes'", "True or False"]),
-    ("bro", {"hidden_sizes": (64, 64)}, ["unknown setting 'hidden_sizes'", "critic_width"]),
+    ("bro", {"hidden_sizes": (64, 32)}, ["hidden_sizes=(64, 32)", "one width", "critic 512 wide with 2 blocks",
+                                          "actor 256 wide with 1 block"]),
+    ("bro-boxd", {"hidden_sizes": (64,), "actor_width": 8}, ["hidden_sizes or actor_width, not both"]),
+    ("bro", {"hidden_sizes": (0,)}, ["hidden_sizes=(0,)", "positive integers"]),
     ("bro-boxd", {"fuse": True}, ["unknown setting 'fuse'"]),
     ("bro-boxd", {"k": 0}, ["k=0", "integer >= 1"]),
 ])
@@ -345,7 +346,8 @@ def test_bro_boxd_is_boxds_combinator_over_bro_through_the_target_hook():
 
     moved = state.replace(task=move(state.task), explore=move(state.explore))
     assert not leaves_equal(moved.task, state.task) and not leaves_equal(moved.explore, state.explore)
-    reset = jit(learner.observe)(moved, outcome(bro.RESET_STEPS[0] - 2))
+    assert learner.observe is None
+    reset = jit(learner.before_update)(moved, bro.RESET_STEPS[0] - 1)
     assert leaves_equal(reset, state)
 
 

@@ -5,8 +5,10 @@ import jax
 import numpy as np
 import pytest
 
-from boxd_mjx import boxd, networks as nets, redq
+from boxd_mjx import boxd, build, learners, networks as nets, redq
+from boxd_mjx.config import ConfigError, TrainConfig
 from boxd_mjx.learners import DEFAULTS, LEARNERS, default_settings, make_learner
+from boxd_mjx.names import ALL_LEARNERS
 
 
 def test_all_six_names_build_with_paper_defaults():
@@ -103,3 +105,34 @@ def test_bad_settings_raise_a_clear_error(name, settings, words):
         make_learner(name, **settings)
     for word in words:
         assert word in str(error.value), (word, str(error.value))
+
+
+def _kernel_widths(params) -> list[int]:
+    """The output width of every Dense kernel in `params`, in order (a stacked ensemble's too)."""
+    leaves = jax.tree_util.tree_flatten_with_path(params)[0]
+    return [leaf.shape[-1] for path, leaf in leaves if getattr(path[-1], "key", None) == "kernel"]
+
+
+@pytest.mark.parametrize("algo", ALL_LEARNERS)
+def test_hidden_sizes_flag_sets_every_task_actor_and_critic(algo):
+    config = build.resolve(TrainConfig(task="cartpole-balance", algo=algo, hidden_sizes=(24, 24), tensorboard=False),
+                           "cpu")
+    assert config.hidden_sizes == (24, 24)  # what config.json records is what the networks are
+    learner = build.make_learner(config)
+    state = jax.eval_shape(lambda key: learner.init(key, 5, 1, learner.config), jax.random.PRNGKey(0))
+    state = getattr(state, "task", state)
+    actor, critic = _kernel_widths(state.actor.params), _kernel_widths(state.critic.params)
+    bronet = algo in learners.BRONET_LEARNERS  # one width, BRO's blocks: actor 1 + 2 x 1, critic 1 + 2 x 2 layers
+    quantiles = getattr(learner.config, "task", learner.config)
+    heads = [1] if not hasattr(quantiles, "num_quantiles") else [quantiles.num_quantiles]
+    assert critic == [24] * (5 if bronet else 2) + heads, critic
+    hidden, head = [w for w in actor if w != 1], [w for w in actor if w == 1]  # action size 1: the heads' width
+    assert hidden == [24] * (3 if bronet else 2) and actor[-len(head):] == head, actor
+
+
+@pytest.mark.parametrize("algo", learners.BRONET_LEARNERS)
+def test_bro_refuses_hidden_sizes_of_several_widths_before_building_anything(algo):
+    with pytest.raises(ConfigError, match=r"--hidden-sizes \(64, 32\).*one width.*critic 512 wide with 2 blocks"):
+        build.resolve(TrainConfig(task="cartpole-balance", algo=algo, hidden_sizes=(64, 32), tensorboard=False), "cpu")
+    default = build.make_learner(build.resolve(TrainConfig(task="cartpole-balance", algo=algo, tensorboard=False), "cpu"))
+    assert getattr(default.config, "task", default.config).critic_hidden_sizes == (512,) * 5  # BRO's own, unless given

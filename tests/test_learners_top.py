@@ -83,10 +83,11 @@ def test_top_is_bro_with_plain_mlps_and_the_bandit():
     config = learner.config
     assert not config.residual and config.critic_hidden_sizes == (256, 256) and config.actor_hidden_sizes == (256, 256)
     assert config.bandit_arms == (-1.0, 0.0) and config.num_quantiles == 100 and config.reset_steps == bro.RESET_STEPS
-    assert learner.observe is bro.observe
+    assert learner.observe is bro.observe and learner.before_update is bro.before_update
     assert TRAINER_DEFAULTS["top"] == {"batch_size": 256}
     assert make_learner("bro").config.bandit_arms == ()  # BRO's pessimism is a fixed 0
-    assert make_learner("top", resets=False).observe is bro.observe  # the bandit still learns
+    unreset = make_learner("top", resets=False)
+    assert unreset.observe is bro.observe and unreset.before_update is None  # the bandit still learns
     shapes = jax.eval_shape(lambda key: learner.init(key, 17, 6, config), jax.random.PRNGKey(0))
     assert not any(k.startswith("LayerNorm") for k in shapes.critic.params["params"])
     with pytest.raises(ValueError, match=r"top: setting bandit_decay=1.5 .*\[0, 1\]"):
@@ -100,7 +101,7 @@ def test_reset_keeps_the_bandit():
     trained = jit(learner.observe)(state, outcome(0, done=True, episode_return=3.0, key=5))
     assert not leaves_equal(trained.bandit, state.bandit)
     trained, _ = jit(learner.update)(trained, make_batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2))
-    reset = jit(learner.observe)(trained, outcome(bro.RESET_STEPS[0] - 2))
+    reset = jit(learner.before_update)(trained, bro.RESET_STEPS[0] - 1)
     assert leaves_equal(reset.bandit, trained.bandit)
     assert leaves_equal(reset.replace(bandit=state.bandit), state)
 

@@ -269,7 +269,8 @@ def test_comparison_algorithms_resolve_with_their_trainer_defaults(algo, batch):
     if algo.startswith("bro"):
         assert cfg.bro_resets is True
         off = build.make_learner(build.resolve(train.parse_args(["--algo", algo, "--bro-resets", "False"])))
-        assert off.observe is None
+        assert off.observe is None and off.before_update is None
+        assert build.make_learner(cfg).before_update is not None
     assert cfg.oac_beta_ub is None or algo == "oac"  # a setting of another algorithm stays unset
 
 

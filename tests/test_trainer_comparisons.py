@@ -1,7 +1,8 @@
 """The comparison algorithms (OAC, BRO, TOP, BRO-BOXD, DERL) trained end to end through the
 trainer's compiled step, on the tiny PointEnv (trainer_fakes): their hooks act inside the run
-(TOP's bandit learns from each finished episode, BRO's scheduled reset restores the initial
-networks), and the exported policy of each actor kind acts like the learner.
+(TOP's bandit learns from each finished episode, BRO's scheduled reset lands after the evaluation
+before it and before its step's update), and the exported policy of each actor kind acts like the
+learner.
 
 The fast selection runs BRO (its reset, the BroActor export) and OAC; TOP, DERL-TD3 and BRO-BOXD,
 each another compile, run under `-m slow` (their learners are also checked on their own in
@@ -87,20 +88,35 @@ def test_top_bandit_learns_from_each_episode_and_bro_actor_exports(tmp_path):
     assert json.load(open(os.path.join(result.run_dir, "policy", "policy.json")))["residual"] is False
 
 
-def test_bro_reset_inside_the_compiled_run_restores_the_initial_networks(tmp_path):
-    # The hook of step 68 (0-based) resets, so that BRO's env step 70 (1-based) updates fresh networks.
-    result = train(tmp_path, "bro", steps=RESET_STEP - 1, warmup=20, eval_every=RESET_STEP - 1,
+def optimiser_counts(learner_state):
+    """The Adam step counts of every optimiser of a BRO learner state, per seed."""
+    parts = (learner_state.critic, learner_state.actor, learner_state.optimistic_actor, learner_state.log_temperature,
+             learner_state.optimism, learner_state.regularizer)
+    return np.stack([np.asarray(part.opt_state.count) for part in parts])
+
+
+def test_bro_reset_lands_after_the_evaluation_before_it_and_before_its_steps_update(tmp_path):
+    # A run to the step before BRO's reset step ends, and is evaluated, on the trained networks: 49
+    # updates after 20 warm-up steps, none undone (the reset used to land at the end of that step).
+    before = train(tmp_path / "before", "bro", steps=RESET_STEP - 1, warmup=20, eval_every=RESET_STEP - 1,
                    checkpoint_every=RESET_STEP - 1)
-    final, initial = result.host_state().seeds.learner, initial_learners(result)
-    assert [int(r["charts/updates"]) for r in csv_rows(result.run_dir, "train.csv")] == [RESET_STEP - 21] * 2
-    # Every network, target, moment and counter as at the start: the critics and targets bitwise; the
-    # actors' orthogonal init (a QR) re-run under the seeds' vmap may differ in the last bits.
-    assert leaves_equal(final.critic, initial.critic) and leaves_equal(final.target_critic_params,
-                                                                       initial.target_critic_params)
-    np.testing.assert_array_equal(final.step, [0, 0])  # after 48 kept updates
-    for got, want in zip(jax.tree.leaves(final), jax.tree.leaves(initial)):
-        np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
-    check_policy(result, "bro", "BroActor")
+    final, initial = before.host_state().seeds.learner, initial_learners(before)
+    assert [int(r["charts/updates"]) for r in csv_rows(before.run_dir, "train.csv")] == [RESET_STEP - 21] * 2
+    np.testing.assert_array_equal(final.step, [RESET_STEP - 21] * 2)
+    assert np.all(optimiser_counts(final) == RESET_STEP - 21)
+    assert not leaves_equal(final.critic.params, initial.critic.params)
+    check_policy(before, "bro", "BroActor")
+    # The reset step (0-based step 69) resets after its action and before its update, which is the
+    # first on the fresh networks and moments, as in BRO's loop.
+    after = train(tmp_path / "after", "bro", steps=RESET_STEP, warmup=20, eval_every=RESET_STEP - 1,
+                  checkpoint_every=RESET_STEP - 1)
+    final = after.host_state().seeds.learner
+    np.testing.assert_array_equal(final.step, [1, 1])
+    assert np.all(optimiser_counts(final) == 1)
+    # One Polyak step (tau 0.005) from the initial critics.
+    for got, want in zip(jax.tree.leaves(final.target_critic_params), jax.tree.leaves(initial.target_critic_params)):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-3)
+    assert not leaves_equal(final.target_critic_params, initial.target_critic_params)
 
 
 @pytest.mark.slow  # the reset itself is checked fast above; this checks the updates after it
@@ -131,15 +147,16 @@ def test_derl_td3_trains_dual_and_exports_td3s_actor(tmp_path):
 
 @pytest.mark.slow
 def test_bro_boxd_resets_both_learners_together(tmp_path):
-    result = train(tmp_path, "bro-boxd", steps=RESET_STEP - 1, warmup=20, eval_every=RESET_STEP - 1,
+    before = train(tmp_path / "before", "bro-boxd", steps=RESET_STEP - 1, warmup=20, eval_every=RESET_STEP - 1,
                    checkpoint_every=RESET_STEP - 1)
-    final, initial = result.host_state().seeds.learner, initial_learners(result)
+    after = train(tmp_path / "after", "bro-boxd", steps=RESET_STEP, warmup=20, eval_every=RESET_STEP,
+                  checkpoint_every=RESET_STEP)
     for learner in ("task", "explore"):
-        got, want = getattr(final, learner), getattr(initial, learner)
-        assert leaves_equal(got.critic, want.critic) and int(np.max(got.step)) == 0
-        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
-            np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
-    check_policy(result, "bro-boxd", "BroActor")
+        trained, reset = getattr(before.host_state().seeds.learner, learner), getattr(after.host_state().seeds.learner, learner)
+        np.testing.assert_array_equal(trained.step, [RESET_STEP - 21] * 2)
+        np.testing.assert_array_equal(reset.step, [1, 1])  # the reset step's update: the first on fresh networks
+        assert np.all(optimiser_counts(reset) == 1)
+    check_policy(before, "bro-boxd", "BroActor")
 
 
 def csv_rows(run_dir, name):
@@ -150,7 +167,7 @@ def csv_rows(run_dir, name):
 
 
 def test_bro_reset_step_is_bros():
-    """The hook after 0-based step t resets where BRO's env step t + 2 (1-based) is a reset step."""
+    """The hook before the update of 0-based step t resets where BRO's env step t + 1 (1-based) is a reset step."""
     state = types.SimpleNamespace(config=small_learner("bro").config)  # reset_due reads the schedule only
-    assert bool(bro.reset_due(state, RESET_STEP - 2)) and not bool(bro.reset_due(state, RESET_STEP - 1))
-    assert not bool(bro.reset_due(state, 0)) and not bool(bro.reset_due(state, RESET_STEP - 3))
+    assert bool(bro.reset_due(state, RESET_STEP - 1)) and not bool(bro.reset_due(state, RESET_STEP))
+    assert not bool(bro.reset_due(state, 0)) and not bool(bro.reset_due(state, RESET_STEP - 2))
