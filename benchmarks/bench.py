@@ -196,7 +196,7 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
 def resolved_settings(config: TrainConfig) -> dict:
     """The learner's settings as the registry resolves them for `config`: its defaults under the
     config's values (what `registry.make_learner` builds from), network sizes included."""
-    return _jsonable({**registry.default_settings(config.algo), **build.learner_settings(config)})
+    return _jsonable(registry.resolved_settings(config.algo, **build.learner_settings(config)))
 
 
 def _jsonable(tree):
