@@ -5,14 +5,15 @@ import os
 
 import numpy as np
 import pytest
-import scipy.stats
+from rliable.metrics import aggregate_iqm
 
 from boxd_mjx.training import metrics, scoring
 
 
 def rliable_iqm(scores):
-    """rliable.metrics.aggregate_iqm, written out: scipy's trim_mean over all runs, 25% each side."""
-    return scipy.stats.trim_mean(np.asarray(scores).ravel(), proportiontocut=0.25, axis=None)
+    """rliable's own IQM of one task's runs (a (runs, 1) matrix). The trainer keeps its one-line
+    copy (`scoring.iqm`) so training never imports rliable's pandas and arch."""
+    return aggregate_iqm(np.asarray(scores, dtype=np.float64).reshape(-1, 1))
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 7, 10, 11, 40])
