@@ -410,3 +410,26 @@ def test_episode_length_defaults_to_the_tasks_own_limit(task, limit):
     given = build.settle(train.parse_args(["--task", task, "--algo", "td3", "--episode-length", "50"]))
     assert (given.episode_length, given.horizon) == (50, 50)
     assert C.TrainConfig(task=task).time_limit == limit  # unresolved configs build the same env
+
+
+def test_a_runs_config_json_starts_a_new_run_beside_it(tmp_path):
+    """--config RUN/config.json keeps the run's out (the new run sits beside it) but not its name, the
+    directory that run already holds; a hand-written file's name is kept."""
+    run_dir = tmp_path / "runs" / "more"
+    os.makedirs(run_dir)
+    saved = C.TrainConfig(task="cartpole-balance", algo="td3", out=str(tmp_path / "runs"), name="more")
+    (run_dir / "config.json").write_text(json.dumps(saved.to_dict()))
+    cfg = train.parse_args(["--config", str(run_dir / "config.json"), "--seeds", "10-19"])
+    assert (cfg.out, cfg.name, cfg.seeds, cfg.task) == (str(tmp_path / "runs"), None, "10-19", "cartpole-balance")
+    assert train.parse_args(["--config", str(run_dir / "config.json"), "--name", "more2"]).name == "more2"
+    hand = tmp_path / "mine.yaml"
+    hand.write_text("task: hopper-hop\nname: first\n")
+    assert train.parse_args(["--config", str(hand)]).name == "first"
+
+
+def test_print_config_help_says_what_its_nulls_mean(capsys):
+    with pytest.raises(SystemExit):
+        train.parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "every default filled in" not in text
+    assert "schedule_steps: --steps" in text and "eval_horizon: --episode-length" in text

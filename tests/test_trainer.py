@@ -12,7 +12,7 @@ import pytest
 from flax import struct
 
 import trainer_fakes as fakes
-from boxd_mjx.training import build, checkpoint, pacing, program as program_lib, resume, state as state_lib, trainer
+from boxd_mjx.training import build, checkpoint, pacing, program as program_lib, resume, state as state_lib, tensorboard, trainer
 from boxd_mjx.training import config as config_lib
 from boxd_mjx.training.config import ConfigError
 
@@ -559,3 +559,52 @@ def test_a_learners_observe_hook_sees_every_step_and_finished_episode(tmp_path):
     np.testing.assert_allclose(seen.return_sum, stats.return_sum, rtol=1e-6)
     np.testing.assert_array_equal(seen.last_step, [59, 59, 59])
     assert seen.inner.step[0] == 60 - config.warmup  # the updates still ran, and were kept
+
+
+# --- finishing, and the dashboards -------------------------------------------------------------
+
+
+def test_resuming_a_finished_run_says_so_before_building_anything(tmp_path):
+    config = fakes.small_config(tmp_path, steps=80)
+    first = run(config)
+    logs = []
+
+    def no_build(_):
+        raise AssertionError("built a program for a finished run")
+
+    again = trainer.run(config.replace(resume=first.run_dir), build=no_build, log=logs.append)
+    assert again.summary == json.load(open(os.path.join(first.run_dir, "summary.json")))
+    assert again.summary["status"] == "finished" and again.state is None
+    assert logs == [f"{first.run_dir} finished at step 80 (final eval IQM {first.summary['final']['iqm']:.1f}): "
+                    "nothing left to train"]
+
+
+def test_wandb_offline_run_and_its_resume_are_two_runs_of_one_group(tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    import glob
+
+    from test_tensorboard import read_wandb_history
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    config = fakes.small_config(tmp_path, steps=120, wandb=True)
+    run(config, stop_at_step=80)
+    run(config.replace(resume=str(tmp_path / "run")))
+    offline = sorted(glob.glob(str(tmp_path / "run" / "wandb" / "offline-run-*")))
+    assert len(offline) == 2  # the first process and the resume
+    from test_tensorboard import wandb_records
+    from wandb.proto import wandb_internal_pb2
+
+    runs = []
+    for path in offline:
+        for data in wandb_records(glob.glob(os.path.join(path, "run-*.wandb"))[0]):
+            record = wandb_internal_pb2.Record()
+            record.ParseFromString(data)
+            if record.WhichOneof("record_type") == "run":
+                runs.append((record.run.display_name, record.run.run_group))
+    assert sorted(set(runs)) == [("run", "run"), ("run (from step 80)", "run")]
+    history = read_wandb_history(str(tmp_path / "run"))
+    tb = tensorboard.read_scalars(str(tmp_path / "run" / "tb"))
+    assert [s for s, _ in history["eval/iqm"]] == [40, 80, 120]
+    assert history["eval/iqm"] == [(s, pytest.approx(v)) for s, v in tb["eval/iqm"]]
+    assert "critic/loss" in history and "actor/updated" not in history and "charts/failed_seeds" in history

@@ -98,7 +98,9 @@ def _command(default):
                  "override it.")], dataclasses.field(default=None)),
         ("print_config", typing.Annotated[bool, tyro.conf.FlagCreatePairsOff, tyro.conf.arg(
             help_behavior_hint="",
-            help="Print the settings this command settles to, every default filled in, and exit.")],
+            help="Print the settings this command settles to and exit: every algorithm default and auto filled in; "
+                 "null where a setting does not apply to this algorithm, is off, or follows another "
+                 "(schedule_steps: --steps; eval_horizon: --episode-length; name: TASK_ALGO_DATE-TIME).")],
          dataclasses.field(default=False)),
     ]
     return dataclasses.make_dataclass("TrainCommand", extra + sections, frozen=True)
@@ -116,7 +118,9 @@ def _flag_value(argv: Sequence[str], flag: str) -> Optional[str]:
 
 def load_config_file(path: str):
     """A TrainConfig from a JSON or YAML file of TrainConfig fields (any run's config.json is one).
-    Fields it leaves out keep their defaults; `resume` is dropped (a config file starts a new run)."""
+    Fields it leaves out keep their defaults. A config file starts a new run: `resume` is dropped, and
+    so is the `name` of the run whose config.json it is (that directory is taken); its `out` is kept,
+    so the new run sits beside the one it came from (`--out` and `--name` choose otherwise)."""
     from boxd_mjx.training.config import ConfigError, TrainConfig
 
     try:
@@ -137,6 +141,8 @@ def load_config_file(path: str):
     if not isinstance(data, dict):
         raise ConfigError(f"--config {path!r}: must hold a mapping of settings, e.g. {{\"task\": \"hopper-hop\"}}")
     data.pop("resume", None)
+    if data.get("name") is not None and data["name"] == os.path.basename(os.path.dirname(os.path.abspath(path))):
+        data.pop("name")  # the config.json of the run named so
     return TrainConfig.from_dict(data)
 
 
@@ -254,14 +260,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"error: every seed went non-finite and was frozen ({result.summary['failed_seeds']}); the run's "
               f"outputs are in {os.path.abspath(result.run_dir)}", file=sys.stderr)
         return 3
-    final = result.summary["final"]
+    final, settled = result.summary["final"], result.summary.get("config", {})
     iqm = "n/a" if final["iqm"] is None else f"{final['iqm']:.1f} +- {final['iqm_std']:.1f}"
     print(f"final eval IQM over {len(result.summary['seeds'])} seeds at step {final['step']:,}: {iqm}")
     print(f"outputs: {os.path.abspath(result.run_dir)}")
     for name in ("config.json", "eval.csv", "train.csv", "summary.json", "curve.png", "policy/", "checkpoints/",
-                 *(["tb/"] if cfg.tensorboard else [])):
+                 *(["tb/"] if settled.get("tensorboard") else []), *(["wandb/"] if settled.get("wandb") else [])):
         print(f"  {name}")
-    print(f"resume with: boxd-train --resume {result.run_dir}")
+    if result.summary.get("status") != "finished":
+        print(f"resume with: boxd-train --resume {result.run_dir}")
     return 0
 
 

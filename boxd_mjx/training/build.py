@@ -29,7 +29,7 @@ import envs
 from boxd_mjx.agents import registry
 from boxd_mjx.agents import schedule as schedule_lib
 from boxd_mjx.agents.types import Learner
-from boxd_mjx.training import sharding
+from boxd_mjx.training import sharding, wandb_log
 from boxd_mjx.training.config import ConfigError, TrainConfig, check_choice, check_choices
 
 MAX_INT32 = 2**31 - 1  # buffer slots and step counts are int32
@@ -201,12 +201,14 @@ def _check_outputs(config: TrainConfig) -> None:
     if config.checkpoint_minutes is not None and (isinstance(config.checkpoint_minutes, bool) or not isinstance(
             config.checkpoint_minutes, (int, float)) or not config.checkpoint_minutes > 0):
         _fail(config, "checkpoint_minutes", "must be a positive number of minutes")
-    for field in ("overlap", "progress", "resume_strict", "compile_cache", "tensorboard"):
+    for field in ("overlap", "progress", "resume_strict", "compile_cache", "tensorboard", "wandb"):
         if not isinstance(getattr(config, field), bool):
             _fail(config, field, "must be True or False")
     if config.tensorboard and importlib.util.find_spec("tensorboardX") is None:  # imported at the first log
         _fail(config, "tensorboard",
               "needs tensorboardX (pip install tensorboardX); pass --no-tensorboard to train without it")
+    if config.wandb and wandb_log.problem():
+        _fail(config, "wandb", wandb_log.problem())
     if config.devices is not None:  # asks the backend for its device count (compiles nothing)
         try:
             sharding.check_device_count(config.devices)

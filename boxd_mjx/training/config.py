@@ -28,7 +28,7 @@ AUTO_FIELDS = ("backend", "boxd_fuse")
 # Fields that only say where outputs go or how the run is driven: they may differ on resume.
 # Everything else defines the computation, and a checkpoint written under other values is refused.
 NON_IDENTITY_FIELDS = ("out", "name", "resume", "resume_strict", "devices", "compile_cache", "progress",
-                       "progress_every", "tensorboard", "checkpoint_minutes")
+                       "progress_every", "tensorboard", "wandb", "checkpoint_minutes")
 
 # Settings that no longer exist, and what replaced them (a config.json that has one still loads).
 REMOVED_FIELDS = {
@@ -159,7 +159,9 @@ class TrainConfig:
     keep_checkpoints: int = 3
     """Checkpoints kept; older ones are deleted."""
     tensorboard: bool = True
-    """Write TensorBoard event files to RUN_DIR/tb (view with: tensorboard --logdir OUT)."""
+    """Write TensorBoard event files to RUN_DIR/tb (view with: pip install tensorboard; tensorboard --logdir OUT)."""
+    wandb: bool = False
+    """Log the same scalars to Weights & Biases (pip install wandb; project: WANDB_PROJECT; WANDB_MODE=offline needs no network)."""
     progress: bool = True
     """Show a progress bar."""
     progress_every: int = 1_000
@@ -238,7 +240,7 @@ GROUPS: dict[str, tuple[str, tuple[str, ...]]] = {
     "evaluation": ("Evaluation of the task policy.", ("eval_every", "eval_episodes", "eval_horizon")),
     "outputs": ("The run directory, checkpoints, resume and progress.", (
         "out", "name", "resume", "resume_strict", "checkpoint_every", "checkpoint_minutes", "keep_checkpoints",
-        "tensorboard", "progress", "progress_every")),
+        "tensorboard", "wandb", "progress", "progress_every")),
     "hardware": ("Devices, physics and numerics.", (
         "devices", "backend", "solver", "overlap", "matmul_precision", "nonfinite", "compile_cache")),
 }

@@ -14,6 +14,7 @@
       curve.png       IQM +- IQM-std of the evaluation returns against env steps (goal tasks: and
                       of the success rate, in a second panel)
       tb/             TensorBoard event files of the same numbers (boxd_mjx.training.tensorboard)
+      wandb/          with --wandb, Weights & Biases' files of the same numbers (boxd_mjx.training.wandb_log)
       checkpoints/    orbax checkpoints (boxd_mjx.training.checkpoint)
 
 Every file is rewritten atomically (temporary file + os.replace) or appended a whole row at a time,
@@ -34,6 +35,7 @@ import numpy as np
 
 from boxd_mjx.training import rundir, scoring
 from boxd_mjx.training import tensorboard as tensorboard_lib
+from boxd_mjx.training import wandb_log
 
 CONFIG_FILE = "config.json"
 EVAL_FILE = "eval.csv"
@@ -42,6 +44,10 @@ SUMMARY_FILE = "summary.json"
 CURVE_FILE = "curve.png"
 EVAL_COLUMNS = ("step", "seed", "return")
 SUCCESS_COLUMN = "success"  # eval.csv's column of goal tasks only, so other runs' files read as before
+# train.csv columns that are no dashboard curve: the seeds' failed steps (-1 while finite; the
+# dashboards get charts/failed_seeds, their count) and TD3's actor/updated (1 on the steps the delayed
+# actor moved: its chunk mean is the constant 1 / policy_delay).
+NOT_DASHBOARD = ("failed_step", "actor/updated")
 
 
 def write_bytes(path: str, data: bytes) -> None:
@@ -108,15 +114,19 @@ def _format(value) -> str:
 
 
 class RunLogger:
-    """Appends to eval.csv / train.csv and redraws summary.json and curve.png after each eval."""
+    """Appends to eval.csv / train.csv, redraws summary.json and curve.png after each eval, and fans
+    the same numbers out as scalars to each dashboard the run writes (`sinks`: TensorBoard, W&B)."""
 
-    def __init__(self, run_dir: str, title: str, tensorboard: bool = False, success: bool = False):
+    def __init__(self, run_dir: str, title: str, tensorboard: bool = False, success: bool = False,
+                 wandb: Mapping[str, Any] | None = None):
+        """`wandb`: the run's settled config, to log to Weights & Biases as well (None: no W&B)."""
         self.run_dir = run_dir
         self.title = title
         self.success = success  # a goal task: eval.csv has a success column
         self.eval_columns = EVAL_COLUMNS + ((SUCCESS_COLUMN,) if success else ())
         os.makedirs(run_dir, exist_ok=True)
-        self.tb = tensorboard_lib.TensorBoardLog(run_dir) if tensorboard else None
+        self.sinks = ([tensorboard_lib.TensorBoardLog(run_dir)] if tensorboard else []) + (
+            [wandb_log.WandbLog(run_dir, wandb)] if wandb is not None else [])
         # step -> per-seed returns (and success rates), rebuilt from eval.csv so a resumed run redraws
         # the whole curve.
         self.eval_history: dict[int, dict[int, float]] = {}
@@ -135,8 +145,8 @@ class RunLogger:
             truncate_csv(self.path(name), max_step)
         self.eval_history = {s: r for s, r in self.eval_history.items() if s <= max_step}
         self.success_history = {s: r for s, r in self.success_history.items() if s <= max_step}
-        if self.tb is not None:
-            self.tb.purge_after(max_step)
+        for sink in self.sinks:
+            sink.purge_after(max_step)
 
     def _append(self, name: str, columns: Sequence[str], rows: Iterable[Mapping[str, Any]]) -> None:
         path = rundir.refuse_symlink(self.path(name))
@@ -171,8 +181,7 @@ class RunLogger:
         if success is not None:
             self.success_history[int(step)] = dict(zip(map(int, seeds), rates))
             aggregate.update(success_iqm=scoring.iqm(rates), success_iqm_std=scoring.iqm_std(rates))
-        if self.tb is not None:
-            self.tb.eval(step, seeds, returns, aggregate["iqm"], aggregate["iqm_std"], aggregate.get("success_iqm"))
+        self._fan_out(step, eval_scalars(seeds, returns, aggregate))
         return aggregate
 
     def log_train(self, step: int, seeds: Sequence[int], per_seed: Mapping[str, np.ndarray],
@@ -185,8 +194,12 @@ class RunLogger:
             row.update({name: _scalar(values[i]) for name, values in per_seed.items()})
             rows.append(row)
         self._append(TRAIN_FILE, columns, rows)
-        if self.tb is not None:
-            self.tb.train(step, per_seed, shared)
+        self._fan_out(step, train_scalars(per_seed, shared))
+
+    def _fan_out(self, step: int, scalars: Mapping[str, float]) -> None:
+        """The one place scalars leave for the dashboards."""
+        for sink in self.sinks:
+            sink.write(step, scalars)
 
     def curve(self, history: Mapping[int, Mapping[int, float]] | None = None
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -234,8 +247,34 @@ class RunLogger:
         write_json(self.path(SUMMARY_FILE), dict(summary))
 
     def close(self) -> None:
-        if self.tb is not None:
-            self.tb.close()
+        for sink in self.sinks:
+            sink.close()
+
+
+def train_scalars(per_seed: Mapping[str, np.ndarray], shared: Mapping[str, float]) -> dict[str, float]:
+    """A chunk's dashboard scalars: each train.csv column's mean over the seeds where it is finite (one
+    NaN for every seed, e.g. no episode ended, is left out), the shared ones as they are, and
+    charts/failed_seeds (the seeds frozen so far) in place of the per-seed failed steps."""
+    scalars = {}
+    for tag, values in per_seed.items():
+        values = np.asarray(values, dtype=np.float64)
+        finite = values[np.isfinite(values)]
+        if tag not in NOT_DASHBOARD and finite.size:
+            scalars[tag] = float(finite.mean())
+    if "failed_step" in per_seed:
+        scalars["charts/failed_seeds"] = float(np.sum(np.asarray(per_seed["failed_step"]) >= 0))
+    scalars.update({tag: float(value) for tag, value in shared.items()})
+    return scalars
+
+
+def eval_scalars(seeds: Sequence[int], returns: Sequence[float], aggregate: Mapping[str, float]) -> dict[str, float]:
+    """An evaluation's dashboard scalars: the IQM and IQM-std over seeds, each seed's mean return,
+    and on a goal task the IQM of the success rates."""
+    scalars = {"eval/iqm": float(aggregate["iqm"]), "eval/iqm_std": float(aggregate["iqm_std"])}
+    if "success_iqm" in aggregate:
+        scalars["eval/success_iqm"] = float(aggregate["success_iqm"])
+    scalars.update({f"eval/return/seed_{int(seed)}": float(ret) for seed, ret in zip(seeds, returns)})
+    return scalars
 
 
 def _scalar(value):

@@ -18,9 +18,9 @@ import os
 from typing import Any, Collection, Optional
 
 from boxd_mjx.training import build
-from boxd_mjx.training.checkpoint import CheckpointError, config_mismatches
+from boxd_mjx.training.checkpoint import CHECKPOINT_DIR, CheckpointError, config_mismatches
 from boxd_mjx.training.config import AUTO_FIELDS, ConfigError, TrainConfig
-from boxd_mjx.training.metrics import CONFIG_FILE
+from boxd_mjx.training.metrics import CONFIG_FILE, SUMMARY_FILE
 
 
 def read_run_config(run_dir: str, platform: Optional[str] = None) -> TrainConfig:
@@ -60,3 +60,19 @@ def settle(config: TrainConfig, given: Optional[Collection[str]] = None,
         raise ConfigError(f"--resume {run_dir!r}: the config differs from the run's {CONFIG_FILE} "
                           "(drop these flags to resume as it was):\n  " + "\n  ".join(mismatches))
     return settled
+
+
+def finished_summary(config: TrainConfig) -> Optional[dict]:
+    """The summary of the run in `config.resume` if it has finished (its summary.json says so at its
+    last step, and that step's checkpoint exists), so a resume has nothing to train; else None. It
+    reads two files: nothing is built or compiled."""
+    try:
+        with open(os.path.join(config.resume, SUMMARY_FILE)) as f:
+            summary = json.load(f)
+    except (OSError, ValueError):
+        return None
+    final = os.path.join(config.resume, CHECKPOINT_DIR, str(config.steps))
+    if (isinstance(summary, dict) and summary.get("status") == "finished" and summary.get("step") == config.steps
+            and os.path.isdir(final)):
+        return summary
+    return None

@@ -1,21 +1,21 @@
-"""TensorBoard event files of a run, under RUN_DIR/tb/, with the same tags as train.csv.
+"""TensorBoard event files of a run, under RUN_DIR/tb/: the scalars `metrics.RunLogger` fans out.
 
-    tensorboard --logdir runs          # every run under runs/, one line each
+    tensorboard --logdir runs          # every run under runs/ (pip install tensorboard to view)
 
-Train tags (`losses/...`, `charts/...`) hold the mean over seeds of each chunk's row; evaluation
-writes `eval/iqm`, `eval/iqm_std` and one `eval/return/seed_S` per seed (and `eval/success_iqm` on
-goal tasks). A resumed run purges the
-events after its checkpoint's step (TensorBoard's purge_step), as train.csv drops those rows.
-`read_scalars` reads the files back without TensorBoard installed.
+Each chunk writes the seed mean of every train.csv column the learner reports (`critic/loss`,
+`critic/q_mean`, `critic/target_mean`, `actor/loss`, SAC's `alpha/...`, BOXD's `explore/...` and
+`boxd/...`), `charts/explore_share`, `charts/episode_return`, `charts/updates`,
+`charts/seed_steps_per_s` and `charts/failed_seeds`; each evaluation writes `eval/iqm`,
+`eval/iqm_std`, one `eval/return/seed_S` per seed (and `eval/success_iqm` on goal tasks). A resumed
+run purges the events after its checkpoint's step (TensorBoard's purge_step), as train.csv drops
+those rows. `read_scalars` reads the files back without TensorBoard installed.
 """
 from __future__ import annotations
 
 import glob
 import os
 import struct
-from typing import Mapping, Sequence
-
-import numpy as np
+from typing import Mapping
 
 TB_DIR = "tb"
 
@@ -43,26 +43,10 @@ class TensorBoardLog:
                                          filename_suffix=f".{count:04d}")
         return self._writer
 
-    def train(self, step: int, per_seed: Mapping[str, np.ndarray], shared: Mapping[str, float]) -> None:
+    def write(self, step: int, scalars: Mapping[str, float]) -> None:
         writer = self._open()
-        for tag, values in sorted(per_seed.items()):
-            values = np.asarray(values, dtype=np.float64)
-            finite = values[np.isfinite(values)]
-            if finite.size:  # a metric that is NaN for every seed (no episode ended) is left out
-                writer.add_scalar(tag, float(finite.mean()), step)
-        for tag, value in sorted(shared.items()):
+        for tag, value in sorted(scalars.items()):
             writer.add_scalar(tag, float(value), step)
-        writer.flush()
-
-    def eval(self, step: int, seeds: Sequence[int], returns: Sequence[float], iqm: float, iqm_std: float,
-             success_iqm: float | None = None) -> None:
-        writer = self._open()
-        writer.add_scalar("eval/iqm", float(iqm), step)
-        writer.add_scalar("eval/iqm_std", float(iqm_std), step)
-        if success_iqm is not None:  # goal tasks: the IQM over seeds of the success rate
-            writer.add_scalar("eval/success_iqm", float(success_iqm), step)
-        for seed, ret in zip(seeds, returns):
-            writer.add_scalar(f"eval/return/seed_{int(seed)}", float(ret), step)
         writer.flush()
 
     def close(self) -> None:

@@ -75,6 +75,12 @@ def run(config: TrainConfig, *, given: Optional[Collection[str]] = None, stop_at
     requested, resuming = config, config.resume is not None
     if resuming:
         config = resume_lib.settle(config, given)
+        finished = resume_lib.finished_summary(config)
+        if finished is not None:  # nothing to train: said before anything is built or compiled
+            iqm = (finished.get("final") or {}).get("iqm")
+            log(f"{config.resume} finished at step {config.steps:,}"
+                + (f" (final eval IQM {iqm:.1f})" if iqm is not None else "") + ": nothing left to train")
+            return RunResult(run_dir=config.resume, summary=finished, state=None)
     parts = None
     if program is None and build is None:
         parts = build_lib.build(config)  # every check before anything is made or compiled
@@ -194,7 +200,8 @@ class HostLoop:
                                        program.action_size)
         log(report if layout.num_devices == 1 else f"per device: {report}")
         logger = metrics_lib.RunLogger(run_dir, f"{config.task} / {config.algo} ({len(program.seeds)} seeds)",
-                                       tensorboard=config.tensorboard, success=program.with_success)
+                                       tensorboard=config.tensorboard, success=program.with_success,
+                                       wandb=config.to_dict() if config.wandb else None)
         checkpointer = checkpoint_lib.Checkpointer(run_dir, config.identity(), keep=config.keep_checkpoints,
                                                    upgrade=config_lib.upgrade)
         previous = {"train_s": 0.0, "failed": {}}
