@@ -7,7 +7,6 @@ subprocess: the test session has set MUJOCO_GL=disabled (conftest.py), and dm_co
 backend at import. Which branch the CLI test checks comes from probing egl and osmesa with plain
 dm_control in subprocesses: frames and files where one renders, the exit-2 error where none does.
 """
-import importlib.util
 import json
 import os
 import re
@@ -75,13 +74,14 @@ def _run_script(script: str, gl_backend):
 
 
 def test_cli_renders_an_episode_or_explains_the_missing_backend(gl_backend, policy_path, tmp_path):
-    out = str(tmp_path / "video.mp4")
+    mp4_writer = not render.mp4_writer_missing()
+    out = str(tmp_path / ("video.mp4" if mp4_writer else "video.gif"))
     argv = [policy_path, "--seed", "1", "--steps", str(STEPS), "--frame-every", "1", "--gif",
             "--width", "64", "--height", "48", "--fps", "10", "--out", out]
     api = dict(path=policy_path, seed=1, out=str(tmp_path / "api.gif"), steps=STEPS, width=64, height=48,
                frame_every=2)  # frames of steps 0, 2 and 4
     # The CLI, then (if it rendered) the API in the same fresh process.
-    script = ("import json, sys; from boxd_mjx import render\n"
+    script = ("import json, sys; from boxd_mjx.tools import render\n"
               f"rc = render.main({argv!r})\n"
               f"if rc == 0: print('INFO', json.dumps(render.render_episode(**{api!r})))\n"
               "sys.exit(rc)\n")
@@ -92,8 +92,7 @@ def test_cli_renders_an_episode_or_explains_the_missing_backend(gl_backend, poli
     assert f"over {STEPS} steps, {STEPS + 1} frames" in done.stdout, done.stdout  # the initial state + every step
     written = re.findall(r"^wrote (.+)$", done.stdout, re.M)
     assert str(tmp_path / "video.gif") in written
-    mp4_writer = all(importlib.util.find_spec(name) for name in ("imageio", "imageio_ffmpeg"))
-    assert (out in written) == mp4_writer  # else the GIF is the fallback
+    assert out in written
     for path in written:
         assert os.path.getsize(path) > 0
     from PIL import Image
@@ -128,7 +127,28 @@ def test_bad_arguments_exit_2_before_any_rendering(policy_path, tmp_path, capsys
     assert render.main([str(tmp_path / "nothing"), "--seed", "0"]) == 2
 
 
-def test_gif_fallback_keeps_every_frame(tmp_path):
+def test_an_mp4_without_its_writer_is_refused_before_rendering(policy_path, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(render, "mp4_writer_missing", lambda: ["imageio-ffmpeg"])
+    monkeypatch.setattr(render, "choose_backend", lambda **_: (_ for _ in ()).throw(AssertionError("rendered")))
+    assert render.main([policy_path, "--seed", "0", "--out", str(tmp_path / "x.mp4")]) == 2
+    error = capsys.readouterr().err
+    assert "an MP4 needs imageio-ffmpeg" in error and "pip install imageio-ffmpeg" in error and "--out NAME.gif" in error
+    assert not os.path.exists(tmp_path / "x.gif")
+    with pytest.raises(render.RenderError, match="imageio-ffmpeg"):
+        render.write_video([np.zeros((4, 4, 3), np.uint8)], str(tmp_path / "y.mp4"), fps=10)
+
+
+@pytest.mark.skipif(bool(render.mp4_writer_missing()), reason="imageio-ffmpeg is not installed")
+def test_mp4_is_written_with_every_frame(tmp_path):
+    import imageio.v2 as imageio
+
+    frames = [np.full((16, 24, 3), 40 * i, np.uint8) for i in range(5)]
+    assert render.write_video(frames, str(tmp_path / "clip.mp4"), fps=10) == [str(tmp_path / "clip.mp4")]
+    read = imageio.mimread(str(tmp_path / "clip.mp4"), format="FFMPEG")
+    assert len(read) == 5 and read[0].shape == (16, 24, 3)
+
+
+def test_gif_keeps_every_frame(tmp_path):
     frames = [np.full((8, 12, 3), 20 * i, np.uint8) for i in range(4)]  # distinct, so Pillow merges none
     paths = render.write_video(frames, str(tmp_path / "clip.gif"), fps=10)
     assert paths == [str(tmp_path / "clip.gif")]
@@ -149,7 +169,7 @@ def test_maze_renders_evaluates_gymnasium_episode(gl_backend, maze_policy_path, 
     pytest.importorskip("gymnasium_robotics")
     out = str(tmp_path / "maze.gif")
     argv = [maze_policy_path, "--seed", "1", "--frame-every", "100", "--width", "64", "--height", "48", "--out", out]
-    script = ("import sys; from boxd_mjx import render\n"
+    script = ("import sys; from boxd_mjx.tools import render\n"
               f"rc = render.main({argv!r})\n"
               f"if rc == 0: rc = 3 * render.main({argv[:3] + ['--camera', '0', '--out', out]!r})\n"
               "sys.exit(rc)\n")

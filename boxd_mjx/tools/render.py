@@ -1,4 +1,4 @@
-"""Renders one reference episode of an exported policy to a video (MP4, or GIF as a fallback).
+"""Renders one reference episode of an exported policy to a video (MP4 or GIF).
 
     boxd-render RUN_DIR_OR_POLICY --seed S [--out video.mp4] [--episode-seed R]
         [--steps 1000] [--width 480 --height 360] [--camera 0] [--fps 30] [--frame-every N] [--gif] [--explore]
@@ -17,8 +17,10 @@ frame_every is round(1 / (fps * control timestep)), about real time: 3 at 30 fps
 (0.01 s steps, so 1000 steps = 10 s of sim time make an 11 s video at 0.9x speed). The default
 camera is the task's camera 0, or the free camera (-1) of a model without cameras (the mazes).
 
-An MP4 needs `imageio` and `imageio-ffmpeg`; without them (or for an --out ending in .gif, or with
---gif as well) a GIF is written with Pillow. The GL backend is MuJoCo's `MUJOCO_GL`: a value of
+An MP4 needs `imageio` and `imageio-ffmpeg` (pip install "boxd-mjx[video]"); an --out ending in
+.mp4 without them is an error before anything renders, naming what to install. A GIF (an --out
+ending in .gif, or with --gif as well) needs only Pillow; the default --out is an MP4 where the
+writer is installed, else a GIF. The GL backend is MuJoCo's `MUJOCO_GL`: a value of
 egl, osmesa or glfw is used as given; unset (or "disabled", the default other boxd_mjx modules set
 in processes that never render) means the first of egl, osmesa whose library loads. dm_control fixes
 the backend when first imported, so the choice is made before that; a backend that loads but cannot
@@ -30,6 +32,7 @@ import argparse
 import ctypes
 import os
 import sys
+import warnings
 from typing import Optional
 
 import numpy as np
@@ -78,22 +81,36 @@ def choose_backend(dm_control: bool = True) -> str:
                       f"missing. Install one ({hint}) or set MUJOCO_GL yourself")
 
 
+def mp4_writer_missing() -> list[str]:
+    """The packages an MP4 needs that are not installed (imageio, imageio-ffmpeg): [] where it can be written."""
+    import importlib.util
+
+    return [name for name, module in (("imageio", "imageio"), ("imageio-ffmpeg", "imageio_ffmpeg"))
+            if importlib.util.find_spec(module) is None]
+
+
+def check_writer(out: str) -> None:
+    """RenderError if `out` is an MP4 this environment cannot write."""
+    missing = mp4_writer_missing()
+    if not out.lower().endswith(".gif") and missing:
+        raise RenderError(f"{out}: an MP4 needs {' and '.join(missing)}, not installed here: pip install "
+                          f"{' '.join(missing)} (or pip install \"boxd-mjx[video]\"); or write a GIF with --out NAME.gif")
+
+
 def write_video(frames: list, out: str, fps: int, gif: bool = False) -> list[str]:
-    """Writes `out` as MP4 (imageio-ffmpeg) or GIF; GIF as well with `gif`, or instead when no MP4
-    writer is installed. Returns the paths written."""
+    """Writes `out` as MP4 (imageio-ffmpeg) or, for a .gif, as GIF (Pillow); with `gif` a GIF beside the
+    MP4 as well. Returns the paths written."""
+    check_writer(out)
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     stem, ext = os.path.splitext(out)
     paths = []
     if ext.lower() != ".gif":
-        try:
-            import imageio.v2 as imageio
-            import imageio_ffmpeg  # noqa: F401  (imageio's ffmpeg plugin)
-        except ImportError:
-            print("imageio/imageio-ffmpeg not installed: writing a GIF instead of the MP4", file=sys.stderr)
-            gif = True
-        else:
+        import imageio.v2 as imageio
+
+        with warnings.catch_warnings():  # ffmpeg starts as a subprocess (fork + exec), which JAX warns of
+            warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
             imageio.mimwrite(out, frames, format="FFMPEG", fps=fps, macro_block_size=2)  # yuv420p: even sizes
-            paths.append(out)
+        paths.append(out)
     if ext.lower() == ".gif" or gif:
         from PIL import Image
 
@@ -126,7 +143,8 @@ def render_episode(path: str, seed: int, out: Optional[str] = None, episode_seed
         horizon = rescore.reference_horizon(policy.task, run_dir)
     except (rescore.EvaluateError, config_lib.ConfigError) as error:
         raise RenderError(str(error)) from error
-    out = out or os.path.join(run_dir, f"render_seed{seed}.mp4")
+    out = out or os.path.join(run_dir, f"render_seed{seed}.{'gif' if mp4_writer_missing() else 'mp4'}")
+    check_writer(out)  # before anything renders
     if camera is not None:
         camera = int(camera) if str(camera).lstrip("-").isdigit() else camera
     backend = choose_backend(dm_control=reference is rescore.DM_CONTROL)  # before dm_control is imported
@@ -170,7 +188,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="boxd-render", description=__doc__.split("\n\n")[0])
     parser.add_argument("path", help="a run directory or its policy/ directory")
     parser.add_argument("--seed", type=int, required=True, help="the policy seed to play")
-    parser.add_argument("--out", default=None, help="video path, .mp4 or .gif (default RUN_DIR/render_seed{S}.mp4)")
+    parser.add_argument("--out", default=None, help="video path, .mp4 (needs imageio-ffmpeg) or .gif (default "
+                                                    "RUN_DIR/render_seed{S}.mp4, or .gif without imageio-ffmpeg)")
     parser.add_argument("--episode-seed", type=int, default=None,
                         help="the env's seed: dm_control's random, gymnasium's reset seed (default S * 1000)")
     parser.add_argument("--steps", type=int, default=1000, help="control steps at most (default 1000)")
