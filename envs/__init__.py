@@ -20,22 +20,26 @@ import sys as _sys
 from envs.names import ALL_TASKS, HARD_TASKS, SPARSE_TASKS, TASKS, TEST_TASKS
 
 
-class _QuietMjx:
-    """Before the first envs module other than `envs.names` loads, imports mujoco.mjx with its
-    stdout swallowed: mujoco-mjx prints "Failed to import warp" when its optional Warp backend is
+class _QuietStart:
+    """Before the first envs module other than `envs.names` loads: `envs.quiet.quiet_start` (no
+    GLFW attempt without a display, absl's known deprecation dropped), and mujoco.mjx imported with
+    its stdout swallowed: mujoco-mjx prints "Failed to import warp" when its optional Warp backend is
     absent (we run MJX's JAX backend), and that line stays out of every command's output."""
 
     @classmethod
     def find_spec(cls, fullname, path=None, target=None):
-        if fullname.startswith("envs.") and fullname != "envs.names" and cls in _sys.meta_path:
+        if fullname.startswith("envs.") and fullname not in ("envs.names", "envs.quiet") and cls in _sys.meta_path:
             _sys.meta_path.remove(cls)
-            with _contextlib.redirect_stdout(_io.StringIO()):
-                import mujoco.mjx  # noqa: F401
+            from envs import quiet
+
+            quiet.quiet_start()
+            if "mujoco.mjx" not in _sys.modules:
+                with _contextlib.redirect_stdout(_io.StringIO()):
+                    import mujoco.mjx  # noqa: F401
         return None  # the usual finders load the module itself
 
 
-if "mujoco.mjx" not in _sys.modules:
-    _sys.meta_path.insert(0, _QuietMjx)
+_sys.meta_path.insert(0, _QuietStart)
 
 # name -> the module that defines it, imported on first use.
 _EXPORTS = {

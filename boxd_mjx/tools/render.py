@@ -29,7 +29,6 @@ render fails at the first frame. Either failure is a RenderError naming what was
 from __future__ import annotations
 
 import argparse
-import ctypes
 import os
 import sys
 import warnings
@@ -38,26 +37,17 @@ from typing import Optional
 import numpy as np
 
 from boxd_mjx.training import policy as policy_lib
+from envs import quiet
 
 BACKENDS = {  # MUJOCO_GL value -> (shared libraries it loads, what to install when they are missing)
-    "egl": (("libEGL.so.1", "libEGL.so"), "apt-get install libegl1 (plus the NVIDIA driver, or Mesa's libegl-mesa0 on a CPU)"),
-    "osmesa": (("libOSMesa.so.8", "libOSMesa.so.6", "libOSMesa.so"), "apt-get install libosmesa6"),
+    "egl": (quiet.GL_LIBRARIES["egl"], "apt-get install libegl1 (plus the NVIDIA driver, or Mesa's libegl-mesa0 on a CPU)"),
+    "osmesa": (quiet.GL_LIBRARIES["osmesa"], "apt-get install libosmesa6"),
 }
 AUTO = (None, "", "off", "disable", "disabled", "false", "0")  # MUJOCO_GL values that let us choose
 
 
 class RenderError(RuntimeError):
     """No GL backend works, or the arguments cannot be rendered."""
-
-
-def _loadable(names: tuple[str, ...]) -> bool:
-    for name in names:
-        try:
-            ctypes.CDLL(name)
-            return True
-        except OSError:
-            pass
-    return False
 
 
 def choose_backend(dm_control: bool = True) -> str:
@@ -74,7 +64,7 @@ def choose_backend(dm_control: bool = True) -> str:
     if wanted not in AUTO:
         return wanted  # the user's choice; a failure shows at the first frame
     for backend, (libraries, _) in BACKENDS.items():
-        if _loadable(libraries):
+        if quiet.loadable(libraries):
             os.environ["MUJOCO_GL"] = backend
             return backend
     raise RenderError(f"no GL backend for MuJoCo: tried MUJOCO_GL={' and '.join(BACKENDS)}, whose libraries are "

@@ -54,7 +54,10 @@ from boxd_mjx.training import config as config_lib
 from boxd_mjx.training import metrics
 from boxd_mjx.training import policy as policy_lib
 from boxd_mjx.training import scoring
+from envs import quiet
 from envs.names import ALL_TASKS, EPISODE_LENGTHS, SPARSE_TASKS
+
+quiet.quiet_absl()  # dm_control's cheetah.xml: MuJoCo's settotalmass deprecation, and nothing else
 
 EPISODE_STRIDE = 1000  # the reference seed of episode e of seed s: s * EPISODE_STRIDE + e
 
