@@ -63,6 +63,19 @@ def test_the_eta_is_known_from_the_first_warmup_piece():
     assert [pacing.format_duration(s) for s in (40, 720, 19_200, 7_200)] == ["40 s", "12 min", "5 h 20 min", "2 h"]
 
 
+def test_eta_text_names_untimed_evaluations_instead_of_guessing():
+    pace = pacing.Pace(warmup=100, total=1000, eval_every=250)
+    assert pace.eta_text(0) is None
+    pace.add(0, 10, 1.0)
+    # mid-chunk: the evaluations at 250, 500, 750 and 1000; at a chunk end before its evaluation: its own too
+    assert [pace.evals_left(s, False) for s in (10, 250, 1000)] == [4, 4, 1]
+    assert [pace.evals_left(s, True) for s in (10, 250, 1000)] == [4, 3, 0]
+    assert pace.eta_text(10, False, fmt="{:.0f} s".format) == "99 s + 4 evals"  # 990 steps x 0.1 s
+    pace.eval_s = 2.0
+    assert pace.eta_text(10, False, fmt="{:.0f} s".format) == "107 s"  # and 4 evaluations of 2 s
+    assert pace.eta_text(750, True, fmt=str) == str(250 * 0.1 + 2.0)
+
+
 def test_checkpoints_by_the_clock_land_mid_chunk_and_resume_bitwise(tmp_path, uninterrupted):
     whole, _ = uninterrupted
     config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40, progress_every=10,
@@ -111,3 +124,63 @@ def test_a_bad_config_file_is_a_clear_error_before_anything_runs(tmp_path, capsy
         path.write_text(content)
     assert train.main(["--config", str(path)]) == 2
     assert message in capsys.readouterr().err
+
+
+# --- the console ---------------------------------------------------------------------------------
+
+
+def test_the_bar_shows_only_what_is_known(tmp_path, monkeypatch):
+    """Before any rate or evaluation the bar names the phase and the first evaluation's step, never
+    nan or '?'; an ETA appears with the first rate, an IQM with the first evaluation."""
+    from tqdm import tqdm
+
+    shown = []
+    original = tqdm.set_postfix_str
+    monkeypatch.setattr(tqdm, "set_postfix_str", lambda self, s="", refresh=True: (shown.append(s), original(self, s, refresh)))
+    config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40, progress_every=10, progress=True)
+    _run(config)
+    assert shown and not [s for s in shown if "nan" in s or "?" in s]
+    assert shown[0] == "warm-up, first eval at 40"  # the first piece: nothing timed yet
+    before_eval = [s for s in shown if "first eval at 40" in s]
+    assert any("seed-steps/s, ETA " in s and "+ 3 evals" in s for s in before_eval)  # evaluations not timed yet
+    assert {s.split("+ ")[1].split(",")[0] for s in before_eval if "+ " in s} == {"3 evals"}  # at 40, 80, 120
+    assert any(s.startswith("warm-up, ") for s in before_eval) and not any("warm-up" in s for s in shown[-3:])
+    assert "eval IQM" in shown[-1] and "evals" not in shown[-1]
+
+
+def test_log_lines_are_written_above_the_bar_not_into_its_line(monkeypatch):
+    import io
+
+    from tqdm import tqdm
+
+    stream = io.StringIO()
+    events = []
+    monkeypatch.setattr(sys, "stderr", stream)
+    bar = tqdm(total=10, file=stream)
+    bar.update(3)
+    monkeypatch.setattr(tqdm, "clear", lambda self, nolock=False: events.append("clear"))
+    monkeypatch.setattr(tqdm, "refresh", lambda self, nolock=False, lock_args=None: events.append("redraw"))
+    pacing.beside_bars(lambda message: events.append(message))("estimate: about 1 min")
+    assert events == ["clear", "estimate: about 1 min", "redraw"]
+    bar.close()
+
+
+def test_pieces_never_straddle_the_end_of_warmup_and_the_eta_holds_steady():
+    """Every step costs 1 ms, but the piece that reaches the end of warm-up takes half a second more
+    (a hiccup: another process, a collection). Every piece times one phase, so the ETA plus the time
+    spent stays within 15 % of the true total from the first timed piece on. (A piece across the end
+    of warm-up put the hiccup on its few updating steps: an ETA half as long again.)"""
+    pace = pacing.Pace(warmup=5000, total=40_000, eval_every=10_000)
+    pace.eval_s = 0.0
+    step, elapsed, first = 0, 0.0, True
+    while step < 40_000:
+        end = min((step // 10_000 + 1) * 10_000, 40_000)
+        piece = pacing.piece_length(pace, step, end, 1_000_000)
+        assert not (step < 5000 < step + piece), (step, piece)
+        seconds = piece * 1e-3 + (0.5 if step < 5000 <= step + piece else 0.0)
+        if not first:  # the program's first piece is not timed
+            pace.add(step, piece, seconds)
+        first, step, elapsed = False, step + piece, elapsed + seconds
+        eta = pace.eta(step)
+        if eta is not None and step < 40_000:
+            assert elapsed + eta == pytest.approx(40.5, rel=0.15), step

@@ -3,14 +3,17 @@
 A chunk runs from one evaluation to the next (`chunk_plan`); it is dispatched in pieces of about
 `PIECE_SECONDS` each (`piece_length`, from the rates `Pace` measures), which refresh the progress bar
 and bound how long a stop signal waits. The same compiled program runs every piece, so neither
-plan changes results. `StopSignals` turns SIGINT / SIGTERM into a request the loop acts on.
+plan changes results. `StopSignals` turns SIGINT / SIGTERM into a request the loop acts on;
+`beside_bars` keeps log lines out of the progress bar's line.
 """
 from __future__ import annotations
 
 import signal
 import sys
 import threading
-from typing import Optional
+from typing import Callable, Optional
+
+from tqdm import tqdm
 
 
 class Interrupted(Exception):
@@ -51,13 +54,24 @@ class StopSignals:
             self.restore()
             raise KeyboardInterrupt
         self.signum = signum
-        print(f"\n{signal.Signals(signum).name}: stopping after the running piece and writing a checkpoint "
-              "(again to stop at once)", file=sys.stderr, flush=True)
+        with tqdm.external_write_mode(file=sys.stderr, nolock=True):  # on its own line, not in the bar's
+            print(f"{signal.Signals(signum).name}: stopping after the running piece and writing a checkpoint "
+                  "(again to stop at once)", file=sys.stderr, flush=True)
 
     def restore(self) -> None:
         for signum, handler in self._previous.items():
             signal.signal(signum, handler)
         self._previous = {}
+
+
+def beside_bars(log: Callable[[str], None]) -> Callable[[str], None]:
+    """`log`, writing each line above the progress bars (cleared, then redrawn) instead of into one's line."""
+
+    def write(message: str) -> None:
+        with tqdm.external_write_mode():
+            log(message)
+
+    return write
 
 
 # Seconds of training per piece: the progress bar's refresh, and how soon a stop signal is acted on.
@@ -67,10 +81,14 @@ FIRST_PIECE_STEPS = 10  # before any rate is measured
 
 def piece_length(pace: "Pace", start: int, end: int, max_steps: int) -> int:
     """Steps of the next piece from `start`: about PIECE_SECONDS at the measured rate of its phase,
-    at most `max_steps` and never past `end`. Results do not depend on it."""
-    rate = pace.rate("warmup" if start < pace.warmup else "update")
+    at most `max_steps`, never past `end`, and never across the end of warm-up, so every piece
+    times one phase. (A piece straddling it charged the timing noise of its warm-up part to its
+    few updating steps: an ETA several times too long until later pieces diluted it.) Results do
+    not depend on it."""
+    warmup = start < pace.warmup
+    rate = pace.rate("warmup" if warmup else "update")
     steps = FIRST_PIECE_STEPS if rate is None else int(PIECE_SECONDS / max(rate, 1e-9))
-    return max(1, min(steps, max_steps, end - start))
+    return max(1, min(steps, max_steps, (min(end, pace.warmup) if warmup else end) - start))
 
 
 def chunk_plan(start: int, total: int, every: int) -> list[int]:
@@ -133,8 +151,23 @@ class Pace:
                 if rate is None:
                     return None
                 seconds += n * rate
-        evals = len(chunk_plan(step, self.total, self.eval_every)) + (0 if evals_done_at_step else 1)
-        return seconds + evals * (self.eval_s or 0.0)
+        return seconds + self.evals_left(step, evals_done_at_step) * (self.eval_s or 0.0)
+
+    def evals_left(self, step: int, evals_done_at_step: bool = True) -> int:
+        """Evaluations still to run from `step`: one per chunk end after it, and `step`'s own where
+        it is a chunk end whose evaluation has not run yet."""
+        at_chunk_end = step > 0 and (step % self.eval_every == 0 or step == self.total)
+        return len(chunk_plan(step, self.total, self.eval_every)) + (at_chunk_end and not evals_done_at_step)
+
+    def eta_text(self, step: int, evals_done_at_step: bool = True, fmt=None) -> Optional[str]:
+        """The ETA as text (`fmt`: seconds -> text, default `format_duration`), None while unknown;
+        before any evaluation is timed, the evaluations left are named beside it rather than guessed."""
+        seconds = self.eta(step, evals_done_at_step)
+        if seconds is None:
+            return None
+        text = (fmt or format_duration)(seconds)
+        evals = self.evals_left(step, evals_done_at_step)
+        return text if self.eval_s is not None or not evals else f"{text} + {evals} eval{'s' * (evals > 1)}"
 
     def seed_steps_per_s(self, num_seeds: int) -> dict[str, Optional[float]]:
         """{'warmup': ..., 'update': ...} seed-steps/s, None where unmeasured."""

@@ -39,7 +39,8 @@ from boxd_mjx.training import resume as resume_lib
 from boxd_mjx.training import rundir as rundir_lib
 from boxd_mjx.training import scoring
 from boxd_mjx.training.config import TrainConfig
-from boxd_mjx.training.pacing import Interrupted, Pace, StopSignals, chunk_plan, format_duration, piece_length
+from boxd_mjx.training.pacing import (Interrupted, Pace, StopSignals, beside_bars, chunk_plan, format_duration,
+                                      piece_length)
 from boxd_mjx.training.program import TrainProgram, make_train
 from boxd_mjx.training.state import NONFINITE_REASONS, ChunkStats, TrainState
 
@@ -239,6 +240,7 @@ class HostLoop:
             self.bar = tqdm(total=config.steps, initial=self.start_step, unit="step", dynamic_ncols=True,
                             desc=config.algo,
                             bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
+            self.log = beside_bars(self.log)  # log lines above the bar, never into its line
         self.stop = StopSignals()
         self.log(f"training from step {self.start_step:,}; Ctrl-C (or SIGTERM) stops after the running piece, "
                  "with a checkpoint")
@@ -400,20 +402,30 @@ class HostLoop:
             self.show(evals_done=True)
             return
         config = self.config
-        eta = self.pace.eta(self.step, True)
+        eta = self.pace.eta_text(self.step, True)
+        rate = f", {self.seed_steps_per_s:,.0f} seed-steps/s" if np.isfinite(self.seed_steps_per_s) else ""
         self.log(f"step {self.step:,}/{config.steps:,}: eval IQM {self.last_iqm:.1f} (IQM-std "
-                 f"{aggregate['iqm_std']:.1f}), {self.seed_steps_per_s:,.0f} seed-steps/s, "
-                 + ("done" if self.step == config.steps else f"ETA {'?' if eta is None else format_duration(eta)}"))
+                 f"{aggregate['iqm_std']:.1f}){rate}"
+                 + (", done" if self.step == config.steps else f", ETA {eta}" if eta else ""))
 
     def show(self, evals_done: bool) -> None:
-        """The progress bar at this step: the current rate (warm-up or updating), ETA, last IQM."""
+        """The progress bar at this step, with what is known so far: warm-up, the current rate (of
+        warm-up or updating), the ETA, and the last evaluation's IQM or the step of the first."""
         if self.bar is None:
             return
-        eta, rate = self.pace.eta(self.step, evals_done), self.pace.seed_steps_per_s(len(self.seeds))
-        current = rate["update"] if self.step > self.config.warmup and rate["update"] else rate["warmup"]
-        self.bar.set_postfix_str(f"{current or float('nan'):,.0f} seed-steps/s, "
-                                 f"ETA {'?' if eta is None else tqdm.format_interval(eta)}, "
-                                 f"eval IQM {self.last_iqm:.1f}", refresh=False)
+        config, parts = self.config, []
+        rate = self.pace.seed_steps_per_s(len(self.seeds))
+        current = rate["update"] if self.step >= config.warmup and rate["update"] else rate["warmup"]
+        if self.step < config.warmup:
+            parts.append("warm-up")
+        if current:
+            parts.append(f"{current:,.0f} seed-steps/s")
+        eta = self.pace.eta_text(self.step, evals_done, fmt=tqdm.format_interval)
+        if eta:
+            parts.append(f"ETA {eta}")
+        first_eval = self.start_step + chunk_plan(self.start_step, config.steps, config.eval_every)[0]
+        parts.append(f"eval IQM {self.last_iqm:.1f}" if np.isfinite(self.last_iqm) else f"first eval at {first_eval:,}")
+        self.bar.set_postfix_str(", ".join(parts), refresh=False)
         self.bar.update(self.step - self.bar.n)
 
     def log_estimate(self) -> None:
