@@ -166,21 +166,24 @@ def test_log_lines_are_written_above_the_bar_not_into_its_line(monkeypatch):
 
 
 def test_pieces_never_straddle_the_end_of_warmup_and_the_eta_holds_steady():
-    """Every step costs 1 ms, but the piece that reaches the end of warm-up takes half a second more
-    (a hiccup: another process, a collection). Every piece times one phase, so the ETA plus the time
-    spent stays within 15 % of the true total from the first timed piece on. (A piece across the end
-    of warm-up put the hiccup on its few updating steps: an ETA half as long again.)"""
+    """Every step costs 1 ms and every piece 0.2 s more (its dispatch), and the piece that reaches
+    the end of warm-up half a second more again (a hiccup: another process, a collection). Every
+    piece times one phase, the first updating piece is sized by the warm-up rate, and the blind
+    first pieces stop counting once a longer one is timed, so from then on the ETA plus the time
+    spent stays within 15 % of the true total. (A piece across the end of warm-up put the hiccup on
+    its few updating steps, and a 10-step first updating piece its dispatch: ETAs several times too long.)"""
     pace = pacing.Pace(warmup=5000, total=40_000, eval_every=10_000)
     pace.eval_s = 0.0
-    step, elapsed, first = 0, 0.0, True
+    step, elapsed, pieces, estimates = 0, 0.0, {}, []
     while step < 40_000:
         end = min((step // 10_000 + 1) * 10_000, 40_000)
         piece = pacing.piece_length(pace, step, end, 1_000_000)
         assert not (step < 5000 < step + piece), (step, piece)
-        seconds = piece * 1e-3 + (0.5 if step < 5000 <= step + piece else 0.0)
-        if not first:  # the program's first piece is not timed
+        seconds = 0.2 + piece * 1e-3 + (0.5 if step < 5000 <= step + piece else 0.0)
+        if pieces:  # the program's first piece is not timed
             pace.add(step, piece, seconds)
-        first, step, elapsed = False, step + piece, elapsed + seconds
-        eta = pace.eta(step)
-        if eta is not None and step < 40_000:
-            assert elapsed + eta == pytest.approx(40.5, rel=0.15), step
+        pieces[step], step, elapsed = piece, step + piece, elapsed + seconds
+        if pace.settled and step < 40_000:
+            estimates.append((step, elapsed + pace.eta(step)))
+    assert estimates and all(total == pytest.approx(elapsed, rel=0.15) for _, total in estimates), (elapsed, estimates)
+    assert pieces[5000] > 1000  # the first updating piece: about 2 s, sized by the warm-up rate

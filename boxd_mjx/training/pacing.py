@@ -77,6 +77,7 @@ def beside_bars(log: Callable[[str], None]) -> Callable[[str], None]:
 # Seconds of training per piece: the progress bar's refresh, and how soon a stop signal is acted on.
 PIECE_SECONDS = 2.0
 FIRST_PIECE_STEPS = 10  # before any rate is measured
+MIN_TIMED_SECONDS = PIECE_SECONDS / 2  # at least half a piece: it times the steps more than their dispatch
 
 
 def piece_length(pace: "Pace", start: int, end: int, max_steps: int) -> int:
@@ -86,7 +87,7 @@ def piece_length(pace: "Pace", start: int, end: int, max_steps: int) -> int:
     few updating steps: an ETA several times too long until later pieces diluted it.) Results do
     not depend on it."""
     warmup = start < pace.warmup
-    rate = pace.rate("warmup" if warmup else "update")
+    rate = pace.stand_in_rate("warmup" if warmup else "update")
     steps = FIRST_PIECE_STEPS if rate is None else int(PIECE_SECONDS / max(rate, 1e-9))
     return max(1, min(steps, max_steps, (min(end, pace.warmup) if warmup else end) - start))
 
@@ -107,23 +108,45 @@ class Pace:
     """Seconds per step of warm-up and of updating, measured apart, and the ETA they give.
 
     The two phases can cost differently (warm-up acts uniformly at random), so each is timed on its
-    own; a piece that straddles the end of warm-up is split with the warm-up rate already measured.
-    Until a phase is measured, the other's rate stands in: the update runs during warm-up too (its
-    result is selected away), so the first piece already gives an ETA."""
+    own; a piece that straddles the end of warm-up is split with the warm-up rate already measured
+    (`piece_length` never makes one). A piece shorter than MIN_TIMED_SECONDS times mostly its
+    dispatch and the machine's other load, so a phase's rate comes from its longer pieces once it
+    has one. Until a phase is measured, the other's rate stands in: the update runs during warm-up
+    too (its result is selected away), so the first piece already gives an ETA."""
 
     def __init__(self, warmup: int, total: int, eval_every: int):
         self.warmup, self.total, self.eval_every = warmup, total, eval_every
-        self.seconds = {"warmup": 0.0, "update": 0.0}
-        self.steps = {"warmup": 0, "update": 0}
+        # phase -> [seconds, steps] of all its timed pieces, and of those at least MIN_TIMED_SECONDS long
+        self.timed = {phase: {"all": [0.0, 0], "long": [0.0, 0]} for phase in ("warmup", "update")}
         self.eval_s: Optional[float] = None  # the last evaluation's duration
 
     def _split(self, start: int, length: int) -> tuple[int, int]:
         warm = int(min(max(self.warmup - start, 0), length))
         return warm, length - warm
 
+    def _rate(self, phase: str, kind: str) -> Optional[float]:
+        seconds, steps = self.timed[phase][kind]
+        return seconds / steps if steps else None
+
     def rate(self, phase: str) -> Optional[float]:
-        """Seconds per step of `phase` ('warmup' or 'update'), None before it was measured."""
-        return self.seconds[phase] / self.steps[phase] if self.steps[phase] else None
+        """Seconds per step of `phase` ('warmup' or 'update'): of its long pieces where it has any,
+        else of all; None before it was measured."""
+        long = self._rate(phase, "long")
+        return long if long is not None else self._rate(phase, "all")
+
+    def stand_in_rate(self, phase: str) -> Optional[float]:
+        """`phase`'s rate, or the best one standing in for it: its long pieces', the other phase's
+        long pieces', then its short pieces', then the other's."""
+        other = "update" if phase == "warmup" else "warmup"
+        for name, kind in ((phase, "long"), (other, "long"), (phase, "all"), (other, "all")):
+            if self._rate(name, kind) is not None:
+                return self._rate(name, kind)
+        return None
+
+    @property
+    def settled(self) -> bool:
+        """Whether a piece long enough to time has been timed."""
+        return any(kinds["long"][1] for kinds in self.timed.values())
 
     def add(self, start: int, length: int, seconds: float) -> None:
         warm, update = self._split(start, length)
@@ -136,18 +159,20 @@ class Pace:
             phase_s = {"warmup": warm_s, "update": seconds - warm_s}
         else:
             return  # a straddling first piece: no rate to split it with, so it teaches nothing
+        kinds = ("all", "long") if seconds >= MIN_TIMED_SECONDS else ("all",)
         for phase, t in phase_s.items():
-            self.seconds[phase] += t
-            self.steps[phase] += warm if phase == "warmup" else update
+            for kind in kinds:
+                self.timed[phase][kind][0] += t
+                self.timed[phase][kind][1] += warm if phase == "warmup" else update
 
     def eta(self, step: int, evals_done_at_step: bool = True) -> Optional[float]:
         """Seconds left from `step`: the remaining warm-up and updating steps at their own measured
         rates, plus one evaluation per remaining chunk end. None before any rate is measured."""
         warm, update = self._split(step, self.total - step)
         seconds = 0.0
-        for phase, other, n in (("warmup", "update", warm), ("update", "warmup", update)):
+        for phase, n in (("warmup", warm), ("update", update)):
             if n:
-                rate = self.rate(phase) if self.rate(phase) is not None else self.rate(other)
+                rate = self.stand_in_rate(phase)
                 if rate is None:
                     return None
                 seconds += n * rate

@@ -429,7 +429,11 @@ class HostLoop:
         self.bar.update(self.step - self.bar.n)
 
     def log_estimate(self) -> None:
-        """The whole of this process's run, at the first timed pieces' rates: logged once."""
+        """The whole of this process's run, at the first timed pieces' rates: logged once, after a
+        piece long enough to time (or, if none is, at the first chunk's end)."""
+        first_chunk_end = self.start_step + chunk_plan(self.start_step, self.config.steps, self.config.eval_every)[0]
+        if not self.pace.settled and self.step < first_chunk_end:
+            return
         self.estimated = True
         eta = self.pace.eta(self.start_step)
         config = self.config
