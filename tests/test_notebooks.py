@@ -71,3 +71,16 @@ def test_quickstart_runs_end_to_end(tmp_path, monkeypatch):
     (row,) = namespace["timing"]["rows"]
     assert "error" not in row and row["iter_ms"] > 0
     assert json.loads((tmp_path / "bench.json").read_text())["rows"][0]["seeds"] == 2
+
+
+def test_the_papers_protocol_is_given_with_its_preset():
+    """Wherever the notebook and the README give the paper's protocol (a 3M-step run), the command
+    has --preset paper: BOXD's (n, k) of the paper's Table 2."""
+    root = NOTEBOOKS.parent
+    notebook = json.loads((NOTEBOOKS / "quickstart.ipynb").read_text())
+    lines = [line for cell in notebook["cells"] for line in "".join(cell["source"]).splitlines()]
+    readme = (root / "README.md").read_text()
+    section = readme[readme.index("## Reproduce the paper"):readme.index("## Outputs")]
+    lines += section.replace("\\\n", " ").splitlines()  # a command continued over lines is one
+    commands = [line for line in lines if "boxd-" in line and "--steps 3000000" in line]
+    assert len(commands) >= 3 and all("--preset paper" in line for line in commands), commands
