@@ -153,3 +153,13 @@ def test_q_approaches_the_truth_on_probe_problems(terminal_probe):
                            jax.random.PRNGKey(0))[:, 0]
     errors = np.mean(np.abs(np.asarray(q) - np.asarray(probe_truth(batch, terminal_probe))[None]), axis=1)
     assert np.all(errors < 0.15), errors
+
+
+def test_entropy_target_is_the_official_codes_minus_the_action_count():
+    """microsoft/oac-explore's SACTrainer targets -|A| (main.py passes no target_entropy); our SAC keeps -|A|/2."""
+    _, state = init_state("oac", hidden_sizes=HIDDEN)
+    assert float(sac.target_entropy(state.sac)) == -ACT
+    _, sac_state = init_state("sac", hidden_sizes=HIDDEN)
+    assert float(sac.target_entropy(sac_state)) == -ACT / 2
+    _, given = init_state("oac", hidden_sizes=HIDDEN, target_entropy_per_action_dim=-0.25)
+    assert float(sac.target_entropy(given.sac)) == -ACT / 4  # still a setting

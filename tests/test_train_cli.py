@@ -164,13 +164,14 @@ def test_an_old_runs_config_json_still_loads_with_config(tmp_path):
     assert "gating" in saved
     cfg = train.parse_args(["--config", path])
     for field, value in saved.items():
-        if field not in ("gating", "resume"):
+        if field not in ("gating", "resume", "name"):  # a run's own name is that run's directory: not taken
             assert getattr(cfg, field) == (tuple(value) if field == "hidden_sizes" else value), field
+    assert saved["name"] == "old_run" and cfg.name is None
     assert train.parse_args(["--config", path, "--steps", "240"]).replace(steps=120) == cfg  # flags override
     resolved = build.settle(cfg)
     assert (resolved.task, resolved.algo, resolved.backend, resolved.batch_size) == ("point_mass-easy", "td3", "mujoco", 8)
     run_dir = os.path.dirname(path)  # and as the run --resume continues (settling only: nothing is written)
-    assert train.settled_config(["--resume", run_dir]) == resolved.replace(resume=run_dir, devices=None)
+    assert train.settled_config(["--resume", run_dir]) == resolved.replace(resume=run_dir, devices=None, name="old_run")
 
 
 @pytest.mark.parametrize("flags, field, words", [
@@ -433,3 +434,16 @@ def test_print_config_help_says_what_its_nulls_mean(capsys):
     text = " ".join(capsys.readouterr().out.split())
     assert "every default filled in" not in text
     assert "schedule_steps: --steps" in text and "eval_horizon: --episode-length" in text
+
+
+def test_top_runs_bros_fixed_beta_unless_the_bandit_is_asked_for(tmp_path):
+    settled = build.settle(train.parse_args(["--algo", "top", "--task", "cartpole-balance", "--out", str(tmp_path)]))
+    assert settled.top_bandit is False and build.make_learner(settled).config.bandit_arms == ()
+    on = build.settle(train.parse_args(["--algo", "top", "--top-bandit", "True", "--out", str(tmp_path)]))
+    assert build.make_learner(on).config.bandit_arms == (-1.0, 0.0)
+    assert build.settle(train.parse_args(["--algo", "td3", "--out", str(tmp_path)])).top_bandit is None
+    # A `top` run recorded before the switch ran the bandit: its config.json (and checkpoint identity) say so.
+    old = on.to_dict()
+    del old["top_bandit"]
+    assert C.TrainConfig.from_dict(old).top_bandit is True and C.upgrade(old)["top_bandit"] is True
+    assert C.TrainConfig.from_dict({"algo": "top"}).top_bandit is None  # a hand-written file: the default

@@ -1,7 +1,8 @@
 """OAC, Optimistic Actor-Critic (Ciosek et al., 2019), on SAC.
 
 Training is SAC's, unchanged: the same critic target (min of two critics minus alpha log pi), the same
-actor and temperature losses, `sac.update` itself. Only the *acting* action differs. With the
+actor and temperature losses, `sac.update` itself, with the official code's entropy target -|A|
+(`TARGET_ENTROPY_PER_ACTION_DIM`; our SAC's is -|A|/2). Only the *acting* action differs. With the
 policy's pre-tanh Gaussian N(mu_T, diag(sigma^2)) at the observation:
 
     Q_UB(a)  = (Q1(s, a) + Q2(s, a)) / 2 + beta_UB * |Q1(s, a) - Q2(s, a)| / 2      (online critics)
@@ -29,6 +30,9 @@ from boxd_mjx.agents.types import Batch, Metrics
 
 BETA_UB = 4.66  # the official implementation's value, which the paper uses (App. C)
 DELTA = 23.53
+# The official SACTrainer's entropy target, -|A| ("heuristic value from Tuomas"; main.py passes none),
+# where our SAC's is -|A|/2 (SPEC).
+TARGET_ENTROPY_PER_ACTION_DIM = -1.0
 # The official code's `10e-6` in the denominator of the shift: it keeps a zero gradient finite.
 SHIFT_EPS = 1e-5
 
@@ -103,5 +107,10 @@ def act(
 
 
 def default_config(sac_config: Any = None) -> OACConfig:
-    """SAC's defaults (SPEC §2) and the official beta_UB = 4.66, delta = 23.53."""
-    return OACConfig(sac=sac.SACConfig() if sac_config is None else sac_config)
+    """SAC's defaults (SPEC §2) with the official entropy target -|A|, and the official beta_UB = 4.66,
+    delta = 23.53. A given `sac_config` is used as it is."""
+    if sac_config is None:
+        default = sac.SACConfig()
+        sac_config = default.replace(hparams=default.hparams.replace(
+            target_entropy_per_action_dim=TARGET_ENTROPY_PER_ACTION_DIM))
+    return OACConfig(sac=sac_config)

@@ -96,8 +96,9 @@ SWEEPABLE = frozenset({
 #                adjustment_lr), pessimism, AdamW (weight_decay), bro_resets (at bro.RESET_STEPS)
 #     bro-boxd   BOXD's combinator over bro: bro's settings and BOXD's boxd_n, boxd_k, dropout,
 #                explore_*_reduction
-#     top        bro with plain MLPs (hidden_sizes) and beta per episode from TOP's bandit over {-1, 0}:
-#                bandit_lr, bandit_decay, bandit_window
+#     top        bro with plain MLPs (hidden_sizes), as the paper's TOP-like runs BRO's code: beta fixed at
+#                -pessimism (BRO's 0), or with top_bandit beta per episode from TOP's bandit over {-1, 0}
+#                (bandit_lr, bandit_decay, bandit_window)
 #     derl-td3,  the base's settings; the explore learner's reward adds rnd_coef (the paper tried 0.1,
 #     derl-sac   1, 5) times the normalised RND bonus; rnd_lr (None: lr) trains RND's predictor
 #
@@ -114,12 +115,14 @@ _BRO_SHARED = {**{k: v for k, v in _shared(_BRO_CONFIG).items() if not k.endswit
                "num_quantiles": _BRO_CONFIG.num_quantiles, "bro_resets": True, **_BRO_LEAVES}
 _BRO = {**_BRO_SHARED, "critic_width": bro.CRITIC_WIDTH, "critic_blocks": bro.CRITIC_BLOCKS,
         "actor_width": bro.ACTOR_WIDTH, "actor_blocks": bro.ACTOR_BLOCKS, "pessimism": _BRO_CONFIG.hparams.pessimism}
+# TOP-like without the bandit by default: the paper ran BRO's code (App. C), which fixes pessimism.
 _TOP = {**_BRO_SHARED, **{k: v for k, v in _shared(_TOP_CONFIG).items() if k.endswith("hidden_sizes")},
+        "top_bandit": False, "pessimism": _BRO_CONFIG.hparams.pessimism,
         "bandit_lr": bandit.LR, "bandit_decay": bandit.DECAY, "bandit_window": _TOP_CONFIG.bandit_window}
 _BOXD_OVER_BRO = {k: v for k, v in _BOXD.items() if k != "boxd_fuse"}
 
 DEFAULTS.update({
-    "oac": {**_SAC, **_OAC},
+    "oac": {**_SAC, "target_entropy_per_action_dim": oac.TARGET_ENTROPY_PER_ACTION_DIM, **_OAC},
     "derl-td3": {**_TD3, **_DERL},
     "derl-sac": {**_SAC, **_DERL},
     "top": _TOP,
@@ -163,6 +166,7 @@ def _bro_config(name: str, values: dict[str, Any]) -> bro.BROConfig:
             actor_hidden_sizes=tuple(inherit("actor_hidden_sizes", hidden)),
             critic_hidden_sizes=tuple(inherit("critic_hidden_sizes", hidden)),
             bandit_window=int(values["bandit_window"]),
+            bandit_arms=bandit.ARMS if values["top_bandit"] else (),  # none: beta = -pessimism, BRO's rule
         )
     else:
         config = bro.default_config().replace(
@@ -185,8 +189,11 @@ def _validate_comparison(name: str, values: dict[str, Any]) -> None:
     for key in ("critic_width", "critic_blocks", "actor_width", "actor_blocks", "num_quantiles", "bandit_window"):
         if key in values:
             _check_int(name, key, values[key], 1)
-    if "bro_resets" in values and not isinstance(values["bro_resets"], (bool, np.bool_)):
-        _fail(name, "bro_resets", values["bro_resets"], "True or False")
+    for key in ("bro_resets", "top_bandit"):
+        if key in values and not isinstance(values[key], (bool, np.bool_)):
+            _fail(name, key, values[key], "True or False")
+    if values.get("top_bandit") and np.any(np.asarray(values["pessimism"]) != _TOP["pessimism"]):
+        _fail(name, "pessimism", values["pessimism"], "the default with top_bandit=True (the bandit chooses beta)")
 
 
 # The trainer settings each algorithm defaults to: its minibatch size, the paper's 256 unless its source

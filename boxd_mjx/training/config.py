@@ -37,7 +37,7 @@ REMOVED_FIELDS = {
 }
 
 # The comparison algorithms' settings (None for every other algorithm).
-COMPARISON_FIELDS = ("oac_beta_ub", "oac_delta", "rnd_coef", "bro_resets")
+COMPARISON_FIELDS = ("oac_beta_ub", "oac_delta", "rnd_coef", "bro_resets", "top_bandit")
 
 # The settings with a fixed set of values: --help lists them, the parser refuses others, and
 # `CHOICES` (below) is what settling the config enforces. The names come from the registries' name lists.
@@ -114,6 +114,8 @@ class TrainConfig:
     """DERL: weight of the normalised RND bonus in the explore learner's reward. (default: the algorithm's)"""
     bro_resets: Optional[bool] = None
     """BRO, TOP, BRO-BOXD: re-initialise every network at BRO's scheduled env steps. (default: the algorithm's)"""
+    top_bandit: Optional[bool] = None
+    """TOP: beta per episode from TOP's bandit over {-1, 0}; off, beta is BRO's fixed 0, as the paper's TOP-like ran BRO's code. (default: the algorithm's)"""
 
     # --- BOXD ---------------------------------------------------------------------------------
     preset: Preset = "default"
@@ -233,7 +235,7 @@ GROUPS: dict[str, tuple[str, tuple[str, ...]]] = {
     "algorithm": ("The learner's hyperparameters; one left out takes the algorithm's own (--print-config shows it).", (
         "warmup", "buffer_size", "batch_size", "hidden_sizes", "lr", "gamma", "tau", "exploration_noise",
         "target_noise", "target_noise_clip", "policy_delay", "init_temperature", "redq_critics", "redq_subset",
-        "oac_beta_ub", "oac_delta", "rnd_coef", "bro_resets")),
+        "oac_beta_ub", "oac_delta", "rnd_coef", "bro_resets", "top_bandit")),
     "boxd": ("BOXD's explore learner and the annealing of the acting policy.", (
         "preset", "boxd_n", "boxd_k", "dropout", "schedule", "schedule_steps", "explore_actor_reduction",
         "explore_target_reduction", "boxd_fuse")),
@@ -295,11 +297,14 @@ def upgrade(data: dict[str, Any]) -> dict[str, Any]:
 
 
 def current_spelling(data: dict[str, Any]) -> dict[str, Any]:
-    """Config values as this version spells them: older versions wrote boxd_fuse as a bool, and a
-    gating field, which no longer exists. A field left out keeps its default."""
+    """Config values as this version spells them: older versions wrote boxd_fuse as a bool, a gating
+    field, which no longer exists, and ran `top` with TOP's bandit without recording it (a settled
+    record: it has bro_resets). A field left out keeps its default."""
     values = {k: v for k, v in data.items() if k not in REMOVED_FIELDS}
     if isinstance(values.get("boxd_fuse"), bool):
         values["boxd_fuse"] = "on" if values["boxd_fuse"] else "off"
+    if values.get("algo") == "top" and "top_bandit" not in values and "bro_resets" in values:
+        values["top_bandit"] = True  # a settled `top` record from before the switch: it ran TOP's bandit
     return values
 
 
