@@ -1,6 +1,6 @@
-"""TOP-like (paper App. C): BRO's code with plain MLPs, beta fixed (the default) or from TOP's bandit over
-the optimism arms {-1, 0} (top_bandit): the bandit on hand-computed feedback, its choice of the better arm,
-its place in the target, the end-of-episode hook under jit(vmap), probes."""
+"""TOP-like (paper App. C): BRO's code with plain MLPs and TOP's bandit over the optimism arms {-1, 0}, or
+(top_bandit=False) BRO's fixed beta: the bandit on hand-computed feedback, its choice of the better arm,
+its place in the target, the fixed beta's, the end-of-episode hook under jit(vmap), probes."""
 from __future__ import annotations
 
 import jax
@@ -15,7 +15,7 @@ from comparison_helpers import (ACT, BATCH, JIT_OPTIONS, OBS, constant_quantile_
                                 make_batch, outcome, probe_truth, train_on_probe)
 
 SMALL = {"hidden_sizes": (16, 16), "num_quantiles": 5}
-BANDIT = {"top_bandit": True}
+FIXED = {"top_bandit": False}
 end_episode = jit(bandit.end_episode)
 
 
@@ -67,7 +67,7 @@ def test_bandit_picks_the_arm_with_the_higher_feedback(better):
 
 
 def test_the_arm_of_the_episode_sets_the_targets_optimism():
-    _, state = init_state("top", gamma=0.5, init_temperature=1e-8, **SMALL, **BANDIT)
+    _, state = init_state("top", gamma=0.5, init_temperature=1e-8, **SMALL)
     values = np.array([[1.0, 2.0, 3.0, 4.0, 5.0], [3.0, 2.0, 1.0, 0.0, 9.0]])
     state = state.replace(target_critic_params=constant_quantile_critics(state.target_critic_params, values))
     batch = make_batch(jax.random.PRNGKey(1))
@@ -80,24 +80,25 @@ def test_the_arm_of_the_episode_sets_the_targets_optimism():
                                    np.broadcast_to(values.mean(0) + beta * spread, (BATCH, 5)), atol=1e-4)
 
 
-def test_top_is_bro_with_plain_mlps_and_a_fixed_beta_or_the_bandit():
+def test_top_is_bro_with_plain_mlps_and_the_bandit_or_a_fixed_beta():
     learner = make_learner("top")
     config = learner.config
     assert not config.residual and config.critic_hidden_sizes == (256, 256) and config.actor_hidden_sizes == (256, 256)
-    assert config.num_quantiles == 100 and config.reset_steps == bro.RESET_STEPS
-    assert config.bandit_arms == () and float(config.hparams.pessimism) == 0.0  # BRO's code: beta = -pessimism = 0
+    assert config.bandit_arms == (-1.0, 0.0) and config.num_quantiles == 100 and config.reset_steps == bro.RESET_STEPS
+    assert learner.observe is bro.observe
     assert TRAINER_DEFAULTS["top"] == {"batch_size": 256}
-    assert make_learner("top", bro_resets=False).observe is None  # no bandit and no resets: nothing per step
-    with_bandit = make_learner("top", **BANDIT)
-    assert with_bandit.config.bandit_arms == (-1.0, 0.0) and with_bandit.observe is bro.observe
-    assert make_learner("top", bro_resets=False, **BANDIT).observe is bro.observe  # the bandit still learns
+    assert make_learner("top", bro_resets=False).observe is bro.observe  # the bandit still learns
+    fixed = make_learner("top", **FIXED)
+    assert fixed.config.bandit_arms == () and float(fixed.config.hparams.pessimism) == 0.0  # BRO's: beta = 0
+    assert make_learner("top", bro_resets=False, **FIXED).observe is None  # no bandit, no resets: nothing per step
     assert make_learner("bro").config.bandit_arms == ()  # BRO's pessimism is a fixed 0
     shapes = jax.eval_shape(lambda key: learner.init(key, 17, 6, config), jax.random.PRNGKey(0))
-    assert not any(k.startswith("LayerNorm") for k in shapes.critic.params["params"]) and shapes.bandit is None
+    assert not any(k.startswith("LayerNorm") for k in shapes.critic.params["params"])
+    assert jax.eval_shape(lambda key: fixed.init(key, 17, 6, fixed.config), jax.random.PRNGKey(0)).bandit is None
     with pytest.raises(ValueError, match=r"top: setting bandit_decay=1.5 .*\[0, 1\]"):
         make_learner("top", bandit_decay=1.5)
     with pytest.raises(ValueError, match="top: setting pessimism=1.0 .*with top_bandit=True"):
-        make_learner("top", pessimism=1.0, **BANDIT)
+        make_learner("top", pessimism=1.0)
     with pytest.raises(ValueError, match="top: setting top_bandit='yes' .*True or False"):
         make_learner("top", top_bandit="yes")
 
@@ -108,7 +109,7 @@ def test_a_fixed_beta_sets_the_targets_optimism():
     spread = np.abs(values[0] - values[1]) / 2
     batch = make_batch(jax.random.PRNGKey(1))
     for pessimism in (0.0, 1.0):
-        _, state = init_state("top", gamma=0.5, init_temperature=1e-8, pessimism=pessimism, **SMALL)
+        _, state = init_state("top", gamma=0.5, init_temperature=1e-8, pessimism=pessimism, **SMALL, **FIXED)
         state = state.replace(target_critic_params=constant_quantile_critics(state.target_critic_params, values))
         assert state.bandit is None and float(bro.pessimism(state)) == pessimism
         target = jit(bro.critic_target)(state, batch, jax.random.PRNGKey(2))
@@ -117,7 +118,7 @@ def test_a_fixed_beta_sets_the_targets_optimism():
 
 
 def test_reset_keeps_the_bandit():
-    learner, state = init_state("top", **SMALL, **BANDIT)
+    learner, state = init_state("top", **SMALL)
     trained = jit(learner.observe)(state, outcome(0, done=True, episode_return=3.0, key=5))
     assert not leaves_equal(trained.bandit, state.bandit)
     trained, _ = jit(learner.update)(trained, make_batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2))
@@ -129,7 +130,7 @@ def test_reset_keeps_the_bandit():
 @pytest.mark.slow  # the hook under vmap also runs in the fast e2e run of tests/test_trainer_comparisons.py
 def test_jit_vmap_over_seeds_and_bandit_lr_with_the_episode_hook():
     """Per seed: 6 episodes of 2 steps, each step an update, the hook every step (ended on the second)."""
-    learner = make_learner("top", bandit_lr=[0.1, 1.0], **SMALL, **BANDIT)
+    learner = make_learner("top", bandit_lr=[0.1, 1.0], **SMALL)
     batch = make_batch(jax.random.PRNGKey(1))
 
     def run(seed, config):

@@ -436,14 +436,13 @@ def test_print_config_help_says_what_its_nulls_mean(capsys):
     assert "schedule_steps: --steps" in text and "eval_horizon: --episode-length" in text
 
 
-def test_top_runs_bros_fixed_beta_unless_the_bandit_is_asked_for(tmp_path):
+def test_top_runs_the_bandit_unless_told_to_fix_beta(tmp_path):
     settled = build.settle(train.parse_args(["--algo", "top", "--task", "cartpole-balance", "--out", str(tmp_path)]))
-    assert settled.top_bandit is False and build.make_learner(settled).config.bandit_arms == ()
-    on = build.settle(train.parse_args(["--algo", "top", "--top-bandit", "True", "--out", str(tmp_path)]))
-    assert build.make_learner(on).config.bandit_arms == (-1.0, 0.0)
+    assert settled.top_bandit is True and build.make_learner(settled).config.bandit_arms == (-1.0, 0.0)
+    fixed = build.settle(train.parse_args(["--algo", "top", "--top-bandit", "False", "--out", str(tmp_path)]))
+    assert build.make_learner(fixed).config.bandit_arms == ()  # BRO's fixed beta = 0
     assert build.settle(train.parse_args(["--algo", "td3", "--out", str(tmp_path)])).top_bandit is None
-    # A `top` run recorded before the switch ran the bandit: its config.json (and checkpoint identity) say so.
-    old = on.to_dict()
+    # A top run recorded before the setting existed ran the bandit, which is the default it resumes with.
+    old = settled.to_dict()
     del old["top_bandit"]
-    assert C.TrainConfig.from_dict(old).top_bandit is True and C.upgrade(old)["top_bandit"] is True
-    assert C.TrainConfig.from_dict({"algo": "top"}).top_bandit is None  # a hand-written file: the default
+    assert build.settle(C.TrainConfig.from_dict(old)).top_bandit is True

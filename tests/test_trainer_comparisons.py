@@ -25,7 +25,7 @@ RESET_STEP = 70  # BRO's env step (1-based) of the test's one reset, inside a 69
 
 def small_learner(algo):
     """`algo`'s learner at the smallest shapes; BRO's resets moved to RESET_STEP."""
-    settings = {"top": dict(hidden_sizes=(8,), num_quantiles=3, top_bandit=True), "bro": SMALL_BRO,
+    settings = {"top": dict(hidden_sizes=(8,), num_quantiles=3), "bro": SMALL_BRO,
                 "bro-boxd": SMALL_BRO}.get(algo, dict(hidden_sizes=(8,)))
     learner = registry.make_learner(algo, **settings)
     if algo in ("bro", "top"):

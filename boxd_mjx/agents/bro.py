@@ -21,8 +21,8 @@ Acting (not deterministic) samples pi_o; evaluation is tanh of pi_c's mean.
   pessimism 0, resets at BRO's env steps (`RESET_STEPS`).
 - `top` (paper App. C, "TOP-like"): the same with plain MLPs, and beta per episode from TOP's bandit
   over the arms {-1, 0} (`boxd_mjx.agents.bandit`), learning in `observe`, the trainer's per-step hook (types.py).
-  The registry builds it without the bandit unless `top_bandit` is set (its bandit_arms empty: beta =
-  -pessimism, as BRO's code, which the paper's TOP-like runs).
+  With `top_bandit=False` the registry builds it without the bandit (no arms: beta = -pessimism, as in
+  BRO's code, which the paper's TOP-like most likely ran).
 
 The hook: `config.target_reduction(q_next [E, K, B, N], key) -> [B, N]` when set (BOXD's explore
 learner: max over critics of the mean over dropout samples, per quantile); None is BRO's own rule

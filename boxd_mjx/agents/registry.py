@@ -96,9 +96,9 @@ SWEEPABLE = frozenset({
 #                adjustment_lr), pessimism, AdamW (weight_decay), bro_resets (at bro.RESET_STEPS)
 #     bro-boxd   BOXD's combinator over bro: bro's settings and BOXD's boxd_n, boxd_k, dropout,
 #                explore_*_reduction
-#     top        bro with plain MLPs (hidden_sizes), as the paper's TOP-like runs BRO's code: beta fixed at
-#                -pessimism (BRO's 0), or with top_bandit beta per episode from TOP's bandit over {-1, 0}
-#                (bandit_lr, bandit_decay, bandit_window)
+#     top        bro with plain MLPs (hidden_sizes) and beta per episode from TOP's bandit over {-1, 0}
+#                (bandit_lr, bandit_decay, bandit_window); top_bandit=False: beta fixed at -pessimism
+#                (BRO's 0), as BRO's code, which the paper's TOP-like most likely ran
 #     derl-td3,  the base's settings; the explore learner's reward adds rnd_coef (the paper tried 0.1,
 #     derl-sac   1, 5) times the normalised RND bonus; rnd_lr (None: lr) trains RND's predictor
 #
@@ -115,9 +115,8 @@ _BRO_SHARED = {**{k: v for k, v in _shared(_BRO_CONFIG).items() if not k.endswit
                "num_quantiles": _BRO_CONFIG.num_quantiles, "bro_resets": True, **_BRO_LEAVES}
 _BRO = {**_BRO_SHARED, "critic_width": bro.CRITIC_WIDTH, "critic_blocks": bro.CRITIC_BLOCKS,
         "actor_width": bro.ACTOR_WIDTH, "actor_blocks": bro.ACTOR_BLOCKS, "pessimism": _BRO_CONFIG.hparams.pessimism}
-# TOP-like without the bandit by default: the paper ran BRO's code (App. C), which fixes pessimism.
 _TOP = {**_BRO_SHARED, **{k: v for k, v in _shared(_TOP_CONFIG).items() if k.endswith("hidden_sizes")},
-        "top_bandit": False, "pessimism": _BRO_CONFIG.hparams.pessimism,
+        "top_bandit": True, "pessimism": _BRO_CONFIG.hparams.pessimism,
         "bandit_lr": bandit.LR, "bandit_decay": bandit.DECAY, "bandit_window": _TOP_CONFIG.bandit_window}
 _BOXD_OVER_BRO = {k: v for k, v in _BOXD.items() if k != "boxd_fuse"}
 

@@ -115,7 +115,7 @@ class TrainConfig:
     bro_resets: Optional[bool] = None
     """BRO, TOP, BRO-BOXD: re-initialise every network at BRO's scheduled env steps. (default: the algorithm's)"""
     top_bandit: Optional[bool] = None
-    """TOP: beta per episode from TOP's bandit over {-1, 0}; off, beta is BRO's fixed 0, as the paper's TOP-like ran BRO's code. (default: the algorithm's)"""
+    """TOP: beta per episode from TOP's bandit over {-1, 0}; False: BRO's fixed beta 0, what the paper's TOP-like most likely ran. (default: the algorithm's)"""
 
     # --- BOXD ---------------------------------------------------------------------------------
     preset: Preset = "default"
@@ -297,14 +297,11 @@ def upgrade(data: dict[str, Any]) -> dict[str, Any]:
 
 
 def current_spelling(data: dict[str, Any]) -> dict[str, Any]:
-    """Config values as this version spells them: older versions wrote boxd_fuse as a bool, a gating
-    field, which no longer exists, and ran `top` with TOP's bandit without recording it (a settled
-    record: it has bro_resets). A field left out keeps its default."""
+    """Config values as this version spells them: older versions wrote boxd_fuse as a bool, and a
+    gating field, which no longer exists. A field left out keeps its default."""
     values = {k: v for k, v in data.items() if k not in REMOVED_FIELDS}
     if isinstance(values.get("boxd_fuse"), bool):
         values["boxd_fuse"] = "on" if values["boxd_fuse"] else "off"
-    if values.get("algo") == "top" and "top_bandit" not in values and "bro_resets" in values:
-        values["top_bandit"] = True  # a settled `top` record from before the switch: it ran TOP's bandit
     return values
 
 
