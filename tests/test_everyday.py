@@ -66,14 +66,19 @@ def test_the_eta_is_known_from_the_first_warmup_piece():
 def test_eta_text_names_untimed_evaluations_instead_of_guessing():
     pace = pacing.Pace(warmup=100, total=1000, eval_every=250)
     assert pace.eta_text(0) is None
-    pace.add(0, 10, 1.0)
+    pace.add(0, 10, 0.5)  # shorter than a timed piece: mostly its dispatch, so no ETA is shown yet
+    assert pace.eta(10) is not None and not pace.settled and pace.eta_text(10) is None
+    pace.add(10, 40, 4.0)  # a long piece: settled, at its 0.1 s per step
     # mid-chunk: the evaluations at 250, 500, 750 and 1000; at a chunk end before its evaluation: its own too
-    assert [pace.evals_left(s, False) for s in (10, 250, 1000)] == [4, 4, 1]
-    assert [pace.evals_left(s, True) for s in (10, 250, 1000)] == [4, 3, 0]
-    assert pace.eta_text(10, False, fmt="{:.0f} s".format) == "99 s + 4 evals"  # 990 steps x 0.1 s
+    assert [pace.evals_left(s, False) for s in (50, 250, 1000)] == [4, 4, 1]
+    assert [pace.evals_left(s, True) for s in (50, 250, 1000)] == [4, 3, 0]
+    assert pace.eta_text(50, False, fmt="{:.0f} s".format) == "95 s + 4 evals"  # 950 steps x 0.1 s
     pace.eval_s = 2.0
-    assert pace.eta_text(10, False, fmt="{:.0f} s".format) == "107 s"  # and 4 evaluations of 2 s
+    assert pace.eta_text(50, False, fmt="{:.0f} s".format) == "103 s"  # and 4 evaluations of 2 s
     assert pace.eta_text(750, True, fmt=str) == str(250 * 0.1 + 2.0)
+    short = pacing.Pace(warmup=100, total=1000, eval_every=250)
+    short.add(100, 150, 0.5)  # no long piece, but a chunk's end: its time is whole
+    assert short.settled and short.eta_text(250) is not None
 
 
 def test_checkpoints_by_the_clock_land_mid_chunk_and_resume_bitwise(tmp_path, uninterrupted):
@@ -131,7 +136,8 @@ def test_a_bad_config_file_is_a_clear_error_before_anything_runs(tmp_path, capsy
 
 def test_the_bar_shows_only_what_is_known(tmp_path, monkeypatch):
     """Before any rate or evaluation the bar names the phase and the first evaluation's step, never
-    nan or '?'; an ETA appears with the first rate, an IQM with the first evaluation."""
+    nan or '?'; a rate and an ETA once the rates settle (a long piece, or the first chunk's end), an
+    IQM with the first evaluation."""
     from tqdm import tqdm
 
     shown = []
@@ -183,7 +189,64 @@ def test_pieces_never_straddle_the_end_of_warmup_and_the_eta_holds_steady():
         if pieces:  # the program's first piece is not timed
             pace.add(step, piece, seconds)
         pieces[step], step, elapsed = piece, step + piece, elapsed + seconds
-        if pace.settled and step < 40_000:
+        if pace.eta_text(step) is not None and step < 40_000:  # the ETAs shown
             estimates.append((step, elapsed + pace.eta(step)))
     assert estimates and all(total == pytest.approx(elapsed, rel=0.15) for _, total in estimates), (elapsed, estimates)
     assert pieces[5000] > 1000  # the first updating piece: about 2 s, sized by the warm-up rate
+
+
+class _ClockedProgram:
+    """`program` on a simulated clock: a piece costs WARM_S a warm-up step and UPDATE_S an updating
+    one. Synchronous: the piece runs while it is dispatched (XLA:CPU with host physics' callback);
+    otherwise it runs on the device after the previous one, and its stats' gather waits for it."""
+
+    WARM_S, UPDATE_S = 0.01, 0.03
+
+    def __init__(self, program, warmup: int, synchronous: bool):
+        self._program, self.warmup, self.synchronous = program, warmup, synchronous
+        self.now = self.device_free = 0.0
+        self.dispatched, self.finishes = 0, {}
+
+    def __getattr__(self, name):
+        return getattr(self._program, name)
+
+    def perf_counter(self) -> float:
+        return self.now
+
+    def compiled(self):
+        run_chunk, evaluate = self._program.compiled()
+
+        def run_piece(state, steps):
+            n = int(steps)
+            warm = min(max(self.warmup - self.dispatched, 0), n)
+            cost, self.dispatched = warm * self.WARM_S + (n - warm) * self.UPDATE_S, self.dispatched + n
+            state, stats = run_chunk(state, steps)
+            if self.synchronous:
+                self.now += cost
+            else:
+                self.device_free = max(self.device_free, self.now) + cost
+                self.finishes[id(stats)] = self.device_free
+            return state, stats
+
+        return run_piece, evaluate
+
+    def host_seeds(self, tree):
+        self.now = max(self.now, self.finishes.pop(id(tree), self.now))
+        return self._program.host_seeds(tree)
+
+
+@pytest.mark.parametrize("synchronous", [True, False])
+def test_each_piece_is_timed_by_its_own_run_whether_dispatch_runs_it_or_not(tmp_path, monkeypatch, synchronous):
+    """Two pieces are queued: where dispatching runs a piece, the time between two collections ran the
+    next piece, so without moving each dispatch's time to its own piece the last warm-up piece was
+    charged an updating piece's cost (and a 10-step piece a 2-second one's). Both ways, the measured
+    rates are the pieces' own."""
+    import types
+
+    config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40, progress_every=10)
+    clocked = _ClockedProgram(fakes.shared_program(config), config.warmup, synchronous)
+    monkeypatch.setattr(trainer, "time", types.SimpleNamespace(perf_counter=clocked.perf_counter))
+    result = trainer.run(config, program=clocked, log=lambda _: None)
+    seeds = len(result.summary["seeds"])
+    assert result.summary["timing"]["warmup_seed_steps_per_s"] == pytest.approx(seeds / clocked.WARM_S)
+    assert result.summary["timing"]["update_seed_steps_per_s"] == pytest.approx(seeds / clocked.UPDATE_S)

@@ -111,13 +111,15 @@ class Pace:
     own; a piece that straddles the end of warm-up is split with the warm-up rate already measured
     (`piece_length` never makes one). A piece shorter than MIN_TIMED_SECONDS times mostly its
     dispatch and the machine's other load, so a phase's rate comes from its longer pieces once it
-    has one. Until a phase is measured, the other's rate stands in: the update runs during warm-up
-    too (its result is selected away), so the first piece already gives an ETA."""
+    has one, and no ETA is given before one is timed, or a chunk's end (`settled`). Until a phase
+    is measured, the other's rate stands in: the update runs during warm-up too (its result is
+    selected away)."""
 
     def __init__(self, warmup: int, total: int, eval_every: int):
         self.warmup, self.total, self.eval_every = warmup, total, eval_every
         # phase -> [seconds, steps] of all its timed pieces, and of those at least MIN_TIMED_SECONDS long
         self.timed = {phase: {"all": [0.0, 0], "long": [0.0, 0]} for phase in ("warmup", "update")}
+        self.chunk_timed = False  # whether a timed piece ended a chunk (the chunk's time is then whole)
         self.eval_s: Optional[float] = None  # the last evaluation's duration
 
     def _split(self, start: int, length: int) -> tuple[int, int]:
@@ -145,10 +147,12 @@ class Pace:
 
     @property
     def settled(self) -> bool:
-        """Whether a piece long enough to time has been timed."""
-        return any(kinds["long"][1] for kinds in self.timed.values())
+        """Whether the rates are worth showing: a piece long enough to time was timed, or a chunk's end."""
+        return self.chunk_timed or any(kinds["long"][1] for kinds in self.timed.values())
 
     def add(self, start: int, length: int, seconds: float) -> None:
+        end = start + length
+        self.chunk_timed = self.chunk_timed or end % self.eval_every == 0 or end == self.total
         warm, update = self._split(start, length)
         if not update:
             phase_s = {"warmup": seconds}
@@ -185,10 +189,11 @@ class Pace:
         return len(chunk_plan(step, self.total, self.eval_every)) + (at_chunk_end and not evals_done_at_step)
 
     def eta_text(self, step: int, evals_done_at_step: bool = True, fmt=None) -> Optional[str]:
-        """The ETA as text (`fmt`: seconds -> text, default `format_duration`), None while unknown;
-        before any evaluation is timed, the evaluations left are named beside it rather than guessed."""
+        """The ETA as text (`fmt`: seconds -> text, default `format_duration`), None while unknown or
+        not `settled`; before any evaluation is timed, the evaluations left are named beside it
+        rather than guessed."""
         seconds = self.eta(step, evals_done_at_step)
-        if seconds is None:
+        if seconds is None or not self.settled:
             return None
         text = (fmt or format_duration)(seconds)
         evals = self.evals_left(step, evals_done_at_step)

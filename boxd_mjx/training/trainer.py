@@ -134,12 +134,13 @@ def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: b
 
 @dataclasses.dataclass
 class ChunkClock:
-    """The wall clock of one chunk: when it started, when its last piece was collected, and the
-    seconds spent on mid-chunk checkpoints (not training)."""
+    """The wall clock of one chunk: when it started, when its last piece was collected, the
+    seconds spent on mid-chunk checkpoints (not training), and in dispatching since the last collection."""
 
     start: float
     last: float
     paused: float = 0.0
+    dispatching: float = 0.0
 
     @property
     def busy(self) -> float:
@@ -276,7 +277,9 @@ class HostLoop:
         end, now = self.step + length, time.perf_counter()
         clock, total, queued, dispatched_to = ChunkClock(start=now, last=now), None, collections.deque(), self.step
         while dispatched_to < end or queued:
+            tick = time.perf_counter()
             dispatched_to = self.dispatch(queued, dispatched_to, end)
+            clock.dispatching += time.perf_counter() - tick
             if not queued:
                 break
             total = add_stats(total, self.collect(*queued.popleft(), clock))
@@ -298,18 +301,21 @@ class HostLoop:
         while dispatched_to < end and len(queued) < 2 and not (
                 self.stop.requested or (queued and self.checkpoint_due())):
             piece = piece_length(self.pace, dispatched_to, end, self.config.progress_every)
+            tick = time.perf_counter()
             self.state, stats = self.run_chunk(self.state, self.program.steps_array(piece))
-            queued.append((piece, stats))
+            queued.append((piece, stats, time.perf_counter() - tick))
             dispatched_to += piece
         return dispatched_to
 
-    def collect(self, piece: int, stats: ChunkStats, clock: ChunkClock) -> ChunkStats:
-        """The oldest queued piece's stats on the host (the gather waits for it), its rate timed."""
+    def collect(self, piece: int, stats: ChunkStats, dispatch_s: float, clock: ChunkClock) -> ChunkStats:
+        """The oldest queued piece's stats on the host (the gather waits for it), its rate timed: the
+        time since the last collection, less the dispatches in it, plus its own dispatch (XLA:CPU runs a
+        piece with host physics' callback while dispatching it: that time ran the next piece)."""
         stats = self.program.host_seeds(stats)
         now = time.perf_counter()
         if self.step != self.start_step:  # the program's first run carries one-off costs: not a rate
-            self.pace.add(self.step, piece, now - clock.last)
-        self.step, clock.last = self.step + piece, now
+            self.pace.add(self.step, piece, now - clock.last - clock.dispatching + dispatch_s)
+        self.step, clock.last, clock.dispatching = self.step + piece, now, 0.0
         if not self.estimated and self.pace.eta(self.start_step) is not None:
             self.log_estimate()
         return stats
@@ -418,7 +424,7 @@ class HostLoop:
         current = rate["update"] if self.step >= config.warmup and rate["update"] else rate["warmup"]
         if self.step < config.warmup:
             parts.append("warm-up")
-        if current:
+        if current and self.pace.settled:
             parts.append(f"{current:,.0f} seed-steps/s")
         eta = self.pace.eta_text(self.step, evals_done, fmt=tqdm.format_interval)
         if eta:
@@ -429,8 +435,8 @@ class HostLoop:
         self.bar.update(self.step - self.bar.n)
 
     def log_estimate(self) -> None:
-        """The whole of this process's run, at the first timed pieces' rates: logged once, after a
-        piece long enough to time (or, if none is, at the first chunk's end)."""
+        """The whole of this process's run, at the first timed pieces' rates: logged once, when they
+        are `settled` (or at the first chunk's end)."""
         first_chunk_end = self.start_step + chunk_plan(self.start_step, self.config.steps, self.config.eval_every)[0]
         if not self.pace.settled and self.step < first_chunk_end:
             return
