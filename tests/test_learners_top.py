@@ -1,5 +1,6 @@
-"""TOP-like (paper App. C): TOP's bandit over the optimism arms {-1, 0} on hand-computed feedback, its
-choice of the better arm, its place in the target, the end-of-episode hook under jit(vmap), probes."""
+"""TOP-like (paper App. C): BRO's code with plain MLPs and TOP's bandit over the optimism arms {-1, 0}, or
+(top_bandit=False) BRO's fixed beta: the bandit on hand-computed feedback, its choice of the better arm,
+its place in the target, the fixed beta's, the end-of-episode hook under jit(vmap), probes."""
 from __future__ import annotations
 
 import jax
@@ -14,6 +15,7 @@ from comparison_helpers import (ACT, BATCH, JIT_OPTIONS, OBS, constant_quantile_
                                 make_batch, outcome, probe_truth, train_on_probe)
 
 SMALL = {"hidden_sizes": (16, 16), "num_quantiles": 5}
+FIXED = {"top_bandit": False}
 end_episode = jit(bandit.end_episode)
 
 
@@ -78,7 +80,7 @@ def test_the_arm_of_the_episode_sets_the_targets_optimism():
                                    np.broadcast_to(values.mean(0) + beta * spread, (BATCH, 5)), atol=1e-4)
 
 
-def test_top_is_bro_with_plain_mlps_and_the_bandit():
+def test_top_is_bro_with_plain_mlps_and_the_bandit_or_a_fixed_beta():
     learner = make_learner("top")
     config = learner.config
     assert not config.residual and config.critic_hidden_sizes == (256, 256) and config.actor_hidden_sizes == (256, 256)
@@ -88,12 +90,34 @@ def test_top_is_bro_with_plain_mlps_and_the_bandit():
     assert make_learner("bro").config.bandit_arms == ()  # BRO's pessimism is a fixed 0
     unreset = make_learner("top", bro_resets=False)
     assert unreset.observe is bro.observe and unreset.before_update is None  # the bandit still learns
+    fixed = make_learner("top", **FIXED)
+    assert fixed.config.bandit_arms == () and float(fixed.config.hparams.pessimism) == 0.0  # BRO's: beta = 0
+    assert fixed.observe is None and fixed.before_update is bro.before_update  # no bandit; BRO's resets
+    bare = make_learner("top", bro_resets=False, **FIXED)
+    assert bare.observe is None and bare.before_update is None  # no bandit, no resets: nothing per step
     shapes = jax.eval_shape(lambda key: learner.init(key, 17, 6, config), jax.random.PRNGKey(0))
     assert not any(k.startswith("LayerNorm") for k in shapes.critic.params["params"])
+    assert jax.eval_shape(lambda key: fixed.init(key, 17, 6, fixed.config), jax.random.PRNGKey(0)).bandit is None
     with pytest.raises(ValueError, match=r"top: setting bandit_decay=1.5 .*\[0, 1\]"):
         make_learner("top", bandit_decay=1.5)
-    with pytest.raises(ValueError, match="top: unknown setting 'pessimism'"):
+    with pytest.raises(ValueError, match="top: setting pessimism=1.0 .*with top_bandit=True"):
         make_learner("top", pessimism=1.0)
+    with pytest.raises(ValueError, match="top: setting top_bandit='yes' .*True or False"):
+        make_learner("top", top_bandit="yes")
+
+
+def test_a_fixed_beta_sets_the_targets_optimism():
+    """Without the bandit, beta = -pessimism in the quantile target, as in BRO's code."""
+    values = np.array([[1.0, 2.0, 3.0, 4.0, 5.0], [3.0, 2.0, 1.0, 0.0, 9.0]])
+    spread = np.abs(values[0] - values[1]) / 2
+    batch = make_batch(jax.random.PRNGKey(1))
+    for pessimism in (0.0, 1.0):
+        _, state = init_state("top", gamma=0.5, init_temperature=1e-8, pessimism=pessimism, **SMALL, **FIXED)
+        state = state.replace(target_critic_params=constant_quantile_critics(state.target_critic_params, values))
+        assert state.bandit is None and float(bro.pessimism(state)) == pessimism
+        target = jit(bro.critic_target)(state, batch, jax.random.PRNGKey(2))
+        np.testing.assert_allclose((target - batch.reward[:, None]) / 0.5,
+                                   np.broadcast_to(values.mean(0) - pessimism * spread, (BATCH, 5)), atol=1e-4)
 
 
 def test_reset_keeps_the_bandit():
@@ -138,9 +162,11 @@ def test_jit_vmap_over_seeds_and_bandit_lr_with_the_episode_hook():
     np.testing.assert_allclose(state.config.hparams.bandit_lr[:, 0], [0.1, 1.0], rtol=1e-6)
 
 
+@pytest.mark.parametrize("top_bandit", [True, False], ids=["bandit", "fixed-beta"])
 @pytest.mark.parametrize("terminal_probe", [True, False], ids=["terminal", "discount"])
-def test_q_approaches_the_truth_on_probe_problems(terminal_probe):
-    learner = make_learner("top", lr=1e-3, gamma=0.5, tau=0.05, init_temperature=1e-4, temperature_lr=0.0, **SMALL)
+def test_q_approaches_the_truth_on_probe_problems(terminal_probe, top_bandit):
+    learner = make_learner("top", lr=1e-3, gamma=0.5, tau=0.05, init_temperature=1e-4, temperature_lr=0.0,
+                           top_bandit=top_bandit, **SMALL)
     state, batch = train_on_probe(learner, terminal_probe, 1500)
     z = nets.critic_values(bro.critic_module(state.config), state.critic.params, batch.obs, batch.action, 0.0,
                            jax.random.PRNGKey(0))[:, 0]

@@ -28,7 +28,7 @@ AUTO_FIELDS = ("backend", "boxd_fuse")
 # Fields that only say where outputs go or how the run is driven: they may differ on resume.
 # Everything else defines the computation, and a checkpoint written under other values is refused.
 NON_IDENTITY_FIELDS = ("out", "name", "resume", "resume_strict", "devices", "compile_cache", "progress",
-                       "progress_every", "tensorboard", "checkpoint_minutes")
+                       "progress_every", "tensorboard", "wandb", "checkpoint_minutes")
 
 # Settings that no longer exist, and what replaced them (a config.json that has one still loads).
 REMOVED_FIELDS = {
@@ -37,7 +37,7 @@ REMOVED_FIELDS = {
 }
 
 # The comparison algorithms' settings (None for every other algorithm).
-COMPARISON_FIELDS = ("oac_beta_ub", "oac_delta", "rnd_coef", "bro_resets")
+COMPARISON_FIELDS = ("oac_beta_ub", "oac_delta", "rnd_coef", "bro_resets", "top_bandit")
 
 # The settings with a fixed set of values: --help lists them, the parser refuses others, and
 # `CHOICES` (below) is what settling the config enforces. The names come from the registries' name lists.
@@ -115,6 +115,8 @@ class TrainConfig:
     """DERL: weight of the normalised RND bonus in the explore learner's reward. (default: the algorithm's)"""
     bro_resets: Optional[bool] = None
     """BRO, TOP, BRO-BOXD: re-initialise every network at BRO's scheduled env steps. (default: the algorithm's)"""
+    top_bandit: Optional[bool] = None
+    """TOP: beta per episode from TOP's bandit over {-1, 0}; False: BRO's fixed beta 0, what the paper's TOP-like most likely ran. (default: the algorithm's)"""
 
     # --- BOXD ---------------------------------------------------------------------------------
     preset: Preset = "default"
@@ -160,7 +162,9 @@ class TrainConfig:
     keep_checkpoints: int = 3
     """Checkpoints kept; older ones are deleted."""
     tensorboard: bool = True
-    """Write TensorBoard event files to RUN_DIR/tb (view with: tensorboard --logdir OUT)."""
+    """Write TensorBoard event files to RUN_DIR/tb (view with: pip install tensorboard; tensorboard --logdir OUT)."""
+    wandb: bool = False
+    """Log the same scalars to Weights & Biases (pip install wandb; project: WANDB_PROJECT; WANDB_MODE=offline needs no network)."""
     progress: bool = True
     """Show a progress bar."""
     progress_every: int = 1_000
@@ -232,14 +236,14 @@ GROUPS: dict[str, tuple[str, tuple[str, ...]]] = {
     "algorithm": ("The learner's hyperparameters; one left out takes the algorithm's own (--print-config shows it).", (
         "warmup", "buffer_size", "batch_size", "hidden_sizes", "lr", "gamma", "tau", "exploration_noise",
         "target_noise", "target_noise_clip", "policy_delay", "init_temperature", "redq_critics", "redq_subset",
-        "oac_beta_ub", "oac_delta", "rnd_coef", "bro_resets")),
+        "oac_beta_ub", "oac_delta", "rnd_coef", "bro_resets", "top_bandit")),
     "boxd": ("BOXD's explore learner and the annealing of the acting policy.", (
         "preset", "boxd_n", "boxd_k", "dropout", "schedule", "schedule_steps", "explore_actor_reduction",
         "explore_target_reduction", "boxd_fuse")),
     "evaluation": ("Evaluation of the task policy.", ("eval_every", "eval_episodes", "eval_horizon")),
     "outputs": ("The run directory, checkpoints, resume and progress.", (
         "out", "name", "resume", "resume_strict", "checkpoint_every", "checkpoint_minutes", "keep_checkpoints",
-        "tensorboard", "progress", "progress_every")),
+        "tensorboard", "wandb", "progress", "progress_every")),
     "hardware": ("Devices, physics and numerics.", (
         "devices", "backend", "solver", "overlap", "matmul_precision", "nonfinite", "compile_cache")),
 }

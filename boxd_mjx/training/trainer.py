@@ -39,7 +39,8 @@ from boxd_mjx.training import resume as resume_lib
 from boxd_mjx.training import rundir as rundir_lib
 from boxd_mjx.training import scoring
 from boxd_mjx.training.config import TrainConfig
-from boxd_mjx.training.pacing import Interrupted, Pace, StopSignals, chunk_plan, format_duration, piece_length
+from boxd_mjx.training.pacing import (Interrupted, Pace, StopSignals, beside_bars, chunk_plan, format_duration,
+                                      piece_length)
 from boxd_mjx.training.program import TrainProgram, make_train
 from boxd_mjx.training.state import NONFINITE_REASONS, ChunkStats, TrainState
 
@@ -75,6 +76,12 @@ def run(config: TrainConfig, *, given: Optional[Collection[str]] = None, stop_at
     requested, resuming = config, config.resume is not None
     if resuming:
         config = resume_lib.settle(config, given)
+        finished = resume_lib.finished_summary(config)
+        if finished is not None:  # nothing to train: said before anything is built or compiled
+            iqm = (finished.get("final") or {}).get("iqm")
+            log(f"{config.resume} finished at step {config.steps:,}"
+                + (f" (final eval IQM {iqm:.1f})" if iqm is not None else "") + ": nothing left to train")
+            return RunResult(run_dir=config.resume, summary=finished, state=None)
     parts = None
     if program is None and build is None:
         parts = build_lib.build(config)  # every check before anything is made or compiled
@@ -127,12 +134,13 @@ def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: b
 
 @dataclasses.dataclass
 class ChunkClock:
-    """The wall clock of one chunk: when it started, when its last piece was collected, and the
-    seconds spent on mid-chunk checkpoints (not training)."""
+    """The wall clock of one chunk: when it started, when its last piece was collected, the
+    seconds spent on mid-chunk checkpoints (not training), and in dispatching since the last collection."""
 
     start: float
     last: float
     paused: float = 0.0
+    dispatching: float = 0.0
 
     @property
     def busy(self) -> float:
@@ -194,7 +202,8 @@ class HostLoop:
                                        program.action_size)
         log(report if layout.num_devices == 1 else f"per device: {report}")
         logger = metrics_lib.RunLogger(run_dir, f"{config.task} / {config.algo} ({len(program.seeds)} seeds)",
-                                       tensorboard=config.tensorboard, success=program.with_success)
+                                       tensorboard=config.tensorboard, success=program.with_success,
+                                       wandb=config.to_dict() if config.wandb else None)
         checkpointer = checkpoint_lib.Checkpointer(run_dir, config.identity(), keep=config.keep_checkpoints,
                                                    upgrade=config_lib.upgrade)
         previous = {"train_s": 0.0, "failed": {}}
@@ -232,6 +241,7 @@ class HostLoop:
             self.bar = tqdm(total=config.steps, initial=self.start_step, unit="step", dynamic_ncols=True,
                             desc=config.algo,
                             bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
+            self.log = beside_bars(self.log)  # log lines above the bar, never into its line
         self.stop = StopSignals()
         self.log(f"training from step {self.start_step:,}; Ctrl-C (or SIGTERM) stops after the running piece, "
                  "with a checkpoint")
@@ -267,7 +277,9 @@ class HostLoop:
         end, now = self.step + length, time.perf_counter()
         clock, total, queued, dispatched_to = ChunkClock(start=now, last=now), None, collections.deque(), self.step
         while dispatched_to < end or queued:
+            tick = time.perf_counter()
             dispatched_to = self.dispatch(queued, dispatched_to, end)
+            clock.dispatching += time.perf_counter() - tick
             if not queued:
                 break
             total = add_stats(total, self.collect(*queued.popleft(), clock))
@@ -289,18 +301,21 @@ class HostLoop:
         while dispatched_to < end and len(queued) < 2 and not (
                 self.stop.requested or (queued and self.checkpoint_due())):
             piece = piece_length(self.pace, dispatched_to, end, self.config.progress_every)
+            tick = time.perf_counter()
             self.state, stats = self.run_chunk(self.state, self.program.steps_array(piece))
-            queued.append((piece, stats))
+            queued.append((piece, stats, time.perf_counter() - tick))
             dispatched_to += piece
         return dispatched_to
 
-    def collect(self, piece: int, stats: ChunkStats, clock: ChunkClock) -> ChunkStats:
-        """The oldest queued piece's stats on the host (the gather waits for it), its rate timed."""
+    def collect(self, piece: int, stats: ChunkStats, dispatch_s: float, clock: ChunkClock) -> ChunkStats:
+        """The oldest queued piece's stats on the host (the gather waits for it), its rate timed: the
+        time since the last collection, less the dispatches in it, plus its own dispatch (XLA:CPU runs a
+        piece with host physics' callback while dispatching it: that time ran the next piece)."""
         stats = self.program.host_seeds(stats)
         now = time.perf_counter()
         if self.step != self.start_step:  # the program's first run carries one-off costs: not a rate
-            self.pace.add(self.step, piece, now - clock.last)
-        self.step, clock.last = self.step + piece, now
+            self.pace.add(self.step, piece, now - clock.last - clock.dispatching + dispatch_s)
+        self.step, clock.last, clock.dispatching = self.step + piece, now, 0.0
         if not self.estimated and self.pace.eta(self.start_step) is not None:
             self.log_estimate()
         return stats
@@ -393,24 +408,38 @@ class HostLoop:
             self.show(evals_done=True)
             return
         config = self.config
-        eta = self.pace.eta(self.step, True)
+        eta = self.pace.eta_text(self.step, True)
+        rate = f", {self.seed_steps_per_s:,.0f} seed-steps/s" if np.isfinite(self.seed_steps_per_s) else ""
         self.log(f"step {self.step:,}/{config.steps:,}: eval IQM {self.last_iqm:.1f} (IQM-std "
-                 f"{aggregate['iqm_std']:.1f}), {self.seed_steps_per_s:,.0f} seed-steps/s, "
-                 + ("done" if self.step == config.steps else f"ETA {'?' if eta is None else format_duration(eta)}"))
+                 f"{aggregate['iqm_std']:.1f}){rate}"
+                 + (", done" if self.step == config.steps else f", ETA {eta}" if eta else ""))
 
     def show(self, evals_done: bool) -> None:
-        """The progress bar at this step: the current rate (warm-up or updating), ETA, last IQM."""
+        """The progress bar at this step, with what is known so far: warm-up, the current rate (of
+        warm-up or updating), the ETA, and the last evaluation's IQM or the step of the first."""
         if self.bar is None:
             return
-        eta, rate = self.pace.eta(self.step, evals_done), self.pace.seed_steps_per_s(len(self.seeds))
-        current = rate["update"] if self.step > self.config.warmup and rate["update"] else rate["warmup"]
-        self.bar.set_postfix_str(f"{current or float('nan'):,.0f} seed-steps/s, "
-                                 f"ETA {'?' if eta is None else tqdm.format_interval(eta)}, "
-                                 f"eval IQM {self.last_iqm:.1f}", refresh=False)
+        config, parts = self.config, []
+        rate = self.pace.seed_steps_per_s(len(self.seeds))
+        current = rate["update"] if self.step >= config.warmup and rate["update"] else rate["warmup"]
+        if self.step < config.warmup:
+            parts.append("warm-up")
+        if current and self.pace.settled:
+            parts.append(f"{current:,.0f} seed-steps/s")
+        eta = self.pace.eta_text(self.step, evals_done, fmt=tqdm.format_interval)
+        if eta:
+            parts.append(f"ETA {eta}")
+        first_eval = self.start_step + chunk_plan(self.start_step, config.steps, config.eval_every)[0]
+        parts.append(f"eval IQM {self.last_iqm:.1f}" if np.isfinite(self.last_iqm) else f"first eval at {first_eval:,}")
+        self.bar.set_postfix_str(", ".join(parts), refresh=False)
         self.bar.update(self.step - self.bar.n)
 
     def log_estimate(self) -> None:
-        """The whole of this process's run, at the first timed pieces' rates: logged once."""
+        """The whole of this process's run, at the first timed pieces' rates: logged once, when they
+        are `settled` (or at the first chunk's end)."""
+        first_chunk_end = self.start_step + chunk_plan(self.start_step, self.config.steps, self.config.eval_every)[0]
+        if not self.pace.settled and self.step < first_chunk_end:
+            return
         self.estimated = True
         eta = self.pace.eta(self.start_step)
         config = self.config
