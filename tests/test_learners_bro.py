@@ -15,7 +15,7 @@ import scipy.stats
 
 from boxd_mjx.agents import boxd, bro, networks as nets
 from boxd_mjx.agents.registry import TRAINER_DEFAULTS, make_learner
-from comparison_helpers import (ACT, BATCH, JIT_OPTIONS, OBS, constant_quantile_critics, flat, init_state, jit, outcome,
+from comparison_helpers import (ACT, BATCH, JIT_OPTIONS, OBS, constant_quantile_critics, flat, init_state, jit,
                                 leaves_equal, make_batch, probe_truth, train_on_probe)
 
 SMALL = {"critic_width": 16, "critic_blocks": 1, "actor_width": 16, "actor_blocks": 1, "num_quantiles": 5}
@@ -137,6 +137,32 @@ def test_adjustment_round_trips_and_moves_against_the_kl_error():
     assert float(metrics["bro/optimism"]) == pytest.approx(1.0, rel=1e-4)  # the value this step used
 
 
+def test_spread_is_the_population_std_with_gradient_zero_where_the_critics_agree_exactly():
+    # Columns 0 and 2 tie exactly across the critics, column 1 does not; two critics, then three.
+    for rows in ([[1.0, 2.0, -3.0], [1.0, 2.5, -3.0]], [[1.0, 2.0, -3.0], [1.0, 2.5, -3.0], [1.0, 0.0, -3.0]]):
+        z = jnp.asarray(rows, jnp.float32)
+        np.testing.assert_allclose(bro.critic_spread(z), np.std(rows, axis=0), rtol=1e-6)
+        grad = jax.grad(lambda x: jnp.sum(bro.mean_plus_spread(x, 0.7)))(z)
+        np.testing.assert_allclose(grad[:, [0, 2]], 1.0 / len(rows), rtol=1e-6)  # the mean's alone, not 0/0
+        np.testing.assert_allclose(grad[:, 1], jax.grad(lambda x: jnp.sum(jnp.mean(x, 0) + 0.7 * jnp.std(x, 0)))(z)[:, 1],
+                                   rtol=1e-6)  # jnp.std's where they differ
+    np.testing.assert_allclose(bro.critic_spread(jnp.array([[1.0], [2.5]])), [0.75])  # BRO's |Z1 - Z2| / 2
+
+
+@pytest.mark.parametrize("name, settings", [("bro", SMALL), ("top", {"hidden_sizes": (16, 16), "num_quantiles": 5})])
+def test_an_update_whose_critics_agree_exactly_stays_finite(name, settings):
+    # Both critics set to the first one's parameters: Z ties at every entry, as one tie did by chance
+    # every few hundred updates on cartpole, which made the actors' gradients NaN through jnp.std.
+    learner, state = init_state(name, **settings)
+    same = lambda tree: jax.tree.map(lambda x: jnp.broadcast_to(x[:1], x.shape), tree)
+    state = state.replace(critic=state.critic.replace(params=same(state.critic.params)),
+                          target_critic_params=same(state.target_critic_params))
+    new, metrics = jit(learner.update)(state, make_batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2))
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(new) if jnp.issubdtype(x.dtype, jnp.floating))
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+    assert not leaves_equal(new.actor.params, state.actor.params)
+
+
 # --- gradients and optimisers ---------------------------------------------------------------------
 
 
@@ -210,15 +236,16 @@ def test_scheduled_reset_restores_the_initial_state_with_no_stale_optimiser_mome
     moments = [trained.critic.opt_state.mu, trained.actor.opt_state.nu, trained.log_temperature.opt_state.mu]
     assert all(float(np.abs(flat(m)).max()) > 0 for m in moments)
     assert np.array_equal(state.init_key, init_key)
-    observe = jit(learner.observe)
-    for reset_step in bro.RESET_STEPS[:2]:  # the hook of the step before BRO's env step (1-based) resets
-        again = observe(trained, outcome(reset_step - 2))
+    before_update = jit(learner.before_update)
+    for reset_step in bro.RESET_STEPS[:2]:  # BRO's env step (1-based) is the 0-based step before it
+        again = before_update(trained, reset_step - 1)
         assert leaves_equal(again, state)  # parameters, targets, every moment and count, step 0
-    for step in (0, bro.RESET_STEPS[0] - 3, bro.RESET_STEPS[0] - 1, 3_000_000):
-        assert leaves_equal(observe(trained, outcome(step)), trained)
-    # Without resets (and no bandit): no hook at all.
-    assert make_learner("bro", bro_resets=False, **SMALL).observe is None
-    assert make_learner("sac").observe is None and make_learner("boxd-td3").observe is None
+    for step in (0, bro.RESET_STEPS[0] - 2, bro.RESET_STEPS[0], 3_000_000):
+        assert leaves_equal(before_update(trained, step), trained)
+    # BRO has no bandit to observe; without resets it has no hook at all.
+    assert learner.observe is None and make_learner("bro", bro_resets=False, **SMALL).before_update is None
+    for name in ("sac", "boxd-td3", "derl-sac", "oac"):
+        assert make_learner(name).observe is None and make_learner(name).before_update is None
 
 
 @pytest.mark.slow  # the fast e2e run in tests/test_trainer_comparisons.py resets under the seeds' vmap
@@ -230,13 +257,10 @@ def test_reset_under_vmap_over_seeds_with_one_shared_step():
     def run(step):
         states = jax.vmap(learner.init, (0, None, None, None))(keys, OBS, ACT, learner.config)
         trained, _ = jax.vmap(lambda s, k: learner.update(s, batch, k))(states, keys)
-        hook = outcome(step)
-        axes = hook.replace(episode_done=None, episode_return=None, step=None, learning=None, key=0)
-        hook = hook.replace(key=keys)
-        return states, jax.vmap(learner.observe, (0, axes))(trained, hook), trained
+        return states, jax.vmap(learner.before_update, (0, None))(trained, step), trained
 
     program = jax.jit(run, compiler_options=JIT_OPTIONS)
-    fresh, reset, _ = program(jnp.int32(bro.RESET_STEPS[0] - 2))
+    fresh, reset, _ = program(jnp.int32(bro.RESET_STEPS[0] - 1))
     assert leaves_equal(fresh, reset)
     _, kept, trained = program(jnp.int32(7))
     assert leaves_equal(kept, trained)
@@ -267,7 +291,10 @@ def test_default_networks_are_brobet_sized_and_the_settings_are_bros():
     ("bro", {"kl_target": 0.0}, ["kl_target=0.0", "> 0"]),
     ("bro", {"init_optimism": 2000.0}, ["init_optimism=2000.0", "(e^-10, e^7.5)"]),
     ("bro", {"bro_resets": "yes"}, ["bro_resets='yes'", "True or False"]),
-    ("bro", {"hidden_sizes": (64, 64)}, ["unknown setting 'hidden_sizes'", "critic_width"]),
+    ("bro", {"hidden_sizes": (64, 32)}, ["hidden_sizes=(64, 32)", "one width", "critic 512 wide with 2 blocks",
+                                          "actor 256 wide with 1 block"]),
+    ("bro-boxd", {"hidden_sizes": (64,), "actor_width": 8}, ["hidden_sizes or actor_width, not both"]),
+    ("bro", {"hidden_sizes": (0,)}, ["hidden_sizes=(0,)", "positive integers"]),
     ("bro-boxd", {"boxd_fuse": True}, ["unknown setting 'boxd_fuse'"]),
     ("bro-boxd", {"boxd_k": 0}, ["boxd_k=0", "integer >= 1"]),
 ])
@@ -319,7 +346,8 @@ def test_bro_boxd_is_boxds_combinator_over_bro_through_the_target_hook():
 
     moved = state.replace(task=move(state.task), explore=move(state.explore))
     assert not leaves_equal(moved.task, state.task) and not leaves_equal(moved.explore, state.explore)
-    reset = jit(learner.observe)(moved, outcome(bro.RESET_STEPS[0] - 2))
+    assert learner.observe is None
+    reset = jit(learner.before_update)(moved, bro.RESET_STEPS[0] - 1)
     assert leaves_equal(reset, state)
 
 

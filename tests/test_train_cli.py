@@ -164,13 +164,14 @@ def test_an_old_runs_config_json_still_loads_with_config(tmp_path):
     assert "gating" in saved
     cfg = train.parse_args(["--config", path])
     for field, value in saved.items():
-        if field not in ("gating", "resume"):
+        if field not in ("gating", "resume", "name"):  # a run's own name is that run's directory: not taken
             assert getattr(cfg, field) == (tuple(value) if field == "hidden_sizes" else value), field
+    assert saved["name"] == "old_run" and cfg.name is None
     assert train.parse_args(["--config", path, "--steps", "240"]).replace(steps=120) == cfg  # flags override
     resolved = build.settle(cfg)
     assert (resolved.task, resolved.algo, resolved.backend, resolved.batch_size) == ("point_mass-easy", "td3", "mujoco", 8)
     run_dir = os.path.dirname(path)  # and as the run --resume continues (settling only: nothing is written)
-    assert train.settled_config(["--resume", run_dir]) == resolved.replace(resume=run_dir, devices=None)
+    assert train.settled_config(["--resume", run_dir]) == resolved.replace(resume=run_dir, devices=None, name="old_run")
 
 
 @pytest.mark.parametrize("flags, field, words", [
@@ -274,7 +275,8 @@ def test_comparison_algorithms_resolve_with_their_trainer_defaults(algo, batch):
     if algo.startswith("bro"):
         assert cfg.bro_resets is True
         off = build.make_learner(build.settle(train.parse_args(["--algo", algo, "--bro-resets", "False"])))
-        assert off.observe is None
+        assert off.observe is None and off.before_update is None
+        assert build.make_learner(cfg).before_update is not None
     assert cfg.oac_beta_ub is None or algo == "oac"  # a setting of another algorithm stays unset
 
 
@@ -410,3 +412,38 @@ def test_episode_length_defaults_to_the_tasks_own_limit(task, limit):
     given = build.settle(train.parse_args(["--task", task, "--algo", "td3", "--episode-length", "50"]))
     assert (given.episode_length, given.horizon) == (50, 50)
     assert C.TrainConfig(task=task).time_limit == limit  # unresolved configs build the same env
+
+
+def test_a_runs_config_json_starts_a_new_run_beside_it(tmp_path):
+    """--config RUN/config.json keeps the run's out (the new run sits beside it) but not its name, the
+    directory that run already holds; a hand-written file's name is kept."""
+    run_dir = tmp_path / "runs" / "more"
+    os.makedirs(run_dir)
+    saved = C.TrainConfig(task="cartpole-balance", algo="td3", out=str(tmp_path / "runs"), name="more")
+    (run_dir / "config.json").write_text(json.dumps(saved.to_dict()))
+    cfg = train.parse_args(["--config", str(run_dir / "config.json"), "--seeds", "10-19"])
+    assert (cfg.out, cfg.name, cfg.seeds, cfg.task) == (str(tmp_path / "runs"), None, "10-19", "cartpole-balance")
+    assert train.parse_args(["--config", str(run_dir / "config.json"), "--name", "more2"]).name == "more2"
+    hand = tmp_path / "mine.yaml"
+    hand.write_text("task: hopper-hop\nname: first\n")
+    assert train.parse_args(["--config", str(hand)]).name == "first"
+
+
+def test_print_config_help_says_what_its_nulls_mean(capsys):
+    with pytest.raises(SystemExit):
+        train.parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "every default filled in" not in text
+    assert "schedule_steps: --steps" in text and "eval_horizon: --episode-length" in text
+
+
+def test_top_runs_the_bandit_unless_told_to_fix_beta(tmp_path):
+    settled = build.settle(train.parse_args(["--algo", "top", "--task", "cartpole-balance", "--out", str(tmp_path)]))
+    assert settled.top_bandit is True and build.make_learner(settled).config.bandit_arms == (-1.0, 0.0)
+    fixed = build.settle(train.parse_args(["--algo", "top", "--top-bandit", "False", "--out", str(tmp_path)]))
+    assert build.make_learner(fixed).config.bandit_arms == ()  # BRO's fixed beta = 0
+    assert build.settle(train.parse_args(["--algo", "td3", "--out", str(tmp_path)])).top_bandit is None
+    # A top run recorded before the setting existed ran the bandit, which is the default it resumes with.
+    old = settled.to_dict()
+    del old["top_bandit"]
+    assert build.settle(C.TrainConfig.from_dict(old)).top_bandit is True

@@ -199,7 +199,7 @@ def packed_step(groups: Sequence[Parts], env: Any, step: jax.Array, warmup: jax.
                 carries: Sequence[StepCarry]) -> tuple[StepCarry, ...]:
     """Step `step` of every row of every group: each group acts, all envs step as one batch, each
     group stores and updates (`boxd_mjx.step`'s phases; with one group, `step.train_step` itself)."""
-    actings = [step_lib.begin(g, step, warmup, schedule_horizon, c) for g, c in zip(groups, carries)]
+    carries, actings = zip(*[step_lib.begin(g, step, warmup, schedule_horizon, c) for g, c in zip(groups, carries)])
     env_in = concat_rows([c.seeds.env for c in carries])
     action = concat_rows([a.action for a in actings])
     if groups[0].config.overlap:  # every group's update runs during the one physics step

@@ -2,6 +2,7 @@
 
     choose_policy  dual learners: explore or task policy per seed, by the annealing schedule (Eq. 9)
     act            uniform random during warm-up, else the learner's own acting rule
+    before_update  the learner's own pre-update hook, if it has one (types.Learner.before_update)
     env_step       one batched env step of all seeds (auto-reset included)
     store          the transition, with the true next observation, into each seed's buffer
     update         one learner update per env step on the minibatch prefetched for this step
@@ -119,6 +120,17 @@ def complete(fetched: Prefetch, buffer: buffer_lib.ReplayBuffer, transition: buf
     return jax.vmap(buffer_lib.complete_sample)(fetched.idx, fetched.rows, buffer.position, transition)
 
 
+def before_update(learner: Learner, seeds: SeedState, step: jax.Array) -> SeedState:
+    """`seeds` with the learner's pre-update hook (`types.Learner.before_update`) applied to the
+    seeds still healthy; unchanged if it has none. `step` stays unbatched under the vmap, so a
+    learner's `lax.cond` on it is a real branch. What it returns is what the update starts from and
+    what `freeze` falls back to."""
+    if learner.before_update is None:
+        return seeds
+    hooked = jax.vmap(learner.before_update, in_axes=(0, None))(seeds.learner, step)
+    return seeds.replace(learner=nets.select(seeds.failed_step < 0, hooked, seeds.learner))
+
+
 def update(learner: Learner, learner_state: Any, batch: Any, key: jax.Array, learning: jax.Array) -> tuple[Any, dict]:
     """Every seed's learner updated on its batch; metrics are zero during warm-up (the state is
     dropped then by `freeze`)."""
@@ -199,14 +211,17 @@ class Acting(NamedTuple):
     action: jax.Array  # [S, A]
 
 
-def begin(parts: Any, step: jax.Array, warmup: jax.Array, schedule_horizon: jax.Array, carry: StepCarry) -> Acting:
-    """The first phases of step `step`: keys, the acting policy and the action of every seed."""
+def begin(parts: Any, step: jax.Array, warmup: jax.Array, schedule_horizon: jax.Array,
+          carry: StepCarry) -> tuple[StepCarry, Acting]:
+    """The first phases of step `step`: keys, the acting policy and the action of every seed, then
+    the learner's pre-update hook (`before_update`: the carry returned holds its result)."""
     seeds = carry.seeds
     keys = step_keys(seeds.key)
     learning = step >= warmup  # unbatched: one value for all seeds
     explore = choose_policy(parts.schedule, seeds, keys.choose, step, schedule_horizon)
-    return Acting(keys=keys, learning=learning, explore=explore,
-                  action=act(parts.learner, seeds, keys.act, explore, learning))
+    action = act(parts.learner, seeds, keys.act, explore, learning)
+    carry = carry.replace(seeds=before_update(parts.learner, seeds, step))
+    return carry, Acting(keys=keys, learning=learning, explore=explore, action=action)
 
 
 def overlapped_update(parts: Any, acting: Acting) -> Callable:
@@ -243,7 +258,7 @@ def finish(parts: Any, step: jax.Array, carry: StepCarry, acting: Acting, env_st
 
 def train_step(parts: Any, step: jax.Array, warmup: jax.Array, schedule_horizon: jax.Array, carry: StepCarry) -> StepCarry:
     """Step `step` of every seed: `parts` (a build.Parts) gives the env, learner and schedule."""
-    acting = begin(parts, step, warmup, schedule_horizon, carry)
+    carry, acting = begin(parts, step, warmup, schedule_horizon, carry)
     if parts.config.overlap:  # the update of the prefetched batch runs during the physics step
         env_state, overlapped = env_step(parts.env, carry.seeds.env, acting.action,
                                          alongside=overlapped_update(parts, acting),
