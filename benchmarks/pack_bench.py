@@ -182,17 +182,22 @@ def main(argv: Sequence[str] | None = None) -> dict:
     configs = run_configs(args.tasks, args.algos, args.seeds, args)
     results = {"device": str(jax.devices()[0]), "device_kind": getattr(jax.devices()[0], "device_kind", "cpu"),
                "cpu_count": os.cpu_count(), "versions": versions(), "args": vars(args), "rows": []}
+    path = args.out or os.path.join(_ROOT, "benchmarks", "results",
+                                    f"{datetime.date.today():%Y-%m-%d}_{device_tag()}_pack_bench.json")
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    print(f"{results['device_kind']}, {len(configs)} runs of {args.seeds} seeds: {', '.join(args.tasks)} x "
+          f"{', '.join(args.algos)}")
+    print("| mode | seed-steps/s | with evaluation | compile s |")
+    print("|---|---|---|---|")
     for mode in args.modes:
         row = {"packed": packed, "processes": processes, "alone": alone}[mode](configs, args)
         results["rows"].append(row)
         rate = row.get("seed_steps_per_s")
-        print(f"{mode:>10}: " + (f"{rate:,.0f} seed-steps/s, {row['seed_steps_per_s_with_eval']:,.0f} with evaluation"
-                                 if rate else row.get("error", "?")), flush=True)
-    path = args.out or os.path.join(_ROOT, "benchmarks", "results",
-                                    f"{datetime.date.today():%Y-%m-%d}_{device_tag()}_pack_bench.json")
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(results, f, indent=1)
+        print(f"| {mode} | " + (f"{rate:,.0f} | {row['seed_steps_per_s_with_eval']:,.0f} | "
+                                f"{row.get('compile_s', float('nan')):.1f} |" if rate else f"{row.get('error', '?')} | | |"),
+              flush=True)
+        with open(path, "w") as f:  # after every mode: a run cut short keeps what it measured
+            json.dump(results, f, indent=1)
     print(f"wrote {path}")
     return results
 

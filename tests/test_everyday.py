@@ -230,9 +230,9 @@ class _ClockedProgram:
 
         return run_piece, evaluate
 
-    def host_seeds(self, tree):
+    def gather(self, tree):
         self.now = max(self.now, self.finishes.pop(id(tree), self.now))
-        return self._program.host_seeds(tree)
+        return self._program.gather(tree)
 
 
 @pytest.mark.parametrize("synchronous", [True, False])

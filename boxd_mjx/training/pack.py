@@ -274,6 +274,10 @@ class PackedProgram:
         return jax.device_put(np.int32(n), self.layout.replicated)
 
     # --- the runs the host loop serves, each its own rows of one group ------------------------------
+    def gather(self, outputs: Any) -> Any:
+        """The program's outputs as host arrays (waiting for them); `member_rows` picks a run's."""
+        return sharding_lib.to_host(outputs)
+
     def member_rows(self, per_group: Sequence[Any], member: int) -> Any:
         """Run `member`'s rows of per-group, per-row outputs (stats, scores), as host arrays."""
         group, rows = self.parts.locate(member)

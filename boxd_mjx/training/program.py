@@ -161,6 +161,10 @@ class TrainProgram:
         return self.layout.trim(sharding_lib.to_host(tree))
 
     # --- the runs the host loop serves: one here (a packed program serves several: pack.PackedProgram)
+    def gather(self, outputs: Any) -> Any:
+        """The program's outputs as host arrays (waiting for them); `member_rows` picks a run's."""
+        return sharding_lib.to_host(outputs)
+
     def member_seeds(self, member: int) -> list[int]:
         return list(self.seeds)
 

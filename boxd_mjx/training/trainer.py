@@ -369,7 +369,7 @@ class HostLoop:
         """The oldest queued piece's stats on the host (the gather waits for it), its rate timed: the
         time since the last collection, less the dispatches in it, plus its own dispatch (XLA:CPU runs a
         piece with host physics' callback while dispatching it: that time ran the next piece)."""
-        stats = sharding_lib.to_host(stats)
+        stats = self.program.gather(stats)
         now = time.perf_counter()
         if self.step != self.start_step:  # the program's first run carries one-off costs: not a rate
             self.pace.add(self.step, piece, now - clock.last - clock.dispatching + dispatch_s)
