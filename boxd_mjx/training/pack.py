@@ -44,7 +44,7 @@ from boxd_mjx.training.build import Parts
 from boxd_mjx.training.config import ConfigError, TrainConfig
 from boxd_mjx.training.program import numerics, platform_compiler_options
 from boxd_mjx.training.sharding import REPLICATED, SEEDS
-from boxd_mjx.training.state import (ENV_STREAM, EVAL_STREAM, INIT_STREAM, RUN_STREAM, STATE_SPECS, ChunkStats,
+from boxd_mjx.training.state import (ENV_STREAM, EVAL_STREAM, INIT_STREAM, RUN_STREAM, STATE_SPECS,
                                      SeedState, StepCarry, TrainState, seed_key)
 from envs import wrappers as env_wrappers
 from envs.tasksets import TASK_KEY
@@ -348,22 +348,20 @@ def _without_task(state: TrainState) -> TrainState:
     return state.replace(seeds=state.seeds.replace(env=state.seeds.env.replace(info=info)))
 
 
-def make_packed_train(parts: PackParts, compiler_options: Optional[dict] = None,
-                      platform_options: bool = True) -> PackedProgram:
-    """The program of `parts`; `compiler_options` as for `program.make_train`."""
-    groups = parts.groups
-    config = parts.configs[0]  # the program's shared settings are every run's
-    task_set = len(parts.tasks) > 1
+def _metric_names(parts: PackParts, group: Group) -> tuple[str, ...]:
+    """A group's learner metrics, as train.csv logs them, from its update traced for shapes only."""
+    learner = group.parts.learner
+    state = jax.eval_shape(lambda: learner.init(jax.random.PRNGKey(0), parts.obs_size, parts.action_size,
+                                                jax.tree.map(lambda x: x[0], group.rows.learner_configs)))
+    batch = jax.eval_shape(lambda: buffer_lib.sample(
+        buffer_lib.init(group.parts.config.buffer_size, parts.obs_size, parts.action_size), jax.random.PRNGKey(0), 1))
+    return tuple(sorted(jax.eval_shape(learner.update, state, batch, jax.random.PRNGKey(0))[1]))
 
-    def metric_names_of(group: Group) -> tuple[str, ...]:
-        learner = group.parts.learner
-        state = jax.eval_shape(lambda: learner.init(jax.random.PRNGKey(0), parts.obs_size, parts.action_size,
-                                                    jax.tree.map(lambda x: x[0], group.rows.learner_configs)))
-        batch = jax.eval_shape(lambda: buffer_lib.sample(
-            buffer_lib.init(group.parts.config.buffer_size, parts.obs_size, parts.action_size), jax.random.PRNGKey(0), 1))
-        return tuple(sorted(jax.eval_shape(learner.update, state, batch, jax.random.PRNGKey(0))[1]))
 
-    metric_names = tuple(metric_names_of(g) for g in groups)
+def _make_init_group(parts: PackParts) -> Callable[[Group, Rows, tuple[str, ...]], TrainState]:
+    """`init_group(group, rows, metric_names)`: a group's initial state, row i's part from its seed
+    and learner config alone (as `program.make_init`; each row plays its own task in a task set)."""
+    config, task_set = parts.configs[0], len(parts.tasks) > 1
 
     def init_group(group: Group, rows: Rows, names: tuple[str, ...]) -> TrainState:
         gparts, learner = group.parts, group.parts.learner
@@ -391,27 +389,34 @@ def make_packed_train(parts: PackParts, compiler_options: Optional[dict] = None,
         return TrainState(seeds=seeds, step=jnp.zeros((), jnp.int32), warmup=jnp.asarray(config.warmup, jnp.int32),
                           schedule_horizon=jnp.asarray(config.schedule_horizon, jnp.int32))
 
-    def init_fn(rows: tuple[Rows, ...]) -> tuple[TrainState, ...]:
-        with numerics(config.matmul_precision):
-            return tuple(init_group(g, r, n) for g, r, n in zip(groups, rows, metric_names))
+    return init_group
+
+
+def _make_packed_chunk(parts: PackParts) -> Callable:
+    """`chunk_fn(states, n)`: n more steps of every row of every group, a `fori_loop` of `packed_step`."""
+    groups, config = parts.groups, parts.configs[0]
 
     def chunk_fn(states: tuple[TrainState, ...], num_steps: jax.Array):
         with numerics(config.matmul_precision):
             first_state, steps = states[0], jnp.asarray(num_steps, jnp.int32)
-            carries = []
-            for group, state in zip(groups, states):
-                first = step_lib.prefetch(state.seeds.buffer, step_lib.step_keys(state.seeds.key),
-                                          group.parts.config.batch_size, config.overlap)
-                carries.append(StepCarry(seeds=state.seeds, prefetch=first))
+            carries = tuple(StepCarry(seeds=state.seeds, prefetch=step_lib.prefetch(
+                state.seeds.buffer, step_lib.step_keys(state.seeds.key), group.parts.config.batch_size, config.overlap))
+                for group, state in zip(groups, states))
             start = first_state.step
             body = lambda i, c: packed_step([g.parts for g in groups], parts.env, start + i, first_state.warmup,
                                             first_state.schedule_horizon, c)
-            carries = jax.lax.fori_loop(0, steps, body, tuple(carries))
+            carries = jax.lax.fori_loop(0, steps, body, carries)
             return (tuple(s.replace(seeds=c.seeds, step=start + steps) for s, c in zip(states, carries)),
                     tuple(c.seeds.chunk for c in carries))
 
+    return chunk_fn
+
+
+def _make_packed_evaluate(parts: PackParts) -> Callable:
+    """`evaluate_fn(states)`: every group's task policies, each row on its own task."""
+    config, task_set = parts.configs[0], len(parts.tasks) > 1
     evaluators = [scoring.make_evaluate_episodes(parts.eval_env, g.parts.learner.act, config.eval_episodes,
-                                                    config.horizon) for g in groups]
+                                                    config.horizon) for g in parts.groups]
 
     def evaluate_fn(states: tuple[TrainState, ...]):
         with numerics(config.matmul_precision):
@@ -423,6 +428,22 @@ def make_packed_train(parts: PackParts, compiler_options: Optional[dict] = None,
                               else evaluate_seeds(*args))
             return tuple(scores)
 
+    return evaluate_fn
+
+
+def make_packed_train(parts: PackParts, compiler_options: Optional[dict] = None,
+                      platform_options: bool = True) -> PackedProgram:
+    """The program of `parts`: `_make_init_group`, `_make_packed_chunk` and `_make_packed_evaluate`,
+    jitted over the devices; `compiler_options` as for `program.make_train`."""
+    groups, config = parts.groups, parts.configs[0]
+    metric_names = tuple(_metric_names(parts, g) for g in groups)
+    init_group = _make_init_group(parts)
+
+    def init_fn(rows: tuple[Rows, ...]) -> tuple[TrainState, ...]:
+        with numerics(config.matmul_precision):
+            return tuple(init_group(g, r, n) for g, r, n in zip(groups, rows, metric_names))
+
+    chunk_fn, evaluate_fn = _make_packed_chunk(parts), _make_packed_evaluate(parts)
     layout = groups[0].layout
     platform = dict(platform_compiler_options(layout.mesh.devices.ravel()[0].platform)) if platform_options else {}
     jit = {"compiler_options": {**platform, **(compiler_options or {})} or None}
