@@ -26,7 +26,7 @@ pytest.importorskip("gymnasium_robotics")
 import maze_policy  # noqa: E402
 from boxd_mjx.agents import networks  # noqa: E402
 from boxd_mjx.tools import rescore
-from boxd_mjx.training import metrics, policy, scoring
+from boxd_mjx.training import files, metrics, policy, scoring
 from boxd_mjx.training.config import TrainConfig  # noqa: E402
 from maze_policy import HIDDEN, TASK, known_action  # noqa: E402
 
@@ -55,7 +55,7 @@ def run_dir(tmp_path_factory, port_env):
     stacked = _export(run_dir)
     config = TrainConfig(task=TASK, algo="td3", seeds="0-1", episode_length=HORIZON, eval_horizon=HORIZON,
                          eval_episodes=PORT_EPISODES)
-    metrics.write_json(os.path.join(run_dir, metrics.CONFIG_FILE), config.to_dict())
+    files.write_json(os.path.join(run_dir, metrics.CONFIG_FILE), config.to_dict())
     # The trainer's evaluation of this policy on our port (its own reset keys), as eval.csv rows.
     actor = networks.DeterministicActor(action_size=2, hidden_sizes=HIDDEN)
     act = lambda params, obs, key, deterministic, explore=False: actor.apply(params, obs)

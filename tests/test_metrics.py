@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from boxd_mjx.training import metrics, scoring
+from boxd_mjx.training import files, metrics, scoring
 
 
 def rliable_iqm(scores):
@@ -76,6 +76,6 @@ def test_logger_refuses_other_columns(tmp_path):
 
 def test_write_json_is_atomic_and_handles_numpy(tmp_path):
     path = str(tmp_path / "x.json")
-    metrics.write_json(path, {"a": np.float32(1.5), "b": np.int64(2), "c": (1, 2), "d": np.arange(2)})
+    files.write_json(path, {"a": np.float32(1.5), "b": np.int64(2), "c": (1, 2), "d": np.arange(2)})
     assert json.load(open(path)) == {"a": 1.5, "b": 2, "c": [1, 2], "d": [0, 1]}
     assert not os.path.exists(path + ".tmp")

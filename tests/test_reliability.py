@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import trainer_fakes as fakes
-from boxd_mjx.training import checkpoint, rundir, trainer
+from boxd_mjx.training import checkpoint, files, rundir, trainer
 from boxd_mjx.training.config import ConfigError
 
 
@@ -121,17 +121,15 @@ def test_a_second_process_on_a_run_directory_is_refused_with_the_holders_pid(tmp
 
 
 def test_no_write_goes_through_a_symlink(tmp_path):
-    from boxd_mjx.training import metrics
-
     outside = tmp_path / "outside.json"
     outside.write_text("keep")
     os.symlink(outside, tmp_path / "summary.json")
     with pytest.raises(rundir.UnsafePathError, match="symbolic link"):
-        metrics.write_json(str(tmp_path / "summary.json"), {"a": 1})
+        files.write_json(str(tmp_path / "summary.json"), {"a": 1})
     assert outside.read_text() == "keep"
     # Temporary files have fresh names: a link planted at the old fixed name is never followed.
     os.symlink(outside, tmp_path / "eval.json.tmp")
-    metrics.write_json(str(tmp_path / "eval.json"), {"a": 1})
+    files.write_json(str(tmp_path / "eval.json"), {"a": 1})
     assert outside.read_text() == "keep" and os.path.islink(tmp_path / "eval.json.tmp")
 
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
 import platform
 import subprocess
@@ -24,6 +23,7 @@ import time
 from typing import Optional, Sequence
 
 MANIFEST = "manifest.json"
+SUMMARY_REMEDY = "delete it (resuming the run writes it again), then run the command again"
 TRAIN = [sys.executable, "-m", "boxd_mjx.tools.train"]  # the training command of every pair
 
 
@@ -33,14 +33,13 @@ def pair_name(task: str, algo: str) -> str:
 
 def pair_state(run_dir: str) -> str:
     """'new', 'finished', 'resumable' (has a checkpoint) or 'stale' (a directory without one)."""
+    from boxd_mjx.training import files
+
     if not os.path.isdir(run_dir) or not os.listdir(run_dir):
         return "new"
-    try:
-        with open(os.path.join(run_dir, "summary.json")) as f:
-            if json.load(f).get("status") == "finished":
-                return "finished"
-    except (OSError, ValueError):
-        pass
+    summary = os.path.join(run_dir, "summary.json")
+    if os.path.exists(summary) and files.read_json(summary, SUMMARY_REMEDY).get("status") == "finished":
+        return "finished"
     checkpoints = os.path.join(run_dir, "checkpoints")
     has_checkpoint = os.path.isdir(checkpoints) and any(name.isdigit() for name in os.listdir(checkpoints))
     return "resumable" if has_checkpoint else "stale"
@@ -111,7 +110,9 @@ def _device() -> str:
 
 def run_experiment(args: argparse.Namespace, extra: Sequence[str], log=print) -> dict:
     """Every pair not finished yet, `args.concurrent` at a time; the manifest, kept up to date."""
-    os.makedirs(args.out, exist_ok=True)
+    from boxd_mjx.training import files
+
+    files.make_dir(args.out, link_ok=True)
     manifest = open_manifest(args, extra)
     queue = plan_pairs(args, extra, log)
     running: dict[str, tuple[subprocess.Popen, float]] = {}
@@ -146,15 +147,18 @@ def open_manifest(args: argparse.Namespace, extra: Sequence[str]) -> dict:
                 "versions": _versions(), "device": _device(), "pairs": {}}
     path = os.path.join(args.out, MANIFEST)
     if os.path.exists(path):
-        with open(path) as f:
-            manifest["pairs"] = json.load(f).get("pairs", {})
+        from boxd_mjx.training import files
+
+        pairs = files.read_json(path, "delete it (the experiment writes it again; each pair's own directory says "
+                                      "where it stands), then run the command again").get("pairs", {})
+        manifest["pairs"] = pairs if isinstance(pairs, dict) else {}
     return manifest
 
 
 def write_manifest(args: argparse.Namespace, manifest: dict) -> None:
-    from boxd_mjx.training import metrics
+    from boxd_mjx.training import files
 
-    metrics.write_json(os.path.join(args.out, MANIFEST), manifest)
+    files.write_json(os.path.join(args.out, MANIFEST), manifest)
 
 
 def plan_pairs(args: argparse.Namespace, extra: Sequence[str], log=print) -> list[tuple[str, list[str]]]:
@@ -196,15 +200,19 @@ def finish_pair(args: argparse.Namespace, manifest: dict, name: str, returncode:
     entry["returncode"] = returncode
     entry["wall_s"] = entry.get("wall_s", 0.0) + time.time() - started
     entry["status"] = "finished" if returncode == 0 else f"failed (rc {returncode})"
-    try:
-        with open(os.path.join(args.out, name, "summary.json")) as f:
-            summary = json.load(f)
-        entry["final"] = summary.get("final")
-        if "final_success" in summary:  # a goal task (the PointMazes): its success rates too
-            entry["final_success"] = summary["final_success"]
-        entry["step"] = summary.get("step")
-    except (OSError, ValueError):
-        pass
+    from boxd_mjx.training import files
+
+    path = os.path.join(args.out, name, "summary.json")
+    if os.path.exists(path):  # a run refused before it started has none
+        try:
+            summary = files.read_json(path, SUMMARY_REMEDY)
+        except files.RunFileError as error:
+            log(f"{name}: {error}")
+        else:
+            entry["final"] = summary.get("final")
+            if "final_success" in summary:  # a goal task (the PointMazes): its success rates too
+                entry["final_success"] = summary["final_success"]
+            entry["step"] = summary.get("step")
     log(f"{name}: {entry['status']}, {entry['wall_s']:.0f} s" + (
         f", final IQM {entry['final']['iqm']:.1f}" if entry.get("final", {}).get("iqm") is not None else ""))
     write_manifest(args, manifest)
@@ -237,8 +245,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except config_lib.ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    from boxd_mjx.training import files
+
+    try:
+        files.make_dir(args.out, link_ok=True)
+    except (files.WriteError, OSError) as error:
+        print(f"error: --out {args.out!r}: cannot create the experiment's directory ({getattr(error, 'cause', error)})",
+              file=sys.stderr)
+        return 2
     try:
         manifest = run_experiment(args, extra)
+    except (files.WriteError, files.RunFileError) as error:  # --out unusable, a damaged manifest or summary
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("\ninterrupted: run the same command again to resume", file=sys.stderr)
         return 130

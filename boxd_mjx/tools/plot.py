@@ -33,7 +33,7 @@ default the file's name); markers are labelled "label (source)". A .md file is r
 from __future__ import annotations
 
 import argparse
-import csv
+import io
 import json
 import math
 import os
@@ -48,6 +48,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.ticker import FuncFormatter
 
+from boxd_mjx.training import files, metrics
 from boxd_mjx.training.scoring import IQM_CUT, iqm, iqm_std
 
 try:  # rliable's own stratified bootstrap, when installed
@@ -82,12 +83,8 @@ def find_run_dirs(paths: Sequence[str]) -> list[str]:
 def _read_eval(path: str) -> dict[int, dict[int, float]]:
     """seed -> step -> return (a repeated (step, seed) row keeps the last value)."""
     out: dict[int, dict[int, float]] = {}
-    with open(path, newline="") as f:
-        try:
-            for row in csv.DictReader(f):
-                out.setdefault(int(row["seed"]), {})[int(float(row["step"]))] = float(row["return"])
-        except (KeyError, TypeError, ValueError) as error:
-            raise PlotError(f"{path}: not a step,seed,return table ({error!r})") from error
+    for row in files.read_csv(path, ("step", "seed", "return"), metrics.CSV_REMEDY)[1]:
+        out.setdefault(int(row["seed"]), {})[int(row["step"])] = row["return"]
     return out
 
 
@@ -96,12 +93,8 @@ def load_runs(paths: Sequence[str]) -> dict[tuple[str, str], dict[str, Any]]:
     runs: dict[tuple[str, str], dict[str, Any]] = {}
     owner: dict[tuple, str] = {}  # (task, algo, seed) -> the dir it came from
     for run_dir in find_run_dirs(paths):
-        with open(os.path.join(run_dir, "config.json")) as f:
-            try:
-                config = json.load(f)
-            except ValueError as error:
-                raise PlotError(f"{run_dir}/config.json: {error}") from error
-        if not isinstance(config, dict) or "task" not in config or "algo" not in config:
+        config = files.read_json(os.path.join(run_dir, "config.json"), "restore it, or leave this run out")
+        if not isinstance(config.get("task"), str) or not isinstance(config.get("algo"), str):
             raise PlotError(f"{run_dir}/config.json has no 'task' or 'algo'")
         pair = (str(config["task"]), str(config["algo"]))
         entry = runs.setdefault(pair, {"dirs": [], "returns": {}})
@@ -280,7 +273,7 @@ def _draw_tasks(curves, styles, reference, source, path):
     if reference and source:
         # As the figure's x label, so the constrained layout keeps it clear of the panels' own labels.
         fig.supxlabel("References: " + textwrap.shorten(source, 260), fontsize=6, wrap=True, x=0.01, ha="left")
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, format="png")
 
 
 def _draw_aggregate(aggregate, styles, path):
@@ -298,7 +291,7 @@ def _draw_aggregate(aggregate, styles, path):
     ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, format="png")
 
 
 def _draw_final(final, styles, path):
@@ -316,7 +309,7 @@ def _draw_final(final, styles, path):
                   fontsize=8)
     ax.set(title="final IQM, 95 % stratified-bootstrap CI", ylabel="eval return")
     ax.grid(alpha=0.3, axis="y")
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, format="png")
 
 
 def _clean(x):
@@ -335,17 +328,22 @@ def plot(paths: Sequence[str], out: str | None = None, reference: str | None = N
     """Loads the runs under `paths`, writes the three PNGs and plot_summary.json into `out`."""
     paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
     out = str(out if out is not None else paths[0])
+    if reps < 1:
+        raise PlotError(f"--reps {reps}: the bootstrap needs at least 1 resample (default 2000)")
     runs = load_runs(paths)
     ref_points, source = load_reference(reference) if reference else ({}, None)
     curves = task_curves(runs)
     aggregate = aggregate_curves(curves)
     final = final_scores(runs, curves, reps, seed)
     styles = algo_styles(sorted({algo for _, algo in runs}))
-    os.makedirs(out, exist_ok=True)
-    files = {n: os.path.join(out, n) for n in ("tasks.png", "aggregate.png", "final_bars.png")}
-    _draw_tasks(curves, styles, ref_points, source, files["tasks.png"])
-    _draw_aggregate(aggregate, styles, files["aggregate.png"])
-    _draw_final(final, styles, files["final_bars.png"])
+    files.make_dir(out, link_ok=True)
+    figures = {n: os.path.join(out, n) for n in ("tasks.png", "aggregate.png", "final_bars.png")}
+    for draw, name, args in ((_draw_tasks, "tasks.png", (curves, styles, ref_points, source)),
+                             (_draw_aggregate, "aggregate.png", (aggregate, styles)),
+                             (_draw_final, "final_bars.png", (final, styles))):
+        image = io.BytesIO()
+        draw(*args, image)
+        files.write_bytes(figures[name], image.getvalue())
     summary = {
         "runs": {f"{t}/{a}": {"dirs": e["dirs"], "seeds": sorted(e["returns"])}
                  for (t, a), e in sorted(runs.items())},
@@ -354,12 +352,10 @@ def plot(paths: Sequence[str], out: str | None = None, reference: str | None = N
                      else "own stratified bootstrap (rliable not installed)",
         "reference": {"file": reference, "source": source, "points": ref_points,
                       "unmatched_tasks": sorted(set(ref_points) - set(curves))},
-        "figures": sorted(files.values()),
+        "figures": sorted(figures.values()),
     }
     summary = _clean(summary)
-    with open(os.path.join(out, "plot_summary.json"), "w") as f:
-        json.dump(summary, f, indent=2, sort_keys=True)
-        f.write("\n")
+    files.write_json(os.path.join(out, "plot_summary.json"), summary)
     return summary
 
 
@@ -375,7 +371,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         summary = plot(args.paths, args.out, args.reference, args.reps, args.seed)
-    except (PlotError, OSError) as error:
+    except (PlotError, files.RunFileError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     for path in summary["figures"]:

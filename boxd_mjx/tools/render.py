@@ -34,6 +34,7 @@ from typing import Optional
 
 import numpy as np
 
+from boxd_mjx.training import files, rundir
 from boxd_mjx.training import policy as policy_lib
 
 BACKENDS = {  # MUJOCO_GL value -> (shared libraries it loads, what to install when they are missing)
@@ -81,8 +82,10 @@ def choose_backend(dm_control: bool = True) -> str:
 def write_video(frames: list, out: str, fps: int, gif: bool = False) -> list[str]:
     """Writes `out` as MP4 (imageio-ffmpeg) or GIF; GIF as well with `gif`, or instead when no MP4
     writer is installed. Returns the paths written."""
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    files.make_dir(os.path.dirname(os.path.abspath(out)), link_ok=True)
     stem, ext = os.path.splitext(out)
+    for path in (out, stem + ".gif"):
+        rundir.refuse_symlink(path)  # the video may land in a run directory: never through a link
     paths = []
     if ext.lower() != ".gif":
         try:
@@ -104,15 +107,32 @@ def write_video(frames: list, out: str, fps: int, gif: bool = False) -> list[str
     return paths
 
 
+def video_path(out: Optional[str], run_dir: str, seed: int) -> str:
+    """Where the video goes: `out`, or RUN_DIR/render_seed{seed}.mp4; inside `out` if it is a
+    directory. RenderError for another extension than .mp4 or .gif."""
+    name = f"render_seed{seed}.mp4"
+    out = out or os.path.join(run_dir, name)
+    if os.path.isdir(out) or out.endswith(os.sep):
+        out = os.path.join(out, name)
+    if os.path.splitext(out)[1].lower() not in (".mp4", ".gif"):
+        raise RenderError(f"--out {out!r}: give a .mp4 or .gif path, or a directory to write {name} in")
+    return out
+
+
 def render_episode(path: str, seed: int, out: Optional[str] = None, episode_seed: Optional[int] = None,
                    steps: int = 1000, width: int = 480, height: int = 360, camera: int | str | None = None,
-                   fps: int = 30, frame_every: Optional[int] = None, explore: bool = False, gif: bool = False) -> dict:
+                   fps: int = 30, frame_every: Optional[int] = None, explore: bool = False, gif: bool = False,
+                   log=lambda _: None) -> dict:
     """Plays and renders one episode (see the module docstring); `out` defaults to
-    RUN_DIR/render_seed{seed}.mp4. Returns the paths written, the return, the frame count and more."""
+    RUN_DIR/render_seed{seed}.mp4, and an `out` that is a directory gets that name inside it.
+    Returns the paths written, the return, the frame count and more; `log` is given a note for a
+    policy written without array hashes."""
     from boxd_mjx.training import config as config_lib
     from boxd_mjx.tools import rescore
 
     policy = policy_lib.load(path)
+    if not policy.verified:
+        log(rescore.unverified_note(policy_lib.policy_dir(path)))
     if seed not in policy.seeds:
         raise RenderError(f"seed {seed} is not in this policy; its seeds are {list(policy.seeds)}")
     if explore and not policy.has_explore:
@@ -126,7 +146,7 @@ def render_episode(path: str, seed: int, out: Optional[str] = None, episode_seed
         horizon = rescore.reference_horizon(policy.task, run_dir)
     except (rescore.EvaluateError, config_lib.ConfigError) as error:
         raise RenderError(str(error)) from error
-    out = out or os.path.join(run_dir, f"render_seed{seed}.mp4")
+    out = video_path(out, run_dir, seed)
     if camera is not None:
         camera = int(camera) if str(camera).lstrip("-").isdigit() else camera
     backend = choose_backend(dm_control=reference is rescore.DM_CONTROL)  # before dm_control is imported
@@ -170,7 +190,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="boxd-render", description=__doc__.split("\n\n")[0])
     parser.add_argument("path", help="a run directory or its policy/ directory")
     parser.add_argument("--seed", type=int, required=True, help="the policy seed to play")
-    parser.add_argument("--out", default=None, help="video path, .mp4 or .gif (default RUN_DIR/render_seed{S}.mp4)")
+    parser.add_argument("--out", default=None, help="video path, .mp4 or .gif, or a directory to write it in "
+                                                    "(default RUN_DIR/render_seed{S}.mp4)")
     parser.add_argument("--episode-seed", type=int, default=None,
                         help="the env's seed: dm_control's random, gymnasium's reset seed (default S * 1000)")
     parser.add_argument("--steps", type=int, default=1000, help="control steps at most (default 1000)")
@@ -184,8 +205,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     args = parser.parse_args(argv)
     try:
         info = render_episode(args.path, args.seed, args.out, args.episode_seed, args.steps, args.width, args.height,
-                              args.camera, args.fps, args.frame_every, args.explore, args.gif)
-    except (policy_lib.PolicyError, RenderError, OSError) as error:
+                              args.camera, args.fps, args.frame_every, args.explore, args.gif,
+                              log=lambda line: print(line, file=sys.stderr))
+    except (policy_lib.PolicyError, files.RunFileError, rundir.UnsafePathError, RenderError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     for p in info["paths"]:

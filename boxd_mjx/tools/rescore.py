@@ -39,7 +39,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib.util
-import json
 import os
 import sys
 import time
@@ -51,12 +50,13 @@ os.environ.setdefault("MUJOCO_GL", "disabled")  # nothing is rendered (boxd_mjx.
 import numpy as np
 
 from boxd_mjx.training import config as config_lib
-from boxd_mjx.training import metrics
+from boxd_mjx.training import files, metrics
 from boxd_mjx.training import policy as policy_lib
 from boxd_mjx.training import scoring
 from envs.names import ALL_TASKS, EPISODE_LENGTHS, SPARSE_TASKS
 
 EPISODE_STRIDE = 1000  # the reference seed of episode e of seed s: s * EPISODE_STRIDE + e
+CONFIG_REMEDY = "restore the run's config.json (its summary.json's \"config\" holds a copy of the settings)"
 
 
 class EvaluateError(ValueError):
@@ -202,11 +202,7 @@ def run_horizon(run_dir: str) -> Optional[int]:
     path = os.path.join(run_dir, metrics.CONFIG_FILE)
     if not os.path.isfile(path):
         return None
-    try:
-        with open(path) as f:
-            return config_lib.TrainConfig.from_dict(json.load(f)).horizon
-    except (json.JSONDecodeError, TypeError, AttributeError) as error:
-        raise EvaluateError(f"{path} is not a readable run config: {error}") from error
+    return files.read_config(path, CONFIG_REMEDY).horizon
 
 
 def reference_horizon(task: str, run_dir: str) -> Optional[int]:
@@ -249,7 +245,7 @@ def play_seed(policy: policy_lib.Policy, seed: int, episodes: int, explore: bool
 
 def port_rows(run_dir: str, step: int) -> dict[int, dict]:
     """seed -> the run's eval.csv row at `step` ({} if none): the port's return (and success rate)."""
-    rows = metrics.read_csv(os.path.join(run_dir, metrics.EVAL_FILE))
+    rows = metrics.read_log(os.path.join(run_dir, metrics.EVAL_FILE))
     return {int(r["seed"]): r for r in rows if int(r["step"]) == step}
 
 
@@ -264,16 +260,18 @@ def _success(rates: dict[int, float]) -> dict:
 
 
 def evaluate(path: str, episodes: int = 20, seeds: Union[None, str, Iterable[int]] = None,
-             explore: bool = False, out: Optional[str] = None) -> dict:
+             explore: bool = False, out: Optional[str] = None, log: Callable[[str], None] = lambda _: None) -> dict:
     """Plays the policy in `path` (a run or policy directory) in its task's reference suite and writes
     the result as JSON to `out` (default `<run_dir>/dm_control_eval.json`, a maze's
     `<run_dir>/gymnasium_eval.json`). `seeds`: "0-2,5", ints or None (all the policy's). Raises
     PolicyError for a path without a policy, EvaluateError/ConfigError for bad arguments, before
-    anything is played."""
+    anything is played; `log` is given a note for a policy written without array hashes."""
     start = time.perf_counter()
     if not os.path.exists(path):
         raise policy_lib.PolicyError(f"{path!r} does not exist")
     policy = policy_lib.load(path)
+    if not policy.verified:
+        log(unverified_note(policy_lib.policy_dir(path)))
     policy_dir = policy_lib.policy_dir(path)
     run_dir = os.path.dirname(os.path.abspath(policy_dir))  # eval.csv and config.json live beside policy/
     reference = reference_of(policy.task)
@@ -295,12 +293,12 @@ def evaluate(path: str, episodes: int = 20, seeds: Union[None, str, Iterable[int
     if explore and not policy.has_explore:
         raise EvaluateError(f"this {policy.algo} policy has no explore actor (only BOXD policies do)")
     reference.check_installed()
-    port_horizon = run_horizon(run_dir)  # a bad config.json is a ConfigError here, before any play
+    port_horizon = run_horizon(run_dir)  # a bad config.json or eval.csv is refused here, before any play
     horizon = reference_horizon(policy.task, run_dir)
+    port = port_rows(run_dir, policy.step) if not explore else {}  # the port evaluates the task actor
 
     scores = {s: play_seed(policy, s, episodes, explore, horizon) for s in seeds}
     means = {s: float(np.mean(r.returns)) for s, r in scores.items()}
-    port = port_rows(run_dir, policy.step) if not explore else {}  # the port evaluates the task actor
     port = {s: port[s] for s in seeds if s in port}
     port_means = {s: float(row["return"]) for s, row in port.items()}
     scored = {
@@ -315,10 +313,11 @@ def evaluate(path: str, episodes: int = 20, seeds: Union[None, str, Iterable[int
         scored["success"] = {str(s): r.success for s, r in scores.items()}
         scored.update(_success({s: float(np.mean(r.success)) for s, r in scores.items()}))
         port_scores.update(_success({s: float(row[metrics.SUCCESS_COLUMN]) for s, row in port.items()
-                                     if row.get(metrics.SUCCESS_COLUMN) not in (None, "")}))
+                                     if metrics.SUCCESS_COLUMN in row}))
     result = {
         "task": policy.task, "algo": policy.algo, "step": policy.step, "episodes": episodes,
         "explore": explore, "seeds": seeds, "policy_dir": os.path.abspath(policy_dir), "run_dir": run_dir,
+        "policy_verified": policy.verified,  # False: written before policies recorded array hashes
         "reference": reference.name, "horizon": max(r.steps for r in scores.values()),
         reference.seed_key: f"seed * {EPISODE_STRIDE} + episode",
         "dm_control": scored,  # the reference suite's scores, whichever it is
@@ -327,10 +326,15 @@ def evaluate(path: str, episodes: int = 20, seeds: Union[None, str, Iterable[int
     }
     result["wall_s"] = time.perf_counter() - start
     out = out or os.path.join(run_dir, reference.out_file)
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-    metrics.write_json(out, result)
+    files.make_dir(os.path.dirname(os.path.abspath(out)), link_ok=True)
+    files.write_json(out, result)
     result["out"] = os.path.abspath(out)
     return result
+
+
+def unverified_note(policy_dir: str) -> str:
+    return (f"note: {policy_dir} was written by an older version, without array hashes: its arrays cannot be "
+            "verified (their shapes and the run they belong to were checked)")
 
 
 def format_table(result: dict) -> str:
@@ -377,8 +381,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--explore", action="store_true", help="play BOXD's explore actor instead of the task actor")
     args = parser.parse_args(argv)
     try:
-        result = evaluate(args.path, episodes=args.episodes, seeds=args.seeds, explore=args.explore, out=args.out)
-    except (policy_lib.PolicyError, EvaluateError, config_lib.ConfigError, OSError) as error:
+        result = evaluate(args.path, episodes=args.episodes, seeds=args.seeds, explore=args.explore, out=args.out,
+                          log=lambda line: print(line, file=sys.stderr))
+    except (policy_lib.PolicyError, files.RunFileError, EvaluateError, config_lib.ConfigError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(format_table(result))

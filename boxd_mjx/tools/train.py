@@ -11,14 +11,16 @@ task for many seeds at once, in one compiled program.
 
 All the work is in `boxd_mjx.training.trainer.run`; this module only turns the command line into a
 `boxd_mjx.training.config.TrainConfig` (with tyro) and reports where the outputs went.
-Exit codes: 0 done, 2 a bad setting or an unusable run directory, 3 non-finite (every seed frozen,
-or --nonfinite stop), 130 / 143 stopped by SIGINT / SIGTERM with a checkpoint.
+Exit codes: 0 done, 2 a bad setting, an unusable run directory, a damaged file of it or a failed
+write (a full disk), 3 non-finite (every seed frozen, or --nonfinite stop), 130 / 143 stopped by
+SIGINT / SIGTERM (with a checkpoint of the step reached once training has started).
 """
 from __future__ import annotations
 
 import dataclasses
 import json
 import os
+import signal
 import sys
 import warnings
 from typing import Any, Literal, Optional, Sequence, Union, get_args, get_origin
@@ -137,7 +139,10 @@ def load_config_file(path: str):
     if not isinstance(data, dict):
         raise ConfigError(f"--config {path!r}: must hold a mapping of settings, e.g. {{\"task\": \"hopper-hop\"}}")
     data.pop("resume", None)
-    return TrainConfig.from_dict(data)
+    try:
+        return TrainConfig.from_dict(data)
+    except ConfigError as error:
+        raise ConfigError(f"--config {path!r}: {error}", field=error.field) from None
 
 
 def parse_args(argv: Optional[Sequence[str]] = None):
@@ -213,6 +218,37 @@ def every_seed_frozen(summary: dict) -> bool:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     # Training renders nothing: without this, dm_control tries GLFW and warns that no display exists.
     os.environ.setdefault("MUJOCO_GL", "disabled")
+    from boxd_mjx.training import pacing  # plain Python
+
+    # From the start, SIGINT and SIGTERM ask for a stop (the run then takes them over): a message and
+    # an exit code, never a traceback or a silent kill.
+    stop = pacing.StopSignals(waiting_for="set-up, before training starts")
+    try:
+        return _main(argv, stop)
+    except pacing.Interrupted as stopped:
+        print(f"\n{stopped}", file=sys.stderr)
+        if stopped.at_once:
+            _exit_now(stopped.exit_code)
+        return stopped.exit_code
+    except KeyboardInterrupt as error:  # a second signal outside the run
+        signum = getattr(error, "signum", signal.SIGINT)
+        print(f"\nstopped at once by {signal.Signals(signum).name}, outside training: no run was in progress",
+              file=sys.stderr)
+        _exit_now(128 + signum)
+    finally:
+        stop.restore()
+
+
+def _exit_now(code: int) -> None:
+    """Exits without Python's teardown: a stop at once may leave XLA compiling or running on its own
+    threads, and tearing the interpreter down under them aborts the process (glibc's "corrupted size
+    vs. prev_size", "pure virtual method called") instead of exiting with `code`."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+def _main(argv: Optional[Sequence[str]], stop) -> int:
     from boxd_mjx.training import config  # plain data: --help and a bad flag load nothing heavy
 
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -225,7 +261,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except config.ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    from boxd_mjx.training import checkpoint, rundir, trainer
+    from boxd_mjx.training import checkpoint, files, rundir, trainer
 
     try:
         if "--print-config" in argv:
@@ -233,23 +269,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             return 0
         if cfg.compile_cache:
             enable_compile_cache()
+        if stop.requested:
+            print(f"\nstopped by {stop.name} before the run started: nothing was written", file=sys.stderr)
+            return 128 + stop.signum
         result = trainer.run(cfg, given=given_flags(argv) if cfg.resume is not None else None)
-    except (config.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    except MemoryError as error:
+    except (config.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError,
+            rundir.RunDirError, files.RunFileError, files.WriteError, MemoryError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     except trainer.NonFiniteError as error:
         print(f"error: {error}", file=sys.stderr)
         return 3
-    except trainer.Interrupted as stopped:
-        print(f"\n{stopped}", file=sys.stderr)
-        return stopped.exit_code
-    except KeyboardInterrupt:
-        print("\ninterrupted at once: resume from the last checkpoint with --resume RUN_DIR (printed above)",
-              file=sys.stderr)
-        return 130
     if every_seed_frozen(result.summary):
         print(f"error: every seed went non-finite and was frozen ({result.summary['failed_seeds']}); the run's "
               f"outputs are in {os.path.abspath(result.run_dir)}", file=sys.stderr)

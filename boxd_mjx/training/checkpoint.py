@@ -13,20 +13,30 @@ written on 4 GPUs resumes on 1 and vice versa.
 Orbax writes each step to a temporary directory and renames it into place when complete, so a run
 killed mid-save leaves either the previous checkpoint or the new one, never half of one; leftover
 temporary directories are removed when the manager opens. Saves are synchronous: the trainer donates
-the carry to the next chunk, so the arrays must be on disk before that chunk starts.
+the carry to the next chunk, so the arrays must be on disk before that chunk starts. A save that
+fails (a full disk) removes its temporary directory and raises `files.WriteError`; the checkpoints
+before it are untouched (orbax prunes only after a save completes).
+
+Each checkpoint's metadata records a hash of every array and one of the metadata itself (its
+identity, shapes and `extra`), both checked on restore: a changed byte is named, not restored.
 """
 from __future__ import annotations
 
-import hashlib
+import asyncio
+import contextlib
+import errno
+import logging
 import os
+import shutil
 import time
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from boxd_mjx.training import rundir
+from boxd_mjx.training import files, rundir
+from boxd_mjx.training.files import array_hash
 
 # 2: host arrays, real seeds only, and SeedState.seed (1: device arrays, no seed integers).
 FORMAT_VERSION = 2
@@ -41,14 +51,6 @@ class CheckpointError(RuntimeError):
 
 class CheckpointCorrupt(CheckpointError):
     """A checkpoint's files are unreadable, or an array differs from the hash recorded at save."""
-
-
-def array_hash(x: Any) -> str:
-    """A content hash of an array's bytes (BLAKE2b, 16 bytes, hex), with its dtype and shape."""
-    x = np.ascontiguousarray(x)
-    digest = hashlib.blake2b(f"{x.dtype.str}{x.shape}".encode(), digest_size=16)
-    digest.update(memoryview(x).cast("B"))
-    return digest.hexdigest()
 
 
 def config_mismatches(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
@@ -101,7 +103,8 @@ class Checkpointer:
     # -- save / restore --------------------------------------------------------------------
     def save(self, step: int, state: Any, extra: Mapping[str, Any] | None = None) -> None:
         """Writes `state` (a pytree of host or fully addressable device arrays) at `step` as host
-        arrays, atomically; prunes to the last `keep`."""
+        arrays, atomically; prunes to the last `keep`. WriteError if it cannot be written (nothing
+        of it is left behind, and the earlier checkpoints are untouched)."""
         state = jax.tree_util.tree_map(np.asarray, state)
         stored = _storable(state)
         meta = {
@@ -112,25 +115,42 @@ class Checkpointer:
             "hashes": {name: array_hash(x) for name, x in stored.items()},  # checked before a resume uses it
             "extra": dict(extra or {}),
         }
-        self._manager.save(
-            int(step),
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(stored), meta=ocp.args.JsonSave(meta)
-            ),
-            force=True,
-        )
-        self._manager.wait_until_finished()
+        meta["meta_hash"] = files.record_hash(meta)  # an edit of the record itself (identity, extra) is caught too
+        try:
+            with _orbax_quietly():
+                self._manager.save(int(step), args=ocp.args.Composite(
+                    state=ocp.args.StandardSave(stored), meta=ocp.args.JsonSave(meta)), force=True)
+                self._manager.wait_until_finished()
+        except Exception as error:  # orbax wraps the OS error in its own types
+            self._discard_unfinished()
+            raise files.WriteError(f"{self.directory}/{step}", _os_error(error)) from None
+
+    def _discard_unfinished(self) -> None:
+        """Removes the temporary directories of a save that failed (they may fill the disk)."""
+        for name in os.listdir(self.directory):
+            path = os.path.join(self.directory, name)
+            if not name.isdigit() and os.path.isdir(path) and not os.path.islink(path):
+                shutil.rmtree(path, ignore_errors=True)
+        self._manager.reload()
 
     def read_meta(self, step: int) -> dict:
+        """The metadata record of the checkpoint at `step`; CheckpointCorrupt if it is unreadable or
+        differs from the hash recorded with it."""
         try:
-            restored = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+            with _orbax_quietly():
+                restored = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
         except Exception as error:  # orbax raises several types for missing/corrupt files
             raise CheckpointCorrupt(
-                f"checkpoint {self.directory}/{step} is incomplete or unreadable "
-                f"({type(error).__name__}: {error}). Delete that directory to resume from an "
-                f"earlier one ({self.steps()[:-1] or 'none'})."
+                f"checkpoint {self.directory}/{step} is incomplete or unreadable ({type(error).__name__}: {error})"
             ) from error
-        return dict(restored["meta"])
+        meta = restored["meta"]
+        if not isinstance(meta, dict):
+            raise CheckpointCorrupt(f"checkpoint {self.directory}/{step}: its metadata is not a record")
+        recorded = meta.get("meta_hash")
+        if recorded is not None and files.record_hash({k: v for k, v in meta.items() if k != "meta_hash"}) != recorded:
+            raise CheckpointCorrupt(f"checkpoint {self.directory}/{step}: its metadata (identity, shapes, hashes or "
+                                    "extra) does not match the hash recorded when it was saved (the file changed on disk)")
+        return dict(meta)
 
     def check(self, abstract_state: Any, step: int | None = None) -> tuple[int, dict]:
         """Validates the checkpoint at `step` (default: the latest) against this run without reading
@@ -174,9 +194,9 @@ class Checkpointer:
         no checkpoint, when it is incomplete, or when it was written by a different config."""
         step, meta = self.check(abstract_state, step)
         try:
-            restored = self._manager.restore(
-                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(_storable(_host_targets(abstract_state))))
-            )
+            with _orbax_quietly():
+                restored = self._manager.restore(step, args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(_storable(_host_targets(abstract_state)))))
         except Exception as error:
             raise CheckpointCorrupt(
                 f"checkpoint {self.directory}/{step} is incomplete or unreadable "
@@ -206,7 +226,8 @@ class Checkpointer:
             except CheckpointCorrupt as error:
                 errors.append(str(error))
                 if strict:
-                    raise CheckpointCorrupt(f"{error}; refusing to resume (--resume-strict)") from None
+                    raise CheckpointCorrupt(f"{error}; refusing to resume (--resume-strict; without it the "
+                                            "newest older checkpoint that verifies is taken)") from None
                 older = [s for s in steps if s < step]
                 log(f"WARNING: {error}; " + (f"trying the checkpoint of step {older[-1]:,}" if older else
                                              "no older checkpoint is left"))
@@ -215,7 +236,10 @@ class Checkpointer:
                 log(f"resuming from the checkpoint of step {step:,}, the newest that verifies")
                 self._set_aside([s for s in steps if s > step], log)
             return result
-        raise CheckpointCorrupt(f"no checkpoint in {self.directory} verifies, nothing to resume:\n  " + "\n  ".join(errors))
+        raise CheckpointCorrupt(
+            f"none of the {len(steps)} checkpoints in {self.directory} verifies, so nothing can resume:\n  "
+            + "\n  ".join(errors) + f"\nTo train this run again from step 0, move {self.directory} aside and "
+            "resume it again (a run without checkpoints starts over)")
 
     def _set_aside(self, steps: list[int], log: Callable[[str], None]) -> None:
         """Moves corrupt checkpoints out of checkpoints/ (into corrupt_checkpoints/), so the resumed
@@ -230,6 +254,81 @@ class Checkpointer:
 
     def close(self) -> None:
         self._manager.close()
+
+
+@contextlib.contextmanager
+def _orbax_quietly() -> Iterator[None]:
+    """An orbax save or restore whose failure is reported once, by its caller.
+
+    Orbax runs its reads and writes on a fresh event loop and closes it as soon as one fails, while
+    tensorstore still completes the others: each then calls back into the closed loop ("RuntimeError:
+    Event loop is closed", one traceback per array). Here the loop is closed only after every task it
+    started has ended. Orbax's worker threads also log each failure with a traceback; those records
+    are held and dropped if the operation fails (its error is raised), re-emitted if it succeeds."""
+    held: list[logging.LogRecord] = []
+    absl_logger = logging.getLogger("absl")
+
+    def hold(record: logging.LogRecord) -> bool:
+        if record.levelno >= logging.ERROR:
+            held.append(record)
+            return False
+        return True
+
+    previous = asyncio.get_event_loop_policy()
+    asyncio.set_event_loop_policy(_DrainingPolicy())
+    absl_logger.addFilter(hold)
+    try:
+        yield
+    except BaseException:
+        held.clear()
+        raise
+    finally:
+        absl_logger.removeFilter(hold)
+        asyncio.set_event_loop_policy(previous)
+        for record in held:
+            absl_logger.handle(record)
+
+
+class _DrainingPolicy(asyncio.DefaultEventLoopPolicy):
+    """Event loops whose `close` first lets the tasks still pending on them end."""
+
+    def new_event_loop(self) -> asyncio.AbstractEventLoop:
+        loop = super().new_event_loop()
+        close = loop.close
+
+        def drain_then_close() -> None:
+            pending = [task for task in asyncio.all_tasks(loop) if not task.done()]
+            if pending and not loop.is_running() and not loop.is_closed():
+                loop.run_until_complete(asyncio.wait(pending, timeout=DRAIN_SECONDS))
+            close()
+
+        loop.close = drain_then_close
+        return loop
+
+
+DRAIN_SECONDS = 120.0  # at most this long for reads or writes still in flight when an operation failed
+
+
+def _os_error(error: BaseException) -> OSError:
+    """The OSError behind an orbax failure (its cause chain), or one made of its message."""
+    seen = error
+    while seen is not None:
+        if isinstance(seen, OSError):
+            return seen
+        seen = seen.__cause__ or seen.__context__
+    text = str(error)
+    if "RESOURCE_EXHAUSTED" in text or "No space left" in text:
+        return OSError(errno.ENOSPC, "no space")
+    return OSError(errno.EIO, f"{type(error).__name__}: {text.splitlines()[0][:300] if text else ''}")
+
+
+def completed_steps(run_dir: str) -> list[int]:
+    """The steps of the completed checkpoints in `run_dir` (read from the directory names, without
+    opening orbax), oldest first."""
+    directory = os.path.join(run_dir, CHECKPOINT_DIR)
+    if not os.path.isdir(directory):
+        return []
+    return sorted(int(name) for name in os.listdir(directory) if name.isdigit())
 
 
 def leaf_signature(tree: Any) -> list[list]:

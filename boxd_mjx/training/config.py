@@ -53,7 +53,12 @@ Solver = Literal[SOLVER_NAMES]
 Backend = Literal[("auto", *BACKEND_NAMES)]
 
 class ConfigError(ValueError):
-    """A config value is invalid. The message names the flag, the value and the valid choices."""
+    """A config value is invalid. The message names the flag, the value and the valid choices;
+    `field` is the setting's name where one setting is at fault."""
+
+    def __init__(self, message: str, field: Optional[str] = None):
+        super().__init__(message)
+        self.field = field
 
 
 @dataclasses.dataclass(frozen=True)
@@ -217,6 +222,9 @@ class TrainConfig:
         unknown = sorted(set(values) - names)
         if unknown:
             raise ConfigError(f"config has unknown fields {unknown}; known: {sorted(names)}")
+        hints = typing.get_type_hints(cls)
+        for name, value in values.items():
+            check_type(name, value, hints[name])
         if values.get("hidden_sizes") is not None:
             values["hidden_sizes"] = tuple(values["hidden_sizes"])
         return cls(**values)
@@ -242,6 +250,46 @@ GROUPS: dict[str, tuple[str, tuple[str, ...]]] = {
     "hardware": ("Devices, physics and numerics.", (
         "devices", "backend", "solver", "overlap", "matmul_precision", "nonfinite", "compile_cache")),
 }
+
+
+_KINDS = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
+
+
+def _kind(hint: Any) -> tuple[Any, bool]:
+    """(the value type of a field's hint, whether None is allowed)."""
+    if typing.get_origin(hint) is typing.Union and type(None) in get_args(hint):
+        (inner,) = [arg for arg in get_args(hint) if arg is not type(None)]
+        return inner, True
+    return hint, False
+
+
+def _is(value: Any, hint: Any) -> bool:
+    if typing.get_origin(hint) is Literal:
+        return any(type(value) is type(choice) for choice in get_args(hint))  # which one: `check_choice`
+    if typing.get_origin(hint) is tuple:  # tuple[int, ...]
+        return isinstance(value, (list, tuple)) and all(_is(v, get_args(hint)[0]) for v in value)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, hint)
+
+
+def check_type(name: str, value: Any, hint: Any) -> None:
+    """ConfigError (naming the field) unless `value` is of the field's type: a config read from a
+    file is checked before anything uses it."""
+    inner, optional = _kind(hint)
+    if (value is None and optional) or _is(value, inner):
+        return
+    if typing.get_origin(inner) is tuple:
+        kind = "a list of integers, e.g. [256, 256]"
+    elif typing.get_origin(inner) is Literal:
+        kind = "one of: " + ", ".join(map(str, get_args(inner)))
+    else:
+        kind = _KINDS.get(inner, getattr(inner, "__name__", str(inner)))
+    hint_text = ' (seeds are written as text: "0-4", "5" or "0,3,7")' if name == "seeds" else ""
+    raise ConfigError(f"{name}: {json.dumps(value)} is not {kind}{' or null' if optional else ''}{hint_text}",
+                      field=name)
 
 
 def _choices(hint: Any) -> Optional[tuple]:

@@ -16,23 +16,22 @@
       tb/             TensorBoard event files of the same numbers (boxd_mjx.training.tensorboard)
       checkpoints/    orbax checkpoints (boxd_mjx.training.checkpoint)
 
-Every file is rewritten atomically (temporary file + os.replace) or appended a whole row at a time,
-so a run killed at any moment leaves readable files; on resume, rows newer than the checkpoint are
-dropped so the logs match the restored state.
+Every file is rewritten atomically (temporary file + os.replace) or appended whole rows in one write
+(`files`), so a run killed at any moment, or one whose disk fills, leaves readable files; they are
+read back through `files`' checked readers. On resume, rows newer than the checkpoint are dropped so
+the logs match the restored state.
 """
 from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import os
-import tempfile
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from boxd_mjx.training import rundir, scoring
+from boxd_mjx.training import files, scoring
 from boxd_mjx.training import tensorboard as tensorboard_lib
 
 CONFIG_FILE = "config.json"
@@ -44,61 +43,30 @@ EVAL_COLUMNS = ("step", "seed", "return")
 SUCCESS_COLUMN = "success"  # eval.csv's column of goal tasks only, so other runs' files read as before
 
 
-def write_bytes(path: str, data: bytes) -> None:
-    """Writes `data` atomically: to a fresh temporary file beside `path`, then renamed over it.
-    A `path` that is a symbolic link is refused, so nothing is written outside the run directory."""
-    rundir.refuse_symlink(path)
-    handle, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp",
-                                   dir=os.path.dirname(path) or ".")
-    try:
-        os.fchmod(handle, 0o644)  # mkstemp's 0600 would hide the run's files from other users
-        with os.fdopen(handle, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def write_json(path: str, data: Any) -> None:
-    """Writes JSON atomically."""
-    text = json.dumps(data, indent=2, sort_keys=True, default=_json_default) + "\n"
-    write_bytes(path, text.encode())
-
-
-def _json_default(value):
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, (np.floating,)):
-        return float(value)
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, tuple):
-        return list(value)
-    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
+# A damaged log cannot be repaired for the user: its row holds what the run measured.
+CSV_REMEDY = ("restore the file, or delete that line (a resume rewrites every row after its checkpoint), "
+              "then run the command again")
 
 
 def read_csv(path: str) -> list[dict[str, str]]:
-    if not os.path.exists(path):
-        return []
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+    """The rows of a CSV of this run directory as text (no parsing), [] if there is none."""
+    columns, rows = files.read_csv(path, (), CSV_REMEDY, parse=str)
+    return rows
+
+
+def read_log(path: str) -> list[dict[str, float]]:
+    """The rows of eval.csv or train.csv, every cell a number; RunFileError naming a bad line."""
+    return files.read_csv(path, ("step", "seed"), CSV_REMEDY)[1]
 
 
 def truncate_csv(path: str, max_step: int) -> None:
     """Drops rows with step > max_step (written after the checkpoint a resume starts from)."""
     if not os.path.exists(path):
         return
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        columns = reader.fieldnames or []
-        rows = [row for row in reader if int(row["step"]) <= max_step]
-    text = io.StringIO(newline="")
-    writer = csv.DictWriter(text, fieldnames=columns)
-    writer.writeheader()
-    writer.writerows(rows)
-    write_bytes(path, text.getvalue().encode())
+    columns, rows = files.read_csv(path, ("step",), CSV_REMEDY)
+    lines = files.read_text(path, CSV_REMEDY).splitlines(keepends=True)
+    kept = [line for line, row in zip(lines[1:], rows) if row["step"] <= max_step]
+    files.write_bytes(path, "".join(lines[:1] + kept).encode())
 
 
 def _format(value) -> str:
@@ -115,16 +83,19 @@ class RunLogger:
         self.title = title
         self.success = success  # a goal task: eval.csv has a success column
         self.eval_columns = EVAL_COLUMNS + ((SUCCESS_COLUMN,) if success else ())
-        os.makedirs(run_dir, exist_ok=True)
+        files.make_dir(run_dir, link_ok=True)  # the run directory itself may be a link; what it holds may not
         self.tb = tensorboard_lib.TensorBoardLog(run_dir) if tensorboard else None
         # step -> per-seed returns (and success rates), rebuilt from eval.csv so a resumed run redraws
         # the whole curve.
         self.eval_history: dict[int, dict[int, float]] = {}
         self.success_history: dict[int, dict[int, float]] = {}
-        for row in read_csv(self.path(EVAL_FILE)):
-            self.eval_history.setdefault(int(row["step"]), {})[int(row["seed"])] = float(row["return"])
-            if success and row.get(SUCCESS_COLUMN) not in (None, ""):
-                self.success_history.setdefault(int(row["step"]), {})[int(row["seed"])] = float(row[SUCCESS_COLUMN])
+        path = self.path(EVAL_FILE)
+        columns, rows = files.read_csv(path, self.eval_columns, CSV_REMEDY)
+        for row in rows:
+            self.eval_history.setdefault(int(row["step"]), {})[int(row["seed"])] = row["return"]
+            if success:
+                self.success_history.setdefault(int(row["step"]), {})[int(row["seed"])] = row[SUCCESS_COLUMN]
+        files.read_csv(self.path(TRAIN_FILE), ("step", "seed"), CSV_REMEDY)  # refused now, not at the resume's end
 
     def path(self, name: str) -> str:
         return os.path.join(self.run_dir, name)
@@ -139,20 +110,20 @@ class RunLogger:
             self.tb.purge_after(max_step)
 
     def _append(self, name: str, columns: Sequence[str], rows: Iterable[Mapping[str, Any]]) -> None:
-        path = rundir.refuse_symlink(self.path(name))
+        path = self.path(name)
         new = not os.path.exists(path) or os.path.getsize(path) == 0
         if not new:
-            with open(path, newline="") as f:
-                header = next(csv.reader(f), [])
-            if list(header) != list(columns):
-                raise ValueError(f"{path} has columns {header}, this run writes {list(columns)}")
-        with open(path, "a", newline="") as f:
-            writer = csv.writer(f)
-            if new:
-                writer.writerow(columns)
-            for row in rows:
-                writer.writerow([_format(row[c]) for c in columns])
-            f.flush()
+            header = files.read_text(path, CSV_REMEDY).split("\n", 1)[0].rstrip("\r").split(",")
+            if header != list(columns):
+                raise files.RunFileError(f"{path} line 1: columns {header}, but this run writes {list(columns)}; "
+                                         "it belongs to another run: move it away, then run the command again")
+        text = io.StringIO(newline="")
+        writer = csv.writer(text)
+        if new:
+            writer.writerow(columns)
+        for row in rows:
+            writer.writerow([_format(row[c]) for c in columns])
+        files.append_text(path, text.getvalue())
 
     def log_eval(self, step: int, seeds: Sequence[int], returns: Sequence[float],
                  success: Sequence[float] | None = None) -> dict[str, float]:
@@ -227,11 +198,11 @@ class RunLogger:
         image = io.BytesIO()
         fig.savefig(image, format="png")
         plt.close(fig)
-        write_bytes(path, image.getvalue())
+        files.write_bytes(path, image.getvalue())
         return path
 
     def write_summary(self, summary: Mapping[str, Any]) -> None:
-        write_json(self.path(SUMMARY_FILE), dict(summary))
+        files.write_json(self.path(SUMMARY_FILE), dict(summary))
 
     def close(self) -> None:
         if self.tb is not None:

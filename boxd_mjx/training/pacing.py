@@ -7,6 +7,7 @@ plan changes results. `StopSignals` turns SIGINT / SIGTERM into a request the lo
 """
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
@@ -14,29 +15,52 @@ from typing import Optional
 
 
 class Interrupted(Exception):
-    """SIGINT or SIGTERM stopped the run after writing a checkpoint of `step`."""
+    """SIGINT or SIGTERM stopped the run: after writing a checkpoint of `step`, or, with `message`,
+    at another moment (before training started, or at once); `at_once` when work may still be
+    running on XLA's own threads (the process should then exit without Python's teardown)."""
 
-    def __init__(self, signum: int, step: int, run_dir: str):
-        super().__init__(f"interrupted by {signal.Signals(signum).name} at step {step:,}: a checkpoint of that step "
-                         f"is in {run_dir}; continue with: boxd-train --resume {run_dir}")
-        self.signum, self.step, self.run_dir = signum, step, run_dir
+    def __init__(self, signum: int, step: Optional[int], run_dir: str, message: Optional[str] = None,
+                 at_once: bool = False):
+        name = signal.Signals(signum).name
+        super().__init__(message or (f"stopped by {name} before training started" if step is None else
+                                     f"interrupted by {name} at step {step:,}: a checkpoint of that step is in "
+                                     f"{run_dir}; continue with: boxd-train --resume {run_dir}"))
+        self.signum, self.step, self.run_dir, self.at_once = signum, step, run_dir, at_once
 
     @property
     def exit_code(self) -> int:
         return 128 + self.signum  # 130 for SIGINT, 143 for SIGTERM
 
 
-class StopSignals:
-    """SIGINT and SIGTERM ask the host loop to stop at the end of the running piece (it then writes a
-    checkpoint of that step). A second signal stops at once, as Python's default does. Handlers are
-    installed only in the main thread (elsewhere signals cannot be caught) and restored after."""
+class StopNow(KeyboardInterrupt):
+    """A second SIGINT or SIGTERM: stop at once, wherever the run is."""
 
-    def __init__(self):
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class StopSignals:
+    """SIGINT and SIGTERM ask the run to stop at its next safe point: at the end of the running piece
+    of training (the loop then writes a checkpoint of that step), or, before training starts, once
+    compiling ends. A second signal stops at once (`StopNow`, a KeyboardInterrupt). Handlers are
+    installed only in the main thread (elsewhere signals cannot be caught) and restored after.
+
+    The handler only records the signal. XLA checks for signals while it compiles and raises the
+    handler's exception from inside the compile, abandoning a compile that goes on in its threads;
+    a process torn down under them aborts (glibc: "corrupted size vs. prev_size", or "pure virtual
+    method called"). So the first signal never raises."""
+
+    def __init__(self, waiting_for: str = "the running piece"):
         self.signum: Optional[int] = None
+        self.waiting_for = waiting_for  # what a stop waits for, as the handler says it
         self._previous = {}
         if threading.current_thread() is threading.main_thread():
             for signum in (signal.SIGINT, signal.SIGTERM):
                 self._previous[signum] = signal.signal(signum, self._handle)
+                outer = getattr(self._previous[signum], "__self__", None)  # a command's own, installed first
+                if isinstance(outer, StopSignals) and outer.signum is not None:
+                    self.signum = outer.signum  # a stop it recorded still stands
 
     @property
     def requested(self) -> bool:
@@ -49,10 +73,14 @@ class StopSignals:
     def _handle(self, signum, frame) -> None:
         if self.signum is not None:  # the second one: stop now
             self.restore()
-            raise KeyboardInterrupt
+            raise StopNow(signum)
         self.signum = signum
-        print(f"\n{signal.Signals(signum).name}: stopping after the running piece and writing a checkpoint "
-              "(again to stop at once)", file=sys.stderr, flush=True)
+        # os.write, not print: the signal may land inside a print to stderr, whose buffer is not reentrant.
+        message = f"\n{signal.Signals(signum).name}: stopping after {self.waiting_for} (again to stop at once)\n"
+        try:
+            os.write(sys.stderr.fileno(), message.encode())
+        except (OSError, ValueError, AttributeError):  # no stderr to write to (closed, or replaced by a test)
+            pass
 
     def restore(self) -> None:
         for signum, handler in self._previous.items():

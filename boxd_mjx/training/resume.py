@@ -13,27 +13,30 @@ The checkpoint is verified against the same identity before anything compiles (`
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from typing import Any, Collection, Optional
 
-from boxd_mjx.training import build
+from boxd_mjx.training import build, files
 from boxd_mjx.training.checkpoint import CheckpointError, config_mismatches
 from boxd_mjx.training.config import AUTO_FIELDS, ConfigError, TrainConfig
 from boxd_mjx.training.metrics import CONFIG_FILE
 
 
+# What to do about a damaged config.json: the summary (rewritten at every evaluation) holds the settings too.
+CONFIG_REMEDY = ("restore it: the \"config\" entry of the run's summary.json holds the same settings (give it "
+                 "\"resume\": null)")
+
+
 def read_run_config(run_dir: str, platform: Optional[str] = None) -> TrainConfig:
     """The settled config of the run in `run_dir`, from its config.json (upgraded, as this version
     writes it; settling changes nothing unless an older version wrote it). CheckpointError if there
-    is no such run."""
+    is no such run, RunFileError (naming the line) if its config.json is damaged."""
     path = os.path.join(run_dir, CONFIG_FILE)
     if not os.path.isdir(run_dir):
         raise CheckpointError(f"--resume {run_dir!r}: no such run directory")
     if not os.path.exists(path):
         raise CheckpointError(f"--resume {run_dir!r}: no {CONFIG_FILE} there, not a run directory")
-    with open(path) as f:
-        saved = TrainConfig.from_dict(json.load(f))
+    saved = files.read_config(path, CONFIG_REMEDY)
     return build.settle(saved.replace(resume=None, devices=None), platform)
 
 

@@ -6,7 +6,9 @@
   so a lock left by a killed run is simply taken over, and the log says whose it was.
 - `refuse_symlink(path)` raises `UnsafePathError` for a path that is a symbolic link: every file
   and directory a run writes or deletes is checked, so a link planted in a run directory cannot
-  redirect a write or a deletion outside it.
+  redirect a write or a deletion outside it. `refuse_links(run_dir)` checks the whole directory
+  (its entries and those of its subdirectories: policy/, tb/, checkpoints/) when a run takes it,
+  before anything is trained.
 """
 from __future__ import annotations
 
@@ -26,11 +28,24 @@ class UnsafePathError(RuntimeError):
     """A path the run would write or delete is a symbolic link."""
 
 
+class RunDirError(RuntimeError):
+    """The run directory cannot be used: its lock cannot be created (a read-only mount, ...)."""
+
+
 def refuse_symlink(path: str) -> str:
     if os.path.islink(path):
         raise UnsafePathError(f"{path} is a symbolic link; a run never writes or deletes through one "
                               f"(it points to {os.readlink(path)!r})")
     return path
+
+
+def refuse_links(run_dir: str) -> None:
+    """UnsafePathError if any entry of `run_dir`, or of a directory in it, is a symbolic link."""
+    for name in sorted(os.listdir(run_dir)):
+        path = refuse_symlink(os.path.join(run_dir, name))
+        if os.path.isdir(path):
+            for inner in sorted(os.listdir(path)):
+                refuse_symlink(os.path.join(path, inner))
 
 
 def _holder(text: str) -> dict:
@@ -54,7 +69,13 @@ class RunLock:
     def __init__(self, run_dir: str):
         self.path = refuse_symlink(os.path.join(run_dir, LOCK_FILE))
         self.previous: Optional[dict] = None  # the holder recorded in a lock taken over
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        except OSError as error:
+            raise RunDirError(
+                f"{run_dir} cannot be used: its lock {self.path} cannot be opened for writing "
+                f"({error.strerror}). A run writes into its directory; copy it somewhere writable "
+                "and resume the copy") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -67,8 +88,12 @@ class RunLock:
         text = os.pread(fd, 256, 0).decode(errors="replace")
         if text.strip():
             self.previous = _holder(text)
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"pid={os.getpid()} host={socket.gethostname()}\n".encode(), 0)
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"pid={os.getpid()} host={socket.gethostname()}\n".encode(), 0)
+        except OSError as error:  # a full disk: the holder cannot be recorded
+            os.close(fd)
+            raise RunDirError(f"{run_dir} cannot be used: writing its lock {self.path} failed ({error.strerror})") from None
         self._fd = fd
 
     def describe_previous(self) -> Optional[str]:
@@ -92,7 +117,10 @@ def holder_of(run_dir: str) -> Optional[dict]:
     path = os.path.join(run_dir, LOCK_FILE)
     if not os.path.isfile(path) or os.path.islink(path):
         return None
-    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    except OSError as error:
+        raise RunDirError(f"{run_dir}: its lock {path} cannot be read ({error.strerror})") from None
     try:
         fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
     except BlockingIOError:

@@ -17,6 +17,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from boxd_mjx.training import files
+
 TB_DIR = "tb"
 
 
@@ -36,6 +38,8 @@ class TensorBoardLog:
         if self._writer is None:
             from tensorboardX import SummaryWriter
 
+            files.make_dir(self.log_dir)  # refused if tb/ is a symbolic link: the events stay in the run directory
+
             # A numbered suffix keeps two writers of one second apart (the name holds whole seconds)
             # and sorts them in the order they were opened, as TensorBoard reads them.
             count = len(glob.glob(os.path.join(self.log_dir, "events.out.tfevents.*")))
@@ -52,7 +56,7 @@ class TensorBoardLog:
                 writer.add_scalar(tag, float(finite.mean()), step)
         for tag, value in sorted(shared.items()):
             writer.add_scalar(tag, float(value), step)
-        writer.flush()
+        self._flush()
 
     def eval(self, step: int, seeds: Sequence[int], returns: Sequence[float], iqm: float, iqm_std: float,
              success_iqm: float | None = None) -> None:
@@ -63,12 +67,21 @@ class TensorBoardLog:
             writer.add_scalar("eval/success_iqm", float(success_iqm), step)
         for seed, ret in zip(seeds, returns):
             writer.add_scalar(f"eval/return/seed_{int(seed)}", float(ret), step)
-        writer.flush()
+        self._flush()
+
+    def _flush(self) -> None:
+        try:
+            self._writer.flush()
+        except OSError as error:  # a full disk
+            raise files.WriteError(self.log_dir, error) from None
 
     def close(self) -> None:
         if self._writer is not None:
-            self._writer.close()
-            self._writer = None
+            writer, self._writer = self._writer, None
+            try:
+                writer.close()
+            except OSError as error:
+                raise files.WriteError(self.log_dir, error) from None
 
 
 def _records(path: str):

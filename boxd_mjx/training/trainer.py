@@ -21,6 +21,7 @@ import dataclasses
 import datetime
 import os
 import platform as platform_lib
+import signal
 import sys
 import time
 from typing import Callable, Collection, Optional
@@ -33,13 +34,15 @@ from boxd_mjx.training import build as build_lib
 from boxd_mjx.training import buffer as buffer_lib
 from boxd_mjx.training import checkpoint as checkpoint_lib
 from boxd_mjx.training import config as config_lib
+from boxd_mjx.training import files
 from boxd_mjx.training import metrics as metrics_lib
 from boxd_mjx.training import policy as policy_lib
 from boxd_mjx.training import resume as resume_lib
 from boxd_mjx.training import rundir as rundir_lib
 from boxd_mjx.training import scoring
 from boxd_mjx.training.config import TrainConfig
-from boxd_mjx.training.pacing import Interrupted, Pace, StopSignals, chunk_plan, format_duration, piece_length
+from boxd_mjx.training.pacing import (Interrupted, Pace, StopNow, StopSignals, chunk_plan, format_duration,
+                                     piece_length)
 from boxd_mjx.training.program import TrainProgram, make_train
 from boxd_mjx.training.state import NONFINITE_REASONS, ChunkStats, TrainState
 
@@ -73,33 +76,70 @@ def run(config: TrainConfig, *, given: Optional[Collection[str]] = None, stop_at
     if the process were killed there right after its checkpoint (tests use it). `program` injects a
     prebuilt program, `build` a function making one from the settled config."""
     requested, resuming = config, config.resume is not None
-    if resuming:
-        config = resume_lib.settle(config, given)
-    parts = None
-    if program is None and build is None:
-        parts = build_lib.build(config)  # every check before anything is made or compiled
-        config = parts.config
-    else:
-        config = build_lib.settle(config)
-    run_dir = config.resume if resuming else prepare_run_dir(config)
-    lock = rundir_lib.RunLock(run_dir)  # one process per run directory, from here to the exit
-    if lock.describe_previous():
-        log(lock.describe_previous())
+    stop = StopSignals(waiting_for="set-up, before training starts")  # from the start: no signal lands inside a compile
     try:
-        _log_settled(requested, config, resuming=resuming, log=log)
-        if program is None:
-            program = build(config) if build is not None else make_train(parts)
-        return _train(program, config, run_dir, resuming, stop_at_step=stop_at_step, log=log,
-                      keep_state=keep_state)
-    except BaseException:
-        # A fresh run that failed before its first evaluation leaves no half-made directory behind.
-        checkpoints = os.path.join(run_dir, checkpoint_lib.CHECKPOINT_DIR)
-        if (not resuming and not os.path.exists(os.path.join(run_dir, metrics_lib.EVAL_FILE))
-                and not (os.path.isdir(checkpoints) and os.listdir(checkpoints))):
-            _remove_run_dir(run_dir)
-        raise
+        if resuming:
+            config = resume_lib.settle(config, given)
+        parts = None
+        if program is None and build is None:
+            parts = build_lib.build(config)  # every check before anything is made or compiled
+            config = parts.config
+        else:
+            config = build_lib.settle(config)
+        if stop.requested:
+            raise Interrupted(stop.signum, None, "", f"stopped by {stop.name} before the run started: nothing was written")
+        run_dir = config.resume if resuming else prepare_run_dir(config)
+        lock = rundir_lib.RunLock(run_dir)  # one process per run directory, from here to the exit
+        try:
+            if lock.describe_previous():
+                log(lock.describe_previous())
+            rundir_lib.refuse_links(run_dir)  # before anything is written or trained
+            _log_settled(requested, config, resuming=resuming, log=log)
+            if program is None:
+                program = build(config) if build is not None else make_train(parts)
+            return _train(program, config, run_dir, resuming, stop=stop, stop_at_step=stop_at_step, log=log,
+                          keep_state=keep_state)
+        except BaseException as error:
+            removed = not resuming and _nothing_to_keep(run_dir)
+            if removed:  # a fresh run stopped or failed before its first evaluation leaves no directory behind
+                _remove_run_dir(run_dir)
+            if isinstance(error, KeyboardInterrupt) or (isinstance(error, Interrupted) and error.step is None):
+                raise _stopped(error, run_dir, removed) from None
+            if isinstance(error, files.WriteError) and removed:
+                error.message += f"; nothing was kept, so {run_dir} was removed"
+            raise
+        finally:
+            lock.release()
+    except StopNow as error:  # the second signal, before the run directory was made
+        raise Interrupted(error.signum, None, "", f"stopped at once by {error}: nothing was written",
+                          at_once=True) from None
     finally:
-        lock.release()
+        stop.restore()
+
+
+def _nothing_to_keep(run_dir: str) -> bool:
+    """No evaluation logged and no checkpoint written: a fresh run's directory holds nothing yet."""
+    return not os.path.exists(os.path.join(run_dir, metrics_lib.EVAL_FILE)) and not checkpoint_lib.completed_steps(run_dir)
+
+
+def _stopped(error: BaseException, run_dir: str, removed: bool) -> Interrupted:
+    """The `Interrupted` of a stop that wrote no checkpoint of its own: before training started (the
+    first signal came while compiling), or at once (a second signal), saying what was kept."""
+    at_once = isinstance(error, KeyboardInterrupt)
+    signum = getattr(error, "signum", signal.SIGINT)
+    name = signal.Signals(signum).name
+    when = "at once" if at_once else "before training started"
+    steps = [] if removed else checkpoint_lib.completed_steps(run_dir)
+    if removed:
+        text = (f"stopped by {name} {when}, before the first checkpoint: nothing to keep, so {run_dir} was removed; "
+                "run the same command again to start over")
+    elif steps:
+        text = (f"stopped by {name} {when}: the last checkpoint, of step {steps[-1]:,}, is in {run_dir}; "
+                f"continue with: boxd-train --resume {run_dir}")
+    else:
+        text = (f"stopped by {name} {when}, before the first checkpoint: boxd-train --resume {run_dir} "
+                "starts it over from step 0")
+    return Interrupted(signum, steps[-1] if steps else None, run_dir, text, at_once=at_once)
 
 
 def _log_settled(requested: TrainConfig, config: TrainConfig, resuming: bool, log: Callable[[str], None]) -> None:
@@ -115,13 +155,20 @@ def _log_settled(requested: TrainConfig, config: TrainConfig, resuming: bool, lo
                 "critics, so the two learners cannot be stacked")
 
 
-def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: bool, *,
+def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: bool, *, stop: StopSignals,
            stop_at_step: Optional[int], log: Callable[[str], None], keep_state: bool) -> RunResult:
     """The body of `run`, inside the run directory's lock: open the loop, run it, summarise."""
     loop = HostLoop.open(program, config, run_dir, resuming, log)
-    loop.run(stop_at_step)
-    summary = loop.summarise()
-    loop.logger.write_summary(summary)
+    loop.stop, stop.waiting_for = stop, "the running piece"
+    if stop.requested:  # a signal while compiling: nothing trained, nothing to checkpoint
+        loop.close()
+        raise Interrupted(stop.signum, None, run_dir)
+    try:
+        loop.run(stop_at_step)
+        summary = loop.summarise()
+        loop.logger.write_summary(summary)
+    except files.WriteError as error:
+        raise loop.fail(error) from None
     return RunResult(run_dir=run_dir, summary=summary, state=loop.state if keep_state else None, program=program)
 
 
@@ -198,7 +245,11 @@ class HostLoop:
         checkpointer = checkpoint_lib.Checkpointer(run_dir, config.identity(), keep=config.keep_checkpoints,
                                                    upgrade=config_lib.upgrade)
         previous = {"train_s": 0.0, "failed": {}}
-        if resuming:  # read and verify (hashes) before compiling: a corrupt newest one falls back
+        if resuming and not checkpointer.steps():  # stopped or killed before its first checkpoint
+            log(f"no checkpoint in {checkpointer.directory} yet: starting the run over from step 0")
+            logger.truncate(0)
+            resuming = False
+        elif resuming:  # read and verify (hashes) before compiling: a corrupt newest one falls back
             host_state, start_step, previous = checkpointer.restore_verified(
                 program.saved_abstract_state(), strict=config.resume_strict, log=log)
         elif checkpointer.steps():
@@ -232,7 +283,7 @@ class HostLoop:
             self.bar = tqdm(total=config.steps, initial=self.start_step, unit="step", dynamic_ncols=True,
                             desc=config.algo,
                             bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
-        self.stop = StopSignals()
+        self.stop = self.stop or StopSignals()  # `run` installs it before compiling
         self.log(f"training from step {self.start_step:,}; Ctrl-C (or SIGTERM) stops after the running piece, "
                  "with a checkpoint")
         try:
@@ -342,7 +393,7 @@ class HostLoop:
         actors = program.host_seeds(policy_lib.actors_of(self.state.seeds.learner, program.learner.dual))
         policy_lib.export(self.run_dir, actors, task=self.config.task, algo=self.config.algo, seeds=self.seeds,
                           step=self.step, obs_size=program.obs_size, action_size=program.action_size,
-                          **policy_lib.actor_shape(program.learner.config))
+                          run=self.config.identity(), **policy_lib.actor_shape(program.learner.config))
 
     def stop_nonfinite(self, newly_failed: list[int], failed_step: np.ndarray) -> None:
         """--nonfinite stop: the summary written, the run ended (its last good checkpoint kept)."""
@@ -385,6 +436,25 @@ class HostLoop:
         self.status = f"interrupted ({self.stop.name})"
         self.logger.write_summary(self.summarise())
         raise Interrupted(self.stop.signum, self.step, self.run_dir)
+
+    def fail(self, error: files.WriteError) -> files.WriteError:
+        """A write failed (a full disk): summary.json marked failed where it can still be written;
+        the error, saying which checkpoint is kept. The first failure is the one reported (closing
+        the logs may fail as well, after it)."""
+        while isinstance(error.__context__, files.WriteError):
+            error = error.__context__
+        self.status = f"failed: {error}"
+        try:
+            self.logger.write_summary(self.summarise())
+            marked = "summary.json says so"
+        except OSError:
+            marked = "summary.json could not be marked failed either"
+        steps = checkpoint_lib.completed_steps(self.run_dir)
+        error.message += (f" ({marked}). " + (
+            f"The last checkpoint, of step {steps[-1]:,}, is untouched: free some space (or fix the cause), then "
+            f"continue with: boxd-train --resume {self.run_dir}" if steps else
+            f"No checkpoint was written yet: free some space, then boxd-train --resume {self.run_dir} starts it over"))
+        return error
 
     # --- what the user sees -----------------------------------------------------------------------
     def report(self, aggregate: dict) -> None:
@@ -495,7 +565,7 @@ def prepare_run_dir(config: TrainConfig) -> str:
             raise PermissionError(f"{run_dir} is not writable")
     except OSError as error:
         raise config_lib.ConfigError(f"--out {config.out!r}: cannot create the run directory {run_dir} ({error})") from None
-    metrics_lib.write_json(os.path.join(run_dir, metrics_lib.CONFIG_FILE), config.replace(resume=None).to_dict())
+    files.write_json(os.path.join(run_dir, metrics_lib.CONFIG_FILE), config.replace(resume=None).to_dict())
     return run_dir
 
 
