@@ -13,6 +13,12 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from boxd_mjx.training import pacing  # noqa: E402  (plain Python)
+
+# boxd-train's main takes the signals before importing anything heavy; so does this stand-in, whose
+# fakes import JAX and Brax here (main's own handlers take over what these record).
+EARLY = pacing.StopSignals(waiting_for="set-up, before training starts", exit_at_once=True)
+
 import envs  # noqa: E402
 import trainer_fakes as fakes  # noqa: E402
 from boxd_mjx.tools import train  # noqa: E402

@@ -187,13 +187,15 @@ def test_bad_input_fails_before_anything_plays(run_dir, tmp_path, monkeypatch, c
     broken = tmp_path / "broken"
     _export(str(broken))
     (broken / metrics.CONFIG_FILE).write_text("{not json")
-    with pytest.raises(rescore.EvaluateError, match="not a readable run config"):
+    with pytest.raises(files.RunFileError, match="config.json line 1 column 2: not valid JSON"):
         rescore.evaluate(str(broken))
 
-    unknown = tmp_path / "unknown"
+    unknown = tmp_path / "unknown"  # as a newer version might export it: a task this one does not know
     _export(str(unknown))
     meta_path = unknown / "policy" / policy.META_FILE
-    meta_path.write_text(json.dumps(json.loads(meta_path.read_text()) | {"task": "pointmaze-huge"}))
+    meta = json.loads(meta_path.read_text()) | {"task": "pointmaze-huge"}
+    meta["meta_hash"] = files.record_hash({k: v for k, v in meta.items() if k != "meta_hash"})
+    meta_path.write_text(json.dumps(meta))
     assert rescore.main([str(unknown)]) == 2
     assert "task 'pointmaze-huge' has no reference suite; known tasks:" in capsys.readouterr().err
 

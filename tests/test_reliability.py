@@ -80,8 +80,13 @@ def test_an_array_that_differs_from_its_recorded_hash_is_caught(tmp_path):
     meta["hashes"]["00001"] = "0" * 32
     meta_file.write_text(json.dumps(meta))
     abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state)
+    reader = checkpoint.Checkpointer(str(tmp_path), {"x": 1}, create=False)
+    with pytest.raises(checkpoint.CheckpointCorrupt, match=r"checkpoints/10: its metadata .* does not match the hash"):
+        reader.restore(abstract)  # the record itself changed
+    meta["meta_hash"] = files.record_hash({k: v for k, v in meta.items() if k != "meta_hash"})
+    meta_file.write_text(json.dumps(meta))  # a consistent record, so only the array's hash can tell
     with pytest.raises(checkpoint.CheckpointCorrupt, match=r"array \['b'\] does not match the hash"):
-        checkpoint.Checkpointer(str(tmp_path), {"x": 1}, create=False).restore(abstract)
+        reader.restore(abstract)
     assert checkpoint.array_hash(state["a"]) != checkpoint.array_hash(state["a"].astype(np.float64))
 
 
@@ -97,7 +102,7 @@ def test_a_second_process_on_a_run_directory_is_refused_with_the_holders_pid(tmp
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     holder = subprocess.Popen([sys.executable, "-c", (
-        "import sys, time; sys.path.insert(0, sys.argv[1]); from boxd_mjx import rundir; "
+        "import sys, time; sys.path.insert(0, sys.argv[1]); from boxd_mjx.training import rundir; "
         "lock = rundir.RunLock(sys.argv[2]); print('held', flush=True); time.sleep(60)"),
         os.path.dirname(os.path.dirname(os.path.abspath(__file__))), str(run_dir)],
         stdout=subprocess.PIPE, text=True)

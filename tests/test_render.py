@@ -81,9 +81,13 @@ def test_cli_renders_an_episode_or_explains_the_missing_backend(gl_backend, poli
     api = dict(path=policy_path, seed=1, out=str(tmp_path / "api.gif"), steps=STEPS, width=64, height=48,
                frame_every=2)  # frames of steps 0, 2 and 4
     # The CLI, then (if it rendered) the API in the same fresh process.
-    script = ("import json, sys; from boxd_mjx import render\n"
+    os.makedirs(tmp_path / "videos")
+    into = [policy_path, "--seed", "1", "--steps", "2", "--width", "64", "--height", "48", "--gif",
+            "--out", str(tmp_path / "videos")]  # a directory: the video goes inside it, named as by default
+    script = ("import json, sys; from boxd_mjx.tools import render\n"
               f"rc = render.main({argv!r})\n"
               f"if rc == 0: print('INFO', json.dumps(render.render_episode(**{api!r})))\n"
+              f"if rc == 0: rc = render.main({into!r})\n"
               "sys.exit(rc)\n")
     done = _run_script(script, gl_backend)
     if done is None:
@@ -100,11 +104,13 @@ def test_cli_renders_an_episode_or_explains_the_missing_backend(gl_backend, poli
 
     with Image.open(tmp_path / "video.gif") as gif:
         assert gif.size == (64, 48) and 1 <= gif.n_frames <= STEPS + 1  # Pillow merges identical frames
-    info = json.loads(done.stdout.split("INFO ", 1)[1])
+    info = json.loads(done.stdout.split("INFO ", 1)[1].splitlines()[0])
     assert info["frames"] == 3 and info["steps"] == STEPS and info["episode_seed"] == 1000
     assert info["paths"] == [str(tmp_path / "api.gif")] and np.isfinite(info["return"]) and 0 <= info["return"] <= STEPS
     printed = float(re.search(r"return (\S+) over", done.stdout).group(1))
     assert printed == pytest.approx(info["return"], abs=0.05)  # the same episode, printed to 0.1
+    assert (tmp_path / "videos" / "render_seed1.gif").stat().st_size > 0
+    assert not (tmp_path / "videos.gif").exists() and not (tmp_path / "videos.mp4").exists()
 
 
 def test_no_backend_is_a_clear_error(policy_path, monkeypatch, capsys):
@@ -149,7 +155,7 @@ def test_maze_renders_evaluates_gymnasium_episode(gl_backend, maze_policy_path, 
     pytest.importorskip("gymnasium_robotics")
     out = str(tmp_path / "maze.gif")
     argv = [maze_policy_path, "--seed", "1", "--frame-every", "100", "--width", "64", "--height", "48", "--out", out]
-    script = ("import sys; from boxd_mjx import render\n"
+    script = ("import sys; from boxd_mjx.tools import render\n"
               f"rc = render.main({argv!r})\n"
               f"if rc == 0: rc = 3 * render.main({argv[:3] + ['--camera', '0', '--out', out]!r})\n"
               "sys.exit(rc)\n")

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 import trainer_fakes as fakes
-from boxd_mjx.training import checkpoint, config as config_lib, trainer
+from boxd_mjx.training import checkpoint, config as config_lib, pacing, trainer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WORKER = os.path.join(ROOT, "tests", "cli_worker.py")
@@ -73,6 +73,28 @@ def test_a_signal_while_compiling_stops_when_compiling_ends_and_leaves_nothing(t
     assert _run(config).summary["status"] == "finished"  # the same command (the same --name) starts it again
 
 
+def test_a_removal_cut_short_leaves_a_directory_that_resume_starts_over(tmp_path, monkeypatch, uninterrupted):
+    """A file that appears in the directory while a stop removes it (a writer's thread, at once):
+    config.json is removed last, so what is left is a run that --resume starts over, as the message says."""
+    config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40)
+    program = _SignalsWhileCompiling(fakes.shared_program(config), signal.SIGINT)
+    rmdir = os.rmdir
+
+    def rmdir_but_checkpoints(path):
+        if os.path.basename(path) == "checkpoints":
+            raise OSError(39, "Directory not empty", path)
+        rmdir(path)
+
+    monkeypatch.setattr(os, "rmdir", rmdir_but_checkpoints)
+    with pytest.raises(trainer.Interrupted) as stopped:
+        trainer.run(config, program=program, log=lambda _: None)
+    monkeypatch.undo()
+    run_dir = str(tmp_path / "run")
+    assert str(stopped.value) == (f"stopped by SIGINT before training started, before the first checkpoint: "
+                                  f"boxd-train --resume {run_dir} starts it over from step 0")
+    assert tree_equal(_run(config.replace(resume=run_dir)).host_state(), uninterrupted[0])
+
+
 def test_a_signal_while_a_resume_compiles_keeps_its_checkpoint_untouched(tmp_path, uninterrupted):
     config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40)
     _run(config, stop_at_step=40)
@@ -94,6 +116,44 @@ def test_a_second_signal_stops_at_once(tmp_path):
     assert stopped.value.at_once and stopped.value.exit_code == 130
     assert str(stopped.value).startswith("stopped by SIGINT at once, before the first checkpoint: nothing to keep")
     assert not (tmp_path / "run").exists()
+
+
+def test_a_stop_recorded_by_a_run_stands_for_the_command_around_it():
+    """The command's handlers, restored after the run, take over the run's stop: one more signal
+    (while the command prints that stop) is the second, and stops at once."""
+    command = pacing.StopSignals(waiting_for="set-up")
+    try:
+        run = pacing.StopSignals()
+        assert not run.requested
+        signal.raise_signal(signal.SIGTERM)
+        run.restore()
+        assert command.signum == signal.SIGTERM
+        with pytest.raises(pacing.StopNow):
+            signal.raise_signal(signal.SIGINT)
+    finally:
+        command.restore()
+
+
+def test_a_second_signal_ends_the_command_where_python_would_swallow_an_exception():
+    """A signal that lands in a garbage-collector callback (JAX has one): an exception raised from
+    the handler there is printed and dropped, and the process would go on. The command's handler
+    ends the process instead, with 128 + signum and the line saying what was kept."""
+    script = ("import gc, signal, sys\n"
+              "from boxd_mjx.training import pacing\n"
+              "stop = pacing.StopSignals(exit_at_once=True)\n"
+              "stop.on_stop_now = lambda signum: 'KEPT: what the run kept'\n"
+              "signal.raise_signal(signal.SIGINT)\n"
+              "def in_gc(phase, info):\n"
+              "    if phase == 'start':\n"
+              "        gc.callbacks.remove(in_gc)\n"
+              "        signal.raise_signal(signal.SIGINT)\n"
+              "gc.callbacks.append(in_gc)\n"
+              "gc.collect()\n"
+              "print('went on after the second signal')\n")
+    done = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 130, done.stdout + done.stderr
+    assert "went on" not in done.stdout and "Traceback" not in done.stderr
+    assert done.stderr.endswith("\nKEPT: what the run kept\n"), done.stderr
 
 
 def test_a_run_killed_before_its_first_checkpoint_is_started_over_by_resume(tmp_path, uninterrupted):
@@ -151,8 +211,7 @@ def test_a_stop_in_the_first_piece_checkpoints_that_step(tmp_path, uninterrupted
 
 def _start(out, *flags):
     return subprocess.Popen([sys.executable, "-u", WORKER, str(out), "run", *flags], cwd=ROOT, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # a shell's & ignores it
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 
 
 def _wait_for(process, prefix):
@@ -166,13 +225,16 @@ def _wait_for(process, prefix):
 
 
 def _signal_while_compiling(tmp_path, *signals, delay_s=0.3):
-    """Starts the command with a real compile, sends `signals` once it compiles; (returncode, output)."""
+    """Starts the command with a real compile and sends `signals` once it compiles, each after the
+    handler has said it took the one before (signals sent closer together would count once);
+    (returncode, output)."""
     process = _start(tmp_path, "--no-compile-cache")
     out = _wait_for(process, "replay buffers:")  # the last line before the compile
     time.sleep(delay_s)
-    for signum in signals:
+    for i, signum in enumerate(signals):
         process.send_signal(signum)
-        time.sleep(0.2)
+        if i + 1 < len(signals):
+            out += _wait_for(process, f"{signal.Signals(signum).name}: stopping after")
     out += process.communicate(timeout=300)[0]
     return process.returncode, out
 
@@ -188,7 +250,7 @@ def test_cli_sigterm_while_compiling_exits_143_with_a_message_and_no_dead_end(tm
 def test_cli_a_second_sigint_while_compiling_exits_at_once_without_an_abort(tmp_path):
     code, out = _signal_while_compiling(tmp_path, signal.SIGINT, signal.SIGINT)
     assert code == 130, out  # not -6 (abort) or -11: the process did not tear Python down under XLA's compile
-    assert "stopped by SIGINT at once" in out and "Traceback" not in out
+    assert "stopped by SIGINT at once" in out and "Traceback" not in out, out
     if (tmp_path / "run").exists():  # stopped before the directory was made, or removed with nothing in it
         assert not checkpoint.completed_steps(str(tmp_path / "run"))
 
@@ -206,9 +268,12 @@ def test_cli_signals_at_random_moments_always_end_cleanly_and_resumably(tmp_path
         process.send_signal(signum)
         time.sleep(0.2)
     out = process.communicate(timeout=300)[0]
-    if process.returncode == 0:  # it finished before the signal
+    if "resume with: boxd-train --resume" in out:  # it finished before the signals, which met only its exit
+        assert process.returncode in {0, 128 + signals[0], -signals[0]} and "Traceback" not in out, out
         return
-    assert process.returncode == 128 + signals[0], out
+    # A second signal in the last moments of the exit meets the default handlers (Python's finalisation
+    # restores them): killed by it, which loses nothing the first stop had not already settled.
+    assert process.returncode in {128 + signals[0], *([-signals[0]] if len(signals) > 1 else [])}, out
     assert "Traceback" not in out and ("stopped by" in out or "interrupted by" in out), out
     run_dir = tmp_path / "run"
     if run_dir.exists():

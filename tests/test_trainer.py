@@ -407,9 +407,10 @@ def test_resume_errors_are_clear(tmp_path):
         run(config.replace(resume=run_dir))
     import shutil
 
-    shutil.rmtree(step_dir)
-    with pytest.raises(checkpoint.CheckpointError, match="no completed checkpoint"):
-        run(config.replace(resume=run_dir))
+    shutil.rmtree(step_dir)  # no checkpoint left: the resume starts the run over (tests/test_stopping.py)
+    logs = []
+    resumed = trainer.run(config.replace(resume=run_dir), build=fakes.shared_program, log=logs.append)
+    assert any("starting the run over from step 0" in line for line in logs) and resumed.summary["status"] == "finished"
 
 
 # --- non-finite values -------------------------------------------------------------------------

@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import signal
 import sys
 import warnings
 from typing import Any, Literal, Optional, Sequence, Union, get_args, get_origin
@@ -222,30 +221,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     # From the start, SIGINT and SIGTERM ask for a stop (the run then takes them over): a message and
     # an exit code, never a traceback or a silent kill.
-    stop = pacing.StopSignals(waiting_for="set-up, before training starts")
+    stop = pacing.StopSignals(waiting_for="set-up, before training starts", exit_at_once=True)
+    stop.on_stop_now = pacing.stopped_at_once_before_the_run
     try:
         return _main(argv, stop)
     except pacing.Interrupted as stopped:
         print(f"\n{stopped}", file=sys.stderr)
-        if stopped.at_once:
-            _exit_now(stopped.exit_code)
         return stopped.exit_code
-    except KeyboardInterrupt as error:  # a second signal outside the run
-        signum = getattr(error, "signum", signal.SIGINT)
-        print(f"\nstopped at once by {signal.Signals(signum).name}, outside training: no run was in progress",
-              file=sys.stderr)
-        _exit_now(128 + signum)
     finally:
         stop.restore()
-
-
-def _exit_now(code: int) -> None:
-    """Exits without Python's teardown: a stop at once may leave XLA compiling or running on its own
-    threads, and tearing the interpreter down under them aborts the process (glibc's "corrupted size
-    vs. prev_size", "pure virtual method called") instead of exiting with `code`."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
 
 
 def _main(argv: Optional[Sequence[str]], stop) -> int:
@@ -261,7 +245,7 @@ def _main(argv: Optional[Sequence[str]], stop) -> int:
     except config.ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    from boxd_mjx.training import checkpoint, files, rundir, trainer
+    from boxd_mjx.training import checkpoint, files, pacing, rundir, trainer
 
     try:
         if "--print-config" in argv:
@@ -272,7 +256,10 @@ def _main(argv: Optional[Sequence[str]], stop) -> int:
         if stop.requested:
             print(f"\nstopped by {stop.name} before the run started: nothing was written", file=sys.stderr)
             return 128 + stop.signum
-        result = trainer.run(cfg, given=given_flags(argv) if cfg.resume is not None else None)
+        try:
+            result = trainer.run(cfg, given=given_flags(argv) if cfg.resume is not None else None)
+        finally:  # the run has said what it kept: one more signal just ends the process
+            stop.on_stop_now = pacing.stopped_at_once
     except (config.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError,
             rundir.RunDirError, files.RunFileError, files.WriteError, MemoryError) as error:
         print(f"error: {error}", file=sys.stderr)

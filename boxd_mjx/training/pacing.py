@@ -11,13 +11,13 @@ import os
 import signal
 import sys
 import threading
-from typing import Optional
+from typing import Callable, Optional
 
 
 class Interrupted(Exception):
     """SIGINT or SIGTERM stopped the run: after writing a checkpoint of `step`, or, with `message`,
-    at another moment (before training started, or at once); `at_once` when work may still be
-    running on XLA's own threads (the process should then exit without Python's teardown)."""
+    at another moment (before training started, or at once); `at_once` for a second signal, which
+    may leave work running on XLA's own threads."""
 
     def __init__(self, signum: int, step: Optional[int], run_dir: str, message: Optional[str] = None,
                  at_once: bool = False):
@@ -43,24 +43,31 @@ class StopNow(KeyboardInterrupt):
 class StopSignals:
     """SIGINT and SIGTERM ask the run to stop at its next safe point: at the end of the running piece
     of training (the loop then writes a checkpoint of that step), or, before training starts, once
-    compiling ends. A second signal stops at once (`StopNow`, a KeyboardInterrupt). Handlers are
-    installed only in the main thread (elsewhere signals cannot be caught) and restored after.
+    compiling ends. A second signal stops at once. Handlers are installed only in the main thread
+    (elsewhere signals cannot be caught) and restored after; a `StopSignals` installed over another
+    (a command's own, then its run's) takes over the stop it recorded and its `exit_at_once`.
 
-    The handler only records the signal. XLA checks for signals while it compiles and raises the
-    handler's exception from inside the compile, abandoning a compile that goes on in its threads;
-    a process torn down under them aborts (glibc: "corrupted size vs. prev_size", or "pure virtual
-    method called"). So the first signal never raises."""
+    The first signal only records itself. XLA checks for signals while it compiles, and an exception
+    from the handler comes out of the compile while XLA goes on compiling on its own threads; a
+    process torn down under them aborts (glibc's "corrupted size vs. prev_size", or "pure virtual
+    method called"). An exception from a handler can also be swallowed, when the signal lands in a
+    garbage-collector callback (JAX has one). So the second signal raises `StopNow` only for a caller
+    in Python (a notebook); with `exit_at_once` (the command line) it writes `on_stop_now(signum)`,
+    a line saying what is kept, and ends the process with os._exit, skipping Python's teardown."""
 
-    def __init__(self, waiting_for: str = "the running piece"):
+    def __init__(self, waiting_for: str = "the running piece", exit_at_once: bool = False):
         self.signum: Optional[int] = None
         self.waiting_for = waiting_for  # what a stop waits for, as the handler says it
+        self.exit_at_once = exit_at_once
+        self.on_stop_now: Callable[[int], str] = stopped_at_once  # what a stop at once says it kept
         self._previous = {}
         if threading.current_thread() is threading.main_thread():
             for signum in (signal.SIGINT, signal.SIGTERM):
                 self._previous[signum] = signal.signal(signum, self._handle)
-                outer = getattr(self._previous[signum], "__self__", None)  # a command's own, installed first
-                if isinstance(outer, StopSignals) and outer.signum is not None:
-                    self.signum = outer.signum  # a stop it recorded still stands
+                outer = getattr(self._previous[signum], "__self__", None)
+                if isinstance(outer, StopSignals):
+                    self.exit_at_once = self.exit_at_once or outer.exit_at_once
+                    self.signum = self.signum or outer.signum  # a stop it recorded still stands
 
     @property
     def requested(self) -> bool:
@@ -71,21 +78,50 @@ class StopSignals:
         return signal.Signals(self.signum).name if self.signum else ""
 
     def _handle(self, signum, frame) -> None:
-        if self.signum is not None:  # the second one: stop now
-            self.restore()
+        if self.signum is None:
+            self.signum = signum
+            _write(f"\n{signal.Signals(signum).name}: stopping after {self.waiting_for} (again to stop at once)\n")
+            return
+        self.restore()  # the second one: stop now
+        if not self.exit_at_once:
             raise StopNow(signum)
-        self.signum = signum
-        # os.write, not print: the signal may land inside a print to stderr, whose buffer is not reentrant.
-        message = f"\n{signal.Signals(signum).name}: stopping after {self.waiting_for} (again to stop at once)\n"
         try:
-            os.write(sys.stderr.fileno(), message.encode())
-        except (OSError, ValueError, AttributeError):  # no stderr to write to (closed, or replaced by a test)
+            message = self.on_stop_now(signum)
+        except Exception as error:  # noqa: BLE001 - the process ends either way
+            message = f"{stopped_at_once(signum)} ({type(error).__name__}: {error})"
+        try:
+            sys.stdout.flush()
+        except Exception:  # noqa: BLE001 - the signal landed inside a write to stdout (not reentrant)
             pass
+        _write(f"\n{message}\n")
+        os._exit(128 + signum)
 
     def restore(self) -> None:
+        """The handlers from before; a `StopSignals` among them takes over a stop recorded here, so
+        that one more signal (while the command prints this stop) stops at once."""
         for signum, handler in self._previous.items():
             signal.signal(signum, handler)
+            outer = getattr(handler, "__self__", None)
+            if isinstance(outer, StopSignals) and outer.signum is None:
+                outer.signum = self.signum
         self._previous = {}
+
+
+def stopped_at_once(signum: int) -> str:
+    return f"stopped by {signal.Signals(signum).name} at once"
+
+
+def stopped_at_once_before_the_run(signum: int) -> str:
+    return f"{stopped_at_once(signum)}, before the run started: nothing was written"
+
+
+def _write(message: str) -> None:
+    """To stderr with os.write, not print: a signal may land inside a print to stderr, whose buffer
+    is not reentrant."""
+    try:
+        os.write(sys.stderr.fileno(), message.encode())
+    except (OSError, ValueError, AttributeError):  # no stderr to write to (closed, or replaced by a test)
+        pass
 
 
 # Seconds of training per piece: the progress bar's refresh, and how soon a stop signal is acted on.

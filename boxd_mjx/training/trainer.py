@@ -42,7 +42,7 @@ from boxd_mjx.training import rundir as rundir_lib
 from boxd_mjx.training import scoring
 from boxd_mjx.training.config import TrainConfig
 from boxd_mjx.training.pacing import (Interrupted, Pace, StopNow, StopSignals, chunk_plan, format_duration,
-                                     piece_length)
+                                     piece_length, stopped_at_once_before_the_run)
 from boxd_mjx.training.program import TrainProgram, make_train
 from boxd_mjx.training.state import NONFINITE_REASONS, ChunkStats, TrainState
 
@@ -77,6 +77,7 @@ def run(config: TrainConfig, *, given: Optional[Collection[str]] = None, stop_at
     prebuilt program, `build` a function making one from the settled config."""
     requested, resuming = config, config.resume is not None
     stop = StopSignals(waiting_for="set-up, before training starts")  # from the start: no signal lands inside a compile
+    stop.on_stop_now = stopped_at_once_before_the_run
     try:
         if resuming:
             config = resume_lib.settle(config, given)
@@ -90,6 +91,7 @@ def run(config: TrainConfig, *, given: Optional[Collection[str]] = None, stop_at
             raise Interrupted(stop.signum, None, "", f"stopped by {stop.name} before the run started: nothing was written")
         run_dir = config.resume if resuming else prepare_run_dir(config)
         lock = rundir_lib.RunLock(run_dir)  # one process per run directory, from here to the exit
+        stop.on_stop_now = lambda signum: str(_stopped(StopNow(signum), run_dir, _clear(run_dir, resuming)))
         try:
             if lock.describe_previous():
                 log(lock.describe_previous())
@@ -100,9 +102,7 @@ def run(config: TrainConfig, *, given: Optional[Collection[str]] = None, stop_at
             return _train(program, config, run_dir, resuming, stop=stop, stop_at_step=stop_at_step, log=log,
                           keep_state=keep_state)
         except BaseException as error:
-            removed = not resuming and _nothing_to_keep(run_dir)
-            if removed:  # a fresh run stopped or failed before its first evaluation leaves no directory behind
-                _remove_run_dir(run_dir)
+            removed = _clear(run_dir, resuming)
             if isinstance(error, KeyboardInterrupt) or (isinstance(error, Interrupted) and error.step is None):
                 raise _stopped(error, run_dir, removed) from None
             if isinstance(error, files.WriteError) and removed:
@@ -111,10 +111,21 @@ def run(config: TrainConfig, *, given: Optional[Collection[str]] = None, stop_at
         finally:
             lock.release()
     except StopNow as error:  # the second signal, before the run directory was made
-        raise Interrupted(error.signum, None, "", f"stopped at once by {error}: nothing was written",
-                          at_once=True) from None
+        raise Interrupted(error.signum, None, "", stopped_at_once_before_the_run(error.signum), at_once=True) from None
     finally:
         stop.restore()
+
+
+def _clear(run_dir: str, resuming: bool) -> bool:
+    """Removes a fresh run's directory that holds nothing yet (a stop or failure before its first
+    evaluation); whether it did."""
+    if resuming or not _nothing_to_keep(run_dir):
+        return False
+    try:
+        _remove_run_dir(run_dir)
+    except OSError:  # a file appeared as it was removed (a stop at once, in a write): --resume starts it over
+        return False
+    return True
 
 
 def _nothing_to_keep(run_dir: str) -> bool:
@@ -570,14 +581,20 @@ def prepare_run_dir(config: TrainConfig) -> str:
 
 
 def _remove_run_dir(run_dir: str) -> None:
-    """Deletes what a failed start wrote (config.json, the lock, an empty checkpoints/), no links."""
+    """Deletes what a failed start wrote (config.json, the lock, an empty checkpoints/), no links.
+    config.json goes last: a removal cut short leaves a directory that --resume starts over."""
+    config_file = os.path.join(run_dir, metrics_lib.CONFIG_FILE)
     for root, dirs, files in os.walk(run_dir, topdown=False):
         for name in files + dirs:
             path = os.path.join(root, name)
+            if path == config_file:
+                continue
             if os.path.islink(path) or os.path.isfile(path):
                 os.unlink(path)
             else:
                 os.rmdir(path)
+    if os.path.lexists(config_file):
+        os.unlink(config_file)
     os.rmdir(run_dir)
 
 
