@@ -26,7 +26,7 @@ pytest.importorskip("gymnasium_robotics")
 import maze_policy  # noqa: E402
 from boxd_mjx.agents import networks  # noqa: E402
 from boxd_mjx.tools import rescore
-from boxd_mjx.training import metrics, policy, scoring
+from boxd_mjx.training import files, metrics, policy, scoring
 from boxd_mjx.training.config import TrainConfig  # noqa: E402
 from maze_policy import HIDDEN, TASK, known_action  # noqa: E402
 
@@ -55,7 +55,7 @@ def run_dir(tmp_path_factory, port_env):
     stacked = _export(run_dir)
     config = TrainConfig(task=TASK, algo="td3", seeds="0-1", episode_length=HORIZON, eval_horizon=HORIZON,
                          eval_episodes=PORT_EPISODES)
-    metrics.write_json(os.path.join(run_dir, metrics.CONFIG_FILE), config.to_dict())
+    files.write_json(os.path.join(run_dir, metrics.CONFIG_FILE), config.to_dict())
     # The trainer's evaluation of this policy on our port (its own reset keys), as eval.csv rows.
     actor = networks.DeterministicActor(action_size=2, hidden_sizes=HIDDEN)
     act = lambda params, obs, key, deterministic, explore=False: actor.apply(params, obs)
@@ -187,13 +187,15 @@ def test_bad_input_fails_before_anything_plays(run_dir, tmp_path, monkeypatch, c
     broken = tmp_path / "broken"
     _export(str(broken))
     (broken / metrics.CONFIG_FILE).write_text("{not json")
-    with pytest.raises(rescore.EvaluateError, match="not a readable run config"):
+    with pytest.raises(files.RunFileError, match="config.json line 1 column 2: not valid JSON"):
         rescore.evaluate(str(broken))
 
-    unknown = tmp_path / "unknown"
+    unknown = tmp_path / "unknown"  # as a newer version might export it: a task this one does not know
     _export(str(unknown))
     meta_path = unknown / "policy" / policy.META_FILE
-    meta_path.write_text(json.dumps(json.loads(meta_path.read_text()) | {"task": "pointmaze-huge"}))
+    meta = json.loads(meta_path.read_text()) | {"task": "pointmaze-huge"}
+    meta["meta_hash"] = files.record_hash({k: v for k, v in meta.items() if k != "meta_hash"})
+    meta_path.write_text(json.dumps(meta))
     assert rescore.main([str(unknown)]) == 2
     assert "task 'pointmaze-huge' has no reference suite; known tasks:" in capsys.readouterr().err
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import trainer_fakes as fakes
-from boxd_mjx.training import checkpoint, rundir, trainer
+from boxd_mjx.training import checkpoint, files, rundir, trainer
 from boxd_mjx.training.config import ConfigError
 
 
@@ -80,8 +80,13 @@ def test_an_array_that_differs_from_its_recorded_hash_is_caught(tmp_path):
     meta["hashes"]["00001"] = "0" * 32
     meta_file.write_text(json.dumps(meta))
     abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state)
+    reader = checkpoint.Checkpointer(str(tmp_path), {"x": 1}, create=False)
+    with pytest.raises(checkpoint.CheckpointCorrupt, match=r"checkpoints/10: its metadata .* does not match the hash"):
+        reader.restore(abstract)  # the record itself changed
+    meta["meta_hash"] = files.record_hash({k: v for k, v in meta.items() if k != "meta_hash"})
+    meta_file.write_text(json.dumps(meta))  # a consistent record, so only the array's hash can tell
     with pytest.raises(checkpoint.CheckpointCorrupt, match=r"array \['b'\] does not match the hash"):
-        checkpoint.Checkpointer(str(tmp_path), {"x": 1}, create=False).restore(abstract)
+        reader.restore(abstract)
     assert checkpoint.array_hash(state["a"]) != checkpoint.array_hash(state["a"].astype(np.float64))
 
 
@@ -121,17 +126,15 @@ def test_a_second_process_on_a_run_directory_is_refused_with_the_holders_pid(tmp
 
 
 def test_no_write_goes_through_a_symlink(tmp_path):
-    from boxd_mjx.training import metrics
-
     outside = tmp_path / "outside.json"
     outside.write_text("keep")
     os.symlink(outside, tmp_path / "summary.json")
     with pytest.raises(rundir.UnsafePathError, match="symbolic link"):
-        metrics.write_json(str(tmp_path / "summary.json"), {"a": 1})
+        files.write_json(str(tmp_path / "summary.json"), {"a": 1})
     assert outside.read_text() == "keep"
     # Temporary files have fresh names: a link planted at the old fixed name is never followed.
     os.symlink(outside, tmp_path / "eval.json.tmp")
-    metrics.write_json(str(tmp_path / "eval.json"), {"a": 1})
+    files.write_json(str(tmp_path / "eval.json"), {"a": 1})
     assert outside.read_text() == "keep" and os.path.islink(tmp_path / "eval.json.tmp")
 
 

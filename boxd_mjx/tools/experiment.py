@@ -34,6 +34,7 @@ from typing import Any, Optional, Sequence
 MANIFEST = "manifest.json"
 PROGRAMS = "programs"  # OUT/programs/<name>.json: the configs one program trains
 EXPERIMENT = [sys.executable, "-m", "boxd_mjx.tools.experiment"]  # a program's process runs this with --program
+SUMMARY_REMEDY = "delete it (resuming the run writes it again), then run the command again"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,14 +50,13 @@ class Run:
 def run_state(run_dir: str) -> tuple[str, int]:
     """('new' | 'finished' | 'resumable' | 'stale', the step to continue from) of a run directory:
     resumable has a checkpoint, stale is a directory without one."""
+    from boxd_mjx.training import files
+
     if not os.path.isdir(run_dir) or not os.listdir(run_dir):
         return "new", 0
-    try:
-        with open(os.path.join(run_dir, "summary.json")) as f:
-            if json.load(f).get("status") == "finished":
-                return "finished", 0
-    except (OSError, ValueError):
-        pass
+    summary = os.path.join(run_dir, "summary.json")
+    if os.path.exists(summary) and files.read_json(summary, SUMMARY_REMEDY).get("status") == "finished":
+        return "finished", 0
     checkpoints = os.path.join(run_dir, "checkpoints")
     steps = sorted(int(n) for n in os.listdir(checkpoints) if n.isdigit()) if os.path.isdir(checkpoints) else []
     return ("resumable", steps[-1]) if steps else ("stale", 0)
@@ -215,15 +215,18 @@ class Experiment:
                     "programs": {}, "runs": {}}
         path = os.path.join(args.out, MANIFEST)
         if os.path.exists(path):
-            with open(path) as f:
-                earlier = json.load(f)
-            manifest["programs"], manifest["runs"] = earlier.get("programs", {}), earlier.get("runs", {})
+            from boxd_mjx.training import files
+
+            earlier = files.read_json(path, "delete it (the experiment writes it again; each run's own directory "
+                                            "says where it stands), then run the command again")
+            for key in ("programs", "runs"):
+                manifest[key] = earlier.get(key) if isinstance(earlier.get(key), dict) else {}
         return manifest
 
     def write_manifest(self) -> None:
-        from boxd_mjx.training import metrics
+        from boxd_mjx.training import files
 
-        metrics.write_json(os.path.join(self.args.out, MANIFEST), self.manifest)
+        files.write_json(os.path.join(self.args.out, MANIFEST), self.manifest)
 
     def run(self, programs: list[list[Run]]) -> int:
         """Every program, `concurrent` at a time; the number that failed."""
@@ -254,11 +257,11 @@ class Experiment:
     def start(self, runs: list[Run]) -> Running:
         """The program's process, started on its config file with its output in OUT/<program>.log."""
         out, name = self.args.out, program_name(runs)
-        os.makedirs(os.path.join(out, PROGRAMS), exist_ok=True)
-        spec = os.path.join(out, PROGRAMS, f"{name}.json")
-        from boxd_mjx.training import metrics
+        from boxd_mjx.training import files
 
-        metrics.write_json(spec, {"runs": [dataclasses.asdict(run.config) for run in runs]})
+        files.make_dir(os.path.join(out, PROGRAMS))
+        spec = os.path.join(out, PROGRAMS, f"{name}.json")
+        files.write_json(spec, {"runs": [dataclasses.asdict(run.config) for run in runs]})
         command = [*EXPERIMENT, "--program", spec]
         verb = "resuming" if runs[0].state == "resumable" else "starting"
         self.log(f"{name}: {verb} {len(runs)} run{'s' if len(runs) != 1 else ''} in one program: "
@@ -295,16 +298,22 @@ class Experiment:
         entry["returncode"] = returncode
         entry["wall_s"] = entry.get("wall_s", 0.0) + time.time() - program.started
         entry["status"] = "finished" if returncode == 0 else f"failed (rc {returncode})"
+        from boxd_mjx.training import files
+
         for run in program.runs:
             record = self.manifest["runs"][run.name]
+            path = os.path.join(self.args.out, run.name, "summary.json")
             try:
-                with open(os.path.join(self.args.out, run.name, "summary.json")) as f:
-                    summary = json.load(f)
+                summary = files.read_json(path, SUMMARY_REMEDY) if os.path.exists(path) else None
+            except files.RunFileError as error:
+                self.log(f"{run.name}: {error}")
+                summary = None
+            if summary is None:  # a run refused before it started has none
+                record["status"] = entry["status"]
+            else:
                 record.update(status=summary.get("status"), step=summary.get("step"), final=summary.get("final"))
                 if "final_success" in summary:  # a goal task (the PointMazes): its success rates too
                     record["final_success"] = summary["final_success"]
-            except (OSError, ValueError):
-                record["status"] = entry["status"]
             iqm = (record.get("final") or {}).get("iqm")
             self.log(f"{run.name}: {record['status']}" + (f", final IQM {iqm:.1f}" if iqm is not None else ""))
         self.log(f"{program.name}: {entry['status']}, {entry['wall_s']:.0f} s")
@@ -315,22 +324,29 @@ class Experiment:
 def run_program(spec_path: str) -> int:
     """A program's process: its runs trained as one packed program (or alone, for one run)."""
     os.environ.setdefault("MUJOCO_GL", "disabled")
+    from boxd_mjx.training import pacing
+
+    # As boxd-train: a signal asks for a stop from the start; a second one ends the process at once.
+    stop = pacing.StopSignals(waiting_for="set-up, before training starts", exit_at_once=True)
+    stop.on_stop_now = pacing.stopped_at_once_before_the_run
     from boxd_mjx.tools import train
-    from boxd_mjx.training import checkpoint, rundir, trainer
+    from boxd_mjx.training import checkpoint, files, rundir, trainer
     from boxd_mjx.training import config as config_lib
     from boxd_mjx.training.config import TrainConfig
 
-    with open(spec_path) as f:
-        configs = [TrainConfig.from_dict(data) for data in json.load(f)["runs"]]
-    if configs[0].compile_cache:
-        train.enable_compile_cache()
     try:
-        if len(configs) == 1:
-            trainer.run(configs[0])
-        else:
-            trainer.run_pack(configs)
+        configs = [TrainConfig.from_dict(data) for data in files.read_json(spec_path, "run the experiment again")["runs"]]
+        if configs[0].compile_cache:
+            train.enable_compile_cache()
+        try:
+            if len(configs) == 1:
+                trainer.run(configs[0])
+            else:
+                trainer.run_pack(configs)
+        finally:  # the runs have said what they kept: one more signal just ends the process
+            stop.on_stop_now = pacing.stopped_at_once
     except (config_lib.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError,
-            MemoryError) as error:
+            rundir.RunDirError, files.RunFileError, files.WriteError, MemoryError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     except trainer.NonFiniteError as error:
@@ -339,6 +355,8 @@ def run_program(spec_path: str) -> int:
     except trainer.Interrupted as stopped:
         print(f"\n{stopped}", file=sys.stderr)
         return stopped.exit_code
+    finally:
+        stop.restore()
     return 0
 
 
@@ -378,25 +396,30 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return run_program(argv[1])
     args, flags = parse(argv)
     from boxd_mjx.training import config as config_lib
+    from boxd_mjx.training import files
 
     try:
         if args.concurrent < 1:
             raise config_lib.ConfigError(f"--concurrent {args.concurrent}: must be at least 1")
         runs = experiment_runs(args.tasks, args.algos, flags, args.out, args.grid)
         programs = plan_programs(runs, pack=args.pack == "on")
-        os.makedirs(args.out, exist_ok=True)
-    except config_lib.ConfigError as error:
+        files.make_dir(args.out, link_ok=True)
+    except (config_lib.ConfigError, files.RunFileError) as error:  # a bad flag, a damaged run's summary
         print(f"error: {error}", file=sys.stderr)
         return 2
-    except OSError as error:
-        print(f"error: --out {args.out!r}: {error.strerror or error}", file=sys.stderr)
+    except OSError as error:  # files.WriteError too
+        print(f"error: --out {args.out!r}: cannot create the experiment's directory "
+              f"({getattr(error, 'cause', None) or error.strerror or error})", file=sys.stderr)
         return 2
     for run in runs:
         if run.state == "finished":
             print(f"{run.name}: finished already, skipped")
-    experiment = Experiment(args, flags)
     try:
+        experiment = Experiment(args, flags)
         failures = experiment.run(programs)
+    except (files.WriteError, files.RunFileError) as error:  # --out unusable, a damaged manifest
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("\ninterrupted: run the same command again to resume", file=sys.stderr)
         return 130

@@ -43,8 +43,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
 import importlib.metadata
+import io
 import json
 import math
 import os
@@ -61,6 +61,7 @@ from matplotlib.lines import Line2D
 from matplotlib.ticker import FuncFormatter
 
 from boxd_mjx.agents.names import ALL_LEARNERS
+from boxd_mjx.training import files, metrics
 from boxd_mjx.training.scoring import IQM_CUT, iqm, iqm_std
 
 # One colour per algorithm, the same in every figure; a BOXD variant and its base differ.
@@ -83,9 +84,9 @@ def find_run_dirs(paths: Sequence[str]) -> list[str]:
     for path in paths:
         if not os.path.isdir(path):
             raise PlotError(f"{path}: not a directory")
-        for root, dirs, files in os.walk(path):
+        for root, dirs, names in os.walk(path):
             dirs[:] = sorted(d for d in dirs if d != "checkpoints")
-            if "eval.csv" in files and "config.json" in files:
+            if "eval.csv" in names and "config.json" in names:
                 found.setdefault(os.path.realpath(root), root)  # a dir reached twice counts once
     return sorted(found.values())
 
@@ -93,12 +94,8 @@ def find_run_dirs(paths: Sequence[str]) -> list[str]:
 def _read_eval(path: str) -> dict[int, dict[int, float]]:
     """seed -> step -> return (a repeated (step, seed) row keeps the last value)."""
     out: dict[int, dict[int, float]] = {}
-    with open(path, newline="") as f:
-        try:
-            for row in csv.DictReader(f):
-                out.setdefault(int(row["seed"]), {})[int(float(row["step"]))] = float(row["return"])
-        except (KeyError, TypeError, ValueError) as error:
-            raise PlotError(f"{path}: not a step,seed,return table ({error!r})") from error
+    for row in files.read_csv(path, ("step", "seed", "return"), metrics.CSV_REMEDY)[1]:
+        out.setdefault(int(row["seed"]), {})[int(row["step"])] = row["return"]
     return out
 
 
@@ -107,12 +104,8 @@ def load_runs(paths: Sequence[str]) -> dict[tuple[str, str], dict[str, Any]]:
     runs: dict[tuple[str, str], dict[str, Any]] = {}
     owner: dict[tuple, str] = {}  # (task, algo, seed) -> the dir it came from
     for run_dir in find_run_dirs(paths):
-        with open(os.path.join(run_dir, "config.json")) as f:
-            try:
-                config = json.load(f)
-            except ValueError as error:
-                raise PlotError(f"{run_dir}/config.json: {error}") from error
-        if not isinstance(config, dict) or "task" not in config or "algo" not in config:
+        config = files.read_json(os.path.join(run_dir, "config.json"), "restore it, or leave this run out")
+        if not isinstance(config.get("task"), str) or not isinstance(config.get("algo"), str):
             raise PlotError(f"{run_dir}/config.json has no 'task' or 'algo'")
         pair = (str(config["task"]), str(config["algo"]))
         entry = runs.setdefault(pair, {"dirs": [], "returns": {}})
@@ -362,6 +355,13 @@ def steps_label(x: float, _pos=None) -> str:
     return f"{x / 1e3:g}k" if abs(x) >= 1e3 else f"{x:g}"
 
 
+def _save(fig: Figure, path: str, **options) -> None:
+    """The figure as a PNG at `path`, written whole (a temporary file, then renamed) through `files`."""
+    image = io.BytesIO()
+    fig.savefig(image, format="png", **options)
+    files.write_bytes(path, image.getvalue())
+
+
 def _draw_tasks(curves, styles, reference, source, path):
     """One panel per task. References are drawn only up to the panel's last evaluated step (plus the
     next reference step), so a short run is compared at the steps it reached; the panel lists them
@@ -398,7 +398,7 @@ def _draw_tasks(curves, styles, reference, source, path):
     if reference and source:
         # As the figure's x label, so the constrained layout keeps it clear of the panels' own labels.
         fig.supxlabel("References: " + textwrap.shorten(source, 260), fontsize=6, wrap=True, x=0.01, ha="left")
-    fig.savefig(path, dpi=110)
+    _save(fig, path, dpi=110)
 
 
 def _plot_utils():
@@ -428,7 +428,7 @@ def _draw_aggregate(aggregate, styles, path):
     ax.set_title(f"IQM over {over}, 95 % stratified-bootstrap CI", fontsize="medium")
     ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
     ax.legend(fontsize=8)
-    fig.savefig(path, dpi=110)
+    _save(fig, path, dpi=110)
 
 
 def _draw_intervals(final, styles, path):
@@ -445,7 +445,7 @@ def _draw_intervals(final, styles, path):
         metric_names=["Median", "IQM", "Mean"], algorithms=[labels[a] for a in names],
         colors={labels[a]: styles[a]["color"] for a in names}, xlabel="eval return (final)",
         subfigure_width=3.6, row_height=max(0.45, 1.6 / len(names)), xlabel_y_coordinate=-0.25)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    _save(fig, path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -463,7 +463,7 @@ def _draw_profiles(profiles, final, styles, path):
         xlabel=r"final eval return $\tau$", ylabel=r"fraction of runs with return $> \tau$",
         labelsize="medium", ticklabelsize="small", legend=True, legendsize="small")
     ax.set_title("performance profiles, 95 % stratified-bootstrap CI", fontsize="medium")
-    fig.savefig(path, dpi=110)
+    _save(fig, path, dpi=110)
 
 
 def _draw_improvement(improvement, styles, path):
@@ -479,7 +479,7 @@ def _draw_improvement(improvement, styles, path):
         left_ylabel="X", right_ylabel="Y", labelsize="medium", ticklabelsize="small")
     ax.set_xlim(0, 1)
     ax.axvline(0.5, color="black", lw=0.8, ls=":")
-    fig.savefig(path, dpi=110, bbox_inches="tight")  # rliable puts the X and Y labels above the axes
+    _save(fig, path, dpi=110, bbox_inches="tight")  # rliable puts the X and Y labels above the axes
 
 
 def _clean(x):
@@ -508,16 +508,16 @@ def plot(paths: Sequence[str], out: str | None = None, reference: str | None = N
     profiles = performance_profiles(final, reps, seed) if final else {}
     improvement = probability_of_improvement(runs, curves, reps, seed)
     styles = algo_styles(sorted({algo for _, algo in runs}))
-    os.makedirs(out, exist_ok=True)
+    files.make_dir(out, link_ok=True)
     names = ["tasks.png", "aggregate.png"] + (["intervals.png", "profiles.png"] if final else [])
-    files = {n: os.path.join(out, n) for n in names + (["improvement.png"] if improvement else [])}
-    _draw_tasks(curves, styles, ref_points, source, files["tasks.png"])
-    _draw_aggregate(aggregate, styles, files["aggregate.png"])
+    figures = {n: os.path.join(out, n) for n in names + (["improvement.png"] if improvement else [])}
+    _draw_tasks(curves, styles, ref_points, source, figures["tasks.png"])
+    _draw_aggregate(aggregate, styles, figures["aggregate.png"])
     if final:
-        _draw_intervals(final, styles, files["intervals.png"])
-        _draw_profiles(profiles, final, styles, files["profiles.png"])
+        _draw_intervals(final, styles, figures["intervals.png"])
+        _draw_profiles(profiles, final, styles, figures["profiles.png"])
     if improvement:
-        _draw_improvement(improvement, styles, files["improvement.png"])
+        _draw_improvement(improvement, styles, figures["improvement.png"])
     summary = {
         "runs": {f"{t}/{a}": {"dirs": e["dirs"], "seeds": sorted(e["returns"])}
                  for (t, a), e in sorted(runs.items())},
@@ -529,12 +529,10 @@ def plot(paths: Sequence[str], out: str | None = None, reference: str | None = N
                       "reps": reps, "seed": seed},
         "reference": {"file": reference, "source": source, "points": ref_points,
                       "unmatched_tasks": sorted(set(ref_points) - set(curves))},
-        "figures": sorted(files.values()),
+        "figures": sorted(figures.values()),
     }
     summary = _clean(summary)
-    with open(os.path.join(out, "plot_summary.json"), "w") as f:
-        json.dump(summary, f, indent=2, sort_keys=True)
-        f.write("\n")
+    files.write_json(os.path.join(out, "plot_summary.json"), summary)
     return summary
 
 
@@ -550,7 +548,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         summary = plot(args.paths, args.out, args.reference, args.reps, args.seed)
-    except (PlotError, OSError) as error:
+    except (PlotError, files.RunFileError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     for path in summary["figures"]:

@@ -11,8 +11,9 @@ task for many seeds at once, in one compiled program.
 
 All the work is in `boxd_mjx.training.trainer.run`; this module only turns the command line into a
 `boxd_mjx.training.config.TrainConfig` (with tyro) and reports where the outputs went.
-Exit codes: 0 done, 2 a bad setting or an unusable run directory, 3 non-finite (every seed frozen,
-or --nonfinite stop), 130 / 143 stopped by SIGINT / SIGTERM with a checkpoint.
+Exit codes: 0 done, 2 a bad setting, an unusable run directory, a damaged file of it or a failed
+write (a full disk), 3 non-finite (every seed frozen, or --nonfinite stop), 130 / 143 stopped by
+SIGINT / SIGTERM (with a checkpoint of the step reached once training has started).
 """
 from __future__ import annotations
 
@@ -149,7 +150,10 @@ def load_config_file(path: str):
     data.pop("resume", None)
     if data.get("name") is not None and data["name"] == os.path.basename(os.path.dirname(os.path.abspath(path))):
         data.pop("name")  # the config.json of the run named so
-    return TrainConfig.from_dict(data)
+    try:
+        return TrainConfig.from_dict(data)
+    except ConfigError as error:
+        raise ConfigError(f"--config {path!r}: {error}", field=error.field) from None
 
 
 def parse_args(argv: Optional[Sequence[str]] = None):
@@ -232,6 +236,22 @@ def every_seed_frozen(summary: dict) -> bool:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     # Training renders nothing: without this, dm_control tries GLFW and warns that no display exists.
     os.environ.setdefault("MUJOCO_GL", "disabled")
+    from boxd_mjx.training import pacing  # plain Python
+
+    # From the start, SIGINT and SIGTERM ask for a stop (the run then takes them over): a message and
+    # an exit code, never a traceback or a silent kill.
+    stop = pacing.StopSignals(waiting_for="set-up, before training starts", exit_at_once=True)
+    stop.on_stop_now = pacing.stopped_at_once_before_the_run
+    try:
+        return _main(argv, stop)
+    except pacing.Interrupted as stopped:
+        print(f"\n{stopped}", file=sys.stderr)
+        return stopped.exit_code
+    finally:
+        stop.restore()
+
+
+def _main(argv: Optional[Sequence[str]], stop) -> int:
     from boxd_mjx.training import config  # plain data: --help and a bad flag load nothing heavy
 
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -246,7 +266,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 2
     if grid and "--print-config" not in argv:
         return train_grid(cfg, grid)
-    from boxd_mjx.training import checkpoint, rundir, trainer
+    from boxd_mjx.training import checkpoint, files, pacing, rundir, trainer
 
     try:
         if "--print-config" in argv:
@@ -254,23 +274,20 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             return 0
         if cfg.compile_cache:
             enable_compile_cache()
-        result = trainer.run(cfg, given=given_flags(argv) if cfg.resume is not None else None)
-    except (config.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    except MemoryError as error:
+        if stop.requested:
+            print(f"\nstopped by {stop.name} before the run started: nothing was written", file=sys.stderr)
+            return 128 + stop.signum
+        try:
+            result = trainer.run(cfg, given=given_flags(argv) if cfg.resume is not None else None)
+        finally:  # the run has said what it kept: one more signal just ends the process
+            stop.on_stop_now = pacing.stopped_at_once
+    except (config.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError,
+            rundir.RunDirError, files.RunFileError, files.WriteError, MemoryError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     except trainer.NonFiniteError as error:
         print(f"error: {error}", file=sys.stderr)
         return 3
-    except trainer.Interrupted as stopped:
-        print(f"\n{stopped}", file=sys.stderr)
-        return stopped.exit_code
-    except KeyboardInterrupt:
-        print("\ninterrupted at once: resume from the last checkpoint with --resume RUN_DIR (printed above)",
-              file=sys.stderr)
-        return 130
     if every_seed_frozen(result.summary):
         print(f"error: every seed went non-finite and was frozen ({result.summary['failed_seeds']}); the run's "
               f"outputs are in {os.path.abspath(result.run_dir)}", file=sys.stderr)
@@ -291,11 +308,11 @@ def train_grid(cfg, grid: Sequence[str]) -> int:
     """--grid: every point a run in OUT/NAME/<point>/, the points packed into programs and trained
     one program after another in this process; unfinished points of an earlier call resume."""
     from boxd_mjx.tools import experiment
-    from boxd_mjx.training import checkpoint, config, rundir, trainer
+    from boxd_mjx.training import checkpoint, config, files, rundir, trainer
 
     out = os.path.join(cfg.out, cfg.name or f"{cfg.task}_{cfg.algo}_grid")
     try:
-        os.makedirs(out, exist_ok=True)
+        files.make_dir(out, link_ok=True)
         runs = experiment.grid_runs(cfg.replace(out=out), grid)
         for run in runs:
             if run.state == "finished":
@@ -314,7 +331,7 @@ def train_grid(cfg, grid: Sequence[str]) -> int:
                 iqm = "n/a" if final["iqm"] is None else f"{final['iqm']:.1f} +- {final['iqm_std']:.1f}"
                 print(f"{run.name}: final eval IQM {iqm} at step {final['step']:,}")
     except (config.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError,
-            MemoryError) as error:
+            rundir.RunDirError, files.RunFileError, files.WriteError, MemoryError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     except OSError as error:

@@ -17,6 +17,8 @@ import os
 import struct
 from typing import Mapping
 
+from boxd_mjx.training import files
+
 TB_DIR = "tb"
 
 
@@ -36,6 +38,8 @@ class TensorBoardLog:
         if self._writer is None:
             from tensorboardX import SummaryWriter
 
+            files.make_dir(self.log_dir)  # refused if tb/ is a symbolic link: the events stay in the run directory
+
             # A numbered suffix keeps two writers of one second apart (the name holds whole seconds)
             # and sorts them in the order they were opened, as TensorBoard reads them.
             count = len(glob.glob(os.path.join(self.log_dir, "events.out.tfevents.*")))
@@ -47,12 +51,21 @@ class TensorBoardLog:
         writer = self._open()
         for tag, value in sorted(scalars.items()):
             writer.add_scalar(tag, float(value), step)
-        writer.flush()
+        self._flush()
+
+    def _flush(self) -> None:
+        try:
+            self._writer.flush()
+        except OSError as error:  # a full disk
+            raise files.WriteError(self.log_dir, error) from None
 
     def close(self) -> None:
         if self._writer is not None:
-            self._writer.close()
-            self._writer = None
+            writer, self._writer = self._writer, None
+            try:
+                writer.close()
+            except OSError as error:
+                raise files.WriteError(self.log_dir, error) from None
 
 
 def _records(path: str):

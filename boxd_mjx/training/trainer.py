@@ -21,6 +21,7 @@ import dataclasses
 import datetime
 import os
 import platform as platform_lib
+import signal
 import sys
 import time
 from typing import Any, Callable, Collection, Optional, Sequence
@@ -33,6 +34,7 @@ from boxd_mjx.training import build as build_lib
 from boxd_mjx.training import buffer as buffer_lib
 from boxd_mjx.training import checkpoint as checkpoint_lib
 from boxd_mjx.training import config as config_lib
+from boxd_mjx.training import files
 from boxd_mjx.training import metrics as metrics_lib
 from boxd_mjx.training import pack as pack_lib
 from boxd_mjx.training import policy as policy_lib
@@ -41,8 +43,8 @@ from boxd_mjx.training import rundir as rundir_lib
 from boxd_mjx.training import scoring
 from boxd_mjx.training import sharding as sharding_lib
 from boxd_mjx.training.config import TrainConfig
-from boxd_mjx.training.pacing import (Interrupted, Pace, StopSignals, beside_bars, chunk_plan, format_duration,
-                                      piece_length)
+from boxd_mjx.training.pacing import (Interrupted, Pace, StopNow, StopSignals, beside_bars, chunk_plan,
+                                      format_duration, piece_length, stopped_at_once_before_the_run)
 from boxd_mjx.training.program import TrainProgram, make_train
 from boxd_mjx.training.state import NONFINITE_REASONS, ChunkStats, TrainState
 
@@ -76,36 +78,87 @@ def run(config: TrainConfig, *, given: Optional[Collection[str]] = None, stop_at
     if the process were killed there right after its checkpoint (tests use it). `program` injects a
     prebuilt program, `build` a function making one from the settled config."""
     requested, resuming = config, config.resume is not None
-    if resuming:
-        config = resume_lib.settle(config, given)
-        finished = resume_lib.finished_summary(config)
-        if finished is not None:  # nothing to train: said before anything is built or compiled
-            iqm = (finished.get("final") or {}).get("iqm")
-            log(f"{config.resume} finished at step {config.steps:,}"
-                + (f" (final eval IQM {iqm:.1f})" if iqm is not None else "") + ": nothing left to train")
-            return RunResult(run_dir=config.resume, summary=finished, state=None)
-    parts = None
-    if program is None and build is None:
-        parts = build_lib.build(config)  # every check before anything is made or compiled
-        config = parts.config
-    else:
-        config = build_lib.settle(config)
-    run_dir = config.resume if resuming else prepare_run_dir(config)
-    lock = rundir_lib.RunLock(run_dir)  # one process per run directory, from here to the exit
-    if lock.describe_previous():
-        log(lock.describe_previous())
+    stop = StopSignals(waiting_for="set-up, before training starts")  # from the start: no signal lands inside a compile
+    stop.on_stop_now = stopped_at_once_before_the_run
     try:
-        _log_settled(requested, config, resuming=resuming, log=log)
-        if program is None:
-            program = build(config) if build is not None else make_train(parts)
-        return _train(program, config, run_dir, resuming, stop_at_step=stop_at_step, log=log,
-                      keep_state=keep_state)
-    except BaseException:
-        if not resuming:
-            _remove_if_unstarted(run_dir)
-        raise
+        if resuming:
+            config = resume_lib.settle(config, given)
+            finished = resume_lib.finished_summary(config)
+            if finished is not None:  # nothing to train: said before anything is built or compiled
+                iqm = (finished.get("final") or {}).get("iqm")
+                log(f"{config.resume} finished at step {config.steps:,}"
+                    + (f" (final eval IQM {iqm:.1f})" if iqm is not None else "") + ": nothing left to train")
+                return RunResult(run_dir=config.resume, summary=finished, state=None)
+        parts = None
+        if program is None and build is None:
+            parts = build_lib.build(config)  # every check before anything is made or compiled
+            config = parts.config
+        else:
+            config = build_lib.settle(config)
+        if stop.requested:
+            raise Interrupted(stop.signum, None, "", f"stopped by {stop.name} before the run started: nothing was written")
+        run_dir = config.resume if resuming else prepare_run_dir(config)
+        lock = rundir_lib.RunLock(run_dir)  # one process per run directory, from here to the exit
+        stop.on_stop_now = lambda signum: str(_stopped(StopNow(signum), run_dir, _clear(run_dir, resuming)))
+        try:
+            if lock.describe_previous():
+                log(lock.describe_previous())
+            rundir_lib.refuse_links(run_dir)  # before anything is written or trained
+            _log_settled(requested, config, resuming=resuming, log=log)
+            if program is None:
+                program = build(config) if build is not None else make_train(parts)
+            return _train(program, config, run_dir, resuming, stop=stop, stop_at_step=stop_at_step, log=log,
+                          keep_state=keep_state)
+        except BaseException as error:
+            removed = _clear(run_dir, resuming)
+            if isinstance(error, KeyboardInterrupt) or (isinstance(error, Interrupted) and error.step is None):
+                raise _stopped(error, run_dir, removed) from None
+            if isinstance(error, files.WriteError) and removed:
+                error.message += f"; nothing was kept, so {run_dir} was removed"
+            raise
+        finally:
+            lock.release()
+    except StopNow as error:  # the second signal, before the run directory was made
+        raise Interrupted(error.signum, None, "", stopped_at_once_before_the_run(error.signum), at_once=True) from None
     finally:
-        lock.release()
+        stop.restore()
+
+
+def _clear(run_dir: str, resuming: bool) -> bool:
+    """Removes a fresh run's directory that holds nothing yet (a stop or failure before its first
+    evaluation); whether it did."""
+    if resuming or not _nothing_to_keep(run_dir):
+        return False
+    try:
+        _remove_run_dir(run_dir)
+    except OSError:  # a file appeared as it was removed (a stop at once, in a write): --resume starts it over
+        return False
+    return True
+
+
+def _nothing_to_keep(run_dir: str) -> bool:
+    """No evaluation logged and no checkpoint written: a fresh run's directory holds nothing yet."""
+    return not os.path.exists(os.path.join(run_dir, metrics_lib.EVAL_FILE)) and not checkpoint_lib.completed_steps(run_dir)
+
+
+def _stopped(error: BaseException, run_dir: str, removed: bool) -> Interrupted:
+    """The `Interrupted` of a stop that wrote no checkpoint of its own: before training started (the
+    first signal came while compiling), or at once (a second signal), saying what was kept."""
+    at_once = isinstance(error, KeyboardInterrupt)
+    signum = getattr(error, "signum", signal.SIGINT)
+    name = signal.Signals(signum).name
+    when = "at once" if at_once else "before training started"
+    steps = [] if removed else checkpoint_lib.completed_steps(run_dir)
+    if removed:
+        text = (f"stopped by {name} {when}, before the first checkpoint: nothing to keep, so {run_dir} was removed; "
+                "run the same command again to start over")
+    elif steps:
+        text = (f"stopped by {name} {when}: the last checkpoint, of step {steps[-1]:,}, is in {run_dir}; "
+                f"continue with: boxd-train --resume {run_dir}")
+    else:
+        text = (f"stopped by {name} {when}, before the first checkpoint: boxd-train --resume {run_dir} "
+                "starts it over from step 0")
+    return Interrupted(signum, steps[-1] if steps else None, run_dir, text, at_once=at_once)
 
 
 def run_pack(configs: Sequence[TrainConfig], *, stop_at_step: Optional[int] = None, log: Callable[[str], None] = print,
@@ -114,36 +167,58 @@ def run_pack(configs: Sequence[TrainConfig], *, stop_at_step: Optional[int] = No
     as `run` would train it alone: a config names a new directory (out, name) or resumes one (resume,
     with the run's config.json as `run` takes it). The runs must share a program (`pack.plan`); a
     resume continues them from the newest step they all have. `raw_env` as for `pack.build_pack`."""
-    settled = [resume_lib.settle(c) if c.resume is not None else build_lib.settle(c) for c in configs]
-    resuming = [c.resume is not None for c in settled]
-    program = pack_lib.make_packed_train(pack_lib.build_pack(settled, raw_env=raw_env), compiler_options)
-    dirs, locks = [], []
+    stop = StopSignals(waiting_for="set-up, before training starts")  # as `run`: no signal lands inside a compile
+    stop.on_stop_now = stopped_at_once_before_the_run
+    dirs, resuming, locks = [], [], []
+    clear_all = lambda: [_clear(d, r) for d, r in zip(dirs, resuming)]  # the directories this call made
     try:
-        for config, resume in zip(settled, resuming):
-            dirs.append(config.resume if resume else prepare_run_dir(config))
+        settled = [resume_lib.settle(c) if c.resume is not None else build_lib.settle(c) for c in configs]
+        program = pack_lib.make_packed_train(pack_lib.build_pack(settled, raw_env=raw_env), compiler_options)
+        if stop.requested:
+            raise Interrupted(stop.signum, None, "", f"stopped by {stop.name} before the runs started: nothing was written")
+        stop.on_stop_now = lambda signum: str(_stopped_pack(StopNow(signum), dirs, clear_all()))
+        for config in settled:
+            resuming.append(config.resume is not None)
+            dirs.append(config.resume if resuming[-1] else prepare_run_dir(config))
             locks.append(rundir_lib.RunLock(dirs[-1]))  # one process per run directory, from here to the exit
             if locks[-1].describe_previous():
                 log(locks[-1].describe_previous())
+            rundir_lib.refuse_links(dirs[-1])
         loop = HostLoop.open(program, [RunSpec(c, d, r) for c, d, r in zip(settled, dirs, resuming)], log)
-        loop.run(stop_at_step)
-        summaries = loop.write_summaries()
-    except BaseException:
-        for run_dir, resume in zip(dirs, resuming):  # the directories this call made
-            if not resume:
-                _remove_if_unstarted(run_dir)
+        loop.stop, stop.waiting_for = stop, "the running piece"
+        if stop.requested:  # a signal while compiling: nothing trained, nothing to checkpoint
+            loop.close()
+            raise Interrupted(stop.signum, None, "")
+        try:
+            loop.run(stop_at_step)
+            summaries = loop.write_summaries()
+        except files.WriteError as error:
+            raise loop.fail(error) from None
+    except StopNow as error:
+        raise _stopped_pack(error, dirs, clear_all()) from None
+    except BaseException as error:
+        removed = clear_all()
+        if isinstance(error, KeyboardInterrupt) or (isinstance(error, Interrupted) and error.step is None):
+            raise _stopped_pack(error, dirs, removed) from None
         raise
     finally:
         for lock in locks:
             lock.release()
+        stop.restore()
     return [RunResult(run_dir=d, summary=s, state=None, program=program) for d, s in zip(dirs, summaries)]
 
 
-def _remove_if_unstarted(run_dir: str) -> None:
-    """A fresh run that failed before its first evaluation leaves no half-made directory behind."""
-    checkpoints = os.path.join(run_dir, checkpoint_lib.CHECKPOINT_DIR)
-    if (os.path.isdir(run_dir) and not os.path.exists(os.path.join(run_dir, metrics_lib.EVAL_FILE))
-            and not (os.path.isdir(checkpoints) and os.listdir(checkpoints))):
-        _remove_run_dir(run_dir)
+def _stopped_pack(error: BaseException, dirs: Sequence[str], removed: Sequence[bool]) -> Interrupted:
+    """`_stopped` for the runs of one packed program: what each kept, and how to go on."""
+    if len(dirs) == 1:
+        return _stopped(error, dirs[0], removed[0])
+    signum = getattr(error, "signum", signal.SIGINT)
+    when = "at once" if isinstance(error, KeyboardInterrupt) else "before training started"
+    kept = [d for d, r in zip(dirs, removed) if not r]
+    text = f"stopped by {signal.Signals(signum).name} {when}" + (
+        f": {len(kept)} of the {len(dirs)} runs' directories kept; run the same command again to continue them"
+        if kept else ", before the first checkpoint: nothing written was kept; run the same command again to start over")
+    return Interrupted(signum, None, "", text, at_once=isinstance(error, KeyboardInterrupt))
 
 
 def _log_settled(requested: TrainConfig, config: TrainConfig, resuming: bool, log: Callable[[str], None]) -> None:
@@ -159,12 +234,19 @@ def _log_settled(requested: TrainConfig, config: TrainConfig, resuming: bool, lo
                 "critics, so the two learners cannot be stacked")
 
 
-def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: bool, *,
+def _train(program: TrainProgram, config: TrainConfig, run_dir: str, resuming: bool, *, stop: StopSignals,
            stop_at_step: Optional[int], log: Callable[[str], None], keep_state: bool) -> RunResult:
     """The body of `run`, inside the run directory's lock: open the loop, run it, summarise."""
     loop = HostLoop.open(program, [RunSpec(config, run_dir, resuming)], log)
-    loop.run(stop_at_step)
-    (summary,) = loop.write_summaries()
+    loop.stop, stop.waiting_for = stop, "the running piece"
+    if stop.requested:  # a signal while compiling: nothing trained, nothing to checkpoint
+        loop.close()
+        raise Interrupted(stop.signum, None, run_dir)
+    try:
+        loop.run(stop_at_step)
+        (summary,) = loop.write_summaries()
+    except files.WriteError as error:
+        raise loop.fail(error) from None
     return RunResult(run_dir=run_dir, summary=summary, state=loop.state if keep_state else None, program=program)
 
 
@@ -264,6 +346,11 @@ class HostLoop:
         resuming = resuming.pop()
         _log_opening(program, specs, resuming, log)
         runs = [_open_run(program, member, spec) for member, spec in enumerate(specs)]
+        if resuming and not any(run.checkpointer.steps() for run in runs):  # stopped or killed before a first one
+            for run in runs:
+                log(f"no checkpoint in {run.checkpointer.directory} yet: starting the run over from step 0")
+                run.logger.truncate(0)
+            resuming = False
         host_states, start_step = _restore(program, runs, specs[0].config.resume_strict, log) if resuming else (None, 0)
 
         compile_start = time.perf_counter()
@@ -295,7 +382,7 @@ class HostLoop:
                             desc=desc,
                             bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
             self.log = beside_bars(self.log)  # log lines above the bar, never into its line
-        self.stop = StopSignals()
+        self.stop = self.stop or StopSignals()  # `run` installs it before compiling
         self.log(f"training from step {self.start_step:,}; Ctrl-C (or SIGTERM) stops after the running piece, "
                  "with a checkpoint")
         try:
@@ -423,7 +510,7 @@ class HostLoop:
         learner = self.program.member_learner(run.member)
         policy_lib.export(run.run_dir, actors, task=run.config.task, algo=run.config.algo, seeds=run.seeds,
                           step=self.step, obs_size=self.program.obs_size, action_size=self.program.action_size,
-                          **policy_lib.actor_shape(learner.config))
+                          run=run.config.identity(), **policy_lib.actor_shape(learner.config))
 
     def stop_nonfinite(self, newly_failed: dict[int, list[int]]) -> None:
         """--nonfinite stop: the summaries written, the runs ended (each keeps its last good checkpoint)."""
@@ -474,6 +561,31 @@ class HostLoop:
         self.write_summaries()
         where = self.runs[0].run_dir if len(self.runs) == 1 else os.path.dirname(os.path.abspath(self.runs[0].run_dir))
         raise Interrupted(self.stop.signum, self.step, where, packed=len(self.runs) > 1)
+
+    def fail(self, error: files.WriteError) -> files.WriteError:
+        """A write failed (a full disk): summary.json marked failed where it can still be written;
+        the error, saying which checkpoint is kept. The first failure is the one reported (closing
+        the logs may fail as well, after it)."""
+        while isinstance(error.__context__, files.WriteError):
+            error = error.__context__
+        for run in self.runs:
+            run.status = f"failed: {error}"
+        try:
+            self.write_summaries()
+            marked = "summary.json says so"
+        except OSError:
+            marked = "summary.json could not be marked failed either"
+        if len(self.runs) > 1:
+            error.message += (f" ({marked}). The runs' last checkpoints are untouched: free some space (or fix the "
+                              "cause), then run the same command again to continue them")
+            return error
+        run_dir = self.runs[0].run_dir
+        steps = checkpoint_lib.completed_steps(run_dir)
+        error.message += (f" ({marked}). " + (
+            f"The last checkpoint, of step {steps[-1]:,}, is untouched: free some space (or fix the cause), then "
+            f"continue with: boxd-train --resume {run_dir}" if steps else
+            f"No checkpoint was written yet: free some space, then boxd-train --resume {run_dir} starts it over"))
+        return error
 
     # --- what the user sees -----------------------------------------------------------------------
     def report(self) -> None:
@@ -658,19 +770,25 @@ def prepare_run_dir(config: TrainConfig) -> str:
             raise PermissionError(f"{run_dir} is not writable")
     except OSError as error:
         raise config_lib.ConfigError(f"--out {config.out!r}: cannot create the run directory {run_dir} ({error})") from None
-    metrics_lib.write_json(os.path.join(run_dir, metrics_lib.CONFIG_FILE), config.replace(resume=None).to_dict())
+    files.write_json(os.path.join(run_dir, metrics_lib.CONFIG_FILE), config.replace(resume=None).to_dict())
     return run_dir
 
 
 def _remove_run_dir(run_dir: str) -> None:
-    """Deletes what a failed start wrote (config.json, the lock, an empty checkpoints/), no links."""
-    for root, dirs, files in os.walk(run_dir, topdown=False):
-        for name in files + dirs:
+    """Deletes what a failed start wrote (config.json, the lock, an empty checkpoints/), no links.
+    config.json goes last: a removal cut short leaves a directory that --resume starts over."""
+    config_file = os.path.join(run_dir, metrics_lib.CONFIG_FILE)
+    for root, dirs, names in os.walk(run_dir, topdown=False):
+        for name in names + dirs:
             path = os.path.join(root, name)
+            if path == config_file:
+                continue
             if os.path.islink(path) or os.path.isfile(path):
                 os.unlink(path)
             else:
                 os.rmdir(path)
+    if os.path.lexists(config_file):
+        os.unlink(config_file)
     os.rmdir(run_dir)
 
 
