@@ -68,12 +68,11 @@ def settle(config: TrainConfig, given: Optional[Collection[str]] = None,
 def finished_summary(config: TrainConfig) -> Optional[dict]:
     """The summary of the run in `config.resume` if it has finished (its summary.json says so at its
     last step, and that step's checkpoint exists), so a resume has nothing to train; else None. It
-    reads two files: nothing is built or compiled."""
-    try:
-        with open(os.path.join(config.resume, SUMMARY_FILE)) as f:
-            summary = json.load(f)
-    except (OSError, ValueError):
+    reads two files: nothing is built or compiled. A damaged summary.json is refused (files.RunFileError)."""
+    path = os.path.join(config.resume, SUMMARY_FILE)
+    if not os.path.exists(path):
         return None
+    summary = files.read_json(path, "delete it (resuming the run writes it again), then resume again")
     final = os.path.join(config.resume, CHECKPOINT_DIR, str(config.steps))
     if (isinstance(summary, dict) and summary.get("status") == "finished" and summary.get("step") == config.steps
             and os.path.isdir(final)):
