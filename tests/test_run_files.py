@@ -183,6 +183,7 @@ def test_when_no_checkpoint_verifies_the_hint_offers_none_of_them(run_dir):
          stop_at_step=120)  # a third checkpoint, at 120
     for step in (40, 80, 120):
         _meta_file(run_dir, step).write_bytes(np.random.default_rng(step).bytes(200))
+    (run_dir / "summary.json").unlink()  # else the finished run's resume has nothing to read or train
     with pytest.raises(checkpoint.CheckpointCorrupt) as refused:
         _resume(run_dir)
     text = str(refused.value)
