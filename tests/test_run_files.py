@@ -329,7 +329,7 @@ def test_the_writers_refuse_a_linked_policy_or_tb_directory(tmp_path):
         policy.export(str(tmp_path), actors, task="point_mass-easy", algo="td3", seeds=[0], step=0, obs_size=2,
                       action_size=2, hidden_sizes=(8,))
     with pytest.raises(rundir.UnsafePathError):
-        tensorboard.TensorBoardLog(str(tmp_path)).eval(0, [0], [1.0], 1.0, 0.0)
+        tensorboard.TensorBoardLog(str(tmp_path)).write(0, {"eval/iqm": 1.0})
     assert not list(outside.iterdir())
 
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
-import json
 import os
 import platform
 import subprocess
@@ -330,8 +329,7 @@ def run_program(spec_path: str) -> int:
     stop = pacing.StopSignals(waiting_for="set-up, before training starts", exit_at_once=True)
     stop.on_stop_now = pacing.stopped_at_once_before_the_run
     from boxd_mjx.tools import train
-    from boxd_mjx.training import checkpoint, files, rundir, trainer
-    from boxd_mjx.training import config as config_lib
+    from boxd_mjx.training import files, trainer
     from boxd_mjx.training.config import TrainConfig
 
     try:
@@ -345,8 +343,7 @@ def run_program(spec_path: str) -> int:
                 trainer.run_pack(configs)
         finally:  # the runs have said what they kept: one more signal just ends the process
             stop.on_stop_now = pacing.stopped_at_once
-    except (config_lib.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError,
-            rundir.RunDirError, files.RunFileError, files.WriteError, MemoryError) as error:
+    except train.refusals() as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     except trainer.NonFiniteError as error:

@@ -497,7 +497,7 @@ def plot(paths: Sequence[str], out: str | None = None, reference: str | None = N
          reps: int = 2000, seed: int = 0) -> dict:
     """Loads the runs under `paths`, writes the figures and plot_summary.json into `out`."""
     if reps < 1:
-        raise PlotError(f"--reps {reps}: needs at least 1 bootstrap resample")
+        raise PlotError(f"--reps {reps}: the bootstrap needs at least 1 resample (default 2000)")
     paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
     out = str(out if out is not None else paths[0])
     runs = load_runs(paths)

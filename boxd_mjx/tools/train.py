@@ -251,6 +251,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         stop.restore()
 
 
+def refusals() -> tuple[type[BaseException], ...]:
+    """What a command reports in one line with exit code 2: bad input, a run directory that is
+    damaged, busy, linked or unwritable, a full disk, buffers that do not fit."""
+    from boxd_mjx.training import checkpoint, config, files, rundir
+
+    return (config.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError,
+            rundir.RunDirError, files.RunFileError, files.WriteError, MemoryError)
+
+
 def _main(argv: Optional[Sequence[str]], stop) -> int:
     from boxd_mjx.training import config  # plain data: --help and a bad flag load nothing heavy
 
@@ -266,7 +275,7 @@ def _main(argv: Optional[Sequence[str]], stop) -> int:
         return 2
     if grid and "--print-config" not in argv:
         return train_grid(cfg, grid)
-    from boxd_mjx.training import checkpoint, files, pacing, rundir, trainer
+    from boxd_mjx.training import pacing, trainer
 
     try:
         if "--print-config" in argv:
@@ -281,8 +290,7 @@ def _main(argv: Optional[Sequence[str]], stop) -> int:
             result = trainer.run(cfg, given=given_flags(argv) if cfg.resume is not None else None)
         finally:  # the run has said what it kept: one more signal just ends the process
             stop.on_stop_now = pacing.stopped_at_once
-    except (config.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError,
-            rundir.RunDirError, files.RunFileError, files.WriteError, MemoryError) as error:
+    except refusals() as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     except trainer.NonFiniteError as error:
@@ -308,7 +316,7 @@ def train_grid(cfg, grid: Sequence[str]) -> int:
     """--grid: every point a run in OUT/NAME/<point>/, the points packed into programs and trained
     one program after another in this process; unfinished points of an earlier call resume."""
     from boxd_mjx.tools import experiment
-    from boxd_mjx.training import checkpoint, config, files, rundir, trainer
+    from boxd_mjx.training import files, trainer
 
     out = os.path.join(cfg.out, cfg.name or f"{cfg.task}_{cfg.algo}_grid")
     try:
@@ -330,8 +338,7 @@ def train_grid(cfg, grid: Sequence[str]) -> int:
                 final = result.summary["final"]
                 iqm = "n/a" if final["iqm"] is None else f"{final['iqm']:.1f} +- {final['iqm_std']:.1f}"
                 print(f"{run.name}: final eval IQM {iqm} at step {final['step']:,}")
-    except (config.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError,
-            rundir.RunDirError, files.RunFileError, files.WriteError, MemoryError) as error:
+    except refusals() as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     except OSError as error:

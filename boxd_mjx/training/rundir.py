@@ -40,10 +40,12 @@ def refuse_symlink(path: str) -> str:
 
 
 def refuse_links(run_dir: str) -> None:
-    """UnsafePathError if any entry of `run_dir`, or of a directory in it, is a symbolic link."""
+    """UnsafePathError if any entry of `run_dir`, or of a directory in it, is a symbolic link. W&B's
+    own folder is looked into no further: W&B makes links there itself (its latest run, its logs),
+    and the run writes there only through W&B."""
     for name in sorted(os.listdir(run_dir)):
         path = refuse_symlink(os.path.join(run_dir, name))
-        if os.path.isdir(path):
+        if os.path.isdir(path) and name != "wandb":
             for inner in sorted(os.listdir(path)):
                 refuse_symlink(os.path.join(path, inner))
 
