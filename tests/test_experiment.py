@@ -1,7 +1,10 @@
-"""The experiment runner: run states, validation before any run, packing runs into programs, and a
-whole experiment (one packed program, each run's directory as its run alone, a second call skipping it)."""
+"""The experiment runner: run states, validation before any run, packing runs into programs, a
+whole experiment (one packed program, each run's directory as its run alone, a second call skipping
+it), and the same experiment as Ray tasks on a local Ray cluster."""
+import importlib.util
 import json
 import os
+import sys
 
 import pytest
 
@@ -64,25 +67,84 @@ def test_runs_pack_into_programs_by_domain_and_step(tmp_path):
     assert [run.name for run in grid] == ["cartpole-balance_td3_lr-0.0001", "cartpole-balance_td3_lr-0.0003"]
 
 
-def test_an_experiment_runs_one_program_and_each_run_is_its_run_alone(tmp_path):
+def _experiment_argv(out) -> list[str]:
+    """Two grid points of one task, packed into one program by default."""
+    return ["--tasks", "cartpole-balance", "--algos", "td3", "--seeds", "0-1", "--steps", "400", "--out", str(out),
+            "--grid", "tau=0.005,0.01", "--poll-s", "0.5", "--", *TINY]
+
+
+@pytest.fixture(scope="module")
+def local_experiment(tmp_path_factory):
+    """The experiment of `_experiment_argv` run by the local launcher: its directory."""
+    out = tmp_path_factory.mktemp("local") / "exp"
+    assert experiment.main(_experiment_argv(out)) == 0
+    return out
+
+
+ONE_WORKER = pytest.mark.xdist_group("local_experiment")  # one worker runs the local experiment, once
+
+
+@ONE_WORKER
+def test_an_experiment_runs_one_program_and_each_run_is_its_run_alone(local_experiment, tmp_path):
     """Two grid points of one task: one program (manifest.json names it and its runs); each run's
     eval.csv equals the same run trained alone by boxd-train; a second call finds them finished."""
-    out = str(tmp_path / "exp")
-    argv = ["--tasks", "cartpole-balance", "--algos", "td3", "--seeds", "0-1", "--steps", "400", "--out", out,
-            "--grid", "tau=0.005,0.01", "--", *TINY]
-    assert experiment.main(argv) == 0
+    out = str(local_experiment)
     manifest = json.load(open(os.path.join(out, "manifest.json")))
     (program,) = manifest["programs"].values()
     assert program["status"] == "finished" and program["runs"] == [
         "cartpole-balance_td3_tau-0.005", "cartpole-balance_td3_tau-0.01"]
     assert {name: run["status"] for name, run in manifest["runs"].items()} == dict.fromkeys(program["runs"], "finished")
+    assert manifest["launcher"] == "local"
     alone = tmp_path / "alone"
     assert train_cli.main(["--task", "cartpole-balance", "--algo", "td3", "--seeds", "0-1", "--steps", "400",
                            "--tau", "0.01", "--out", str(alone), "--name", "run", "--no-progress", *TINY]) == 0
     assert open(os.path.join(out, program["runs"][1], "eval.csv")).read() == (alone / "run" / "eval.csv").read_text()
     mtime = os.path.getmtime(os.path.join(out, program["runs"][0], "summary.json"))
-    assert experiment.main(argv) == 0  # everything finished: nothing runs again
+    assert experiment.main(_experiment_argv(out)) == 0  # everything finished: nothing runs again
     assert os.path.getmtime(os.path.join(out, program["runs"][0], "summary.json")) == mtime
+
+
+def test_the_ray_launcher_is_refused_without_ray(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` fails, as where Ray is not installed
+    out = tmp_path / "exp"
+    rc = experiment.main(["--tasks", "cartpole-balance", "--algos", "td3", "--out", str(out), "--launcher", "ray"])
+    assert rc == 2 and 'needs Ray, not installed here: pip install "boxd-mjx[ray]"' in capsys.readouterr().err
+    rc = experiment.main(["--tasks", "cartpole-balance", "--algos", "td3", "--out", str(out),
+                          "--ray-gpus-per-program", "1"])
+    assert rc == 2 and "--ray-gpus-per-program: only with --launcher ray" in capsys.readouterr().err
+    rc = experiment.main(["--tasks", "cartpole-balance", "--algos", "td3", "--out", str(out), "--launcher", "local",
+                          "--ray-address", "auto"])
+    assert rc == 2 and "--ray-address: only with --launcher ray" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@ONE_WORKER
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason='needs Ray: pip install -e ".[dev]"')
+@pytest.mark.parametrize("pack", ["on", pytest.param("off", marks=pytest.mark.slow)])
+def test_programs_run_as_ray_tasks_on_a_local_cluster(local_experiment, tmp_path, monkeypatch, pack):
+    """The same experiment as Ray tasks on a new local cluster: one program of two runs (--pack on),
+    or two programs at once (--pack off). The manifest names the launcher, each program's node and
+    its runs; each run's log and eval.csv are the local launcher's (runs sharing one program are
+    bitwise the runs alone)."""
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    out = tmp_path / "ray"
+    argv = _experiment_argv(out)
+    cut = argv.index("--")
+    assert experiment.main([*argv[:cut], "--pack", pack, "--launcher", "ray", "--ray-address", "local",
+                            *argv[cut:]]) == 0
+    manifest = json.load(open(out / "manifest.json"))
+    assert manifest["launcher"] == "ray" and manifest["ray"]["gpus_per_program"] == 0
+    assert manifest["device"].startswith("ray cluster at ")
+    names = ["cartpole-balance_td3_tau-0.005", "cartpole-balance_td3_tau-0.01"]
+    programs = manifest["programs"]
+    assert sorted(run for program in programs.values() for run in program["runs"]) == names
+    assert len(programs) == (1 if pack == "on" else 2)
+    for name, program in programs.items():
+        assert program["status"] == "finished" and program["node"] and program["launcher"] == "ray"
+        assert (out / f"{name}.log").read_text().startswith("ray: started on node ")
+    for name in names:
+        assert manifest["runs"][name]["status"] == "finished"
+        assert (out / name / "eval.csv").read_text() == (local_experiment / name / "eval.csv").read_text()
 
 
 @pytest.mark.slow

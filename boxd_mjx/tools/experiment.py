@@ -10,6 +10,8 @@ program are packed into one (`--pack on`, the default): tasks of one domain and 
 hyperparameters are rows of one learner's update; different algorithms are groups of one loop body
 whose envs step together. Each program is a process of its own; `--pack off` gives one process per
 run. `--concurrent N` runs N programs at once (on a GPU each gets an equal share of its memory).
+`--launcher ray` runs each program as a Ray task on a Ray cluster instead, one GPU each where the
+cluster has GPUs; --out must then be storage every node sees at the same path.
 
 The experiment can be stopped and started again with the same command: a finished run is skipped,
 an unfinished one resumes from its latest checkpoint (runs resume packed with the runs at the same
@@ -26,14 +28,17 @@ import datetime
 import json
 import os
 import platform
+import signal
 import subprocess
 import sys
+import threading
 import time
 from typing import Any, Optional, Sequence
 
 MANIFEST = "manifest.json"
 PROGRAMS = "programs"  # OUT/programs/<name>.json: the configs one program trains
 EXPERIMENT = [sys.executable, "-m", "boxd_mjx.tools.experiment"]  # a program's process runs this with --program
+LAUNCHERS = ("local", "ray")
 SUMMARY_REMEDY = "delete it (resuming the run writes it again), then run the command again"
 
 
@@ -187,23 +192,46 @@ def _device() -> str:
     return f"cpu ({os.cpu_count()} cores)"
 
 
+class LocalProgram:
+    """A program's process on this machine, its output appended to `log_path`."""
+
+    def __init__(self, command: list[str], log_path: str, concurrent: int):
+        with open(log_path, "a") as log_file:
+            self.process = subprocess.Popen(command, stdout=log_file, stderr=subprocess.STDOUT,
+                                            env=_environment(concurrent))
+        self.result: Optional[dict] = None
+        self.error: Optional[str] = None
+        self.cancelled = False
+
+    def poll(self) -> Optional[int]:
+        return self.process.poll()
+
+    def interrupt(self) -> None:
+        self.process.send_signal(signal.SIGINT)
+
+    def wait(self) -> None:
+        self.process.wait()
+
+
 @dataclasses.dataclass
 class Running:
-    """A program's process, its log (and how far this process has echoed it) and when it started."""
+    """A program's process or Ray task (`handle`), its log (and how far this process has echoed
+    it) and when it started (None while a Ray task waits for its resources)."""
 
     name: str
     runs: list[Run]
-    process: subprocess.Popen
+    handle: Any  # LocalProgram or ray_launcher.RayProgram
     log_path: str
-    started: float
+    started: Optional[float]
     echoed: int = 0
 
 
 class Experiment:
-    """The experiment's directory, its manifest and its programs' processes."""
+    """The experiment's directory, its manifest and its programs' processes (or Ray tasks)."""
 
-    def __init__(self, args: argparse.Namespace, extra: Sequence[str], log=print):
+    def __init__(self, args: argparse.Namespace, extra: Sequence[str], log=print, ray_cluster: Optional[dict] = None):
         self.args, self.extra, self.log = args, list(extra), log
+        self.ray_cluster = ray_cluster  # with --launcher ray: ray_launcher.cluster()
         self.manifest = self._open_manifest()
 
     def _open_manifest(self) -> dict:
@@ -211,8 +239,16 @@ class Experiment:
         args = self.args
         manifest = {"command": sys.argv, "tasks": args.tasks, "algos": args.algos, "seeds": args.seeds,
                     "steps": args.steps, "grid": args.grid, "pack": args.pack, "extra_flags": self.extra,
-                    "concurrent": args.concurrent, "versions": _versions(), "device": _device(),
-                    "programs": {}, "runs": {}}
+                    "launcher": args.launcher, "concurrent": args.concurrent, "versions": _versions()}
+        if self.ray_cluster is None:
+            manifest["device"] = _device()
+        else:
+            from boxd_mjx.tools import ray_launcher
+
+            manifest["device"] = ray_launcher.describe(self.ray_cluster)
+            manifest["ray"] = {**self.ray_cluster, "cpus_per_program": args.ray_cpus_per_program,
+                               "gpus_per_program": args.ray_gpus_per_program}
+        manifest.update(programs={}, runs={})
         path = os.path.join(args.out, MANIFEST)
         if os.path.exists(path):
             from boxd_mjx.training import files
@@ -229,25 +265,28 @@ class Experiment:
         files.write_json(os.path.join(self.args.out, MANIFEST), self.manifest)
 
     def run(self, programs: list[list[Run]]) -> int:
-        """Every program, `concurrent` at a time; the number that failed."""
+        """Every program, `concurrent` at a time (with Ray and no --concurrent: all submitted, the
+        cluster's resources deciding how many run at once); the number that failed."""
         queue, running, failures = list(programs), [], 0
+        at_once = self.args.concurrent or (len(programs) if self.ray_cluster is not None else 1)
         try:
             while queue or running:
-                while queue and len(running) < self.args.concurrent:
+                while queue and len(running) < at_once:
                     running.append(self.start(queue.pop(0)))
                 time.sleep(self.args.poll_s)
                 for program in list(running):
                     self.echo(program)
-                    if program.process.poll() is not None:
+                    if program.handle.poll() is not None:
+                        self.echo(program)  # what it wrote since the last look
                         running.remove(program)
                         failures += not self.finish(program)
         except KeyboardInterrupt:
             for program in running:
-                program.process.send_signal(2)
+                program.handle.interrupt()
             for program in running:
-                program.process.wait()
+                program.handle.wait()
                 self.echo(program)
-                self.manifest["programs"][program.name]["status"] = "interrupted"
+                self._interrupted(program)
             self.write_manifest()
             raise
         self.manifest["failures"] = failures
@@ -255,7 +294,8 @@ class Experiment:
         return failures
 
     def start(self, runs: list[Run]) -> Running:
-        """The program's process, started on its config file with its output in OUT/<program>.log."""
+        """The program's process (or Ray task), started on its config file with its output in
+        OUT/<program>.log."""
         out, name = self.args.out, program_name(runs)
         from boxd_mjx.training import files
 
@@ -264,22 +304,32 @@ class Experiment:
         files.write_json(spec, {"runs": [dataclasses.asdict(run.config) for run in runs]})
         command = [*EXPERIMENT, "--program", spec]
         verb = "resuming" if runs[0].state == "resumable" else "starting"
-        self.log(f"{name}: {verb} {len(runs)} run{'s' if len(runs) != 1 else ''} in one program: "
+        where = " as a Ray task" if self.ray_cluster is not None else ""
+        self.log(f"{name}: {verb} {len(runs)} run{'s' if len(runs) != 1 else ''} in one program{where}: "
                  + ", ".join(run.name for run in runs))
         log_path = os.path.join(out, f"{name}.log")
-        with open(log_path, "a") as log_file:
-            echoed = log_file.tell()
-            process = subprocess.Popen(command, stdout=log_file, stderr=subprocess.STDOUT,
-                                       env=_environment(self.args.concurrent))
-        self.manifest["programs"][name] = {"runs": [run.name for run in runs], "command": command, "status": "running",
-                                           "started": datetime.datetime.now().isoformat(timespec="seconds")}
+        echoed = os.path.getsize(log_path) if os.path.exists(log_path) else 0
+        now = datetime.datetime.now().isoformat(timespec="seconds")
+        entry = {"runs": [run.name for run in runs], "command": command}
+        if self.ray_cluster is None:
+            handle, started, status = LocalProgram(command, log_path, self.args.concurrent), time.time(), "running"
+            entry["started"] = now
+        else:
+            from boxd_mjx.tools import ray_launcher
+
+            cpus, gpus = self.args.ray_cpus_per_program, self.args.ray_gpus_per_program
+            handle = ray_launcher.RayProgram(os.path.abspath(spec), os.path.abspath(log_path), name, cpus, gpus)
+            started, status = None, "queued"  # running once the task's first line is in the log
+            entry.update(launcher="ray", cpus=cpus, gpus=gpus, submitted=now)
+        self.manifest["programs"][name] = {**entry, "status": status}
         for run in runs:
-            self.manifest["runs"][run.name] = {"program": name, "status": "running"}
+            self.manifest["runs"][run.name] = {"program": name, "status": status}
         self.write_manifest()
-        return Running(name=name, runs=runs, process=process, log_path=log_path, started=time.time(), echoed=echoed)
+        return Running(name=name, runs=runs, handle=handle, log_path=log_path, started=started, echoed=echoed)
 
     def echo(self, program: Running) -> None:
-        """The program's new evaluation, warning and error lines, prefixed by its name."""
+        """The program's new evaluation, warning and error lines, prefixed by its name; a Ray
+        task's first line marks the program running."""
         try:
             with open(program.log_path) as f:
                 f.seek(program.echoed)
@@ -287,17 +337,48 @@ class Experiment:
                 program.echoed = f.tell()
         except OSError:
             return
+        from boxd_mjx.tools.ray_launcher import STARTED
+
         for line in text.splitlines():
-            if line.startswith(("step ", "WARNING", "error", "estimate", "compiled")) or " step " in line[:80]:
+            if line.startswith(STARTED) and program.started is None:
+                program.started = time.time()
+                self.manifest["programs"][program.name].update(
+                    status="running", node=line[len(STARTED):],
+                    started=datetime.datetime.now().isoformat(timespec="seconds"))
+                for run in program.runs:
+                    self.manifest["runs"][run.name]["status"] = "running"
+                self.write_manifest()
                 self.log(f"  [{program.name}] {line}")
+            elif line.startswith(("step ", "WARNING", "error", "estimate", "compiled")) or " step " in line[:80]:
+                self.log(f"  [{program.name}] {line}")
+
+    def _wall_s(self, program: Running) -> float:
+        if program.handle.result is not None:  # a Ray task's own clock
+            return program.handle.result["wall_s"]
+        return time.time() - program.started if program.started is not None else 0.0
+
+    def _interrupted(self, program: Running) -> None:
+        entry = self.manifest["programs"][program.name]
+        if program.handle.cancelled and program.started is None:  # a Ray task that never started
+            entry["status"] = "cancelled before it started"
+            for run in program.runs:
+                self.manifest["runs"][run.name]["status"] = "not started"
+            return
+        entry["status"] = "interrupted"
+        entry["wall_s"] = entry.get("wall_s", 0.0) + self._wall_s(program)
+        for run in program.runs:
+            self.manifest["runs"][run.name]["status"] = "interrupted"
 
     def finish(self, program: Running) -> bool:
         """A program's ended process recorded in the manifest with its runs' final scores; success."""
-        returncode = program.process.returncode
+        returncode = program.handle.poll()
         entry = self.manifest["programs"][program.name]
         entry["returncode"] = returncode
-        entry["wall_s"] = entry.get("wall_s", 0.0) + time.time() - program.started
-        entry["status"] = "finished" if returncode == 0 else f"failed (rc {returncode})"
+        entry["wall_s"] = entry.get("wall_s", 0.0) + self._wall_s(program)
+        if program.handle.error:
+            entry["status"] = f"failed ({program.handle.error})"
+        else:
+            entry["status"] = "finished" if returncode == 0 else f"failed (rc {returncode})"
         from boxd_mjx.training import files
 
         for run in program.runs:
@@ -383,10 +464,78 @@ def parse(argv: Sequence[str]) -> tuple[argparse.Namespace, list[str]]:
     parser.add_argument("--pack", choices=("on", "off"), default="on",
                         help="on: runs that can share a compiled program train in one (default); off: one "
                              "process a run")
-    parser.add_argument("--concurrent", type=int, default=1, help="programs at once (default 1)")
+    parser.add_argument("--concurrent", type=int, default=None,
+                        help="programs at once (default: 1 with the local launcher; with Ray, as many as the "
+                             "cluster's resources allow)")
+    parser.add_argument("--launcher", choices=LAUNCHERS, default="local",
+                        help="local: each program a process on this machine (default); ray: each program a Ray "
+                             "task on a Ray cluster (pip install \"boxd-mjx[ray]\"); --out must then be storage "
+                             "every node sees at the same path")
+    parser.add_argument("--ray-address", default=None, metavar="ADDRESS",
+                        help="the Ray cluster: HOST:PORT of its head node, auto (a running cluster, or fail) or "
+                             "local (always a new one on this machine); default: $RAY_ADDRESS, else a cluster "
+                             "that `ray start` runs on this machine, else a new local one")
+    parser.add_argument("--ray-gpus-per-program", type=float, default=None, metavar="N",
+                        help="GPUs each program's Ray task asks for (default 1 where the cluster has GPUs, else "
+                             "0; a fraction shares a GPU, each program taking that share of its memory)")
+    parser.add_argument("--ray-cpus-per-program", type=float, default=None, metavar="N",
+                        help="CPUs each program's Ray task asks for (default 1; more leaves the node's cores to "
+                             "fewer programs at once, e.g. for --backend mujoco)")
     parser.add_argument("--poll-s", type=float, default=2.0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     return args, ["--seeds", args.seeds, "--steps", str(args.steps), *extra]
+
+
+def _check_launcher(args: argparse.Namespace) -> None:
+    """The launcher's flags, and Ray installed where it is asked for (before any run is looked at)."""
+    from boxd_mjx.training import config as config_lib
+
+    if args.concurrent is not None and args.concurrent < 1:
+        raise config_lib.ConfigError(f"--concurrent {args.concurrent}: must be at least 1")
+    ray_flags = {"--ray-address": args.ray_address, "--ray-gpus-per-program": args.ray_gpus_per_program,
+                 "--ray-cpus-per-program": args.ray_cpus_per_program}
+    if args.launcher == "local":
+        given = [flag for flag, value in ray_flags.items() if value is not None]
+        if given:
+            raise config_lib.ConfigError(f"{', '.join(given)}: only with --launcher ray")
+        args.concurrent = args.concurrent or 1
+        return
+    for flag in ("--ray-gpus-per-program", "--ray-cpus-per-program"):
+        value = getattr(args, flag[2:].replace("-", "_"))
+        if value is not None and value < 0:
+            raise config_lib.ConfigError(f"{flag} {value:g}: must be at least 0")
+    from boxd_mjx.tools import ray_launcher
+
+    missing = ray_launcher.missing()
+    if missing:
+        raise config_lib.ConfigError(missing)
+    args.ray_cpus_per_program = 1.0 if args.ray_cpus_per_program is None else args.ray_cpus_per_program
+
+
+def _connect_ray(args: argparse.Namespace) -> tuple[dict, bool]:
+    """The Ray cluster's description and whether this call connected; the per-program GPUs settled
+    (1 where the cluster has GPUs, else 0), and a request no node can meet refused."""
+    from boxd_mjx.tools import ray_launcher
+    from boxd_mjx.training import config as config_lib
+
+    connected = ray_launcher.connect(args.ray_address)
+    info = ray_launcher.cluster()
+    if args.ray_gpus_per_program is None:
+        args.ray_gpus_per_program = 1.0 if info["gpus"] > 0 else 0.0
+    for flag, asked, most in (("--ray-gpus-per-program", args.ray_gpus_per_program, info["most_gpus_on_a_node"]),
+                              ("--ray-cpus-per-program", args.ray_cpus_per_program, info["most_cpus_on_a_node"])):
+        if asked > most:  # Ray would hold such a task back for ever
+            if connected:
+                import ray
+
+                ray.shutdown()
+            raise config_lib.ConfigError(f"{flag} {asked:g}: no node has that many (at most {most:g} on one "
+                                         f"node of the {ray_launcher.describe(info)})")
+    return info, connected
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -398,13 +547,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from boxd_mjx.training import config as config_lib
     from boxd_mjx.training import files
 
+    ray_cluster, connected = None, False
     try:
-        if args.concurrent < 1:
-            raise config_lib.ConfigError(f"--concurrent {args.concurrent}: must be at least 1")
+        _check_launcher(args)
         runs = experiment_runs(args.tasks, args.algos, flags, args.out, args.grid)
         programs = plan_programs(runs, pack=args.pack == "on")
         files.make_dir(args.out, link_ok=True)
-    except (config_lib.ConfigError, files.RunFileError) as error:  # a bad flag, a damaged run's summary
+        if args.launcher == "ray" and programs:
+            ray_cluster, connected = _connect_ray(args)
+    except (config_lib.ConfigError, files.RunFileError, ConnectionError) as error:
+        # a bad flag, a damaged run's summary, no Ray cluster to connect to
         print(f"error: {error}", file=sys.stderr)
         return 2
     except OSError as error:  # files.WriteError too
@@ -414,8 +566,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for run in runs:
         if run.state == "finished":
             print(f"{run.name}: finished already, skipped")
+    # SIGINT and SIGTERM both stop the programs (Experiment.run), also where SIGINT came ignored (a
+    # script's background job) or SIGTERM is how the stop comes (a batch system's).
+    previous = ({signum: signal.signal(signum, _interrupt) for signum in (signal.SIGINT, signal.SIGTERM)}
+                if threading.current_thread() is threading.main_thread() else {})
     try:
-        experiment = Experiment(args, flags)
+        experiment = Experiment(args, flags, ray_cluster=ray_cluster)
         failures = experiment.run(programs)
     except (files.WriteError, files.RunFileError) as error:  # --out unusable, a damaged manifest
         print(f"error: {error}", file=sys.stderr)
@@ -423,6 +579,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except KeyboardInterrupt:
         print("\ninterrupted: run the same command again to resume", file=sys.stderr)
         return 130
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        if connected:  # after the tasks have ended: a local cluster goes down with them
+            import ray
+
+            ray.shutdown()
     return 1 if failures else 0
 
 
