@@ -106,7 +106,9 @@ def wandb_records(path):
 
 
 def read_wandb_history(run_dir) -> dict[str, list[tuple[int, float]]]:
-    """tag -> [(step, value)] of the history records in the offline W&B runs under run_dir/wandb."""
+    """tag -> [(step, value)] of the history records in the offline W&B runs under run_dir/wandb, in
+    step order (the runs' folders are named by the second they started and a random id, so two runs
+    of one second do not sort in the order they ran)."""
     import glob
     import json
 
@@ -124,7 +126,7 @@ def read_wandb_history(run_dir) -> dict[str, list[tuple[int, float]]]:
                 tag = item.key or "/".join(item.nested_key)
                 if not tag.startswith("_"):
                     history.setdefault(tag, []).append((step, json.loads(item.value_json)))
-    return history
+    return {tag: sorted(points, key=lambda point: point[0]) for tag, points in history.items()}
 
 
 def test_wandb_offline_logs_the_tensorboard_scalars(tmp_path, monkeypatch):
