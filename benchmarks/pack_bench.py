@@ -45,33 +45,22 @@ def run_configs(tasks, algos, seeds: int, args):
             for t in tasks for a in algos]
 
 
-def _timed(fn, state, n, reps: int):
-    import jax
-
-    for _ in range(2):
-        state = jax.block_until_ready(fn(state, n))
-    times = []
-    for _ in range(reps):
-        tick = time.perf_counter()
-        state = jax.block_until_ready(fn(state, n))
-        times.append(time.perf_counter() - tick)
-    return times, state
-
-
 def time_program(program, iters: int, reps: int) -> dict:
     """A program's chunk per step and one evaluation, in seconds (compile time apart)."""
     import jax
+
+    from benchmarks.bench import _timed as bench_timed
 
     tick = time.perf_counter()
     run_chunk, evaluate = program.compiled()
     compile_s = time.perf_counter() - tick
     state = program.initial_state()
     n = program.steps_array(iters)
-    times, state = _timed(lambda s, k: run_chunk(s, k)[0], state, n, reps)
+    times, state = bench_timed(lambda s, k: run_chunk(s, k)[0], state, n, reps)  # seconds per step
     jax.block_until_ready(evaluate(state))  # the evaluation's first call
     tick = time.perf_counter()
     jax.block_until_ready(evaluate(state))
-    return {"step_s": statistics.median(times) / iters, "step_s_all": [t / iters for t in times],
+    return {"step_s": statistics.median(times), "step_s_all": times,
             "eval_s": time.perf_counter() - tick, "compile_s": compile_s}
 
 

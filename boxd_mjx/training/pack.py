@@ -42,7 +42,7 @@ from boxd_mjx.training import sharding as sharding_lib
 from boxd_mjx.training import step as step_lib
 from boxd_mjx.training.build import Parts
 from boxd_mjx.training.config import ConfigError, TrainConfig
-from boxd_mjx.training.program import numerics, platform_compiler_options
+from boxd_mjx.training.program import compile_once, numerics, platform_compiler_options
 from boxd_mjx.training.sharding import REPLICATED, SEEDS
 from boxd_mjx.training.state import (ENV_STREAM, EVAL_STREAM, INIT_STREAM, RUN_STREAM, STATE_SPECS,
                                      SeedState, StepCarry, TrainState, seed_key)
@@ -262,13 +262,7 @@ class PackedProgram:
         return self._compiled["abstract"]
 
     def compiled(self) -> tuple[Callable, Callable]:
-        """(run_chunk, evaluate) compiled ahead of time, once."""
-        if "run_chunk" not in self._compiled:
-            abstract = self.abstract_state()
-            steps = jax.ShapeDtypeStruct((), jnp.int32, sharding=self.layout.replicated)
-            self._compiled["run_chunk"] = self.run_chunk.lower(abstract, steps).compile()
-            self._compiled["evaluate"] = self.evaluate.lower(abstract).compile()
-        return self._compiled["run_chunk"], self._compiled["evaluate"]
+        return compile_once(self)
 
     def steps_array(self, n: int) -> jax.Array:
         return jax.device_put(np.int32(n), self.layout.replicated)

@@ -137,14 +137,7 @@ class TrainProgram:
         return abstract
 
     def compiled(self) -> tuple[Callable, Callable]:
-        """(run_chunk, evaluate) compiled ahead of time for this program's state, once per program.
-        The executables accept only these exact shapes, so a chunk can never silently recompile."""
-        if "run_chunk" not in self._compiled:
-            abstract = self.abstract_state()
-            steps = jax.ShapeDtypeStruct((), jnp.int32, sharding=self.layout.replicated)
-            self._compiled["run_chunk"] = self.run_chunk.lower(abstract, steps).compile()
-            self._compiled["evaluate"] = self.evaluate.lower(abstract).compile()
-        return self._compiled["run_chunk"], self._compiled["evaluate"]
+        return compile_once(self)
 
     # --- host <-> devices ---------------------------------------------------------------------
     def host_state(self, state: TrainState) -> TrainState:
@@ -208,6 +201,18 @@ class TrainProgram:
         """Replay memory of all seeds run (padding included), over all devices."""
         return buffer_lib.memory_bytes(len(self.layout.run_seeds), self.config.buffer_size, self.obs_size,
                                        self.action_size)
+
+
+def compile_once(program: Any) -> tuple[Callable, Callable]:
+    """(run_chunk, evaluate) of `program` (a TrainProgram or a pack.PackedProgram) compiled ahead of
+    time for its state, once per program. The executables accept only these exact shapes, so a chunk
+    can never silently recompile."""
+    if "run_chunk" not in program._compiled:
+        abstract = program.abstract_state()
+        steps = jax.ShapeDtypeStruct((), jnp.int32, sharding=program.layout.replicated)
+        program._compiled["run_chunk"] = program.run_chunk.lower(abstract, steps).compile()
+        program._compiled["evaluate"] = program.evaluate.lower(abstract).compile()
+    return program._compiled["run_chunk"], program._compiled["evaluate"]
 
 
 def make_train(parts: Parts | TrainConfig, compiler_options: Optional[dict] = None,
