@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# The packing and update targets of docs/performance.md, measured in one device call, each JSON into $OUT:
+#   run(command="bash benchmarks/gpu_targets.sh", carry=[".device"])
+# PARTS picks which (default: all): hopper (4 runs packed against 4 processes), cheetah (10-seed
+# td3 and boxd-td3 iteration), humanoid (the trio x td3 and boxd-td3, packed against 6 processes).
+set -u
+: "${OUT:=/tmp/gpu_targets_out}"
+PARTS=${PARTS:-"hopper cheetah humanoid"}
+mkdir -p "$OUT"
+if [ ! -d /tmp/site ]; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .device/*.whl \
+    || { echo "wheel install failed"; exit 1; }
+fi
+export PYTHONPATH=$PWD:/tmp/site MUJOCO_GL=disabled XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/machine.txt"
+for part in $PARTS; do
+  echo "== $part $(date +%T)"
+  case $part in
+    hopper) timeout "${T_HOPPER:-240}" python3 -m benchmarks.pack_bench --tasks hopper-hop hopper-stand \
+              --algos td3 boxd-td3 --seeds 10 --iters 200 --reps 3 --eval-episodes 20 --modes packed processes \
+              --out "$OUT/pack_bench_hopper.json" ;;
+    cheetah) timeout "${T_CHEETAH:-120}" python3 -m benchmarks.bench --tasks cheetah-run --algo td3 boxd-td3 \
+              --seeds 10 --iters 200 --reps 3 --out "$OUT/bench_cheetah.json" ;;
+    humanoid) timeout "${T_HUMANOID:-240}" python3 -m benchmarks.pack_bench --tasks humanoid-run humanoid-stand \
+              humanoid-walk --algos td3 boxd-td3 --seeds 10 --iters 200 --reps 3 --eval-episodes 20 \
+              --modes packed processes --out "$OUT/pack_bench_humanoid.json" ;;
+  esac
+done
+echo "== done $(date +%T)"
