@@ -2,7 +2,8 @@
 # The packing and update targets of docs/performance.md, measured in one device call, each JSON into $OUT:
 #   run(command="bash benchmarks/gpu_targets.sh", carry=[".device"])
 # PARTS picks which (default: all): hopper (4 runs packed against 4 processes), cheetah (10-seed
-# td3 and boxd-td3 iteration), humanoid (the trio x td3 and boxd-td3, packed against 6 processes).
+# td3 and boxd-td3 iteration), humanoid (the trio x td3 and boxd-td3, packed against 6 processes),
+# pipeline (the paper's pipeline on hopper-hop, td3 and boxd-td3, 1 and 8 processes a seed each).
 set -u
 : "${OUT:=/tmp/gpu_targets_out}"
 PARTS=${PARTS:-"hopper cheetah humanoid"}
@@ -24,6 +25,10 @@ for part in $PARTS; do
     humanoid) timeout "${T_HUMANOID:-240}" python3 -m benchmarks.pack_bench --tasks humanoid-run humanoid-stand \
               humanoid-walk --algos td3 boxd-td3 --seeds 10 --iters 200 --reps 3 --eval-episodes 20 \
               --modes packed processes --out "$OUT/pack_bench_humanoid.json" ;;
+    pipeline) for algo in td3 boxd-td3; do
+                timeout "${T_PIPELINE:-120}" python3 -m benchmarks.paper_pipeline --tasks hopper-hop --algo $algo \
+                  --procs 1 8 --warmup 50 --steps 300 --out "$OUT/paper_pipeline_$algo.json"
+              done ;;
   esac
 done
 echo "== done $(date +%T)"
