@@ -14,17 +14,6 @@ from boxd_mjx.training import checkpoint, files, rundir, trainer
 from boxd_mjx.training.config import ConfigError
 
 
-def tree_equal(a, b) -> bool:
-    la, ta = jax.tree_util.tree_flatten(jax.device_get(a))
-    lb, tb = jax.tree_util.tree_flatten(jax.device_get(b))
-    return ta == tb and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
-
-
-def _run(config, logs=None, **kwargs):
-    return trainer.run(config, build=fakes.shared_program, log=(logs.append if logs is not None else lambda _: None),
-                       **kwargs)
-
-
 def _largest_array_file(run_dir, step):
     """The largest data file that a restore reads (orbax's finalised OCDBT store, state/d/)."""
     root = os.path.join(run_dir, "checkpoints", str(step), "state", "d")
@@ -48,23 +37,23 @@ def _garbage(path):
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     config = fakes.small_config(tmp_path_factory.mktemp("whole"), steps=120, checkpoint_every=40)
-    return _run(config).host_state()
+    return fakes.run(config).host_state()
 
 
 @pytest.mark.parametrize("damage", [_flip_bit, _truncate, _garbage], ids=["bit-flip", "truncated", "garbage"])
 def test_a_corrupt_checkpoint_is_caught_before_compiling_and_the_older_one_resumes_exactly(
         tmp_path, damage, uninterrupted):
     config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40)
-    _run(config, stop_at_step=80)  # checkpoints at 40 and 80
+    fakes.run(config, stop_at_step=80)  # checkpoints at 40 and 80
     damage(_largest_array_file(str(tmp_path / "run"), 80))
     logs = []
-    resumed = _run(config.replace(resume=str(tmp_path / "run")), logs)
+    resumed = fakes.run(config.replace(resume=str(tmp_path / "run")), logs)
     warning = next(i for i, line in enumerate(logs) if line.startswith("WARNING: checkpoint"))
     compiled = next(i for i, line in enumerate(logs) if line.startswith("compiled"))
     assert warning < compiled, logs  # found before anything was compiled
     assert "/80" in logs[warning] and "step 40" in logs[warning]
     assert any("resuming from the checkpoint of step 40" in line for line in logs)
-    assert tree_equal(resumed.host_state(), uninterrupted)
+    assert fakes.tree_equal(resumed.host_state(), uninterrupted)
 
 
 def test_an_array_that_differs_from_its_recorded_hash_is_caught(tmp_path):
@@ -92,10 +81,10 @@ def test_an_array_that_differs_from_its_recorded_hash_is_caught(tmp_path):
 
 def test_resume_strict_refuses_a_corrupt_checkpoint(tmp_path):
     config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40)
-    _run(config, stop_at_step=80)
+    fakes.run(config, stop_at_step=80)
     _flip_bit(_largest_array_file(str(tmp_path / "run"), 80))
     with pytest.raises(checkpoint.CheckpointCorrupt, match="checkpoints/80.*--resume-strict"):
-        _run(config.replace(resume=str(tmp_path / "run"), resume_strict=True))
+        fakes.run(config.replace(resume=str(tmp_path / "run"), resume_strict=True))
 
 
 def test_a_second_process_on_a_run_directory_is_refused_with_the_holders_pid(tmp_path):
@@ -140,12 +129,12 @@ def test_no_write_goes_through_a_symlink(tmp_path):
 
 def test_a_symlinked_checkpoint_step_is_refused_before_anything_is_deleted(tmp_path):
     config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40)
-    _run(config, stop_at_step=40)
+    fakes.run(config, stop_at_step=40)
     elsewhere = tmp_path / "elsewhere"
     os.rename(tmp_path / "run" / "checkpoints" / "40", elsewhere)
     os.symlink(elsewhere, tmp_path / "run" / "checkpoints" / "40")
     with pytest.raises(rundir.UnsafePathError, match="symbolic link"):
-        _run(config.replace(resume=str(tmp_path / "run")))
+        fakes.run(config.replace(resume=str(tmp_path / "run")))
     assert elsewhere.is_dir() and any(elsewhere.iterdir())
 
 
@@ -210,46 +199,23 @@ def test_sigint_checkpoints_the_exact_step_and_the_resume_is_bitwise_equal(tmp_p
     assert evals("stopped") == evals("whole")
 
 
-class _SignalOnPiece:
-    """A program whose n-th dispatched piece is preceded by a signal to this process."""
-
-    def __init__(self, program, n, signum):
-        self._program, self._n, self._signum, self.calls = program, n, signum, 0
-
-    def __getattr__(self, name):
-        return getattr(self._program, name)
-
-    def compiled(self):
-        import signal
-
-        run_chunk, evaluate = self._program.compiled()
-
-        def counted(state, steps):
-            self.calls += 1
-            if self.calls == self._n:
-                signal.raise_signal(self._signum)
-            return run_chunk(state, steps)
-
-        return counted, evaluate
-
-
 def test_a_stop_as_a_chunk_ends_logs_its_evaluation_before_exiting(tmp_path, uninterrupted):
     """The signal lands before the chunk's last piece: the run evaluates step 40, then stops there, so
     the resumed run's eval.csv and train.csv are those of a run never stopped."""
     import signal
 
     whole = fakes.small_config(tmp_path / "whole", steps=120, checkpoint_every=40, progress_every=10)
-    _run(whole)
+    fakes.run(whole)
     config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40, progress_every=10)
-    program = _SignalOnPiece(fakes.shared_program(config), n=4, signum=signal.SIGINT)  # pieces 1-4 end at 40
+    program = fakes.SignalOnPiece(fakes.shared_program(config), n=4, signum=signal.SIGINT)  # pieces 1-4 end at 40
     with pytest.raises(trainer.Interrupted) as stopped:
         trainer.run(config, program=program, log=lambda _: None)
     assert stopped.value.step == 40
     run_dir = str(tmp_path / "run")
     rows = lambda d, name: [line.split(",")[:2] for line in open(os.path.join(d, name)).read().splitlines()]
     assert {step for step, _ in rows(run_dir, "eval.csv")[1:]} == {"40"}
-    resumed = _run(config.replace(resume=run_dir))
-    assert tree_equal(resumed.host_state(), uninterrupted)
+    resumed = fakes.run(config.replace(resume=run_dir))
+    assert fakes.tree_equal(resumed.host_state(), uninterrupted)
     for name in ("eval.csv", "train.csv"):
         assert rows(run_dir, name) == rows(str(tmp_path / "whole" / "run"), name)
 
@@ -260,7 +226,7 @@ def test_a_stop_signal_checkpoints_mid_chunk_and_the_resume_is_bitwise_equal(tmp
     import signal
 
     config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40, progress_every=10)
-    program = _SignalOnPiece(fakes.shared_program(config), n=5, signum=getattr(signal, signum))
+    program = fakes.SignalOnPiece(fakes.shared_program(config), n=5, signum=getattr(signal, signum))
     before = signal.getsignal(signal.SIGINT)
     with pytest.raises(trainer.Interrupted) as stopped:
         trainer.run(config, program=program, log=lambda _: None)
@@ -270,8 +236,8 @@ def test_a_stop_signal_checkpoints_mid_chunk_and_the_resume_is_bitwise_equal(tmp
     assert checkpoint.Checkpointer(run_dir, {}, create=False).steps() == [40, 50]
     summary = json.load(open(os.path.join(run_dir, "summary.json")))
     assert summary["status"] == f"interrupted ({signum})" and summary["step"] == 50
-    resumed = _run(config.replace(resume=run_dir))
-    assert tree_equal(resumed.host_state(), uninterrupted)
+    resumed = fakes.run(config.replace(resume=run_dir))
+    assert fakes.tree_equal(resumed.host_state(), uninterrupted)
 
 
 def _kill_and_resume(tmp_path, name, delay_s):
@@ -296,7 +262,7 @@ def _kill_and_resume(tmp_path, name, delay_s):
         p.name.isdigit() for p in (run_dir / "checkpoints").iterdir())
     if not has_checkpoint:  # killed before any checkpoint: nothing to resume, start over
         shutil.rmtree(run_dir)
-    _run(fault_worker.config(str(tmp_path), name, resume=has_checkpoint))
+    fakes.run(fault_worker.config(str(tmp_path), name, resume=has_checkpoint))
     return _final_hashes(str(run_dir))
 
 
@@ -309,7 +275,7 @@ def fault_reference(tmp_path_factory):
     import fault_worker
 
     out = tmp_path_factory.mktemp("fault_reference")
-    _run(fault_worker.config(str(out), "whole"))
+    fakes.run(fault_worker.config(str(out), "whole"))
     return _final_hashes(str(out / "whole"))
 
 

@@ -22,33 +22,23 @@ import pytest
 
 import trainer_fakes as fakes
 from boxd_mjx.tools import experiment, plot, train
-from boxd_mjx.training import checkpoint, files, rundir, trainer
+from boxd_mjx.training import checkpoint, files, rundir
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WORKER = os.path.join(ROOT, "tests", "cli_worker.py")
 
 
-def tree_equal(a, b) -> bool:
-    la, ta = jax.tree_util.tree_flatten(jax.device_get(a))
-    lb, tb = jax.tree_util.tree_flatten(jax.device_get(b))
-    return ta == tb and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
-
-
-def _run(config, logs=None, **kwargs):
-    return trainer.run(config, build=fakes.shared_program, log=(logs.append if logs is not None else lambda _: None),
-                       **kwargs)
-
-
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
-    return _run(fakes.small_config(tmp_path_factory.mktemp("whole"), steps=120, checkpoint_every=40)).host_state()
+    config = fakes.small_config(tmp_path_factory.mktemp("whole"), steps=120, checkpoint_every=40)
+    return fakes.run(config).host_state()
 
 
 @pytest.fixture(scope="module")
 def stopped_run(tmp_path_factory):
     """A run stopped at step 80 of 120 (checkpoints 40 and 80), to copy and damage."""
     out = tmp_path_factory.mktemp("stopped")
-    _run(fakes.small_config(out, steps=120, checkpoint_every=40), stop_at_step=80)
+    fakes.run(fakes.small_config(out, steps=120, checkpoint_every=40), stop_at_step=80)
     return out / "run"
 
 
@@ -59,8 +49,8 @@ def run_dir(tmp_path, stopped_run):
 
 
 def _resume(run_dir, **kwargs):
-    return _run(fakes.small_config(run_dir.parent, steps=120, checkpoint_every=40).replace(resume=str(run_dir)),
-                **kwargs)
+    return fakes.run(fakes.small_config(run_dir.parent, steps=120, checkpoint_every=40).replace(resume=str(run_dir)),
+                     **kwargs)
 
 
 def _cli(argv, capsys):
@@ -175,12 +165,12 @@ def test_an_edited_checkpoint_record_is_caught_and_the_older_one_resumes_exactly
     resumed = _resume(run_dir, logs=logs)
     warning = next(line for line in logs if line.startswith("WARNING"))
     assert "checkpoints/80: its metadata" in warning and "does not match the hash" in warning
-    assert tree_equal(resumed.host_state(), uninterrupted)
+    assert fakes.tree_equal(resumed.host_state(), uninterrupted)
 
 
 def test_when_no_checkpoint_verifies_the_hint_offers_none_of_them(run_dir):
-    _run(fakes.small_config(run_dir.parent, steps=120, checkpoint_every=40).replace(resume=str(run_dir)),
-         stop_at_step=120)  # a third checkpoint, at 120
+    fakes.run(fakes.small_config(run_dir.parent, steps=120, checkpoint_every=40).replace(resume=str(run_dir)),
+              stop_at_step=120)  # a third checkpoint, at 120
     for step in (40, 80, 120):
         _meta_file(run_dir, step).write_bytes(np.random.default_rng(step).bytes(200))
     (run_dir / "summary.json").unlink()  # else the finished run's resume has nothing to read or train
@@ -253,7 +243,7 @@ def test_a_failed_write_marks_the_summary_and_keeps_the_checkpoint_resumable(run
     assert summary["status"].startswith("failed: could not write") and summary["step"] == 120
     assert checkpoint.completed_steps(str(run_dir)) == [40, 80]
     monkeypatch.undo()
-    assert tree_equal(_resume(run_dir).host_state(), uninterrupted)
+    assert fakes.tree_equal(_resume(run_dir).host_state(), uninterrupted)
 
 
 def test_a_failed_checkpoint_write_leaves_no_temporary_directory(run_dir, monkeypatch):
@@ -274,7 +264,7 @@ def test_a_full_disk_ends_with_one_message_and_the_last_checkpoint_resumes_exact
     with _tmpfs(tmp_path / "small", "300k") as out:
         config = fakes.small_config(out, steps=120, checkpoint_every=40)
         with pytest.raises(files.WriteError) as failed:
-            _run(config)
+            fakes.run(config)
         run_dir = out / "run"
         steps = checkpoint.completed_steps(str(run_dir))
         text = str(failed.value)
@@ -285,8 +275,8 @@ def test_a_full_disk_ends_with_one_message_and_the_last_checkpoint_resumes_exact
         noise = capfd.readouterr().err
         assert "Traceback" not in noise and "Event loop is closed" not in noise, noise[-2000:]
         shutil.copytree(run_dir, tmp_path / "copy" / "run")
-    resumed = _run(config.replace(out=str(tmp_path / "copy"), resume=str(tmp_path / "copy" / "run")))
-    assert tree_equal(resumed.host_state(), uninterrupted)
+    resumed = fakes.run(config.replace(out=str(tmp_path / "copy"), resume=str(tmp_path / "copy" / "run")))
+    assert fakes.tree_equal(resumed.host_state(), uninterrupted)
 
 
 def test_the_command_line_on_a_full_disk_prints_one_message_and_exits_2(tmp_path):

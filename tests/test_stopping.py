@@ -15,7 +15,6 @@ import subprocess
 import sys
 import time
 
-import jax
 import numpy as np
 import pytest
 
@@ -26,20 +25,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WORKER = os.path.join(ROOT, "tests", "cli_worker.py")
 
 
-def tree_equal(a, b) -> bool:
-    la, ta = jax.tree_util.tree_flatten(jax.device_get(a))
-    lb, tb = jax.tree_util.tree_flatten(jax.device_get(b))
-    return ta == tb and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
-
-
-def _run(config, **kwargs):
-    return trainer.run(config, build=fakes.shared_program, log=lambda _: None, **kwargs)
-
-
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     out = tmp_path_factory.mktemp("whole")
-    result = _run(fakes.small_config(out, steps=120, checkpoint_every=40))
+    result = fakes.run(fakes.small_config(out, steps=120, checkpoint_every=40))
     rows = {name: open(os.path.join(result.run_dir, name)).read() for name in ("eval.csv", "train.csv")}
     return result.host_state(), rows
 
@@ -70,7 +59,7 @@ def test_a_signal_while_compiling_stops_when_compiling_ends_and_leaves_nothing(t
     assert str(stopped.value) == (f"stopped by {name} before training started, before the first checkpoint: nothing "
                                   f"to keep, so {tmp_path / 'run'} was removed; run the same command again to start over")
     assert not (tmp_path / "run").exists()
-    assert _run(config).summary["status"] == "finished"  # the same command (the same --name) starts it again
+    assert fakes.run(config).summary["status"] == "finished"  # the same command (the same --name) starts it again
 
 
 def test_a_removal_cut_short_leaves_a_directory_that_resume_starts_over(tmp_path, monkeypatch, uninterrupted):
@@ -92,12 +81,12 @@ def test_a_removal_cut_short_leaves_a_directory_that_resume_starts_over(tmp_path
     run_dir = str(tmp_path / "run")
     assert str(stopped.value) == (f"stopped by SIGINT before training started, before the first checkpoint: "
                                   f"boxd-train --resume {run_dir} starts it over from step 0")
-    assert tree_equal(_run(config.replace(resume=run_dir)).host_state(), uninterrupted[0])
+    assert fakes.tree_equal(fakes.run(config.replace(resume=run_dir)).host_state(), uninterrupted[0])
 
 
 def test_a_signal_while_a_resume_compiles_keeps_its_checkpoint_untouched(tmp_path, uninterrupted):
     config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40)
-    _run(config, stop_at_step=40)
+    fakes.run(config, stop_at_step=40)
     resume = config.replace(resume=str(tmp_path / "run"))
     program = _SignalsWhileCompiling(fakes.shared_program(config), signal.SIGTERM)
     with pytest.raises(trainer.Interrupted) as stopped:
@@ -105,7 +94,7 @@ def test_a_signal_while_a_resume_compiles_keeps_its_checkpoint_untouched(tmp_pat
     assert stopped.value.exit_code == 143 and stopped.value.step == 40
     assert "the last checkpoint, of step 40, is in" in str(stopped.value) and "--resume" in str(stopped.value)
     assert checkpoint.completed_steps(str(tmp_path / "run")) == [40]
-    assert tree_equal(_run(resume).host_state(), uninterrupted[0])
+    assert fakes.tree_equal(fakes.run(resume).host_state(), uninterrupted[0])
 
 
 def test_a_second_signal_stops_at_once(tmp_path):
@@ -168,43 +157,22 @@ def test_a_run_killed_before_its_first_checkpoint_is_started_over_by_resume(tmp_
     with open(os.path.join(run_dir, "eval.csv"), "w", newline="") as f:
         f.write("step,seed,return\r\n40,0,-1.0\r\n40,1,-1.0\r\n40,2,-1.0\r\n")
     logs = []
-    resumed = trainer.run(config.replace(resume=run_dir), build=fakes.shared_program, log=logs.append)
+    resumed = fakes.run(config.replace(resume=run_dir), logs)
     assert any("no checkpoint in" in line and "starting the run over from step 0" in line for line in logs), logs
-    assert tree_equal(resumed.host_state(), uninterrupted[0])
+    assert fakes.tree_equal(resumed.host_state(), uninterrupted[0])
     assert open(os.path.join(run_dir, "eval.csv")).read() == uninterrupted[1]["eval.csv"]  # the stale row is gone
     steps_and_seeds = lambda text: [line.split(",")[:2] for line in text.splitlines()]
     assert steps_and_seeds(open(os.path.join(run_dir, "train.csv")).read()) == steps_and_seeds(uninterrupted[1]["train.csv"])
 
 
-class _SignalOnPiece:
-    """A program whose n-th dispatched piece is preceded by a signal to this process."""
-
-    def __init__(self, program, n, signum):
-        self._program, self._n, self._signum, self.calls = program, n, signum, 0
-
-    def __getattr__(self, name):
-        return getattr(self._program, name)
-
-    def compiled(self):
-        run_chunk, evaluate = self._program.compiled()
-
-        def counted(state, steps):
-            self.calls += 1
-            if self.calls == self._n:
-                signal.raise_signal(self._signum)
-            return run_chunk(state, steps)
-
-        return counted, evaluate
-
-
 def test_a_stop_in_the_first_piece_checkpoints_that_step(tmp_path, uninterrupted):
     config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40, progress_every=10)
-    program = _SignalOnPiece(fakes.shared_program(config), n=1, signum=signal.SIGINT)
+    program = fakes.SignalOnPiece(fakes.shared_program(config), n=1, signum=signal.SIGINT)
     with pytest.raises(trainer.Interrupted) as stopped:
         trainer.run(config, program=program, log=lambda _: None)
     assert stopped.value.step == 10 and "a checkpoint of that step is in" in str(stopped.value)
     assert checkpoint.completed_steps(str(tmp_path / "run")) == [10]
-    assert tree_equal(_run(config.replace(resume=str(tmp_path / "run"))).host_state(), uninterrupted[0])
+    assert fakes.tree_equal(fakes.run(config.replace(resume=str(tmp_path / "run"))).host_state(), uninterrupted[0])
 
 
 # --- the command line, in a process of its own ------------------------------------------------

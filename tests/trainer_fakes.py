@@ -1,19 +1,24 @@
 """Test doubles for the trainer tests: a tiny pure-jnp env (so tests compile in seconds, not the
-minutes an MJX step takes on this CPU) and a learner wrapper that turns one seed non-finite.
+minutes an MJX step takes on this CPU), a learner wrapper that turns one seed non-finite and a
+program that signals this process before a given piece; `run` and `tree_equal` for the tests that
+stop, resume and compare runs.
 
 The env goes through the real `envs.wrappers` (time limit, fresh auto-reset, batched), and the
 learners are the real registry's, so only the physics is fake.
 """
 from __future__ import annotations
 
+import signal
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.envs.base import Env, State
 from flax import struct
 
 import envs
 from boxd_mjx.agents.types import Learner
-from boxd_mjx.training import build, program
+from boxd_mjx.training import build, program, trainer
 from boxd_mjx.training.config import TrainConfig
 
 import xla_codegen
@@ -148,3 +153,37 @@ def poisoned(learner: Learner, poison_after: int) -> Learner:
 
 def real_learner(config: TrainConfig) -> Learner:
     return build.make_learner(build.settle(config))
+
+
+def run(config: TrainConfig, logs: list | None = None, **kwargs) -> trainer.RunResult:
+    """`trainer.run(config, **kwargs)` on `shared_program`, its log lines appended to `logs` (dropped without)."""
+    return trainer.run(config, build=shared_program, log=(logs.append if logs is not None else lambda _: None),
+                       **kwargs)
+
+
+def tree_equal(a, b) -> bool:
+    """Whether two pytrees have the same structure and bitwise-equal leaves (read back to the host)."""
+    la, ta = jax.tree_util.tree_flatten(jax.device_get(a))
+    lb, tb = jax.tree_util.tree_flatten(jax.device_get(b))
+    return ta == tb and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+
+
+class SignalOnPiece:
+    """A program whose n-th dispatched piece is preceded by the signal `signum` to this process."""
+
+    def __init__(self, program, n, signum):
+        self._program, self._n, self._signum, self.calls = program, n, signum, 0
+
+    def __getattr__(self, name):
+        return getattr(self._program, name)
+
+    def compiled(self):
+        run_chunk, evaluate = self._program.compiled()
+
+        def counted(state, steps):
+            self.calls += 1
+            if self.calls == self._n:
+                signal.raise_signal(self._signum)
+            return run_chunk(state, steps)
+
+        return counted, evaluate
