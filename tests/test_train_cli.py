@@ -1,16 +1,18 @@
 """train.py: parsing, --help (sections, choices, no heavy import), --config and --print-config, and every
 bad value rejected (with the field named) before compiling."""
 import dataclasses
+import errno
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 
 import pytest
 
 from boxd_mjx.tools import train
-from boxd_mjx.training import build, trainer
+from boxd_mjx.training import build, files, pacing, trainer
 from boxd_mjx.training import config as C
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -403,6 +405,23 @@ def test_every_seed_frozen_is_exit_3():
     assert train.every_seed_frozen(summary)
     assert not train.every_seed_frozen({**summary, "failed_seeds": {"0": {"step": 5}}})
     assert not train.every_seed_frozen({**summary, "failed_seeds": {}})
+
+
+@pytest.mark.parametrize("error, code, line", [
+    (C.ConfigError("--steps 0: must be at least 1"), 2, "error: --steps 0: must be at least 1\n"),
+    (files.WriteError("/x/eval.csv", OSError(errno.ENOSPC, "No space left")), 2,
+     "error: could not write /x/eval.csv: the disk is full\n"),
+    (MemoryError("buffers need 9 GiB"), 2, "error: buffers need 9 GiB\n"),
+    (trainer.NonFiniteError("seed 1 went non-finite"), 3, "error: seed 1 went non-finite\n"),
+    (pacing.Interrupted(signal.SIGINT, 40, "/x/run"), 130, "\ninterrupted by SIGINT at step 40"),
+    (pacing.Interrupted(signal.SIGTERM, None, "/x/run"), 143, "\nstopped by SIGTERM before training started; more\n"),
+])
+def test_each_failure_of_a_training_command_is_one_message_and_its_exit_code(error, code, line, capsys):
+    """The exit codes of docs/cli.md, as boxd-train, its --grid and boxd-experiment's programs end."""
+    assert isinstance(error, train.failures())
+    assert train.report_failure(error, after_stop="; more") == code
+    err = capsys.readouterr().err
+    assert err.startswith(line) and err.count("\n") == 1 + line.startswith("\n"), err
 
 
 @pytest.mark.parametrize("task, limit", [("cheetah-run", 1000), ("pointmaze-large", 800), ("pointmaze-medium", 600)])

@@ -424,15 +424,8 @@ def run_program(spec_path: str) -> int:
                 trainer.run_pack(configs)
         finally:  # the runs have said what they kept: one more signal just ends the process
             stop.on_stop_now = pacing.stopped_at_once
-    except train.refusals() as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    except trainer.NonFiniteError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 3
-    except trainer.Interrupted as stopped:
-        print(f"\n{stopped}", file=sys.stderr)
-        return stopped.exit_code
+    except train.failures() as error:
+        return train.report_failure(error)
     finally:
         stop.restore()
     return 0

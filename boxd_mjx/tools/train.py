@@ -245,8 +245,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         return _main(argv, stop)
     except pacing.Interrupted as stopped:
-        print(f"\n{stopped}", file=sys.stderr)
-        return stopped.exit_code
+        return report_failure(stopped)
     finally:
         stop.restore()
 
@@ -258,6 +257,28 @@ def refusals() -> tuple[type[BaseException], ...]:
 
     return (config.ConfigError, checkpoint.CheckpointError, rundir.RunLockedError, rundir.UnsafePathError,
             rundir.RunDirError, files.RunFileError, files.WriteError, MemoryError)
+
+
+def failures() -> tuple[type[BaseException], ...]:
+    """What ends a training command with one message and `report_failure`'s exit code: a refusal,
+    non-finite values, a stop."""
+    from boxd_mjx.training import pacing, trainer
+
+    return (*refusals(), trainer.NonFiniteError, pacing.Interrupted)
+
+
+def report_failure(error: BaseException, after_stop: str = "") -> int:
+    """Prints `error` (one of `failures()`) on stderr and returns the exit code docs/cli.md gives it:
+    2 for a refusal, 3 for non-finite values, the stop's own (130 / 143) with `after_stop` added."""
+    from boxd_mjx.training import pacing
+
+    if isinstance(error, pacing.Interrupted):
+        print(f"\n{error}{after_stop}", file=sys.stderr)
+        return error.exit_code
+    from boxd_mjx.training import trainer
+
+    print(f"error: {error}", file=sys.stderr)
+    return 3 if isinstance(error, trainer.NonFiniteError) else 2
 
 
 def _main(argv: Optional[Sequence[str]], stop) -> int:
@@ -290,12 +311,8 @@ def _main(argv: Optional[Sequence[str]], stop) -> int:
             result = trainer.run(cfg, given=given_flags(argv) if cfg.resume is not None else None)
         finally:  # the run has said what it kept: one more signal just ends the process
             stop.on_stop_now = pacing.stopped_at_once
-    except refusals() as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    except trainer.NonFiniteError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 3
+    except failures() as error:
+        return report_failure(error)
     if every_seed_frozen(result.summary):
         print(f"error: every seed went non-finite and was frozen ({result.summary['failed_seeds']}); the run's "
               f"outputs are in {os.path.abspath(result.run_dir)}", file=sys.stderr)
@@ -338,18 +355,11 @@ def train_grid(cfg, grid: Sequence[str]) -> int:
                 final = result.summary["final"]
                 iqm = "n/a" if final["iqm"] is None else f"{final['iqm']:.1f} +- {final['iqm_std']:.1f}"
                 print(f"{run.name}: final eval IQM {iqm} at step {final['step']:,}")
-    except refusals() as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    except failures() as error:
+        return report_failure(error, after_stop="; the same command again continues every point")
     except OSError as error:
         print(f"error: --out {cfg.out!r}: {error.strerror or error}", file=sys.stderr)
         return 2
-    except trainer.NonFiniteError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 3
-    except trainer.Interrupted as stopped:
-        print(f"\n{stopped}; the same command again continues every point", file=sys.stderr)
-        return stopped.exit_code
     print(f"outputs: {os.path.abspath(out)}/<point>/ (config.json, eval.csv, train.csv, summary.json, policy/, ...)")
     return 0
 
