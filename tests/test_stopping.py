@@ -236,7 +236,8 @@ def test_cli_signals_at_random_moments_always_end_cleanly_and_resumably(tmp_path
         process.send_signal(signum)
         time.sleep(0.2)
     out = process.communicate(timeout=300)[0]
-    if "resume with: boxd-train --resume" in out:  # it finished before the signals, which met only its exit
+    summary = tmp_path / "run" / "summary.json"
+    if summary.exists() and json.load(open(summary))["status"] == "finished":  # the signals met only its exit
         assert process.returncode in {0, 128 + signals[0], -signals[0]} and "Traceback" not in out, out
         return
     # A second signal in the last moments of the exit meets the default handlers (Python's finalisation
