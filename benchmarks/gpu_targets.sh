@@ -3,7 +3,8 @@
 #   run(command="bash benchmarks/gpu_targets.sh", carry=[".device"])
 # PARTS picks which (default: all): hopper (4 runs packed against 4 processes), cheetah (10-seed
 # td3 and boxd-td3 iteration), humanoid (the trio x td3 and boxd-td3, packed against 6 processes),
-# pipeline (the paper's pipeline on hopper-hop, td3 and boxd-td3, 1 and 8 processes a seed each).
+# pipeline (the paper's pipeline on hopper-hop, td3 and boxd-td3, 1 and 8 processes a seed each),
+# graphs (10-seed boxd-td3 on cheetah-run with XLA's command buffers, CUDA graphs, over loops too).
 set -u
 : "${OUT:=/tmp/gpu_targets_out}"
 PARTS=${PARTS:-"hopper cheetah humanoid"}
@@ -29,6 +30,9 @@ for part in $PARTS; do
                 timeout "${T_PIPELINE:-120}" python3 -m benchmarks.paper_pipeline --tasks hopper-hop --algo $algo \
                   --procs 1 8 --warmup 50 --steps 300 --out "$OUT/paper_pipeline_$algo.json"
               done ;;
+    graphs) XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1" \
+              timeout "${T_GRAPHS:-200}" python3 -m benchmarks.bench --tasks cheetah-run --algo boxd-td3 --seeds 10 \
+              --backends mujoco --iters 200 --reps 3 --out "$OUT/bench_cheetah_graphs.json" ;;
   esac
 done
 echo "== done $(date +%T)"
