@@ -4,11 +4,13 @@
 # PARTS picks which (default: all): hopper (4 runs packed against 4 processes), cheetah (10-seed
 # td3 and boxd-td3 iteration), humanoid (the trio x td3 and boxd-td3, packed against 6 processes),
 # pipeline (the paper's pipeline on hopper-hop, td3 and boxd-td3, 1 and 8 processes a seed each),
-# graphs (10-seed boxd-td3 on cheetah-run with XLA's command buffers, CUDA graphs, over loops too).
+# graphs (10-seed boxd-td3 on cheetah-run with XLA's command buffers, CUDA graphs, over loops too),
+# precision (starts, in the background, 10-seed boxd-td3 on cheetah-run and walker-run to 100k steps at
+# `highest` and at `high`), precision-check (waits for them, compares their learning, copies both to $OUT).
 set -u
 : "${OUT:=/tmp/gpu_targets_out}"
 PARTS=${PARTS:-"hopper cheetah humanoid"}
-mkdir -p "$OUT"
+mkdir -p "$OUT" runs
 if [ ! -d /tmp/site ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .device/*.whl \
     || { echo "wheel install failed"; exit 1; }
@@ -33,6 +35,17 @@ for part in $PARTS; do
     graphs) XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1" \
               timeout "${T_GRAPHS:-200}" python3 -m benchmarks.bench --tasks cheetah-run --algo boxd-td3 --seeds 10 \
               --backends mujoco --iters 200 --reps 3 --out "$OUT/bench_cheetah_graphs.json" ;;
+    precision) for p in highest high; do
+                setsid python3 -m boxd_mjx.tools.experiment --tasks cheetah-run walker-run --algos boxd-td3 \
+                  --seeds 0-9 --steps 100000 --concurrent 2 --out runs/precision/$p -- --matmul-precision $p \
+                  --no-progress > runs/precision_$p.log 2>&1 < /dev/null &
+              done; sleep 20; tail -n 3 runs/precision_*.log ;;
+    precision-check) end=$((SECONDS + ${T_PRECISION:-500}))
+              while pgrep -f "boxd_mjx.tools.experiment" > /dev/null && [ $SECONDS -lt $end ]; do sleep 10; done
+              tail -n 2 runs/precision_*.log
+              python3 -m benchmarks.precision_learning runs/precision/highest runs/precision/high \
+                --out "$OUT/precision_learning.json"
+              tar -czf "$OUT/precision_runs.tar.gz" --exclude checkpoints --exclude policy runs/precision runs/precision_*.log ;;
   esac
 done
 echo "== done $(date +%T)"
