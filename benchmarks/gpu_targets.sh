@@ -1,15 +1,21 @@
 #!/usr/bin/env bash
 # The packing and update targets of docs/performance.md, measured in one device call, each JSON into $OUT:
 #   run(command="bash benchmarks/gpu_targets.sh", carry=[".device"])
-# PARTS picks which (default: all): hopper (4 runs packed against 4 processes), cheetah (10-seed
-# td3 and boxd-td3 iteration), humanoid (the trio x td3 and boxd-td3, packed against 6 processes),
-# pipeline (the paper's pipeline on hopper-hop, td3 and boxd-td3, 1 and 8 processes a seed each),
-# graphs (10-seed boxd-td3 on cheetah-run with XLA's command buffers, CUDA graphs, over loops too),
-# precision (starts, in the background, 10-seed boxd-td3 on cheetah-run and walker-run to 100k steps at
-# `highest` and at `high`), precision-check (waits for them, compares their learning, copies both to $OUT).
+# PARTS picks the parts (default: hopper cheetah humanoid). A part can take most of a 10-minute call, so
+# run one or two a call; MODES sets the pack_bench modes of hopper and humanoid (default: packed processes).
+#   hopper     the 4 hopper runs (hop, stand x td3, boxd-td3; 10 seeds each) packed, against 4 processes
+#   cheetah    the 10-seed td3 and boxd-td3 iteration on cheetah-run (host physics)
+#   humanoid   the humanoid trio x td3 and boxd-td3 packed, against 6 processes
+#   pipeline   the paper's pipeline on hopper-hop, td3 and boxd-td3, 1 and 8 processes of a seed each
+#   graphs     cheetah's boxd-td3 row with XLA's command buffers (CUDA graphs) over loops too: run it in
+#              the same call as cheetah, its baseline
+#   precision  starts in the background 10-seed boxd-td3 on cheetah-run and walker-run to 100k steps at
+#              `highest` and at `high`; precision-check waits for them, compares their learning
+#              (benchmarks/precision_learning.py) and copies both to $OUT
 set -u
 : "${OUT:=/tmp/gpu_targets_out}"
 PARTS=${PARTS:-"hopper cheetah humanoid"}
+MODES=${MODES:-"packed processes"}
 mkdir -p "$OUT" runs
 if [ ! -d /tmp/site ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .device/*.whl \
@@ -20,14 +26,14 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/machi
 for part in $PARTS; do
   echo "== $part $(date +%T)"
   case $part in
-    hopper) timeout "${T_HOPPER:-240}" python3 -m benchmarks.pack_bench --tasks hopper-hop hopper-stand \
-              --algos td3 boxd-td3 --seeds 10 --iters 200 --reps 3 --eval-episodes 20 --modes packed processes \
-              --out "$OUT/pack_bench_hopper.json" ;;
-    cheetah) timeout "${T_CHEETAH:-120}" python3 -m benchmarks.bench --tasks cheetah-run --algo td3 boxd-td3 \
-              --seeds 10 --iters 200 --reps 3 --out "$OUT/bench_cheetah.json" ;;
-    humanoid) timeout "${T_HUMANOID:-240}" python3 -m benchmarks.pack_bench --tasks humanoid-run humanoid-stand \
+    hopper) timeout "${T_HOPPER:-480}" python3 -m benchmarks.pack_bench --tasks hopper-hop hopper-stand \
+              --algos td3 boxd-td3 --seeds 10 --iters 200 --reps 3 --eval-episodes 20 --modes $MODES \
+              --out "$OUT/pack_bench_hopper_${MODES// /_}.json" ;;
+    cheetah) timeout "${T_CHEETAH:-300}" python3 -m benchmarks.bench --tasks cheetah-run --algo td3 boxd-td3 \
+              --backends mujoco --seeds 10 --iters 200 --reps 3 --out "$OUT/bench_cheetah.json" ;;
+    humanoid) timeout "${T_HUMANOID:-480}" python3 -m benchmarks.pack_bench --tasks humanoid-run humanoid-stand \
               humanoid-walk --algos td3 boxd-td3 --seeds 10 --iters 200 --reps 3 --eval-episodes 20 \
-              --modes packed processes --out "$OUT/pack_bench_humanoid.json" ;;
+              --modes $MODES --out "$OUT/pack_bench_humanoid_${MODES// /_}.json" ;;
     pipeline) for algo in td3 boxd-td3; do
                 timeout "${T_PIPELINE:-120}" python3 -m benchmarks.paper_pipeline --tasks hopper-hop --algo $algo \
                   --procs 1 8 --warmup 50 --steps 300 --out "$OUT/paper_pipeline_$algo.json"
