@@ -16,14 +16,12 @@ sys.path.insert(0, ROOT)
 from boxd_mjx.tools import train  # noqa: E402
 
 
-from test_reliability import _run, tree_equal  # noqa: E402 - the same fake-program runner
-
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory):
     config = fakes.small_config(tmp_path_factory.mktemp("whole"), steps=120, checkpoint_every=40, progress_every=10)
     logs = []
-    result = _run(config, logs)
+    result = fakes.run(config, logs)
     return result, logs
 
 
@@ -85,8 +83,8 @@ def test_checkpoints_by_the_clock_land_mid_chunk_and_resume_bitwise(tmp_path, un
     whole, _ = uninterrupted
     config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40, progress_every=10,
                                 checkpoint_minutes=1e-9, keep_checkpoints=100)
-    timed = _run(config)
-    assert tree_equal(timed.host_state(), whole.host_state())  # saving mid-chunk changes nothing
+    timed = fakes.run(config)
+    assert fakes.tree_equal(timed.host_state(), whole.host_state())  # saving mid-chunk changes nothing
     run_dir = str(tmp_path / "run")
     steps = checkpoint.Checkpointer(run_dir, {}, create=False).steps()
     middle = [s for s in steps if s % 40]
@@ -97,8 +95,8 @@ def test_checkpoints_by_the_clock_land_mid_chunk_and_resume_bitwise(tmp_path, un
     for step in steps:
         if step > resume_at:
             shutil.rmtree(os.path.join(run_dir, "checkpoints", str(step)))
-    resumed = _run(config.replace(resume=run_dir))
-    assert tree_equal(resumed.host_state(), whole.host_state())
+    resumed = fakes.run(config.replace(resume=run_dir))
+    assert fakes.tree_equal(resumed.host_state(), whole.host_state())
     # TensorBoard shows each evaluation once: the first writer's later events are purged.
     scalars = tensorboard.read_scalars(os.path.join(run_dir, "tb"))
     assert [s for s, _ in scalars["eval/iqm"]] == [40, 80, 120]
@@ -144,7 +142,7 @@ def test_the_bar_shows_only_what_is_known(tmp_path, monkeypatch):
     original = tqdm.set_postfix_str
     monkeypatch.setattr(tqdm, "set_postfix_str", lambda self, s="", refresh=True: (shown.append(s), original(self, s, refresh)))
     config = fakes.small_config(tmp_path, steps=120, checkpoint_every=40, progress_every=10, progress=True)
-    _run(config)
+    fakes.run(config)
     assert shown and not [s for s in shown if "nan" in s or "?" in s]
     assert shown[0] == "warm-up, first eval at 40"  # the first piece: nothing timed yet
     before_eval = [s for s in shown if "first eval at 40" in s]
