@@ -36,8 +36,11 @@ GENERATORS = {
 }
 
 
-def update_program(algo: str, generator, seeds: int, batch_size: int, obs_size: int, action_size: int):
-    """A call running one compiled update of every seed, with `generator` drawing the masks."""
+def update_program(algo: str, generator, seeds: int, batch_size: int, obs_size: int, action_size: int,
+                   patches: dict | None = None, with_compiled: bool = False):
+    """A call running one compiled update of every seed, with `generator` drawing the masks and
+    `patches` (name -> function) in place of those functions of `networks` while it is traced.
+    `with_compiled`: (call, compiled program) instead."""
     learner = registry.make_learner(algo)
     init = jax.vmap(lambda key: learner.init(key, obs_size, action_size, learner.config))
     state = init(jax.random.split(jax.random.PRNGKey(0), seeds))
@@ -49,13 +52,17 @@ def update_program(algo: str, generator, seeds: int, batch_size: int, obs_size: 
                   next_obs=f32(rng.normal(size=(seeds, batch_size, obs_size))),
                   terminated=jnp.zeros((seeds, batch_size), jnp.float32))
     keys = jax.random.split(jax.random.PRNGKey(1), seeds)
-    original = networks.dropout_bits
-    networks.dropout_bits = generator  # read by critic_values while the update is traced, here
+    patches = {"dropout_bits": generator, **(patches or {})}
+    originals = {name: getattr(networks, name) for name in patches}
+    for name, fn in patches.items():  # read by the learner's code while the update is traced, here
+        setattr(networks, name, fn)
     try:
         compiled = jax.jit(jax.vmap(learner.update)).lower(state, batch, keys).compile()
     finally:
-        networks.dropout_bits = original
-    return lambda: jax.block_until_ready(compiled(state, batch, keys))
+        for name, fn in originals.items():
+            setattr(networks, name, fn)
+    call = lambda: jax.block_until_ready(compiled(state, batch, keys))
+    return (call, compiled) if with_compiled else call
 
 
 def main(argv=None) -> int:

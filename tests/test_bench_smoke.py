@@ -161,3 +161,16 @@ def test_update_profile_writes_a_row_per_case_and_the_fused_update_has_fewer_ops
     unfused, fused = (r["top_level_ops"] for r in rows)
     assert fused["fusion"] < 0.7 * unfused["fusion"]  # one op for both learners, not two
     assert "update ms" in capsys.readouterr().out
+
+
+def test_flat_optimizer_times_both_variants_and_they_compute_the_same(tmp_path, capsys):
+    from benchmarks import flat_optimizer
+
+    out = tmp_path / "flat.json"
+    flat_optimizer.main(["--algos", "td3", "--seeds", "2", "--batch-size", "8", "--calls", "1", "--reps", "1",
+                         "--out", str(out)])
+    row = json.load(open(out))["rows"][0]
+    assert row["per_leaf_ms"] > 0 and row["flat_ms"] > 0
+    assert row["kernels_total"]["per_leaf"] > 0 and row["kernels_total"]["flat"] > 0
+    assert row["max_state_difference"] < 1e-5  # the same Adam and Polyak math, up to FMA contraction
+    assert "| td3 | 2 | " in capsys.readouterr().out
