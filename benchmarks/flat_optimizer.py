@@ -6,8 +6,7 @@ The learners' Adam step (`networks._descend`) and target average (`networks.poly
 one elementwise kernel (or fusion) each for every weight and bias. The flat variant ravels each tree
 into one vector, updates it in one elementwise pass and unravels it, which should leave fewer,
 larger kernels where the update is launch-bound. Both variants are the registry learner's real
-update of all seeds (vmapped, jitted; `benchmarks.dropout_bits.update_program`), timed in turn in
-one process (median of `--reps` rounds of `--calls` calls). Reported: the time, the kernels the
+update of all seeds, timed in turn in one process (`benchmarks.update_ab`). Reported: the time, the kernels the
 compiled module launches (fusions and unfused ops outside fusions) and the largest difference of
 the updated state between the variants. JSON goes to
 benchmarks/results/<date>_<device>_flat_optimizer.json (or --out).
@@ -16,13 +15,9 @@ from __future__ import annotations
 
 import argparse
 import collections
-import datetime
-import json
 import os
 import re
-import statistics
 import sys
-import time
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, _ROOT)
@@ -31,8 +26,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.flatten_util import ravel_pytree  # noqa: E402
 
-from benchmarks.bench import device_tag, versions  # noqa: E402
-from benchmarks.dropout_bits import update_program  # noqa: E402
+from benchmarks import update_ab  # noqa: E402
 from boxd_mjx.agents import networks  # noqa: E402
 
 
@@ -71,51 +65,28 @@ def kernel_counts(compiled) -> dict[str, int]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--algos", nargs="+", default=["td3", "boxd-td3"])
-    p.add_argument("--seeds", type=int, default=10)
-    p.add_argument("--batch-size", type=int, default=256)
-    p.add_argument("--obs-size", type=int, default=17, help="cheetah-run's 17 observations")
-    p.add_argument("--action-size", type=int, default=6)
-    p.add_argument("--calls", type=int, default=10)
-    p.add_argument("--reps", type=int, default=5)
-    p.add_argument("--out")
+    update_ab.add_update_args(p, algos=["td3", "boxd-td3"], calls=10, reps=5)
     args = p.parse_args(argv)
     rows = []
     for algo in args.algos:
-        built = {name: update_program(algo, networks.dropout_bits, args.seeds, args.batch_size, args.obs_size,
-                                      args.action_size, patches=patches, with_compiled=True)
-                 for name, patches in VARIANTS.items()}
+        built = {name: update_ab.update_program(algo, args, patches) for name, patches in VARIANTS.items()}
         states = {name: jax.tree.leaves(call()[0]) for name, (call, _) in built.items()}
         gap = max(float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
                   for a, b in zip(states["per_leaf"], states["flat"]))
-        times = {name: [] for name in built}
-        for _ in range(args.reps + 1):  # the first round warms up
-            for name, (call, _) in built.items():
-                tick = time.perf_counter()
-                for _ in range(args.calls):
-                    call()
-                times[name].append((time.perf_counter() - tick) / args.calls * 1e3)
-        median = {name: statistics.median(t[1:]) for name, t in times.items()}
+        median, times = update_ab.time_in_turn({name: call for name, (call, _) in built.items()}, args)
         kernels = {name: kernel_counts(compiled) for name, (_, compiled) in built.items()}
         rows.append({"algo": algo, "seeds": args.seeds, "batch_size": args.batch_size,
                      "per_leaf_ms": median["per_leaf"], "flat_ms": median["flat"],
                      "kernels": kernels, "kernels_total": {n: sum(k.values()) for n, k in kernels.items()},
                      "max_state_difference": gap, "rounds_ms": times})
-    device = device_tag()
-    print(f"{jax.devices()[0].device_kind or device}, jax {jax.__version__}, {os.cpu_count()} host CPUs")
+    device = update_ab.print_header()
     print("| algo | seeds | update ms, per leaf | update ms, flat | kernels, per leaf | kernels, flat | max difference |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         k = r["kernels_total"]
         print(f"| {r['algo']} | {r['seeds']} | {r['per_leaf_ms']:.2f} | {r['flat_ms']:.2f} | {k['per_leaf']} | "
               f"{k['flat']} | {r['max_state_difference']:.2e} |")
-    date = datetime.date.today().isoformat()
-    out = args.out or os.path.join(_ROOT, "benchmarks", "results", f"{date}_{device}_flat_optimizer.json")
-    with open(out, "w") as f:
-        json.dump({"date": date, "device": device, "device_kind": jax.devices()[0].device_kind,
-                   "cpu_count": os.cpu_count(), "load_average": list(os.getloadavg()), "versions": versions(),
-                   "args": vars(args), "rows": rows}, f, indent=1)
-    print(f"wrote {out}")
+    update_ab.write_rows("flat_optimizer", device, args, rows)
     return 0
 
 

@@ -1,0 +1,93 @@
+"""Variants of the learner update, timed in turn in one process: the shared part of the A/B
+benchmarks (`benchmarks.dropout_bits`, `benchmarks.flat_optimizer`).
+
+A variant is a set of `networks` functions swapped in while the registry learner's real update of
+all seeds (vmapped, jitted) is traced, on one random batch per seed. The variants are timed in turn,
+A B A B ..., so a shared machine's drift falls on all of them; the median of `--reps` rounds of
+`--calls` calls is reported.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks.bench import device_tag, versions
+from boxd_mjx.agents import networks, registry
+from boxd_mjx.agents.types import Batch
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def add_update_args(p: argparse.ArgumentParser, algos: list[str], calls: int, reps: int) -> None:
+    p.add_argument("--algos", nargs="+", default=algos)
+    p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--obs-size", type=int, default=17, help="cheetah-run's 17 observations")
+    p.add_argument("--action-size", type=int, default=6)
+    p.add_argument("--calls", type=int, default=calls)
+    p.add_argument("--reps", type=int, default=reps)
+    p.add_argument("--out")
+
+
+def update_program(algo: str, args, patches: dict):
+    """(call, compiled): one compiled update of every seed, with `patches` (name -> function) in
+    place of those functions of `networks` while it is traced."""
+    seeds, batch_size, obs_size, action_size = args.seeds, args.batch_size, args.obs_size, args.action_size
+    learner = registry.make_learner(algo)
+    init = jax.vmap(lambda key: learner.init(key, obs_size, action_size, learner.config))
+    state = init(jax.random.split(jax.random.PRNGKey(0), seeds))
+    rng = np.random.default_rng(0)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    batch = Batch(obs=f32(rng.normal(size=(seeds, batch_size, obs_size))),
+                  action=f32(rng.uniform(-1, 1, (seeds, batch_size, action_size))),
+                  reward=f32(rng.uniform(size=(seeds, batch_size))),
+                  next_obs=f32(rng.normal(size=(seeds, batch_size, obs_size))),
+                  terminated=jnp.zeros((seeds, batch_size), jnp.float32))
+    keys = jax.random.split(jax.random.PRNGKey(1), seeds)
+    originals = {name: getattr(networks, name) for name in patches}
+    for name, fn in patches.items():  # read by the learner's code while the update is traced, here
+        setattr(networks, name, fn)
+    try:
+        compiled = jax.jit(jax.vmap(learner.update)).lower(state, batch, keys).compile()
+    finally:
+        for name, fn in originals.items():
+            setattr(networks, name, fn)
+    return (lambda: jax.block_until_ready(compiled(state, batch, keys))), compiled
+
+
+def time_in_turn(calls: dict, args) -> tuple[dict, dict]:
+    """(median ms per call, every round's ms) per variant name, the variants timed in turn."""
+    times = {name: [] for name in calls}
+    for _ in range(args.reps + 1):  # the first round warms up
+        for name, call in calls.items():
+            tick = time.perf_counter()
+            for _ in range(args.calls):
+                call()
+            times[name].append((time.perf_counter() - tick) / args.calls * 1e3)
+    return {name: statistics.median(t[1:]) for name, t in times.items()}, times
+
+
+def print_header() -> str:
+    device = device_tag()
+    print(f"{jax.devices()[0].device_kind or device}, jax {jax.__version__}, {os.cpu_count()} host CPUs")
+    return device
+
+
+def write_rows(name: str, device: str, args, rows: list) -> str:
+    """rows as JSON: args.out, else benchmarks/results/<date>_<device>_<name>.json."""
+    date = datetime.date.today().isoformat()
+    out = args.out or os.path.join(_ROOT, "benchmarks", "results", f"{date}_{device}_{name}.json")
+    with open(out, "w") as f:
+        json.dump({"date": date, "device": device, "device_kind": jax.devices()[0].device_kind,
+                   "cpu_count": os.cpu_count(), "load_average": list(os.getloadavg()), "versions": versions(),
+                   "args": vars(args), "rows": rows}, f, indent=1)
+    print(f"wrote {out}")
+    return out
