@@ -44,7 +44,7 @@ import platform
 import statistics
 import sys
 import time
-from typing import Any, Sequence
+from typing import Any, Sequence, get_args
 
 os.environ.setdefault("MUJOCO_GL", "disabled")
 
@@ -57,7 +57,7 @@ from boxd_mjx.agents import registry
 from boxd_mjx.agents.names import ALL_LEARNERS
 from boxd_mjx.training import buffer as buffer_lib
 from boxd_mjx.training import build, program as program_lib, step
-from boxd_mjx.training.config import ConfigError, TrainConfig
+from boxd_mjx.training.config import ConfigError, NonFinitePolicy, TrainConfig
 
 
 def device_tag() -> str:
@@ -145,14 +145,15 @@ class Case:
 
 def bench_config(task: str, algo: str, backend: str, num_seeds: int, solver: str, precision: str,
                  buffer_size: int, episode_length: int, overlap: bool = False, fuse: str = "off",
-                 batch_size: int | None = None, hidden_sizes: tuple[int, ...] | None = None) -> TrainConfig:
+                 batch_size: int | None = None, hidden_sizes: tuple[int, ...] | None = None,
+                 nonfinite: str = "freeze") -> TrainConfig:
     """The trainer config a row times: warm-up 0, so every iteration acts, steps, stores and updates.
     `batch_size` / `hidden_sizes` None: the algorithm's own, as in the trainer."""
     return TrainConfig(
         task=task, algo=algo, seeds=f"0-{num_seeds - 1}", steps=10**7, warmup=0,
         buffer_size=buffer_size, solver=solver, backend=backend, matmul_precision=precision,
         episode_length=episode_length, progress=False, overlap=overlap, boxd_fuse=fuse, batch_size=batch_size,
-        hidden_sizes=hidden_sizes,
+        hidden_sizes=hidden_sizes, nonfinite=nonfinite,
     )
 
 
@@ -160,13 +161,13 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
                  solver: str, precision: str, buffer_size: int, episode_length: int,
                  compiler_options: dict | None = None, overlap: bool = False, components: bool = True,
                  fuse: str = "off", platform_options: bool = True, batch_size: int | None = None,
-                 hidden_sizes: tuple[int, ...] | None = None) -> Case:
+                 hidden_sizes: tuple[int, ...] | None = None, nonfinite: str = "freeze") -> Case:
     """Build one row's programs and lower them from abstract shapes. `overlap`: the trainer's
     `overlap` setting. `components=False` lowers only the full iteration (env_ms / update_ms /
     FLOPs do not depend on `overlap`, so its second row skips them). `batch_size` None: the
     algorithm's own default, as in the trainer."""
     config = bench_config(task, algo, backend, num_seeds, solver, precision, buffer_size, episode_length,
-                          overlap, fuse, batch_size, hidden_sizes)
+                          overlap, fuse, batch_size, hidden_sizes, nonfinite)
     program = program_lib.make_train(build.build(config), compiler_options=compiler_options,
                                      platform_options=platform_options)
     config = program.config  # "auto" resolved: a row is timed, and recorded, as what it became here
@@ -176,7 +177,7 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
                            "buffer_size": buffer_size, "episode_length": episode_length, "overlap": overlap,
                            "fuse": fuse, "platform_options": platform_options,
                            "compiler_options": program.compiler_options, "batch_size": config.batch_size,
-                           "hidden_sizes": config.hidden_sizes,
+                           "hidden_sizes": config.hidden_sizes, "nonfinite": config.nonfinite,
                            "config": _jsonable(config.to_dict()), "learner_settings": resolved_settings(config)}
     abstract = program.abstract_state()
     n = jax.ShapeDtypeStruct((), jnp.int32)
@@ -250,9 +251,26 @@ def _component_programs(program, seeds_state, num_seeds: int) -> dict:
     }
 
 
-def run_case(case: Case, compiled: dict, compile_s: dict) -> dict:
+def time_in_turn(cases: dict, iters: int, reps: int) -> dict:
+    """{i: per-iteration seconds of `reps` chunks}: the cases' full iterations (i -> (case, compiled))
+    timed chunk by chunk in turn, A B A B ..., after two warm-up chunks each, so that a shared
+    machine's drift falls on every case alike. Every case's state is alive at once."""
+    n = jnp.asarray(iters, jnp.int32)
+    states = {i: compiled["init"](*case.program.init_args()) for i, (case, compiled) in cases.items()}
+    times: dict = {i: [] for i in cases}
+    for rep in range(2 + reps):
+        for i, (case, compiled) in cases.items():
+            tick = time.perf_counter()
+            states[i] = jax.block_until_ready(compiled["chunk"](states[i], n)[0])
+            if rep >= 2:
+                times[i].append((time.perf_counter() - tick) / iters)
+    return times
+
+
+def run_case(case: Case, compiled: dict, compile_s: dict, iter_times: list | None = None) -> dict:
     """Time a prepared case with its compiled programs; the state is allocated here and freed
-    when the row is done, so cases never share device memory."""
+    when the row is done, so cases never share device memory. `iter_times`: the full iteration's
+    times already taken (`time_in_turn`), so only the components are timed here."""
     row, program, iters, reps = dict(case.row), case.program, case.row["iters"], case.row["reps"]
     for name, c in compiled.items():
         if isinstance(c, Exception) and name != "one_update":  # without it, the row has no FLOPs
@@ -262,7 +280,10 @@ def run_case(case: Case, compiled: dict, compile_s: dict) -> dict:
     row["compile_s"] = compile_s["chunk"]
     row["device_bytes"] = buffer_lib.program_bytes(chunk)  # exact, and per program, unlike the process peak
     state = compiled["init"](*program.init_args())
-    times, state = _timed(lambda s, k: chunk(s, k)[0], state, n, reps)
+    if iter_times is None:
+        times, state = _timed(lambda s, k: chunk(s, k)[0], state, n, reps)
+    else:
+        times = iter_times
     row["iter_ms"] = 1e3 * statistics.median(times)
     row["iter_ms_all"] = [1e3 * t for t in times]
     row["seed_steps_per_s"] = row["seeds"] / statistics.median(times)
@@ -291,7 +312,7 @@ def _keys(seed: int, num_seeds: int) -> jax.Array:
 
 
 def format_table(rows: Sequence[dict]) -> str:
-    head = (f"{'task':<14} {'algo':<9} {'batch':>5} {'backend':<7} {'prec':<7} {'ovl':>3} {'fuse':>4} {'plat':>4} {'seeds':>5} {'iter ms':>8} {'seed-st/s':>10} "
+    head = (f"{'task':<14} {'algo':<9} {'batch':>5} {'backend':<7} {'prec':<7} {'ovl':>3} {'fuse':>4} {'plat':>4} {'chk':>3} {'seeds':>5} {'iter ms':>8} {'seed-st/s':>10} "
             f"{'env ms':>7} "
             f"{'upd ms':>7} {'compile s':>9} {'GFLOP/upd':>9} {'TFLOP/s':>7} {'prog MB':>8}")
     lines = [head, "-" * len(head)]
@@ -309,6 +330,7 @@ def format_table(rows: Sequence[dict]) -> str:
             f"{r.get('matmul_precision', '?'):<7} "
             f"{'on' if r.get('overlap') else 'off':>3} "
             f"{on_off(r.get('fuse')):>4} {'off' if r.get('platform_options') is False else 'on':>4} "
+            f"{'off' if r.get('nonfinite') == 'off' else 'on':>3} "
             f"{r['seeds']:>5} "
             f"{r['iter_ms']:>8.3f} {r['seed_steps_per_s']:>10.0f} "
             f"{ms('env_ms'):>7} {ms('update_ms'):>7} {r['compile_s']:>9.1f} {gf:>9} {tf:>7} {pk:>8}")
@@ -357,6 +379,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
                    help="BOXD's fused update (--boxd-fuse), one row each (default: auto, as the trainer)")
     p.add_argument("--platform-options", nargs="+", choices=("on", "off"), default=["on"],
                    help="the trainer's own compiler options for the platform, one row each")
+    p.add_argument("--nonfinite", nargs="+", choices=get_args(NonFinitePolicy), default=["freeze"],
+                   help="the trainer's --nonfinite, one row each (off: no per-step check of the new learner state)")
+    p.add_argument("--in-turn", action="store_true",
+                   help="time each task's full iterations chunk by chunk in turn across its rows (A B A B), "
+                        "so that a shared machine's drift falls on every row alike")
     p.add_argument("--opt-level", type=int, default=None,
                    help="XLA backend optimisation level (0 compiles faster; timings then understate optimised code)")
     p.add_argument("--compile-workers", type=int, default=None,
@@ -385,6 +412,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             "compile": compile_info,
             "process_peak_bytes": peak_bytes(),
             "xla_backend_optimization_level": args.opt_level,
+            "in_turn": args.in_turn,  # the rows' full iterations timed chunk by chunk in turn
             "argv": list(sys.argv[1:] if argv is None else argv),
             # The host's 1/5/15-minute load averages when the run began and at this write: a busy
             # shared host makes the timings rough.
@@ -412,16 +440,17 @@ def main(argv: Sequence[str] | None = None) -> dict:
     for task in args.tasks:
         cases: list[Case | dict] = []
         for algo, backend, s, precision in itertools.product(args.algo, args.backends, args.seeds, args.precision):
-            for (overlap, components), fuse, platform_options in itertools.product(
+            for (overlap, components), fuse, platform_options, nonfinite in itertools.product(
                     variants["off" if args.overlap == "both" and backend != "mujoco" else args.overlap],
-                    fuse_values(algo, args.fuse), [o == "on" for o in args.platform_options]):
+                    fuse_values(algo, args.fuse), [o == "on" for o in args.platform_options], args.nonfinite):
                 try:
                     cases.append(prepare_case(task, algo, backend, s, args.iters, args.reps, args.solver,
                                               precision, args.buffer_size, args.episode_length,
                                               compiler_options, overlap=overlap, components=components,
                                               fuse=fuse, platform_options=platform_options,
                                               batch_size=args.batch_size,
-                                              hidden_sizes=args.hidden_sizes and tuple(args.hidden_sizes)))
+                                              hidden_sizes=args.hidden_sizes and tuple(args.hidden_sizes),
+                                              nonfinite=nonfinite))
                 except Exception as e:  # noqa: BLE001 - report and go on with the other cases
                     cases.append({"task": task, "algo": algo, "backend": backend, "seeds": s, "overlap": overlap,
                                   "fuse": {"on": True, "off": False}.get(fuse, fuse),
@@ -434,11 +463,20 @@ def main(argv: Sequence[str] | None = None) -> dict:
         print(f"{task}: compiled {len(lowered)} programs in {wall:.1f} s (their compile times sum to "
               f"{sum(seconds.values()):.1f} s)", flush=True)
 
+        programs: dict = {}
+        for (j, name), c in compiled.items():
+            programs.setdefault(j, {})[name] = c
+        in_turn = {}
+        if args.in_turn:
+            ready = {i: (case, programs[i]) for i, case in enumerate(cases) if isinstance(case, Case)
+                     and not any(isinstance(c, Exception) for name, c in programs[i].items() if name != "one_update")}
+            in_turn = time_in_turn(ready, args.iters, args.reps)
         for i, case in enumerate(cases):
             if isinstance(case, Case):
-                mine = {name: c for (j, name), c in compiled.items() if j == i}
+                mine = programs[i]
                 try:
-                    row = run_case(case, mine, {name: t for (j, name), t in seconds.items() if j == i})
+                    row = run_case(case, mine, {name: t for (j, name), t in seconds.items() if j == i},
+                                   in_turn.get(i))
                 except Exception as e:  # noqa: BLE001 - report and go on with the other cases
                     row = {key: case.row[key] for key in ("task", "algo", "backend", "seeds", "overlap", "fuse",
                                                           "matmul_precision")}
@@ -447,7 +485,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             rows.append(case)
             write()
             print(format_table([case]).splitlines()[-1], flush=True)
-        del compiled, cases
+        del compiled, programs, cases
 
     result = write()
     print()

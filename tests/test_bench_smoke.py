@@ -61,6 +61,18 @@ def test_bench_times_the_step_functions_and_writes_every_column(tmp_path, capsys
     assert "cartpole-balance" in table and "off" in table and "iter ms" in table
 
 
+def test_bench_rows_per_nonfinite_setting_timed_in_turn(tmp_path, capsys):
+    """--nonfinite freeze off gives a row each, and --in-turn times their full iterations in turn."""
+    out = tmp_path / "bench.json"
+    bench.main(TINY + ["--nonfinite", "freeze", "off", "--in-turn", "--out", str(out)])
+    written = json.loads(out.read_text())
+    assert written["in_turn"] is True
+    assert [r["nonfinite"] for r in written["rows"]] == ["freeze", "off"]
+    for row in written["rows"]:
+        assert "error" not in row and len(row["iter_ms_all"]) == row["reps"] and row["iter_ms"] > 0, row
+    assert " chk " in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("backends", [
     ["mujoco"], pytest.param(["mjx", "mujoco"], marks=pytest.mark.slow),  # an MJX step compiles for minutes here
 ])

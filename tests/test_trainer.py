@@ -477,6 +477,26 @@ def test_nonfinite_seed_is_frozen_and_reported_others_untouched(tmp_path):
     assert [r["failed_step"] for r in train_rows[-3:]] == ["-1", str(failure_step), "-1"]
 
 
+def test_nonfinite_off_skips_the_check(tmp_path):
+    """--nonfinite off: a poisoned seed is neither frozen nor reported, its NaN goes on into its learner,
+    and the other seeds are bitwise what the same program gives them without the poisoned one. The
+    program without the check is another compilation (XLA fuses the update's last pass with the
+    select), so a clean run agrees with the checked one to float rounding, not bitwise."""
+    checked, _ = poisoned_run(tmp_path, "checked", poison_seed=None)
+    clean, _ = poisoned_run(tmp_path, "clean_off", nonfinite="off", poison_seed=None)
+    for x, y in zip(jax.tree.leaves(jax.device_get(checked.state.seeds.learner)),
+                    jax.tree.leaves(jax.device_get(clean.state.seeds.learner))):
+        np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(y, np.float64), rtol=1e-4, atol=1e-6)
+    bad, logs = poisoned_run(tmp_path, "bad_off", nonfinite="off")
+    assert bad.summary["failed_seeds"] == {} and not any("non-finite" in line for line in logs)
+    final = jax.device_get(bad.state.seeds)
+    np.testing.assert_array_equal(final.failed_step, [-1, -1, -1])
+    assert not all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(seed_slice(final.learner, 1)))
+    clean_seeds = jax.device_get(clean.state.seeds)
+    for i in (0, 2):
+        assert tree_equal(seed_slice(final.learner, i), seed_slice(clean_seeds.learner, i))
+
+
 def test_nonfinite_stop_policy_keeps_last_good_checkpoint(tmp_path):
     with pytest.raises(trainer.NonFiniteError, match=r"seed 1 at step 50.*last good checkpoint is step 40"):
         poisoned_run(tmp_path, "stop", nonfinite="stop")

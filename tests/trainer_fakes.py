@@ -111,9 +111,10 @@ def shared_program(config: TrainConfig, poison_after: int | None = None, as_trai
     import json
 
     identity = build.settle(config).identity()
-    for name in ("steps", "schedule_steps", "warmup", "checkpoint_every", "keep_checkpoints", "nonfinite"):  # leaves or host-side
+    for name in ("steps", "schedule_steps", "warmup", "checkpoint_every", "keep_checkpoints"):  # leaves or host-side
         identity.pop(name)
-    key = (json.dumps(identity, sort_keys=True), config.devices, poison_after, as_train_py)  # devices: the mesh
+    checked = identity.pop("nonfinite") != "off"  # freeze and stop act on the host; off compiles no check
+    key = (json.dumps(identity, sort_keys=True), config.devices, poison_after, as_train_py, checked)  # devices: the mesh
     if key not in _PROGRAMS:
         learner = None if poison_after is None else poisoned(real_learner(config), poison_after)
         _PROGRAMS[key] = make_program(config, learner, as_train_py)

@@ -48,7 +48,7 @@ Fuse = Literal["auto", "on", "off"]
 ActorReduction = Literal[EXPLORE_ACTOR_REDUCTIONS]
 TargetReduction = Literal[EXPLORE_TARGET_REDUCTIONS]
 MatmulPrecision = Literal["default", "high", "highest"]
-NonFinitePolicy = Literal["freeze", "stop"]
+NonFinitePolicy = Literal["freeze", "stop", "off"]
 Solver = Literal[SOLVER_NAMES]
 Backend = Literal[("auto", *BACKEND_NAMES)]
 
@@ -187,7 +187,8 @@ class TrainConfig:
     matmul_precision: MatmulPrecision = "highest"
     """Matmul precision of every learner and env computation."""
     nonfinite: NonFinitePolicy = "freeze"
-    """On a non-finite value in a seed: freeze (keep its last finite learner, go on) or stop (end the run)."""
+    """On a non-finite value in a seed: freeze (keep its last finite learner, go on), stop (end the run), or
+    off (no check, as the paper's code: non-finite values go on into the seed's scores; faster on a CPU)."""
     compile_cache: bool = True
     """Keep compiled programs in ~/.cache/boxd-mjx/jax, so a second run of a config compiles less."""
 

@@ -6,7 +6,8 @@
     env_step       one batched env step of all seeds (auto-reset included)
     store          the transition, with the true next observation, into each seed's buffer
     update         one learner update per env step on the minibatch prefetched for this step
-    freeze         a seed's first non-finite value freezes its learner at its last finite state
+    freeze         a seed's first non-finite value freezes its learner at its last finite state (unless
+                   `nonfinite` is off, which skips the check)
     observe        the learner's own per-step hook, if it has one (types.Learner.observe)
     tally          per-seed sums for train.csv
 
@@ -242,7 +243,10 @@ def finish(parts: Any, step: jax.Array, carry: StepCarry, acting: Acting, env_st
     else:
         new_learner, metrics = overlapped
 
-    reason = nonfinite_reason(metrics, new_learner, transition, learning)
+    if parts.config.nonfinite == "off":  # no check: the select below then fuses into the update's own pass
+        reason = jnp.zeros_like(seeds.failed_step)
+    else:
+        reason = nonfinite_reason(metrics, new_learner, transition, learning)
     new_learner, kept, seeds = freeze(seeds, new_learner, reason, learning, step)
     done = env_state.done.astype(jnp.float32)
     episode_return = seeds.episode_return + env_state.reward
