@@ -15,10 +15,6 @@ from boxd_mjx.tools import rescore
 from boxd_mjx.training import policy, trainer
 
 
-def _run(config):
-    return trainer.run(config, build=fakes.shared_program, log=lambda _: None)
-
-
 # BOXD with dropout 0 (the actors do not depend on the critics' dropout): the programs of
 # tests/test_trainer.py's fused-vs-unfused test, so a session compiles them once.
 @pytest.mark.xdist_group("boxd_dropout0")  # one worker compiles the BOXD programs
@@ -30,7 +26,7 @@ def _run(config):
 ])
 def test_exported_policy_acts_like_the_learner(tmp_path, overrides):
     config = fakes.small_config(tmp_path, **overrides)
-    result = _run(config)
+    result = fakes.run(config)
     loaded = policy.load(result.run_dir)  # a run directory; its policy/ works as well
     assert policy.load(os.path.join(result.run_dir, "policy")).seeds == loaded.seeds
     assert (loaded.task, loaded.algo, loaded.seeds, loaded.step) == (config.task, config.algo, (0, 1, 2), config.steps)
@@ -57,7 +53,7 @@ def test_exported_policy_acts_like_the_learner(tmp_path, overrides):
 
 def test_policy_errors_are_clear(tmp_path, capsys):
     config = fakes.small_config(tmp_path, steps=80)
-    result = _run(config)
+    result = fakes.run(config)
     loaded = policy.load(result.run_dir)
     with pytest.raises(KeyError, match="seed 7 is not in this policy"):
         loaded.act(np.zeros(loaded.obs_size), 7)
@@ -73,7 +69,7 @@ def test_policy_errors_are_clear(tmp_path, capsys):
 
 
 def test_policy_follows_each_evaluation(tmp_path):
-    result = _run(fakes.small_config(tmp_path, steps=120))
+    result = fakes.run(fakes.small_config(tmp_path, steps=120))
     assert policy.latest_step(result.run_dir) == 120
     stopped = trainer.run(fakes.small_config(tmp_path, name="stopped", steps=120), build=fakes.shared_program,
                           log=lambda _: None, stop_at_step=80)
@@ -98,7 +94,7 @@ def test_explore_share_follows_the_schedule_horizon_not_the_run_length(tmp_path)
     for name, schedule_steps in (("t400", 400), ("t1200", 1200), ("t120", None)):
         config = fakes.small_config(tmp_path, algo="boxd-td3", dropout=0.0, steps=120, name=name,
                                     schedule_steps=schedule_steps)
-        shares[name] = _explore_shares(_run(config).run_dir)
+        shares[name] = _explore_shares(fakes.run(config).run_dir)
         assert json.load(open(os.path.join(tmp_path, name, "config.json")))["schedule_steps"] == schedule_steps
     assert shares["t1200"] == {80: 1.0, 120: 1.0}
     assert abs(shares["t400"][80] - 0.9) < 0.1 and abs(shares["t400"][120] - 0.8) < 0.1, shares["t400"]
@@ -113,8 +109,8 @@ def test_explore_share_follows_the_schedule_horizon_not_the_run_length(tmp_path)
 def exported(tmp_path_factory):
     """Two finished runs' directories: td3 on seeds 0-2, and one of other seeds (a policy to copy in)."""
     out = tmp_path_factory.mktemp("policies")
-    mine = _run(fakes.small_config(out, steps=80, name="mine")).run_dir
-    other = _run(fakes.small_config(out, steps=80, name="other", seeds="3-5")).run_dir
+    mine = fakes.run(fakes.small_config(out, steps=80, name="mine")).run_dir
+    other = fakes.run(fakes.small_config(out, steps=80, name="other", seeds="3-5")).run_dir
     return mine, other
 
 

@@ -56,10 +56,6 @@ def run_on_devices(tmp_path, jobs, devices) -> str:
     return out.stdout
 
 
-def run_here(config, **kwargs):
-    return trainer.run(config, build=fakes.shared_program, log=lambda _: None, **kwargs)
-
-
 def leaves(tree):
     return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
 
@@ -88,7 +84,7 @@ def test_several_devices_agree_with_one_and_checkpoints_move_between_them(tmp_pa
     job = lambda name, **kw: {"config": {"out": str(tmp_path), "seeds": SEEDS, "name": name, **kw}}
 
     # Written on 1 device, stopped after step 80: resumed on 2 below.
-    run_here(config.replace(name="one_part"), stop_at_step=80)
+    fakes.run(config.replace(name="one_part"), stop_at_step=80)
 
     log = run_on_devices(tmp_path, [
         dict(job("sharded"), state=str(tmp_path / "sharded.npz"), hlo=str(tmp_path / "sharded.hlo")),
@@ -97,8 +93,8 @@ def test_several_devices_agree_with_one_and_checkpoints_move_between_them(tmp_pa
     ], DEVICES)
     assert "3 seeds on 2 cpu devices, 2 per device (1 padding copy of seed 2" in log, log
 
-    one = run_here(config.replace(name="one"))
-    sharded_then_one = run_here(config.replace(name="sharded_part", resume=str(tmp_path / "sharded_part")))
+    one = fakes.run(config.replace(name="one"))
+    sharded_then_one = fakes.run(config.replace(name="sharded_part", resume=str(tmp_path / "sharded_part")))
     reference = leaves(one.host_state())
 
     # (a) The same seeds give the same results on 2 devices as on 1 (see the docstring for how exactly).

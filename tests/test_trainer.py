@@ -220,9 +220,7 @@ def test_seed_three_alone_equals_seed_three_among_others(tmp_path):
 # --- whole runs --------------------------------------------------------------------------------
 
 
-def run(config, fresh=False, **kwargs):
-    build = fakes.make_program if fresh else fakes.shared_program
-    return trainer.run(config, build=build, log=lambda _: None, **kwargs)
+run = fakes.run
 
 
 def test_same_config_twice_gives_identical_results(tmp_path):

@@ -156,10 +156,11 @@ def real_learner(config: TrainConfig) -> Learner:
     return build.make_learner(build.settle(config))
 
 
-def run(config: TrainConfig, logs: list | None = None, **kwargs) -> trainer.RunResult:
-    """`trainer.run(config, **kwargs)` on `shared_program`, its log lines appended to `logs` (dropped without)."""
-    return trainer.run(config, build=shared_program, log=(logs.append if logs is not None else lambda _: None),
-                       **kwargs)
+def run(config: TrainConfig, logs: list | None = None, fresh: bool = False, **kwargs) -> trainer.RunResult:
+    """`trainer.run(config, **kwargs)` on `shared_program` (`fresh`: a program built and compiled anew),
+    its log lines appended to `logs` (dropped without)."""
+    return trainer.run(config, build=make_program if fresh else shared_program,
+                       log=(logs.append if logs is not None else lambda _: None), **kwargs)
 
 
 def tree_equal(a, b) -> bool:
