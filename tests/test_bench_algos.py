@@ -21,7 +21,7 @@ def test_a_row_per_algorithm_with_its_own_resolved_settings(tmp_path, monkeypatc
         lowered_names.extend(lowered)
         return {key: None for key in lowered}, {key: 0.0 for key in lowered}, 0.0
 
-    def no_timing(case, compiled, compile_s):
+    def no_timing(case, compiled, compile_s, iter_times=None):
         return {**case.row, "iter_ms": 1.0, "seed_steps_per_s": 2.0, "compile_s": 0.0}
 
     full_case = bench.prepare_case  # the real build and lowering, of the full iteration only (cheaper)

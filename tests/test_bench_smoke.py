@@ -61,8 +61,11 @@ def test_bench_times_the_step_functions_and_writes_every_column(tmp_path, capsys
     assert "cartpole-balance" in table and "off" in table and "iter ms" in table
 
 
-def test_bench_rows_per_nonfinite_setting_timed_in_turn(tmp_path, capsys):
-    """--nonfinite freeze off gives a row each, and --in-turn times their full iterations in turn."""
+def test_bench_rows_per_nonfinite_setting_timed_in_turn(tmp_path, capsys, monkeypatch):
+    """--nonfinite freeze off gives a row each, and --in-turn times their full iterations in turn
+    (the full iteration only here: the component programs are the test above's)."""
+    full_case = bench.prepare_case
+    monkeypatch.setattr(bench, "prepare_case", lambda *args, **kwargs: full_case(*args, **{**kwargs, "components": False}))
     out = tmp_path / "bench.json"
     bench.main(TINY + ["--nonfinite", "freeze", "off", "--in-turn", "--out", str(out)])
     written = json.loads(out.read_text())
