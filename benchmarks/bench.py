@@ -251,20 +251,34 @@ def _component_programs(program, seeds_state, num_seeds: int) -> dict:
     }
 
 
+def in_turn(calls: dict, rounds: int, warmup: int) -> dict:
+    """{name: seconds of each timed round}: every call (no arguments; it returns when its work is done)
+    run once a round, A B A B ..., the first `warmup` rounds untimed, so that a shared machine's drift
+    falls on every call alike."""
+    times: dict = {name: [] for name in calls}
+    for round_ in range(warmup + rounds):
+        for name, call in calls.items():
+            tick = time.perf_counter()
+            call()
+            if round_ >= warmup:
+                times[name].append(time.perf_counter() - tick)
+    return times
+
+
 def time_in_turn(cases: dict, iters: int, reps: int) -> dict:
     """{i: per-iteration seconds of `reps` chunks}: the cases' full iterations (i -> (case, compiled))
-    timed chunk by chunk in turn, A B A B ..., after two warm-up chunks each, so that a shared
-    machine's drift falls on every case alike. Every case's state is alive at once."""
+    timed chunk by chunk in turn (`in_turn`) after two warm-up chunks each. Every case's state is alive
+    at once."""
     n = jnp.asarray(iters, jnp.int32)
     states = {i: compiled["init"](*case.program.init_args()) for i, (case, compiled) in cases.items()}
-    times: dict = {i: [] for i in cases}
-    for rep in range(2 + reps):
-        for i, (case, compiled) in cases.items():
-            tick = time.perf_counter()
-            states[i] = jax.block_until_ready(compiled["chunk"](states[i], n)[0])
-            if rep >= 2:
-                times[i].append((time.perf_counter() - tick) / iters)
-    return times
+
+    def advance(i: int, chunk):
+        def call():
+            states[i] = jax.block_until_ready(chunk(states[i], n)[0])
+        return call
+
+    seconds = in_turn({i: advance(i, compiled["chunk"]) for i, (_, compiled) in cases.items()}, reps, warmup=2)
+    return {i: [t / iters for t in ts] for i, ts in seconds.items()}
 
 
 def run_case(case: Case, compiled: dict, compile_s: dict, iter_times: list | None = None) -> dict:

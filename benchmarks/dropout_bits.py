@@ -41,11 +41,10 @@ def main(argv=None) -> int:
                      "threefry_ms": median["threefry"], "hash_ms": median["hash"],
                      "speedup": median["threefry"] / median["hash"], "rounds_ms": times})
     device = update_ab.print_header()
-    print("| algo | seeds | batch | update ms, threefry | update ms, hash | threefry / hash |")
-    print("|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['algo']} | {r['seeds']} | {r['batch_size']} | {r['threefry_ms']:.1f} | {r['hash_ms']:.1f} "
-              f"| {r['speedup']:.2f} |")
+    update_ab.print_table(
+        ["algo", "seeds", "batch", "update ms, threefry", "update ms, hash", "threefry / hash"],
+        [[r["algo"], str(r["seeds"]), str(r["batch_size"]), f"{r['threefry_ms']:.1f}", f"{r['hash_ms']:.1f}",
+          f"{r['speedup']:.2f}"] for r in rows])
     update_ab.write_rows("dropout_bits", device, args, rows)
     return 0
 

@@ -13,13 +13,12 @@ import datetime
 import json
 import os
 import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.bench import device_tag, versions
+from benchmarks.bench import device_tag, in_turn, versions
 from boxd_mjx.agents import networks, registry
 from boxd_mjx.agents.types import Batch
 
@@ -64,15 +63,20 @@ def update_program(algo: str, args, patches: dict):
 
 
 def time_in_turn(calls: dict, args) -> tuple[dict, dict]:
-    """(median ms per call, every round's ms) per variant name, the variants timed in turn."""
-    times = {name: [] for name in calls}
-    for _ in range(args.reps + 1):  # the first round warms up
-        for name, call in calls.items():
-            tick = time.perf_counter()
-            for _ in range(args.calls):
-                call()
-            times[name].append((time.perf_counter() - tick) / args.calls * 1e3)
-    return {name: statistics.median(t[1:]) for name, t in times.items()}, times
+    """(median ms per call, every timed round's ms) per variant name, the variants timed in turn
+    (`bench.in_turn`: `--calls` calls a round, after one warm-up round)."""
+    def repeated(call):
+        return lambda: [call() for _ in range(args.calls)]
+
+    seconds = in_turn({name: repeated(call) for name, call in calls.items()}, args.reps, warmup=1)
+    times = {name: [s / args.calls * 1e3 for s in rounds] for name, rounds in seconds.items()}
+    return {name: statistics.median(t) for name, t in times.items()}, times
+
+
+def print_table(header: list[str], cells: list[list[str]]) -> None:
+    """A markdown table: the header, its rule, a line per row of cells."""
+    for line in (header, ["---"] * len(header), *cells):
+        print("| " + " | ".join(line) + " |")
 
 
 def print_header() -> str:
