@@ -8,7 +8,14 @@ by (task, algo). The first is the reference: every run there must have trained a
 have, the candidate's IQM over seeds must lie within the reference's IQM-std of the reference's
 IQM (the paper's shaded band). The verdict, per (task, algo) and in all, is printed as a table and
 written as JSON (`--out`); the exit code is 0 when every step is within, 1 otherwise, 2 for bad
-input. It needs the runs' eval.csv and config.json only, so it also reads runs copied back from a
+input.
+
+Two sets of 10 seeds from one distribution often differ by more than that band, so the tool also
+gives the criterion's noise floor: under the hypothesis that precision changes nothing, a seed's two
+runs are exchangeable, and swapping them seed by seed (all 2^n swaps up to 12 seeds, else 4,096 drawn)
+gives how many steps fall outside by chance. The p-value is the share of swaps with at least as many
+steps outside as observed; the share with none outside is the chance that a candidate learning
+exactly as the reference does would pass. It needs the runs' eval.csv and config.json only, so it also reads runs copied back from a
 GPU machine. Training the runs on a GPU: `PARTS=precision bash benchmarks/gpu_targets.sh`.
 """
 from __future__ import annotations
@@ -19,8 +26,11 @@ import os
 import sys
 from typing import Sequence
 
+import numpy as np
+
 from boxd_mjx.tools import plot
 from boxd_mjx.training import files
+from boxd_mjx.training.scoring import iqm, iqm_std
 
 
 class InputError(ValueError):
@@ -30,6 +40,30 @@ class InputError(ValueError):
 def _precisions(entry: dict) -> set[str]:
     return {str(files.read_json(os.path.join(d, "config.json"), "restore it")["matmul_precision"])
             for d in entry["dirs"]}
+
+
+EXACT_SWAP_SEEDS = 12  # up to 2^12 swap patterns are enumerated; more seeds draw SAMPLED_SWAPS of them
+SAMPLED_SWAPS = 4096
+
+
+def _outside(reference: np.ndarray, candidate: np.ndarray) -> int:
+    """Steps ([steps, seeds] each) at which the candidate's IQM is outside the reference's IQM-std."""
+    return sum(abs(iqm(c) - iqm(r)) > iqm_std(r) for r, c in zip(reference, candidate))
+
+
+def swap_null(reference: np.ndarray, candidate: np.ndarray) -> dict:
+    """The paired label-swap distribution of the steps-outside count, for [steps, seeds] scores."""
+    seeds = reference.shape[1]
+    if seeds <= EXACT_SWAP_SEEDS:
+        masks = (np.arange(2 ** seeds)[:, None] >> np.arange(seeds)) & 1
+    else:
+        masks = np.random.default_rng(0).integers(0, 2, (SAMPLED_SWAPS, seeds))
+    observed = _outside(reference, candidate)
+    counts = np.array([_outside(np.where(m, candidate, reference), np.where(m, reference, candidate))
+                       for m in masks.astype(bool)])
+    return {"observed_outside": int(observed), "null_mean_outside": float(counts.mean()),
+            "p_value": float((counts >= observed).mean()), "chance_within": float((counts == 0).mean()),
+            "swaps": len(masks), "exact": seeds <= EXACT_SWAP_SEEDS}
 
 
 def compare(reference_dir: str, candidate_dir: str) -> dict:
@@ -63,8 +97,11 @@ def compare(reference_dir: str, candidate_dir: str) -> dict:
             rows.append({"step": step, "reference_iqm": r["iqm"][i], "reference_iqm_std": r["iqm_std"][i],
                          "candidate_iqm": c["iqm"][j], "gap": gap, "within": abs(gap) <= r["iqm_std"][i]})
         within = all(row["within"] for row in rows)
+        scores = [np.array([[entry["returns"][seed][step] for seed in r["seeds"]] for step in steps])
+                  for entry in (reference[(task, algo)], candidate[(task, algo)])]
         out["pairs"].append({"task": task, "algo": algo, "candidate_precision": cand_prec.pop(),
-                             "seeds": r["seeds"], "steps": rows, "within": within})
+                             "seeds": r["seeds"], "steps": rows, "within": within,
+                             "noise_floor": swap_null(*scores)})
         out["within"] = out["within"] and within
     return out
 
@@ -77,6 +114,12 @@ def table(result: dict) -> str:
             lines.append(f"| {pair['task']} | {pair['algo']} | {pair['candidate_precision']} | {row['step']:,} | "
                          f"{row['reference_iqm']:.1f} ({row['reference_iqm_std']:.1f}) | {row['candidate_iqm']:.1f} | "
                          f"{'yes' if row['within'] else 'no'} |")
+    lines += ["", "| task | algo | steps outside | expected by chance (seed swaps) | p-value | swaps within at every step |",
+              "|---|---|---|---|---|---|"]
+    for pair in result["pairs"]:
+        floor = pair["noise_floor"]
+        lines.append(f"| {pair['task']} | {pair['algo']} | {floor['observed_outside']} of {len(pair['steps'])} | "
+                     f"{floor['null_mean_outside']:.2f} | {floor['p_value']:.3f} | {floor['chance_within']:.1%} |")
     return "\n".join(lines)
 
 

@@ -51,3 +51,20 @@ def test_refuses_runs_that_cannot_be_compared(tmp_path, capsys):
     _run(tmp_path / "few" / "a", "high", {step: r[:6] for step, r in REFERENCE.items()})
     assert precision_learning.main([str(tmp_path / "ref2"), str(tmp_path / "few")]) == 2
     assert "the same seeds expected" in capsys.readouterr().err
+
+
+def test_noise_floor_swaps_each_seeds_two_runs(tmp_path):
+    # 2 seeds (n < 4: IQM is the mean, IQM-std the plain std). Seed 0 scores 0 in both runs; seed 1
+    # scores 10 (reference) and 30 (candidate): gap 15 - 5 = 10 > std 5, outside. Of the 4 swaps, those
+    # that swap seed 1 make the reference [0, 30] (std 15) and the gap 10 within: null mean 0.5, p 0.5.
+    _run(tmp_path / "ref" / "a", "highest", {10000: [0, 10]})
+    _run(tmp_path / "cand" / "a", "high", {10000: [0, 30]})
+    floor = precision_learning.compare(str(tmp_path / "ref"), str(tmp_path / "cand"))["pairs"][0]["noise_floor"]
+    assert floor == {"observed_outside": 1, "null_mean_outside": 0.5, "p_value": 0.5, "chance_within": 0.5,
+                     "swaps": 4, "exact": True}
+    # runs equal to the reference: nothing outside, and every swap has at least as many outside
+    _run(tmp_path / "same" / "a", "high", REFERENCE)
+    _run(tmp_path / "ref8" / "a", "highest", REFERENCE)
+    floor = precision_learning.compare(str(tmp_path / "ref8"), str(tmp_path / "same"))["pairs"][0]["noise_floor"]
+    assert floor["observed_outside"] == 0 and floor["p_value"] == 1.0 and floor["swaps"] == 2 ** 8
+    assert floor["chance_within"] == 1.0
