@@ -52,7 +52,9 @@ def top_level_ops(hlo_text: str) -> dict:
 
 def profile(compiled, args, calls: int = 3) -> dict:
     """ms per call by op kind (the op name without its numeric suffix), from a jax.profiler trace; the
-    runtime's own events are left out. Nested ops (a while loop's body) count in their loop too."""
+    runtime's own events are left out. Nested ops (a while loop's body) count in their loop too. On a
+    GPU only the device's events count (its kernels and copies), with their number and summed time per
+    call, so that a launch-bound update shows as many short kernels."""
     import jax
 
     with tempfile.TemporaryDirectory() as directory:
@@ -63,14 +65,25 @@ def profile(compiled, args, calls: int = 3) -> dict:
         jax.profiler.stop_trace()
         path = sorted(glob.glob(os.path.join(directory, "**", "*.trace.json.gz"), recursive=True))[-1]
         events = json.load(gzip.open(path))["traceEvents"]
+    device_pids = {e["pid"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"
+                   and "/device:" in str(e.get("args", {}).get("name", "")) and "CPU" not in str(e["args"]["name"])}
     kinds: collections.Counter = collections.Counter()
+    kernels = 0
     for event in events:
         name = event.get("name", "")
-        runtime = "::" in name or name.startswith(("$", "ThunkExecutor", "PjitFunction", "ParseArguments", "end:"))
-        if event.get("ph") != "X" or "dur" not in event or runtime:
+        if event.get("ph") != "X" or "dur" not in event:
+            continue
+        if device_pids:
+            if event.get("pid") not in device_pids:
+                continue
+            kernels += 1
+        elif "::" in name or name.startswith(("$", "ThunkExecutor", "PjitFunction", "ParseArguments", "end:")):
             continue
         kinds[re.sub(r"[.\d]+$", "", name)] += event["dur"] / 1e3 / calls
-    return {kind: round(ms, 2) for kind, ms in kinds.most_common(12)}
+    out = {"ms_by_op_kind": {kind: round(ms, 3) for kind, ms in kinds.most_common(12)}}
+    if device_pids:
+        out.update(device_events_per_call=kernels / calls, device_busy_ms_per_call=round(sum(kinds.values()), 3))
+    return out
 
 
 def run_case(task: str, algo: str, seeds: int, fuse: bool, option_set: str, reps: int, batch: int,
@@ -122,7 +135,7 @@ def run_case(task: str, algo: str, seeds: int, fuse: bool, option_set: str, reps
            "update_ms": 1e3 * statistics.median(times), "update_ms_all": [1e3 * t for t in times],
            "compile_s": compile_s, "top_level_ops": ops}
     if with_profile:
-        row["profile_ms_by_op_kind"] = profile(compiled, (state, minibatch, keys))
+        row["profile"] = profile(compiled, (state, minibatch, keys))
     return row
 
 
@@ -132,8 +145,8 @@ def format_table(rows: list[dict]) -> str:
     for r in rows:
         lines.append(f"{r['task']:<13} {r['algo']:<9} {r['seeds']:>5} {'on' if r['fuse'] else 'off':>4} "
                      f"{r['options']:<14} {r['update_ms']:>9.2f}  {r['top_level_ops']}")
-        if "profile_ms_by_op_kind" in r:
-            lines.append(f"{'':<13} profile, ms per call by op kind: {r['profile_ms_by_op_kind']}")
+        if "profile" in r:
+            lines.append(f"{'':<13} profile, per call: {r['profile']}")
     return "\n".join(lines)
 
 
@@ -168,7 +181,7 @@ def main(argv=None) -> dict:
                 rows.append(run_case(args.task, args.algo, seeds, fuse == "on", option_set, args.reps,
                                      args.batch_size, args.hidden, args.profile,
                                      args.threefry_partitionable == "on", args.opt_level))
-                print(format_table(rows[-1:]).splitlines()[-1 - ("profile_ms_by_op_kind" in rows[-1])], flush=True)
+                print(format_table(rows[-1:]).splitlines()[-1 - ("profile" in rows[-1])], flush=True)
                 result = {"date": date, "device": str(jax.devices()[0]), "cpu_count": os.cpu_count(),
                           "versions": versions(), "argv": list(sys.argv[1:] if argv is None else argv), "rows": rows}
                 os.makedirs(os.path.dirname(out) or ".", exist_ok=True)

@@ -172,7 +172,7 @@ def test_update_profile_writes_a_row_per_case_and_the_fused_update_has_fewer_ops
                                   "--out", str(out)])
     rows = json.load(open(out))["rows"]
     assert [(r["seeds"], r["fuse"]) for r in rows] == [(2, False), (2, True)] and rows == result["rows"]
-    assert all(r["update_ms"] > 0 and r["profile_ms_by_op_kind"] for r in rows)
+    assert all(r["update_ms"] > 0 and r["profile"]["ms_by_op_kind"] for r in rows)
     unfused, fused = (r["top_level_ops"] for r in rows)
     assert fused["fusion"] < 0.7 * unfused["fusion"]  # one op for both learners, not two
     assert "update ms" in capsys.readouterr().out
