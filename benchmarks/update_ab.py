@@ -1,8 +1,9 @@
 """Variants of the learner update, timed in turn in one process: the shared part of the A/B
 benchmarks (`benchmarks.dropout_bits`, `benchmarks.flat_optimizer`).
 
-A variant is a set of `networks` functions swapped in while the registry learner's real update of
-all seeds (vmapped, jitted) is traced, on one random batch per seed. The variants are timed in turn,
+A variant is a set of `networks` attributes swapped in while the registry learner's real update of
+all seeds (vmapped, jitted) is traced, on one random batch per seed, and compiler options added to
+the trainer's own for the platform. The variants are timed in turn,
 A B A B ..., so a shared machine's drift falls on all of them; the median of `--reps` rounds of
 `--calls` calls is reported.
 """
@@ -21,6 +22,7 @@ import numpy as np
 from benchmarks.bench import device_tag, in_turn, versions
 from boxd_mjx.agents import networks, registry
 from boxd_mjx.agents.types import Batch
+from boxd_mjx.training import program
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -36,9 +38,10 @@ def add_update_args(p: argparse.ArgumentParser, algos: list[str], calls: int, re
     p.add_argument("--out")
 
 
-def update_program(algo: str, args, patches: dict):
-    """(call, compiled): one compiled update of every seed, with `patches` (name -> function) in
-    place of those functions of `networks` while it is traced."""
+def update_program(algo: str, args, patches: dict, options: dict | None = None):
+    """(call, compiled): one compiled update of every seed, with `patches` (name -> object) in
+    place of those attributes of `networks` while it is traced, compiled with the trainer's options
+    for the platform plus `options`."""
     seeds, batch_size, obs_size, action_size = args.seeds, args.batch_size, args.obs_size, args.action_size
     learner = registry.make_learner(algo)
     init = jax.vmap(lambda key: learner.init(key, obs_size, action_size, learner.config))
@@ -55,7 +58,9 @@ def update_program(algo: str, args, patches: dict):
     for name, fn in patches.items():  # read by the learner's code while the update is traced, here
         setattr(networks, name, fn)
     try:
-        compiled = jax.jit(jax.vmap(learner.update)).lower(state, batch, keys).compile()
+        compiler_options = {**dict(program.platform_compiler_options(jax.devices()[0].platform)), **(options or {})}
+        compiled = jax.jit(jax.vmap(learner.update), compiler_options=compiler_options or None
+                           ).lower(state, batch, keys).compile()
     finally:
         for name, fn in originals.items():
             setattr(networks, name, fn)

@@ -53,8 +53,8 @@ def top_level_ops(hlo_text: str) -> dict:
 def profile(compiled, args, calls: int = 3) -> dict:
     """ms per call by op kind (the op name without its numeric suffix), from a jax.profiler trace; the
     runtime's own events are left out. Nested ops (a while loop's body) count in their loop too. On a
-    GPU only the device's events count (its kernels and copies), with their number and summed time per
-    call, so that a launch-bound update shows as many short kernels."""
+    GPU only the device's events count (its kernels and copies), with their number per call, so that a
+    launch-bound update shows as many short kernels. `traced_ms_per_call` sums every kind."""
     import jax
 
     with tempfile.TemporaryDirectory() as directory:
@@ -80,9 +80,10 @@ def profile(compiled, args, calls: int = 3) -> dict:
         elif "::" in name or name.startswith(("$", "ThunkExecutor", "PjitFunction", "ParseArguments", "end:")):
             continue
         kinds[re.sub(r"[.\d]+$", "", name)] += event["dur"] / 1e3 / calls
-    out = {"ms_by_op_kind": {kind: round(ms, 3) for kind, ms in kinds.most_common(12)}}
+    out = {"ms_by_op_kind": {kind: round(ms, 3) for kind, ms in kinds.most_common(12)},
+           "traced_ms_per_call": round(sum(kinds.values()), 3)}
     if device_pids:
-        out.update(device_events_per_call=kernels / calls, device_busy_ms_per_call=round(sum(kinds.values()), 3))
+        out["device_events_per_call"] = kernels / calls
     return out
 
 

@@ -189,3 +189,41 @@ def test_flat_optimizer_times_both_variants_and_they_compute_the_same(tmp_path, 
     assert row["kernels_total"]["per_leaf"] > 0 and row["kernels_total"]["flat"] > 0
     assert row["max_state_difference"] < 1e-5  # the same Adam and Polyak math, up to FMA contraction
     assert "| td3 | 2 | " in capsys.readouterr().out
+
+
+def test_reductions_ab_times_the_variants_and_each_changes_what_it_names(tmp_path, capsys):
+    import flax.linen as nn
+    import jax
+    import jax.numpy as jnp
+
+    from benchmarks import reductions_ab
+
+    from boxd_mjx.agents import networks
+
+    # the dot-sum LayerNorm is flax's function, to float rounding, on a row and on a batch
+    x = 3.0 * jax.random.normal(jax.random.PRNGKey(0), (4, 64)) + 1.0
+    params = nn.LayerNorm().init(jax.random.PRNGKey(1), x)
+    for rows in (x, x[0]):
+        assert jnp.allclose(reductions_ab.LayerNorm().apply(params, rows), nn.LayerNorm().apply(params, rows),
+                            atol=2e-6)
+    # and a DroQ critic traced under the variant's `nn` takes the parameters it was initialised with
+    critic = networks.Critic(hidden_sizes=(64, 64), droq=True)
+    obs, action = x[:, :10], x[:, 10:14]
+    critic_params = critic.init(jax.random.PRNGKey(2), obs, action)
+    patches, _ = reductions_ab.VARIANTS["dot-sums"]
+    plain = critic.apply(critic_params, obs, action)
+    original = networks.nn
+    networks.nn = patches["nn"]
+    try:
+        assert jnp.allclose(critic.apply(critic_params, obs, action), plain, atol=1e-5)
+    finally:
+        networks.nn = original
+    out = tmp_path / "reductions.json"
+    reductions_ab.main(["--algos", "td3", "--seeds", "2", "--batch-size", "256", "--calls", "1", "--reps", "2",
+                        "--out", str(out)])
+    row = json.load(open(out))["rows"][0]
+    assert set(row["median_ms"]) == set(reductions_ab.VARIANTS) and all(t > 0 for t in row["median_ms"].values())
+    # the trainer's XLA:CPU splits reductions into reduce-windows; with the rewriter off there are none
+    if jax.devices()[0].platform == "cpu":
+        assert row["reduce_windows"]["trainer"] > 0 and row["reduce_windows"]["no-tree-reduction"] == 0
+    assert "| td3 | 2 | " in capsys.readouterr().out
