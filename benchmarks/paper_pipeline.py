@@ -3,7 +3,9 @@
 This is the jaxrl way of training: each process loads dm_control (`suite.load`), steps it from
 Python, keeps a host (numpy) replay buffer, and per env step calls a jitted `act` and a jitted
 `update` of the same learner our trainer uses (`boxd_mjx.agents.registry.make_learner`, boxd-td3 by
-default, batch 256, 2x256) on a minibatch sampled with numpy and copied to the accelerator.
+default, batch 256, 2x256) on a minibatch sampled with numpy and copied to the accelerator. TD3's
+delayed actor step is skipped on off-steps, as TD3's own code does (`--delay select` computes it
+every step and drops it, as the trainer does on a GPU).
 
     python benchmarks/paper_pipeline.py --tasks cheetah-run humanoid-run --procs 1 10 \
         --warmup 50 --steps 300
@@ -32,7 +34,7 @@ _ROOT = os.path.dirname(_HERE)
 
 
 def _worker(task: str, algo: str, seed: int, warmup: int, steps: int, batch_size: int,
-            barrier, queue, xla_options: str = "default") -> None:
+            barrier, queue, xla_options: str = "default", delay: str = "branch") -> None:
     # Several processes share one accelerator: no preallocation of 75 % of its memory each.
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     os.environ.setdefault("MUJOCO_GL", "disabled")
@@ -86,8 +88,11 @@ def _worker(task: str, algo: str, seed: int, warmup: int, steps: int, batch_size
             buf_term[size] = 0.0  # DMC never terminates; time limits bootstrap
             size += 1
             idx = rng.integers(0, size, batch_size)
+            # "branch": the update index goes in, so that TD3's delayed actor step is skipped on
+            # off-steps, as TD3's own code does; "select": computed every step and dropped.
             batch = Batch(obs=buf_obs[idx], action=buf_act[idx], reward=buf_rew[idx],
-                          next_obs=buf_next[idx], terminated=buf_term[idx])
+                          next_obs=buf_next[idx], terminated=buf_term[idx],
+                          update_index=np.int32(size - 1) if delay == "branch" else None)
             state = update(state, jax.tree.map(jnp.asarray, batch), upd_key)
             if time_step.last():
                 next_obs = flat(env.reset().observation)
@@ -113,11 +118,11 @@ def _worker(task: str, algo: str, seed: int, warmup: int, steps: int, batch_size
 
 
 def run_case(task: str, algo: str, procs: int, warmup: int, steps: int, batch_size: int,
-             xla_options: str = "default") -> dict:
+             xla_options: str = "default", delay: str = "branch") -> dict:
     ctx = mp.get_context("spawn")
     barrier, queue = ctx.Barrier(procs), ctx.Queue()
     workers = [ctx.Process(target=_worker,
-                           args=(task, algo, seed, warmup, steps, batch_size, barrier, queue, xla_options))
+                           args=(task, algo, seed, warmup, steps, batch_size, barrier, queue, xla_options, delay))
                for seed in range(procs)]
     tick = time.perf_counter()
     for w in workers:
@@ -128,7 +133,8 @@ def run_case(task: str, algo: str, procs: int, warmup: int, steps: int, batch_si
     wall = time.perf_counter() - tick
     ok = [r for r in results if "error" not in r]
     row = {"task": task, "algo": algo, "procs": procs, "warmup": warmup, "steps": steps,
-           "batch_size": batch_size, "xla_options": xla_options, "wall_s_total": wall, "per_process": results}
+           "batch_size": batch_size, "xla_options": xla_options, "delay": delay, "wall_s_total": wall,
+           "per_process": results}
     if len(ok) == procs:
         per = [r["steps_per_s"] for r in ok]
         row.update(
@@ -152,6 +158,9 @@ def main(argv=None) -> dict:
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--xla-options", nargs="+", choices=("default", "ours"), default=["default"],
                    help="jit as the paper's code does, or with boxd-mjx's platform compiler options; one row each")
+    p.add_argument("--delay", choices=("branch", "select"), default="branch",
+                   help="TD3's delayed actor step: skipped on off-steps (branch, as TD3's own code does) or "
+                        "computed and dropped (select)")
     p.add_argument("--device-tag", default=None, help="file name tag (default: from the first worker's device)")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
@@ -182,7 +191,7 @@ def main(argv=None) -> dict:
 
     for task, xla_options in itertools.product(args.tasks, args.xla_options):
         for procs in args.procs:
-            row = run_case(task, args.algo, procs, args.warmup, args.steps, args.batch_size, xla_options)
+            row = run_case(task, args.algo, procs, args.warmup, args.steps, args.batch_size, xla_options, args.delay)
             rows.append(row)
             if "error" in row:
                 print(f"{task:<14} procs {procs:>3}  ERROR {row['error'][:200]}", flush=True)

@@ -38,10 +38,9 @@ def add_update_args(p: argparse.ArgumentParser, algos: list[str], calls: int, re
     p.add_argument("--out")
 
 
-def update_program(algo: str, args, patches: dict, options: dict | None = None):
-    """(call, compiled): one compiled update of every seed, with `patches` (name -> object) in
-    place of those attributes of `networks` while it is traced, compiled with the trainer's options
-    for the platform plus `options`."""
+def update_inputs(algo: str, args):
+    """(learner, state, batch, keys): the registry learner and every seed's state, one random batch
+    per seed and the update keys."""
     seeds, batch_size, obs_size, action_size = args.seeds, args.batch_size, args.obs_size, args.action_size
     learner = registry.make_learner(algo)
     init = jax.vmap(lambda key: learner.init(key, obs_size, action_size, learner.config))
@@ -53,13 +52,24 @@ def update_program(algo: str, args, patches: dict, options: dict | None = None):
                   reward=f32(rng.uniform(size=(seeds, batch_size))),
                   next_obs=f32(rng.normal(size=(seeds, batch_size, obs_size))),
                   terminated=jnp.zeros((seeds, batch_size), jnp.float32))
-    keys = jax.random.split(jax.random.PRNGKey(1), seeds)
+    return learner, state, batch, jax.random.split(jax.random.PRNGKey(1), seeds)
+
+
+def compiler_options(options: dict | None = None) -> dict:
+    """The trainer's compiler options for this platform, plus `options`."""
+    return {**dict(program.platform_compiler_options(jax.devices()[0].platform)), **(options or {})}
+
+
+def update_program(algo: str, args, patches: dict, options: dict | None = None):
+    """(call, compiled): one compiled update of every seed, with `patches` (name -> object) in
+    place of those attributes of `networks` while it is traced, compiled with the trainer's options
+    for the platform plus `options`."""
+    learner, state, batch, keys = update_inputs(algo, args)
     originals = {name: getattr(networks, name) for name in patches}
     for name, fn in patches.items():  # read by the learner's code while the update is traced, here
         setattr(networks, name, fn)
     try:
-        compiler_options = {**dict(program.platform_compiler_options(jax.devices()[0].platform)), **(options or {})}
-        compiled = jax.jit(jax.vmap(learner.update), compiler_options=compiler_options or None
+        compiled = jax.jit(jax.vmap(learner.update), compiler_options=compiler_options(options) or None
                            ).lower(state, batch, keys).compile()
     finally:
         for name, fn in originals.items():

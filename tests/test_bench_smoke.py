@@ -61,19 +61,20 @@ def test_bench_times_the_step_functions_and_writes_every_column(tmp_path, capsys
     assert "cartpole-balance" in table and "off" in table and "iter ms" in table
 
 
-def test_bench_rows_per_nonfinite_setting_timed_in_turn(tmp_path, capsys, monkeypatch):
-    """--nonfinite freeze off gives a row each, and --in-turn times their full iterations in turn
-    (the full iteration only here: the component programs are the test above's)."""
+def test_bench_rows_per_nonfinite_and_delay_setting_timed_in_turn(tmp_path, capsys, monkeypatch):
+    """--nonfinite freeze off and --delay select branch give a row each, and --in-turn times their
+    full iterations in turn (the full iteration only here: the component programs are the test above's)."""
     full_case = bench.prepare_case
     monkeypatch.setattr(bench, "prepare_case", lambda *args, **kwargs: full_case(*args, **{**kwargs, "components": False}))
     out = tmp_path / "bench.json"
-    bench.main(TINY + ["--nonfinite", "freeze", "off", "--in-turn", "--out", str(out)])
+    bench.main(TINY + ["--nonfinite", "freeze", "off", "--delay", "select", "branch", "--in-turn", "--out", str(out)])
     written = json.loads(out.read_text())
     assert written["in_turn"] is True
-    assert [r["nonfinite"] for r in written["rows"]] == ["freeze", "off"]
+    assert [(r["nonfinite"], r["delay"]) for r in written["rows"]] == [
+        ("freeze", "select"), ("freeze", "branch"), ("off", "select"), ("off", "branch")]
     for row in written["rows"]:
         assert "error" not in row and len(row["iter_ms_all"]) == row["reps"] and row["iter_ms"] > 0, row
-    assert " chk " in capsys.readouterr().out
+    assert " chk dly " in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("backends", [
@@ -227,3 +228,18 @@ def test_reductions_ab_times_the_variants_and_each_changes_what_it_names(tmp_pat
     if jax.devices()[0].platform == "cpu":
         assert row["reduce_windows"]["trainer"] > 0 and row["reduce_windows"]["no-tree-reduction"] == 0
     assert "| td3 | 2 | " in capsys.readouterr().out
+
+
+def test_delay_ab_times_select_and_branch_and_the_branch_is_a_conditional(tmp_path, capsys):
+    from benchmarks import delay_ab, update_ab
+
+    out = tmp_path / "delay.json"
+    delay_ab.main(["--algos", "td3", "--seeds", "2", "--batch-size", "8", "--calls", "2", "--reps", "1",
+                   "--out", str(out)])
+    row = json.load(open(out))["rows"][0]
+    assert row["select_ms"] > 0 and row["branch_ms"] > 0 and row["ratio"] > 0
+    args = type("Args", (), {"seeds": 2, "batch_size": 8, "obs_size": 17, "action_size": 6})
+    _, branch = delay_ab.branch_program("td3", args)
+    _, select = update_ab.update_program("td3", args, {})
+    assert " conditional(" in branch.as_text() and " conditional(" not in select.as_text()
+    assert "| td3 | 2 | 8 |" in capsys.readouterr().out

@@ -13,6 +13,7 @@ import pytest
 from flax import struct
 
 import trainer_fakes as fakes
+import xla_codegen
 from boxd_mjx.training import build, checkpoint, pacing, program as program_lib, resume, state as state_lib, tensorboard, trainer
 from boxd_mjx.training import config as config_lib
 from boxd_mjx.training.config import ConfigError
@@ -37,12 +38,12 @@ def params_of(state):
 
 def test_warmup_is_gated_by_select_and_no_update_counts_before_it(tmp_path):
     """The policy's action and the update run at every step and a select keeps what applies: during
-    warm-up the learner does not change and no update is counted; the only branch left in the step
-    is the auto-reset's."""
+    warm-up the learner does not change and no update is counted; the only branches left in the step
+    are the auto-reset's and, on the CPU, TD3's policy delay."""
     config = fakes.small_config(tmp_path)
     program = fakes.shared_program(config)
     state = program.initial_state()
-    assert str(jax.make_jaxpr(program.chunk_fn)(state, jnp.int32(5))).count("cond[") == 1
+    assert str(jax.make_jaxpr(program.chunk_fn)(state, jnp.int32(5))).count("cond[") == 1 + program.parts.branch_delays
 
     initial = params_of(state)
     run_chunk, _ = program.compiled()
@@ -54,6 +55,39 @@ def test_warmup_is_gated_by_select_and_no_update_counts_before_it(tmp_path):
     np.testing.assert_array_equal(stats.updates, [7, 7, 7])
     assert int(state.step) == config.warmup + 7
     assert not tree_equal(params_of(state), initial)
+
+
+@pytest.mark.parametrize("algo", ["td3", "boxd-td3"])
+def test_policy_delay_branched_trains_as_selected(tmp_path, algo):
+    """The update index in the batch (the CPU's program) makes TD3's delayed actor step a real branch;
+    the run is the select's (a GPU's program), to float rounding, across the end of warm-up, with the
+    same actor steps counted, and off-steps change no actor."""
+    import dataclasses
+
+    config = fakes.small_config(tmp_path, algo=algo)
+    runs = {}
+    for branch in (False, True):
+        parts = dataclasses.replace(fakes.make_parts(config), branch_delays=branch)
+        program = program_lib.make_train(parts, compiler_options=xla_codegen.jit_options(False))
+        state = fakes.fresh_state(program, config)
+        conds = str(jax.make_jaxpr(program.chunk_fn)(state, jnp.int32(3))).count("cond[")
+        run_chunk, _ = program.compiled()
+        state, first = run_chunk(state, jnp.int32(config.warmup + 4))  # update indices 0-3: actor at 1, 3
+        before_off_step = params_of(state)
+        state, second = run_chunk(state, jnp.int32(1))  # update index 4: no actor step
+        runs[branch] = (conds, first, before_off_step, second, params_of(state))
+    (conds_select, *select), (conds_branch, *branch) = runs[False], runs[True]
+    updated = [name for name in select[0].metric_sums if name.endswith("actor/updated")]
+    assert updated and len(updated) == (1 if algo == "td3" else 2)
+    assert conds_branch == conds_select + len(updated)  # a branch for each TD3 learner
+    for stats, actor_steps in ((0, 2), (2, 2)):  # the chunk statistics add up until the trainer reads them
+        for name, total in select[stats].metric_sums.items():
+            np.testing.assert_allclose(np.asarray(branch[stats].metric_sums[name]), np.asarray(total), rtol=1e-5, atol=1e-6)
+        assert all(np.all(np.asarray(branch[stats].metric_sums[name]) == actor_steps) for name in updated)
+    for a, b in zip(jax.tree_util.tree_leaves(select[3]), jax.tree_util.tree_leaves(branch[3])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    actors = lambda learner: [learner.actor] if algo == "td3" else [learner.task.actor, learner.explore.actor]
+    assert all(tree_equal(a, b) for a, b in zip(actors(branch[1]), actors(branch[3])))
 
 
 @pytest.mark.xdist_group("boxd_dropout0")  # the BOXD dropout-0 programs: one worker compiles them

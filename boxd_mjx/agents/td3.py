@@ -16,9 +16,13 @@ target critics' values under `config.target_samples` (K) dropout masks each; BOX
 this very module with that field (and the ensemble size, DroQ critics, the actor reduction) swapped.
 
 The delay: the step counter lives in the state, so under vmap over seeds it is a batched value and a
-`lax.cond` on it would lower to a select that runs both branches anyway. We therefore always compute the
+`lax.cond` on it would lower to a select that runs both branches anyway. We therefore compute the
 actor step and keep it (and the target update) only where `step % policy_delay == 0`, with `jnp.where`.
-Off-steps leave actor, its Adam moments and both targets bit-for-bit unchanged. `actor/loss` is the
+Where the caller passes `batch.update_index` (unbatched: the same for every seed, as the trainer knows
+it on the CPU), the actor's gradient is computed in a real `lax.cond` on it instead, only on policy
+steps (on a GPU a branch would wait for its predicate on the host, so the trainer selects there); the
+Adam step and the target update stay selects, whose passes over the parameters fuse. Either way
+off-steps leave actor, its Adam moments and both targets bit-for-bit unchanged. `actor/loss` is the
 loss of the current actor at every step.
 """
 from __future__ import annotations
@@ -162,12 +166,22 @@ def update(state: TD3State, batch: Batch, key: jax.Array) -> tuple[TD3State, Met
     critic = nets.adam_step(state.critic, grads, hp.critic_lr)
     step = state.step + 1
 
-    # Delayed policy and target update, selected rather than branched (see the module docstring).
-    policy_loss, actor_grads = jax.value_and_grad(actor_loss)(
-        state.actor.params, critic.params, state, batch.obs, actor_key
-    )
+    # Delayed policy and target update, selected; with the update index known, the actor's gradient
+    # is only computed on policy steps (see the module docstring).
+    def actor_gradient():
+        return jax.value_and_grad(actor_loss)(state.actor.params, critic.params, state, batch.obs, actor_key)
+
+    def loss_only():
+        zeros = jax.tree.map(jnp.zeros_like, state.actor.params)
+        return actor_loss(state.actor.params, critic.params, state, batch.obs, actor_key), zeros
+
+    if batch.update_index is None:
+        policy_step = step % state.config.policy_delay == 0
+        policy_loss, actor_grads = actor_gradient()
+    else:
+        policy_step = (batch.update_index + 1) % state.config.policy_delay == 0
+        policy_loss, actor_grads = jax.lax.cond(policy_step, actor_gradient, loss_only)
     stepped_actor = nets.adam_step(state.actor, actor_grads, hp.actor_lr)
-    policy_step = step % state.config.policy_delay == 0
     actor, target_actor_params, target_critic_params = nets.select(
         policy_step,
         (

@@ -52,6 +52,10 @@ class Batch:
     reward: jax.Array  # [B]
     next_obs: jax.Array  # [B, obs_size]
     terminated: jax.Array  # [B] float32, 1.0 where the episode truly ended (no bootstrap)
+    # How many updates the learner has applied before this one, when the caller knows it for every
+    # seed at once ([] int32, unbatched; the trainer on the CPU): a learner with a delayed step (TD3's
+    # actor) then branches on it instead of computing both sides and selecting. None: select.
+    update_index: Optional[jax.Array] = None
 
 
 Metrics = Mapping[str, jax.Array]

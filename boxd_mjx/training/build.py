@@ -48,6 +48,9 @@ class Parts:
     layout: sharding.SeedLayout
     obs_size: int
     action_size: int
+    # The update index goes to the learner (`Batch.update_index`), so that a delayed step is a real
+    # branch: on the CPU, where a branch is free; a GPU's would wait for its predicate on the host.
+    branch_delays: bool = False
 
 
 def build(config: TrainConfig, *, env: Any = None, eval_env: Any = None, learner: Optional[Learner] = None,
@@ -56,6 +59,7 @@ def build(config: TrainConfig, *, env: Any = None, eval_env: Any = None, learner
     `schedule` default to what the config names (tests and benchmarks inject their own; `env` must be
     batched and wrapped)."""
     config, made_learner = _settle(config, platform)
+    platform = platform or jax.default_backend()
     learner = made_learner if learner is None else learner
     if env is None or eval_env is None:
         raw = envs.make(config.task, solver=config.solver, backend=config.backend)
@@ -67,7 +71,8 @@ def build(config: TrainConfig, *, env: Any = None, eval_env: Any = None, learner
         schedule = schedule_lib.parse_schedule(config.schedule)
     return Parts(config=config, env=env, eval_env=eval_env, learner=learner, schedule=schedule,
                  layout=sharding.make_layout(config.seed_list, config.devices),
-                 obs_size=int(env.observation_size), action_size=int(env.action_size))
+                 obs_size=int(env.observation_size), action_size=int(env.action_size),
+                 branch_delays=platform == "cpu")
 
 
 def settle(config: TrainConfig, platform: Optional[str] = None) -> TrainConfig:

@@ -132,10 +132,14 @@ def before_update(learner: Learner, seeds: SeedState, step: jax.Array) -> SeedSt
     return seeds.replace(learner=nets.select(seeds.failed_step < 0, hooked, seeds.learner))
 
 
-def update(learner: Learner, learner_state: Any, batch: Any, key: jax.Array, learning: jax.Array) -> tuple[Any, dict]:
+def update(learner: Learner, learner_state: Any, batch: Any, key: jax.Array, learning: jax.Array,
+           update_index: Optional[jax.Array] = None) -> tuple[Any, dict]:
     """Every seed's learner updated on its batch; metrics are zero during warm-up (the state is
-    dropped then by `freeze`)."""
+    dropped then by `freeze`). `update_index`, if given, reaches every seed's batch unbatched
+    (`types.Batch.update_index`)."""
     def one(state, seed_batch, k):
+        if update_index is not None:
+            seed_batch = seed_batch.replace(update_index=update_index)
         new_state, metrics = learner.update(state, seed_batch, jax.random.split(k)[1])
         return new_state, {name: jnp.asarray(value, jnp.float32) for name, value in metrics.items()}
 
@@ -210,6 +214,7 @@ class Acting(NamedTuple):
     learning: jax.Array  # [] bool, unbatched
     explore: jax.Array  # [S] bool
     action: jax.Array  # [S, A]
+    update_index: Optional[jax.Array]  # [] int32, unbatched: updates every healthy seed has kept; None: not passed
 
 
 def begin(parts: Any, step: jax.Array, warmup: jax.Array, schedule_horizon: jax.Array,
@@ -222,13 +227,16 @@ def begin(parts: Any, step: jax.Array, warmup: jax.Array, schedule_horizon: jax.
     explore = choose_policy(parts.schedule, seeds, keys.choose, step, schedule_horizon)
     action = act(parts.learner, seeds, keys.act, explore, learning)
     carry = carry.replace(seeds=before_update(parts.learner, seeds, step))
-    return carry, Acting(keys=keys, learning=learning, explore=explore, action=action)
+    # One update a step from warm-up's end on, kept by every healthy seed (a failed seed's is dropped).
+    update_index = jnp.asarray(step - warmup, jnp.int32) if parts.branch_delays else None
+    return carry, Acting(keys=keys, learning=learning, explore=explore, action=action, update_index=update_index)
 
 
 def overlapped_update(parts: Any, acting: Acting) -> Callable:
     """With `overlap`, the update of the prefetched batch as `env_step`'s `alongside` (its inputs:
     the learner state and the prefetched rows)."""
-    return lambda state, batch: update(parts.learner, state, batch, acting.keys.update, acting.learning)
+    return lambda state, batch: update(parts.learner, state, batch, acting.keys.update, acting.learning,
+                                       acting.update_index)
 
 
 def finish(parts: Any, step: jax.Array, carry: StepCarry, acting: Acting, env_state: Any,
@@ -239,7 +247,7 @@ def finish(parts: Any, step: jax.Array, carry: StepCarry, acting: Acting, env_st
     buffer, transition = store(seeds, acting.action, env_state)
     if overlapped is None:
         batch = complete(carry.prefetch, seeds.buffer, transition)
-        new_learner, metrics = update(learner, seeds.learner, batch, keys.update, learning)
+        new_learner, metrics = update(learner, seeds.learner, batch, keys.update, learning, acting.update_index)
     else:
         new_learner, metrics = overlapped
 
