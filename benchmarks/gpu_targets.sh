@@ -9,6 +9,8 @@
 #   pipeline   the paper's pipeline on hopper-hop, td3 and boxd-td3, 1 and 8 processes of a seed each
 #   graphs     cheetah's boxd-td3 row with XLA's command buffers (CUDA graphs) over loops too: run it in
 #              the same call as cheetah, its baseline
+#   profile    the 10-seed boxd-td3 (fused) and td3 updates alone on cheetah-run, with a trace: the device's
+#              kernels per update and their summed time (benchmarks/update_profile.py --profile)
 #   precision  starts in the background 10-seed boxd-td3 on cheetah-run and walker-run to 100k steps at
 #              `highest` and at `high`; precision-check waits for them, compares their learning
 #              (benchmarks/precision_learning.py) and copies both to $OUT
@@ -41,6 +43,10 @@ for part in $PARTS; do
     graphs) XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1" \
               timeout "${T_GRAPHS:-200}" python3 -m benchmarks.bench --tasks cheetah-run --algo boxd-td3 --seeds 10 \
               --backends mujoco --iters 200 --reps 3 --out "$OUT/bench_cheetah_graphs.json" ;;
+    profile) timeout "${T_PROFILE:-150}" python3 benchmarks/update_profile.py --algo boxd-td3 --seeds 10 --fuse on \
+              --options trainer --reps 20 --profile --out "$OUT/update_profile_boxd-td3.json"
+             timeout "${T_PROFILE:-150}" python3 benchmarks/update_profile.py --algo td3 --seeds 10 \
+              --options trainer --reps 20 --profile --out "$OUT/update_profile_td3.json" ;;
     precision) for p in highest high; do
                 setsid python3 -m boxd_mjx.tools.experiment --tasks cheetah-run walker-run --algos boxd-td3 \
                   --seeds 0-9 --steps 100000 --concurrent 2 --out runs/precision/$p -- --matmul-precision $p \
