@@ -15,8 +15,10 @@ gives the criterion's noise floor: under the hypothesis that precision changes n
 runs are exchangeable, and swapping them seed by seed (all 2^n swaps up to 12 seeds, else 4,096 drawn)
 gives how many steps fall outside by chance. The p-value is the share of swaps with at least as many
 steps outside as observed; the share with none outside is the chance that a candidate learning
-exactly as the reference does would pass. It needs the runs' eval.csv and config.json only, so it also reads runs copied back from a
-GPU machine. Training the runs on a GPU: `PARTS=precision bash benchmarks/gpu_targets.sh`.
+exactly as the reference does would pass.
+
+It needs the runs' eval.csv and config.json only, so it also reads runs copied back from a GPU
+machine. Training the runs on a GPU: `PARTS=precision bash benchmarks/gpu_targets.sh`.
 """
 from __future__ import annotations
 

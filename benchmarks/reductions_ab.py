@@ -14,8 +14,7 @@ one process) differ only in that:
 
 Neither variant is what the trainer runs; the table gives each one's per-round time over the
 trainer's (the median of the rounds' ratios), and the JSON how many reduce-windows each program has.
-JSON goes to
-benchmarks/results/<date>_<device>_reductions_ab.json (or --out).
+JSON goes to benchmarks/results/<date>_<device>_reductions_ab.json (or --out).
 """
 from __future__ import annotations
 

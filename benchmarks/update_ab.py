@@ -1,11 +1,11 @@
 """Variants of the learner update, timed in turn in one process: the shared part of the A/B
-benchmarks (`benchmarks.dropout_bits`, `benchmarks.flat_optimizer`).
+benchmarks (`benchmarks.dropout_bits`, `benchmarks.flat_optimizer`, `benchmarks.reductions_ab`,
+`benchmarks.delay_ab`).
 
 A variant is a set of `networks` attributes swapped in while the registry learner's real update of
 all seeds (vmapped, jitted) is traced, on one random batch per seed, and compiler options added to
-the trainer's own for the platform. The variants are timed in turn,
-A B A B ..., so a shared machine's drift falls on all of them; the median of `--reps` rounds of
-`--calls` calls is reported.
+the trainer's own for the platform. The variants are timed in turn, A B A B ..., so a shared
+machine's drift falls on all of them; the median of `--reps` rounds of `--calls` calls is reported.
 """
 from __future__ import annotations
 

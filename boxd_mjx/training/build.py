@@ -58,8 +58,8 @@ def build(config: TrainConfig, *, env: Any = None, eval_env: Any = None, learner
     """The parts of `config`'s program, `config` settled first. `env`, `eval_env`, `learner` and
     `schedule` default to what the config names (tests and benchmarks inject their own; `env` must be
     batched and wrapped)."""
-    config, made_learner = _settle(config, platform)
     platform = platform or jax.default_backend()
+    config, made_learner = _settle(config, platform)
     learner = made_learner if learner is None else learner
     if env is None or eval_env is None:
         raw = envs.make(config.task, solver=config.solver, backend=config.backend)
