@@ -162,12 +162,29 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
                  compiler_options: dict | None = None, overlap: bool = False, components: bool = True,
                  fuse: str = "off", platform_options: bool = True, batch_size: int | None = None,
                  hidden_sizes: tuple[int, ...] | None = None, nonfinite: str = "freeze",
-                 delay: str = "auto") -> Case:
+                 delay: str = "auto", host_callback: str = "buffer") -> Case:
     """Build one row's programs and lower them from abstract shapes. `overlap`: the trainer's
     `overlap` setting. `delay`: a delayed learner step as a branch or a select (`build.Parts.
-    branch_delays`; auto: as the trainer has it on this platform). `components=False` lowers only the full iteration (env_ms / update_ms /
+    branch_delays`; auto: as the trainer has it on this platform). `host_callback`: how the host
+    physics' step is called on the CPU ($BOXD_HOST_CALLBACK, read as the envs are built). `components=False` lowers only the full iteration (env_ms / update_ms /
     FLOPs do not depend on `overlap`, so its second row skips them). `batch_size` None: the
     algorithm's own default, as in the trainer."""
+    saved = os.environ.get("BOXD_HOST_CALLBACK")
+    os.environ["BOXD_HOST_CALLBACK"] = host_callback
+    try:
+        return _prepare_case(task, algo, backend, num_seeds, iters, reps, solver, precision, buffer_size,
+                             episode_length, compiler_options, overlap, components, fuse, platform_options,
+                             batch_size, hidden_sizes, nonfinite, delay, host_callback)
+    finally:
+        if saved is None:
+            os.environ.pop("BOXD_HOST_CALLBACK")
+        else:
+            os.environ["BOXD_HOST_CALLBACK"] = saved
+
+
+def _prepare_case(task, algo, backend, num_seeds, iters, reps, solver, precision, buffer_size, episode_length,
+                  compiler_options, overlap, components, fuse, platform_options, batch_size, hidden_sizes,
+                  nonfinite, delay, host_callback) -> Case:
     config = bench_config(task, algo, backend, num_seeds, solver, precision, buffer_size, episode_length,
                           overlap, fuse, batch_size, hidden_sizes, nonfinite)
     parts = build.build(config)
@@ -183,6 +200,7 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
                            "compiler_options": program.compiler_options, "batch_size": config.batch_size,
                            "hidden_sizes": config.hidden_sizes, "nonfinite": config.nonfinite,
                            "delay": "branch" if parts.branch_delays else "select",
+                           "host_callback": host_callback if backend == "mujoco" else None,
                            "config": _jsonable(config.to_dict()), "learner_settings": resolved_settings(config)}
     abstract = program.abstract_state()
     n = jax.ShapeDtypeStruct((), jnp.int32)
@@ -331,7 +349,7 @@ def _keys(seed: int, num_seeds: int) -> jax.Array:
 
 
 def format_table(rows: Sequence[dict]) -> str:
-    head = (f"{'task':<14} {'algo':<9} {'batch':>5} {'backend':<7} {'prec':<7} {'ovl':>3} {'fuse':>4} {'plat':>4} {'chk':>3} {'dly':>3} {'seeds':>5} {'iter ms':>8} {'seed-st/s':>10} "
+    head = (f"{'task':<14} {'algo':<9} {'batch':>5} {'backend':<7} {'prec':<7} {'ovl':>3} {'fuse':>4} {'plat':>4} {'chk':>3} {'dly':>3} {'cb':>3} {'seeds':>5} {'iter ms':>8} {'seed-st/s':>10} "
             f"{'env ms':>7} "
             f"{'upd ms':>7} {'compile s':>9} {'GFLOP/upd':>9} {'TFLOP/s':>7} {'prog MB':>8}")
     lines = [head, "-" * len(head)]
@@ -351,6 +369,7 @@ def format_table(rows: Sequence[dict]) -> str:
             f"{on_off(r.get('fuse')):>4} {'off' if r.get('platform_options') is False else 'on':>4} "
             f"{'off' if r.get('nonfinite') == 'off' else 'on':>3} "
             f"{(r.get('delay') or 'sel')[:3]:>3} "
+            f"{(r.get('host_callback') or '-')[:3]:>3} "
             f"{r['seeds']:>5} "
             f"{r['iter_ms']:>8.3f} {r['seed_steps_per_s']:>10.0f} "
             f"{ms('env_ms'):>7} {ms('update_ms'):>7} {r['compile_s']:>9.1f} {gf:>9} {tf:>7} {pk:>8}")
@@ -404,6 +423,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--delay", nargs="+", choices=("auto", "branch", "select"), default=["auto"],
                    help="a delayed learner step (TD3's actor) as a real branch or a select, one row each "
                         "(auto: as the trainer, a branch on the CPU and a select on a GPU)")
+    p.add_argument("--host-callback", nargs="+", choices=("buffer", "pure"), default=["buffer"],
+                   help="how the host physics' step is called on the CPU, one row each: writing into XLA's "
+                        "buffer (the trainer's default) or jax.pure_callback ($BOXD_HOST_CALLBACK)")
     p.add_argument("--in-turn", action="store_true",
                    help="time each task's full iterations chunk by chunk in turn across its rows (A B A B), "
                         "so that a shared machine's drift falls on every row alike")
@@ -463,10 +485,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
     for task in args.tasks:
         cases: list[Case | dict] = []
         for algo, backend, s, precision in itertools.product(args.algo, args.backends, args.seeds, args.precision):
-            for (overlap, components), fuse, platform_options, nonfinite, delay in itertools.product(
+            for (overlap, components), fuse, platform_options, nonfinite, delay, host_callback in itertools.product(
                     variants["off" if args.overlap == "both" and backend != "mujoco" else args.overlap],
                     fuse_values(algo, args.fuse), [o == "on" for o in args.platform_options], args.nonfinite,
-                    args.delay):
+                    args.delay, args.host_callback if backend == "mujoco" else ["buffer"]):
                 try:
                     cases.append(prepare_case(task, algo, backend, s, args.iters, args.reps, args.solver,
                                               precision, args.buffer_size, args.episode_length,
@@ -474,7 +496,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                                               fuse=fuse, platform_options=platform_options,
                                               batch_size=args.batch_size,
                                               hidden_sizes=args.hidden_sizes and tuple(args.hidden_sizes),
-                                              nonfinite=nonfinite, delay=delay))
+                                              nonfinite=nonfinite, delay=delay, host_callback=host_callback))
                 except Exception as e:  # noqa: BLE001 - report and go on with the other cases
                     cases.append({"task": task, "algo": algo, "backend": backend, "seeds": s, "overlap": overlap,
                                   "fuse": {"on": True, "off": False}.get(fuse, fuse),

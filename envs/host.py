@@ -2,15 +2,18 @@
 
 `MujocoPhysics` has the methods of `envs.base.MjxPhysics` (`make_data`, `put`, `forward`, `step`,
 plus `model`/`mj_model`), so every task file's observation and reward code runs unchanged on the
-`mjx.Data` fields it fills. `step` and `forward` are `jax.pure_callback`s with
+`mjx.Data` fields it fills. `step` and `forward` are host callbacks with
 `vmap_method="broadcast_all"`: under `vmap` (the trainer's batch of seeds, the evaluator's
-seeds x episodes) one callback receives the whole batch. With MuJoCo >= 4.0 a `mujoco.batch.Batch`
-steps it: the inputs of all envs go into its state rows in one numpy write per field, one call
-steps every env on C++ threads (no Python, no GIL per env), and the outputs come back one numpy
-read per field (`_BatchPool`). Otherwise, or with $BOXD_HOST_BATCH=0, a Python loop over one
-`MjData` per env runs on a thread pool (`_HostPool`); MuJoCo's bindings release the GIL inside
-`mj_step`, `mj_step1`, `mj_step2` and `mj_forward`, so its chunks overlap only there. The two paths
-give the same bits (tests/test_envs_host.py).
+seeds x episodes) one callback receives the whole batch. On the CPU the callback writes its result
+into XLA's own buffer (`buffer_callback`), which costs about a seventh of a `jax.pure_callback`'s
+round trip; elsewhere, and for `step_begin`/`step_end`, it is a `jax.pure_callback`. With
+MuJoCo >= 4.0 a `mujoco.batch.Batch` steps it: the inputs of all envs go into its state rows in
+one numpy write per field, one call steps every env on C++ threads (no Python, no GIL per env),
+and the outputs come back one numpy read per field (`_BatchPool`). Otherwise, or with
+$BOXD_HOST_BATCH=0, a Python loop over one `MjData` per env runs on a thread pool (`_HostPool`);
+MuJoCo's bindings release the GIL inside `mj_step`, `mj_step1`, `mj_step2` and `mj_forward`, so
+its chunks overlap only there. The two paths give the same bits, as do the two callbacks
+(tests/test_envs_host.py).
 
 Model. The host steps dm_control's *unedited* model with dm_control's own solver options (the
 "faithful" setting, e.g. finger's 200 iterations): `ModelEdit`s exist only because MJX lacks some
@@ -65,6 +68,11 @@ try:  # MuJoCo >= 4.0: many simulations of one model stepped on C++ threads, out
     from mujoco import batch as mj_batch
 except ImportError:  # pragma: no cover - older MuJoCo: the Python loop of _HostPool
     mj_batch = None
+
+try:  # jax >= 0.7: a callback that writes its result into XLA's buffer, without pure_callback's copies
+    from jax.experimental.buffer_callback import buffer_callback
+except ImportError:  # pragma: no cover
+    buffer_callback = None
 
 from envs import base
 
@@ -202,6 +210,12 @@ class _HostPool:
             self._env_seconds[cost_key] = new if old is None else 0.9 * old + 0.1 * new
 
 
+def use_buffer_callback() -> bool:
+    """On the CPU a step's callback writes into XLA's buffer (`buffer_callback`: no copies of its
+    inputs and result); $BOXD_HOST_CALLBACK=pure keeps `jax.pure_callback` there. Read per env."""
+    return os.environ.get("BOXD_HOST_CALLBACK", "buffer") != "pure"
+
+
 def use_batch() -> bool:
     """Step through `mujoco.batch` (C++ threads) unless $BOXD_HOST_BATCH=0 or MuJoCo lacks it."""
     return mj_batch is not None and os.environ.get("BOXD_HOST_BATCH", "1") != "0"
@@ -271,6 +285,7 @@ class MujocoPhysics:
         self._jobs_lock = threading.Lock()
         self._job_count = 0
         self._dispatcher = None
+        self._in_place = buffer_callback is not None and use_buffer_callback()
         self._set_host_model(host_model if host_model is not None else _copy_model(mj_model))
         self._set_outputs(OUTPUT_FIELDS)
 
@@ -365,7 +380,20 @@ class MujocoPhysics:
 
     def _call(self, data: mjx.Data, host_fn) -> mjx.Data:
         spec = jax.ShapeDtypeStruct((self._out_layout.size,), jnp.float32)
-        return self._unpack(data, jax.pure_callback(host_fn, spec, self._pack(data), vmap_method="broadcast_all"))
+        packed = self._pack(data)
+
+        def in_place(ctx, out, x):  # CPU: the buffers are host memory, written without a copy
+            np.asarray(out)[...] = host_fn(np.asarray(x))
+
+        def on_cpu(x):
+            return buffer_callback(in_place, spec, vmap_method="broadcast_all")(x)
+
+        def elsewhere(x):
+            return jax.pure_callback(host_fn, spec, x, vmap_method="broadcast_all")
+
+        if not self._in_place:
+            return self._unpack(data, elsewhere(packed))
+        return self._unpack(data, jax.lax.platform_dependent(packed, cpu=on_cpu, default=elsewhere))
 
     def _start(self, host_fn, packed):
         """Host side of `step_begin`: copies the inputs (XLA may reuse their buffer once this

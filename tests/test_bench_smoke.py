@@ -2,6 +2,7 @@
 JSON with every column. Nothing here is timed or compared against a speed (benchmarks are not tests)."""
 import importlib.util
 import json
+import os
 import pathlib
 
 import jax
@@ -75,6 +76,19 @@ def test_bench_rows_per_nonfinite_and_delay_setting_timed_in_turn(tmp_path, caps
     for row in written["rows"]:
         assert "error" not in row and len(row["iter_ms_all"]) == row["reps"] and row["iter_ms"] > 0, row
     assert " chk dly " in capsys.readouterr().out
+
+
+def test_bench_rows_per_host_callback(tmp_path, monkeypatch):
+    """--host-callback pure buffer gives a row each, and leaves $BOXD_HOST_CALLBACK as it was."""
+    full_case = bench.prepare_case
+    monkeypatch.setattr(bench, "prepare_case", lambda *args, **kwargs: full_case(*args, **{**kwargs, "components": False}))
+    monkeypatch.delenv("BOXD_HOST_CALLBACK", raising=False)
+    out = tmp_path / "bench.json"
+    bench.main(TINY + ["--host-callback", "pure", "buffer", "--out", str(out)])
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["host_callback"] for r in rows] == ["pure", "buffer"]
+    assert all("error" not in r and r["iter_ms"] > 0 for r in rows), rows
+    assert "BOXD_HOST_CALLBACK" not in os.environ
 
 
 @pytest.mark.parametrize("backends", [

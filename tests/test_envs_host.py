@@ -263,3 +263,24 @@ def test_batch_pool_lends_each_batch_to_one_call():
     assert pool.acquire(3, True) is a
     assert pool.acquire(3, False) is not a and pool.acquire(5, True).nsim == 5
     assert host._BatchPool(pool.models, threads=3, fixed=True).nthread(100) == 3
+
+
+def test_cpu_callback_writes_in_place_and_steps_as_pure_callback(monkeypatch):
+    """On the CPU the host step is XLA's in-place buffer callback, and it gives the same bits as
+    `jax.pure_callback` ($BOXD_HOST_CALLBACK=pure): resets, then random-action steps on 3 envs."""
+    monkeypatch.setenv("BOXD_HOST_CALLBACK", "pure")
+    pure = envs.make("cheetah-run", backend="mujoco")
+    monkeypatch.setenv("BOXD_HOST_CALLBACK", "buffer")
+    in_place = envs.make("cheetah-run", backend="mujoco")
+    keys = jax.random.split(jax.random.PRNGKey(5), 3)
+    steps = [jax.jit(jax.vmap(env.step)) for env in (pure, in_place)]
+    for step, target in zip(steps, ("xla_ffi_python_cpu_callback", "xla_buffer_python_cpu_callback")):
+        hlo = step.lower(jax.vmap(pure.reset)(keys), jnp.zeros((3, pure.action_size))).compile().as_text()
+        assert f'custom_call_target="{target}"' in hlo
+        assert hlo.count("python_cpu_callback") == 1
+    states = [jax.jit(jax.vmap(env.reset))(keys) for env in (pure, in_place)]
+    actions = jax.random.uniform(jax.random.PRNGKey(6), (4, 3, pure.action_size), minval=-1.0, maxval=1.0)
+    for a in actions:
+        states = [step(s, a) for step, s in zip(steps, states)]
+        for x, y in zip(jax.tree.leaves(states[0]), jax.tree.leaves(states[1])):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
