@@ -52,6 +52,7 @@ import jax
 import jax.numpy as jnp
 
 import envs
+from envs.host import HOST_CALLBACKS
 from benchmarks.envs_bench import compile_all, default_workers
 from boxd_mjx.agents import registry
 from boxd_mjx.agents.names import ALL_LEARNERS
@@ -162,11 +163,11 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
                  compiler_options: dict | None = None, overlap: bool = False, components: bool = True,
                  fuse: str = "off", platform_options: bool = True, batch_size: int | None = None,
                  hidden_sizes: tuple[int, ...] | None = None, nonfinite: str = "freeze",
-                 delay: str = "auto", host_callback: str = "buffer") -> Case:
+                 delay: str = "auto", host_callback: str = "auto") -> Case:
     """Build one row's programs and lower them from abstract shapes. `overlap`: the trainer's
     `overlap` setting. `delay`: a delayed learner step as a branch or a select (`build.Parts.
     branch_delays`; auto: as the trainer has it on this platform). `host_callback`: how the host
-    physics' step is called on the CPU ($BOXD_HOST_CALLBACK, read as the envs are built). `components=False` lowers only the full iteration (env_ms / update_ms /
+    physics' step is called (`envs.host.host_callback`: $BOXD_HOST_CALLBACK, read as the envs are built). `components=False` lowers only the full iteration (env_ms / update_ms /
     FLOPs do not depend on `overlap`, so its second row skips them). `batch_size` None: the
     algorithm's own default, as in the trainer."""
     saved = os.environ.get("BOXD_HOST_CALLBACK")
@@ -423,9 +424,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--delay", nargs="+", choices=("auto", "branch", "select"), default=["auto"],
                    help="a delayed learner step (TD3's actor) as a real branch or a select, one row each "
                         "(auto: as the trainer, a branch on the CPU and a select on a GPU)")
-    p.add_argument("--host-callback", nargs="+", choices=("buffer", "pure"), default=["buffer"],
-                   help="how the host physics' step is called on the CPU, one row each: writing into XLA's "
-                        "buffer (the trainer's default) or jax.pure_callback ($BOXD_HOST_CALLBACK)")
+    p.add_argument("--host-callback", nargs="+", choices=HOST_CALLBACKS, default=["auto"],
+                   help="how the host physics' step is called, one row each ($BOXD_HOST_CALLBACK): writing "
+                        "into XLA's buffer, jax.pure_callback, or auto (the trainer's default: buffer on the "
+                        "CPU, pure on a GPU)")
     p.add_argument("--in-turn", action="store_true",
                    help="time each task's full iterations chunk by chunk in turn across its rows (A B A B), "
                         "so that a shared machine's drift falls on every row alike")
@@ -488,7 +490,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             for (overlap, components), fuse, platform_options, nonfinite, delay, host_callback in itertools.product(
                     variants["off" if args.overlap == "both" and backend != "mujoco" else args.overlap],
                     fuse_values(algo, args.fuse), [o == "on" for o in args.platform_options], args.nonfinite,
-                    args.delay, args.host_callback if backend == "mujoco" else ["buffer"]):
+                    args.delay, args.host_callback if backend == "mujoco" else ["auto"]):
                 try:
                     cases.append(prepare_case(task, algo, backend, s, args.iters, args.reps, args.solver,
                                               precision, args.buffer_size, args.episode_length,

@@ -11,6 +11,11 @@
 #              the same call as cheetah, its baseline
 #   profile    the 10-seed boxd-td3 (fused) and td3 updates alone on cheetah-run, with a trace: the device's
 #              kernels per update and their summed time (benchmarks/update_profile.py --profile)
+#   gemm       the profile's boxd-td3 update under other XLA GPU gemm settings (Triton gemms off, cuBLASLt on,
+#              exhaustive tiling search): the kernels' summed time of each, beside the default's
+#   callback   a host callback's round trip in a compiled loop, pure_callback against buffer_callback
+#              (benchmarks/callback_ab.py), then the 10-seed td3 and boxd-td3 iterations on cheetah-run
+#              with each, in turn ($BOXD_HOST_CALLBACK=buffer copies through the CUDA runtime on a GPU)
 #   precision  starts in the background 10-seed boxd-td3 on cheetah-run and walker-run to 100k steps at
 #              `highest` and at `high`; precision-check waits for them, compares their learning
 #              (benchmarks/precision_learning.py) and copies both to $OUT
@@ -47,6 +52,16 @@ for part in $PARTS; do
               --options trainer --reps 20 --profile --out "$OUT/update_profile_boxd-td3.json"
              timeout "${T_PROFILE:-150}" python3 benchmarks/update_profile.py --algo td3 --seeds 10 \
               --options trainer --reps 20 --profile --out "$OUT/update_profile_td3.json" ;;
+    gemm) for flags in "default:" "triton-off:--xla_gpu_enable_triton_gemm=false" \
+                       "cublaslt:--xla_gpu_enable_cublaslt=true" "exhaustive:--xla_gpu_exhaustive_tiling_search=true"; do
+            XLA_FLAGS="${flags#*:}" timeout "${T_PROFILE:-150}" python3 benchmarks/update_profile.py --algo boxd-td3 \
+              --seeds 10 --fuse on --options trainer --reps 20 --profile --out "$OUT/update_profile_gemm_${flags%%:*}.json" 2>&1 \
+              | grep -v WARN | tail -n 3
+          done ;;
+    callback) timeout 120 python3 -m benchmarks.callback_ab --out "$OUT/callback_ab.json"
+              timeout "${T_CALLBACK:-420}" python3 -m benchmarks.bench --tasks cheetah-run --algo td3 boxd-td3 \
+                --seeds 10 --backends mujoco --iters 200 --reps 4 --host-callback pure buffer --in-turn \
+                --out "$OUT/bench_cheetah_host_callback.json" ;;
     precision) for p in highest high; do
                 setsid python3 -m boxd_mjx.tools.experiment --tasks cheetah-run walker-run --algos boxd-td3 \
                   --seeds 0-9 --steps 100000 --concurrent 2 --out runs/precision/$p -- --matmul-precision $p \

@@ -183,7 +183,7 @@ def main(argv=None) -> dict:
                                      args.batch_size, args.hidden, args.profile,
                                      args.threefry_partitionable == "on", args.opt_level))
                 print(format_table(rows[-1:]).splitlines()[-1 - ("profile" in rows[-1])], flush=True)
-                result = {"date": date, "device": str(jax.devices()[0]), "cpu_count": os.cpu_count(),
+                result = {"date": date, "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind, "cpu_count": os.cpu_count(),
                           "versions": versions(), "argv": list(sys.argv[1:] if argv is None else argv), "rows": rows}
                 os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
                 with open(out, "w") as f:  # rewritten after every case

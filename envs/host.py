@@ -4,9 +4,11 @@
 plus `model`/`mj_model`), so every task file's observation and reward code runs unchanged on the
 `mjx.Data` fields it fills. `step` and `forward` are host callbacks with
 `vmap_method="broadcast_all"`: under `vmap` (the trainer's batch of seeds, the evaluator's
-seeds x episodes) one callback receives the whole batch. On the CPU the callback writes its result
-into XLA's own buffer (`buffer_callback`), which costs about a seventh of a `jax.pure_callback`'s
-round trip; elsewhere, and for `step_begin`/`step_end`, it is a `jax.pure_callback`. With
+seeds x episodes) one callback receives the whole batch. The callback writes its result into XLA's
+own buffer (`buffer_callback`) on the CPU, at a tenth of a `jax.pure_callback`'s round trip
+(`benchmarks/callback_ab.py`). On a GPU it stays a `jax.pure_callback` unless
+$BOXD_HOST_CALLBACK=buffer, which copies the buffers on XLA's stream through the CUDA runtime
+(`host_callback`); `step_begin`/`step_end` keep `jax.pure_callback`. With
 MuJoCo >= 4.0 a `mujoco.batch.Batch` steps it: the inputs of all envs go into its state rows in
 one numpy write per field, one call steps every env on C++ threads (no Python, no GIL per env),
 and the outputs come back one numpy read per field (`_BatchPool`). Otherwise, or with
@@ -210,10 +212,72 @@ class _HostPool:
             self._env_seconds[cost_key] = new if old is None else 0.9 * old + 0.1 * new
 
 
-def use_buffer_callback() -> bool:
-    """On the CPU a step's callback writes into XLA's buffer (`buffer_callback`: no copies of its
-    inputs and result); $BOXD_HOST_CALLBACK=pure keeps `jax.pure_callback` there. Read per env."""
-    return os.environ.get("BOXD_HOST_CALLBACK", "buffer") != "pure"
+HOST_CALLBACKS = ("auto", "buffer", "pure")
+
+
+def host_callback() -> str:
+    """How a step's callback is made ($BOXD_HOST_CALLBACK, read per env): `buffer` writes into
+    XLA's buffer (`buffer_callback`: in place on the CPU, through `CudaCopies` on a GPU), `pure`
+    is `jax.pure_callback` everywhere, and `auto` (the default) is `buffer` on the CPU and `pure`
+    on a GPU, where the copies have been timed alone (`benchmarks/callback_ab.py`) but not yet in
+    training."""
+    mode = os.environ.get("BOXD_HOST_CALLBACK", "auto")
+    if mode not in HOST_CALLBACKS:
+        raise ValueError(f"BOXD_HOST_CALLBACK={mode!r}: choose one of {', '.join(HOST_CALLBACKS)}")
+    return mode
+
+
+class CudaCopies:
+    """Copies between a GPU `buffer_callback`'s buffers and host arrays, on XLA's stream, through the
+    CUDA runtime library (`lib`: a ctypes handle, or anything with its two functions)."""
+
+    D2H, H2D = 2, 1  # cudaMemcpyKind
+
+    def __init__(self, lib):
+        self.lib = lib
+
+    def _copy(self, dst: int, src: int, nbytes: int, kind: int, stream) -> None:
+        for name, err in (("cudaMemcpyAsync", self.lib.cudaMemcpyAsync(dst, src, nbytes, kind, stream)),
+                          ("cudaStreamSynchronize", self.lib.cudaStreamSynchronize(stream))):
+            if err:
+                raise RuntimeError(f"host physics: {name} failed with CUDA error {err}")
+
+    def to_host(self, buffer, stream) -> np.ndarray:
+        host = np.empty(buffer.shape, np.dtype(buffer.dtype))
+        self._copy(host.ctypes.data, buffer.__cuda_array_interface__["data"][0], host.nbytes, self.D2H, stream)
+        return host
+
+    def to_device(self, array: np.ndarray, buffer, stream) -> None:
+        """Synchronous: `array` may go once this returns."""
+        array = np.ascontiguousarray(array, np.dtype(buffer.dtype)).reshape(buffer.shape)
+        self._copy(buffer.__cuda_array_interface__["data"][0], array.ctypes.data, array.nbytes, self.H2D, stream)
+
+    def callback(self, host_fn):
+        """A `buffer_callback` body that runs `host_fn` (numpy in, numpy out) on the GPU buffers."""
+        def through_copies(ctx, out, x):
+            self.to_device(host_fn(self.to_host(x, ctx.stream)), out, ctx.stream)
+        return through_copies
+
+
+@functools.cache
+def cuda_copies() -> CudaCopies | None:
+    """`CudaCopies` over the CUDA runtime that JAX's CUDA plugin ships (or the system's); None
+    where there is none, and a GPU's step then stays a `jax.pure_callback`."""
+    import ctypes
+    import glob
+    import sys
+
+    shipped = sorted(p for d in sys.path for p in glob.glob(os.path.join(d, "nvidia", "*", "lib", "libcudart.so*")))
+    for name in shipped + ["libcudart.so"]:
+        try:
+            lib = ctypes.CDLL(name)
+        except OSError:
+            continue
+        lib.cudaMemcpyAsync.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int,
+                                        ctypes.c_void_p]
+        lib.cudaStreamSynchronize.argtypes = [ctypes.c_void_p]
+        return CudaCopies(lib)
+    return None
 
 
 def use_batch() -> bool:
@@ -285,7 +349,7 @@ class MujocoPhysics:
         self._jobs_lock = threading.Lock()
         self._job_count = 0
         self._dispatcher = None
-        self._in_place = buffer_callback is not None and use_buffer_callback()
+        self._callback = host_callback() if buffer_callback is not None else "pure"
         self._set_host_model(host_model if host_model is not None else _copy_model(mj_model))
         self._set_outputs(OUTPUT_FIELDS)
 
@@ -385,15 +449,18 @@ class MujocoPhysics:
         def in_place(ctx, out, x):  # CPU: the buffers are host memory, written without a copy
             np.asarray(out)[...] = host_fn(np.asarray(x))
 
-        def on_cpu(x):
-            return buffer_callback(in_place, spec, vmap_method="broadcast_all")(x)
+        def callback(fn):
+            return lambda x: buffer_callback(fn, spec, vmap_method="broadcast_all")(x)
 
-        def elsewhere(x):
-            return jax.pure_callback(host_fn, spec, x, vmap_method="broadcast_all")
-
-        if not self._in_place:
-            return self._unpack(data, elsewhere(packed))
-        return self._unpack(data, jax.lax.platform_dependent(packed, cpu=on_cpu, default=elsewhere))
+        branches = {"default": lambda x: jax.pure_callback(host_fn, spec, x, vmap_method="broadcast_all")}
+        if self._callback != "pure":
+            branches["cpu"] = callback(in_place)
+        cuda = cuda_copies() if self._callback == "buffer" else None
+        if cuda is not None:
+            branches["cuda"] = callback(cuda.callback(host_fn))
+        if len(branches) == 1:
+            return self._unpack(data, branches["default"](packed))
+        return self._unpack(data, jax.lax.platform_dependent(packed, **branches))
 
     def _start(self, host_fn, packed):
         """Host side of `step_begin`: copies the inputs (XLA may reuse their buffer once this

@@ -257,3 +257,16 @@ def test_delay_ab_times_select_and_branch_and_the_branch_is_a_conditional(tmp_pa
     _, select = update_ab.update_program("td3", args, {})
     assert " conditional(" in branch.as_text() and " conditional(" not in select.as_text()
     assert "| td3 | 2 | 8 |" in capsys.readouterr().out
+
+
+def test_callback_ab_times_three_loops_that_agree(tmp_path, capsys):
+    """No callback, pure_callback and the in-place buffer_callback: one row each, with the same
+    results (the tool asserts the two callbacks' bits equal before timing)."""
+    from benchmarks import callback_ab
+
+    out = tmp_path / "callback_ab.json"
+    callback_ab.main(["--batch", "3", "--width", "8", "--steps", "20", "--reps", "1", "--out", str(out)])
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["callback"] for r in rows] == ["none", "pure", "buffer"]
+    assert all(r["us_per_step"] > 0 and len(r["rounds_us"]) == 1 for r in rows)
+    assert "| buffer | 3 x 8 |" in capsys.readouterr().out

@@ -284,3 +284,58 @@ def test_cpu_callback_writes_in_place_and_steps_as_pure_callback(monkeypatch):
         states = [step(s, a) for step, s in zip(steps, states)]
         for x, y in zip(jax.tree.leaves(states[0]), jax.tree.leaves(states[1])):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    monkeypatch.setenv("BOXD_HOST_CALLBACK", "auto")  # the default: in place on the CPU
+    step = jax.jit(jax.vmap(envs.make("cheetah-run", backend="mujoco").step))
+    hlo = step.lower(states[0], actions[0]).compile().as_text()
+    assert 'custom_call_target="xla_buffer_python_cpu_callback"' in hlo
+    monkeypatch.setenv("BOXD_HOST_CALLBACK", "inplace")
+    with pytest.raises(ValueError, match="BOXD_HOST_CALLBACK='inplace': choose one of auto, buffer, pure"):
+        envs.make("cheetah-run", backend="mujoco")
+
+
+class _FakeCudaRuntime:
+    """cudaMemcpyAsync as a host memmove (the 'device' buffers below are host memory), and a log."""
+
+    def __init__(self, error: int = 0):
+        self.calls, self.error = [], error
+
+    def cudaMemcpyAsync(self, dst, src, nbytes, kind, stream):
+        import ctypes
+
+        ctypes.memmove(dst, src, nbytes)
+        self.calls.append(("copy", kind, nbytes, stream))
+        return self.error
+
+    def cudaStreamSynchronize(self, stream):
+        self.calls.append(("sync", stream))
+        return 0
+
+
+class _FakeGpuBuffer:
+    def __init__(self, array):
+        self.array, self.shape, self.dtype = array, array.shape, array.dtype
+        self.__cuda_array_interface__ = {"data": (array.ctypes.data, False), "shape": array.shape}
+
+
+def test_gpu_callback_copies_on_the_stream_and_writes_the_result():
+    """The GPU step's callback (`CudaCopies.callback`) copies the input to the host, runs the host
+    function and copies its result into XLA's output buffer, on XLA's stream, each copy waited for."""
+    from envs.host import CudaCopies
+
+    lib = _FakeCudaRuntime()
+    x = np.arange(12, dtype=np.float32).reshape(3, 4)
+    out = np.zeros((3, 2), np.float32)
+    ctx = type("Ctx", (), {"stream": 7})()
+    seen = []
+
+    def host_fn(a):
+        seen.append(a.copy())
+        return a[:, :2] * 2.0
+
+    CudaCopies(lib).callback(host_fn)(ctx, _FakeGpuBuffer(out), _FakeGpuBuffer(x))
+    np.testing.assert_array_equal(seen[0], x)
+    np.testing.assert_array_equal(out, x[:, :2] * 2.0)
+    assert lib.calls == [("copy", CudaCopies.D2H, x.nbytes, 7), ("sync", 7),
+                         ("copy", CudaCopies.H2D, out.nbytes, 7), ("sync", 7)]
+    with pytest.raises(RuntimeError, match="cudaMemcpyAsync failed with CUDA error 700"):
+        CudaCopies(_FakeCudaRuntime(error=700)).to_host(_FakeGpuBuffer(x), 7)
