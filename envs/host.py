@@ -237,10 +237,8 @@ class CudaCopies:
         self.lib = lib
 
     def _copy(self, dst: int, src: int, nbytes: int, kind: int, stream) -> None:
-        for name, err in (("cudaMemcpyAsync", self.lib.cudaMemcpyAsync(dst, src, nbytes, kind, stream)),
-                          ("cudaStreamSynchronize", self.lib.cudaStreamSynchronize(stream))):
-            if err:
-                raise RuntimeError(f"host physics: {name} failed with CUDA error {err}")
+        _check("cudaMemcpyAsync", self.lib.cudaMemcpyAsync(dst, src, nbytes, kind, stream))
+        _check("cudaStreamSynchronize", self.lib.cudaStreamSynchronize(stream))
 
     def to_host(self, buffer, stream) -> np.ndarray:
         host = np.empty(buffer.shape, np.dtype(buffer.dtype))
@@ -257,6 +255,11 @@ class CudaCopies:
         def through_copies(ctx, out, x):
             self.to_device(host_fn(self.to_host(x, ctx.stream)), out, ctx.stream)
         return through_copies
+
+
+def _check(name: str, err: int) -> None:
+    if err:
+        raise RuntimeError(f"host physics: {name} failed with CUDA error {err}")
 
 
 @functools.cache
