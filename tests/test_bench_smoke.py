@@ -48,6 +48,7 @@ def test_bench_times_the_step_functions_and_writes_every_column(tmp_path, capsys
     assert len(overlapped) == (overlap == "both")
     assert "error" not in plain and plain["overlap"] is False, plain
     assert plain["algo"] == "td3" and plain["fuse"] is False and "gating" not in plain  # --fuse auto, as it became
+    assert plain["host_callback"] == "auto"
     for key in ("iter_ms", "seed_steps_per_s", "env_ms", "update_ms", "compile_s", "update_flops", "update_tflops"):
         assert plain[key] is not None and plain[key] > 0, key
     # At least the first layer of TD3's two critics on the minibatch (a multiply-add: 2 FLOPs), both seeds.
@@ -64,31 +65,22 @@ def test_bench_times_the_step_functions_and_writes_every_column(tmp_path, capsys
 
 def test_bench_rows_per_nonfinite_and_delay_setting_timed_in_turn(tmp_path, capsys, monkeypatch):
     """--nonfinite freeze off and --delay select branch give a row each, and --in-turn times their
-    full iterations in turn (the full iteration only here: the component programs are the test above's)."""
-    full_case = bench.prepare_case
-    monkeypatch.setattr(bench, "prepare_case", lambda *args, **kwargs: full_case(*args, **{**kwargs, "components": False}))
-    out = tmp_path / "bench.json"
-    bench.main(TINY + ["--nonfinite", "freeze", "off", "--delay", "select", "branch", "--in-turn", "--out", str(out)])
-    written = json.loads(out.read_text())
-    assert written["in_turn"] is True
-    assert [(r["nonfinite"], r["delay"]) for r in written["rows"]] == [
-        ("freeze", "select"), ("freeze", "branch"), ("off", "select"), ("off", "branch")]
-    for row in written["rows"]:
-        assert "error" not in row and len(row["iter_ms_all"]) == row["reps"] and row["iter_ms"] > 0, row
-    assert " chk dly " in capsys.readouterr().out
-
-
-def test_bench_rows_per_host_callback(tmp_path, monkeypatch):
-    """--host-callback pure buffer gives a row each, and leaves $BOXD_HOST_CALLBACK as it was."""
+    full iterations in turn (the full iteration only here: the component programs are the test above's).
+    --host-callback pure sets $BOXD_HOST_CALLBACK for the rows' envs only (the test above has the default)."""
     full_case = bench.prepare_case
     monkeypatch.setattr(bench, "prepare_case", lambda *args, **kwargs: full_case(*args, **{**kwargs, "components": False}))
     monkeypatch.delenv("BOXD_HOST_CALLBACK", raising=False)
     out = tmp_path / "bench.json"
-    bench.main(TINY + ["--host-callback", "pure", "buffer", "--out", str(out)])
-    rows = json.loads(out.read_text())["rows"]
-    assert [r["host_callback"] for r in rows] == ["pure", "buffer"]
-    assert all("error" not in r and r["iter_ms"] > 0 for r in rows), rows
+    bench.main(TINY + ["--nonfinite", "freeze", "off", "--delay", "select", "branch", "--host-callback", "pure",
+                       "--in-turn", "--out", str(out)])
+    written = json.loads(out.read_text())
+    assert written["in_turn"] is True
+    assert [(r["nonfinite"], r["delay"], r["host_callback"]) for r in written["rows"]] == [
+        ("freeze", "select", "pure"), ("freeze", "branch", "pure"), ("off", "select", "pure"), ("off", "branch", "pure")]
     assert "BOXD_HOST_CALLBACK" not in os.environ
+    for row in written["rows"]:
+        assert "error" not in row and len(row["iter_ms_all"]) == row["reps"] and row["iter_ms"] > 0, row
+    assert " chk dly " in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("backends", [
