@@ -34,6 +34,7 @@ benchmarks/results/<date>_<device>_bench.json (or --out).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import datetime
 import functools
@@ -158,6 +159,21 @@ def bench_config(task: str, algo: str, backend: str, num_seeds: int, solver: str
     )
 
 
+@contextlib.contextmanager
+def _environment(**values: str):
+    """Environment variables set for the block, then as they were."""
+    saved = {name: os.environ.get(name) for name in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
 def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int, reps: int,
                  solver: str, precision: str, buffer_size: int, episode_length: int,
                  compiler_options: dict | None = None, overlap: bool = False, components: bool = True,
@@ -167,28 +183,13 @@ def prepare_case(task: str, algo: str, backend: str, num_seeds: int, iters: int,
     """Build one row's programs and lower them from abstract shapes. `overlap`: the trainer's
     `overlap` setting. `delay`: a delayed learner step as a branch or a select (`build.Parts.
     branch_delays`; auto: as the trainer has it on this platform). `host_callback`: how the host
-    physics' step is called (`envs.host.host_callback`: $BOXD_HOST_CALLBACK, read as the envs are built). `components=False` lowers only the full iteration (env_ms / update_ms /
-    FLOPs do not depend on `overlap`, so its second row skips them). `batch_size` None: the
-    algorithm's own default, as in the trainer."""
-    saved = os.environ.get("BOXD_HOST_CALLBACK")
-    os.environ["BOXD_HOST_CALLBACK"] = host_callback
-    try:
-        return _prepare_case(task, algo, backend, num_seeds, iters, reps, solver, precision, buffer_size,
-                             episode_length, compiler_options, overlap, components, fuse, platform_options,
-                             batch_size, hidden_sizes, nonfinite, delay, host_callback)
-    finally:
-        if saved is None:
-            os.environ.pop("BOXD_HOST_CALLBACK")
-        else:
-            os.environ["BOXD_HOST_CALLBACK"] = saved
-
-
-def _prepare_case(task, algo, backend, num_seeds, iters, reps, solver, precision, buffer_size, episode_length,
-                  compiler_options, overlap, components, fuse, platform_options, batch_size, hidden_sizes,
-                  nonfinite, delay, host_callback) -> Case:
+    physics' step is called (`envs.host.host_callback`). `components=False` lowers only the full
+    iteration (env_ms / update_ms / FLOPs do not depend on `overlap`, so its second row skips them).
+    `batch_size` None: the algorithm's own default, as in the trainer."""
     config = bench_config(task, algo, backend, num_seeds, solver, precision, buffer_size, episode_length,
                           overlap, fuse, batch_size, hidden_sizes, nonfinite)
-    parts = build.build(config)
+    with _environment(BOXD_HOST_CALLBACK=host_callback):  # read as build makes the envs
+        parts = build.build(config)
     if delay != "auto":
         parts = dataclasses.replace(parts, branch_delays=delay == "branch")
     program = program_lib.make_train(parts, compiler_options=compiler_options, platform_options=platform_options)

@@ -92,11 +92,9 @@ def main(argv=None) -> int:
     median = {k: statistics.median(v) for k, v in times.items()}
     rows = [{"callback": k, "batch": args.batch, "width": args.width, "us_per_step": median[k],
              "over_none_us": median[k] - median["none"], "rounds_us": times[k]} for k in calls]
-    device = update_ab.print_header()
-    update_ab.print_table(["callback", "batch x width", "µs per step", "over no callback, µs"],
-                          [[r["callback"], f"{r['batch']} x {r['width']}", f"{r['us_per_step']:.1f}",
-                            f"{r['over_none_us']:.1f}"] for r in rows])
-    update_ab.write_rows("callback_ab", device, args, rows)
+    update_ab.report("callback_ab", args, rows, ["callback", "batch x width", "µs per step", "over no callback, µs"],
+                     [[r["callback"], f"{r['batch']} x {r['width']}", f"{r['us_per_step']:.1f}",
+                       f"{r['over_none_us']:.1f}"] for r in rows])
     return 0
 
 

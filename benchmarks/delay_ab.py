@@ -45,15 +45,14 @@ def main(argv=None) -> int:
     for algo in args.algos:
         calls = {"select": update_ab.update_program(algo, args, {})[0], "branch": branch_program(algo, args)[0]}
         median, times = update_ab.time_in_turn(calls, args)
-        ratios = sorted(b / s for b, s in zip(times["branch"], times["select"]))
         rows.append({"algo": algo, "seeds": args.seeds, "batch_size": args.batch_size, "select_ms": median["select"],
-                     "branch_ms": median["branch"], "ratio": ratios[len(ratios) // 2], "rounds_ms": times})
-    device = update_ab.print_header()
-    update_ab.print_table(
+                     "branch_ms": median["branch"], "ratio": update_ab.round_ratio(times["branch"], times["select"]),
+                     "rounds_ms": times})
+    update_ab.report(
+        "delay_ab", args, rows,
         ["algo", "seeds", "batch", "update ms, select", "update ms, branch", "branch / select (rounds' median)"],
         [[r["algo"], str(r["seeds"]), str(r["batch_size"]), f"{r['select_ms']:.2f}", f"{r['branch_ms']:.2f}",
           f"{r['ratio']:.3f}"] for r in rows])
-    update_ab.write_rows("delay_ab", device, args, rows)
     return 0
 
 

@@ -40,12 +40,11 @@ def main(argv=None) -> int:
         rows.append({"algo": algo, "seeds": args.seeds, "batch_size": args.batch_size,
                      "threefry_ms": median["threefry"], "hash_ms": median["hash"],
                      "speedup": median["threefry"] / median["hash"], "rounds_ms": times})
-    device = update_ab.print_header()
-    update_ab.print_table(
+    update_ab.report(
+        "dropout_bits", args, rows,
         ["algo", "seeds", "batch", "update ms, threefry", "update ms, hash", "threefry / hash"],
         [[r["algo"], str(r["seeds"]), str(r["batch_size"]), f"{r['threefry_ms']:.1f}", f"{r['hash_ms']:.1f}",
           f"{r['speedup']:.2f}"] for r in rows])
-    update_ab.write_rows("dropout_bits", device, args, rows)
     return 0
 
 

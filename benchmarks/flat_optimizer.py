@@ -79,12 +79,11 @@ def main(argv=None) -> int:
                      "per_leaf_ms": median["per_leaf"], "flat_ms": median["flat"],
                      "kernels": kernels, "kernels_total": {n: sum(k.values()) for n, k in kernels.items()},
                      "max_state_difference": gap, "rounds_ms": times})
-    device = update_ab.print_header()
-    update_ab.print_table(
+    update_ab.report(
+        "flat_optimizer", args, rows,
         ["algo", "seeds", "update ms, per leaf", "update ms, flat", "kernels, per leaf", "kernels, flat", "max difference"],
         [[r["algo"], str(r["seeds"]), f"{r['per_leaf_ms']:.2f}", f"{r['flat_ms']:.2f}", str(r["kernels_total"]["per_leaf"]),
           str(r["kernels_total"]["flat"]), f"{r['max_state_difference']:.2e}"] for r in rows])
-    update_ab.write_rows("flat_optimizer", device, args, rows)
     return 0
 
 

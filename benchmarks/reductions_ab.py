@@ -73,19 +73,18 @@ def main(argv=None) -> int:
         programs = {name: update_ab.update_program(algo, args, patches, options)
                     for name, (patches, options) in VARIANTS.items()}
         median, times = update_ab.time_in_turn({name: call for name, (call, _) in programs.items()}, args)
-        ratios = {name: sorted(a / b for a, b in zip(times[name], times["trainer"])) for name in VARIANTS}
         rows.append({"algo": algo, "seeds": args.seeds, "batch_size": args.batch_size, "median_ms": median,
-                     "ratio_to_trainer": {name: r[len(r) // 2] for name, r in ratios.items()},
+                     "ratio_to_trainer": {name: update_ab.round_ratio(times[name], times["trainer"])
+                                          for name in VARIANTS},
                      "reduce_windows": {name: compiled.as_text().count(" reduce-window(")
                                         for name, (_, compiled) in programs.items()},
                      "rounds_ms": times})
-    device = update_ab.print_header()
     others = list(VARIANTS)[1:]
-    update_ab.print_table(
+    update_ab.report(
+        "reductions_ab", args, rows,
         ["algo", "seeds", *(f"{name} ms" for name in VARIANTS), *(f"{name} / trainer" for name in others)],
         [[r["algo"], str(r["seeds"]), *(f"{r['median_ms'][name]:.1f}" for name in VARIANTS),
           *(f"{r['ratio_to_trainer'][name]:.3f}" for name in others)] for r in rows])
-    update_ab.write_rows("reductions_ab", device, args, rows)
     return 0
 
 

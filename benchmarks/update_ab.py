@@ -100,6 +100,20 @@ def print_header() -> str:
     return device
 
 
+def report(name: str, args, rows: list, header: list[str], cells: list[list[str]]) -> str:
+    """The device line, the rows' markdown table, and the rows as JSON (`write_rows`)."""
+    device = print_header()
+    print_table(header, cells)
+    return write_rows(name, device, args, rows)
+
+
+def round_ratio(numerators: list[float], denominators: list[float]) -> float:
+    """The middle of the rounds' ratios (the upper middle for an even count): two variants timed in
+    turn share each round's drift, so their ratio round by round is steadier than their medians'."""
+    ratios = sorted(a / b for a, b in zip(numerators, denominators))
+    return ratios[len(ratios) // 2]
+
+
 def write_rows(name: str, device: str, args, rows: list) -> str:
     """rows as JSON: args.out, else benchmarks/results/<date>_<device>_<name>.json."""
     date = datetime.date.today().isoformat()

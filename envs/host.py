@@ -352,7 +352,8 @@ class MujocoPhysics:
         self._jobs_lock = threading.Lock()
         self._job_count = 0
         self._dispatcher = None
-        self._callback = host_callback() if buffer_callback is not None else "pure"
+        mode = host_callback()  # validated even where only pure_callback exists
+        self._callback = mode if buffer_callback is not None else "pure"
         self._set_host_model(host_model if host_model is not None else _copy_model(mj_model))
         self._set_outputs(OUTPUT_FIELDS)
 

@@ -70,9 +70,15 @@ def test_bench_rows_per_nonfinite_and_delay_setting_timed_in_turn(tmp_path, caps
     full_case = bench.prepare_case
     monkeypatch.setattr(bench, "prepare_case", lambda *args, **kwargs: full_case(*args, **{**kwargs, "components": False}))
     monkeypatch.delenv("BOXD_HOST_CALLBACK", raising=False)
+    from envs import host
+
+    made = []  # the callback each host env was built with
+    read = host.host_callback
+    monkeypatch.setattr(host, "host_callback", lambda: made.append(read()) or made[-1])
     out = tmp_path / "bench.json"
     bench.main(TINY + ["--nonfinite", "freeze", "off", "--delay", "select", "branch", "--host-callback", "pure",
                        "--in-turn", "--out", str(out)])
+    assert made and set(made) == {"pure"}
     written = json.loads(out.read_text())
     assert written["in_turn"] is True
     assert [(r["nonfinite"], r["delay"], r["host_callback"]) for r in written["rows"]] == [
