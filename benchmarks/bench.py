@@ -427,8 +427,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
                         "(auto: as the trainer, a branch on the CPU and a select on a GPU)")
     p.add_argument("--host-callback", nargs="+", choices=HOST_CALLBACKS, default=["auto"],
                    help="how the host physics' step is called, one row each ($BOXD_HOST_CALLBACK): writing "
-                        "into XLA's buffer, jax.pure_callback, or auto (the trainer's default: buffer on the "
-                        "CPU, pure on a GPU)")
+                        "into XLA's buffer (in place on the CPU, CUDA copies on a GPU), jax.pure_callback, or "
+                        "auto (the trainer's default, as buffer)")
     p.add_argument("--in-turn", action="store_true",
                    help="time each task's full iterations chunk by chunk in turn across its rows (A B A B), "
                         "so that a shared machine's drift falls on every row alike")

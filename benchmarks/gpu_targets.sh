@@ -15,7 +15,7 @@
 #              exhaustive tiling search): the kernels' summed time of each, beside the default's
 #   callback   a host callback's round trip in a compiled loop, pure_callback against buffer_callback
 #              (benchmarks/callback_ab.py), then the 10-seed td3 and boxd-td3 iterations on cheetah-run
-#              with each, in turn ($BOXD_HOST_CALLBACK=buffer copies through the CUDA runtime on a GPU)
+#              with each, in turn (buffer, the default, copies through the CUDA runtime on a GPU)
 #   precision  starts in the background 10-seed boxd-td3 on cheetah-run and walker-run to 100k steps at
 #              `highest` and at `high`; precision-check waits for them, compares their learning
 #              (benchmarks/precision_learning.py) and copies both to $OUT

@@ -167,10 +167,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
     import jax
 
     from benchmarks.bench import device_tag, versions
+    from envs.host import host_callback
 
     configs = run_configs(args.tasks, args.algos, args.seeds, args)
     results = {"device": str(jax.devices()[0]), "device_kind": getattr(jax.devices()[0], "device_kind", "cpu"),
-               "cpu_count": os.cpu_count(), "versions": versions(), "args": vars(args), "rows": []}
+               "cpu_count": os.cpu_count(), "versions": versions(), "args": vars(args),
+               "host_callback": host_callback(), "rows": []}  # how the host physics' step is called
     path = args.out or os.path.join(_ROOT, "benchmarks", "results",
                                     f"{datetime.date.today():%Y-%m-%d}_{device_tag()}_pack_bench.json")
     os.makedirs(os.path.dirname(path), exist_ok=True)

@@ -7,6 +7,7 @@ state one control step must equal dm_control's `env.step` up to the float32 cast
 from __future__ import annotations
 
 import os
+import re
 
 os.environ.setdefault("MUJOCO_GL", "disabled")
 
@@ -291,6 +292,19 @@ def test_cpu_callback_writes_in_place_and_steps_as_pure_callback(monkeypatch):
     monkeypatch.setenv("BOXD_HOST_CALLBACK", "inplace")
     with pytest.raises(ValueError, match="BOXD_HOST_CALLBACK='inplace': choose one of auto, buffer, pure"):
         envs.make("cheetah-run", backend="mujoco")
+
+
+def test_gpu_lowering_copies_through_cuda_by_default(monkeypatch):
+    """Lowered for a CUDA GPU, the default (`auto`) step is the buffer callback that copies through
+    the CUDA runtime (found here or not: a stand-in is given), not `jax.pure_callback`."""
+    monkeypatch.setattr(envs.host, "cuda_copies", lambda: envs.host.CudaCopies(_FakeCudaRuntime()))
+    monkeypatch.setenv("BOXD_HOST_CALLBACK", "auto")
+    env = envs.make("cheetah-run", backend="mujoco")
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(5), 3))
+    traced = jax.jit(jax.vmap(env.step)).trace(states, jnp.zeros((3, env.action_size)))
+    for platform, target in (("cuda", "xla_buffer_python_gpu_callback"), ("cpu", "xla_buffer_python_cpu_callback")):
+        calls = re.findall(r"custom_call @(\w+)", traced.lower(lowering_platforms=(platform,)).as_text())
+        assert calls == [target], (platform, calls)
 
 
 class _FakeCudaRuntime:
