@@ -428,7 +428,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--host-callback", nargs="+", choices=HOST_CALLBACKS, default=["auto"],
                    help="how the host physics' step is called, one row each ($BOXD_HOST_CALLBACK): writing "
                         "into XLA's buffer (in place on the CPU, CUDA copies on a GPU), jax.pure_callback, or "
-                        "auto (the trainer's default, as buffer)")
+                        "auto (the trainer's default: as buffer, but pure with several GPUs)")
     p.add_argument("--in-turn", action="store_true",
                    help="time each task's full iterations chunk by chunk in turn across its rows (A B A B), "
                         "so that a shared machine's drift falls on every row alike")

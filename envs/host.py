@@ -6,9 +6,9 @@ plus `model`/`mj_model`), so every task file's observation and reward code runs 
 `vmap_method="broadcast_all"`: under `vmap` (the trainer's batch of seeds, the evaluator's
 seeds x episodes) one callback receives the whole batch. The callback writes its result into XLA's
 own buffer (`buffer_callback`) on the CPU, at a tenth of a `jax.pure_callback`'s round trip
-(`benchmarks/callback_ab.py`), and on a CUDA GPU it copies the buffers itself on XLA's stream
-through the CUDA runtime (`CudaCopies`); $BOXD_HOST_CALLBACK=pure keeps `jax.pure_callback`
-(`host_callback`). `step_begin`/`step_end` keep `jax.pure_callback`. With
+(`benchmarks/callback_ab.py`), and on one CUDA GPU it copies the buffers itself on XLA's stream
+through the CUDA runtime (`CudaCopies`, `gpu_copies`); $BOXD_HOST_CALLBACK=pure keeps
+`jax.pure_callback` (`host_callback`). `step_begin`/`step_end` keep `jax.pure_callback`. With
 MuJoCo >= 4.0 a `mujoco.batch.Batch` steps it: the inputs of all envs go into its state rows in
 one numpy write per field, one call steps every env on C++ threads (no Python, no GIL per env),
 and the outputs come back one numpy read per field (`_BatchPool`). Otherwise, or with
@@ -218,8 +218,8 @@ HOST_CALLBACKS = ("auto", "buffer", "pure")
 def host_callback() -> str:
     """How a step's callback is made ($BOXD_HOST_CALLBACK, read per env): `auto` (the default) and
     `buffer` write into XLA's buffer (`buffer_callback`: in place on the CPU, through `CudaCopies`
-    on a CUDA GPU; `jax.pure_callback` on other platforms), and `pure` is `jax.pure_callback`
-    everywhere."""
+    on a CUDA GPU, as `gpu_copies` says; `jax.pure_callback` on other platforms), and `pure` is
+    `jax.pure_callback` everywhere."""
     mode = os.environ.get("BOXD_HOST_CALLBACK", "auto")
     if mode not in HOST_CALLBACKS:
         raise ValueError(f"BOXD_HOST_CALLBACK={mode!r}: choose one of {', '.join(HOST_CALLBACKS)}")
@@ -259,6 +259,22 @@ class CudaCopies:
 def _check(name: str, err: int) -> None:
     if err:
         raise RuntimeError(f"host physics: {name} failed with CUDA error {err}")
+
+
+def gpu_copies(mode: str) -> CudaCopies | None:
+    """The copies a CUDA GPU's step makes under `mode`, or None for `jax.pure_callback`: with `buffer`,
+    and with `auto` where the process has one GPU (several GPUs' callbacks, each on its device's
+    own thread, have not been run through the copies)."""
+    if mode == "pure" or (mode == "auto" and _gpu_count() != 1):
+        return None
+    return cuda_copies()
+
+
+def _gpu_count() -> int:
+    try:
+        return len(jax.devices("cuda"))
+    except RuntimeError:  # no CUDA backend in this process
+        return 0
 
 
 @functools.cache
@@ -458,7 +474,7 @@ class MujocoPhysics:
         branches = {"default": lambda x: jax.pure_callback(host_fn, spec, x, vmap_method="broadcast_all")}
         if self._callback != "pure":
             branches["cpu"] = callback(in_place)
-        cuda = cuda_copies() if self._callback != "pure" else None
+        cuda = gpu_copies(self._callback)
         if cuda is not None:
             branches["cuda"] = callback(cuda.callback(host_fn))
         if len(branches) == 1:

@@ -296,8 +296,14 @@ def test_cpu_callback_writes_in_place_and_steps_as_pure_callback(monkeypatch):
 
 def test_gpu_lowering_copies_through_cuda_by_default(monkeypatch):
     """Lowered for a CUDA GPU, the default (`auto`) step is the buffer callback that copies through
-    the CUDA runtime (found here or not: a stand-in is given), not `jax.pure_callback`."""
-    monkeypatch.setattr(envs.host, "cuda_copies", lambda: envs.host.CudaCopies(_FakeCudaRuntime()))
+    the CUDA runtime (found here or not: a stand-in is given), not `jax.pure_callback`; with several
+    GPUs only `buffer` asks for the copies."""
+    copies = envs.host.CudaCopies(_FakeCudaRuntime())
+    monkeypatch.setattr(envs.host, "cuda_copies", lambda: copies)
+    for gpus, chosen in ((1, {"auto": copies, "buffer": copies}), (2, {"auto": None, "buffer": copies})):
+        monkeypatch.setattr(envs.host, "_gpu_count", lambda: gpus)
+        assert {mode: envs.host.gpu_copies(mode) for mode in envs.host.HOST_CALLBACKS} == dict(chosen, pure=None)
+    monkeypatch.setattr(envs.host, "_gpu_count", lambda: 1)
     monkeypatch.setenv("BOXD_HOST_CALLBACK", "auto")
     env = envs.make("cheetah-run", backend="mujoco")
     states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(5), 3))
