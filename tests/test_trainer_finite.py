@@ -91,7 +91,10 @@ def train(learner, updates: int, batch_size: int, data: Batch, key: jax.Array) -
     return jax.lax.scan(one, state, jnp.arange(updates))[1]
 
 
-@pytest.mark.parametrize("algo", ALL_LEARNERS)
+# bro-boxd's run (two BRO learners, a minute of CPU) is in the slow set: bro's covers the same critics
+# and spread in the fast one, and BOXD's combinator is run over BRO in tests/test_trainer_comparisons.py.
+@pytest.mark.parametrize("algo", [pytest.param(a, marks=pytest.mark.slow) if a == "bro-boxd" else a
+                                  for a in ALL_LEARNERS])
 def test_thousands_of_updates_on_cartpole_stay_finite(algo):
     updates, batch_size, _ = BRO_SIZES if algo in BRO_FAMILY else SMALLEST
     options = None if algo in BRO_FAMILY else xla_codegen.JIT_OPTIONS
