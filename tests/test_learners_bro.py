@@ -12,6 +12,7 @@ import optax
 import pytest
 import scipy.optimize
 import scipy.stats
+from flax import struct
 
 from boxd_mjx.agents import boxd, bro, networks as nets
 from boxd_mjx.agents.registry import TRAINER_DEFAULTS, make_learner
@@ -386,3 +387,32 @@ def test_q_approaches_the_truth_on_probe_problems(name, terminal_probe):
                                s.config.hparams.dropout_rate, jax.random.PRNGKey(0))[:, 0]
         errors = np.mean(np.abs(np.mean(np.asarray(z), axis=-1) - truth[None]), axis=1)
         assert np.all(errors < 0.15), errors
+
+
+def test_the_trainer_resets_healthy_seeds_only_and_passes_the_state_through_between_resets():
+    """`step.before_update` over two seeds, the second frozen: at BRO's reset step only the first is
+    re-initialised, at other steps both come back as they were; and the reset branch's other side
+    copies none of the state (a select after the branch would make XLA copy it every step)."""
+    from benchmarks.hlo_copies import copies
+    from boxd_mjx.training import step as step_lib
+
+    @struct.dataclass
+    class Seeds:  # the fields of the trainer's SeedState that the hook reads
+        learner: object
+        failed_step: jax.Array
+
+    learner = make_learner("bro", **SMALL)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    fresh = jax.vmap(learner.init, (0, None, None, None))(keys, OBS, ACT, learner.config)
+    trained, _ = jax.vmap(lambda s, k: learner.update(s, make_batch(jax.random.PRNGKey(1)), k))(fresh, keys)
+    seeds = Seeds(learner=trained, failed_step=jnp.array([-1, 7], jnp.int32))
+    hook = jax.jit(lambda s, t: step_lib.before_update(learner, s, t).learner, donate_argnums=0)
+    row = lambda tree, i: jax.tree.map(lambda x: x[i], tree)
+    close = lambda a, b: all(np.allclose(x, y, rtol=1e-5, atol=1e-6) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    reset = hook(jax.tree.map(jnp.copy, seeds), bro.RESET_STEPS[0] - 1)
+    assert not close(row(trained, 0), row(fresh, 0))
+    assert close(row(reset, 0), row(fresh, 0)) and leaves_equal(row(reset, 1), row(trained, 1))  # init's QR: rounding
+    assert leaves_equal(hook(jax.tree.map(jnp.copy, seeds), 0), trained)
+    hlo = hook.lower(seeds, 0).compile().as_text()
+    passed = [t for t in copies(hlo)["top"] if t["cond_branch"] == "false"]
+    assert hlo.count(" conditional(") == 1 and not passed, passed

@@ -240,8 +240,9 @@ def _dual_before_update(base: ModuleType) -> Callable:
     """The base's `before_update` hook (types.py) applied to both learners at the same step (BRO's
     resets then re-initialise both at once)."""
 
-    def before_update(state: BoxdState, step: jax.Array) -> BoxdState:
-        return BoxdState(task=base.before_update(state.task, step), explore=base.before_update(state.explore, step))
+    def before_update(state: BoxdState, step: jax.Array, active: jax.Array = True) -> BoxdState:
+        return BoxdState(task=base.before_update(state.task, step, active),
+                         explore=base.before_update(state.explore, step, active))
 
     return before_update
 

@@ -371,12 +371,12 @@ def reset_due(state: BROState, step: jax.Array) -> jax.Array:
     return jnp.any(jnp.asarray(step) + 1 == jnp.asarray(state.config.reset_steps))
 
 
-def before_update(state: BROState, step: jax.Array) -> BROState:
-    """The trainer's pre-update hook (types.py): BRO's scheduled reset where due. As in BRO's loop,
-    it lands after the reset step's action and before its update, so that step acts with the old
-    actor, its update is the first on the fresh networks, and the evaluation logged at the step
-    before scores the networks before the reset. `step` is unbatched, so this stays a branch."""
-    return jax.lax.cond(reset_due(state, step), reset, lambda s: s, state)
+def before_update(state: BROState, step: jax.Array, active: jax.Array = True) -> BROState:
+    """The trainer's pre-update hook (types.py): BRO's scheduled reset where due and `active`. As in
+    BRO's loop, it lands after the reset step's action and before its update, so that step acts with
+    the old actor, its update is the first on the fresh networks, and the evaluation logged at the
+    step before scores the networks before the reset. `step` is unbatched, so this stays a branch."""
+    return jax.lax.cond(reset_due(state, step), lambda s: nets.select(active, reset(s), s), lambda s: s, state)
 
 
 def observe(state: BROState, outcome: Any) -> BROState:

@@ -6,7 +6,7 @@ A learner is a bundle of three pure functions (no hidden state, keys are argumen
     update(state, batch, key) -> (state, metrics)
     act(state, obs, key, deterministic, explore=False) -> action
     observe(state, outcome) -> state          optional (None: not called)
-    before_update(state, step) -> state       optional (None: not called)
+    before_update(state, step, active) -> state   optional (None: not called)
 
 `state` is a `flax.struct.dataclass`: per-run numbers (learning rates, noise scales, tau, dropout
 rate) are pytree leaves so one program can vmap over seeds and over hyperparameters; shape constants
@@ -24,9 +24,11 @@ default to None, and the trainer skips them then, so TD3, SAC, REDQ and BOXD ove
         seed, unbatched under the trainer's `vmap`, so a `lax.cond` on it stays a branch), whether
         warm-up is over, and a key of the seed's own for this step. TOP's bandit learns from each
         finished episode here (`bro.observe`).
-    before_update(state, step) -> state
+    before_update(state, step, active=True) -> state
         Per seed, once per environment step, after that step's action and before its update
-        (warm-up steps included); `step` is the step's index, unbatched as above. BRO re-initialises
+        (warm-up steps included); `step` is the step's index, unbatched as above. Where `active`
+        (the seed's own bool) is False, the trainer has frozen the seed and the state must come
+        back as it is; applied inside the hook's branch, it costs nothing on the steps without one. BRO re-initialises
         its networks at its scheduled steps here (`bro.before_update`), from the init key its state
         keeps: the reset step acts with the old networks and updates the fresh ones, as in BRO's
         loop, and an evaluation at the end of the step before scores the networks before the reset.
@@ -71,4 +73,4 @@ class Learner(NamedTuple):
     act: Callable[..., jax.Array]  # (state, obs, key, deterministic, explore=False) -> action
     dual: bool = False  # True for BOXD and DERL: two policies, chosen per step by the annealing schedule
     observe: Optional[Callable[..., Any]] = None  # (state, StepOutcome) -> state, once per env step
-    before_update: Optional[Callable[..., Any]] = None  # (state, step) -> state, before each step's update
+    before_update: Optional[Callable[..., Any]] = None  # (state, step, active) -> state, before each step's update

@@ -128,8 +128,10 @@ def before_update(learner: Learner, seeds: SeedState, step: jax.Array) -> SeedSt
     what `freeze` falls back to."""
     if learner.before_update is None:
         return seeds
-    hooked = jax.vmap(learner.before_update, in_axes=(0, None))(seeds.learner, step)
-    return seeds.replace(learner=nets.select(seeds.failed_step < 0, hooked, seeds.learner))
+    # The hook leaves frozen seeds alone itself: a select after its branch would keep the old state
+    # alive past it, and XLA would then copy the whole state on every step the branch is not taken.
+    hooked = jax.vmap(learner.before_update, in_axes=(0, None, 0))(seeds.learner, step, seeds.failed_step < 0)
+    return seeds.replace(learner=hooked)
 
 
 def update(learner: Learner, learner_state: Any, batch: Any, key: jax.Array, learning: jax.Array,
