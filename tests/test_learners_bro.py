@@ -405,14 +405,14 @@ def test_the_trainer_resets_healthy_seeds_only_and_passes_the_state_through_betw
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     fresh = jax.vmap(learner.init, (0, None, None, None))(keys, OBS, ACT, learner.config)
     trained, _ = jax.vmap(lambda s, k: learner.update(s, make_batch(jax.random.PRNGKey(1)), k))(fresh, keys)
-    seeds = Seeds(learner=trained, failed_step=jnp.array([-1, 7], jnp.int32))
-    hook = jax.jit(lambda s, t: step_lib.before_update(learner, s, t).learner, donate_argnums=0)
+    failed_step = jnp.array([-1, 7], jnp.int32)  # the second seed frozen
+    hook = jax.jit(lambda s, t: step_lib.before_update(learner, Seeds(s, failed_step), t).learner, donate_argnums=0)
     row = lambda tree, i: jax.tree.map(lambda x: x[i], tree)
     close = lambda a, b: all(np.allclose(x, y, rtol=1e-5, atol=1e-6) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
-    reset = hook(jax.tree.map(jnp.copy, seeds), bro.RESET_STEPS[0] - 1)
+    reset = hook(jax.tree.map(jnp.copy, trained), bro.RESET_STEPS[0] - 1)
     assert not close(row(trained, 0), row(fresh, 0))
     assert close(row(reset, 0), row(fresh, 0)) and leaves_equal(row(reset, 1), row(trained, 1))  # init's QR: rounding
-    assert leaves_equal(hook(jax.tree.map(jnp.copy, seeds), 0), trained)
-    hlo = hook.lower(seeds, 0).compile().as_text()
+    assert leaves_equal(hook(jax.tree.map(jnp.copy, trained), 0), trained)
+    hlo = hook.lower(trained, 0).compile().as_text()
     passed = [t for t in copies(hlo)["top"] if t["cond_branch"] == "false"]
     assert hlo.count(" conditional(") == 1 and not passed, passed
