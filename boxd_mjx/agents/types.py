@@ -30,8 +30,9 @@ default to None, and the trainer skips them then, so TD3, SAC, REDQ and BOXD ove
         (the seed's own bool) is False, the trainer has frozen the seed and the state must come
         back as it is; applied inside the hook's branch, it costs nothing on the steps without one.
         BRO re-initialises its networks at its scheduled steps here (`bro.before_update`), from the
-        init key its state keeps: the reset step acts with the old networks and updates the fresh ones, as in BRO's
-        loop, and an evaluation at the end of the step before scores the networks before the reset.
+        init key its state keeps: the reset step acts with the old networks and updates the fresh
+        ones, as in BRO's loop, and an evaluation at the end of the step before scores the networks
+        before the reset.
 
 Learners whose exploration needs more than a policy sample (OAC's shifted action) do it inside
 their own `act`, and an intrinsic bonus with running statistics (RND in DERL) lives in the learner
