@@ -9,7 +9,8 @@ matmul, as cheap as 10 cheetahs' packing) and feeds the result back, three ways:
 - `pure`: `jax.pure_callback` (the result is copied into a new device buffer);
 - `buffer`: `jax.experimental.buffer_callback`, the result written into XLA's buffer. On the CPU
   the buffers are host memory; on a GPU the callback copies them on XLA's stream with the CUDA
-  runtime (`cudaMemcpyAsync`), as the host physics does.
+  runtime (`cudaMemcpyAsync`).
+Both callbacks are made by the host physics' own `envs.host.host_call`.
 Rows are timed in turn, `--reps` rounds; the table gives each one's median µs per step and its
 callback's cost over `none`. JSON: benchmarks/results/<date>_<device>_callback_ab.json (or --out).
 """
@@ -27,38 +28,21 @@ sys.path.insert(0, _ROOT)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from jax.experimental.buffer_callback import buffer_callback  # noqa: E402
 
 from benchmarks import update_ab  # noqa: E402
 from envs import host  # noqa: E402
 
-def host_fn(w: np.ndarray):
-    return lambda x: (np.asarray(x) @ w).astype(np.float32)
-
-
-def buffer_fn(w: np.ndarray, platform: str):
-    """The callback of `buffer_callback`: in place on the CPU; through the host physics' CUDA copies
-    (`envs.host.CudaCopies`) on a GPU."""
-    if platform == "cpu":
-        def on_cpu(ctx, out, x):
-            np.matmul(np.asarray(x), w, out=np.asarray(out))
-        return on_cpu
-    cuda = host.cuda_copies()
-    if cuda is None:
-        raise OSError("no CUDA runtime library found for the GPU buffer callback")
-    return cuda.callback(host_fn(w))
-
 
 def loop(kind: str, args, w: np.ndarray):
     spec = jax.ShapeDtypeStruct((args.batch, args.width), jnp.float32)
-    platform = jax.devices()[0].platform
     if kind == "none":
         wd = jnp.asarray(w)
         call = lambda x: x @ wd  # noqa: E731
-    elif kind == "pure":
-        call = lambda x: jax.pure_callback(host_fn(w), spec, x)  # noqa: E731
     else:
-        call = buffer_callback(buffer_fn(w, platform), spec)
+        if kind == "buffer" and (host.buffer_callback is None or (jax.devices()[0].platform != "cpu"
+                                                               and host.gpu_copies("buffer") is None)):
+            raise OSError("no buffer_callback here: this JAX lacks it, or no CUDA runtime library was found")
+        call = host.host_call(lambda x: (np.asarray(x) @ w).astype(np.float32), spec, kind)
 
     def body(x, _):
         return 0.5 * x + 1e-3 * call(x), None

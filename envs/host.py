@@ -270,6 +270,30 @@ def gpu_copies(mode: str) -> CudaCopies | None:
     return cuda_copies()
 
 
+def host_call(host_fn, spec: jax.ShapeDtypeStruct, mode: str):
+    """`x -> host_fn(x)` (numpy in, numpy out) called from compiled code under `mode`
+    (`host_callback`), picked per platform as it lowers: on the CPU a `buffer_callback` writing in
+    place (its buffers are host memory), on a CUDA GPU one through `gpu_copies` where they say so,
+    elsewhere `jax.pure_callback`. Batched under `vmap`: one call receives the whole batch."""
+    def pure(x):
+        return jax.pure_callback(host_fn, spec, x, vmap_method="broadcast_all")
+
+    if mode == "pure" or buffer_callback is None:
+        return pure
+
+    def in_place(ctx, out, x):
+        np.asarray(out)[...] = host_fn(np.asarray(x))
+
+    def through(fn):
+        return lambda x: buffer_callback(fn, spec, vmap_method="broadcast_all")(x)
+
+    branches = {"default": pure, "cpu": through(in_place)}
+    cuda = gpu_copies(mode)
+    if cuda is not None:
+        branches["cuda"] = through(cuda.callback(host_fn))
+    return lambda x: jax.lax.platform_dependent(x, **branches)
+
+
 def _gpu_count() -> int:
     try:
         return len(jax.devices("cuda"))
@@ -367,8 +391,7 @@ class MujocoPhysics:
         self._jobs_lock = threading.Lock()
         self._job_count = 0
         self._dispatcher = None
-        mode = host_callback()  # validated even where only pure_callback exists
-        self._callback = mode if buffer_callback is not None else "pure"
+        self._callback = host_callback()  # validated even where only pure_callback exists
         self._set_host_model(host_model if host_model is not None else _copy_model(mj_model))
         self._set_outputs(OUTPUT_FIELDS)
 
@@ -463,23 +486,7 @@ class MujocoPhysics:
 
     def _call(self, data: mjx.Data, host_fn) -> mjx.Data:
         spec = jax.ShapeDtypeStruct((self._out_layout.size,), jnp.float32)
-        packed = self._pack(data)
-
-        def in_place(ctx, out, x):  # CPU: the buffers are host memory, written without a copy
-            np.asarray(out)[...] = host_fn(np.asarray(x))
-
-        def callback(fn):
-            return lambda x: buffer_callback(fn, spec, vmap_method="broadcast_all")(x)
-
-        branches = {"default": lambda x: jax.pure_callback(host_fn, spec, x, vmap_method="broadcast_all")}
-        if self._callback != "pure":
-            branches["cpu"] = callback(in_place)
-        cuda = gpu_copies(self._callback)
-        if cuda is not None:
-            branches["cuda"] = callback(cuda.callback(host_fn))
-        if len(branches) == 1:
-            return self._unpack(data, branches["default"](packed))
-        return self._unpack(data, jax.lax.platform_dependent(packed, **branches))
+        return self._unpack(data, host_call(host_fn, spec, self._callback)(self._pack(data)))
 
     def _start(self, host_fn, packed):
         """Host side of `step_begin`: copies the inputs (XLA may reuse their buffer once this
