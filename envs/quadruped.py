@@ -121,10 +121,16 @@ class Move(base.DMCEnv):
 
         at_zero = collide(at_height(jnp.zeros((), jnp.int32)))
         first = self._lowest_height_worth_trying(at_zero._impl.contact)
-        steps = jax.lax.while_loop(
-            lambda s: jnp.logical_and(s <= _MAX_HEIGHT_STEPS, has_contact(s)), lambda s: s + 1, first
+        # Carries (the last height tried, whether it touches), so that the test runs in the body: a
+        # batched predicate would be evaluated again inside the body (randomizers.rejection_sample).
+        def next_height(carry):
+            tried, _ = carry
+            return tried + 1, has_contact(tried + 1)
+
+        tried, touches = jax.lax.while_loop(
+            lambda c: jnp.logical_and(c[1], c[0] + 1 <= _MAX_HEIGHT_STEPS), next_height, (first - 1, jnp.bool_(True))
         )
-        return at_height(steps)
+        return at_height(jnp.where(touches, tried + 1, tried))
 
     def _lowest_height_worth_trying(self, contact_at_zero) -> jax.Array:
         """The number of height steps below which some floor contact surely remains.

@@ -92,16 +92,23 @@ def rejection_sample(
     care can check `attempts == max_attempts` (dm_control would loop forever or raise).
     """
 
+    if max_attempts < 1:
+        raise ValueError(f"max_attempts must be at least 1, got {max_attempts}")
+
+    # `accept` runs in the body and its verdict is carried: under `vmap` the loop's predicate is
+    # batched, and JAX then evaluates the predicate again inside the body, so a test in the predicate
+    # (humanoid's collision detection) would be compiled twice.
     def body(carry):
-        key, _, attempts = carry
+        key, _, attempts, _ = carry
         key, sub = jax.random.split(key)
-        return key, propose(sub), attempts + 1
+        candidate = propose(sub)
+        return key, candidate, attempts + 1, jnp.asarray(accept(candidate), jnp.bool_)
 
     def cond(carry):
-        _, candidate, attempts = carry
-        return jnp.logical_and(attempts < max_attempts, jnp.logical_not(accept(candidate)))
+        _, _, attempts, accepted = carry
+        return jnp.logical_and(attempts < max_attempts, jnp.logical_not(accepted))
 
-    key, sub = jax.random.split(key)
-    first = propose(sub)
-    _, candidate, attempts = jax.lax.while_loop(cond, body, (key, first, jnp.ones((), jnp.int32)))
+    empty = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(propose, key))
+    start = (key, empty, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.bool_))
+    _, candidate, attempts, _ = jax.lax.while_loop(cond, body, start)
     return candidate, attempts

@@ -95,16 +95,36 @@ class TaskSet(base.DMCEnv):
         """A fresh episode of task `task` (an index into `tasks`), as that task's own `reset`."""
         task = jnp.asarray(task, jnp.int32)
         template = self._physics.make_data()
-        starts = [m._initialize_episode(rng, template, self.model) for m in self._members]
+        owners = self._start_owners(rng, template)
+        shared = sorted(set(owners))  # each distinct episode start is traced once
+        starts = [self._members[i]._initialize_episode(rng, template, self.model) for i in shared]
         infos = [info for _, info in starts]
         if any(jax.tree.structure(info) != jax.tree.structure(infos[0]) for info in infos):
             raise ValueError(f"the tasks of {self.name} keep different per-episode variables")
-        data = select_task(task, [data for data, _ in starts])
-        info = {**select_task(task, infos), TASK_KEY: task}
+        start = jnp.asarray([shared.index(owner) for owner in owners], jnp.int32)[task]
+        data = select_task(start, [data for data, _ in starts])
+        info = {**select_task(start, infos), TASK_KEY: task}
         data = self._physics.forward(data, actuation=False)  # dm_control's after_reset
         obs, _ = self._observe(data, info)
         zero = jnp.zeros((), jnp.float32)
         return brax_base.State(pipeline_state=data, obs=obs, reward=zero, done=zero, metrics={}, info=info)
+
+    def _start_owners(self, rng: jax.Array, template: Any) -> list[int]:
+        """For each task, the first task whose episode start is the same computation: equal jaxprs,
+        constants and output structure. Tasks that differ only in reward (the humanoid trio) then
+        share one traced start, which is most of a reset's compiled code."""
+        if getattr(self, "_owners", None) is None:
+            def traced(member):
+                jaxpr, shape = jax.make_jaxpr(member._initialize_episode, return_shape=True)(rng, template, self.model)
+                return str(jaxpr.jaxpr), jaxpr.consts, jax.tree.structure(shape)
+
+            def same(a, b):
+                return a[0] == b[0] and a[2] == b[2] and len(a[1]) == len(b[1]) and all(
+                    np.shape(x) == np.shape(y) and np.array_equal(x, y) for x, y in zip(a[1], b[1]))
+
+            traces = [traced(m) for m in self._members]
+            self._owners = [next(j for j in range(i + 1) if same(traces[j], traces[i])) for i in range(len(traces))]
+        return self._owners
 
     def _initialize_episode(self, key, data, model):
         raise NotImplementedError("a task set resets through reset_task")

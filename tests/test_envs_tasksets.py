@@ -66,3 +66,29 @@ def test_quadruped_walk_and_run_differ_only_in_the_floors_drawn_size():
     assert tasksets.physics_differences(walk.mj_model, run.mj_model) == []
     hopper, walker = envs.task_class("hopper-hop")(), envs.task_class("walker-run")()
     assert tasksets.physics_differences(hopper.mj_model, walker.mj_model)
+
+
+class _RaisedHop(envs.task_class("hopper-hop")):
+    """hopper-hop with an episode start of its own: the torso half a metre higher."""
+
+    TASK = "raised_hop"
+
+    def _initialize_episode(self, key, data, model):
+        data, info = super()._initialize_episode(key, data, model)
+        return data.replace(qpos=data.qpos.at[1].add(0.5)), info
+
+
+def test_an_episode_start_shared_by_tasks_is_traced_once():
+    # hopper-stand and hopper-hop start episodes alike (one computation): the set traces it once. A
+    # task with a start of its own keeps it, and each row starts as its task does alone.
+    physics = envs.registry.BACKENDS["mujoco"]
+    stand, hop = envs.task_class("hopper-stand"), envs.task_class("hopper-hop")
+    key = jax.random.PRNGKey(3)
+    for classes, owners in (((stand, hop), [0, 0]), ((stand, _RaisedHop), [0, 1])):
+        task_set = tasksets.TaskSet(classes, physics=physics)
+        for task, cls in enumerate(classes):
+            state = jax.jit(task_set.reset_task)(key, jnp.int32(task))
+            alone = jax.jit(cls(physics=physics).reset)(key)
+            np.testing.assert_array_equal(state.pipeline_state.qpos, alone.pipeline_state.qpos)
+            np.testing.assert_array_equal(state.obs, alone.obs)
+        assert task_set._start_owners(key, task_set._physics.make_data()) == owners
