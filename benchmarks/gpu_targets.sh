@@ -16,6 +16,8 @@
 #   callback   a host callback's round trip in a compiled loop, pure_callback against buffer_callback
 #              (benchmarks/callback_ab.py), then the 10-seed td3 and boxd-td3 iterations on cheetah-run
 #              with each, in turn (buffer, the default, copies through the CUDA runtime on a GPU)
+#   pallas     the DroQ critics' target pass (2 learners x 2 members x 2 masks a seed) as two Pallas kernels
+#              against XLA's kernels of the trainer's code, at 1 and 10 seeds (benchmarks/pallas_droq.py)
 #   precision  starts in the background 10-seed boxd-td3 on cheetah-run and walker-run to 100k steps at
 #              `highest` and at `high`; precision-check waits for them, compares their learning
 #              (benchmarks/precision_learning.py) and copies both to $OUT
@@ -58,6 +60,8 @@ for part in $PARTS; do
               --seeds 10 --fuse on --options trainer --reps 20 --profile --out "$OUT/update_profile_gemm_${flags%%:*}.json" 2>&1 \
               | grep -v WARN | tail -n 3
           done ;;
+    pallas) timeout "${T_PALLAS:-300}" python3 benchmarks/pallas_droq.py --seeds 1 10 --precision highest high \
+              --block-rows 32 64 --num-warps 4 8 --profile --out "$OUT/pallas_droq.json" ;;
     callback) timeout 120 python3 -m benchmarks.callback_ab --out "$OUT/callback_ab.json"
               timeout "${T_CALLBACK:-420}" python3 -m benchmarks.bench --tasks cheetah-run --algo td3 boxd-td3 \
                 --seeds 10 --backends mujoco --iters 200 --reps 4 --host-callback pure buffer --in-turn \

@@ -11,6 +11,7 @@ Each task of the set is its own task object, so its observation, reward and init
 own code, run on the set's physics: a row of task `t` steps, resets and scores exactly as the task
 `t` alone does on the same backend (`tests/test_envs_tasksets.py` compares the bits). Every task's
 reward and observation are computed for every row and each row keeps its own: cheap beside physics.
+An episode start that several tasks share (the same computation) is traced once for all of them.
 
 Tasks may share a set only if their compiled models are the same physics. They may differ in the
 size of plane geoms, which only rendering reads (a plane collides as an infinite plane): dm_control

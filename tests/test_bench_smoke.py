@@ -268,3 +268,16 @@ def test_callback_ab_times_three_loops_that_agree(tmp_path, capsys):
     assert [r["callback"] for r in rows] == ["none", "pure", "buffer"]
     assert all(r["us_per_step"] > 0 and len(r["rounds_us"]) == 1 for r in rows)
     assert "| buffer | 3 x 8 |" in capsys.readouterr().out
+
+
+def test_pallas_droq_kernels_compute_the_trainers_target_values(tmp_path, capsys):
+    """In Pallas' interpreter: the two kernels give the trainer's critic values, dropout masks included
+    (a wrong mask offset moves them by about half their largest size, and the check refuses it)."""
+    pallas_droq = load_script("pallas_droq")
+    out = tmp_path / "pallas.json"
+    pallas_droq.main(["--seeds", "1", "--batch", "32", "--hidden", "64", "--block-rows", "16", "--reps", "1",
+                      "--dropout-rate", "0.1", "--interpret", "--out", str(out)])
+    row = json.loads(out.read_text())["rows"][0]
+    assert row["max_abs_error"] < 1e-5 * max(row["max_abs_value"], 1.0)
+    assert row["xla"]["ms"] > 0 and row["pallas"]["ms"] > 0 and "speedup" in row
+    assert "| 1 | highest | 16, 4 |" in capsys.readouterr().out
