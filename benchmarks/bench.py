@@ -81,6 +81,21 @@ def versions() -> dict[str, str]:
     return out
 
 
+def write_result(rows: list[dict], name: str, out: str | None, argv) -> dict:
+    """Writes `rows` as a results JSON with the device, versions, date and arguments, to `out` or to
+    benchmarks/results/<date>_<device>_<name>.json; returns what was written."""
+    date = datetime.date.today().isoformat()
+    result = {"date": date, "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
+              "cpu_count": os.cpu_count(), "versions": versions(),
+              "argv": list(sys.argv[1:] if argv is None else argv), "rows": rows}
+    out = out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", f"{date}_{device_tag()}_{name}.json")
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    with open(out, "w") as f:
+        json.dump(result, f, indent=1)
+    print(f"wrote {out}")
+    return result
+
+
 def peak_bytes() -> int | None:
     try:
         stats = jax.devices()[0].memory_stats()

@@ -13,8 +13,6 @@ Prints a table and writes JSON (device, versions, date) to benchmarks/results/.
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import os
 import re
 import sys
@@ -85,21 +83,11 @@ def main(argv=None) -> dict:
         parser.error(f"--seeds must be at least 1, got {args.seeds}")
     args.overlap, args.eval_every = "off", 10_000
 
-    import jax
-
-    from benchmarks.bench import device_tag, versions
+    from benchmarks.bench import write_result
 
     rows = measure(args.tasks, args.algos, args.seeds, args)
-    date = datetime.date.today().isoformat()
-    result = {"date": date, "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
-              "cpu_count": os.cpu_count(), "versions": versions(),
-              "argv": list(sys.argv[1:] if argv is None else argv), "rows": rows}
     print(format_table(rows))
-    out = args.out or os.path.join(_ROOT, "benchmarks", "results", f"{date}_{device_tag()}_compile_time.json")
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    with open(out, "w") as f:
-        json.dump(result, f, indent=1)
-    print(f"wrote {out}")
+    result = write_result(rows, "compile_time", args.out, argv)
     return result
 
 

@@ -19,8 +19,6 @@ against the trainer's code before timing. Prints a table and writes JSON (device
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import os
 import statistics
 import sys
@@ -31,19 +29,7 @@ sys.path.insert(0, _ROOT)
 
 SIZES = {"cheetah-run": (17, 6), "humanoid-run": (67, 21)}  # (obs, action): dm_control's
 LEARNERS, MEMBERS, SAMPLES = 2, 2, 2  # BOXD's two learners, DroQ's two critics, the target's two masks
-PRECISIONS = ("highest", "high", "default")
 LAYER_NORM_EPSILON = 1e-6  # flax's default, which the critics use
-
-
-def _mix32(x):
-    # networks._mix32, in the kernel's integer ops.
-    import jax.numpy as jnp
-
-    x = x ^ (x >> 16)
-    x = x * jnp.uint32(0x7FEB352D)
-    x = x ^ (x >> 15)
-    x = x * jnp.uint32(0x846CA68B)
-    return x ^ (x >> 16)
 
 
 def _dot_precision(name: str, interpret: bool):
@@ -61,6 +47,8 @@ def _epilogue(acc, bias, scale, shift, words_ref, rate, threshold, first_index, 
     (flax's: the fast variance), ReLU, on a [rows, width] block whose first row has index `first_index`."""
     import jax.numpy as jnp
     from jax import lax
+
+    from boxd_mjx.agents.networks import _mix32  # the trainer's hash: its integer ops lower in Triton too
 
     x = acc + bias[None, :]
     rows = jnp.arange(acc.shape[0], dtype=jnp.int32)[:, None]
@@ -237,12 +225,16 @@ def format_table(rows: list[dict]) -> str:
 
 
 def main(argv=None) -> dict:
+    import typing
+
+    from boxd_mjx.training.config import MatmulPrecision
+
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", default="cheetah-run", choices=sorted(SIZES))
     parser.add_argument("--seeds", type=int, nargs="+", default=[10])
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--hidden", type=int, default=256)
-    parser.add_argument("--precision", nargs="+", default=["highest"], choices=PRECISIONS)
+    parser.add_argument("--precision", nargs="+", default=["highest"], choices=typing.get_args(MatmulPrecision))
     parser.add_argument("--dropout-rate", type=float, default=0.01, help="DroQ's rate (the paper's 0.001 drops "
                         "almost nothing in a small check; the kernels' time does not depend on it)")
     parser.add_argument("--block-rows", type=int, nargs="+", default=[64], help="rows of a kernel's block")
@@ -282,18 +274,10 @@ def main(argv=None) -> dict:
             raise SystemExit(f"the kernels' values differ from the trainer's: max error {row['max_abs_error']:.3e} "
                              f"against values up to {row['max_abs_value']:.3e} ({seeds} seeds, {precision})")
         print(format_table(rows[-1:]).splitlines()[-1], flush=True)
-    from benchmarks.bench import device_tag, versions
+    from benchmarks.bench import write_result
 
-    date = datetime.date.today().isoformat()
-    result = {"date": date, "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
-              "cpu_count": os.cpu_count(), "versions": versions(),
-              "argv": list(sys.argv[1:] if argv is None else argv), "rows": rows}
     print(format_table(rows))
-    out = args.out or os.path.join(_ROOT, "benchmarks", "results", f"{date}_{device_tag()}_pallas_droq.json")
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    with open(out, "w") as f:
-        json.dump(result, f, indent=1)
-    print(f"wrote {out}")
+    result = write_result(rows, "pallas_droq", args.out, argv)
     return result
 
 
