@@ -270,6 +270,7 @@ def test_callback_ab_times_three_loops_that_agree(tmp_path, capsys):
     assert "| buffer | 3 x 8 |" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # a benchmark of a lever not kept (docs/performance.md); 15-30 s in the interpreter
 def test_pallas_droq_kernels_compute_the_trainers_target_values(tmp_path, capsys):
     """In Pallas' interpreter: the two kernels give the trainer's critic values, dropout masks included
     (a wrong mask offset moves them by about half their largest size, and the check refuses it)."""
