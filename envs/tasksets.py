@@ -75,6 +75,7 @@ class TaskSet(base.DMCEnv):
                 raise ValueError(f"{first.name} and {member.name} cannot share one physics model "
                                  f"(they differ in {', '.join(different[:5])})")
         self._members = members
+        self._owners: list[int] | None = None  # see _start_owners
         self.DOMAIN, self.TASK = first.DOMAIN, "+".join(m.TASK for m in members)
         self.TIME_LIMIT, self.CONTROL_TIMESTEP, self.MODEL_EDITS = first.TIME_LIMIT, first.CONTROL_TIMESTEP, first.MODEL_EDITS
         super().__init__(solver=solver, physics=physics)
@@ -114,7 +115,7 @@ class TaskSet(base.DMCEnv):
         """For each task, the first task whose episode start is the same computation: equal jaxprs,
         constants and output structure. Tasks that differ only in reward (the humanoid trio) then
         share one traced start, which is most of a reset's compiled code."""
-        if getattr(self, "_owners", None) is None:
+        if self._owners is None:
             def traced(member):
                 jaxpr, shape = jax.make_jaxpr(member._initialize_episode, return_shape=True)(rng, template, self.model)
                 return str(jaxpr.jaxpr), jaxpr.consts, jax.tree.structure(shape)
